@@ -1,0 +1,36 @@
+# safepred: `make run` sets up and runs the default job, `make test` sets up and runs the tests.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+CONFIG ?= conf/donkey.yaml
+export SDL_VIDEODRIVER ?= dummy
+
+.PHONY: setup run test test-all lint bench clean
+
+$(BIN)/.installed: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# The pinned CPU torch must come first: an unpinned torch pulls a multi-GB CUDA build.
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e ".[dev]"
+	touch $@
+
+setup: $(BIN)/.installed
+
+run: setup
+	$(BIN)/python -m safepred.collect --config $(CONFIG)
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+test-all: setup
+	$(BIN)/python -m pytest -q -m ""
+
+lint: setup
+	$(BIN)/ruff check safepred tests benchmarks
+
+bench: setup
+	$(BIN)/python benchmarks/collect.py
+
+clean:
+	rm -rf $(VENV) data mlruns

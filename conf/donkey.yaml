@@ -1,0 +1,23 @@
+# Donkey car on the built-in two-lane track (the default run; laptop-CPU sized).
+# Safe iff the car's centre is in the right lane (|pos/cte| <= lane_width / 2).
+# To train on real recordings instead, list Tub v2 folders under collect.tubs and say
+# where the label comes from under collect.label (see the README).
+seed_everything: 0
+collect:
+  system: donkey
+  root: data/donkey
+  episodes: 48
+  max_steps: 400
+  image_size: 64
+  num_envs: 2
+  seed: 0
+  system_kwargs: {lane_width: 0.7}
+  distill: {iterations: 3, episodes_per_iteration: 4, max_steps: 400, epochs: 4, policy_size: 32}
+  controllers:
+    - {kind: distilled, weight: 1}
+    - {kind: distilled, weight: 1, noise: 0.15}
+    - {kind: distilled, weight: 1, noise: 0.3}
+    - {kind: distilled, weight: 1, steer_bias: 0.12, noise: 0.05}
+data:
+  init_args:
+    horizons: [30, 60, 90]

@@ -1,0 +1,102 @@
+"""Distil a privileged expert into a CNN policy that sees only frames (DAgger).
+
+Iteration 0 drives with the expert; later iterations drive with the learner (the expert
+takes over with chance ``beta**iteration``), and every visited frame is relabelled with
+the expert's action, so the learner also learns to recover from its own mistakes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm.auto import tqdm
+
+from safepred.controllers.cnn import CNNPolicy, ImagePolicyController, frames_to_tensor
+from safepred.systems.base import System
+
+
+def _resize_stack(stack: np.ndarray, size: int) -> np.ndarray:
+    t = frames_to_tensor(stack[None], size)[0]  # (3F, s, s)
+    return (t * 255).round().clamp(0, 255).to(torch.uint8).numpy()
+
+
+def distill(
+    system: System,
+    iterations: int = 3,
+    episodes_per_iteration: int = 4,
+    max_steps: int = 400,
+    epochs: int = 4,
+    frames: int = 1,
+    policy_size: int = 32,
+    beta: float = 0.5,
+    expert_noise: float = 0.1,
+    batch_size: int = 128,
+    lr: float = 1e-3,
+    seed: int = 12345,
+    progress: bool = True,
+) -> ImagePolicyController:
+    """Train a frames-only CNN policy that imitates ``system.expert_action``.
+
+    Args:
+        system: the env; its expert reads the true state and only labels frames.
+        iterations: DAgger rounds (1 = plain behaviour cloning).
+        expert_noise: noise on the executed expert action in round 0, to visit off-centre
+            states whose corrective labels the learner needs.
+        frames, policy_size: the learner's input (stacked frames, resized side).
+    """
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    space = system.action_space
+    discrete = system.discrete_actions
+    low = None if discrete else space.low
+    high = None if discrete else space.high
+    policy = CNNPolicy(system.action_dim, frames, policy_size, discrete, low, high)
+    learner = ImagePolicyController(policy)
+    xs: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
+    opt = torch.optim.Adam(policy.parameters(), lr=lr)
+    bar = tqdm(range(iterations), desc=f"distil {system.name}", disable=not progress)
+    for it in bar:
+        p_expert = 1.0 if it == 0 else beta**it
+        for ep in range(episodes_per_iteration):
+            frame, _ = system.reset(seed=int(rng.integers(2**31 - 1)))
+            learner.reset()
+            for _ in range(max_steps):
+                stack = learner.stack(frame)
+                expert = system.expert_action()
+                xs.append(_resize_stack(stack, policy_size))
+                ys.append(expert)
+                if rng.random() < p_expert:
+                    action = expert.copy()
+                    if not discrete and expert_noise > 0:
+                        action[0] += rng.normal(0, expert_noise)
+                    elif discrete and rng.random() < expert_noise:
+                        action[0] = rng.integers(discrete)
+                else:
+                    with torch.no_grad():
+                        out = policy.eval()(torch.as_tensor(xs[-1][None]).float() / 255)[0]
+                    action = np.array([float(out.argmax())]) if discrete else out.numpy()
+                frame, _, term, trunc, _ = system.step(action)
+                if term or trunc:
+                    break
+            del ep
+        x_all = torch.as_tensor(np.stack(xs))
+        y_all = torch.as_tensor(np.stack(ys)).float()
+        policy.train()
+        n = len(x_all)
+        for _ in range(epochs):
+            perm = torch.randperm(n)
+            for start in range(0, n, batch_size):
+                idx = perm[start : start + batch_size]
+                out = policy(x_all[idx].float() / 255)
+                if discrete:
+                    loss = F.cross_entropy(out, y_all[idx, 0].long())
+                else:
+                    loss = F.mse_loss(out, y_all[idx])
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+        bar.set_postfix(samples=n, loss=float(loss.detach()))
+    policy.eval()
+    return learner
