@@ -13,6 +13,8 @@ $(BIN)/.installed: pyproject.toml
 	# The pinned CPU torch must come first: an unpinned torch pulls a multi-GB CUDA build.
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e ".[dev]"
+	# donkeycar's own Tub class, for the Tub v2 interoperability tests (its other deps are not needed).
+	$(BIN)/pip install -q --no-deps donkeycar==5.1.0 pyfiglet==1.0.4
 	touch $@
 
 setup: $(BIN)/.installed

@@ -8,7 +8,6 @@ the store. Reruns resume: finished episodes are kept, missing ones are collected
 
 from __future__ import annotations
 
-
 import hashlib
 import json
 import multiprocessing as mp

@@ -12,7 +12,7 @@ class Controller(ABC):
 
     name: str = "controller"
 
-    def reset(self, seed: int | None = None) -> None:
+    def reset(self, seed: int | None = None) -> None:  # noqa: B027 (optional hook)
         """Forget the previous episode (frame history, noise state)."""
 
     @abstractmethod

@@ -70,9 +70,11 @@ class SB3Controller(Controller):
             raise ConfigError(f"SB3 policy {path} does not exist")
         self.model = classes[algo.lower()].load(str(path), device="cpu")
         expected = (size, size, 3 * frames)
-        if tuple(self.model.observation_space.shape) != expected:
+        shape = tuple(self.model.observation_space.shape)
+        # SB3 stores image spaces channel-first after its VecTransposeImage wrapper
+        if shape not in (expected, (3 * frames, size, size)):
             raise ConfigError(
-                f"SB3 policy {path} expects observations {self.model.observation_space.shape}, "
+                f"SB3 policy {path} expects observations {shape}, "
                 f"but size={size}, frames={frames} give {expected}"
             )
         self.size, self.frames, self.deterministic = size, frames, deterministic

@@ -1,0 +1,20 @@
+# CartPole from pixels. Safe iff |theta| <= 6 degrees; episodes run on to 48 degrees.
+seed_everything: 0
+collect:
+  system: cartpole
+  root: data/cartpole
+  episodes: 60
+  max_steps: 300
+  image_size: 64
+  num_envs: 2
+  seed: 0
+  # CartPole needs motion: the CNN policy sees the last 2 frames at full 64x64.
+  distill: {iterations: 5, episodes_per_iteration: 12, max_steps: 300, epochs: 6, frames: 2,
+            policy_size: 64}
+  controllers:
+    - {kind: distilled, weight: 1}
+    - {kind: distilled, weight: 1, epsilon: 0.15}
+    - {kind: distilled, weight: 1, epsilon: 0.3}
+data:
+  init_args:
+    horizons: [10, 20, 30]

@@ -1,0 +1,19 @@
+# CarRacing-v3 from pixels. Safe iff the car's centre is on a road tile.
+# gymnasium draws each frame with pygame (~100 steps/s here), so collection is the slow part.
+seed_everything: 0
+collect:
+  system: carracing
+  root: data/racing
+  episodes: 24
+  max_steps: 600
+  image_size: 64
+  num_envs: 2
+  seed: 0
+  distill: {iterations: 3, episodes_per_iteration: 3, max_steps: 500, epochs: 5, policy_size: 32}
+  controllers:
+    - {kind: distilled, weight: 1}
+    - {kind: distilled, weight: 1, noise: 0.3}
+    - {kind: distilled, weight: 1, noise: 0.5, steer_bias: 0.1}
+data:
+  init_args:
+    horizons: [60, 120, 180]

@@ -1,0 +1,33 @@
+import math
+
+import numpy as np
+
+from safepred.systems.cartpole import CartPole
+
+
+def test_frames_state_and_safety_threshold():
+    env = CartPole(image_size=48)
+    frame, info = env.reset(seed=0)
+    assert frame.shape == (48, 48, 3) and frame.dtype == np.uint8
+    assert info["state"].shape == (4,) and info["safe"]
+    s = info["state"].copy()
+    s[2] = math.radians(5.9)
+    assert env.is_safe(s)
+    s[2] = math.radians(6.1)
+    assert not env.is_safe(s)
+
+
+def test_episode_runs_past_twelve_degrees_so_unsafe_frames_exist():
+    env = CartPole()
+    env.reset(seed=1)
+    env.env.state = np.array([0.0, 0.0, math.radians(20), 0.0])
+    _, _, terminated, _, info = env.step(1)
+    assert not terminated and not info["safe"]
+
+
+def test_expert_balances():
+    env = CartPole()
+    env.reset(seed=2)
+    for _ in range(200):
+        _, _, terminated, _, info = env.step(env.expert_action())
+        assert info["safe"] and not terminated

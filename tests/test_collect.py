@@ -1,0 +1,75 @@
+import json
+
+import numpy as np
+import pytest
+
+from safepred.collect import assign_controllers, collect, main, summarize
+from safepred.errors import DataError
+from tests.conftest import tiny_config
+
+
+def test_donkey_collection_goes_through_tubs(donkey_store):
+    cfg, store = donkey_store
+    assert len(store) == 3
+    ep = store.load(0)
+    assert ep.images.shape[1:] == (32, 32, 3) and ep.images.dtype == np.uint8
+    assert ep.actions.shape[1] == 2 and len(ep.safe) == len(ep.images)
+    assert (store.root.parent / "tubs" / "ep_000000" / "manifest.json").is_file()
+    assert store.manifest["label_source"].startswith("pos/cte threshold 0.35")
+    # labels come from the recorded cross-track error, i.e. from the true state
+    cte = ep.states[:, 4]
+    assert np.array_equal(ep.safe, (np.abs(cte) <= 0.35).astype(np.uint8))
+
+
+def test_rerun_resumes_and_changed_config_refused(donkey_store, tmp_path):
+    cfg, store = donkey_store
+    again = collect(cfg)
+    assert again.root == store.root
+    cfg2 = tiny_config(tmp_path, "cartpole", controllers=[{"kind": "random"}])
+    s = collect(cfg2)
+    first = s.load(0).images.copy()
+    (s.episodes_dir / "ep_000002").rename(s.episodes_dir / ".tmp-ep_000002-1")  # "crash"
+    s = collect(cfg2)
+    assert len(s) == 3 and np.array_equal(s.load(0).images, first)
+    cfg3 = tiny_config(tmp_path, "cartpole", controllers=[{"kind": "random"}], seed=9)
+    with pytest.raises(DataError, match="different config"):
+        collect(cfg3)
+
+
+def test_parallel_collection_matches_serial(tmp_path):
+    serial = collect(tiny_config(tmp_path / "a", "cartpole", controllers=[{"kind": "random"}]))
+    par = collect(tiny_config(tmp_path / "b", "cartpole", controllers=[{"kind": "random"}],
+                              num_envs=2))
+    for i in range(3):
+        assert np.array_equal(serial.load(i).states, par.load(i).states)
+
+
+def test_controller_mix_is_weighted(tmp_path):
+    cfg = tiny_config(tmp_path, episodes=12, controllers=[{"kind": "random", "weight": 2},
+                                                      {"kind": "random", "weight": 1}])
+    plan = assign_controllers(cfg)
+    assert plan.count(0) == 8 and plan.count(1) == 4
+
+
+def test_summary_reports_quality_and_unsafe_share(tmp_path):
+    store = collect(tiny_config(tmp_path, "cartpole", controllers=[{"kind": "random"}],
+                                max_steps=60))
+    s = summarize(store, [5, 10])
+    assert s["episodes"] == 3 and 0 <= s["unsafe_fraction@k10"] <= 1
+    assert set(s["fraction_safe_by_controller"]) == {"random"}
+
+
+def test_cli_bad_key_gives_one_clear_error(tmp_path, capsys):
+    conf = tmp_path / "c.yaml"
+    conf.write_text(json.dumps({"collect": {"system": "cartpole", "root": str(tmp_path),
+                                            "episdes": 2}}))
+    assert main(["--config", str(conf)]) == 2
+    err = capsys.readouterr().err
+    assert "collect.episdes" in err and "did you mean 'episodes'" in err
+    assert main(["--config", str(tmp_path / "missing.yaml")]) == 2
+    assert main(["--config", str(conf), "--collect.tubs=[/no/such/tub]",
+                 "--collect.episdes=1"]) == 2
+    conf.write_text(json.dumps({"collect": {"system": "donkey", "root": str(tmp_path / "d"),
+                                            "tubs": [str(tmp_path / "no_tub")]}}))
+    assert main(["--config", str(conf)]) == 2
+    assert "tub folder" in capsys.readouterr().err
