@@ -9,7 +9,7 @@ collect:
   num_envs: 2
   seed: 0
   # CartPole needs motion: the CNN policy sees the last 2 frames at full 64x64.
-  distill: {iterations: 5, episodes_per_iteration: 12, max_steps: 300, epochs: 6, frames: 2,
+  distill: {iterations: 6, episodes_per_iteration: 20, max_steps: 300, epochs: 8, frames: 2,
             policy_size: 64}
   controllers:
     - {kind: distilled, weight: 1}

@@ -56,6 +56,7 @@ def distill(
     xs: list[np.ndarray] = []
     ys: list[np.ndarray] = []
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
+    best_score, best_state = -1.0, None
     bar = tqdm(range(iterations), desc=f"distil {system.name}", disable=not progress)
     for it in bar:
         p_expert = 1.0 if it == 0 else beta**it
@@ -97,6 +98,26 @@ def distill(
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
-        bar.set_postfix(samples=n, loss=float(loss.detach()))
-    policy.eval()
+        policy.eval()
+        score = evaluate(system, learner, episodes=2, max_steps=max_steps,
+                         seed=int(rng.integers(2**31 - 1)))
+        if score >= best_score:
+            best_score = score
+            best_state = {k: v.clone() for k, v in policy.state_dict().items()}
+        bar.set_postfix(samples=n, loss=float(loss.detach()), safe=f"{score:.2f}")
+    policy.load_state_dict(best_state)
     return learner
+
+
+def evaluate(system: System, controller, episodes: int, max_steps: int, seed: int) -> float:
+    """Fraction of ``episodes * max_steps`` steps the controller spends safe (ended = unsafe)."""
+    safe = 0
+    for ep in range(episodes):
+        frame, info = system.reset(seed=seed + ep)
+        controller.reset()
+        for _ in range(max_steps):
+            frame, _, term, trunc, info = system.step(controller.act(frame))
+            safe += int(info["safe"])
+            if term or trunc:
+                break
+    return safe / (episodes * max_steps)
