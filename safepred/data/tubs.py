@@ -1,0 +1,102 @@
+"""Decode Tub v2 folders once into the memory-mappable episode store.
+
+The decoded store lives under ``<root>/store-<digest>`` where the digest covers the tubs'
+content and the decoding settings, so a changed tub is decoded again and an unchanged one
+never is. Each tub (each session within a tub) becomes one episode.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from safepred.data.store import Episode, EpisodeStore
+from safepred.errors import DataError
+from safepred.systems.base import resize_frame
+from safepred.systems.donkey.tub import TubReader, read_label_csv
+
+STATE_KEYS = ("pos/pos_x", "pos/pos_y", "pos/pos_z", "pos/speed", "pos/cte")
+
+
+def _label(record: dict[str, Any], label, csv_labels: dict[str, int] | None, where: str) -> int:
+    if csv_labels is not None:
+        name = record.get("cam/image_array")
+        if name not in csv_labels:
+            raise DataError(f"{where}: image {name} has no row in label CSV {label.csv}")
+        return csv_labels[name]
+    if label.key not in record:
+        raise DataError(
+            f"{where}: record {record.get('_index')} has no key {label.key!r} for the safety "
+            "label; set collect.label.key, or give a Filename,Label CSV as collect.label.csv"
+        )
+    value = float(record[label.key])
+    if label.threshold is None:
+        if value not in (0.0, 1.0):
+            raise DataError(f"{where}: {label.key} must be 0/1 without a threshold, got {value}")
+        return int(value)
+    return int(abs(value) <= label.threshold)
+
+
+def _action(record: dict[str, Any]) -> list[float]:
+    mode = record.get("user/mode", "user")
+    prefix = "pilot" if mode in ("local", "local_angle") and "pilot/angle" in record else "user"
+    angle = record.get(f"{prefix}/angle", record.get("user/angle", 0.0))
+    throttle = record.get("pilot/throttle" if mode == "local" and "pilot/throttle" in record
+                          else "user/throttle", 0.0)
+    return [float(angle), float(throttle)]
+
+
+def decode_tubs(tubs: list[str], root: str | Path, image_size: int, label,
+                progress: bool = True) -> EpisodeStore:
+    """Decode ``tubs`` into an episode store under ``root`` (reused if already decoded)."""
+    readers = [TubReader(t) for t in tubs]
+    csv_labels = read_label_csv(label.csv) if label.csv else None
+    if csv_labels is not None:
+        known = {r.get("cam/image_array") for rd in readers for r in rd}
+        unknown = sorted(set(csv_labels) - known)
+        if unknown:
+            raise DataError(
+                f"label CSV {label.csv} names {len(unknown)} image(s) found in no tub, e.g. "
+                f"{unknown[:3]}; check the tub paths or the CSV"
+            )
+    h = hashlib.blake2b(digest_size=10)
+    for rd in readers:
+        h.update(rd.content_hash().encode())
+    h.update(repr((image_size, label.key, label.threshold)).encode())
+    if label.csv:
+        h.update(Path(label.csv).read_bytes())
+    target = Path(root) / f"store-{h.hexdigest()}"
+    if (target / "manifest.json").is_file() and (target / "DONE").is_file():
+        return EpisodeStore.open(target)
+    tmp = target.with_name(f".tmp-{target.name}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    manifest = {"system": "donkey", "state_names": list(STATE_KEYS), "action_dim": 2,
+                "image_shape": [image_size, image_size, 3], "tubs": [str(t) for t in tubs],
+                "label_source": f"csv {label.csv}" if label.csv else
+                f"{label.key} threshold {label.threshold}",
+                "config": {"tubs": [str(t) for t in tubs], "image_size": image_size}}
+    store = EpisodeStore.create(tmp, manifest)
+    index = 0
+    for rd in tqdm(readers, desc="decode tubs", disable=not progress):
+        sessions: dict[str, list[dict[str, Any]]] = {}
+        for rec in rd:
+            sessions.setdefault(rec.get("_session_id", ""), []).append(rec)
+        for sid, recs in sessions.items():
+            where = f"tub {rd.path}"
+            images = np.stack([resize_frame(rd.load_image(r), image_size) for r in recs])
+            actions = np.array([_action(r) for r in recs], np.float32)
+            states = np.array([[float(r.get(k, 0.0)) for k in STATE_KEYS] for r in recs],
+                              np.float32)
+            safe = np.array([_label(r, label, csv_labels, where) for r in recs], np.uint8)
+            meta = dict(rd.metadata, tub=str(rd.path), session=sid)
+            store.write_episode(index, Episode(images, actions, states, safe, meta))
+            index += 1
+    (tmp / "DONE").write_text("ok\n")
+    shutil.rmtree(target, ignore_errors=True)
+    tmp.replace(target)
+    return EpisodeStore.open(target)

@@ -1,0 +1,54 @@
+import numpy as np
+import pytest
+
+from safepred.data.store import Episode, EpisodeStore
+from safepred.errors import DataError
+
+
+def _episode(n=5, size=8):
+    return Episode(np.zeros((n, size, size, 3), np.uint8), np.zeros((n, 2), np.float32),
+                   np.zeros((n, 3), np.float32), np.ones(n, np.uint8), {"seed": 1})
+
+
+def test_write_and_memory_mapped_load(tmp_path):
+    store = EpisodeStore.create(tmp_path, {"image_shape": [8, 8, 3], "config": {"a": 1}})
+    store.write_episode(0, _episode())
+    ep = EpisodeStore.open(tmp_path).load(0)
+    assert isinstance(ep.images, np.memmap) and len(ep) == 5 and ep.meta["seed"] == 1
+    with pytest.raises(DataError, match="already exists"):
+        store.write_episode(0, _episode())
+
+
+def test_interrupted_write_leaves_nothing_that_reads_as_valid(tmp_path):
+    store = EpisodeStore.create(tmp_path, {"image_shape": [8, 8, 3]})
+    half = store.episodes_dir / ".tmp-ep_000001-123"
+    half.mkdir()
+    (half / "images.npy").write_bytes(b"partial")
+    reopened = EpisodeStore.open(tmp_path)
+    assert reopened.names() == [] and not half.exists()
+
+
+def test_validation_names_the_bad_file(tmp_path):
+    store = EpisodeStore.create(tmp_path, {"image_shape": [8, 8, 3]})
+    store.write_episode(0, _episode())
+    bad = store.episodes_dir / "ep_000000" / "actions.npy"
+    np.save(bad, np.zeros((4, 2), np.float32))
+    with pytest.raises(DataError, match="actions has 4 rows"):
+        store.load(0)
+    with pytest.raises(DataError, match=r"images have shape \[9, 9, 3\]"):
+        store.write_episode(1, _episode(size=9))
+    (store.episodes_dir / "ep_000000" / "safe.npy").unlink()
+    with pytest.raises(DataError, match="safe.npy is missing"):
+        store.load(0)
+
+
+def test_changed_config_is_refused_same_config_resumes(tmp_path):
+    EpisodeStore.create(tmp_path, {"config": {"seed": 0}}).write_episode(0, _episode())
+    assert EpisodeStore.create(tmp_path, {"config": {"seed": 0}}).has(0)
+    with pytest.raises(DataError, match=r"different config \(differs in \['seed'\]\)"):
+        EpisodeStore.create(tmp_path, {"config": {"seed": 1}})
+
+
+def test_open_missing_store_says_how_to_make_one(tmp_path):
+    with pytest.raises(DataError, match="safepred.collect"):
+        EpisodeStore.open(tmp_path / "none")
