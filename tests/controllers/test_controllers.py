@@ -68,3 +68,14 @@ def test_sb3_policy_loads_as_image_controller(tmp_path):
         SB3Controller(tmp_path / "dqn.zip", "dqn", size=64, frames=2)
     with pytest.raises(ConfigError, match="unknown SB3 algorithm"):
         SB3Controller(tmp_path / "dqn.zip", "nope")
+
+
+def test_train_dqn_command_saves_a_loadable_controller(tmp_path):
+    from safepred.controllers.sb3 import SB3Controller, main
+
+    out = tmp_path / "dqn.zip"
+    # SB3 NatureCNN needs frames of at least 36 px
+    main(["--system", "cartpole", "--steps", "60", "--out", str(out), "--size", "36"])
+    ctrl = SB3Controller(out, "dqn", size=36, frames=2)
+    ctrl.reset()
+    assert ctrl.act(np.zeros((64, 64, 3), np.uint8))[0] in (0.0, 1.0)
