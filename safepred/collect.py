@@ -12,6 +12,7 @@ import hashlib
 import json
 import multiprocessing as mp
 import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -323,9 +324,10 @@ def _run_parallel(cfg: CollectConfig, todo: list[int]) -> None:
         for chunk in chunks:
             tick(_worker(chunk))
     else:
-        with mp.get_context("spawn").Pool(n) as pool:
-            for done in pool.imap_unordered(_worker, chunks):
-                tick(done)
+        # a worker that dies raises BrokenProcessPool here instead of hanging the run
+        with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as pool:
+            for future in as_completed([pool.submit(_worker, c) for c in chunks]):
+                tick(future.result())
     bar.close()
 
 

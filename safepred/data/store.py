@@ -50,6 +50,23 @@ def write_json_atomic(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
+def _writer_alive(tmp_name: str) -> bool:
+    """Whether the process that is writing ``.tmp-<name>-<pid>`` still runs."""
+    try:
+        pid = int(tmp_name.rsplit("-", 1)[1])
+    except (IndexError, ValueError):
+        return False
+    if pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 class EpisodeStore:
     """A folder of episodes for one system. Use ``create`` or ``open``."""
 
@@ -105,7 +122,8 @@ class EpisodeStore:
         store = cls(root, manifest)
         store.episodes_dir.mkdir(exist_ok=True)
         for leftover in store.episodes_dir.glob(".tmp-*"):
-            shutil.rmtree(leftover, ignore_errors=True)
+            if not _writer_alive(leftover.name):
+                shutil.rmtree(leftover, ignore_errors=True)
         return store
 
     def names(self) -> list[str]:

@@ -52,3 +52,21 @@ def test_changed_config_is_refused_same_config_resumes(tmp_path):
 def test_open_missing_store_says_how_to_make_one(tmp_path):
     with pytest.raises(DataError, match="safepred.collect"):
         EpisodeStore.open(tmp_path / "none")
+
+
+def test_open_keeps_the_temporary_folder_of_a_live_writer(tmp_path):
+    import subprocess
+    import sys
+
+    store = EpisodeStore.create(tmp_path, {"image_shape": [8, 8, 3]})
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        live = store.episodes_dir / f".tmp-ep_000003-{proc.pid}"
+        live.mkdir()
+        EpisodeStore.open(tmp_path)
+        assert live.exists()  # another process is still writing it
+    finally:
+        proc.kill()
+        proc.wait()
+    EpisodeStore.open(tmp_path)
+    assert not live.exists()
