@@ -10,10 +10,12 @@ collect:
   num_envs: 2
   seed: 0
   distill: {iterations: 3, episodes_per_iteration: 3, max_steps: 500, epochs: 5, policy_size: 32}
+  # CarRacing forgives steering errors; speeding (a gas bias) is what takes it off the road.
   controllers:
     - {kind: distilled, weight: 1}
-    - {kind: distilled, weight: 1, noise: 0.3}
-    - {kind: distilled, weight: 1, noise: 0.5, steer_bias: 0.1}
+    - {kind: distilled, weight: 1, noise: 1.0}
+    - {kind: distilled, weight: 1, action_bias: [0.0, 0.5, 0.0]}
+    - {kind: distilled, weight: 1, noise: 0.8, action_bias: [0.0, 0.4, 0.0]}
 data:
   init_args:
     horizons: [60, 120, 180]

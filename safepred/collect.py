@@ -12,8 +12,8 @@ import hashlib
 import json
 import multiprocessing as mp
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -42,6 +42,8 @@ class ControllerConfig:
     noise: float = 0.0
     epsilon: float = 0.0
     steer_bias: float = 0.0
+    action_bias: list[float] | None = None
+    noise_corr: float = 0.9
     path: str | None = None
     algo: str = "dqn"
     frames: int = 2
@@ -180,9 +182,12 @@ def build_controller(spec: ControllerConfig, cfg: CollectConfig, system: System,
         base = SB3Controller(spec.path, spec.algo, cfg.image_size, spec.frames)
     else:
         base = RandomController(system.action_dim, discrete, low, high, seed)
-    if spec.noise or spec.epsilon or spec.steer_bias:
-        return NoisyController(base, spec.noise, spec.epsilon, spec.steer_bias, low=low,
-                               high=high, discrete_actions=discrete, seed=seed)
+    if spec.noise or spec.epsilon or spec.steer_bias or spec.action_bias:
+        if spec.action_bias is not None and len(spec.action_bias) != system.action_dim:
+            raise ConfigError(f"action_bias needs {system.action_dim} values for {cfg.system}")
+        return NoisyController(base, spec.noise, spec.epsilon, spec.steer_bias, spec.noise_corr,
+                               low=low, high=high, discrete_actions=discrete, seed=seed,
+                               action_bias=spec.action_bias)
     return base
 
 

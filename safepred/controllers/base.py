@@ -51,16 +51,21 @@ class NoisyController(Controller):
             process with ``noise_corr`` correlation, so errors persist like real drift).
         epsilon: chance of replacing the action with a random one.
         steer_bias: constant added to the first action component (a mis-trimmed servo).
+        action_bias: constants added to every action component (e.g. a stuck throttle).
         low, high: action bounds for clipping; ``discrete_actions`` > 0 for integer actions.
     """
 
     def __init__(self, base: Controller, noise: float = 0.0, epsilon: float = 0.0,
                  steer_bias: float = 0.0, noise_corr: float = 0.9, low=None, high=None,
-                 discrete_actions: int = 0, seed: int = 0) -> None:
+                 discrete_actions: int = 0, seed: int = 0,
+                 action_bias: list[float] | None = None) -> None:
         self.base, self.noise, self.epsilon, self.steer_bias = base, noise, epsilon, steer_bias
+        self.action_bias = None if action_bias is None else np.asarray(action_bias, np.float32)
         self.noise_corr = noise_corr
         self.low, self.high, self.discrete = low, high, discrete_actions
         self.name = f"{base.name}+noise{noise}+eps{epsilon}+bias{steer_bias}"
+        if action_bias is not None:
+            self.name += f"+abias{list(action_bias)}"
         self.rng = np.random.default_rng(seed)
         self._drift = 0.0
 
@@ -83,6 +88,8 @@ class NoisyController(Controller):
             ) * self.rng.normal(0, self.noise, shape)
             a = a + self._drift
         a[0] += self.steer_bias
+        if self.action_bias is not None:
+            a = a + self.action_bias
         if self.epsilon > 0 and self.rng.random() < self.epsilon:
             a = self.rng.uniform(self.low, self.high).astype(np.float32)
         if self.low is not None:

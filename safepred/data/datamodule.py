@@ -38,13 +38,22 @@ def split_episodes(n: int, fractions: tuple[float, float, float, float], seed: i
 
 
 class WindowDataset(Dataset):
-    """Items: images (m, 3, H, W) float in [0, 1], actions (m, A), labels (K,) float."""
+    """Items: images (m, 3, H, W) float in [0, 1], actions (m, A), labels (K,) float.
+
+    In latent mode (``latent_dir`` set, see ``data.latents``) items carry the cached
+    latents (m, D) instead of images, and ``future`` (K, n, D): the true latents of the n
+    frames ending at each horizon, the forecaster's targets (``future_codes`` likewise for
+    discrete codes).
+    """
 
     def __init__(self, root: str | Path, names: list[str], windows: Windows,
                  indices: np.ndarray | None = None) -> None:
         self.root, self.names, self.windows = str(root), names, windows
         self.indices = np.arange(len(windows)) if indices is None else indices
         self._episodes = None  # opened lazily, once per worker process
+        self.latent_dir: str | None = None
+        self.out_steps = 1
+        self._latents = None
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -55,21 +64,40 @@ class WindowDataset(Dataset):
             self._episodes = [store.load(n) for n in self.names]
         return self._episodes
 
+    def _load_latents(self):
+        if self._latents is None:
+            from safepred.data.latents import load_latents
+
+            self._latents = [load_latents(self.latent_dir, n) for n in self.names]
+        return self._latents
+
     def __getitem__(self, j: int):
         i = int(self.indices[j])
-        ep = self._load()[int(self.windows.episode[i])]
+        e = int(self.windows.episode[i])
+        ep = self._load()[e]
         end = int(self.windows.end[i])
         sl = slice(end - self.windows.window + 1, end + 1)
-        images = torch.from_numpy(np.ascontiguousarray(ep.images[sl])).permute(0, 3, 1, 2)
-        return {
-            "images": images.float().div_(255.0),
+        item = {
             "actions": torch.from_numpy(np.ascontiguousarray(ep.actions[sl])),
             "labels": torch.from_numpy(self.windows.labels[i].astype(np.float32)),
         }
+        if self.latent_dir is None:
+            images = torch.from_numpy(np.ascontiguousarray(ep.images[sl])).permute(0, 3, 1, 2)
+            item["images"] = images.float().div_(255.0)
+            return item
+        lat, codes = self._load_latents()[e]
+        item["latents"] = torch.from_numpy(np.ascontiguousarray(lat[sl]))
+        n = self.out_steps
+        future = [np.arange(end + k - n + 1, end + k + 1) for k in self.windows.horizons]
+        item["future"] = torch.from_numpy(np.stack([lat[f] for f in future]))
+        if codes is not None:
+            item["future_codes"] = torch.from_numpy(np.stack([codes[f] for f in future]))
+        return item
 
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_episodes"] = None  # memmaps are reopened in each worker
+        state["_latents"] = None
         return state
 
 
@@ -85,7 +113,7 @@ class SequenceDataModule(L.LightningDataModule):
         balance: resample train 1:1 safe:unsafe with replacement.
     """
 
-    def __init__(self, root: str, window: int = 4, horizons: list[int] = (30, 60, 90),
+    def __init__(self, root: str | None = None, window: int = 4, horizons: list[int] = (30, 60, 90),
                  label: LabelMode = "at", splits: tuple[float, float, float, float] = (
                      0.55, 0.15, 0.15, 0.15), balance: bool = True, batch_size: int = 64,
                  num_workers: int = 0, seed: int = 0) -> None:
@@ -96,21 +124,63 @@ class SequenceDataModule(L.LightningDataModule):
         self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
         self.datasets: dict[str, WindowDataset] = {}
 
+    @property
+    def store(self) -> EpisodeStore:
+        if self.root is None:
+            raise DataError("data.root is not set: give a `collect:` section or data.root")
+        return EpisodeStore.open(self.root)
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.store.manifest.get("action_dim", 2))
+
+    @property
+    def image_size(self) -> int:
+        return int(self.store.manifest["image_shape"][0])
+
     def setup(self, stage: str | None = None) -> None:
         if self.datasets:
             return
-        store = EpisodeStore.open(self.root)
-        names = store.names()
-        safe = [np.asarray(store.load(n).safe) for n in names]
-        windows = build_windows(safe, self.window, self.horizons, self.label)
-        self.episode_splits = split_episodes(len(names), self.splits, self.seed)
+        if min(self.horizons) < 1:
+            raise DataError(f"horizons must be >= 1, got {self.horizons}")
+        store = self.store
+        self.names = store.names()
+        self.safe = [np.asarray(store.load(n).safe) for n in self.names]
+        windows = build_windows(self.safe, self.window, self.horizons, self.label)
+        self.episode_splits = split_episodes(len(self.names), self.splits, self.seed)
+        self.datasets = self._split(windows, balance_on=-1)
+
+    def _split(self, windows: Windows, balance_on: int) -> dict[str, WindowDataset]:
+        out = {}
         for split, eps in self.episode_splits.items():
             idx = np.flatnonzero(np.isin(windows.episode, eps))
             if len(idx) == 0:
                 raise DataError(f"the {split} split has no windows; collect more episodes")
             if split == "train" and self.balance:
-                idx = self._balanced(idx, windows.labels[idx, -1])
-            self.datasets[split] = WindowDataset(self.root, names, windows, idx)
+                idx = self._balanced(idx, windows.labels[idx, balance_on])
+            out[split] = WindowDataset(self.root, self.names, windows, idx)
+        return out
+
+    def use_latents(self, latent_dir: str | Path | None, out_steps: int = 1) -> None:
+        """Serve cached latents (``None``: images again) to every split."""
+        for ds in self.datasets.values():
+            ds.latent_dir = None if latent_dir is None else str(latent_dir)
+            ds.out_steps, ds._latents = out_steps, None
+
+    def evaluator_datasets(self, length: int, latent_dir: str | Path | None = None
+                           ) -> dict[str, WindowDataset]:
+        """Windows of ``length`` frames labelled with the safety of their last frame
+        (horizon 0): the data an evaluator V is trained on (real frames or true latents)."""
+        self.setup()
+        windows = build_windows(self.safe, length, [0], self.label)
+        out = self._split(windows, balance_on=0)
+        for ds in out.values():
+            ds.latent_dir = None if latent_dir is None else str(latent_dir)
+        return out
+
+    def loader(self, dataset: WindowDataset, shuffle: bool) -> DataLoader:
+        return DataLoader(dataset, batch_size=self.batch_size, shuffle=shuffle,
+                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
 
     def _balanced(self, idx: np.ndarray, y: np.ndarray) -> np.ndarray:
         safe, unsafe = idx[y == 1], idx[y == 0]
@@ -126,9 +196,7 @@ class SequenceDataModule(L.LightningDataModule):
         return rng.permutation(out)
 
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
-        return DataLoader(self.datasets[split], batch_size=self.batch_size, shuffle=shuffle,
-                          num_workers=self.num_workers,
-                          persistent_workers=self.num_workers > 0)
+        return self.loader(self.datasets[split], shuffle)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", True)

@@ -59,7 +59,7 @@ def build_windows(safe_per_episode: list[np.ndarray], window: int, horizons: lis
     """
     if window < 1:
         raise DataError(f"window must be >= 1, got {window}")
-    if not horizons or min(horizons) < 1:
+    if not horizons or min(horizons) < 0:
         raise DataError(f"horizons must be a non-empty list of integers >= 1, got {horizons}")
     kmax = max(horizons)
     eps, ends, labels = [], [], []

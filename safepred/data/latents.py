@@ -1,0 +1,54 @@
+"""Latent caching: encode every frame of the store once per trained encoder.
+
+``<cache>/ep_000000.npy`` holds the (T, D) float32 latents of one episode (and
+``ep_000000.codes.npy`` the (T, tokens) codes of a VQ-VAE). The folder is written under a
+temporary name and renamed when complete.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from safepred.data.store import EpisodeStore
+
+Encoder = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray | None]]
+
+
+def cache_latents(store: EpisodeStore, encode: Encoder, out: str | Path, batch: int = 256,
+                  progress: bool = True) -> Path:
+    """Encode all frames with ``encode(uint8 (B,H,W,3)) -> (latents, codes|None)``."""
+    out = Path(out)
+    if (out / "DONE").is_file():
+        return out
+    tmp = out.with_name(f".tmp-{out.name}-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for name in tqdm(store.names(), desc="cache latents", disable=not progress):
+        images = store.load(name).images
+        lat, codes = [], []
+        for start in range(0, len(images), batch):
+            z, c = encode(np.asarray(images[start : start + batch]))
+            lat.append(z)
+            if c is not None:
+                codes.append(c)
+        np.save(tmp / f"{name}.npy", np.concatenate(lat).astype(np.float32))
+        if codes:
+            np.save(tmp / f"{name}.codes.npy", np.concatenate(codes).astype(np.int64))
+    (tmp / "DONE").write_text("ok\n")
+    shutil.rmtree(out, ignore_errors=True)
+    os.replace(tmp, out)
+    return out
+
+
+def load_latents(folder: str | Path, name: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """Memory-mapped latents (and codes, if any) of one episode."""
+    folder = Path(folder)
+    lat = np.load(folder / f"{name}.npy", mmap_mode="r")
+    cpath = folder / f"{name}.codes.npy"
+    return lat, (np.load(cpath, mmap_mode="r") if cpath.is_file() else None)

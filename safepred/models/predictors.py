@@ -1,0 +1,140 @@
+"""The predictor family. Every predictor maps a window of images (B, m, 3, S, S) and actions
+(B, m, A) to logits of P(safe) at each horizon (B, K), so calibration, conformal bounds,
+packaging and the monitor treat them alike. Predictors with an encoder also expose
+``forward_latents`` so their sequence parts can train on cached latents."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from safepred.models.encoders import VAE, VQVAE
+from safepred.models.evaluators import CNNEvaluator, LatentEvaluator
+from safepred.models.forecasters import CodeForecaster, LatentForecaster, SequenceModel
+
+
+class SafetyPredictor(nn.Module):
+    """Base class: ``forward(images, actions) -> logits (B, K)``; ``stages`` to train, in order."""
+
+    stages: tuple[str, ...] = ("predictor",)
+    encoder: nn.Module | None = None
+
+    def __init__(self, horizons: int) -> None:
+        super().__init__()
+        self.horizons = horizons
+
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """Per-frame latents (B, m, D) of a window of images."""
+        b, m = images.shape[:2]
+        return self.encoder.encode(images.flatten(0, 1)).view(b, m, -1)
+
+    def forward_latents(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def forward(self, images: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.forward_latents(self.encode(images), actions)
+
+    @torch.no_grad()
+    def predict_proba(self, images: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Raw (uncalibrated) P(safe) at each horizon, (B, K)."""
+        return torch.sigmoid(self(images, actions))
+
+
+class MonolithicCNN(SafetyPredictor):
+    """CNN on the window's current image (+ its action): E and V in one network."""
+
+    def __init__(self, horizons: int, image_size: int = 64, action_dim: int = 2,
+                 use_action: bool = True, hidden: int = 128) -> None:
+        super().__init__(horizons)
+        self.use_action = use_action
+        self.cnn = CNNEvaluator(image_size, action_dim if use_action else 0, horizons, hidden)
+
+    def forward(self, images: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.cnn(images[:, -1], actions[:, -1] if self.use_action else None)
+
+
+class MonolithicSequence(SafetyPredictor):
+    """Encoder latents of the window (+ actions) -> LSTM/BiLSTM/Transformer -> logits."""
+
+    stages = ("encoder", "predictor")
+
+    def __init__(self, horizons: int, encoder: VAE | VQVAE, action_dim: int = 2,
+                 kind: str = "lstm", hidden: int = 64) -> None:
+        super().__init__(horizons)
+        self.encoder = encoder
+        self.seq = SequenceModel(kind, encoder.latent_dim + action_dim, hidden)
+        self.head = nn.Linear(self.seq.out_features, horizons)
+
+    def forward_latents(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.head(self.seq(torch.cat([latents, actions], -1)))
+
+
+class CompositeLatentPredictor(SafetyPredictor):
+    """E -> latent forecaster P_l -> latent evaluator V over the n forecast latents.
+
+    With a VQ-VAE encoder and ``forecaster="vq_transformer"`` the forecaster predicts the
+    future frames' discrete codes; their codebook vectors go to the evaluator.
+    """
+
+    stages = ("encoder", "forecaster", "evaluator")
+
+    def __init__(self, horizons: int, encoder: VAE | VQVAE, action_dim: int = 2,
+                 forecaster: str = "lstm", out_steps: int = 1, hidden: int = 128,
+                 evaluator_hidden: int = 32) -> None:
+        super().__init__(horizons)
+        self.encoder, self.out_steps, self.kind = encoder, out_steps, forecaster
+        d = encoder.latent_dim
+        if forecaster == "vq_transformer":
+            if not isinstance(encoder, VQVAE):
+                raise ValueError("forecaster vq_transformer needs a VQVAE encoder")
+            self.forecaster = CodeForecaster(d, action_dim, horizons, encoder.tokens,
+                                             encoder.codebook_size, out_steps, hidden)
+        else:
+            self.forecaster = LatentForecaster(forecaster, d, action_dim, horizons, out_steps,
+                                               hidden)
+        self.evaluator = LatentEvaluator(d, evaluator_hidden)
+
+    def forecast(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Forecast latents (B, K, n, D)."""
+        out = self.forecaster(latents, actions)
+        if self.kind == "vq_transformer":
+            return self.encoder.embed(out.argmax(-1))
+        return out
+
+    def forward_latents(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        f = self.forecast(latents, actions)
+        b, k, n, d = f.shape
+        return self.evaluator(f.reshape(b * k, n, d)).view(b, k)
+
+
+class CompositeImagePredictor(SafetyPredictor):
+    """Image forecaster P_g (E -> latent forecaster -> VAE decoder) -> CNN image evaluator V
+    trained on real labelled frames. The decoded frames are what MEMO adapts to."""
+
+    stages = ("encoder", "forecaster", "evaluator")
+
+    def __init__(self, horizons: int, encoder: VAE, action_dim: int = 2,
+                 forecaster: str = "lstm", hidden: int = 128, evaluator_hidden: int = 128
+                 ) -> None:
+        super().__init__(horizons)
+        if not hasattr(encoder, "decode"):
+            raise ValueError("the composite image predictor needs an encoder with a decoder")
+        self.encoder, self.out_steps = encoder, 1
+        self.forecaster = LatentForecaster(forecaster, encoder.latent_dim, action_dim, horizons,
+                                           1, hidden)
+        self.evaluator = CNNEvaluator(encoder.image_size, 0, 1, evaluator_hidden)
+
+    def forecast_images(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Forecast frames (B, K, 3, S, S) at each horizon."""
+        f = self.forecaster(latents, actions)[:, :, -1]  # (B, K, D)
+        b, k, d = f.shape
+        return self.encoder.decode(f.reshape(b * k, d)).view(b, k, 3, *self.encoder_hw())
+
+    def encoder_hw(self) -> tuple[int, int]:
+        s = self.encoder.image_size
+        return s, s
+
+    def forward_latents(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        imgs = self.forecast_images(latents, actions)
+        b, k = imgs.shape[:2]
+        return self.evaluator(imgs.flatten(0, 1)).view(b, k)

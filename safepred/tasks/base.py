@@ -1,0 +1,152 @@
+"""``SafetyTask``: trains one stage of a predictor at a time and tests the whole pipeline.
+
+``stage`` names what ``training_step`` optimises: ``encoder`` (VAE/VQ-VAE loss),
+``forecaster`` (MSE on true future latents, or cross-entropy on future codes),
+``evaluator`` (cross-entropy on safety labels of real frames or true latents) or
+``predictor`` (cross-entropy of the predictor's logits at every horizon). Losses are on
+logits (BCE-with-logits = 2-class cross-entropy, no softmax before the loss). Testing
+always runs the full window -> P(safe) call on images.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from safepred.calibration.metrics import f1_score, false_positive_rate
+from safepred.errors import DataError
+from safepred.models.predictors import SafetyPredictor
+
+
+class SafetyTask(L.LightningModule):
+    """Base task. Subclasses build ``self.predictor`` from their init args.
+
+    Args:
+        horizons: the k values (one output per horizon, metric names use them).
+        lr: Adam learning rate.
+        lr_factor, lr_patience: ReduceLROnPlateau on the stage's validation loss.
+        threshold: P(safe) above which a sample is labelled safe for F1/FPR.
+    """
+
+    predictor: SafetyPredictor
+
+    def __init__(self, horizons: list[int], lr: float = 1e-3, lr_factor: float = 0.1,
+                 lr_patience: int = 5, threshold: float = 0.5) -> None:
+        super().__init__()
+        self.horizons = list(horizons)
+        self.lr, self.lr_factor, self.lr_patience = lr, lr_factor, lr_patience
+        self.threshold = threshold
+        self.stage = "predictor"
+        self._outputs: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {}
+
+    @property
+    def stages(self) -> tuple[str, ...]:
+        return self.predictor.stages
+
+    def monitor(self) -> str:
+        """The metric early stopping, checkpointing and the LR schedule watch."""
+        return f"{self.stage}/val_loss"
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        encoder = getattr(self.predictor, "encoder", None)
+        if encoder is not None and self.stage != "encoder":
+            encoder.eval()  # a trained encoder stays frozen (BatchNorm statistics included)
+        return self
+
+    def stage_parameters(self) -> list[torch.nn.Parameter]:
+        p = self.predictor
+        if self.stage == "encoder":
+            return list(p.encoder.parameters())
+        if self.stage == "forecaster":
+            return list(p.forecaster.parameters())
+        if self.stage == "evaluator":
+            return list(p.evaluator.parameters())
+        enc = {id(q) for q in p.encoder.parameters()} if p.encoder is not None else set()
+        return [q for q in p.parameters() if id(q) not in enc]
+
+    def configure_optimizers(self) -> dict[str, Any]:
+        params = self.stage_parameters()
+        opt = torch.optim.Adam(params, lr=self.lr)
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=self.lr_factor,
+                                                           patience=self.lr_patience)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "monitor": self.monitor()}}
+
+    @staticmethod
+    def _check(batch: dict[str, torch.Tensor]) -> None:
+        for key, value in batch.items():
+            if value.is_floating_point() and not torch.isfinite(value).all():
+                raise DataError(f"non-finite values (NaN/inf) in batch field {key!r}; check the "
+                                "episode store (re-collect or re-decode the affected episodes)")
+
+    def _loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
+        p = self.predictor
+        if self.stage == "encoder":
+            return p.encoder.loss(batch["images"][:, -1])["loss"], None
+        if self.stage == "forecaster":
+            out = p.forecaster(batch["latents"], batch["actions"])
+            if "future_codes" in batch and out.dim() == 5:
+                return F.cross_entropy(out.flatten(0, -2), batch["future_codes"].flatten()), None
+            return F.mse_loss(out, batch["future"]), None
+        if self.stage == "evaluator":
+            if "latents" in batch:
+                logits = p.evaluator(batch["latents"])[:, None]
+            else:
+                logits = p.evaluator(batch["images"][:, -1])
+            return F.binary_cross_entropy_with_logits(logits, batch["labels"]), logits
+        if "latents" in batch:
+            logits = p.forward_latents(batch["latents"], batch["actions"])
+        else:
+            logits = p(batch["images"], batch["actions"])
+        return F.binary_cross_entropy_with_logits(logits, batch["labels"]), logits
+
+    def _common_step(self, batch: dict[str, torch.Tensor], split: str) -> torch.Tensor:
+        self._check(batch)
+        loss, logits = self._loss(batch)
+        bs = len(batch["labels"])
+        self.log(f"{self.stage}/{split}_loss", loss, prog_bar=True, batch_size=bs,
+                 sync_dist=split != "train")
+        if logits is not None and split != "train":
+            self._outputs.setdefault(split, []).append(
+                (torch.sigmoid(logits).detach().cpu(), batch["labels"].cpu()))
+        return loss
+
+    def training_step(self, batch, batch_idx):
+        return self._common_step(batch, "train")
+
+    def validation_step(self, batch, batch_idx):
+        return self._common_step(batch, "val")
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_label_metrics("val", f"{self.stage}/val")
+
+    def test_step(self, batch, batch_idx):
+        self._check(batch)
+        probs = torch.sigmoid(self.predictor(batch["images"], batch["actions"]))
+        self._outputs.setdefault("test", []).append((probs.cpu(), batch["labels"].cpu()))
+
+    def on_test_epoch_end(self) -> None:
+        self.test_results = self._log_label_metrics("test", "test")
+
+    def _log_label_metrics(self, split: str, prefix: str) -> dict[str, float]:
+        outs = self._outputs.pop(split, [])
+        if not outs:
+            return {}
+        probs = torch.cat([o[0] for o in outs]).numpy()
+        labels = torch.cat([o[1] for o in outs]).numpy()
+        names = self.horizons if probs.shape[1] == len(self.horizons) else [0]
+        results = {}
+        for j, k in enumerate(names):
+            pred = probs[:, j] > self.threshold
+            results[f"{prefix}/f1@k{k}"] = f1_score(labels[:, j], pred)
+            fpr = false_positive_rate(labels[:, j], pred)
+            results[f"{prefix}/fpr@k{k}"] = fpr
+        for key, value in results.items():
+            if not np.isnan(value):
+                self.log(key, float(value))
+        self.last_probs, self.last_labels = probs, labels
+        return results
