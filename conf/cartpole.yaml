@@ -16,5 +16,4 @@ collect:
     - {kind: distilled, weight: 1, epsilon: 0.15}
     - {kind: distilled, weight: 1, epsilon: 0.3}
 data:
-  init_args:
-    horizons: [10, 20, 30]
+  horizons: [10, 20, 30]

@@ -19,5 +19,11 @@ collect:
     - {kind: distilled, weight: 1, noise: 0.3}
     - {kind: distilled, weight: 1, steer_bias: 0.12, noise: 0.05}
 data:
-  init_args:
-    horizons: [30, 60, 90]
+  horizons: [30, 60, 90]
+  window: 4
+  batch_size: 128
+model:
+  class_path: safepred.tasks.MonolithicCNNTask
+trainer:
+  max_epochs: 15
+  accelerator: cpu

@@ -17,5 +17,4 @@ collect:
     - {kind: distilled, weight: 1, action_bias: [0.0, 0.5, 0.0]}
     - {kind: distilled, weight: 1, noise: 0.8, action_bias: [0.0, 0.4, 0.0]}
 data:
-  init_args:
-    horizons: [60, 120, 180]
+  horizons: [60, 120, 180]

@@ -360,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_from_args(argv)
         store = collect(cfg)
         raw = load_yaml(parse_overrides(argv)[0])
-        horizons = raw.get("data", {}).get("init_args", {}).get("horizons")
+        horizons = (raw.get("data") or {}).get("horizons")
         print(json.dumps(summarize(store, horizons), indent=2))
     except SafepredError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -17,7 +17,6 @@ class SafetyPredictor(nn.Module):
     """Base class: ``forward(images, actions) -> logits (B, K)``; ``stages`` to train, in order."""
 
     stages: tuple[str, ...] = ("predictor",)
-    encoder: nn.Module | None = None
 
     def __init__(self, horizons: int) -> None:
         super().__init__()

@@ -66,7 +66,8 @@ class SafetyTask(L.LightningModule):
             return list(p.forecaster.parameters())
         if self.stage == "evaluator":
             return list(p.evaluator.parameters())
-        enc = {id(q) for q in p.encoder.parameters()} if p.encoder is not None else set()
+        encoder = getattr(p, "encoder", None)
+        enc = {id(q) for q in encoder.parameters()} if encoder is not None else set()
         return [q for q in p.parameters() if id(q) not in enc]
 
     def configure_optimizers(self) -> dict[str, Any]:
@@ -142,9 +143,9 @@ class SafetyTask(L.LightningModule):
         results = {}
         for j, k in enumerate(names):
             pred = probs[:, j] > self.threshold
-            results[f"{prefix}/f1@k{k}"] = f1_score(labels[:, j], pred)
+            results[f"{prefix}/f1_k{k}"] = f1_score(labels[:, j], pred)
             fpr = false_positive_rate(labels[:, j], pred)
-            results[f"{prefix}/fpr@k{k}"] = fpr
+            results[f"{prefix}/fpr_k{k}"] = fpr
         for key, value in results.items():
             if not np.isnan(value):
                 self.log(key, float(value))

@@ -1,0 +1,188 @@
+"""Train, test and log a safety predictor: ``python -m safepred.fit --config conf/donkey.yaml``.
+
+LightningCLI conventions: several ``--config`` files, dotted overrides
+(``--trainer.max_epochs=1``, ``--model.init_args.hidden=128``), ``--print_config``,
+``class_path``/``init_args`` for the model, ``seed_everything``. The ``collect`` section
+is run first (it resumes, so existing data is reused), then every stage the predictor
+needs is trained in order (encoder -> forecaster -> evaluator); a stage already trained
+with the same config and data is loaded from ``<data root>/stages`` instead. Finally the
+full pipeline is tested on the test split and everything is logged to one MLflow run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
+from lightning.pytorch.loggers import MLFlowLogger
+
+from safepred.collect import CollectConfig, collect
+from safepred.config import from_dict
+from safepred.data.datamodule import SequenceDataModule
+from safepred.data.latents import cache_latents
+from safepred.errors import SafepredError
+from safepred.tasks.base import SafetyTask
+
+
+class SaveConfigToMLflow(SaveConfigCallback):
+    """Save the resolved config as ``config.yaml`` of the MLflow run (LightningCLI's own
+    callback asserts a log_dir, which MLFlowLogger on sqlite has not)."""
+
+    _saved: set[str] = set()
+
+    def save_config(self, trainer, pl_module, stage: str) -> None:
+        logger = trainer.logger
+        if not isinstance(logger, MLFlowLogger) or logger.run_id in self._saved:
+            return
+        text = self.parser.dump(self.config, skip_none=False)
+        logger.experiment.log_text(logger.run_id, text, "config.yaml")
+        self._saved.add(logger.run_id)
+
+
+class SafepredCLI(LightningCLI):
+    """LightningCLI with a ``collect`` section whose store feeds ``data.root``."""
+
+    def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
+        parser.add_argument("--collect", type=dict | None, default=None,
+                            help="collection settings (see safepred.collect.CollectConfig)")
+        parser.add_argument("--experiment", type=str | None, default=None,
+                            help="MLflow experiment (default: the system's name)")
+        parser.link_arguments("data.horizons", "model.init_args.horizons")
+        parser.link_arguments("data", "model.init_args.action_dim",
+                              compute_fn=lambda dm: dm.action_dim, apply_on="instantiate")
+        parser.link_arguments("data", "model.init_args.image_size",
+                              compute_fn=lambda dm: dm.image_size, apply_on="instantiate")
+
+    def before_instantiate_classes(self) -> None:
+        cfg = self.config
+        self.collect_config = None
+        if cfg.get("collect"):
+            self.collect_config = from_dict(CollectConfig, dict(cfg["collect"]), "collect")
+            store = collect(self.collect_config)
+            if cfg["data"]["root"] is None:
+                cfg["data"]["root"] = str(store.root)
+
+
+def _digest(obj: Any) -> str:
+    blob = json.dumps(obj, sort_keys=True, default=str).encode()
+    return hashlib.blake2b(blob, digest_size=8).hexdigest()
+
+
+def _encode_fn(task: SafetyTask):
+    encoder = task.predictor.encoder.eval()
+
+    @torch.no_grad()
+    def encode(images):
+        x = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
+        codes = encoder.codes(x) if hasattr(encoder, "codes") else None
+        z = encoder.embed(codes) if codes is not None else encoder.encode(x)
+        return z.numpy(), None if codes is None else codes.numpy()
+
+    return encode
+
+
+def run(argv: list[str] | None = None) -> dict[str, float]:
+    """Run the whole fit; returns the test metrics."""
+    cli = SafepredCLI(SafetyTask, SequenceDataModule, subclass_mode_model=True, run=False,
+                      save_config_callback=SaveConfigToMLflow,
+                      save_config_kwargs={"save_to_log_dir": False}, args=argv)
+    task: SafetyTask = cli.model
+    dm: SequenceDataModule = cli.datamodule
+    dm.setup()
+    store = dm.store
+    system = store.manifest.get("system", "custom")
+    model_cfg = cli.config["model"]
+    pipeline = "composite" if "forecaster" in task.stages else "monolithic"
+    tags = {"system": system, "pipeline": pipeline,
+            "model": str(model_cfg["class_path"]).rsplit(".", 1)[-1],
+            "horizons": ",".join(map(str, dm.horizons)), "label": dm.label,
+            "seed": str(cli.config.get("seed_everything"))}
+    logger = make_logger_for(cli, system, tags)
+    data_key = {"store": store.manifest.get("config"), "episodes": dm.names, "window": dm.window,
+                "horizons": dm.horizons, "label": dm.label, "splits": dm.splits, "seed": dm.seed}
+    trainer_key = {k: v for k, v in dict(cli.config["trainer"]).items()
+                   if k in ("max_epochs", "max_steps", "limit_train_batches", "fast_dev_run")}
+    prev = _digest(data_key)
+    stage_dir = Path(dm.root).parent / "stages" if cli.config.get("collect") else \
+        Path(dm.root) / "stages"
+    latent_dir = None
+    for stage in task.stages:
+        key = _digest({"prev": prev, "stage": stage, "model": model_cfg, "trainer": trainer_key,
+                       "seed": cli.config.get("seed_everything")})
+        ckpt = stage_dir / f"{stage}-{key}.pt"
+        task.stage = stage
+        if stage == "encoder":
+            dm.use_latents(None)
+            loaders = dm.train_dataloader(), dm.val_dataloader()
+        elif stage == "evaluator":
+            n = getattr(task, "out_steps", 1)
+            latent = latent_dir if hasattr(task.predictor.evaluator, "rnn") else None
+            ds = dm.evaluator_datasets(n if latent else 1, latent)
+            loaders = dm.loader(ds["train"], True), dm.loader(ds["val"], False)
+        else:
+            dm.use_latents(latent_dir, getattr(task, "out_steps", 1))
+            loaders = dm.train_dataloader(), dm.val_dataloader()
+        if ckpt.is_file():
+            task.predictor.load_state_dict(torch.load(ckpt, weights_only=True))
+            print(f"[safepred] stage {stage}: reusing {ckpt}")
+        else:
+            _fit_stage(cli, task, logger, loaders, ckpt)
+        if stage == "encoder":
+            latent_dir = cache_latents(store, _encode_fn(task), stage_dir / f"latents-{key}")
+        prev = key
+    dm.use_latents(None)
+    task.stage = task.stages[-1]
+    tester = cli.instantiate_trainer(logger=logger, callbacks=[])
+    tester.test(task, dataloaders=dm.test_dataloader())
+    results = dict(getattr(task, "test_results", {}))
+    if tester.is_global_zero:
+        print(json.dumps(results, indent=2))
+    return results
+
+
+def make_logger_for(cli: SafepredCLI, system: str, tags: dict[str, str]):
+    """The run's MLflow logger unless the config sets its own ``trainer.logger``."""
+    from safepred.tracking import make_logger
+
+    given = cli.config_init["trainer"].get("logger")
+    if given not in (None, True):
+        return given
+    return make_logger(cli.config.get("experiment") or system, tags)
+
+
+def _fit_stage(cli: SafepredCLI, task: SafetyTask, logger, loaders, ckpt: Path) -> None:
+    monitor = task.monitor()
+    with tempfile.TemporaryDirectory() as tmp:
+        best = ModelCheckpoint(dirpath=tmp, filename="best", monitor=monitor, mode="min",
+                               save_top_k=1, enable_version_counter=False)
+        early = EarlyStopping(monitor=monitor, patience=15, min_delta=1e-4, mode="min")
+        trainer = cli.instantiate_trainer(logger=logger, callbacks=[best, early])
+        trainer.fit(task, train_dataloaders=loaders[0], val_dataloaders=loaders[1])
+        if best.best_model_path:
+            state = torch.load(best.best_model_path, weights_only=False, map_location="cpu")
+            task.load_state_dict(state["state_dict"])
+        if trainer.is_global_zero:
+            ckpt.parent.mkdir(parents=True, exist_ok=True)
+            tmp_ckpt = ckpt.with_suffix(".tmp")
+            torch.save(task.predictor.state_dict(), tmp_ckpt)
+            tmp_ckpt.replace(ckpt)
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        run(argv)
+    except SafepredError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
