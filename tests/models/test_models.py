@@ -1,0 +1,66 @@
+import math
+
+import pytest
+import torch
+
+from safepred.models import VAE, VQVAE, LatentForecaster
+from safepred.models.forecasters import SequenceModel
+
+
+def test_vae_and_vqvae_shapes_and_losses():
+    x = torch.rand(4, 3, 32, 32)
+    vae = VAE(32, 16)
+    assert vae.encode(x).shape == (4, 16)
+    recon, mu, logvar = vae(x)
+    assert recon.shape == x.shape
+    assert set(vae.loss(x)) == {"loss", "recon", "kl"}
+    vq = VQVAE(32, tokens=4, code_dim=4, codebook_size=16)
+    codes = vq.codes(x)
+    assert codes.shape == (4, 4) and codes.max() < 16
+    assert vq.encode(x).shape == (4, 16)
+    loss = vq.loss(x)["loss"]
+    loss.backward()
+    assert vq.pre.weight.grad is not None  # straight-through: gradients reach the encoder
+    with pytest.raises(ValueError, match="multiple of 16"):
+        VAE(30)
+
+
+@pytest.mark.parametrize("kind", ["lstm", "bilstm", "transformer"])
+def test_sequence_models(kind):
+    seq = SequenceModel(kind, 6, hidden=8)
+    assert seq(torch.rand(2, 5, 6)).shape == (2, seq.out_features)
+
+
+@pytest.mark.parametrize("kind", ["lstm", "transformer"])
+def test_forecaster_learns_a_latent_dynamic(kind):
+    """Latents rotate by a fixed angle per step; the forecaster must beat 'no change'."""
+    torch.manual_seed(0)
+    d, m, k = 4, 4, 3
+    angle = 0.3
+    rot = torch.eye(d)
+    c, s = math.cos(angle), math.sin(angle)
+    rot[:2, :2] = torch.tensor([[c, -s], [s, c]])
+    rot[2:, 2:] = torch.tensor([[c, s], [-s, c]])
+
+    def batch(n=128):
+        z = torch.randn(n, d)
+        seq = [z]
+        for _ in range(m - 1 + k):
+            seq.append(seq[-1] @ rot.T)
+        seq = torch.stack(seq, 1)
+        return seq[:, :m], seq[:, m - 1 + k][:, None, None]  # target (n, K=1, n_out=1, d)
+
+    f = LatentForecaster(kind, d, 0, horizons=1, out_steps=1, hidden=32)
+    opt = torch.optim.Adam(f.parameters(), lr=3e-3)
+    none = torch.zeros(128, m, 0)
+    for _ in range(400):
+        x, y = batch()
+        loss = torch.nn.functional.mse_loss(f(x, none), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    x, y = batch(512)
+    with torch.no_grad():
+        mse = torch.nn.functional.mse_loss(f(x, torch.zeros(512, m, 0)), y).item()
+    baseline = torch.nn.functional.mse_loss(x[:, -1][:, None, None], y).item()
+    assert mse < 0.1 * baseline

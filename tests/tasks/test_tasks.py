@@ -1,0 +1,110 @@
+import lightning as L
+import pytest
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from safepred.errors import DataError
+from safepred.tasks import (
+    CompositeImageTask,
+    CompositeLatentTask,
+    MonolithicCNNTask,
+    MonolithicSequenceTask,
+)
+
+HORIZONS = [2, 4]
+M, S, A, D = 3, 32, 2, 16
+
+
+class Synthetic(Dataset):
+    """Random windows carrying every field any stage reads."""
+
+    def __init__(self, n_out=1, tokens=4, codebook=64):
+        g = torch.Generator().manual_seed(0)
+        self.items = [{
+            "images": torch.rand(M, 3, S, S, generator=g),
+            "actions": torch.rand(M, A, generator=g),
+            "labels": torch.randint(0, 2, (len(HORIZONS),), generator=g).float(),
+            "latents": torch.randn(M, D, generator=g),
+            "future": torch.randn(len(HORIZONS), n_out, D, generator=g),
+            "future_codes": torch.randint(0, codebook, (len(HORIZONS), n_out, tokens),
+                                          generator=g),
+        } for _ in range(8)]
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        return self.items[i]
+
+
+class EvalSynthetic(Synthetic):
+    def __getitem__(self, i):
+        item = dict(self.items[i])
+        item["labels"] = item["labels"][:1]
+        return item
+
+
+TASKS = [
+    lambda: MonolithicCNNTask(HORIZONS, image_size=S, action_dim=A),
+    lambda: MonolithicSequenceTask(HORIZONS, "lstm", latent_dim=D, image_size=S, action_dim=A),
+    lambda: MonolithicSequenceTask(HORIZONS, "bilstm", latent_dim=D, image_size=S, action_dim=A),
+    lambda: MonolithicSequenceTask(HORIZONS, "transformer", latent_dim=D, image_size=S,
+                                   action_dim=A),
+    lambda: CompositeLatentTask(HORIZONS, "lstm", latent_dim=D, image_size=S, action_dim=A),
+    lambda: CompositeLatentTask(HORIZONS, "bilstm", latent_dim=D, image_size=S, action_dim=A,
+                                out_steps=2),
+    lambda: CompositeLatentTask(HORIZONS, "transformer", latent_dim=D, image_size=S,
+                                action_dim=A),
+    lambda: CompositeLatentTask(HORIZONS, "vq_transformer", latent_dim=D, image_size=S,
+                                action_dim=A),
+    lambda: CompositeImageTask(HORIZONS, "lstm", latent_dim=D, image_size=S, action_dim=A),
+]
+
+
+@pytest.mark.parametrize("make", TASKS)
+def test_every_stage_trains_one_step_and_predicts_the_right_shape(make):
+    task = make()
+    n_out = getattr(task, "out_steps", 1)
+    for stage in task.stages:
+        task.stage = stage
+        before = [p.detach().clone() for p in task.stage_parameters()]
+        if stage == "evaluator":
+            latent = hasattr(task.predictor.evaluator, "rnn")
+            ds = EvalSynthetic(n_out)
+            if latent:
+                ds.items = [dict(it, latents=it["latents"][:n_out]) for it in ds.items]
+            else:
+                ds.items = [{k: v for k, v in it.items() if k != "latents"} for it in ds.items]
+        else:
+            ds = Synthetic(n_out)
+            if stage in ("encoder",) or task.stages == ("predictor",):
+                ds.items = [{k: v for k, v in it.items() if k != "latents"} for it in ds.items]
+        trainer = L.Trainer(fast_dev_run=1, logger=False, enable_progress_bar=False,
+                            enable_model_summary=False, accelerator="cpu")
+        trainer.fit(task, DataLoader(ds, batch_size=4), DataLoader(ds, batch_size=4))
+        after = list(task.stage_parameters())
+        assert any(not torch.equal(b, a) for b, a in zip(before, after, strict=True)), stage
+    task.eval()
+    out = task.predictor.predict_proba(torch.rand(5, M, 3, S, S), torch.rand(5, M, A))
+    assert out.shape == (5, len(HORIZONS)) and ((out >= 0) & (out <= 1)).all()
+
+
+def test_frozen_encoder_does_not_change_in_later_stages():
+    task = MonolithicSequenceTask(HORIZONS, latent_dim=D, image_size=S, action_dim=A)
+    task.stage = "predictor"
+    enc = [p.detach().clone() for p in task.predictor.encoder.parameters()]
+    ds = Synthetic()
+    trainer = L.Trainer(fast_dev_run=2, logger=False, enable_progress_bar=False,
+                        enable_model_summary=False, accelerator="cpu")
+    trainer.fit(task, DataLoader(ds, batch_size=4), DataLoader(ds, batch_size=4))
+    assert all(torch.equal(a, b) for a, b in zip(enc, task.predictor.encoder.parameters(),
+                                                  strict=True))
+
+
+def test_nan_in_a_batch_is_a_clear_error():
+    task = MonolithicCNNTask(HORIZONS, image_size=S, action_dim=A)
+    batch = Synthetic().items[0]
+    batch = {k: v[None] for k, v in batch.items()}
+    batch["images"][0, 0, 0, 0, 0] = float("nan")
+    with pytest.raises(DataError, match="NaN.*'images'"):
+        task.training_step(batch, 0)

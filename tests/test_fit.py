@@ -1,0 +1,71 @@
+import json
+import os
+import subprocess
+import sys
+
+import mlflow
+import pytest
+import yaml
+
+from safepred.fit import run
+
+TINY = {
+    "seed_everything": 0,
+    "collect": {"system": "donkey", "episodes": 6, "max_steps": 40, "image_size": 32,
+                "progress": False,
+                "distill": {"iterations": 1, "episodes_per_iteration": 1, "max_steps": 30,
+                            "epochs": 1},
+                "controllers": [{"kind": "distilled"}, {"kind": "distilled", "noise": 0.5}]},
+    "data": {"horizons": [3, 6], "window": 2, "batch_size": 16, "splits": [0.4, 0.2, 0.2, 0.2]},
+    "model": {"class_path": "safepred.tasks.MonolithicSequenceTask",
+              "init_args": {"latent_dim": 16, "hidden": 16}},
+    "trainer": {"max_epochs": 1, "accelerator": "cpu", "enable_progress_bar": False,
+                "enable_model_summary": False},
+}
+
+
+@pytest.fixture()
+def tiny_conf(tmp_path, monkeypatch):
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlruns/mlflow.db")
+    conf = dict(TINY, collect=dict(TINY["collect"], root=str(tmp_path / "data")))
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(conf))
+    return path
+
+
+def test_fit_trains_stages_tests_logs_and_reuses(tiny_conf, tmp_path, capsys):
+    results = run(["--config", str(tiny_conf)])
+    assert {"test/f1_k3", "test/f1_k6", "test/fpr_k3"} <= set(results)
+    client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
+    exp = client.get_experiment_by_name("donkey")
+    (run_info,) = client.search_runs([exp.experiment_id])
+    assert run_info.data.tags["pipeline"] == "monolithic"
+    assert run_info.data.tags["label"] == "at"
+    assert "test/f1_k3" in run_info.data.metrics
+    assert "encoder/val_loss" in run_info.data.metrics
+    arts = [a.path for a in client.list_artifacts(run_info.info.run_id)]
+    assert "config.yaml" in arts
+    capsys.readouterr()
+    run(["--config", str(tiny_conf), "--trainer.max_epochs=1"])
+    out = capsys.readouterr().out
+    assert "stage encoder: reusing" in out and "stage predictor: reusing" in out
+
+
+def test_unknown_model_is_rejected(tiny_conf):
+    with pytest.raises(SystemExit) as exc:
+        run(["--config", str(tiny_conf), "--model=safepred.tasks.NoSuchTask"])
+    assert exc.value.code != 0
+
+
+def test_ddp_on_cpu_with_two_processes(tiny_conf, tmp_path):
+    """Lightning's distributed strategies run unchanged (gloo on CPU)."""
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    cmd = [sys.executable, "-m", "safepred.fit", "--config", str(tiny_conf),
+           "--model=safepred.tasks.MonolithicCNNTask", "--trainer.strategy=ddp",
+           "--trainer.devices=2"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "test/f1_k3" in proc.stdout
+    start = proc.stdout.index("{")
+    results = json.loads(proc.stdout[start: proc.stdout.index("}", start) + 1])
+    assert set(results) >= {"test/f1_k6", "test/fpr_k6"}
