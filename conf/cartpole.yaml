@@ -17,3 +17,12 @@ collect:
     - {kind: distilled, weight: 1, epsilon: 0.3}
 data:
   horizons: [10, 20, 30]
+  window: 4
+  batch_size: 64
+# A single frame shows no velocity: the default is a sequence model over VAE latents.
+model:
+  class_path: safepred.tasks.MonolithicSequenceTask
+  init_args: {kind: lstm}
+trainer:
+  max_epochs: 10
+  accelerator: cpu

@@ -18,3 +18,10 @@ collect:
     - {kind: distilled, weight: 1, noise: 0.8, action_bias: [0.0, 0.4, 0.0]}
 data:
   horizons: [60, 120, 180]
+  window: 4
+  batch_size: 128
+model:
+  class_path: safepred.tasks.MonolithicCNNTask
+trainer:
+  max_epochs: 10
+  accelerator: cpu

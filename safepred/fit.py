@@ -54,6 +54,8 @@ class SafepredCLI(LightningCLI):
                             help="collection settings (see safepred.collect.CollectConfig)")
         parser.add_argument("--experiment", type=str | None, default=None,
                             help="MLflow experiment (default: the system's name)")
+        parser.add_argument("--stage_max_epochs", type=dict[str, int] | None, default=None,
+                            help="per-stage max_epochs, e.g. {encoder: 500} (the paper's VAE)")
         parser.link_arguments("data.horizons", "model.init_args.horizons")
         parser.link_arguments("data", "model.init_args.action_dim",
                               compute_fn=lambda dm: dm.action_dim, apply_on="instantiate")
@@ -115,7 +117,8 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
     latent_dir = None
     for stage in task.stages:
         key = _digest({"prev": prev, "stage": stage, "model": model_cfg, "trainer": trainer_key,
-                       "seed": cli.config.get("seed_everything")})
+                       "seed": cli.config.get("seed_everything"),
+                       "epochs": (cli.config.get("stage_max_epochs") or {}).get(stage)})
         ckpt = stage_dir / f"{stage}-{key}.pt"
         task.stage = stage
         if stage == "encoder":
@@ -133,7 +136,8 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
             task.predictor.load_state_dict(torch.load(ckpt, weights_only=True))
             print(f"[safepred] stage {stage}: reusing {ckpt}")
         else:
-            _fit_stage(cli, task, logger, loaders, ckpt)
+            epochs = (cli.config.get("stage_max_epochs") or {}).get(stage)
+            _fit_stage(cli, task, logger, loaders, ckpt, epochs)
         if stage == "encoder":
             latent_dir = cache_latents(store, _encode_fn(task), stage_dir / f"latents-{key}")
         prev = key
@@ -157,13 +161,15 @@ def make_logger_for(cli: SafepredCLI, system: str, tags: dict[str, str]):
     return make_logger(cli.config.get("experiment") or system, tags)
 
 
-def _fit_stage(cli: SafepredCLI, task: SafetyTask, logger, loaders, ckpt: Path) -> None:
+def _fit_stage(cli: SafepredCLI, task: SafetyTask, logger, loaders, ckpt: Path,
+               max_epochs: int | None = None) -> None:
     monitor = task.monitor()
     with tempfile.TemporaryDirectory() as tmp:
         best = ModelCheckpoint(dirpath=tmp, filename="best", monitor=monitor, mode="min",
                                save_top_k=1, enable_version_counter=False)
         early = EarlyStopping(monitor=monitor, patience=15, min_delta=1e-4, mode="min")
-        trainer = cli.instantiate_trainer(logger=logger, callbacks=[best, early])
+        extra = {} if max_epochs is None else {"max_epochs": max_epochs}
+        trainer = cli.instantiate_trainer(logger=logger, callbacks=[best, early], **extra)
         trainer.fit(task, train_dataloaders=loaders[0], val_dataloaders=loaders[1])
         if best.best_model_path:
             state = torch.load(best.best_model_path, weights_only=False, map_location="cpu")

@@ -8,6 +8,7 @@ memory-mapped uint8 and are normalised to [0, 1] on the fly in ``__getitem__``.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import lightning as L
@@ -54,6 +55,7 @@ class WindowDataset(Dataset):
         self.latent_dir: str | None = None
         self.out_steps = 1
         self._latents = None
+        self._fds: dict[int, int] | None = None
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -63,6 +65,21 @@ class WindowDataset(Dataset):
             store = EpisodeStore.open(self.root)
             self._episodes = [store.load(n) for n in self.names]
         return self._episodes
+
+    def _frames(self, e: int, images: np.ndarray, start: int, stop: int) -> np.ndarray:
+        """Frames start..stop-1 by a positional read of the memory-mappable file: exactly
+        the bytes needed, and no file pages left mapped into this process (which would
+        count towards its RSS as the epoch walks the dataset)."""
+        if not isinstance(images, np.memmap):
+            return np.ascontiguousarray(images[start:stop])
+        if self._fds is None:
+            self._fds = {}
+        fd = self._fds.get(e)
+        if fd is None:
+            fd = self._fds[e] = os.open(images.filename, os.O_RDONLY)
+        frame = int(np.prod(images.shape[1:]))
+        buf = os.pread(fd, (stop - start) * frame, images.offset + start * frame)
+        return np.frombuffer(bytearray(buf), np.uint8).reshape(stop - start, *images.shape[1:])
 
     def _load_latents(self):
         if self._latents is None:
@@ -82,8 +99,8 @@ class WindowDataset(Dataset):
             "labels": torch.from_numpy(self.windows.labels[i].astype(np.float32)),
         }
         if self.latent_dir is None:
-            images = torch.from_numpy(np.ascontiguousarray(ep.images[sl])).permute(0, 3, 1, 2)
-            item["images"] = images.float().div_(255.0)
+            frames = self._frames(e, ep.images, sl.start, sl.stop)
+            item["images"] = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255.0)
             return item
         lat, codes = self._load_latents()[e]
         item["latents"] = torch.from_numpy(np.ascontiguousarray(lat[sl]))
@@ -98,6 +115,7 @@ class WindowDataset(Dataset):
         state = self.__dict__.copy()
         state["_episodes"] = None  # memmaps are reopened in each worker
         state["_latents"] = None
+        state["_fds"] = None
         return state
 
 
