@@ -1,0 +1,136 @@
+"""Conformal bounds on calibrated safety chances (the paper's ConCali), and a valid variant.
+
+Adaptive binning: the val scores are cut into ``Q`` equal-count bins; in each bin ``M``
+resamples of ``N`` with replacement give non-conformity scores delta = |mean g - mean phi|,
+and the bound c_j is the ceil((M+1)(1-alpha))-th smallest delta. A new prediction g
+falling in bin j gets the interval [g - c_j, g + c_j].
+
+``method="paper"`` is that algorithm as written. Its guarantee is relative to the val
+bins themselves: a fresh bin's mean also carries the sampling error of the val bin's own
+mean, which the bootstrap never sees, so it under-covers fresh data when bins are small.
+``method="valid"`` (the default) draws, per resample, the bin's true chance from its
+posterior given the val bin (Jeffreys Beta), then a fresh bin of the val bin's size from
+that chance, then the N-sample resample of it: the deltas are those of a fresh test bin,
+so the bound covers fresh data of at least the val bin's size.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+Method = Literal["paper", "valid"]
+
+
+@dataclass
+class ConformalBounds:
+    """Per-bin bounds c_j over the bin edges of the calibrated score."""
+
+    edges: np.ndarray  # (Q+1,), edges[0] = 0, edges[-1] = 1
+    bounds: np.ndarray  # (Q,)
+    alpha: float
+    method: str
+    n_resamples: int
+    resample_size: int
+    bin_counts: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def bin_of(self, g: np.ndarray) -> np.ndarray:
+        """The bin index of each score."""
+        return np.clip(np.searchsorted(self.edges, g, side="right") - 1, 0, len(self.bounds) - 1)
+
+    def interval(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[g - c_j, g + c_j], clipped to [0, 1]."""
+        g = np.asarray(g, float)
+        c = self.bounds[self.bin_of(g)]
+        return np.clip(g - c, 0, 1), np.clip(g + c, 0, 1)
+
+    @property
+    def mean_bound(self) -> float:
+        return float(np.mean(self.bounds))
+
+    def table(self) -> list[dict[str, float]]:
+        """Rows of the bounds table (for logging)."""
+        return [{"bin": j, "lower_edge": float(self.edges[j]), "upper_edge": float(self.edges[j + 1]),
+                 "count": int(self.bin_counts[j]) if len(self.bin_counts) else -1,
+                 "bound": float(self.bounds[j])} for j in range(len(self.bounds))]
+
+
+def adaptive_bins(g: np.ndarray, q: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Q equal-count bins of the sorted scores: (edges, index arrays)."""
+    order = np.argsort(g, kind="stable")
+    size = len(g) // q
+    if size < 1:
+        raise ValueError(f"{len(g)} samples cannot fill {q} bins")
+    groups = [order[j * size:(j + 1) * size] for j in range(q)]
+    groups[-1] = order[(q - 1) * size:]
+    inner = [(g[groups[j][-1]] + g[groups[j + 1][0]]) / 2 for j in range(q - 1)]
+    return np.concatenate([[0.0], inner, [1.0]]), groups
+
+
+def _quantile_rank(m: int, alpha: float) -> int:
+    return math.ceil((m + 1) * (1 - alpha))
+
+
+def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m: int = 200,
+            n: int = 1000, method: Method = "valid", seed: int = 0) -> ConformalBounds:
+    """Fit per-bin bounds on the val split (all bins and resamples vectorised).
+
+    Args:
+        g: calibrated P(safe) on the val split.
+        phi: the val labels (1 safe).
+        alpha: miscoverage; q: bins; m: resamples per bin; n: resample size.
+        method: ``paper`` or ``valid`` (see the module docstring).
+    """
+    g = np.asarray(g, float)
+    phi = np.asarray(phi, float)
+    if g.shape != phi.shape or g.ndim != 1:
+        raise ValueError("g and phi must be 1-D arrays of the same length")
+    if not np.isfinite(g).all():
+        raise ValueError("calibrated scores contain NaN or inf")
+    rng = np.random.default_rng(seed)
+    edges, groups = adaptive_bins(g, q)
+    rank = _quantile_rank(m, alpha)
+    bounds = np.empty(q)
+    for j, idx in enumerate(groups):
+        gj, pj = g[idx], phi[idx]
+        draws = rng.integers(0, len(idx), (m, n))
+        g_mean = gj[draws].mean(1)
+        if method == "paper":
+            p_mean = pj[draws].mean(1)
+        elif method == "valid":
+            k = pj.sum()
+            chance = rng.beta(k + 0.5, len(idx) - k + 0.5, m)
+            fresh = rng.binomial(len(idx), chance) / len(idx)
+            p_mean = rng.binomial(n, fresh) / n
+        else:
+            raise ValueError(f"method must be 'paper' or 'valid', got {method!r}")
+        delta = np.sort(np.abs(g_mean - p_mean))
+        bounds[j] = delta[rank - 1] if rank <= m else 1.0
+    counts = np.array([len(i) for i in groups])
+    return ConformalBounds(edges, bounds, alpha, method, m, n, counts)
+
+
+def empirical_coverage(bounds: ConformalBounds, g: np.ndarray, phi: np.ndarray,
+                       seed: int = 1) -> dict[str, float | np.ndarray]:
+    """Coverage on test: per val bin, resample the test samples falling in it the same way
+    (M of N) and count |mean g - mean phi| <= c_j. Returns overall and per-bin coverage."""
+    g = np.asarray(g, float)
+    phi = np.asarray(phi, float)
+    rng = np.random.default_rng(seed)
+    bins = bounds.bin_of(g)
+    per_bin = np.full(len(bounds.bounds), np.nan)
+    covered, total = 0, 0
+    for j in range(len(bounds.bounds)):
+        idx = np.flatnonzero(bins == j)
+        if len(idx) == 0:
+            continue
+        draws = rng.integers(0, len(idx), (bounds.n_resamples, bounds.resample_size))
+        delta = np.abs(g[idx][draws].mean(1) - phi[idx][draws].mean(1))
+        ok = delta <= bounds.bounds[j]
+        per_bin[j] = ok.mean()
+        covered += ok.sum()
+        total += ok.size
+    return {"coverage": covered / total if total else float("nan"), "per_bin": per_bin}

@@ -1,0 +1,32 @@
+import numpy as np
+import pytest
+
+from safepred.calibration.calibrators import CALIBRATORS, _fit, select_calibrator
+from safepred.calibration.metrics import ece
+
+
+def _miscalibrated(n, seed):
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(0, 1, n)
+    y = (rng.random(n) < p).astype(int)
+    return np.clip(p**3, 1e-4, 1 - 1e-4), y  # an over-pessimistic predictor
+
+
+@pytest.mark.parametrize("name", CALIBRATORS)
+def test_each_calibrator_lowers_ece_on_fresh_data(name):
+    raw, y = _miscalibrated(4000, 0)
+    raw_t, y_t = _miscalibrated(4000, 1)
+    cal = _fit(name, raw, y, enir_max=2000, rng=np.random.default_rng(0))
+    assert ece(cal(raw_t), y_t) < 0.7 * ece(raw_t, y_t)
+
+
+def test_selection_uses_cal_only_and_skips_failures():
+    raw, y = _miscalibrated(3000, 2)
+    sel = select_calibrator(raw, y, names=("temperature", "isotonic", "histogram"))
+    assert sel.chosen.name in {"temperature", "isotonic", "histogram"}
+    assert all("ece" in v or "skipped" in v for v in sel.candidates.values())
+    # separable scores: calibrators may fail or do nothing; the selection still returns
+    sep = np.r_[np.full(50, 0.01), np.full(50, 0.99)]
+    lab = np.r_[np.zeros(50), np.ones(50)]
+    sel = select_calibrator(sep, lab, names=("enir", "temperature"))
+    assert sel.chosen is not None and "none" in sel.candidates

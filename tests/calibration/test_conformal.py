@@ -1,0 +1,47 @@
+import math
+
+import numpy as np
+import pytest
+
+from safepred.calibration.conformal import concali, empirical_coverage
+
+ALPHA = 0.05
+
+
+def _sim(n, rng, bias=0.02):
+    """Known true chances p; the predictor is off by ``bias``."""
+    p = rng.uniform(0, 1, n)
+    return np.clip(p + bias, 0, 1), (rng.random(n) < p).astype(float)
+
+
+def _coverage(method, bin_size, repeats=12, q=10):
+    covs = []
+    for r in range(repeats):
+        rng = np.random.default_rng(1000 * bin_size + r)
+        gv, pv = _sim(bin_size * q, rng)
+        gt, pt = _sim(bin_size * q, rng)
+        bounds = concali(gv, pv, ALPHA, q=q, m=200, n=1000, method=method, seed=r)
+        covs.append(empirical_coverage(bounds, gt, pt, seed=r + 7)["per_bin"])
+    return np.concatenate(covs)
+
+
+@pytest.mark.parametrize("bin_size", [300, 3000])
+def test_valid_variant_covers_fresh_test_data(bin_size):
+    per_bin = _coverage("valid", bin_size)
+    # bin-level outcomes over repeated random splits: binomial tolerance, not one seed
+    tol = 2.5 * math.sqrt(ALPHA * (1 - ALPHA) / len(per_bin))
+    assert per_bin.mean() >= 1 - ALPHA - tol
+
+
+def test_paper_method_falls_short_at_small_bins():
+    assert _coverage("paper", 300).mean() < 0.9
+
+
+def test_intervals_and_bins():
+    rng = np.random.default_rng(0)
+    g, phi = _sim(5000, rng)
+    b = concali(g, phi, q=5, m=100, n=200)
+    lo, hi = b.interval(np.array([0.0, 0.5, 1.0]))
+    assert (lo <= hi).all() and lo[0] == 0 and hi[-1] == 1
+    assert len(b.table()) == 5 and b.mean_bound > 0
+    assert b.edges[0] == 0 and b.edges[-1] == 1 and (np.diff(b.edges) >= 0).all()
