@@ -53,7 +53,8 @@ class ConformalBounds:
 
     def table(self) -> list[dict[str, float]]:
         """Rows of the bounds table (for logging)."""
-        return [{"bin": j, "lower_edge": float(self.edges[j]), "upper_edge": float(self.edges[j + 1]),
+        return [{"bin": j, "lower_edge": float(self.edges[j]),
+                 "upper_edge": float(self.edges[j + 1]),
                  "count": int(self.bin_counts[j]) if len(self.bin_counts) else -1,
                  "bound": float(self.bounds[j])} for j in range(len(self.bounds))]
 
