@@ -23,6 +23,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 
+from safepred.callbacks import CalibrationCallback, ConformalCallback
 from safepred.collect import CollectConfig, collect
 from safepred.config import from_dict
 from safepred.data.datamodule import SequenceDataModule
@@ -54,6 +55,14 @@ class SafepredCLI(LightningCLI):
                             help="collection settings (see safepred.collect.CollectConfig)")
         parser.add_argument("--experiment", type=str | None, default=None,
                             help="MLflow experiment (default: the system's name)")
+        parser.add_argument("--calibration", type=dict | None, default=None,
+                            help="calibrator selection: names, holdout, bins, enir_max")
+        parser.add_argument("--conformal", type=dict | None, default=None,
+                            help="conformal bounds: alpha (0.05), q (10), m (200), n (1000)")
+        parser.add_argument("--register", type=bool, default=True,
+                            help="log the pipeline as a pyfunc model and register it")
+        parser.add_argument("--alias", type=str, default="champion",
+                            help="registry alias given to the new model version")
         parser.add_argument("--stage_max_epochs", type=dict[str, int] | None, default=None,
                             help="per-stage max_epochs, e.g. {encoder: 500} (the paper's VAE)")
         parser.link_arguments("data.horizons", "model.init_args.horizons")
@@ -143,12 +152,41 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
         prev = key
     dm.use_latents(None)
     task.stage = task.stages[-1]
-    tester = cli.instantiate_trainer(logger=logger, callbacks=[])
+    cal_cfg = dict(cli.config.get("calibration") or {})
+    conf_cfg = dict(cli.config.get("conformal") or {})
+    if "names" in cal_cfg:
+        cal_cfg["names"] = tuple(cal_cfg["names"])
+    callbacks = [CalibrationCallback(dm.cal_dataloader(), **cal_cfg),
+                 ConformalCallback(dm.val_dataloader(), **conf_cfg)]
+    tester = cli.instantiate_trainer(logger=logger, callbacks=callbacks)
     tester.test(task, dataloaders=dm.test_dataloader())
     results = dict(getattr(task, "test_results", {}))
+    results.update(getattr(task, "calibration_results", {}))
+    results["calibrators"] = [c.name for c in task.calibrators]
     if tester.is_global_zero:
+        if isinstance(logger, MLFlowLogger):
+            logger.experiment.set_tag(logger.run_id, "uda", "none")
+            if cli.config.get("register"):
+                results["model_uri"] = _register(task, dm, system, logger, cli.config["alias"])
         print(json.dumps(results, indent=2))
     return results
+
+
+def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, alias: str) -> str:
+    """Package predictor + calibrators + bounds as one pyfunc model and register it."""
+    import numpy as np
+
+    from safepred.monitor import SafetyMonitor
+    from safepred.tracking import log_monitor
+
+    monitor = SafetyMonitor(task.predictor, dm.horizons, dm.window, dm.image_size,
+                            dm.action_dim, task.calibrators, task.bounds["valid"],
+                            task.threshold, {"system": system, "label": dm.label,
+                                             "model": type(task).__name__})
+    ep = dm.store.load(dm.names[int(dm.episode_splits["test"][0])])
+    example = {"images": np.ascontiguousarray(ep.images[: dm.window])[None],
+               "actions": np.ascontiguousarray(ep.actions[: dm.window])[None]}
+    return log_monitor(monitor, logger.run_id, system, alias, example)
 
 
 def make_logger_for(cli: SafepredCLI, system: str, tags: dict[str, str]):

@@ -40,3 +40,41 @@ def make_logger(experiment: str, tags: dict[str, str] | None = None, run_name: s
         client.create_experiment(experiment, artifact_location=artifact_location())
     return MLFlowLogger(experiment_name=experiment, tracking_uri=uri, tags=tags,
                         run_name=run_name, log_model=False)
+
+
+def pip_requirements() -> list[str]:
+    """Explicit requirements for logged models (inference costs ~9 s and drops ``+cpu``)."""
+    from importlib.metadata import version
+
+    pins = ["torch", "mlflow", "numpy", "netcal", "lightning", "pandas"]
+    return [f"{p}=={version(p)}" for p in pins] + ["safepred"]
+
+
+def log_monitor(monitor, run_id: str, system: str, alias: str = "champion",
+                example: dict | None = None) -> str:
+    """Log the monitor as one pyfunc model in ``run_id`` and register it as
+    ``safepred-<system>`` with ``alias``. Returns the model URI with the alias."""
+    import tempfile
+
+    import mlflow
+    from mlflow.models import infer_signature
+
+    from safepred.monitor import SafepredModel
+
+    mlflow.set_tracking_uri(tracking_uri())
+    name = f"safepred-{system}"
+    with tempfile.TemporaryDirectory() as tmp:
+        path = monitor.save(Path(tmp) / "monitor.pt")
+        model = SafepredModel()
+        model.monitor = monitor
+        output = model.predict(None, example) if example is not None else None
+        signature = infer_signature(example, output) if example is not None else None
+        with mlflow.start_run(run_id=run_id):
+            info = mlflow.pyfunc.log_model(
+                name="model", python_model=SafepredModel(), artifacts={"monitor": str(path)},
+                signature=signature, input_example=example,
+                pip_requirements=pip_requirements(), registered_model_name=name)
+    client = mlflow.MlflowClient(tracking_uri())
+    version = info.registered_model_version
+    client.set_registered_model_alias(name, alias, version)
+    return f"models:/{name}@{alias}"

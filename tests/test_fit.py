@@ -45,6 +45,17 @@ def test_fit_trains_stages_tests_logs_and_reuses(tiny_conf, tmp_path, capsys):
     assert "encoder/val_loss" in run_info.data.metrics
     arts = [a.path for a in client.list_artifacts(run_info.info.run_id)]
     assert "config.yaml" in arts
+    metrics = run_info.data.metrics
+    for key in ("test/ece_raw_k3", "test/ece_calibrated_k3", "test/brier_calibrated_k6",
+                "conformal/valid/coverage", "conformal/paper/coverage",
+                "conformal/valid/mean_bound_k6"):
+        assert key in metrics, key
+    assert "calibrator_k3" in run_info.data.tags
+    figs = [a.path for a in client.list_artifacts(run_info.info.run_id, "figures")]
+    assert "figures/reliability_k3.png" in figs
+    assert results["model_uri"] == "models:/safepred-donkey@champion"
+    version = client.get_model_version_by_alias("safepred-donkey", "champion")
+    assert version.run_id == run_info.info.run_id
     capsys.readouterr()
     run(["--config", str(tiny_conf), "--trainer.max_epochs=1"])
     out = capsys.readouterr().out
@@ -69,3 +80,27 @@ def test_ddp_on_cpu_with_two_processes(tiny_conf, tmp_path):
     start = proc.stdout.index("{")
     results = json.loads(proc.stdout[start: proc.stdout.index("}", start) + 1])
     assert set(results) >= {"test/f1_k6", "test/fpr_k6"}
+
+
+def test_registered_model_loads_in_a_fresh_process_and_predicts(tiny_conf, tmp_path):
+    run(["--config", str(tiny_conf)])
+    code = (
+        "import mlflow, numpy as np, safepred\n"
+        "m = mlflow.pyfunc.load_model('models:/safepred-donkey@champion')\n"
+        "x = {'images': np.zeros((2, 2, 32, 32, 3), np.uint8),"
+        " 'actions': np.zeros((2, 2, 2), np.float32)}\n"
+        "df = m.predict(x)\n"
+        "assert list(df.columns) == ['window', 'horizon', 'p_safe', 'lower', 'upper', 'label']\n"
+        "assert len(df) == 4 and (df.lower <= df.p_safe).all() and (df.p_safe <= df.upper).all()\n"
+        "mon = safepred.load('models:/safepred-donkey@champion')\n"
+        "out = mon.predict(x['images'], x['actions'])\n"
+        "mon.reset(); r = None\n"
+        "for i in range(2): r = mon.step(x['images'][0, i], x['actions'][0, i])\n"
+        "assert np.allclose(r['p_safe'], out['p_safe'][0], atol=1e-5)\n"
+        "print('OK', df.p_safe.round(3).tolist())\n"
+    )
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "OK" in proc.stdout

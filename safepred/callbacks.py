@@ -1,0 +1,166 @@
+"""Callbacks that turn a trained label predictor into a calibrated, bounded chance predictor.
+
+``CalibrationCallback`` fits netcal calibrators on the cal split (one per horizon) and
+keeps the lowest held-out ECE; ``ConformalCallback`` fits conformal bounds on the val
+split, then, on test, reports ECE/Brier before and after calibration and the empirical
+coverage and mean bound of both conformal methods. Nothing reported is measured on data
+used to choose it: cal chooses calibrators, val fits bounds, test only reports.
+"""
+
+from __future__ import annotations
+
+import json
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.loggers import MLFlowLogger
+
+from safepred.calibration.calibrators import CALIBRATORS, select_calibrator
+from safepred.calibration.conformal import concali, empirical_coverage
+from safepred.calibration.metrics import brier_score, ece
+
+
+@torch.no_grad()
+def predict_loader(predictor: torch.nn.Module, loader) -> tuple[np.ndarray, np.ndarray]:
+    """Raw P(safe) (n, K) and labels (n, K) of every window in ``loader``."""
+    predictor.eval()
+    probs, labels = [], []
+    for batch in loader:
+        probs.append(torch.sigmoid(predictor(batch["images"], batch["actions"])).numpy())
+        labels.append(batch["labels"].numpy())
+    return np.concatenate(probs), np.concatenate(labels)
+
+
+def _mlflow(trainer: L.Trainer):
+    logger = trainer.logger
+    if isinstance(logger, MLFlowLogger) and trainer.is_global_zero:
+        return logger.experiment, logger.run_id
+    return None, None
+
+
+class CalibrationCallback(L.Callback):
+    """Fit and choose a calibrator per horizon on the cal split before testing."""
+
+    def __init__(self, cal_loader, names: tuple[str, ...] = CALIBRATORS, holdout: float = 0.3,
+                 bins: int = 10, enir_max: int = 4000, seed: int = 0) -> None:
+        self.cal_loader, self.names, self.holdout = cal_loader, names, holdout
+        self.bins, self.enir_max, self.seed = bins, enir_max, seed
+
+    def on_test_start(self, trainer, pl_module) -> None:
+        p, y = predict_loader(pl_module.predictor, self.cal_loader)
+        pl_module.selections = [
+            select_calibrator(p[:, j], y[:, j], self.names, self.holdout, self.bins,
+                              self.enir_max, self.seed) for j in range(p.shape[1])]
+        pl_module.calibrators = [s.chosen for s in pl_module.selections]
+        client, run_id = _mlflow(trainer)
+        if client is None:
+            return
+        for k, sel in zip(pl_module.horizons, pl_module.selections, strict=True):
+            client.set_tag(run_id, f"calibrator_k{k}", sel.chosen.name)
+            for name, res in sel.candidates.items():
+                for metric in ("ece", "brier"):
+                    if metric in res:
+                        client.log_metric(run_id, f"calibration/{name}_{metric}_k{k}",
+                                          float(res[metric]))
+            client.log_text(run_id, json.dumps(sel.candidates, indent=2),
+                            f"calibration/candidates_k{k}.json")
+        client.set_tag(run_id, "calibrator", ",".join(c.name for c in pl_module.calibrators))
+        if "enir" in self.names:
+            client.set_tag(run_id, "enir_subsample", str(self.enir_max))
+
+
+class ConformalCallback(L.Callback):
+    """Fit bounds on val (both methods), report calibration and coverage on test."""
+
+    def __init__(self, val_loader, alpha: float = 0.05, q: int = 10, m: int = 200,
+                 n: int = 1000, methods: tuple[str, ...] = ("valid", "paper"),
+                 bins: int = 10, seed: int = 0) -> None:
+        self.val_loader, self.alpha, self.q, self.m, self.n = val_loader, alpha, q, m, n
+        self.methods, self.bins, self.seed = methods, bins, seed
+
+    def on_test_start(self, trainer, pl_module) -> None:
+        p, y = predict_loader(pl_module.predictor, self.val_loader)
+        cals = getattr(pl_module, "calibrators", None)
+        pl_module.bounds = {}
+        for method in self.methods:
+            per_k = []
+            for j in range(p.shape[1]):
+                g = cals[j](p[:, j]) if cals else p[:, j]
+                q = max(1, min(self.q, len(g) // 2))
+                per_k.append(concali(g, y[:, j], self.alpha, q, self.m, self.n, method,
+                                     self.seed + j))
+            pl_module.bounds[method] = per_k
+
+    def on_test_end(self, trainer, pl_module) -> None:
+        p, y = pl_module.last_probs, pl_module.last_labels
+        cals = getattr(pl_module, "calibrators", None)
+        results: dict[str, float] = {}
+        figures = []
+        for j, k in enumerate(pl_module.horizons):
+            g = cals[j](p[:, j]) if cals else p[:, j]
+            results[f"test/ece_raw_k{k}"] = ece(p[:, j], y[:, j], self.bins)
+            results[f"test/ece_calibrated_k{k}"] = ece(g, y[:, j], self.bins)
+            results[f"test/brier_raw_k{k}"] = brier_score(p[:, j], y[:, j])
+            results[f"test/brier_calibrated_k{k}"] = brier_score(g, y[:, j])
+            per_bin = {}
+            for method, bounds in pl_module.bounds.items():
+                cov = empirical_coverage(bounds[j], g, y[:, j], self.seed + 100 + j)
+                results[f"conformal/{method}/coverage_k{k}"] = float(cov["coverage"])
+                results[f"conformal/{method}/mean_bound_k{k}"] = bounds[j].mean_bound
+                per_bin[method] = cov["per_bin"]
+            figures.append((k, reliability_figure(p[:, j], g, y[:, j], pl_module.bounds, j, k,
+                                                  self.bins, per_bin)))
+        for method in pl_module.bounds:
+            cov = [results[f"conformal/{method}/coverage_k{k}"] for k in pl_module.horizons]
+            results[f"conformal/{method}/coverage"] = float(np.nanmean(cov))
+        pl_module.calibration_results = results
+        client, run_id = _mlflow(trainer)
+        if client is None:
+            return
+        for key, value in results.items():
+            if np.isfinite(value):
+                client.log_metric(run_id, key, float(value))
+        tables = {m: {f"k{k}": b[j].table() for j, k in enumerate(pl_module.horizons)}
+                  for m, b in pl_module.bounds.items()}
+        client.log_text(run_id, json.dumps(tables, indent=2), "conformal/bounds.json")
+        for k, fig in figures:
+            client.log_figure(run_id, fig, f"figures/reliability_k{k}.png")
+        import matplotlib.pyplot as plt
+
+        plt.close("all")
+
+
+def reliability_figure(raw, cal, y, bounds, j, k, bins, per_bin):
+    """Reliability diagrams before/after calibration with the conformal bounds, and the
+    per-bin test coverage of each conformal method (like the paper's Figure 7)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4))
+    edges = np.linspace(0, 1, bins + 1)
+    for ax, scores, title in ((axes[0], raw, "uncalibrated"), (axes[1], cal, "calibrated")):
+        idx = np.clip((scores * bins).astype(int), 0, bins - 1)
+        acc = [y[idx == b].mean() if (idx == b).any() else np.nan for b in range(bins)]
+        ax.bar(edges[:-1], acc, width=1 / bins, align="edge", alpha=0.7, edgecolor="k",
+               label="fraction safe")
+        ax.plot([0, 1], [0, 1], "k--", lw=1)
+        ax.set(title=f"{title}, k={k} (ECE {ece(scores, y, bins):.3f})", xlabel="P(safe)",
+               ylabel="observed safe", xlim=(0, 1), ylim=(0, 1))
+    for method in ("valid", "paper"):
+        if method in bounds:
+            b = bounds[method][j]
+            mids = (b.edges[:-1] + b.edges[1:]) / 2
+            axes[1].errorbar(mids, mids, yerr=b.bounds, fmt="o", ls="none", capsize=3,
+                             label=f"bound ({method})", alpha=0.8)
+    axes[1].legend(loc="upper left", fontsize=8)
+    data = [v[np.isfinite(v)] for v in per_bin.values()]
+    axes[2].boxplot(data, tick_labels=list(per_bin))
+    axes[2].axhline(1 - bounds[next(iter(bounds))][j].alpha, color="r", ls="--", lw=1,
+                    label="1 - alpha")
+    axes[2].set(title="per-bin test coverage", ylim=(0, 1.02))
+    axes[2].legend(loc="lower left", fontsize=8)
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,47 @@
+import numpy as np
+import pytest
+
+from safepred.calibration.calibrators import Calibrator
+from safepred.calibration.conformal import concali
+from safepred.errors import DataError
+from safepred.models import MonolithicCNN
+from safepred.monitor import SafetyMonitor
+
+
+def _monitor():
+    rng = np.random.default_rng(0)
+    g = rng.uniform(0, 1, 2000)
+    bounds = [concali(g, (rng.random(2000) < g).astype(float), q=5, m=50, n=100)] * 2
+    return SafetyMonitor(MonolithicCNN(2, image_size=16, action_dim=2), [5, 10], 3, 16, 2,
+                         [Calibrator("none")] * 2, bounds)
+
+
+def test_predict_returns_intervals_per_horizon(tmp_path):
+    mon = _monitor()
+    out = mon.predict(np.zeros((4, 3, 16, 16, 3), np.uint8), np.zeros((4, 3, 2)))
+    assert out["p_safe"].shape == (4, 2)
+    assert (out["lower"] <= out["p_safe"]).all() and (out["p_safe"] <= out["upper"]).all()
+    again = SafetyMonitor.load(mon.save(tmp_path / "m.pt"))
+    out2 = again.predict(np.zeros((4, 3, 16, 16, 3), np.uint8), np.zeros((4, 3, 2)))
+    assert np.allclose(out["p_safe"], out2["p_safe"])
+
+
+def test_online_steps_fill_the_window_then_predict():
+    mon = _monitor()
+    frames = np.random.default_rng(1).integers(0, 255, (3, 16, 16, 3), dtype=np.uint8)
+    assert mon.step(frames[0], [0, 0]) is None and mon.step(frames[1], [0, 0]) is None
+    r = mon.step(frames[2], [0, 0])
+    batch = mon.predict(frames[None], np.zeros((1, 3, 2)))
+    assert np.allclose(r["p_safe"], batch["p_safe"][0], atol=1e-6)
+
+
+def test_bad_input_gets_a_clear_error():
+    mon = _monitor()
+    with pytest.raises(DataError, match=r"images must have shape \(B, 3, 16, 16, 3\)"):
+        mon.predict(np.zeros((1, 3, 32, 32, 3), np.uint8), np.zeros((1, 3, 2)))
+    bad = np.zeros((1, 3, 16, 16, 3), np.float32)
+    bad[0, 0, 0, 0, 0] = np.nan
+    with pytest.raises(DataError, match="NaN"):
+        mon.predict(bad, np.zeros((1, 3, 2)))
+    with pytest.raises(DataError, match="actions must have shape"):
+        mon.predict(np.zeros((1, 3, 16, 16, 3), np.uint8), np.zeros((1, 2, 2)))
