@@ -10,6 +10,7 @@ used to choose it: cal chooses calibrators, val fits bounds, test only reports.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, field
 
 import lightning as L
 import numpy as np
@@ -19,6 +20,30 @@ from lightning.pytorch.loggers import MLFlowLogger
 from safepred.calibration.calibrators import CALIBRATORS, select_calibrator
 from safepred.calibration.conformal import concali, empirical_coverage
 from safepred.calibration.metrics import brier_score, ece
+
+
+@dataclass
+class CalibrationConfig:
+    """Calibrator selection settings (``--calibration.*``)."""
+
+    names: list[str] = field(default_factory=lambda: list(CALIBRATORS))
+    holdout: float = 0.3
+    bins: int = 10
+    enir_max: int = 4000
+    seed: int = 0
+
+
+@dataclass
+class ConformalConfig:
+    """Conformal bound settings (``--conformal.*``); the paper's are alpha 0.05, M 200, N 1000."""
+
+    alpha: float = 0.05
+    q: int = 10
+    m: int = 200
+    n: int = 1000
+    methods: list[str] = field(default_factory=lambda: ["valid", "paper"])
+    bins: int = 10
+    seed: int = 0
 
 
 @torch.no_grad()
@@ -44,7 +69,7 @@ class CalibrationCallback(L.Callback):
 
     def __init__(self, cal_loader, names: tuple[str, ...] = CALIBRATORS, holdout: float = 0.3,
                  bins: int = 10, enir_max: int = 4000, seed: int = 0) -> None:
-        self.cal_loader, self.names, self.holdout = cal_loader, names, holdout
+        self.cal_loader, self.names, self.holdout = cal_loader, tuple(names), holdout
         self.bins, self.enir_max, self.seed = bins, enir_max, seed
 
     def on_test_start(self, trainer, pl_module) -> None:
@@ -77,7 +102,7 @@ class ConformalCallback(L.Callback):
                  n: int = 1000, methods: tuple[str, ...] = ("valid", "paper"),
                  bins: int = 10, seed: int = 0) -> None:
         self.val_loader, self.alpha, self.q, self.m, self.n = val_loader, alpha, q, m, n
-        self.methods, self.bins, self.seed = methods, bins, seed
+        self.methods, self.bins, self.seed = tuple(methods), bins, seed
 
     def on_test_start(self, trainer, pl_module) -> None:
         p, y = predict_loader(pl_module.predictor, self.val_loader)

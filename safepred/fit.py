@@ -11,6 +11,7 @@ full pipeline is tested on the test split and everything is logged to one MLflow
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import sys
@@ -23,13 +24,19 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 
-from safepred.callbacks import CalibrationCallback, ConformalCallback
+from safepred.callbacks import (
+    CalibrationCallback,
+    CalibrationConfig,
+    ConformalCallback,
+    ConformalConfig,
+)
 from safepred.collect import CollectConfig, collect
 from safepred.config import from_dict
 from safepred.data.datamodule import SequenceDataModule
 from safepred.data.latents import cache_latents
 from safepred.errors import SafepredError
 from safepred.tasks.base import SafetyTask
+from safepred.uda import UDAConfig, shifted_store, uda_report
 
 
 class SaveConfigToMLflow(SaveConfigCallback):
@@ -51,14 +58,16 @@ class SafepredCLI(LightningCLI):
     """LightningCLI with a ``collect`` section whose store feeds ``data.root``."""
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
-        parser.add_argument("--collect", type=dict | None, default=None,
+        parser.add_argument("--collect", type=CollectConfig | None, default=None,
                             help="collection settings (see safepred.collect.CollectConfig)")
         parser.add_argument("--experiment", type=str | None, default=None,
                             help="MLflow experiment (default: the system's name)")
-        parser.add_argument("--calibration", type=dict | None, default=None,
-                            help="calibrator selection: names, holdout, bins, enir_max")
-        parser.add_argument("--conformal", type=dict | None, default=None,
-                            help="conformal bounds: alpha (0.05), q (10), m (200), n (1000)")
+        parser.add_argument("--calibration", type=CalibrationConfig,
+                            default=CalibrationConfig(), help="calibrator selection")
+        parser.add_argument("--conformal", type=ConformalConfig, default=ConformalConfig(),
+                            help="conformal bounds (alpha, Q, M, N, methods)")
+        parser.add_argument("--uda", type=UDAConfig, default=UDAConfig(),
+                            help="shift evaluation of the evaluators (composite image model)")
         parser.add_argument("--register", type=bool, default=True,
                             help="log the pipeline as a pyfunc model and register it")
         parser.add_argument("--alias", type=str, default="champion",
@@ -75,10 +84,19 @@ class SafepredCLI(LightningCLI):
         cfg = self.config
         self.collect_config = None
         if cfg.get("collect"):
-            self.collect_config = from_dict(CollectConfig, dict(cfg["collect"]), "collect")
+            self.collect_config = from_dict(CollectConfig, _plain(cfg["collect"]), "collect")
             store = collect(self.collect_config)
             if cfg["data"]["root"] is None:
                 cfg["data"]["root"] = str(store.root)
+
+
+def _plain(value: Any) -> Any:
+    """A jsonargparse Namespace (or dataclass) as plain dicts and lists."""
+    if hasattr(value, "as_dict"):
+        return value.as_dict()
+    if dataclasses.is_dataclass(value):
+        return dataclasses.asdict(value)
+    return dict(value)
 
 
 def _digest(obj: Any) -> str:
@@ -152,10 +170,8 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
         prev = key
     dm.use_latents(None)
     task.stage = task.stages[-1]
-    cal_cfg = dict(cli.config.get("calibration") or {})
-    conf_cfg = dict(cli.config.get("conformal") or {})
-    if "names" in cal_cfg:
-        cal_cfg["names"] = tuple(cal_cfg["names"])
+    cal_cfg = _plain(cli.config["calibration"])
+    conf_cfg = _plain(cli.config["conformal"])
     callbacks = [CalibrationCallback(dm.cal_dataloader(), **cal_cfg),
                  ConformalCallback(dm.val_dataloader(), **conf_cfg)]
     tester = cli.instantiate_trainer(logger=logger, callbacks=callbacks)
@@ -163,13 +179,51 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
     results = dict(getattr(task, "test_results", {}))
     results.update(getattr(task, "calibration_results", {}))
     results["calibrators"] = [c.name for c in task.calibrators]
+    uda_cfg = from_dict(UDAConfig, _plain(cli.config["uda"]), "uda")
+    if uda_cfg.enabled and tester.is_global_zero:
+        results.update(_uda(cli, task, dm, store, latent_dir, logger, uda_cfg))
     if tester.is_global_zero:
         if isinstance(logger, MLFlowLogger):
-            logger.experiment.set_tag(logger.run_id, "uda", "none")
+            logger.experiment.set_tag(logger.run_id, "uda", "memo" if uda_cfg.enabled else "none")
             if cli.config.get("register"):
                 results["model_uri"] = _register(task, dm, system, logger, cli.config["alias"])
         print(json.dumps(results, indent=2))
     return results
+
+
+def _uda(cli, task, dm, store, latent_dir, logger, cfg: UDAConfig) -> dict[str, float]:
+    """Normal/OOD/Mix F1 and FPR of the image, latent and MEMO image evaluators."""
+    from safepred.errors import ConfigError
+    from safepred.models.evaluators import CNNEvaluator
+    from safepred.tasks.composite import CompositeLatentTask
+
+    evaluator = getattr(task.predictor, "evaluator", None)
+    if not isinstance(evaluator, CNNEvaluator) or latent_dir is None:
+        raise ConfigError("uda needs a model with a VAE and a CNN image evaluator: use "
+                          "--config conf/variants/composite_image.yaml")
+    # a latent evaluator on the same (frozen) encoder, trained on true latents of real frames
+    lat = CompositeLatentTask(dm.horizons, latent_dim=task.predictor.encoder.latent_dim,
+                              image_size=dm.image_size, action_dim=dm.action_dim)
+    lat.predictor.encoder.load_state_dict(task.predictor.encoder.state_dict())
+    lat.stage = "evaluator"
+    ds = dm.evaluator_datasets(1, latent_dir)
+    ckpt = Path(latent_dir).parent / f"uda-latent-evaluator-{Path(latent_dir).name}.pt"
+    if ckpt.is_file():
+        lat.predictor.load_state_dict(torch.load(ckpt, weights_only=True))
+    else:
+        # its own hyperparameters would clash with the run's: train it unlogged
+        _fit_stage(cli, lat, False, (dm.loader(ds["train"], True), dm.loader(ds["val"], False)),
+                   ckpt)
+    ood = shifted_store(cli.collect_config, cfg.ood_episodes) \
+        if cli.collect_config is not None and not cli.collect_config.tubs else None
+    test_names = [dm.names[i] for i in dm.episode_splits["test"]]
+    out = uda_report(task.predictor.encoder, evaluator, lat.predictor.evaluator, store,
+                     test_names, ood, cfg)
+    if isinstance(logger, MLFlowLogger):
+        for key, value in out.items():
+            if value == value:  # not NaN
+                logger.experiment.log_metric(logger.run_id, key, float(value))
+    return out
 
 
 def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, alias: str) -> str:

@@ -104,3 +104,13 @@ def test_registered_model_loads_in_a_fresh_process_and_predicts(tiny_conf, tmp_p
                           env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "OK" in proc.stdout
+
+
+def test_uda_reports_normal_ood_mix_for_three_evaluators(tiny_conf):
+    results = run(["--config", str(tiny_conf), "--model=safepred.tasks.CompositeImageTask",
+                   "--model.init_args.latent_dim=16", "--uda.enabled=true", "--uda.samples=24",
+                   "--uda.views=2", "--uda.ood_episodes=2", "--register=false"])
+    for ev in ("image", "latent", "memo_image"):
+        for split in ("normal", "ood", "mix"):
+            assert 0 <= results[f"uda/{ev}/{split}_f1"] <= 1
+    assert results["uda/samples_ood"] > results["uda/samples_normal"]  # decoded + shifted
