@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 CONFIG ?= conf/donkey.yaml
 export SDL_VIDEODRIVER ?= dummy
 
-.PHONY: setup run test test-all lint bench clean
+.PHONY: setup run test test-all lint bench ui clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -20,7 +20,7 @@ $(BIN)/.installed: pyproject.toml
 setup: $(BIN)/.installed
 
 run: setup
-	$(BIN)/python -m safepred.collect --config $(CONFIG)
+	$(BIN)/python -m safepred.fit --config $(CONFIG)
 
 test: setup
 	$(BIN)/python -m pytest -q
@@ -33,6 +33,10 @@ lint: setup
 
 bench: setup
 	$(BIN)/python benchmarks/collect.py
+	$(BIN)/python benchmarks/train_overhead.py
 
 clean:
 	rm -rf $(VENV) data mlruns
+
+ui: setup
+	$(BIN)/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db --default-artifact-root ./mlruns/artifacts --port 5000
