@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 from safepred.config import apply_override, from_dict, load_yaml, parse_overrides, to_dict
 from safepred.controllers.base import Controller, NoisyController, RandomController
 from safepred.data.store import Episode, EpisodeStore
-from safepred.errors import ConfigError, SafepredError
+from safepred.errors import ConfigError, run_main
 from safepred.systems import SYSTEMS, make_system
 from safepred.systems.base import System
 
@@ -354,18 +354,14 @@ def summarize(store: EpisodeStore, horizons: list[int] | None = None) -> dict[st
     return out
 
 
+def _collect_and_summarize(argv: list[str]) -> None:
+    store = collect(config_from_args(argv))
+    horizons = (load_yaml(parse_overrides(argv)[0]).get("data") or {}).get("horizons")
+    print(json.dumps(summarize(store, horizons), indent=2))
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    try:
-        cfg = config_from_args(argv)
-        store = collect(cfg)
-        raw = load_yaml(parse_overrides(argv)[0])
-        horizons = (raw.get("data") or {}).get("horizons")
-        print(json.dumps(summarize(store, horizons), indent=2))
-    except SafepredError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return run_main(_collect_and_summarize, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":

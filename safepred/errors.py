@@ -11,3 +11,15 @@ class ConfigError(SafepredError, ValueError):
 
 class DataError(SafepredError, ValueError):
     """Data on disk is missing, corrupt or inconsistent."""
+
+
+def run_main(fn, *args) -> int:
+    """Run an entry point; bad input ends it with one clear message and exit code 2."""
+    import sys
+
+    try:
+        fn(*args)
+    except SafepredError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0

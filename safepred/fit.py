@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -34,7 +33,7 @@ from safepred.collect import CollectConfig, collect
 from safepred.config import from_dict
 from safepred.data.datamodule import SequenceDataModule
 from safepred.data.latents import cache_latents
-from safepred.errors import SafepredError
+from safepred.errors import run_main
 from safepred.tasks.base import SafetyTask
 from safepred.uda import UDAConfig, shifted_store, uda_report
 
@@ -274,12 +273,7 @@ def _fit_stage(cli: SafepredCLI, task: SafetyTask, logger, loaders, ckpt: Path,
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        run(argv)
-    except SafepredError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return run_main(run, argv)
 
 
 if __name__ == "__main__":
