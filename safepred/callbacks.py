@@ -57,6 +57,14 @@ def predict_loader(predictor: torch.nn.Module, loader) -> tuple[np.ndarray, np.n
     return np.concatenate(probs), np.concatenate(labels)
 
 
+def episodes_of(loader) -> np.ndarray | None:
+    """The episode of each sample of an unshuffled window loader (None if unknown)."""
+    ds = loader.dataset
+    if hasattr(ds, "windows") and hasattr(ds, "indices"):
+        return np.asarray(ds.windows.episode[ds.indices])
+    return None
+
+
 def _mlflow(trainer: L.Trainer):
     logger = trainer.logger
     if isinstance(logger, MLFlowLogger) and trainer.is_global_zero:
@@ -74,9 +82,10 @@ class CalibrationCallback(L.Callback):
 
     def on_test_start(self, trainer, pl_module) -> None:
         p, y = predict_loader(pl_module.predictor, self.cal_loader)
+        groups = episodes_of(self.cal_loader)
         pl_module.selections = [
             select_calibrator(p[:, j], y[:, j], self.names, self.holdout, self.bins,
-                              self.enir_max, self.seed) for j in range(p.shape[1])]
+                              self.enir_max, self.seed, groups) for j in range(p.shape[1])]
         pl_module.calibrators = [s.chosen for s in pl_module.selections]
         client, run_id = _mlflow(trainer)
         if client is None:
@@ -106,6 +115,7 @@ class ConformalCallback(L.Callback):
 
     def on_test_start(self, trainer, pl_module) -> None:
         p, y = predict_loader(pl_module.predictor, self.val_loader)
+        groups = episodes_of(self.val_loader)
         cals = getattr(pl_module, "calibrators", None)
         pl_module.bounds = {}
         for method in self.methods:
@@ -114,7 +124,7 @@ class ConformalCallback(L.Callback):
                 g = cals[j](p[:, j]) if cals else p[:, j]
                 q = max(1, min(self.q, len(g) // 2))
                 per_k.append(concali(g, y[:, j], self.alpha, q, self.m, self.n, method,
-                                     self.seed + j))
+                                     self.seed + j, groups))
             pl_module.bounds[method] = per_k
 
     def on_test_end(self, trainer, pl_module) -> None:

@@ -73,15 +73,25 @@ def _fit(name: str, p: np.ndarray, y: np.ndarray, enir_max: int, rng) -> Calibra
 
 def select_calibrator(p_cal: np.ndarray, y_cal: np.ndarray, names=CALIBRATORS,
                       holdout: float = 0.3, bins: int = 10, enir_max: int = 4000,
-                      seed: int = 0) -> Selection:
+                      seed: int = 0, groups: np.ndarray | None = None) -> Selection:
     """Fit each calibrator on part of the cal split, choose the lowest ECE on the rest,
-    then refit the winner on the whole cal split. Test data never enter here."""
+    then refit the winner on the whole cal split. Test data never enter here.
+
+    ``groups`` (the episode of each sample) makes the held-out part whole episodes, so a
+    calibrator is never judged on windows of episodes it was fitted on.
+    """
     p_cal = np.asarray(p_cal, float)
     y_cal = np.asarray(y_cal, float)
     rng = np.random.default_rng(seed)
-    order = rng.permutation(len(p_cal))
-    cut = int(len(order) * (1 - holdout))
-    fit_idx, hold_idx = order[:cut], order[cut:]
+    if groups is not None and len(np.unique(groups)) >= 2:
+        eps = rng.permutation(np.unique(groups))
+        n_hold = min(len(eps) - 1, max(1, round(len(eps) * holdout)))
+        held = np.isin(groups, eps[:n_hold])
+        fit_idx, hold_idx = np.flatnonzero(~held), np.flatnonzero(held)
+    else:
+        order = rng.permutation(len(p_cal))
+        cut = int(len(order) * (1 - holdout))
+        fit_idx, hold_idx = order[:cut], order[cut:]
     raw_hold = np.clip(p_cal[hold_idx], EPS, 1 - EPS)
     results: dict[str, dict[str, float | str]] = {
         "none": {"ece": ece(raw_hold, y_cal[hold_idx], bins),

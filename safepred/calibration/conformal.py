@@ -11,7 +11,9 @@ mean, which the bootstrap never sees, so it under-covers fresh data when bins ar
 ``method="valid"`` (the default) draws, per resample, the bin's true chance from its
 posterior given the val bin (Jeffreys Beta), then a fresh bin of the val bin's size from
 that chance, then the N-sample resample of it: the deltas are those of a fresh test bin,
-so the bound covers fresh data of at least the val bin's size.
+so the bound covers fresh data of at least the val bin's size. When the samples come in
+correlated groups (windows of the same episode), a fresh bin is drawn by resampling the
+bin's episodes instead, since the episodes, not the windows, are the independent draws.
 """
 
 from __future__ import annotations
@@ -76,7 +78,8 @@ def _quantile_rank(m: int, alpha: float) -> int:
 
 
 def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m: int = 200,
-            n: int = 1000, method: Method = "valid", seed: int = 0) -> ConformalBounds:
+            n: int = 1000, method: Method = "valid", seed: int = 0,
+            groups: np.ndarray | None = None) -> ConformalBounds:
     """Fit per-bin bounds on the val split (all bins and resamples vectorised).
 
     Args:
@@ -84,6 +87,10 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
         phi: the val labels (1 safe).
         alpha: miscoverage; q: bins; m: resamples per bin; n: resample size.
         method: ``paper`` or ``valid`` (see the module docstring).
+        groups: the episode of each sample. Windows of one episode are correlated, so a
+            bin's mean is uncertain by episode, not by window: with ``groups`` the valid
+            method draws a fresh bin by resampling the bin's episodes (a cluster
+            bootstrap) instead of the independent-sample Beta posterior.
     """
     g = np.asarray(g, float)
     phi = np.asarray(phi, float)
@@ -92,15 +99,19 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
     if not np.isfinite(g).all():
         raise ValueError("calibrated scores contain NaN or inf")
     rng = np.random.default_rng(seed)
-    edges, groups = adaptive_bins(g, q)
+    edges, members = adaptive_bins(g, q)
     rank = _quantile_rank(m, alpha)
     bounds = np.empty(q)
-    for j, idx in enumerate(groups):
+    for j, idx in enumerate(members):
         gj, pj = g[idx], phi[idx]
         draws = rng.integers(0, len(idx), (m, n))
         g_mean = gj[draws].mean(1)
         if method == "paper":
             p_mean = pj[draws].mean(1)
+        elif method == "valid" and groups is not None:
+            fresh, fresh_g = _cluster_fresh_bin(gj, pj, np.asarray(groups)[idx], m, rng)
+            p_mean = rng.binomial(n, fresh) / n
+            g_mean = g_mean - gj.mean() + fresh_g  # the fresh bin's own mean score
         elif method == "valid":
             k = pj.sum()
             chance = rng.beta(k + 0.5, len(idx) - k + 0.5, m)
@@ -110,8 +121,33 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
             raise ValueError(f"method must be 'paper' or 'valid', got {method!r}")
         delta = np.sort(np.abs(g_mean - p_mean))
         bounds[j] = delta[rank - 1] if rank <= m else 1.0
-    counts = np.array([len(i) for i in groups])
+    counts = np.array([len(i) for i in members])
     return ConformalBounds(edges, bounds, alpha, method, m, n, counts)
+
+
+def _cluster_fresh_bin(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, m: int, rng
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """M draws of a fresh bin's (mean phi, mean g) by resampling its episodes.
+
+    A bootstrap mean varies around the val bin's mean by about one sampling error; a fresh
+    bin differs from the val bin by two independent ones (the val bin's and its own), and
+    resampling c clusters shrinks the variance by (c - 1) / c: the deviations are scaled
+    by sqrt(2c / (c - 1)) to match.
+    """
+    _, inv = np.unique(groups, return_inverse=True)
+    c = inv.max() + 1
+    counts = np.bincount(inv, minlength=c).astype(float)
+    sum_phi = np.bincount(inv, weights=phi, minlength=c)
+    sum_g = np.bincount(inv, weights=g, minlength=c)
+    picks = rng.integers(0, c, (m, c))
+    w = np.zeros((m, c))
+    np.add.at(w, (np.arange(m)[:, None], picks), 1.0)
+    size = w @ counts
+    scale = math.sqrt(2 * c / max(c - 1, 1))
+    mean_phi, mean_g = phi.mean(), g.mean()
+    fresh_phi = mean_phi + ((w @ sum_phi) / size - mean_phi) * scale
+    fresh_g = mean_g + ((w @ sum_g) / size - mean_g) * scale
+    return np.clip(fresh_phi, 0, 1), fresh_g
 
 
 def empirical_coverage(bounds: ConformalBounds, g: np.ndarray, phi: np.ndarray,
