@@ -47,22 +47,22 @@ def test_intervals_and_bins():
     assert b.edges[0] == 0 and b.edges[-1] == 1 and (np.diff(b.edges) >= 0).all()
 
 
-def test_valid_variant_with_correlated_episodes_covers_fresh_episodes():
+def _episodes(rng, n_eps, length=200):
     """Windows of one episode share a chance the predictor only sees with an episode-level
     error, so a bin's outcomes vary by episode: bins hold few independent draws."""
+    ep_chance = rng.uniform(0.05, 0.95, n_eps)
+    ep_error = rng.normal(0, 0.1, n_eps)
+    p = np.repeat(ep_chance, length)
+    g = np.clip(p + np.repeat(ep_error, length) + rng.normal(0, 0.02, len(p)), 0, 1)
+    return g, (rng.random(len(p)) < p).astype(float), np.repeat(np.arange(n_eps), length)
+
+
+def test_valid_variant_with_correlated_episodes_covers_fresh_episodes():
     covs = []
     for r in range(12):
         rng = np.random.default_rng(r)
-
-        def episodes(n_eps, length=200):
-            ep_chance = rng.uniform(0.05, 0.95, n_eps)
-            ep_error = rng.normal(0, 0.1, n_eps)
-            p = np.repeat(ep_chance, length)
-            g = np.clip(p + np.repeat(ep_error, length) + rng.normal(0, 0.02, len(p)), 0, 1)
-            return g, (rng.random(len(p)) < p).astype(float), np.repeat(np.arange(n_eps), length)
-
-        gv, pv, ev = episodes(40)
-        gt, pt, _ = episodes(40)
+        gv, pv, ev = _episodes(rng, 40)
+        gt, pt, _ = _episodes(rng, 40)
         b = concali(gv, pv, ALPHA, q=5, m=200, n=1000, method="valid", seed=r, groups=ev)
         covs.append(empirical_coverage(b, gt, pt, seed=r)["per_bin"])
         if r == 0:
