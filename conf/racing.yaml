@@ -4,7 +4,8 @@ seed_everything: 0
 collect:
   system: carracing
   root: data/racing
-  episodes: 24
+  # enough episodes that cal and val hold ~9 each: calibration and bounds are per episode
+  episodes: 60
   max_steps: 600
   image_size: 64
   num_envs: 2

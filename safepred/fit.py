@@ -22,6 +22,7 @@ import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
+from lightning.pytorch.utilities import rank_zero_warn
 
 from safepred.callbacks import (
     CalibrationCallback,
@@ -124,6 +125,10 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
     task: SafetyTask = cli.model
     dm: SequenceDataModule = cli.datamodule
     dm.setup()
+    few = {s: len(e) for s, e in dm.episode_splits.items() if s in ("cal", "val") and len(e) < 8}
+    if few:
+        rank_zero_warn(f"only {few} episodes in the cal/val splits: calibrator choice and "
+                       "conformal bounds rest on few independent episodes; collect more")
     store = dm.store
     system = store.manifest.get("system", "custom")
     model_cfg = cli.config["model"]
