@@ -73,42 +73,48 @@ def _fit(name: str, p: np.ndarray, y: np.ndarray, enir_max: int, rng) -> Calibra
 
 def select_calibrator(p_cal: np.ndarray, y_cal: np.ndarray, names=CALIBRATORS,
                       holdout: float = 0.3, bins: int = 10, enir_max: int = 4000,
-                      seed: int = 0, groups: np.ndarray | None = None) -> Selection:
-    """Fit each calibrator on part of the cal split, choose the lowest ECE on the rest,
-    then refit the winner on the whole cal split. Test data never enter here.
+                      seed: int = 0, groups: np.ndarray | None = None,
+                      folds: int = 5) -> Selection:
+    """Choose the calibrator with the lowest out-of-fold ECE on the cal split, then refit
+    it on the whole cal split. Test data never enter here.
 
-    ``groups`` (the episode of each sample) makes the held-out part whole episodes, so a
-    calibrator is never judged on windows of episodes it was fitted on.
+    With ``groups`` (the episode of each sample) the folds are whole episodes, so a
+    calibrator is never judged on windows of episodes it was fitted on; every candidate's
+    calibrated scores are pooled over the folds before its ECE and Brier are computed,
+    which is steadier than one small held-out part. ``none`` (the raw scores) competes too.
+    Without groups a single random ``holdout`` share is used.
     """
     p_cal = np.asarray(p_cal, float)
     y_cal = np.asarray(y_cal, float)
     rng = np.random.default_rng(seed)
     if groups is not None and len(np.unique(groups)) >= 2:
         eps = rng.permutation(np.unique(groups))
-        n_hold = min(len(eps) - 1, max(1, round(len(eps) * holdout)))
-        held = np.isin(groups, eps[:n_hold])
-        fit_idx, hold_idx = np.flatnonzero(~held), np.flatnonzero(held)
+        k = min(folds, len(eps))
+        splits = [np.isin(groups, part) for part in np.array_split(eps, k)]
     else:
-        order = rng.permutation(len(p_cal))
-        cut = int(len(order) * (1 - holdout))
-        fit_idx, hold_idx = order[:cut], order[cut:]
-    raw_hold = np.clip(p_cal[hold_idx], EPS, 1 - EPS)
+        held = np.zeros(len(p_cal), bool)
+        held[rng.permutation(len(p_cal))[int(len(p_cal) * (1 - holdout)):]] = True
+        splits = [held]
+    evaluated = np.concatenate([np.flatnonzero(h) for h in splits])
+    raw = np.clip(p_cal[evaluated], EPS, 1 - EPS)
+    y_eval = y_cal[evaluated]
     results: dict[str, dict[str, float | str]] = {
-        "none": {"ece": ece(raw_hold, y_cal[hold_idx], bins),
-                 "brier": brier_score(raw_hold, y_cal[hold_idx])}}
+        "none": {"ece": ece(raw, y_eval, bins), "brier": brier_score(raw, y_eval)}}
     for name in names:
         try:
-            cal = _fit(name, p_cal[fit_idx], y_cal[fit_idx], enir_max, rng)
-            out = cal(raw_hold)
+            pooled = []
+            for held in splits:
+                cal = _fit(name, p_cal[~held], y_cal[~held], enir_max, rng)
+                pooled.append(cal(np.clip(p_cal[held], EPS, 1 - EPS)))
+            out = np.concatenate(pooled)
             if not np.isfinite(out).all():
                 raise ValueError("non-finite output")
-            if np.allclose(out, raw_hold, atol=1e-6):
+            if np.allclose(out, raw, atol=1e-6):
                 results[name] = {"skipped": "returned its input unchanged"}
                 continue
-            results[name] = {"ece": ece(out, y_cal[hold_idx], bins),
-                             "brier": brier_score(out, y_cal[hold_idx])}
+            results[name] = {"ece": ece(out, y_eval, bins), "brier": brier_score(out, y_eval)}
             if name == "enir":
-                results[name]["subsample"] = float(min(enir_max, len(fit_idx)))
+                results[name]["subsample"] = float(min(enir_max, len(p_cal)))
         except Exception as exc:  # a failing calibrator is logged and skipped
             results[name] = {"skipped": f"{type(exc).__name__}: {exc}"[:200]}
     scored = {k: v["ece"] for k, v in results.items() if "ece" in v}

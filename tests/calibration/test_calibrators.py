@@ -30,3 +30,16 @@ def test_selection_uses_cal_only_and_skips_failures():
     lab = np.r_[np.zeros(50), np.ones(50)]
     sel = select_calibrator(sep, lab, names=("enir", "temperature"))
     assert sel.chosen is not None and "none" in sel.candidates
+
+
+def test_grouped_selection_refuses_a_calibrator_that_only_fits_its_own_episodes():
+    """Episodes differ in their base rate; the raw scores are already calibrated."""
+    rng = np.random.default_rng(5)
+    ep = np.repeat(np.arange(10), 300)
+    chance = np.repeat(rng.uniform(0.2, 0.9, 10), 300)
+    raw = np.clip(chance + rng.normal(0, 0.01, len(ep)), 0.01, 0.99)
+    y = (rng.random(len(ep)) < chance).astype(float)
+    sel = select_calibrator(raw, y, names=("histogram", "isotonic", "temperature"), groups=ep)
+    scores = {k: v["ece"] for k, v in sel.candidates.items() if "ece" in v}
+    assert set(scores) >= {"none", "histogram"}
+    assert sel.candidates[sel.chosen.name]["ece"] == min(scores.values())
