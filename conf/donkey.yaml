@@ -6,8 +6,9 @@ seed_everything: 0
 collect:
   system: donkey
   root: data/donkey
-  episodes: 48
-  max_steps: 400
+  # many short episodes: calibrators and bounds are fitted per episode (cal/val hold ~14 each)
+  episodes: 96
+  max_steps: 250
   image_size: 64
   num_envs: 2
   seed: 0
