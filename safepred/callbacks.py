@@ -31,6 +31,7 @@ class CalibrationConfig:
     bins: int = 10
     enir_max: int = 4000
     seed: int = 0
+    folds: int = 3
 
 
 @dataclass
@@ -76,16 +77,17 @@ class CalibrationCallback(L.Callback):
     """Fit and choose a calibrator per horizon on the cal split before testing."""
 
     def __init__(self, cal_loader, names: tuple[str, ...] = CALIBRATORS, holdout: float = 0.3,
-                 bins: int = 10, enir_max: int = 4000, seed: int = 0) -> None:
+                 bins: int = 10, enir_max: int = 4000, seed: int = 0, folds: int = 3) -> None:
         self.cal_loader, self.names, self.holdout = cal_loader, tuple(names), holdout
-        self.bins, self.enir_max, self.seed = bins, enir_max, seed
+        self.bins, self.enir_max, self.seed, self.folds = bins, enir_max, seed, folds
 
     def on_test_start(self, trainer, pl_module) -> None:
         p, y = predict_loader(pl_module.predictor, self.cal_loader)
         groups = episodes_of(self.cal_loader)
         pl_module.selections = [
             select_calibrator(p[:, j], y[:, j], self.names, self.holdout, self.bins,
-                              self.enir_max, self.seed, groups) for j in range(p.shape[1])]
+                              self.enir_max, self.seed, groups, self.folds)
+            for j in range(p.shape[1])]
         pl_module.calibrators = [s.chosen for s in pl_module.selections]
         client, run_id = _mlflow(trainer)
         if client is None:

@@ -74,7 +74,7 @@ def _fit(name: str, p: np.ndarray, y: np.ndarray, enir_max: int, rng) -> Calibra
 def select_calibrator(p_cal: np.ndarray, y_cal: np.ndarray, names=CALIBRATORS,
                       holdout: float = 0.3, bins: int = 10, enir_max: int = 4000,
                       seed: int = 0, groups: np.ndarray | None = None,
-                      folds: int = 5) -> Selection:
+                      folds: int = 3) -> Selection:
     """Choose the calibrator with the lowest out-of-fold ECE on the cal split, then refit
     it on the whole cal split. Test data never enter here.
 
