@@ -99,6 +99,18 @@ def _plain(value: Any) -> Any:
     return dict(value)
 
 
+def _part_tags(task: SafetyTask) -> dict[str, str]:
+    """Which encoder, forecaster and evaluator the predictor is made of."""
+    p, hp = task.predictor, dict(task.hparams)
+    encoder = getattr(p, "encoder", None)
+    evaluator = getattr(p, "evaluator", None)
+    if evaluator is None:
+        evaluator = f"{hp.get('kind', 'cnn')} (monolithic)"
+    return {"encoder": type(encoder).__name__ if encoder is not None else "none",
+            "forecaster": str(hp.get("forecaster", "none")),
+            "evaluator": evaluator if isinstance(evaluator, str) else type(evaluator).__name__}
+
+
 def _digest(obj: Any) -> str:
     blob = json.dumps(obj, sort_keys=True, default=str).encode()
     return hashlib.blake2b(blob, digest_size=8).hexdigest()
@@ -136,7 +148,7 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
     tags = {"system": system, "pipeline": pipeline,
             "model": str(model_cfg["class_path"]).rsplit(".", 1)[-1],
             "horizons": ",".join(map(str, dm.horizons)), "label": dm.label,
-            "seed": str(cli.config.get("seed_everything"))}
+            "seed": str(cli.config.get("seed_everything")), **_part_tags(task)}
     logger = make_logger_for(cli, system, tags)
     data_key = {"store": store.manifest.get("config"), "episodes": dm.names, "window": dm.window,
                 "horizons": dm.horizons, "label": dm.label, "splits": dm.splits, "seed": dm.seed}

@@ -41,6 +41,8 @@ def test_fit_trains_stages_tests_logs_and_reuses(tiny_conf, tmp_path, capsys):
     (run_info,) = client.search_runs([exp.experiment_id])
     assert run_info.data.tags["pipeline"] == "monolithic"
     assert run_info.data.tags["label"] == "at"
+    assert run_info.data.tags["encoder"] == "VAE"
+    assert run_info.data.tags["forecaster"] == "none"
     assert "test/f1_k3" in run_info.data.metrics
     assert "encoder/val_loss" in run_info.data.metrics
     arts = [a.path for a in client.list_artifacts(run_info.info.run_id)]
