@@ -6,9 +6,9 @@ seed_everything: 0
 collect:
   system: donkey
   root: data/donkey
-  # many short episodes: calibrators and bounds are fitted per episode (cal/val hold ~14 each)
-  episodes: 96
-  max_steps: 250
+  # calibrators and bounds are fitted per episode: cal and val hold ~11 episodes each
+  episodes: 72
+  max_steps: 400
   image_size: 64
   num_envs: 2
   seed: 0
