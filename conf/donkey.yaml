@@ -14,11 +14,13 @@ collect:
   seed: 0
   system_kwargs: {lane_width: 0.7}
   distill: {iterations: 3, episodes_per_iteration: 4, max_steps: 400, epochs: 4, policy_size: 32}
+  # a steering bias keeps the car drifting into the left lane (unsafe, not crashed);
+  # noise makes it leave the road
   controllers:
     - {kind: distilled, weight: 1}
+    - {kind: distilled, weight: 1, steer_bias: 0.18}
+    - {kind: distilled, weight: 1, steer_bias: 0.25}
     - {kind: distilled, weight: 1, noise: 0.15}
-    - {kind: distilled, weight: 1, noise: 0.3}
-    - {kind: distilled, weight: 1, steer_bias: 0.12, noise: 0.05}
 data:
   horizons: [30, 60, 90]
   window: 4
