@@ -18,7 +18,7 @@ collect:
   # noise makes it leave the road
   controllers:
     - {kind: distilled, weight: 1}
-    - {kind: distilled, weight: 1, steer_bias: 0.18}
+    - {kind: distilled, weight: 1, steer_bias: 0.28}
     - {kind: distilled, weight: 1, steer_bias: 0.25}
     - {kind: distilled, weight: 1, noise: 0.15}
 data:
