@@ -48,18 +48,17 @@ def _to_tensor(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0
 
 
-def shifted_store(collect_cfg, episodes: int) -> EpisodeStore:
-    """Fresh simulator episodes under randomized appearance (same controllers)."""
+def shifted_store(collect_cfg, episodes: int) -> EpisodeStore | None:
+    """Fresh Donkey episodes under randomized lighting and texture (same controllers);
+    None for systems without an appearance shift."""
     from safepred.collect import collect
 
-    kwargs = dict(collect_cfg.system_kwargs)
-    if collect_cfg.system == "donkey":
-        kwargs["randomize_appearance"] = True
+    if collect_cfg.system != "donkey":
+        return None
+    kwargs = dict(collect_cfg.system_kwargs, randomize_appearance=True)
     cfg = dataclasses.replace(collect_cfg, root=str(Path(collect_cfg.root) / "ood-shifted"),
                               episodes=episodes, seed=collect_cfg.seed + 7777,
                               system_kwargs=kwargs)
-    if collect_cfg.system != "donkey":
-        return None
     return collect(cfg)
 
 
