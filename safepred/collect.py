@@ -8,7 +8,6 @@ the store. Reruns resume: finished episodes are kept, missing ones are collected
 
 from __future__ import annotations
 
-import hashlib
 import json
 import multiprocessing as mp
 import sys
@@ -21,7 +20,14 @@ from typing import Any, Literal
 import numpy as np
 from tqdm.auto import tqdm
 
-from safepred.config import apply_override, from_dict, load_yaml, parse_overrides, to_dict
+from safepred.config import (
+    apply_override,
+    digest,
+    from_dict,
+    load_yaml,
+    parse_overrides,
+    to_dict,
+)
 from safepred.controllers.base import Controller, NoisyController, RandomController
 from safepred.data.store import Episode, EpisodeStore
 from safepred.errors import ConfigError, run_main
@@ -131,14 +137,9 @@ def config_from_args(argv: list[str]) -> CollectConfig:
 # ----------------------------------------------------------------------------- controllers
 
 
-def _digest(obj: Any) -> str:
-    return hashlib.blake2b(json.dumps(obj, sort_keys=True, default=str).encode(),
-                           digest_size=8).hexdigest()
-
-
 def controller_cache(cfg: CollectConfig) -> Path:
     """Where the distilled policy for this system and distillation config is kept."""
-    key = _digest({"system": cfg.system, "kwargs": cfg.system_kwargs,
+    key = digest({"system": cfg.system, "kwargs": cfg.system_kwargs,
                    "size": cfg.image_size, "distill": to_dict(cfg.distill)})
     return Path(cfg.root) / "controllers" / f"distilled-{key}.pt"
 

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import hashlib
+import json
 import types
 import typing
 from pathlib import Path
@@ -106,6 +108,12 @@ def from_dict(cls: type[T], data: Any, where: str = "") -> T:
     if missing:
         raise ConfigError(f"missing config key(s) {[_join(where, m) for m in missing]}")
     return cls(**kwargs)
+
+
+def digest(obj: Any) -> str:
+    """A short stable hash of a JSON-able value (cache keys of controllers and stages)."""
+    blob = json.dumps(obj, sort_keys=True, default=str).encode()
+    return hashlib.blake2b(blob, digest_size=8).hexdigest()
 
 
 def to_dict(obj: Any) -> Any:

@@ -12,7 +12,6 @@ full pipeline is tested on the test split and everything is logged to one MLflow
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import tempfile
 from pathlib import Path
@@ -31,8 +30,8 @@ from safepred.callbacks import (
     ConformalConfig,
 )
 from safepred.collect import CollectConfig, collect
-from safepred.config import from_dict
-from safepred.data.datamodule import SequenceDataModule
+from safepred.config import digest, from_dict
+from safepred.data.datamodule import SequenceDataModule, uint8_to_chw
 from safepred.data.latents import cache_latents
 from safepred.errors import run_main
 from safepred.tasks.base import SafetyTask
@@ -111,17 +110,12 @@ def _part_tags(task: SafetyTask) -> dict[str, str]:
             "evaluator": evaluator if isinstance(evaluator, str) else type(evaluator).__name__}
 
 
-def _digest(obj: Any) -> str:
-    blob = json.dumps(obj, sort_keys=True, default=str).encode()
-    return hashlib.blake2b(blob, digest_size=8).hexdigest()
-
-
 def _encode_fn(task: SafetyTask):
     encoder = task.predictor.encoder.eval()
 
     @torch.no_grad()
     def encode(images):
-        x = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
+        x = uint8_to_chw(images)
         codes = encoder.codes(x) if hasattr(encoder, "codes") else None
         z = encoder.embed(codes) if codes is not None else encoder.encode(x)
         return z.numpy(), None if codes is None else codes.numpy()
@@ -154,12 +148,12 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
                 "horizons": dm.horizons, "label": dm.label, "splits": dm.splits, "seed": dm.seed}
     trainer_key = {k: v for k, v in dict(cli.config["trainer"]).items()
                    if k in ("max_epochs", "max_steps", "limit_train_batches", "fast_dev_run")}
-    prev = _digest(data_key)
+    prev = digest(data_key)
     stage_dir = Path(dm.root).parent / "stages" if cli.config.get("collect") else \
         Path(dm.root) / "stages"
     latent_dir = None
     for stage in task.stages:
-        key = _digest({"prev": prev, "stage": stage, "model": model_cfg, "trainer": trainer_key,
+        key = digest({"prev": prev, "stage": stage, "model": model_cfg, "trainer": trainer_key,
                        "seed": cli.config.get("seed_everything"),
                        "epochs": (cli.config.get("stage_max_epochs") or {}).get(stage)})
         ckpt = stage_dir / f"{stage}-{key}.pt"

@@ -18,6 +18,7 @@ import torch
 
 from safepred.adaptation.memo import MEMO
 from safepred.calibration.metrics import f1_score, false_positive_rate
+from safepred.data.datamodule import uint8_to_chw
 from safepred.data.store import EpisodeStore
 
 
@@ -42,10 +43,6 @@ def _frames(store: EpisodeStore, names: list[str], n: int, rng) -> tuple[np.ndar
     imgs = np.stack([np.asarray(eps[pool[i][0]].images[pool[i][1]]) for i in pick])
     safe = np.array([int(eps[pool[i][0]].safe[pool[i][1]]) for i in pick])
     return imgs, safe
-
-
-def _to_tensor(images: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0
 
 
 def shifted_store(collect_cfg, episodes: int) -> EpisodeStore | None:
@@ -77,13 +74,13 @@ def uda_report(encoder, image_evaluator, latent_evaluator, store: EpisodeStore,
     image_evaluator.eval()
     latent_evaluator.eval()
     normal_x, normal_y = _frames(store, test_names, cfg.samples, rng)
-    normal = _to_tensor(normal_x)
+    normal = uint8_to_chw(normal_x)
     with torch.no_grad():
         decoded = encoder.decode(encoder.encode(normal))
     ood_parts, ood_labels = [decoded], [normal_y]
     if ood is not None:
         sx, sy = _frames(ood, ood.names(), cfg.samples, rng)
-        ood_parts.append(_to_tensor(sx))
+        ood_parts.append(uint8_to_chw(sx))
         ood_labels.append(sy)
     sets = {"normal": (normal, normal_y),
             "ood": (torch.cat(ood_parts), np.concatenate(ood_labels))}

@@ -23,6 +23,11 @@ from safepred.errors import DataError
 SPLITS = ("train", "cal", "val", "test")
 
 
+def uint8_to_chw(frames: np.ndarray) -> torch.Tensor:
+    """uint8 frames (..., H, W, 3) -> float (..., 3, H, W) in [0, 1], as the models take them."""
+    return torch.from_numpy(np.ascontiguousarray(frames)).movedim(-1, -3).float().div_(255.0)
+
+
 def split_episodes(n: int, fractions: tuple[float, float, float, float], seed: int
                    ) -> dict[str, np.ndarray]:
     """Assign episode indices 0..n-1 to the four splits (each gets at least one)."""
@@ -100,7 +105,7 @@ class WindowDataset(Dataset):
         }
         if self.latent_dir is None:
             frames = self._frames(e, ep.images, sl.start, sl.stop)
-            item["images"] = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255.0)
+            item["images"] = uint8_to_chw(frames)
             return item
         lat, codes = self._load_latents()[e]
         item["latents"] = torch.from_numpy(np.ascontiguousarray(lat[sl]))
