@@ -148,14 +148,18 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
                 "horizons": dm.horizons, "label": dm.label, "splits": dm.splits, "seed": dm.seed}
     trainer_key = {k: v for k, v in dict(cli.config["trainer"]).items()
                    if k in ("max_epochs", "max_steps", "limit_train_batches", "fast_dev_run")}
-    prev = digest(data_key)
     stage_dir = Path(dm.root).parent / "stages" if cli.config.get("collect") else \
         Path(dm.root) / "stages"
     latent_dir = None
+    keys: dict[str, str] = {}
     for stage in task.stages:
-        key = digest({"prev": prev, "stage": stage, "model": model_cfg, "trainer": trainer_key,
-                       "seed": cli.config.get("seed_everything"),
-                       "epochs": (cli.config.get("stage_max_epochs") or {}).get(stage)})
+        # a stage's key covers only what decides its weights, so changing an evaluator
+        # setting reuses the encoder and forecaster already trained
+        keys[stage] = key = digest({
+            "data": data_key, "stage": stage, **task.stage_spec(stage),
+            "inputs": {s: keys[s] for s in task.stage_inputs(stage)}, "trainer": trainer_key,
+            "seed": cli.config.get("seed_everything"),
+            "epochs": (cli.config.get("stage_max_epochs") or {}).get(stage)})
         ckpt = stage_dir / f"{stage}-{key}.pt"
         task.stage = stage
         if stage == "encoder":
@@ -170,14 +174,13 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
             dm.use_latents(latent_dir, getattr(task, "out_steps", 1))
             loaders = dm.train_dataloader(), dm.val_dataloader()
         if ckpt.is_file():
-            task.predictor.load_state_dict(torch.load(ckpt, weights_only=True))
+            task.stage_module(stage).load_state_dict(torch.load(ckpt, weights_only=True))
             print(f"[safepred] stage {stage}: reusing {ckpt}")
         else:
             epochs = (cli.config.get("stage_max_epochs") or {}).get(stage)
             _fit_stage(cli, task, logger, loaders, ckpt, epochs)
         if stage == "encoder":
             latent_dir = cache_latents(store, _encode_fn(task), stage_dir / f"latents-{key}")
-        prev = key
     dm.use_latents(None)
     task.stage = task.stages[-1]
     cal_cfg = _plain(cli.config["calibration"])
@@ -219,7 +222,7 @@ def _uda(cli, task, dm, store, latent_dir, logger, cfg: UDAConfig) -> dict[str, 
     ds = dm.evaluator_datasets(1, latent_dir)
     ckpt = Path(latent_dir).parent / f"uda-latent-evaluator-{Path(latent_dir).name}.pt"
     if ckpt.is_file():
-        lat.predictor.load_state_dict(torch.load(ckpt, weights_only=True))
+        lat.stage_module("evaluator").load_state_dict(torch.load(ckpt, weights_only=True))
     else:
         # its own hyperparameters would clash with the run's: train it unlogged
         _fit_stage(cli, lat, False, (dm.loader(ds["train"], True), dm.loader(ds["val"], False)),
@@ -279,7 +282,7 @@ def _fit_stage(cli: SafepredCLI, task: SafetyTask, logger, loaders, ckpt: Path,
         if trainer.is_global_zero:
             ckpt.parent.mkdir(parents=True, exist_ok=True)
             tmp_ckpt = ckpt.with_suffix(".tmp")
-            torch.save(task.predictor.state_dict(), tmp_ckpt)
+            torch.save(task.stage_module(task.stage).state_dict(), tmp_ckpt)
             tmp_ckpt.replace(ckpt)
 
 

@@ -62,6 +62,10 @@ def test_fit_trains_stages_tests_logs_and_reuses(tiny_conf, tmp_path, capsys):
     run(["--config", str(tiny_conf), "--trainer.max_epochs=1"])
     out = capsys.readouterr().out
     assert "stage encoder: reusing" in out and "stage predictor: reusing" in out
+    # a setting of the sequence model alone retrains that stage but keeps the encoder
+    run(["--config", str(tiny_conf), "--model.init_args.hidden=8", "--register=false"])
+    out = capsys.readouterr().out
+    assert "stage encoder: reusing" in out and "stage predictor: reusing" not in out
 
 
 def test_unknown_model_is_rejected(tiny_conf):

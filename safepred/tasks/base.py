@@ -43,9 +43,35 @@ class SafetyTask(L.LightningModule):
         self.stage = "predictor"
         self._outputs: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {}
 
+    #: hyperparameters that change how a stage trains without changing its modules' shapes
+    #: (shapes are covered by the module's own ``repr``)
+    stage_hparams: dict[str, tuple[str, ...]] = {
+        "encoder": ("kl_weight",), "forecaster": ("out_steps",), "evaluator": ("out_steps",)}
+
     @property
     def stages(self) -> tuple[str, ...]:
         return self.predictor.stages
+
+    def stage_module(self, stage: str) -> torch.nn.Module:
+        """The part of the predictor that ``stage`` trains (``predictor``: all of it)."""
+        return self.predictor if stage == "predictor" else getattr(self.predictor, stage)
+
+    def stage_inputs(self, stage: str) -> tuple[str, ...]:
+        """The earlier stages whose weights ``stage``'s training data depend on."""
+        if stage == "encoder" or getattr(self.predictor, "encoder", None) is None:
+            return ()
+        if stage == "evaluator" and not hasattr(self.predictor.evaluator, "rnn"):
+            return ()  # an image evaluator learns from real labelled frames only
+        return ("encoder",)
+
+    def stage_spec(self, stage: str) -> dict[str, Any]:
+        """What decides ``stage``'s trained weights, besides its inputs, data and trainer:
+        the module's architecture and the stage's own training hyperparameters."""
+        module = self.stage_module(stage)
+        hp = dict(self.hparams)
+        names = ("lr", "lr_factor", "lr_patience", *self.stage_hparams.get(stage, ()))
+        return {"module": f"{type(module).__name__}: {module!r}",
+                "hparams": {n: hp.get(n) for n in names}}
 
     def monitor(self) -> str:
         """The metric early stopping, checkpointing and the LR schedule watch."""

@@ -108,3 +108,22 @@ def test_nan_in_a_batch_is_a_clear_error():
     batch["images"][0, 0, 0, 0, 0] = float("nan")
     with pytest.raises(DataError, match="NaN.*'images'"):
         task.training_step(batch, 0)
+
+
+def test_stage_specs_cover_only_what_decides_each_stage():
+    """Changing the evaluator keeps the encoder's and forecaster's keys (so fit reuses them)."""
+    a = CompositeLatentTask(HORIZONS, latent_dim=D, image_size=S, evaluator_hidden=8)
+    b = CompositeLatentTask(HORIZONS, latent_dim=D, image_size=S, evaluator_hidden=16)
+    assert a.stage_spec("encoder") == b.stage_spec("encoder")
+    assert a.stage_spec("forecaster") == b.stage_spec("forecaster")
+    assert a.stage_spec("evaluator") != b.stage_spec("evaluator")
+    assert a.stage_inputs("evaluator") == ("encoder",)  # trained on true latents
+    c = CompositeLatentTask(HORIZONS, latent_dim=D, image_size=S, kl_weight=0.5)
+    assert c.stage_spec("encoder") != a.stage_spec("encoder")
+    image = CompositeImageTask(HORIZONS, latent_dim=D, image_size=S)
+    assert image.stage_inputs("evaluator") == ()  # trained on real frames
+    assert image.stage_inputs("forecaster") == ("encoder",)
+    # the same VAE settings give the same encoder key under another pipeline
+    seq = MonolithicSequenceTask(HORIZONS, latent_dim=D, image_size=S)
+    assert seq.stage_spec("encoder") == a.stage_spec("encoder")
+    assert MonolithicCNNTask(HORIZONS, image_size=S).stage_inputs("predictor") == ()
