@@ -6,9 +6,10 @@ seed_everything: 0
 collect:
   system: donkey
   root: data/donkey
-  # calibrators and bounds are fitted per episode: cal and val hold ~11 episodes each
-  episodes: 72
-  max_steps: 400
+  # calibrators and conformal bounds rest on whole episodes (windows of one episode are
+  # correlated): many shorter episodes give cal, val and test 32 episodes each
+  episodes: 160
+  max_steps: 300
   image_size: 64
   num_envs: 2
   seed: 0
@@ -25,6 +26,7 @@ data:
   horizons: [30, 60, 90]
   window: 4
   batch_size: 128
+  splits: [0.4, 0.2, 0.2, 0.2]
 model:
   class_path: safepred.tasks.MonolithicCNNTask
 trainer:

@@ -18,7 +18,7 @@ import torch
 from lightning.pytorch.loggers import MLFlowLogger
 
 from safepred.calibration.calibrators import CALIBRATORS, select_calibrator
-from safepred.calibration.conformal import concali, empirical_coverage
+from safepred.calibration.conformal import concali, empirical_coverage, resplit_coverage
 from safepred.calibration.metrics import brier_score, ece
 
 
@@ -45,6 +45,8 @@ class ConformalConfig:
     methods: list[str] = field(default_factory=lambda: ["valid", "paper"])
     bins: int = 10
     seed: int = 0
+    #: random halvings of the val + test episodes for the re-split coverage (0: off)
+    resplits: int = 20
 
 
 @torch.no_grad()
@@ -106,18 +108,27 @@ class CalibrationCallback(L.Callback):
             client.set_tag(run_id, "enir_subsample", str(self.enir_max))
 
 
+def _test_episodes(trainer: L.Trainer) -> np.ndarray | None:
+    loaders = trainer.test_dataloaders
+    if isinstance(loaders, (list, tuple)):
+        loaders = loaders[0] if len(loaders) == 1 else None
+    return episodes_of(loaders) if loaders is not None else None
+
+
 class ConformalCallback(L.Callback):
     """Fit bounds on val (both methods), report calibration and coverage on test."""
 
     def __init__(self, val_loader, alpha: float = 0.05, q: int = 10, m: int = 200,
                  n: int = 1000, methods: tuple[str, ...] = ("valid", "paper"),
-                 bins: int = 10, seed: int = 0) -> None:
+                 bins: int = 10, seed: int = 0, resplits: int = 20) -> None:
         self.val_loader, self.alpha, self.q, self.m, self.n = val_loader, alpha, q, m, n
         self.methods, self.bins, self.seed = tuple(methods), bins, seed
+        self.resplits = resplits
 
     def on_test_start(self, trainer, pl_module) -> None:
         p, y = predict_loader(pl_module.predictor, self.val_loader)
         groups = episodes_of(self.val_loader)
+        self._val = p, y, groups
         cals = getattr(pl_module, "calibrators", None)
         pl_module.bounds = {}
         for method in self.methods:
@@ -151,6 +162,7 @@ class ConformalCallback(L.Callback):
         for method in pl_module.bounds:
             cov = [results[f"conformal/{method}/coverage_k{k}"] for k in pl_module.horizons]
             results[f"conformal/{method}/coverage"] = float(np.nanmean(cov))
+        results.update(self._resplit(trainer, pl_module, p, y))
         pl_module.calibration_results = results
         client, run_id = _mlflow(trainer)
         if client is None:
@@ -163,6 +175,32 @@ class ConformalCallback(L.Callback):
         client.log_text(run_id, json.dumps(tables, indent=2), "conformal/bounds.json")
         for k, fig in figures:
             client.log_figure(run_id, fig, f"figures/reliability_k{k}.png")
+
+    def _resplit(self, trainer, pl_module, p_test, y_test) -> dict[str, float]:
+        """Coverage over random halvings of the val + test episodes (see
+        ``resplit_coverage``); the calibrators stay those chosen on cal."""
+        pv, yv, gv = self._val
+        gt = _test_episodes(trainer)
+        if self.resplits <= 0 or gv is None or gt is None or len(gt) != len(p_test):
+            return {}
+        p = np.concatenate([pv, p_test])
+        y = np.concatenate([yv, y_test])
+        groups = np.concatenate([gv, gt])  # global episode ids, disjoint by split
+        if len(np.unique(groups)) < 4:
+            return {}
+        cals = getattr(pl_module, "calibrators", None)
+        out: dict[str, float] = {}
+        for method in pl_module.bounds:
+            covs = []
+            for j, k in enumerate(pl_module.horizons):
+                g = cals[j](p[:, j]) if cals else p[:, j]
+                res = resplit_coverage(g, y[:, j], groups, self.alpha, self.q, self.m,
+                                       self.n, method, self.resplits, self.seed + j)
+                for key, value in res.items():
+                    out[f"conformal/{method}/resplit_{key}_k{k}"] = value
+                covs.append(res["coverage"])
+            out[f"conformal/{method}/resplit_coverage"] = float(np.mean(covs))
+        return out
         import matplotlib.pyplot as plt
 
         plt.close("all")
@@ -171,12 +209,10 @@ class ConformalCallback(L.Callback):
 def reliability_figure(raw, cal, y, bounds, j, k, bins, per_bin):
     """Reliability diagrams before/after calibration with the conformal bounds, and the
     per-bin test coverage of each conformal method (like the paper's Figure 7)."""
-    import matplotlib
+    from matplotlib.figure import Figure  # no pyplot: the caller's backend stays as it is
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4))
+    fig = Figure(figsize=(13, 4))
+    axes = fig.subplots(1, 3)
     edges = np.linspace(0, 1, bins + 1)
     for ax, scores, title in ((axes[0], raw, "uncalibrated"), (axes[1], cal, "calibrated")):
         idx = np.clip((scores * bins).astype(int), 0, bins - 1)

@@ -65,7 +65,7 @@ class SafetyMonitor:
     def predict(self, images: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
         """Per-window results, each (B, K) over ``self.horizons``."""
         x = self._images(images)
-        a = torch.as_tensor(np.asarray(actions, np.float32))
+        a = torch.from_numpy(np.array(actions, np.float32))  # a copy: inputs may be read-only
         if a.shape != (x.shape[0], self.window, self.action_dim):
             raise DataError(f"actions must have shape (B, {self.window}, {self.action_dim}), "
                             f"got {tuple(a.shape)}")

@@ -38,6 +38,7 @@ class ConformalBounds:
     n_resamples: int
     resample_size: int
     bin_counts: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    bin_groups: np.ndarray = field(default_factory=lambda: np.zeros(0))  # episodes per bin
 
     def bin_of(self, g: np.ndarray) -> np.ndarray:
         """The bin index of each score."""
@@ -58,18 +59,34 @@ class ConformalBounds:
         return [{"bin": j, "lower_edge": float(self.edges[j]),
                  "upper_edge": float(self.edges[j + 1]),
                  "count": int(self.bin_counts[j]) if len(self.bin_counts) else -1,
+                 "episodes": int(self.bin_groups[j]) if len(self.bin_groups) else -1,
                  "bound": float(self.bounds[j])} for j in range(len(self.bounds))]
 
 
 def adaptive_bins(g: np.ndarray, q: int) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Q equal-count bins of the sorted scores: (edges, index arrays)."""
+    """At most Q equal-count bins of the sorted scores: (edges, index arrays).
+
+    A cut never splits tied scores (calibrators such as isotonic regression and histogram
+    binning map many samples to one value): it moves to the nearer end of the tie, and cuts
+    that meet are merged, so a new score lands in the bin its equals were fitted in.
+    """
+    n = len(g)
     order = np.argsort(g, kind="stable")
-    size = len(g) // q
+    size = n // q
     if size < 1:
-        raise ValueError(f"{len(g)} samples cannot fill {q} bins")
-    groups = [order[j * size:(j + 1) * size] for j in range(q)]
-    groups[-1] = order[(q - 1) * size:]
-    inner = [(g[groups[j][-1]] + g[groups[j + 1][0]]) / 2 for j in range(q - 1)]
+        raise ValueError(f"{n} samples cannot fill {q} bins")
+    s = g[order]
+    cuts = set()
+    for j in range(1, q):
+        pos = j * size
+        lo = int(np.searchsorted(s, s[pos], "left"))
+        hi = int(np.searchsorted(s, s[pos], "right"))
+        cut = lo if pos - lo <= hi - pos else hi
+        if 0 < cut < n:
+            cuts.add(cut)
+    bounds = [0, *sorted(cuts), n]
+    groups = [order[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    inner = [(s[c - 1] + s[c]) / 2 for c in bounds[1:-1]]
     return np.concatenate([[0.0], inner, [1.0]]), groups
 
 
@@ -101,7 +118,7 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
     rng = np.random.default_rng(seed)
     edges, members = adaptive_bins(g, q)
     rank = _quantile_rank(m, alpha)
-    bounds = np.empty(q)
+    bounds = np.empty(len(members))
     for j, idx in enumerate(members):
         gj, pj = g[idx], phi[idx]
         draws = rng.integers(0, len(idx), (m, n))
@@ -122,7 +139,9 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
         delta = np.sort(np.abs(g_mean - p_mean))
         bounds[j] = delta[rank - 1] if rank <= m else 1.0
     counts = np.array([len(i) for i in members])
-    return ConformalBounds(edges, bounds, alpha, method, m, n, counts)
+    n_groups = np.array([len(np.unique(np.asarray(groups)[i])) for i in members]) \
+        if groups is not None else np.zeros(0)
+    return ConformalBounds(edges, bounds, alpha, method, m, n, counts, n_groups)
 
 
 def _cluster_fresh_bin(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, m: int, rng
@@ -171,3 +190,36 @@ def empirical_coverage(bounds: ConformalBounds, g: np.ndarray, phi: np.ndarray,
         covered += ok.sum()
         total += ok.size
     return {"coverage": covered / total if total else float("nan"), "per_bin": per_bin}
+
+
+def resplit_coverage(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, alpha: float = 0.05,
+                     q: int = 10, m: int = 200, n: int = 1000, method: Method = "valid",
+                     repeats: int = 20, seed: int = 0) -> dict[str, float]:
+    """Coverage over random re-splits of held-out episodes (not one split).
+
+    A bound holds with probability 1 - alpha over the draw of both the fitting and the test
+    data; one fixed split gives one draw of that, and with a few episodes per bin its
+    coverage is close to 0 or 1 bin by bin. Here the episodes are split in halves
+    ``repeats`` times: bounds fitted on one half, coverage measured on the other.
+
+    Returns:
+        ``coverage`` (mean over re-splits), ``coverage_q10`` (10 % quantile over re-splits)
+        and ``mean_bound``.
+    """
+    g, phi, groups = np.asarray(g, float), np.asarray(phi, float), np.asarray(groups)
+    episodes = np.unique(groups)
+    if len(episodes) < 4:
+        raise ValueError(f"{len(episodes)} episodes are too few to re-split (need >= 4)")
+    rng = np.random.default_rng(seed)
+    covs, widths = [], []
+    for r in range(repeats):
+        fit = np.isin(groups, rng.permutation(episodes)[: len(episodes) // 2])
+        qq = max(1, min(q, int(fit.sum()) // 2))
+        b = concali(g[fit], phi[fit], alpha, qq, m, n, method, seed + r, groups[fit])
+        cov = empirical_coverage(b, g[~fit], phi[~fit], seed + 1000 + r)["coverage"]
+        covs.append(cov)
+        widths.append(b.mean_bound)
+    covs = np.asarray(covs, float)
+    return {"coverage": float(np.nanmean(covs)),
+            "coverage_q10": float(np.nanquantile(covs, 0.1)),
+            "mean_bound": float(np.mean(widths))}

@@ -100,7 +100,7 @@ class WindowDataset(Dataset):
         end = int(self.windows.end[i])
         sl = slice(end - self.windows.window + 1, end + 1)
         item = {
-            "actions": torch.from_numpy(np.ascontiguousarray(ep.actions[sl])),
+            "actions": torch.from_numpy(np.array(ep.actions[sl], np.float32)),
             "labels": torch.from_numpy(self.windows.labels[i].astype(np.float32)),
         }
         if self.latent_dir is None:

@@ -23,7 +23,9 @@ from safepred.systems.donkey.tub import TubReader, read_label_csv
 STATE_KEYS = ("pos/pos_x", "pos/pos_y", "pos/pos_z", "pos/speed", "pos/cte")
 
 
-def _label(record: dict[str, Any], label, csv_labels: dict[str, int] | None, where: str) -> int:
+def record_label(record: dict[str, Any], label, csv_labels: dict[str, int] | None,
+                 where: str) -> int:
+    """The 0/1 safety label of one tub record (from a key, or a Filename,Label CSV)."""
     if csv_labels is not None:
         name = record.get("cam/image_array")
         if name not in csv_labels:
@@ -42,7 +44,8 @@ def _label(record: dict[str, Any], label, csv_labels: dict[str, int] | None, whe
     return int(abs(value) <= label.threshold)
 
 
-def _action(record: dict[str, Any]) -> list[float]:
+def record_action(record: dict[str, Any]) -> list[float]:
+    """[angle, throttle] the car drove with: the pilot's in autopilot modes, else the user's."""
     mode = record.get("user/mode", "user")
     prefix = "pilot" if mode in ("local", "local_angle") and "pilot/angle" in record else "user"
     angle = record.get(f"{prefix}/angle", record.get("user/angle", 0.0))
@@ -89,10 +92,10 @@ def decode_tubs(tubs: list[str], root: str | Path, image_size: int, label,
         for sid, recs in sessions.items():
             where = f"tub {rd.path}"
             images = np.stack([resize_frame(rd.load_image(r), image_size) for r in recs])
-            actions = np.array([_action(r) for r in recs], np.float32)
+            actions = np.array([record_action(r) for r in recs], np.float32)
             states = np.array([[float(r.get(k, 0.0)) for k in STATE_KEYS] for r in recs],
                               np.float32)
-            safe = np.array([_label(r, label, csv_labels, where) for r in recs], np.uint8)
+            safe = np.array([record_label(r, label, csv_labels, where) for r in recs], np.uint8)
             meta = dict(rd.metadata, tub=str(rd.path), session=sid)
             store.write_episode(index, Episode(images, actions, states, safe, meta))
             index += 1

@@ -72,3 +72,33 @@ def test_valid_variant_with_correlated_episodes_covers_fresh_episodes():
     per_bin = per_bin[np.isfinite(per_bin)]
     tol = 2.5 * math.sqrt(ALPHA * (1 - ALPHA) / len(per_bin))
     assert per_bin.mean() >= 1 - ALPHA - tol
+
+
+def test_bins_never_split_tied_scores():
+    """Plateaus of a calibrator (isotonic, histogram binning) stay in one bin, so a new
+    score is judged by the bin its equals were fitted in."""
+    rng = np.random.default_rng(0)
+    g = np.concatenate([np.full(600, 0.97), rng.uniform(0, 0.9, 400)])
+    phi = (rng.random(len(g)) < g).astype(float)
+    b = concali(g, phi, q=10, m=100, n=200, groups=np.arange(len(g)) // 50)
+    assert len(b.bounds) < 10 and b.bin_counts.sum() == len(g)
+    assert (b.bin_counts[b.bin_of(np.array([0.97]))] == 600).all()
+    assert (np.diff(b.edges) > 0).all()
+    assert all(row["episodes"] >= 1 for row in b.table())
+
+
+def test_resplit_coverage_of_valid_bounds_on_episodes():
+    """Re-splitting held-out episodes estimates the coverage over draws of fit and test."""
+    from safepred.calibration.conformal import resplit_coverage
+
+    rng = np.random.default_rng(3)
+    g, phi, eps = _episodes(rng, 60, length=100)
+    valid = resplit_coverage(g, phi, eps, ALPHA, q=5, m=200, n=1000, method="valid",
+                             repeats=10)
+    paper = resplit_coverage(g, phi, eps, ALPHA, q=5, m=200, n=1000, method="paper",
+                             repeats=10)
+    assert valid["coverage"] >= 0.9 > paper["coverage"]
+    assert valid["mean_bound"] > paper["mean_bound"]
+    assert 0 <= valid["coverage_q10"] <= valid["coverage"]
+    with pytest.raises(ValueError, match="too few"):
+        resplit_coverage(g[:300], phi[:300], eps[:300])

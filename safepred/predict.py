@@ -1,0 +1,154 @@
+"""``python -m safepred.predict``: run a fitted pipeline over recorded Tub v2 drives.
+
+    python -m safepred.predict --model models:/safepred-donkey@champion \\
+        --tub path/to/tub --out predictions.csv [--label-key pos/cte --threshold 0.35]
+
+Every frame whose window of m frames is complete gets, per horizon k, the calibrated
+P(safe at t+k), its conformal interval and the safe/unsafe label, one CSV row per frame
+(written to a temporary name and renamed when complete). Given a label source (a record
+key or a ``Filename,Label`` CSV), the true safety at t+k is added and F1, FPR, ECE and
+Brier per horizon are printed: an evaluation of the model on drives it never saw.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from safepred.calibration.metrics import brier_score, ece, f1_score, false_positive_rate
+from safepred.collect import TubLabelConfig
+from safepred.data.tubs import record_action, record_label
+from safepred.errors import DataError, run_main
+from safepred.monitor import SafetyMonitor, load
+from safepred.systems.base import resize_frame
+from safepred.systems.donkey.tub import TubReader, read_label_csv
+
+
+def predict_session(monitor: SafetyMonitor, images: np.ndarray, actions: np.ndarray,
+                    batch: int = 256) -> dict[str, np.ndarray]:
+    """Results for the windows ending at steps m-1..T-1 of one drive, each (T-m+1, K)."""
+    m = monitor.window
+    if len(images) < m:
+        return {}
+    win_img = np.lib.stride_tricks.sliding_window_view(images, m, axis=0)
+    win_act = np.lib.stride_tricks.sliding_window_view(actions, m, axis=0)
+    win_img = np.moveaxis(win_img, -1, 1)  # (N, m, H, W, 3)
+    win_act = np.moveaxis(win_act, -1, 1)  # (N, m, A)
+    parts = [monitor.predict(win_img[i:i + batch], win_act[i:i + batch])
+             for i in range(0, len(win_img), batch)]
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
+
+def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
+                 label: TubLabelConfig | None = None, progress: bool = True
+                 ) -> dict[str, float]:
+    """Write per-frame predictions of ``tubs`` to ``out``; metrics if ``label`` is given."""
+    csv_labels = read_label_csv(label.csv) if label is not None and label.csv else None
+    out = Path(out)
+    tmp = out.with_name(f".{out.name}.tmp")
+    ks = monitor.horizons
+    header = ["tub", "session", "index", "image"]
+    for k in ks:
+        header += [f"p_safe_k{k}", f"lower_k{k}", f"upper_k{k}", f"safe_k{k}"]
+        if label is not None:
+            header.append(f"true_k{k}")
+    scores: list[list[np.ndarray]] = [[] for _ in ks]
+    truths: list[list[np.ndarray]] = [[] for _ in ks]
+    rows = 0
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(tmp, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(header)
+        for path in tqdm(tubs, desc="predict", disable=not progress):
+            reader = TubReader(path)
+            sessions: dict[str, list[dict[str, Any]]] = {}
+            for rec in reader:
+                sessions.setdefault(rec.get("_session_id", ""), []).append(rec)
+            for sid, recs in sessions.items():
+                images = np.stack([resize_frame(reader.load_image(r), monitor.image_size)
+                                   for r in recs])
+                actions = np.array([record_action(r) for r in recs], np.float32)
+                res = predict_session(monitor, images, actions)
+                if not res:
+                    continue
+                safe = None if label is None else np.array(
+                    [record_label(r, label, csv_labels, f"tub {path}") for r in recs])
+                start = monitor.window - 1
+                for i in range(len(res["p_safe"])):
+                    t = start + i
+                    row: list[Any] = [str(path), sid, recs[t].get("_index", t),
+                                      recs[t].get("cam/image_array", "")]
+                    for j, k in enumerate(ks):
+                        row += [f"{res['p_safe'][i, j]:.6f}", f"{res['lower'][i, j]:.6f}",
+                                f"{res['upper'][i, j]:.6f}", int(res["safe"][i, j])]
+                        if safe is not None:
+                            row.append(int(safe[t + k]) if t + k < len(safe) else "")
+                    writer.writerow(row)
+                    rows += 1
+                if safe is not None:
+                    for j, k in enumerate(ks):
+                        n = max(0, len(safe) - k - start)  # windows whose t+k was recorded
+                        scores[j].append(res["p_safe"][:n, j])
+                        truths[j].append(safe[start + k:start + k + n])
+    if rows == 0:
+        tmp.unlink()
+        raise DataError(f"no drive in {tubs} holds a full window of {monitor.window} frames; "
+                        "record longer drives or use a model with a shorter window")
+    os.replace(tmp, out)
+    metrics: dict[str, float] = {"frames": float(rows)}
+    if label is not None:
+        for j, k in enumerate(ks):
+            g = np.concatenate(scores[j]) if scores[j] else np.zeros(0)
+            y = np.concatenate(truths[j]) if truths[j] else np.zeros(0)
+            if len(g) == 0:
+                continue
+            pred = g > monitor.threshold
+            metrics.update({f"f1_k{k}": f1_score(y, pred),
+                            f"fpr_k{k}": false_positive_rate(y, pred), f"ece_k{k}": ece(g, y),
+                            f"brier_k{k}": brier_score(g, y), f"samples_k{k}": float(len(g))})
+    return metrics
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="python -m safepred.predict", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", required=True,
+                    help="models:/safepred-donkey@champion, runs:/<id>/model or a saved monitor")
+    ap.add_argument("--tub", action="append", required=True, help="a Tub v2 folder (repeatable)")
+    ap.add_argument("--out", default="predictions.csv", help="CSV file to write")
+    ap.add_argument("--label-key", default=None, help="record key of the safety label")
+    ap.add_argument("--threshold", type=float, default=None,
+                    help="safe iff |record[key]| <= threshold (omit for a 0/1 key)")
+    ap.add_argument("--label-csv", default=None, help="a Filename,Label CSV of safety labels")
+    ap.add_argument("--no-progress", action="store_true")
+    return ap.parse_args(argv)
+
+
+def _main(argv: list[str]) -> None:
+    args = _parse(argv)
+    for tub in args.tub:
+        if not Path(tub).is_dir():
+            raise DataError(f"tub folder {tub} does not exist; pass a Tub v2 folder to --tub")
+    label = None
+    if args.label_csv or args.label_key:
+        label = TubLabelConfig(key=args.label_key or "pos/cte", threshold=args.threshold,
+                               csv=args.label_csv)
+    metrics = predict_tubs(load(args.model), args.tub, args.out, label,
+                           progress=not args.no_progress)
+    print(json.dumps({"out": str(args.out), **metrics}, indent=2))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main(_main, sys.argv[1:] if argv is None else argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,59 @@
+import csv
+
+import numpy as np
+import pytest
+
+from safepred.models.predictors import MonolithicCNN
+from safepred.monitor import SafetyMonitor
+from safepred.predict import main
+from safepred.systems.donkey.tub import TubWriter
+
+INPUTS = ["cam/image_array", "user/angle", "user/throttle", "user/mode", "pos/cte"]
+TYPES = ["image_array", "float", "float", "str", "float"]
+WINDOW, HORIZONS, T = 3, [2, 4], 12
+
+
+@pytest.fixture()
+def monitor_file(tmp_path):
+    import torch
+
+    torch.manual_seed(0)
+    mon = SafetyMonitor(MonolithicCNN(len(HORIZONS), 32, 2), HORIZONS, WINDOW, 32, 2)
+    return mon.save(tmp_path / "monitor.pt")
+
+
+def _tub(path, n=T):
+    rng = np.random.default_rng(0)
+    with TubWriter(path, INPUTS, TYPES) as tub:
+        for i in range(n):
+            tub.write({"cam/image_array": rng.integers(0, 255, (120, 160, 3), dtype=np.uint8),
+                       "user/angle": 0.0, "user/throttle": 0.3, "user/mode": "user",
+                       "pos/cte": 0.1 * i})
+    return path
+
+
+def test_predict_writes_one_row_per_full_window_and_scores_labels(monitor_file, tmp_path,
+                                                                   capsys):
+    tub = _tub(tmp_path / "tub")
+    out = tmp_path / "pred.csv"
+    code = main(["--model", str(monitor_file), "--tub", str(tub), "--out", str(out),
+                 "--label-key", "pos/cte", "--threshold", "0.55", "--no-progress"])
+    assert code == 0
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == T - WINDOW + 1
+    first, last = rows[0], rows[-1]
+    assert float(first["lower_k2"]) <= float(first["p_safe_k2"]) <= float(first["upper_k2"])
+    # frame t = 2: cte at t+4 = 0.6 > 0.55 is unsafe, at t+2 = 0.4 safe; no label past the end
+    assert first["true_k2"] == "1" and first["true_k4"] == "0" and last["true_k4"] == ""
+    assert '"f1_k2"' in capsys.readouterr().out
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_predict_names_the_problem(monitor_file, tmp_path, capsys):
+    assert main(["--model", str(monitor_file), "--tub", str(tmp_path / "nope")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    short = _tub(tmp_path / "short", n=WINDOW - 1)
+    out = tmp_path / "p.csv"
+    assert main(["--model", str(monitor_file), "--tub", str(short), "--out", str(out),
+                 "--no-progress"]) == 2
+    assert "full window" in capsys.readouterr().err and not out.exists()
