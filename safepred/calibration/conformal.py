@@ -12,8 +12,9 @@ mean, which the bootstrap never sees, so it under-covers fresh data when bins ar
 posterior given the val bin (Jeffreys Beta), then a fresh bin of the val bin's size from
 that chance, then the N-sample resample of it: the deltas are those of a fresh test bin,
 so the bound covers fresh data of at least the val bin's size. When the samples come in
-correlated groups (windows of the same episode), a fresh bin is drawn by resampling the
-bin's episodes instead, since the episodes, not the windows, are the independent draws.
+correlated groups (windows of the same episode), the bin's size is replaced by the number
+of independent samples it is worth (its effective size, from the spread between episodes),
+since the episodes, not the windows, are the independent draws.
 """
 
 from __future__ import annotations
@@ -106,8 +107,8 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
         method: ``paper`` or ``valid`` (see the module docstring).
         groups: the episode of each sample. Windows of one episode are correlated, so a
             bin's mean is uncertain by episode, not by window: with ``groups`` the valid
-            method draws a fresh bin by resampling the bin's episodes (a cluster
-            bootstrap) instead of the independent-sample Beta posterior.
+            method uses the bin's effective size (``_effective_sizes``) in place of its
+            window count.
     """
     g = np.asarray(g, float)
     phi = np.asarray(phi, float)
@@ -125,14 +126,13 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
         g_mean = gj[draws].mean(1)
         if method == "paper":
             p_mean = pj[draws].mean(1)
-        elif method == "valid" and groups is not None:
-            fresh, fresh_g = _cluster_fresh_bin(gj, pj, np.asarray(groups)[idx], m, rng)
-            p_mean = rng.binomial(n, fresh) / n
-            g_mean = g_mean - gj.mean() + fresh_g  # the fresh bin's own mean score
         elif method == "valid":
-            k = pj.sum()
-            chance = rng.beta(k + 0.5, len(idx) - k + 0.5, m)
-            fresh = rng.binomial(len(idx), chance) / len(idx)
+            size = np.full(m, float(len(idx))) if groups is None else \
+                _effective_sizes(pj, np.asarray(groups)[idx], m, rng)
+            k = pj.mean() * size
+            chance = rng.beta(k + 0.5, size - k + 0.5)
+            whole = np.maximum(1, np.round(size)).astype(np.int64)
+            fresh = rng.binomial(whole, chance) / whole  # a fresh bin's mean of its size
             p_mean = rng.binomial(n, fresh) / n
         else:
             raise ValueError(f"method must be 'paper' or 'valid', got {method!r}")
@@ -144,29 +144,28 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
     return ConformalBounds(edges, bounds, alpha, method, m, n, counts, n_groups)
 
 
-def _cluster_fresh_bin(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, m: int, rng
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """M draws of a fresh bin's (mean phi, mean g) by resampling its episodes.
+def _effective_sizes(phi: np.ndarray, groups: np.ndarray, m: int, rng) -> np.ndarray:
+    """M draws of the number of independent samples a bin of correlated windows is worth.
 
-    A bootstrap mean varies around the val bin's mean by about one sampling error; a fresh
-    bin differs from the val bin by two independent ones (the val bin's and its own), and
-    resampling c clusters shrinks the variance by (c - 1) / c: the deviations are scaled
-    by sqrt(2c / (c - 1)) to match.
+    The bin's mean phi is as uncertain as that of n_eff independent samples,
+    n_eff = p(1 - p) / Var(mean phi), with the cluster-robust variance over the bin's c
+    episodes; n_eff lies between n^2 / sum(n_e^2) (windows of an episode all alike) and n.
+    That variance is estimated from c episodes only, so each draw takes it from its scaled
+    chi-square(c - 1) posterior; with no event in the bin (p = 0 or 1) or one episode,
+    nothing is known about the correlation and the lower end is used.
     """
     _, inv = np.unique(groups, return_inverse=True)
-    c = inv.max() + 1
+    c = int(inv.max()) + 1
     counts = np.bincount(inv, minlength=c).astype(float)
-    sum_phi = np.bincount(inv, weights=phi, minlength=c)
-    sum_g = np.bincount(inv, weights=g, minlength=c)
-    picks = rng.integers(0, c, (m, c))
-    w = np.zeros((m, c))
-    np.add.at(w, (np.arange(m)[:, None], picks), 1.0)
-    size = w @ counts
-    scale = math.sqrt(2 * c / max(c - 1, 1))
-    mean_phi, mean_g = phi.mean(), g.mean()
-    fresh_phi = mean_phi + ((w @ sum_phi) / size - mean_phi) * scale
-    fresh_g = mean_g + ((w @ sum_g) / size - mean_g) * scale
-    return np.clip(fresh_phi, 0, 1), fresh_g
+    n = counts.sum()
+    p = phi.mean()
+    floor = n * n / (counts * counts).sum()
+    if not 0 < p < 1 or c < 2:
+        return np.full(m, floor)
+    sums = np.bincount(inv, weights=phi, minlength=c)
+    var = ((sums - counts * p) ** 2).sum() / n ** 2 * c / (c - 1)
+    n_eff = p * (1 - p) / max(var, 1e-12)
+    return np.clip(n_eff * rng.chisquare(c - 1, m) / (c - 1), floor, n)
 
 
 def empirical_coverage(bounds: ConformalBounds, g: np.ndarray, phi: np.ndarray,
