@@ -2,9 +2,11 @@
 
 Normal: real test-split frames. OOD: frames the evaluator never saw the like of, with true
 labels: the VAE's decodes of those test frames (the composite image pipeline's own shift)
-and, for simulated systems, frames of fresh episodes under shifted lighting and texture
-(``randomize_appearance``). Mix: both. Evaluated: the CNN image evaluator, a latent
-evaluator on the encoder's latents, and the image evaluator with MEMO.
+and, for the simulated systems, frames of fresh episodes under shifted lighting and
+texture (``randomize_appearance``: Donkey's track colours and light, CarRacing's domain
+randomisation, CartPole's colour gains and inverted background). Mix: both. Evaluated:
+the CNN image evaluator, a latent evaluator on the encoder's latents, and the image
+evaluator with MEMO.
 """
 
 from __future__ import annotations
@@ -46,11 +48,11 @@ def _frames(store: EpisodeStore, names: list[str], n: int, rng) -> tuple[np.ndar
 
 
 def shifted_store(collect_cfg, episodes: int) -> EpisodeStore | None:
-    """Fresh Donkey episodes under randomized lighting and texture (same controllers);
-    None for systems without an appearance shift."""
+    """Fresh episodes under randomized lighting and texture (same controllers; every
+    built-in system has ``randomize_appearance``); None for recorded tubs."""
     from safepred.collect import collect
 
-    if collect_cfg.system != "donkey":
+    if collect_cfg.tubs:
         return None
     kwargs = dict(collect_cfg.system_kwargs, randomize_appearance=True)
     cfg = dataclasses.replace(collect_cfg, root=str(Path(collect_cfg.root) / "ood-shifted"),

@@ -28,6 +28,8 @@ class CarRacing(System):
         image_size: side of the square observation (the env draws 96x96).
         target_speed: the expert's cruising speed (box2d units).
         lookahead: the expert's pure-pursuit lookahead, in track points.
+        randomize_appearance: the env's own domain randomisation (new grass and road
+            colours every episode): the out-of-distribution frames of the shift evaluation.
     """
 
     name = "carracing"
@@ -35,9 +37,10 @@ class CarRacing(System):
     action_dim = 3
 
     def __init__(self, image_size: int = 64, target_speed: float = 45.0, lookahead: int = 4,
-                 continuous: bool = True):
+                 continuous: bool = True, randomize_appearance: bool = False):
         super().__init__(image_size)
-        self.env = gym.make("CarRacing-v3", continuous=continuous).unwrapped
+        self.env = gym.make("CarRacing-v3", continuous=continuous,
+                            domain_randomize=randomize_appearance).unwrapped
         self.action_space = self.env.action_space
         if not continuous:  # the env's 5 actions: nothing, left, right, gas, brake
             self.action_dim, self.discrete_actions = 1, 5

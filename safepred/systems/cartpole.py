@@ -19,6 +19,9 @@ class CartPole(System):
     Args:
         image_size: side of the square observation.
         crop: rows of the 600x400 render kept (the band where cart and pole move).
+        randomize_appearance: per episode, shift the lighting (a random gain per colour
+            channel and brightness) and invert the background with probability 1/2: the
+            out-of-distribution frames of the shift evaluation. Dynamics are unchanged.
     """
 
     name = "cartpole"
@@ -26,20 +29,33 @@ class CartPole(System):
     action_dim = 1
     discrete_actions = 2
 
-    def __init__(self, image_size: int = 64, crop: tuple[int, int] = (120, 330)) -> None:
+    def __init__(self, image_size: int = 64, crop: tuple[int, int] = (120, 330),
+                 randomize_appearance: bool = False) -> None:
         super().__init__(image_size)
+        self.randomize_appearance = randomize_appearance
+        self._gain = np.ones(3, np.float32)
+        self._invert = False
         self.env = gym.make("CartPole-v1", render_mode="rgb_array").unwrapped
         self.env.theta_threshold_radians = math.radians(TERMINAL_ANGLE_DEG)
         self.action_space = gym.spaces.Discrete(2)
         self.crop = crop
 
     def _frame(self) -> np.ndarray:
-        frame = self.env.render()
-        return resize_frame(frame[self.crop[0] : self.crop[1]], self.image_size)
+        frame = resize_frame(self.env.render()[self.crop[0] : self.crop[1]], self.image_size)
+        if not self.randomize_appearance:
+            return frame
+        x = frame.astype(np.float32)
+        if self._invert:
+            x = 255.0 - x
+        return np.clip(x * self._gain, 0, 255).astype(np.uint8)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self.env.reset(seed=seed)
+        if self.randomize_appearance:
+            rng = np.random.default_rng(seed)
+            self._gain = (rng.uniform(0.5, 1.0) * rng.uniform(0.6, 1.2, 3)).astype(np.float32)
+            self._invert = bool(rng.random() < 0.5)
         return self._frame(), self.info()
 
     def step(self, action):

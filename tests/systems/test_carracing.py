@@ -27,3 +27,12 @@ def test_expert_stays_on_road():
     env.reset(seed=4)
     safe = [env.step(env.expert_action())[4]["safe"] for _ in range(150)]
     assert np.mean(safe) > 0.95
+
+
+def test_randomized_appearance_changes_colours():
+    plain, shifted = CarRacing(image_size=32), CarRacing(image_size=32, randomize_appearance=True)
+    f0, _ = plain.reset(seed=1)
+    f1, _ = shifted.reset(seed=1)
+    assert np.abs(f0.astype(int).mean((0, 1)) - f1.astype(int).mean((0, 1))).max() > 10
+    plain.close()
+    shifted.close()

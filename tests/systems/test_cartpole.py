@@ -31,3 +31,12 @@ def test_expert_balances():
     for _ in range(200):
         _, _, terminated, _, info = env.step(env.expert_action())
         assert info["safe"] and not terminated
+
+
+def test_randomized_appearance_shifts_frames_not_dynamics():
+    plain, shifted = CartPole(image_size=32), CartPole(image_size=32, randomize_appearance=True)
+    f0, _ = plain.reset(seed=3)
+    f1, _ = shifted.reset(seed=3)
+    assert f0.shape == f1.shape and f1.dtype == np.uint8
+    assert np.abs(f0.astype(int) - f1.astype(int)).mean() > 10
+    np.testing.assert_array_equal(plain.state(), shifted.state())
