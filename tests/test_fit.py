@@ -75,11 +75,12 @@ def test_unknown_model_is_rejected(tiny_conf):
 
 
 def test_ddp_on_cpu_with_two_processes(tiny_conf, tmp_path):
-    """Lightning's distributed strategies run unchanged (gloo on CPU)."""
+    """Lightning's distributed strategies run unchanged (gloo on CPU), a composite pipeline
+    included: three stages, each its own fit, and the latent cache shared by both ranks."""
     env = dict(os.environ, PYTHONPATH=os.getcwd())
     cmd = [sys.executable, "-m", "safepred.fit", "--config", str(tiny_conf),
-           "--model=safepred.tasks.MonolithicCNNTask", "--trainer.strategy=ddp",
-           "--trainer.devices=2"]
+           "--model=safepred.tasks.CompositeLatentTask", "--model.init_args.latent_dim=16",
+           "--model.init_args.hidden=16", "--trainer.strategy=ddp", "--trainer.devices=2"]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "test/f1_k3" in proc.stdout

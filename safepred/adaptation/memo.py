@@ -133,6 +133,9 @@ class MEMO:
         """P(safe) of one input after adapting on its augmented views."""
         self.model.eval()  # normalisation statistics stay those of training
         params = self.parameters()
+        flags = [q.requires_grad for q in params]
+        for q in params:
+            q.requires_grad_(True)  # a frozen (already trained) stage adapts all the same
         opt = torch.optim.SGD(params, lr=self.lr)
         for _ in range(self.steps):
             views = torch.stack([self.augment(x, self.generator) for _ in range(self.views)])
@@ -140,6 +143,8 @@ class MEMO:
             opt.zero_grad()
             loss.backward()
             opt.step()
+        for q, flag in zip(params, flags, strict=True):
+            q.requires_grad_(flag)
         with torch.no_grad():
             p = torch.sigmoid(self.model(x[None]).reshape(-1))[0]
         if self.episodic:

@@ -41,8 +41,16 @@ def cache_latents(store: EpisodeStore, encode: Encoder, out: str | Path, batch: 
         if codes:
             np.save(tmp / f"{name}.codes.npy", np.concatenate(codes).astype(np.int64))
     (tmp / "DONE").write_text("ok\n")
-    shutil.rmtree(out, ignore_errors=True)
-    os.replace(tmp, out)
+    if not (out / "DONE").is_file():
+        shutil.rmtree(out, ignore_errors=True)  # an interrupted earlier attempt
+        try:
+            os.replace(tmp, out)
+            return out
+        except OSError:
+            if not (out / "DONE").is_file():
+                raise
+    # another process (a DDP rank with the same encoder) finished first: keep its copy
+    shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 

@@ -40,7 +40,7 @@ class SafetyTask(L.LightningModule):
         self.horizons = list(horizons)
         self.lr, self.lr_factor, self.lr_patience = lr, lr_factor, lr_patience
         self.threshold = threshold
-        self.stage = "predictor"
+        self._stage = "predictor"
         self._outputs: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {}
 
     #: hyperparameters that change how a stage trains without changing its modules' shapes
@@ -51,6 +51,21 @@ class SafetyTask(L.LightningModule):
     @property
     def stages(self) -> tuple[str, ...]:
         return self.predictor.stages
+
+    @property
+    def stage(self) -> str:
+        """The stage being trained; only its parameters require gradients, so the other
+        parts cost no backward pass and DDP sees no unused parameters."""
+        return self._stage
+
+    @stage.setter
+    def stage(self, stage: str) -> None:
+        self._stage = stage
+        if "predictor" not in self._modules:
+            return
+        trained = {id(q) for q in self.stage_parameters()}
+        for q in self.predictor.parameters():
+            q.requires_grad_(id(q) in trained)
 
     def stage_module(self, stage: str) -> torch.nn.Module:
         """The part of the predictor that ``stage`` trains (``predictor``: all of it)."""
