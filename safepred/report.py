@@ -1,0 +1,69 @@
+"""``python -m safepred.report``: one table of the runs of an experiment, to compare them.
+
+    python -m safepred.report --experiment donkey [--metric f1 --metric fpr] [--sort f1]
+
+One row per finished run (newest first, or sorted by a test metric at the longest
+horizon): the model and its parts, and per horizon the chosen test metrics, then the
+calibrated ECE and the valid conformal coverage. Printed as a Markdown table; the MLflow
+UI shows the same runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import mlflow
+
+from safepred.errors import ConfigError, run_main
+from safepred.tracking import tracking_uri
+
+
+def runs_table(experiment: str, metrics: list[str], sort: str | None = None) -> str:
+    """A Markdown table of ``experiment``'s finished runs."""
+    client = mlflow.MlflowClient(tracking_uri())
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        names = [e.name for e in client.search_experiments()]
+        raise ConfigError(f"no experiment {experiment!r} in {tracking_uri()}; found {names}")
+    runs = [r for r in client.search_runs([exp.experiment_id], order_by=["start_time DESC"])
+            if r.info.status == "FINISHED"]
+    if not runs:
+        raise ConfigError(f"experiment {experiment!r} has no finished run")
+    horizons = runs[0].data.tags.get("horizons", "").split(",")
+    if sort:
+        key = f"test/{sort}_k{horizons[-1]}"
+        runs.sort(key=lambda r: r.data.metrics.get(key, float("-inf")),
+                  reverse=sort not in ("fpr", "ece_calibrated", "brier_calibrated"))
+    cols = [(f"{m} k{k}", f"test/{m}_k{k}") for m in metrics for k in horizons]
+    cols += [(f"ECE cal k{k}", f"test/ece_calibrated_k{k}") for k in horizons]
+    cols += [("valid cov.", "conformal/valid/coverage"),
+             ("re-split cov.", "conformal/valid/resplit_coverage")]
+    head = ["run", "model", "encoder", "forecaster", "evaluator", *[c[0] for c in cols]]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in runs:
+        t, m = r.data.tags, r.data.metrics
+        cells = [r.info.run_id[:8], t.get("model", "?"), t.get("encoder", ""),
+                 t.get("forecaster", ""), t.get("evaluator", "")]
+        cells += [f"{m[key]:.3f}" if key in m else "" for _, key in cols]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _main(argv: list[str]) -> None:
+    ap = argparse.ArgumentParser(prog="python -m safepred.report", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--experiment", required=True, help="e.g. donkey (one per system)")
+    ap.add_argument("--metric", action="append", default=None,
+                    help="test metric per horizon (f1, fpr, ece_raw, brier_calibrated, ...)")
+    ap.add_argument("--sort", default=None, help="sort by this metric at the longest horizon")
+    args = ap.parse_args(argv)
+    print(runs_table(args.experiment, args.metric or ["f1", "fpr"], args.sort))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main(_main, sys.argv[1:] if argv is None else argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
