@@ -2,8 +2,8 @@
 
 * all seven netcal calibrators selected on 20,000 cal samples (3 episode folds + refit;
   ENIR on a 4,000-sample subsample), target < 10 s;
-* ConCali, both methods, Q = 10, M = 1000, N = 1000 on 60,000 val samples, target well
-  under a second.
+* ConCali, both methods (valid also with episode groups), Q = 10, M = 1000, N = 1000 on
+  60,000 val samples, target well under a second.
 
     python benchmarks/calibration.py
 """
@@ -32,10 +32,12 @@ def main() -> None:
           f"(chose {sel.chosen.name})")
     g = rng.uniform(0, 1, 60_000)
     phi = (rng.random(60_000) < g).astype(float)
-    for method in ("paper", "valid"):
+    episodes = np.repeat(np.arange(300), 200)  # 300 episodes of 200 windows
+    for method, grp in (("paper", None), ("valid", None), ("valid", episodes)):
         start = time.perf_counter()
-        concali(g, phi, q=10, m=1000, n=1000, method=method)
-        print(f"ConCali {method}, Q=10 M=1000 N=1000: {time.perf_counter() - start:.3f} s")
+        concali(g, phi, q=10, m=1000, n=1000, method=method, groups=grp)
+        label = method if grp is None else f"{method} with 300 episodes"
+        print(f"ConCali {label}, Q=10 M=1000 N=1000: {time.perf_counter() - start:.3f} s")
 
 
 if __name__ == "__main__":
