@@ -2,6 +2,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import mlflow
 import pytest
@@ -121,3 +122,18 @@ def test_uda_reports_normal_ood_mix_for_three_evaluators(tiny_conf):
         for split in ("normal", "ood", "mix"):
             assert 0 <= results[f"uda/{ev}/{split}_f1"] <= 1
     assert results["uda/samples_ood"] > results["uda/samples_normal"]  # decoded + shifted
+
+
+CONFIGS = sorted(str(p) for p in (Path(__file__).parents[1] / "conf").glob("*.yaml"))
+VARIANTS = sorted(str(p) for p in (Path(__file__).parents[1] / "conf").glob("*/*.yaml"))
+
+
+@pytest.mark.parametrize("extra", [None, *VARIANTS], ids=lambda p: Path(p).stem if p else "base")
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda p: Path(p).stem)
+def test_shipped_configs_parse(config, extra, capsys):
+    """Every system config, alone and with every variant or paper file, is a valid config."""
+    argv = ["--config", config] + (["--config", extra] if extra else []) + ["--print_config"]
+    with pytest.raises(SystemExit) as exc:
+        run(argv)
+    assert exc.value.code in (0, None)
+    assert "class_path" in capsys.readouterr().out
