@@ -4,9 +4,10 @@ seed_everything: 0
 collect:
   system: carracing
   root: data/racing
-  # enough episodes that cal and val hold ~9 each: calibration and bounds are per episode
-  episodes: 60
-  max_steps: 600
+  # calibrators and conformal bounds rest on whole episodes (windows of one episode are
+  # correlated): 120 episodes give cal, val and test 24 each
+  episodes: 120
+  max_steps: 400
   image_size: 64
   num_envs: 2
   seed: 0
@@ -21,6 +22,7 @@ data:
   horizons: [60, 120, 180]
   window: 4
   batch_size: 128
+  splits: [0.4, 0.2, 0.2, 0.2]
 model:
   class_path: safepred.tasks.MonolithicCNNTask
 trainer:
