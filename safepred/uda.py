@@ -12,6 +12,7 @@ evaluator with MEMO.
 from __future__ import annotations
 
 import dataclasses
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,9 +49,10 @@ def _frames(store: EpisodeStore, names: list[str], n: int, rng) -> tuple[np.ndar
 
 
 def shifted_store(collect_cfg, episodes: int) -> EpisodeStore | None:
-    """Fresh episodes under randomized lighting and texture (same controllers; every
-    built-in system has ``randomize_appearance``); None for recorded tubs."""
-    from safepred.collect import collect
+    """Fresh episodes under randomized lighting and texture, driven by the same (already
+    distilled) controllers; every built-in system has ``randomize_appearance``. None for
+    recorded tubs."""
+    from safepred.collect import collect, controller_cache
 
     if collect_cfg.tubs:
         return None
@@ -58,6 +60,11 @@ def shifted_store(collect_cfg, episodes: int) -> EpisodeStore | None:
     cfg = dataclasses.replace(collect_cfg, root=str(Path(collect_cfg.root) / "ood-shifted"),
                               episodes=episodes, seed=collect_cfg.seed + 7777,
                               system_kwargs=kwargs)
+    policy, shifted_policy = controller_cache(collect_cfg), controller_cache(cfg)
+    if policy.is_file() and not shifted_policy.is_file():
+        # the controller whose safety is predicted, not one distilled anew under the shift
+        shifted_policy.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(policy, shifted_policy)
     return collect(cfg)
 
 

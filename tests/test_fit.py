@@ -122,6 +122,11 @@ def test_uda_reports_normal_ood_mix_for_three_evaluators(tiny_conf):
         for split in ("normal", "ood", "mix"):
             assert 0 <= results[f"uda/{ev}/{split}_f1"] <= 1
     assert results["uda/samples_ood"] > results["uda/samples_normal"]  # decoded + shifted
+    # the shifted episodes are driven by the very controller of the data, not a new one
+    root = Path(yaml.safe_load(tiny_conf.read_text())["collect"]["root"])
+    (policy,) = (root / "controllers").glob("distilled-*.pt")
+    (shifted,) = (root / "ood-shifted" / "controllers").glob("distilled-*.pt")
+    assert policy.read_bytes() == shifted.read_bytes()
 
 
 CONFIGS = sorted(str(p) for p in (Path(__file__).parents[1] / "conf").glob("*.yaml"))
