@@ -23,8 +23,11 @@ data:
   window: 4
   batch_size: 128
   splits: [0.4, 0.2, 0.2, 0.2]
+# The best of the variants compared on this data (README, "Choosing the default predictor"):
+# a Transformer over the VAE latents of the window.
 model:
-  class_path: safepred.tasks.MonolithicCNNTask
+  class_path: safepred.tasks.MonolithicSequenceTask
+  init_args: {kind: transformer}
 trainer:
   max_epochs: 10
   accelerator: cpu
