@@ -3,7 +3,8 @@ seed_everything: 0
 collect:
   system: cartpole
   root: data/cartpole
-  episodes: 60
+  # calibrators and conformal bounds rest on whole episodes: cal, val and test 30 each
+  episodes: 150
   max_steps: 300
   image_size: 64
   num_envs: 2
@@ -19,6 +20,7 @@ data:
   horizons: [10, 20, 30]
   window: 4
   batch_size: 64
+  splits: [0.4, 0.2, 0.2, 0.2]
 # A single frame shows no velocity: the default is a sequence model over VAE latents.
 model:
   class_path: safepred.tasks.MonolithicSequenceTask
