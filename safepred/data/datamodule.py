@@ -25,7 +25,8 @@ SPLITS = ("train", "cal", "val", "test")
 
 def uint8_to_chw(frames: np.ndarray) -> torch.Tensor:
     """uint8 frames (..., H, W, 3) -> float (..., 3, H, W) in [0, 1], as the models take them."""
-    return torch.from_numpy(np.ascontiguousarray(frames)).movedim(-1, -3).float().div_(255.0)
+    # a copy: memory-mapped frames are read-only, which torch.from_numpy warns about
+    return torch.from_numpy(np.array(frames, np.uint8)).movedim(-1, -3).float().div_(255.0)
 
 
 def split_episodes(n: int, fractions: tuple[float, float, float, float], seed: int
