@@ -25,10 +25,9 @@ from tqdm.auto import tqdm
 
 from safepred.calibration.metrics import brier_score, ece, f1_score, false_positive_rate
 from safepred.collect import TubLabelConfig
-from safepred.data.tubs import record_action, record_label
+from safepred.data.tubs import record_label, session_arrays, tub_sessions
 from safepred.errors import DataError, run_main
 from safepred.monitor import SafetyMonitor, load
-from safepred.systems.base import resize_frame
 from safepred.systems.donkey.tub import TubReader, read_label_csv
 
 
@@ -69,13 +68,8 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
         writer.writerow(header)
         for path in tqdm(tubs, desc="predict", disable=not progress):
             reader = TubReader(path)
-            sessions: dict[str, list[dict[str, Any]]] = {}
-            for rec in reader:
-                sessions.setdefault(rec.get("_session_id", ""), []).append(rec)
-            for sid, recs in sessions.items():
-                images = np.stack([resize_frame(reader.load_image(r), monitor.image_size)
-                                   for r in recs])
-                actions = np.array([record_action(r) for r in recs], np.float32)
+            for sid, recs in tub_sessions(reader).items():
+                images, actions = session_arrays(reader, recs, monitor.image_size)
                 res = predict_session(monitor, images, actions)
                 if not res:
                     continue

@@ -54,6 +54,21 @@ def record_action(record: dict[str, Any]) -> list[float]:
     return [float(angle), float(throttle)]
 
 
+def tub_sessions(reader: TubReader) -> dict[str, list[dict[str, Any]]]:
+    """A tub's records grouped by recording session (each one episode), in order."""
+    sessions: dict[str, list[dict[str, Any]]] = {}
+    for rec in reader:
+        sessions.setdefault(rec.get("_session_id", ""), []).append(rec)
+    return sessions
+
+
+def session_arrays(reader: TubReader, records: list[dict[str, Any]], image_size: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Frames resized to ``image_size`` (T, S, S, 3) and actions (T, 2) of one session."""
+    images = np.stack([resize_frame(reader.load_image(r), image_size) for r in records])
+    return images, np.array([record_action(r) for r in records], np.float32)
+
+
 def decode_tubs(tubs: list[str], root: str | Path, image_size: int, label,
                 progress: bool = True) -> EpisodeStore:
     """Decode ``tubs`` into an episode store under ``root`` (reused if already decoded)."""
@@ -86,13 +101,9 @@ def decode_tubs(tubs: list[str], root: str | Path, image_size: int, label,
     store = EpisodeStore.create(tmp, manifest)
     index = 0
     for rd in tqdm(readers, desc="decode tubs", disable=not progress):
-        sessions: dict[str, list[dict[str, Any]]] = {}
-        for rec in rd:
-            sessions.setdefault(rec.get("_session_id", ""), []).append(rec)
-        for sid, recs in sessions.items():
+        for sid, recs in tub_sessions(rd).items():
             where = f"tub {rd.path}"
-            images = np.stack([resize_frame(rd.load_image(r), image_size) for r in recs])
-            actions = np.array([record_action(r) for r in recs], np.float32)
+            images, actions = session_arrays(rd, recs, image_size)
             states = np.array([[float(r.get(k, 0.0)) for k in STATE_KEYS] for r in recs],
                               np.float32)
             safe = np.array([record_label(r, label, csv_labels, where) for r in recs], np.uint8)
