@@ -50,22 +50,26 @@ class ConformalConfig:
 
 
 @torch.no_grad()
-def predict_loader(predictor: torch.nn.Module, loader) -> tuple[np.ndarray, np.ndarray]:
-    """Raw P(safe) (n, K) and labels (n, K) of every window in ``loader``."""
-    predictor.eval()
-    probs, labels = [], []
+def predict_loader(task, loader) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Raw P(safe) (n, K), labels (n, K) and which labels are known (n, K) of every window
+    in ``loader``, through ``task.logits`` (cached latents when the loader serves them)."""
+    task.eval()
+    device = next(task.parameters()).device
+    probs, labels, known = [], [], []
     for batch in loader:
-        probs.append(torch.sigmoid(predictor(batch["images"], batch["actions"])).numpy())
-        labels.append(batch["labels"].numpy())
-    return np.concatenate(probs), np.concatenate(labels)
+        batch = {k: v.to(device) for k, v in batch.items()}
+        probs.append(torch.sigmoid(task.logits(batch)).cpu().numpy())
+        labels.append(batch["labels"].cpu().numpy())
+        known.append(batch.get("mask", torch.ones_like(batch["labels"])).cpu().numpy() > 0)
+    return np.concatenate(probs), np.concatenate(labels), np.concatenate(known)
 
 
 def episodes_of(loader) -> np.ndarray | None:
-    """The episode of each sample of an unshuffled window loader (None if unknown)."""
+    """The independent unit (episode or block) of each sample of an unshuffled window
+    loader (None if unknown)."""
     ds = loader.dataset
-    if hasattr(ds, "windows") and hasattr(ds, "indices"):
-        return np.asarray(ds.windows.episode[ds.indices])
-    return None
+    groups = getattr(ds, "groups", None)
+    return None if groups is None else np.asarray(groups)
 
 
 def _mlflow(trainer: L.Trainer):
@@ -84,12 +88,14 @@ class CalibrationCallback(L.Callback):
         self.bins, self.enir_max, self.seed, self.folds = bins, enir_max, seed, folds
 
     def on_test_start(self, trainer, pl_module) -> None:
-        p, y = predict_loader(pl_module.predictor, self.cal_loader)
+        p, y, known = predict_loader(pl_module, self.cal_loader)
         groups = episodes_of(self.cal_loader)
-        pl_module.selections = [
-            select_calibrator(p[:, j], y[:, j], self.names, self.holdout, self.bins,
-                              self.enir_max, self.seed, groups, self.folds)
-            for j in range(p.shape[1])]
+        pl_module.selections = []
+        for j in range(p.shape[1]):
+            ok = known[:, j]
+            pl_module.selections.append(select_calibrator(
+                p[ok, j], y[ok, j], self.names, self.holdout, self.bins, self.enir_max,
+                self.seed, None if groups is None else groups[ok], self.folds))
         pl_module.calibrators = [s.chosen for s in pl_module.selections]
         client, run_id = _mlflow(trainer)
         if client is None:
@@ -126,38 +132,44 @@ class ConformalCallback(L.Callback):
         self.resplits = resplits
 
     def on_test_start(self, trainer, pl_module) -> None:
-        p, y = predict_loader(pl_module.predictor, self.val_loader)
+        p, y, known = predict_loader(pl_module, self.val_loader)
         groups = episodes_of(self.val_loader)
-        self._val = p, y, groups
+        self._val = p, y, known, groups
         cals = getattr(pl_module, "calibrators", None)
         pl_module.bounds = {}
         for method in self.methods:
             per_k = []
             for j in range(p.shape[1]):
-                g = cals[j](p[:, j]) if cals else p[:, j]
+                ok = known[:, j]
+                g = cals[j](p[ok, j]) if cals else p[ok, j]
                 q = max(1, min(self.q, len(g) // 2))
-                per_k.append(concali(g, y[:, j], self.alpha, q, self.m, self.n, method,
-                                     self.seed + j, groups))
+                per_k.append(concali(g, y[ok, j], self.alpha, q, self.m, self.n, method,
+                                     self.seed + j, None if groups is None else groups[ok]))
             pl_module.bounds[method] = per_k
 
     def on_test_end(self, trainer, pl_module) -> None:
         p, y = pl_module.last_probs, pl_module.last_labels
+        known = getattr(pl_module, "last_known", np.ones(p.shape, bool))
         cals = getattr(pl_module, "calibrators", None)
         results: dict[str, float] = {}
         figures = []
         for j, k in enumerate(pl_module.horizons):
-            g = cals[j](p[:, j]) if cals else p[:, j]
-            results[f"test/ece_raw_k{k}"] = ece(p[:, j], y[:, j], self.bins)
-            results[f"test/ece_calibrated_k{k}"] = ece(g, y[:, j], self.bins)
-            results[f"test/brier_raw_k{k}"] = brier_score(p[:, j], y[:, j])
-            results[f"test/brier_calibrated_k{k}"] = brier_score(g, y[:, j])
+            ok = known[:, j]
+            pj, yj = p[ok, j], y[ok, j]
+            g = cals[j](pj) if cals else pj
+            results[f"test/ece_raw_k{k}"] = ece(pj, yj, self.bins)
+            results[f"test/ece_calibrated_k{k}"] = ece(g, yj, self.bins)
+            results[f"test/brier_raw_k{k}"] = brier_score(pj, yj)
+            results[f"test/brier_calibrated_k{k}"] = brier_score(g, yj)
+            results[f"test/windows_k{k}"] = float(ok.sum())
+            results[f"test/unsafe_fraction_k{k}"] = float(1 - yj.mean()) if len(yj) else np.nan
             per_bin = {}
             for method, bounds in pl_module.bounds.items():
-                cov = empirical_coverage(bounds[j], g, y[:, j], self.seed + 100 + j)
+                cov = empirical_coverage(bounds[j], g, yj, self.seed + 100 + j)
                 results[f"conformal/{method}/coverage_k{k}"] = float(cov["coverage"])
                 results[f"conformal/{method}/mean_bound_k{k}"] = bounds[j].mean_bound
                 per_bin[method] = cov["per_bin"]
-            figures.append((k, reliability_figure(p[:, j], g, y[:, j], pl_module.bounds, j, k,
+            figures.append((k, reliability_figure(pj, g, yj, pl_module.bounds, j, k,
                                                   self.bins, per_bin)))
         for method in pl_module.bounds:
             cov = [results[f"conformal/{method}/coverage_k{k}"] for k in pl_module.horizons]
@@ -179,13 +191,15 @@ class ConformalCallback(L.Callback):
     def _resplit(self, trainer, pl_module, p_test, y_test) -> dict[str, float]:
         """Coverage over random halvings of the val + test episodes (see
         ``resplit_coverage``); the calibrators stay those chosen on cal."""
-        pv, yv, gv = self._val
+        pv, yv, kv, gv = self._val
         gt = _test_episodes(trainer)
         if self.resplits <= 0 or gv is None or gt is None or len(gt) != len(p_test):
             return {}
         p = np.concatenate([pv, p_test])
         y = np.concatenate([yv, y_test])
-        groups = np.concatenate([gv, gt])  # global episode ids, disjoint by split
+        kt = getattr(pl_module, "last_known", np.ones(p_test.shape, bool))
+        known = np.concatenate([kv, kt])
+        groups = np.concatenate([gv, gt])  # global unit ids, disjoint by split
         if len(np.unique(groups)) < 4:
             return {}
         cals = getattr(pl_module, "calibrators", None)
@@ -193,17 +207,15 @@ class ConformalCallback(L.Callback):
         for method in pl_module.bounds:
             covs = []
             for j, k in enumerate(pl_module.horizons):
-                g = cals[j](p[:, j]) if cals else p[:, j]
-                res = resplit_coverage(g, y[:, j], groups, self.alpha, self.q, self.m,
+                ok = known[:, j]
+                g = cals[j](p[ok, j]) if cals else p[ok, j]
+                res = resplit_coverage(g, y[ok, j], groups[ok], self.alpha, self.q, self.m,
                                        self.n, method, self.resplits, self.seed + j)
                 for key, value in res.items():
                     out[f"conformal/{method}/resplit_{key}_k{k}"] = value
                 covs.append(res["coverage"])
             out[f"conformal/{method}/resplit_coverage"] = float(np.mean(covs))
         return out
-        import matplotlib.pyplot as plt
-
-        plt.close("all")
 
 
 def reliability_figure(raw, cal, y, bounds, j, k, bins, per_bin):

@@ -91,6 +91,11 @@ class CollectConfig:
     root: str
     episodes: int = 20
     max_steps: int = 500
+    #: extra episodes that only cal / val / test use (calibration and bounds rest on the
+    #: number of independent episodes; these cost simulation and inference, not training)
+    eval_episodes: int = 0
+    #: their length (None: ``max_steps``)
+    eval_max_steps: int | None = None
     image_size: int = 64
     num_envs: int = 1
     seed: int = 0
@@ -106,6 +111,9 @@ class CollectConfig:
             raise ConfigError(f"unknown system {self.system!r}; choose one of {list(SYSTEMS)}")
         if self.episodes < 1 or self.max_steps < 1 or self.num_envs < 1:
             raise ConfigError("collect.episodes, max_steps and num_envs must be >= 1")
+        if self.eval_episodes < 0 or (self.eval_max_steps is not None
+                                      and self.eval_max_steps < 1):
+            raise ConfigError("collect.eval_episodes must be >= 0 and eval_max_steps >= 1")
         if self.tubs and self.system != "donkey":
             raise ConfigError("collect.tubs (recorded Tub v2 folders) is only for system donkey")
         if not self.controllers:
@@ -114,9 +122,17 @@ class CollectConfig:
     def provenance(self) -> dict[str, Any]:
         """The settings that determine the data (not how fast it is collected)."""
         d = to_dict(self)
-        for k in ("num_envs", "episodes", "progress"):
+        for k in ("num_envs", "episodes", "eval_episodes", "progress"):
             d.pop(k)
         return d
+
+    def indices(self) -> list[int]:
+        """Episode indices: training episodes 0.., evaluation episodes from ``EVAL_OFFSET``."""
+        return list(range(self.episodes)) + [EVAL_OFFSET + j for j in range(self.eval_episodes)]
+
+
+#: index of the first evaluation episode (so adding training episodes never renames them)
+EVAL_OFFSET = 1_000_000
 
 
 def config_from_args(argv: list[str]) -> CollectConfig:
@@ -192,14 +208,15 @@ def build_controller(spec: ControllerConfig, cfg: CollectConfig, system: System,
     return base
 
 
-def assign_controllers(cfg: CollectConfig) -> list[int]:
-    """Controller index of each episode: weighted, interleaved, deterministic."""
+def assign_controllers(cfg: CollectConfig, n: int | None = None) -> list[int]:
+    """Controller index of each of ``n`` (default ``cfg.episodes``) episodes: weighted,
+    interleaved, deterministic."""
     w = np.array([c.weight for c in cfg.controllers], float)
     if (w < 0).any() or w.sum() <= 0:
         raise ConfigError("controller weights must be >= 0 and not all 0")
     counts = np.zeros(len(w))
     out = []
-    for _ in range(cfg.episodes):
+    for _ in range(cfg.episodes if n is None else n):
         i = int(np.argmin((counts + 1) / np.where(w > 0, w, np.inf)))
         counts[i] += 1
         out.append(i)
@@ -210,10 +227,12 @@ def assign_controllers(cfg: CollectConfig) -> list[int]:
 
 
 def run_episode(system: System, controller: Controller, seed: int, max_steps: int):
-    """Drive one episode; returns frames, actions, states, safety flags (and camera frames)."""
+    """Drive one episode; returns frames, actions, states, safety flags, camera frames and
+    how it ended (``failure``, ``terminated`` or ``time_limit``)."""
     frame, info = system.reset(seed=seed)
     controller.reset(seed)
     frames, actions, states, safe, camera = [], [], [], [], []
+    end = "time_limit"
     for _ in range(max_steps):
         action = controller.act(frame)
         frames.append(frame)
@@ -224,20 +243,22 @@ def run_episode(system: System, controller: Controller, seed: int, max_steps: in
             camera.append(system.last_camera_frame)
         frame, _, terminated, truncated, info = system.step(action)
         if terminated or truncated:
+            end = system.end_kind(terminated, truncated, info)
             break
     return (np.stack(frames), np.stack(actions), np.stack(states),
-            np.asarray(safe, np.uint8), camera)
+            np.asarray(safe, np.uint8), camera, end)
 
 
 def write_tub(path: Path, camera: list[np.ndarray], actions: np.ndarray, states: np.ndarray,
-              controller: str, seed: int) -> None:
+              controller: str, seed: int, end: str = "time_limit", role: str = "train") -> None:
     """Record a simulated donkey episode as a Tub v2 (the interchange format)."""
     from safepred.systems.donkey.tub import TubWriter
 
     inputs = ["cam/image_array", "user/angle", "user/throttle", "user/mode", "pos/cte",
               "pos/pos_x", "pos/pos_y", "pos/speed"]
     types = ["image_array", "float", "float", "str", "float", "float", "float", "float"]
-    meta = {"simulator": "safepred.donkey", "controller": controller, "seed": seed}
+    meta = {"simulator": "safepred.donkey", "controller": controller, "seed": seed,
+            "end": end, "role": role}
     with TubWriter(path, inputs, types, meta) as tub:
         for img, a, s in zip(camera, actions, states, strict=True):
             tub.write({"cam/image_array": img, "user/angle": a[0], "user/throttle": a[1],
@@ -253,21 +274,25 @@ def _worker(args: tuple[dict[str, Any], list[int]]) -> list[tuple[int, int]]:
     cfg = from_dict(CollectConfig, raw, "collect")
     system = make_system(cfg.system, cfg.image_size, **cfg.system_kwargs)
     plan = assign_controllers(cfg)
+    eval_plan = assign_controllers(cfg, cfg.eval_episodes)
     store = EpisodeStore.open(Path(cfg.root) / "episodes_store") if cfg.system != "donkey" \
         else None
     done = []
     for i in indices:
-        spec = cfg.controllers[plan[i]]
+        role = "eval" if i >= EVAL_OFFSET else "train"
+        c = eval_plan[i - EVAL_OFFSET] if role == "eval" else plan[i]
+        steps = (cfg.eval_max_steps or cfg.max_steps) if role == "eval" else cfg.max_steps
+        spec = cfg.controllers[c]
         seed = cfg.seed * 1_000_003 + i
         ctrl = build_controller(spec, cfg, system, seed)
-        images, actions, states, safe, camera = run_episode(system, ctrl, seed, cfg.max_steps)
-        meta = {"controller": ctrl.name, "controller_index": plan[i], "seed": seed,
-                "system": cfg.system}
+        images, actions, states, safe, camera, end = run_episode(system, ctrl, seed, steps)
+        meta = {"controller": ctrl.name, "controller_index": c, "seed": seed,
+                "system": cfg.system, "end": end, "role": role}
         if store is not None:
             store.write_episode(i, Episode(images, actions, states, safe, meta))
         else:
             write_tub(Path(cfg.root) / "tubs" / f"ep_{i:06d}", camera, actions, states,
-                      ctrl.name, seed)
+                      ctrl.name, seed, end, role)
         done.append((i, len(safe)))
     system.close()
     return done
@@ -296,17 +321,17 @@ def collect(cfg: CollectConfig) -> EpisodeStore:
     if cfg.system == "donkey":
         tub_root.mkdir(parents=True, exist_ok=True)
         EpisodeStore.create(root / "tub_provenance", manifest)  # refuses a changed config
-        todo = [i for i in range(cfg.episodes) if not (tub_root / f"ep_{i:06d}").is_dir()]
+        todo = [i for i in cfg.indices() if not (tub_root / f"ep_{i:06d}").is_dir()]
     else:
         store = EpisodeStore.create(store_path(cfg), manifest)
-        todo = [i for i in range(cfg.episodes) if not store.has(i)]
+        todo = [i for i in cfg.indices() if not store.has(i)]
     if todo:
         prepare_controllers(cfg)
         _run_parallel(cfg, todo)
     if cfg.system == "donkey":
         from safepred.data.tubs import decode_tubs
 
-        tubs = [str(tub_root / f"ep_{i:06d}") for i in range(cfg.episodes)]
+        tubs = [str(tub_root / f"ep_{i:06d}") for i in cfg.indices()]
         threshold = float(cfg.system_kwargs.get("lane_width", 0.7)) / 2
         label = TubLabelConfig(key="pos/cte", threshold=threshold)
         return decode_tubs(tubs, root, cfg.image_size, label, cfg.progress)

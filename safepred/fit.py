@@ -131,10 +131,13 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
     task: SafetyTask = cli.model
     dm: SequenceDataModule = cli.datamodule
     dm.setup()
-    few = {s: len(e) for s, e in dm.episode_splits.items() if s in ("cal", "val") and len(e) < 8}
+    few = {s: dm.units_in(s) for s in ("cal", "val") if dm.units_in(s) < 8}
     if few:
-        rank_zero_warn(f"only {few} episodes in the cal/val splits: calibrator choice and "
-                       "conformal bounds rest on few independent episodes; collect more")
+        rank_zero_warn(f"only {few} episodes (or blocks) in the cal/val splits: calibrator "
+                       "choice and conformal bounds rest on few independent episodes; collect "
+                       "more (collect.eval_episodes)")
+    print("[safepred] units per split: " + ", ".join(
+        f"{s} {dm.units_in(s)}" for s in ("train", "stop", "cal", "val", "test")))
     store = dm.store
     system = store.manifest.get("system", "custom")
     model_cfg = cli.config["model"]
@@ -145,7 +148,9 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
             "seed": str(cli.config.get("seed_everything")), **_part_tags(task)}
     logger = make_logger_for(cli, system, tags)
     data_key = {"store": store.manifest.get("config"), "episodes": dm.names, "window": dm.window,
-                "horizons": dm.horizons, "label": dm.label, "splits": dm.splits, "seed": dm.seed}
+                "horizons": dm.horizons, "label": dm.label, "splits": dm.splits, "seed": dm.seed,
+                "stop_fraction": dm.stop_fraction, "block_length": dm.block_length,
+                "balance": dm.balance, "labels": "censored/1"}
     trainer_key = {k: v for k, v in dict(cli.config["trainer"]).items()
                    if k in ("max_epochs", "max_steps", "limit_train_batches", "fast_dev_run")}
     stage_dir = Path(dm.root).parent / "stages" if cli.config.get("collect") else \
@@ -162,17 +167,18 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
             "epochs": (cli.config.get("stage_max_epochs") or {}).get(stage)})
         ckpt = stage_dir / f"{stage}-{key}.pt"
         task.stage = stage
+        # early stopping and checkpoints read the stop split: val is kept for the bounds
         if stage == "encoder":
             dm.use_latents(None)
-            loaders = dm.train_dataloader(), dm.val_dataloader()
+            loaders = dm.train_dataloader(), dm.stop_dataloader()
         elif stage == "evaluator":
             n = getattr(task, "out_steps", 1)
             latent = latent_dir if hasattr(task.predictor.evaluator, "rnn") else None
             ds = dm.evaluator_datasets(n if latent else 1, latent)
-            loaders = dm.loader(ds["train"], True), dm.loader(ds["val"], False)
+            loaders = dm.loader(ds["train"], True), dm.loader(ds["stop"], False)
         else:
             dm.use_latents(latent_dir, getattr(task, "out_steps", 1))
-            loaders = dm.train_dataloader(), dm.val_dataloader()
+            loaders = dm.train_dataloader(), dm.stop_dataloader()
         if ckpt.is_file():
             task.stage_module(stage).load_state_dict(torch.load(ckpt, weights_only=True))
             print(f"[safepred] stage {stage}: reusing {ckpt}")
@@ -181,14 +187,17 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
             _fit_stage(cli, task, logger, loaders, ckpt, epochs)
         if stage == "encoder":
             latent_dir = cache_latents(store, _encode_fn(task), stage_dir / f"latents-{key}")
-    dm.use_latents(None)
+    # cal, val and test are scored over the cached latents: each frame is encoded once
+    # per episode, not once per window it appears in
+    dm.use_latents(latent_dir, getattr(task, "out_steps", 1))
     task.stage = task.stages[-1]
     cal_cfg = _plain(cli.config["calibration"])
     conf_cfg = _plain(cli.config["conformal"])
     callbacks = [CalibrationCallback(dm.cal_dataloader(), **cal_cfg),
-                 ConformalCallback(dm.val_dataloader(), **conf_cfg)]
+                 ConformalCallback(dm.bounds_dataloader(), **conf_cfg)]
     tester = cli.instantiate_trainer(logger=logger, callbacks=callbacks)
     tester.test(task, dataloaders=dm.test_dataloader())
+    dm.use_latents(None)
     results = dict(getattr(task, "test_results", {}))
     results.update(getattr(task, "calibration_results", {}))
     results["calibrators"] = [c.name for c in task.calibrators]
@@ -225,7 +234,7 @@ def _uda(cli, task, dm, store, latent_dir, logger, cfg: UDAConfig) -> dict[str, 
         lat.stage_module("evaluator").load_state_dict(torch.load(ckpt, weights_only=True))
     else:
         # its own hyperparameters would clash with the run's: train it unlogged
-        _fit_stage(cli, lat, False, (dm.loader(ds["train"], True), dm.loader(ds["val"], False)),
+        _fit_stage(cli, lat, False, (dm.loader(ds["train"], True), dm.loader(ds["stop"], False)),
                    ckpt)
     ood = shifted_store(cli.collect_config, cfg.ood_episodes) \
         if cli.collect_config is not None and not cli.collect_config.tubs else None

@@ -36,19 +36,46 @@ class SafetyMonitor:
         self._actions: deque = deque(maxlen=window)
 
     def _images(self, images: np.ndarray) -> torch.Tensor:
+        """Validated frames (B, m, 3, H, W) in [0, 1]: uint8 0..255, or float in [0, 1]."""
         x = np.asarray(images)
         want = (self.window, self.image_size, self.image_size, 3)
         if x.ndim != 5 or x.shape[1:] != want:
             raise DataError(f"images must have shape (B, {', '.join(map(str, want))}), got "
                             f"{x.shape}; resize frames to {self.image_size}x{self.image_size}")
-        t = torch.from_numpy(np.ascontiguousarray(x)).float()
+        return self._scaled(x).permute(0, 1, 4, 2, 3)
+
+    @staticmethod
+    def _scaled(x: np.ndarray) -> torch.Tensor:
         if x.dtype == np.uint8:
-            t = t / 255.0
-        if not torch.isfinite(t).all():
+            return torch.from_numpy(np.ascontiguousarray(x)).float().div_(255.0)
+        if not np.issubdtype(x.dtype, np.floating):
+            raise DataError(f"images must be uint8 (0..255) or float in [0, 1], got dtype "
+                            f"{x.dtype}; convert with images.astype(np.uint8)")
+        if not np.isfinite(x).all():
             raise DataError("images contain NaN or inf")
-        return t.permute(0, 1, 4, 2, 3)
+        if x.size and (x.min() < 0.0 or x.max() > 1.0):
+            raise DataError(f"float images must lie in [0, 1], got values in [{x.min():.3g}, "
+                            f"{x.max():.3g}]; pass uint8 frames or divide by 255")
+        return torch.from_numpy(np.ascontiguousarray(x, np.float32))
+
+    def _actions_tensor(self, actions: np.ndarray, shape: tuple[int, ...]) -> torch.Tensor:
+        """Validated finite float32 actions of ``shape`` (a copy: inputs may be read-only)."""
+        try:
+            a = np.array(actions, np.float32)
+        except (TypeError, ValueError) as exc:
+            raise DataError(f"actions must be numbers, got {actions!r:.80}") from exc
+        if a.shape != shape:
+            want = ", ".join(["B", *map(str, shape[1:])] if len(shape) == 3 else map(str, shape))
+            raise DataError(f"actions must have shape ({want}), got {a.shape}")
+        if not np.isfinite(a).all():
+            raise DataError("actions contain NaN or inf; a monitor never scores a window "
+                            "whose actions are unknown")
+        return torch.from_numpy(a)
 
     def _finish(self, raw: np.ndarray) -> dict[str, np.ndarray]:
+        if not np.isfinite(raw).all():
+            raise DataError("the predictor returned NaN or inf for a finite input; its "
+                            "weights are corrupt: reload or retrain the model")
         p = raw.copy()
         lower, upper = p.copy(), p.copy()
         for j in range(p.shape[1]):
@@ -65,10 +92,7 @@ class SafetyMonitor:
     def predict(self, images: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
         """Per-window results, each (B, K) over ``self.horizons``."""
         x = self._images(images)
-        a = torch.from_numpy(np.array(actions, np.float32))  # a copy: inputs may be read-only
-        if a.shape != (x.shape[0], self.window, self.action_dim):
-            raise DataError(f"actions must have shape (B, {self.window}, {self.action_dim}), "
-                            f"got {tuple(a.shape)}")
+        a = self._actions_tensor(actions, (x.shape[0], self.window, self.action_dim))
         raw = torch.sigmoid(self.predictor(x, a)).numpy().astype(np.float64)
         return self._finish(raw)
 
@@ -81,8 +105,14 @@ class SafetyMonitor:
     @torch.no_grad()
     def step(self, frame: np.ndarray, action: np.ndarray) -> dict[str, np.ndarray] | None:
         """Push one frame and action; returns results (K,) once the window is full."""
-        x = self._images(np.asarray(frame)[None, None].repeat(self.window, 1))[:, -1]
-        self._actions.append(np.asarray(action, np.float32).reshape(self.action_dim))
+        f = np.asarray(frame)
+        want = (self.image_size, self.image_size, 3)
+        if f.shape != want:
+            raise DataError(f"frame must have shape {want}, got {f.shape}; resize frames to "
+                            f"{self.image_size}x{self.image_size}")
+        x = self._scaled(f[None]).permute(0, 3, 1, 2)
+        a = self._actions_tensor(np.reshape(action, -1), (self.action_dim,))
+        self._actions.append(a.numpy())
         encoder = getattr(self.predictor, "encoder", None)
         if encoder is not None:
             self._latents.append(encoder.encode(x)[0])

@@ -12,7 +12,8 @@ from safepred.fit import run
 
 TINY = {
     "seed_everything": 0,
-    "collect": {"system": "donkey", "episodes": 6, "max_steps": 40, "image_size": 32,
+    "collect": {"system": "donkey", "episodes": 4, "max_steps": 40, "image_size": 32,
+                "eval_episodes": 9, "eval_max_steps": 30,
                 "progress": False,
                 "distill": {"iterations": 1, "episodes_per_iteration": 1, "max_steps": 30,
                             "epochs": 1},

@@ -45,3 +45,33 @@ def test_bad_input_gets_a_clear_error():
         mon.predict(bad, np.zeros((1, 3, 2)))
     with pytest.raises(DataError, match="actions must have shape"):
         mon.predict(np.zeros((1, 3, 16, 16, 3), np.uint8), np.zeros((1, 2, 2)))
+
+
+def test_non_finite_actions_never_come_out_safe():
+    mon = _monitor()
+    frames = np.zeros((1, 3, 16, 16, 3), np.uint8)
+    for bad in (np.nan, np.inf, -np.inf):
+        actions = np.zeros((1, 3, 2))
+        actions[0, 1, 0] = bad
+        with pytest.raises(DataError, match="actions contain NaN or inf"):
+            mon.predict(frames, actions)
+        mon.reset()
+        with pytest.raises(DataError, match="actions contain NaN or inf"):
+            mon.step(frames[0, 0], [bad, 0.0])
+
+
+def test_images_must_be_uint8_or_float_in_unit_range():
+    mon = _monitor()
+    actions = np.zeros((1, 3, 2))
+    with pytest.raises(DataError, match=r"float images must lie in \[0, 1\]"):
+        mon.predict(np.full((1, 3, 16, 16, 3), 200.0, np.float32), actions)
+    with pytest.raises(DataError, match="uint8"):
+        mon.predict(np.zeros((1, 3, 16, 16, 3), np.int64), actions)
+    u8 = np.random.default_rng(0).integers(0, 256, (1, 3, 16, 16, 3), dtype=np.uint8)
+    same = mon.predict(u8.astype(np.float32) / 255, actions)["p_safe"]
+    assert np.allclose(mon.predict(u8, actions)["p_safe"], same, atol=1e-6)
+
+
+def test_a_calibrator_refuses_non_finite_scores():
+    with pytest.raises(ValueError, match="NaN"):
+        Calibrator("none")(np.array([0.5, np.nan]))

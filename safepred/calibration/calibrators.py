@@ -40,7 +40,11 @@ class Calibrator:
     model: object | None = None
 
     def __call__(self, p: np.ndarray) -> np.ndarray:
-        p = np.clip(np.asarray(p, np.float64), EPS, 1 - EPS)
+        p = np.asarray(p, np.float64)
+        if not np.isfinite(p).all():
+            raise ValueError("calibrator input contains NaN or inf: a non-finite score is "
+                             "never mapped to a chance")
+        p = np.clip(p, EPS, 1 - EPS)
         if self.model is None:
             return p
         with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):

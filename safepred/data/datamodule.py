@@ -1,14 +1,18 @@
-"""``SequenceDataModule``: windows from the episode store, split by episode.
+"""``SequenceDataModule``: windows from the episode store, split by independent units.
 
-Splits are train / cal / val / test by whole episodes (seeded), so no episode feeds two
-splits. Train is resampled 1:1 safe:unsafe with replacement (on the longest horizon's
-label, the paper's balancing); the evaluation splits are left as they are. Frames stay
+Five splits by whole episodes (or gapped blocks of long recordings, see ``data.splits``):
+train, stop (early stopping), cal, val (conformal bounds only), test; no unit feeds two
+splits. Labels whose horizon passes a failure end are unsafe, those past a censoring end
+are masked for that horizon (see ``data.windows``). With ``balance`` the loss weighs each
+horizon's safe and unsafe labels 1:1 (class weights from the train split): a window
+carries one label per horizon, so resampling could balance only one of them. Frames stay
 memory-mapped uint8 and are normalised to [0, 1] on the fly in ``__getitem__``.
 """
 
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import lightning as L
@@ -16,11 +20,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from safepred.data.splits import SPLITS, assign_splits, make_units, step_splits, window_splits
 from safepred.data.store import EpisodeStore
 from safepred.data.windows import LabelMode, Windows, build_windows
 from safepred.errors import DataError
-
-SPLITS = ("train", "cal", "val", "test")
 
 
 def uint8_to_chw(frames: np.ndarray) -> torch.Tensor:
@@ -29,19 +32,16 @@ def uint8_to_chw(frames: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.array(frames, np.uint8)).movedim(-1, -3).float().div_(255.0)
 
 
-def split_episodes(n: int, fractions: tuple[float, float, float, float], seed: int
-                   ) -> dict[str, np.ndarray]:
-    """Assign episode indices 0..n-1 to the four splits (each gets at least one)."""
-    if len(fractions) != 4 or min(fractions) <= 0:
-        raise DataError(f"split fractions must be 4 positive numbers, got {fractions}")
-    if n < 4:
-        raise DataError(f"splitting by episode needs at least 4 episodes, the store has {n}")
-    order = np.random.default_rng(seed).permutation(n)
-    f = np.asarray(fractions, float) / sum(fractions)
-    counts = np.maximum(1, np.floor(f * n).astype(int))
-    counts[0] = n - counts[1:].sum()
-    bounds = np.concatenate([[0], np.cumsum(counts)])
-    return {s: np.sort(order[bounds[i]:bounds[i + 1]]) for i, s in enumerate(SPLITS)}
+def class_weights(labels: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """(K, 2) loss weights of unsafe / safe labels per horizon: each class gets half the
+    weight of the known labels (a horizon with one class only keeps weight 1)."""
+    out = np.ones((labels.shape[1], 2), np.float32)
+    for j in range(labels.shape[1]):
+        y = labels[known[:, j], j]
+        n, n_safe = len(y), int(y.sum())
+        if 0 < n_safe < n:
+            out[j] = [n / (2 * (n - n_safe)), n / (2 * n_safe)]
+    return out
 
 
 class WindowDataset(Dataset):
@@ -57,6 +57,11 @@ class WindowDataset(Dataset):
                  indices: np.ndarray | None = None) -> None:
         self.root, self.names, self.windows = str(root), names, windows
         self.indices = np.arange(len(windows)) if indices is None else indices
+        #: the independent unit (episode or block) of each item, for grouped statistics
+        self.groups = np.asarray(windows.episode[self.indices])
+        #: (K, 2) loss weights of unsafe / safe labels, or None (no "weight" in items)
+        self.weights: np.ndarray | None = None
+        self.split = ""
         self._episodes = None  # opened lazily, once per worker process
         self.latent_dir: str | None = None
         self.out_steps = 1
@@ -100,19 +105,29 @@ class WindowDataset(Dataset):
         ep = self._load()[e]
         end = int(self.windows.end[i])
         sl = slice(end - self.windows.window + 1, end + 1)
+        known = self.windows.known[i]
         item = {
             "actions": torch.from_numpy(np.array(ep.actions[sl], np.float32)),
             "labels": torch.from_numpy(self.windows.labels[i].astype(np.float32)),
+            "mask": torch.from_numpy(known.astype(np.float32)),
         }
+        if self.weights is not None:
+            y = self.windows.labels[i].astype(int)
+            w = self.weights[np.arange(len(y)), y] * known
+            item["weight"] = torch.from_numpy(w.astype(np.float32))
         if self.latent_dir is None:
             frames = self._frames(e, ep.images, sl.start, sl.stop)
             item["images"] = uint8_to_chw(frames)
             return item
         lat, codes = self._load_latents()[e]
         item["latents"] = torch.from_numpy(np.ascontiguousarray(lat[sl]))
-        n = self.out_steps
-        future = [np.arange(end + k - n + 1, end + k + 1) for k in self.windows.horizons]
+        n, last = self.out_steps, len(lat) - 1
+        # the forecaster's targets; those past the episode's end are clipped and masked
+        future = [np.minimum(np.arange(end + k - n + 1, end + k + 1), last)
+                  for k in self.windows.horizons]
         item["future"] = torch.from_numpy(np.stack([lat[f] for f in future]))
+        item["future_mask"] = torch.tensor(
+            [float(end + k <= last) for k in self.windows.horizons])
         if codes is not None:
             item["future_codes"] = torch.from_numpy(np.stack([codes[f] for f in future]))
         return item
@@ -133,18 +148,24 @@ class SequenceDataModule(L.LightningDataModule):
         window: m, frames per window.
         horizons: k values; a label per horizon.
         label: ``at`` (phi(x_{i+k})) or ``through`` (safe at every step i..i+k).
-        splits: fractions of episodes for train, cal, val, test.
-        balance: resample train 1:1 safe:unsafe with replacement.
+        splits: fractions of units for train, cal, val, test (with evaluation episodes in
+            the store, cal / val / test share those and train takes the training ones).
+        stop_fraction: share of the train units held out for early stopping (``stop``).
+        block_length: cut episodes into blocks of this many steps (``None``: only when the
+            store has fewer than 20 episodes, e.g. one long recording).
+        balance: weigh safe and unsafe labels 1:1 per horizon in the loss.
     """
 
     def __init__(self, root: str | None = None, window: int = 4, horizons: list[int] = (30, 60, 90),
                  label: LabelMode = "at", splits: tuple[float, float, float, float] = (
-                     0.55, 0.15, 0.15, 0.15), balance: bool = True, batch_size: int = 64,
+                     0.55, 0.15, 0.15, 0.15), stop_fraction: float = 0.2,
+                 block_length: int | None = None, balance: bool = True, batch_size: int = 64,
                  num_workers: int = 0, seed: int = 0) -> None:
         super().__init__()
         self.save_hyperparameters()
         self.root, self.window, self.horizons = root, window, list(horizons)
         self.label, self.splits, self.balance = label, tuple(splits), balance
+        self.stop_fraction, self.block_length = stop_fraction, block_length
         self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
         self.datasets: dict[str, WindowDataset] = {}
 
@@ -162,28 +183,76 @@ class SequenceDataModule(L.LightningDataModule):
     def image_size(self) -> int:
         return int(self.store.manifest["image_shape"][0])
 
+    @property
+    def gap(self) -> int:
+        """Steps a window reads: its m frames and its longest horizon."""
+        return self.window + max(self.horizons)
+
     def setup(self, stage: str | None = None) -> None:
         if self.datasets:
             return
-        if min(self.horizons) < 1:
-            raise DataError(f"horizons must be >= 1, got {self.horizons}")
+        if not self.horizons or min(self.horizons) < 1:
+            raise DataError(f"data.horizons must be integers >= 1, got {self.horizons}")
         store = self.store
         self.names = store.names()
-        self.safe = [np.asarray(store.load(n).safe) for n in self.names]
-        windows = build_windows(self.safe, self.window, self.horizons, self.label)
-        self.episode_splits = split_episodes(len(self.names), self.splits, self.seed)
-        self.datasets = self._split(windows, balance_on=-1)
+        if not self.names:
+            raise DataError(f"the episode store {store.root} holds no episodes; collect first")
+        eps = [store.load(n) for n in self.names]
+        self.safe = [np.asarray(e.safe) for e in eps]
+        self.ends = [str(e.meta.get("end", "end_of_recording")) for e in eps]
+        roles = [str(e.meta.get("role", "any")) for e in eps]
+        lengths = [len(s) for s in self.safe]
+        self.units = make_units(lengths, self.gap, self.block_length, roles)
+        self.unit_split = assign_splits(self.units, self.splits, self.stop_fraction, self.seed)
+        self._steps = step_splits(lengths, self.units, self.unit_split, self.gap)
+        self.episode_splits = {
+            name: np.unique([u.episode for u, s in zip(self.units, self.unit_split, strict=True)
+                             if s == i]) for i, name in enumerate(SPLITS)}
+        windows = build_windows(self.safe, self.window, self.horizons, self.label, self.ends)
+        self.datasets = self._split(windows)
 
-    def _split(self, windows: Windows, balance_on: int) -> dict[str, WindowDataset]:
+    def units_in(self, split: str) -> int:
+        """How many independent units (episodes or blocks) a split has."""
+        self.setup()
+        return int((self.unit_split == SPLITS.index(split)).sum())
+
+    def _split(self, windows: Windows) -> dict[str, WindowDataset]:
+        split, unit = window_splits(windows.episode, windows.end, windows.window,
+                                    max(self.horizons), *self._steps)
         out = {}
-        for split, eps in self.episode_splits.items():
-            idx = np.flatnonzero(np.isin(windows.episode, eps))
+        weights = None
+        for i, name in enumerate(SPLITS):
+            idx = np.flatnonzero(split == i)
             if len(idx) == 0:
-                raise DataError(f"the {split} split has no windows; collect more episodes")
-            if split == "train" and self.balance:
-                idx = self._balanced(idx, windows.labels[idx, balance_on])
-            out[split] = WindowDataset(self.root, self.names, windows, idx)
+                raise DataError(f"the {name} split has no windows; collect more or longer "
+                                "episodes, or set data.block_length")
+            if name == "train" and self.balance:
+                weights = self._train_weights(windows, idx)
+            ds = WindowDataset(self.root, self.names, windows, idx)
+            ds.groups, ds.split = unit[idx], name
+            ds.weights = weights if name in ("train", "stop") else None
+            out[name] = ds
         return out
+
+    @staticmethod
+    def _train_weights(windows: Windows, idx: np.ndarray) -> np.ndarray:
+        """Per-horizon class weights of the train split; a clear error when no horizon has
+        both classes, a warning for a horizon that lacks one."""
+        known, y = windows.known[idx], windows.labels[idx]
+        missing = {}
+        for j, k in enumerate(windows.horizons):
+            yj = y[known[:, j], j]
+            if len(yj) == 0 or yj.min() == yj.max():
+                missing[k] = "unsafe" if len(yj) and yj.min() == 1 else "safe"
+        if len(missing) == len(windows.horizons):
+            raise DataError(
+                f"the train split has no {set(missing.values())} samples at any horizon "
+                f"{list(windows.horizons)}; add perturbed controllers (collect.controllers "
+                "noise/epsilon) or more episodes")
+        if missing:
+            warnings.warn(f"the train split lacks a class at horizon(s) {missing}: those "
+                          "horizons train unbalanced; collect more varied episodes", stacklevel=3)
+        return class_weights(y, known)
 
     def use_latents(self, latent_dir: str | Path | None, out_steps: int = 1) -> None:
         """Serve cached latents (``None``: images again) to every split."""
@@ -196,8 +265,8 @@ class SequenceDataModule(L.LightningDataModule):
         """Windows of ``length`` frames labelled with the safety of their last frame
         (horizon 0): the data an evaluator V is trained on (real frames or true latents)."""
         self.setup()
-        windows = build_windows(self.safe, length, [0], self.label)
-        out = self._split(windows, balance_on=0)
+        windows = build_windows(self.safe, length, [0], self.label, self.ends)
+        out = self._split(windows)
         for ds in out.values():
             ds.latent_dir = None if latent_dir is None else str(latent_dir)
         return out
@@ -206,27 +275,21 @@ class SequenceDataModule(L.LightningDataModule):
         return DataLoader(dataset, batch_size=self.batch_size, shuffle=shuffle,
                           num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
 
-    def _balanced(self, idx: np.ndarray, y: np.ndarray) -> np.ndarray:
-        safe, unsafe = idx[y == 1], idx[y == 0]
-        if len(safe) == 0 or len(unsafe) == 0:
-            missing = "unsafe" if len(unsafe) == 0 else "safe"
-            raise DataError(
-                f"the train split has no {missing} samples at horizon {self.horizons[-1]}; "
-                "add perturbed controllers (collect.controllers noise/epsilon) or more episodes"
-            )
-        rng = np.random.default_rng(self.seed)
-        n = max(len(safe), len(unsafe))
-        out = np.concatenate([rng.choice(safe, n), rng.choice(unsafe, n)])
-        return rng.permutation(out)
-
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
+        self.setup()
         return self.loader(self.datasets[split], shuffle)
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", True)
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader("val", False)
+        """Lightning's validation loop: the ``stop`` split (early stopping, checkpoints).
+        Never the conformal ``val`` split, which only the bounds read."""
+        return self._loader("stop", False)
+
+    def stop_dataloader(self) -> DataLoader:
+        """The early-stopping split."""
+        return self._loader("stop", False)
 
     def test_dataloader(self) -> DataLoader:
         return self._loader("test", False)
@@ -234,3 +297,7 @@ class SequenceDataModule(L.LightningDataModule):
     def cal_dataloader(self) -> DataLoader:
         """The calibration split (for fitting calibrators, never for reporting)."""
         return self._loader("cal", False)
+
+    def bounds_dataloader(self) -> DataLoader:
+        """The ``val`` split: conformal bounds are fitted on it and on nothing else."""
+        return self._loader("val", False)

@@ -37,6 +37,10 @@ def record_label(record: dict[str, Any], label, csv_labels: dict[str, int] | Non
             "label; set collect.label.key, or give a Filename,Label CSV as collect.label.csv"
         )
     value = float(record[label.key])
+    if not np.isfinite(value):
+        raise DataError(f"{where}: record {record.get('_index')} has {label.key} = {value}; a "
+                        "non-finite label value is neither safe nor unsafe: fix or delete the "
+                        "record (or label it in a Filename,Label CSV)")
     if label.threshold is None:
         if value not in (0.0, 1.0):
             raise DataError(f"{where}: {label.key} must be 0/1 without a threshold, got {value}")
@@ -44,14 +48,26 @@ def record_label(record: dict[str, Any], label, csv_labels: dict[str, int] | Non
     return int(abs(value) <= label.threshold)
 
 
-def record_action(record: dict[str, Any]) -> list[float]:
-    """[angle, throttle] the car drove with: the pilot's in autopilot modes, else the user's."""
+def record_action(record: dict[str, Any], where: str = "tub") -> list[float]:
+    """[angle, throttle] the car drove with: the pilot's in autopilot modes, else the user's.
+
+    Raises:
+        DataError: the action is missing a number or is NaN/inf.
+    """
     mode = record.get("user/mode", "user")
     prefix = "pilot" if mode in ("local", "local_angle") and "pilot/angle" in record else "user"
     angle = record.get(f"{prefix}/angle", record.get("user/angle", 0.0))
     throttle = record.get("pilot/throttle" if mode == "local" and "pilot/throttle" in record
                           else "user/throttle", 0.0)
-    return [float(angle), float(throttle)]
+    try:
+        action = [float(angle), float(throttle)]
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"{where}: record {record.get('_index')} has a non-numeric action "
+                        f"({angle!r}, {throttle!r})") from exc
+    if not np.isfinite(action).all():
+        raise DataError(f"{where}: record {record.get('_index')} has a non-finite action "
+                        f"(angle {angle}, throttle {throttle}); fix or delete the record")
+    return action
 
 
 def tub_sessions(reader: TubReader) -> dict[str, list[dict[str, Any]]]:
@@ -66,7 +82,8 @@ def session_arrays(reader: TubReader, records: list[dict[str, Any]], image_size:
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Frames resized to ``image_size`` (T, S, S, 3) and actions (T, 2) of one session."""
     images = np.stack([resize_frame(reader.load_image(r), image_size) for r in records])
-    return images, np.array([record_action(r) for r in records], np.float32)
+    where = f"tub {reader.path}"
+    return images, np.array([record_action(r, where) for r in records], np.float32)
 
 
 def decode_tubs(tubs: list[str], root: str | Path, image_size: int, label,

@@ -32,6 +32,16 @@ class System(gym.Env, ABC):
     discrete_actions: int = 0  # > 0: actions are integers in [0, discrete_actions)
     #: Frames before the controller takes over (e.g. CarRacing's zoom-in animation).
     warmup_steps: int = 0
+    #: Whether ``terminated`` always means the property was violated (an absorbing
+    #: failure); where it does not, an end counts as a failure only if its state is unsafe.
+    termination_implies_failure: bool = True
+
+    def end_kind(self, terminated: bool, truncated: bool, info: dict[str, Any]) -> str:
+        """How an episode ended (see ``safepred.data.windows.ENDS``)."""
+        if terminated:
+            failed = self.termination_implies_failure or not info.get("safe", True)
+            return "failure" if failed else "terminated"
+        return "time_limit"
 
     def __init__(self, image_size: int = 64) -> None:
         self.image_size = image_size

@@ -35,6 +35,8 @@ class CarRacing(System):
     name = "carracing"
     state_names = ("x", "y", "angle", "vx", "vy", "omega")
     action_dim = 3
+    # a finished lap also terminates: only an end off the road (out of the playfield) fails
+    termination_implies_failure = False
 
     def __init__(self, image_size: int = 64, target_speed: float = 45.0, lookahead: int = 4,
                  continuous: bool = True, randomize_appearance: bool = False):

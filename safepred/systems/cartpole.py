@@ -28,6 +28,9 @@ class CartPole(System):
     state_names = ("x", "x_dot", "theta", "theta_dot")
     action_dim = 1
     discrete_actions = 2
+    # past 48 degrees is a failure; the cart leaving the track (|x| > 2.4) also terminates,
+    # and fails only if the pole is past 6 degrees then
+    termination_implies_failure = False
 
     def __init__(self, image_size: int = 64, crop: tuple[int, int] = (120, 330),
                  randomize_appearance: bool = False) -> None:

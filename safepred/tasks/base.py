@@ -5,7 +5,8 @@
 ``evaluator`` (cross-entropy on safety labels of real frames or true latents) or
 ``predictor`` (cross-entropy of the predictor's logits at every horizon). Losses are on
 logits (BCE-with-logits = 2-class cross-entropy, no softmax before the loss). Testing
-always runs the full window -> P(safe) call on images.
+runs the full window -> P(safe) call, over cached latents when the batch has them.
+Labels a censored episode end leaves unknown (``mask`` 0) enter no loss and no metric.
 """
 
 from __future__ import annotations
@@ -125,26 +126,44 @@ class SafetyTask(L.LightningModule):
                 raise DataError(f"non-finite values (NaN/inf) in batch field {key!r}; check the "
                                 "episode store (re-collect or re-decode the affected episodes)")
 
+    @staticmethod
+    def _bce(logits: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Cross-entropy over the known labels only, weighed per horizon and class when the
+        batch carries weights (masked labels weigh nothing)."""
+        y = batch["labels"]
+        w = batch.get("weight", batch.get("mask", torch.ones_like(y)))
+        loss = F.binary_cross_entropy_with_logits(logits, y, reduction="none")
+        return (loss * w).sum() / w.sum().clamp_min(1e-8)
+
     def _loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
         p = self.predictor
         if self.stage == "encoder":
             return p.encoder.loss(batch["images"][:, -1])["loss"], None
         if self.stage == "forecaster":
             out = p.forecaster(batch["latents"], batch["actions"])
+            fm = batch.get("future_mask", torch.ones(out.shape[:2], device=out.device))
             if "future_codes" in batch and out.dim() == 5:
-                return F.cross_entropy(out.flatten(0, -2), batch["future_codes"].flatten()), None
-            return F.mse_loss(out, batch["future"]), None
+                ce = F.cross_entropy(out.movedim(-1, 1), batch["future_codes"], reduction="none")
+                w = fm.view(*fm.shape, *[1] * (ce.dim() - 2)).expand_as(ce)
+                return (ce * w).sum() / w.sum().clamp_min(1e-8), None
+            se = (out - batch["future"]).pow(2)
+            w = fm.view(*fm.shape, *[1] * (se.dim() - 2)).expand_as(se)
+            return (se * w).sum() / w.sum().clamp_min(1e-8), None
         if self.stage == "evaluator":
             if "latents" in batch:
                 logits = p.evaluator(batch["latents"])[:, None]
             else:
                 logits = p.evaluator(batch["images"][:, -1])
-            return F.binary_cross_entropy_with_logits(logits, batch["labels"]), logits
+            return self._bce(logits, batch), logits
+        logits = self.logits(batch)
+        return self._bce(logits, batch), logits
+
+    def logits(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The whole predictor's logits (B, K): over cached latents when the batch has them
+        (each frame encoded once per episode, not once per window), else over images."""
         if "latents" in batch:
-            logits = p.forward_latents(batch["latents"], batch["actions"])
-        else:
-            logits = p(batch["images"], batch["actions"])
-        return F.binary_cross_entropy_with_logits(logits, batch["labels"]), logits
+            return self.predictor.forward_latents(batch["latents"], batch["actions"])
+        return self.predictor(batch["images"], batch["actions"])
 
     def _common_step(self, batch: dict[str, torch.Tensor], split: str) -> torch.Tensor:
         self._check(batch)
@@ -153,8 +172,9 @@ class SafetyTask(L.LightningModule):
         self.log(f"{self.stage}/{split}_loss", loss, prog_bar=True, batch_size=bs,
                  sync_dist=split != "train")
         if logits is not None and split != "train":
+            mask = batch.get("mask", torch.ones_like(batch["labels"]))
             self._outputs.setdefault(split, []).append(
-                (torch.sigmoid(logits).detach().cpu(), batch["labels"].cpu()))
+                (torch.sigmoid(logits).detach().cpu(), batch["labels"].cpu(), mask.cpu()))
         return loss
 
     def training_step(self, batch, batch_idx):
@@ -168,8 +188,10 @@ class SafetyTask(L.LightningModule):
 
     def test_step(self, batch, batch_idx):
         self._check(batch)
-        probs = torch.sigmoid(self.predictor(batch["images"], batch["actions"]))
-        self._outputs.setdefault("test", []).append((probs.cpu(), batch["labels"].cpu()))
+        probs = torch.sigmoid(self.logits(batch))
+        mask = batch.get("mask", torch.ones_like(batch["labels"]))
+        self._outputs.setdefault("test", []).append(
+            (probs.cpu(), batch["labels"].cpu(), mask.cpu()))
 
     def on_test_epoch_end(self) -> None:
         self.test_results = self._log_label_metrics("test", "test")
@@ -180,15 +202,15 @@ class SafetyTask(L.LightningModule):
             return {}
         probs = torch.cat([o[0] for o in outs]).numpy()
         labels = torch.cat([o[1] for o in outs]).numpy()
+        known = torch.cat([o[2] for o in outs]).numpy() > 0
         names = self.horizons if probs.shape[1] == len(self.horizons) else [0]
         results = {}
         for j, k in enumerate(names):
-            pred = probs[:, j] > self.threshold
-            results[f"{prefix}/f1_k{k}"] = f1_score(labels[:, j], pred)
-            fpr = false_positive_rate(labels[:, j], pred)
-            results[f"{prefix}/fpr_k{k}"] = fpr
+            y, pred = labels[known[:, j], j], probs[known[:, j], j] > self.threshold
+            results[f"{prefix}/f1_k{k}"] = f1_score(y, pred)
+            results[f"{prefix}/fpr_k{k}"] = false_positive_rate(y, pred)
         for key, value in results.items():
             if not np.isnan(value):
                 self.log(key, float(value))
-        self.last_probs, self.last_labels = probs, labels
+        self.last_probs, self.last_labels, self.last_known = probs, labels, known
         return results

@@ -1,49 +1,100 @@
 import numpy as np
 import pytest
 
-from safepred.data.datamodule import SequenceDataModule, split_episodes
+from safepred.data.datamodule import SequenceDataModule
+from safepred.data.splits import SPLITS, assign_splits, make_units
+from safepred.data.store import Episode, EpisodeStore
 from safepred.errors import DataError
 
 
-def test_splits_are_disjoint_by_episode():
-    s = split_episodes(20, (0.55, 0.15, 0.15, 0.15), seed=3)
-    all_eps = np.concatenate(list(s.values()))
-    assert sorted(all_eps.tolist()) == list(range(20))
-    assert all(len(v) >= 1 for v in s.values())
-
-
-def test_too_few_episodes_to_split_is_a_clear_error(donkey_store):
-    cfg, store = donkey_store
-    dm = SequenceDataModule(str(store.root), window=3, horizons=[2, 5], splits=(1, 1, 1, 1),
-                            batch_size=4, balance=False)
-    with pytest.raises(DataError, match="at least 4 episodes"):
-        dm.setup()
-
-
-def test_balanced_train_and_workers(tmp_path):
-    from safepred.data.store import Episode, EpisodeStore
-
-    store = EpisodeStore.create(tmp_path, {"image_shape": [8, 8, 3]})
-    rng = np.random.default_rng(0)
-    for e in range(8):
-        n = 30
-        safe = (rng.random(n) > 0.2).astype(np.uint8)
-        imgs = np.full((n, 8, 8, 3), e, np.uint8)  # pixel value = episode id
+def _store(path, lengths, ends=None, roles=None, seed=0, p_unsafe=0.2):
+    store = EpisodeStore.create(path, {"image_shape": [8, 8, 3]})
+    rng = np.random.default_rng(seed)
+    for e, n in enumerate(lengths):
+        safe = (rng.random(n) > p_unsafe).astype(np.uint8)
+        imgs = np.full((n, 8, 8, 3), e % 256, np.uint8)  # pixel value = episode id
+        meta = {"end": (ends or ["time_limit"] * len(lengths))[e]}
+        if roles:
+            meta["role"] = roles[e]
         store.write_episode(e, Episode(imgs, np.zeros((n, 2), np.float32),
-                                       np.zeros((n, 1), np.float32), safe, {}))
+                                       np.zeros((n, 1), np.float32), safe, meta))
+    return store
+
+
+def test_splits_are_disjoint_by_episode_and_stop_comes_from_train():
+    units = make_units([30] * 40, gap=10)
+    s = assign_splits(units, (0.4, 0.2, 0.2, 0.2), stop_fraction=0.25, seed=3)
+    counts = np.bincount(s, minlength=5)
+    assert counts.tolist() == [12, 4, 8, 8, 8]  # 16 train units, a quarter of them stop
+
+
+def test_evaluation_episodes_fill_only_cal_val_test():
+    roles = ["train"] * 10 + ["eval"] * 30
+    units = make_units([30] * 40, gap=10, roles=roles)
+    s = assign_splits(units, (0.4, 0.2, 0.2, 0.2), stop_fraction=0.2, seed=0)
+    assert set(s[:10]) == {0, 1} and set(s[10:]) == {2, 3, 4}
+    assert np.bincount(s[10:], minlength=5)[2:].tolist() == [10, 10, 10]
+
+
+def test_too_little_data_is_a_clear_error_saying_how_much_would_do(tmp_path):
+    with pytest.raises(DataError, match=r"at least 1880 steps"):
+        make_units([300], gap=94)
+
+
+def test_class_weights_balance_every_horizon_and_masks_weigh_nothing(tmp_path):
+    _store(tmp_path, [30] * 24, ends=["failure", "time_limit"] * 12)
+    dm = SequenceDataModule(str(tmp_path), window=4, horizons=[1, 3], batch_size=8)
+    dm.setup()
+    train = dm.datasets["train"]
+    items = [train[j] for j in range(len(train))]
+    w = np.stack([it["weight"].numpy() for it in items])
+    y = np.stack([it["labels"].numpy() for it in items])
+    m = np.stack([it["mask"].numpy() for it in items])
+    assert (w[m == 0] == 0).all()
+    for j in range(2):
+        safe, unsafe = w[(y[:, j] == 1) & (m[:, j] == 1), j], w[(y[:, j] == 0) & (m[:, j] == 1), j]
+        assert safe.sum() == pytest.approx(unsafe.sum(), rel=1e-5)  # 1:1 per horizon
+    assert "weight" not in dm.datasets["val"][0]  # weights only where losses are computed
+
+
+def test_splits_and_workers(tmp_path):
+    _store(tmp_path, [30] * 30)
     dm = SequenceDataModule(str(tmp_path), window=4, horizons=[1, 3], batch_size=8,
                             num_workers=2)
     dm.setup()
-    train = dm.datasets["train"]
-    y = train.windows.labels[train.indices, -1]
-    assert y.mean() == 0.5  # 1:1 safe:unsafe on train
-    for split in ("cal", "val", "test"):
+    assert set(dm.datasets) == set(SPLITS)
+    for split in SPLITS:
         ds = dm.datasets[split]
         assert set(ds.windows.episode[ds.indices]) <= set(dm.episode_splits[split])
     seen = {}
-    for split, loader in [("train", dm.train_dataloader()), ("test", dm.test_dataloader())]:
+    for split, loader in [("train", dm.train_dataloader()), ("test", dm.test_dataloader()),
+                          ("stop", dm.val_dataloader())]:
         batch = next(iter(loader))
         assert batch["images"].shape == (8, 4, 3, 8, 8) and batch["labels"].shape == (8, 2)
         assert batch["images"].max() <= 1.0
         seen[split] = set((batch["images"][:, 0, 0, 0, 0] * 255).round().int().tolist())
     assert not seen["train"] & seen["test"]  # no episode in two splits
+    assert not seen["stop"] & (seen["train"] | seen["test"])  # Lightning's val loop = stop
+
+
+def test_one_long_recording_is_split_in_gapped_blocks(tmp_path):
+    n, window, horizons = 2500, 4, [30, 60, 90]
+    _store(tmp_path, [n], ends=["end_of_recording"])
+    dm = SequenceDataModule(str(tmp_path), window=window, horizons=horizons, batch_size=8)
+    dm.setup()
+    assert len(dm.units) >= 5 and all(dm.units_in(s) >= 1 for s in SPLITS)
+    owner = np.full(n, -1)  # which split read each step (frames and label steps)
+    reach = {}
+    for i, split in enumerate(SPLITS):
+        ds = dm.datasets[split]
+        lo = ds.windows.end[ds.indices] - window + 1
+        hi = np.minimum(ds.windows.end[ds.indices] + max(horizons), n - 1)
+        steps = np.unique(np.concatenate([np.arange(a, b + 1) for a, b in zip(lo, hi)]))
+        assert (owner[steps] == -1).all(), f"{split} shares a step with another split"
+        owner[steps] = i
+        reach[split] = steps
+    # footprints of different splits are at least window + max horizon apart
+    s = owner[owner >= 0]
+    pos = np.flatnonzero(owner >= 0)
+    change = np.flatnonzero(s[1:] != s[:-1])
+    assert (pos[change + 1] - pos[change] > window + max(horizons)).all()

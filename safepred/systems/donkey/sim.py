@@ -147,6 +147,8 @@ class DonkeySim(System):
     name = "donkey"
     state_names = ("x", "y", "yaw", "speed", "cte", "steer")
     action_dim = 2
+    # leaving the road (beyond the left lane too) ends the episode: always a failure
+    termination_implies_failure = True
 
     def __init__(
         self,
