@@ -73,3 +73,42 @@ def test_cli_bad_key_gives_one_clear_error(tmp_path, capsys):
                                             "tubs": [str(tmp_path / "no_tub")]}}))
     assert main(["--config", str(conf)]) == 2
     assert "tub folder" in capsys.readouterr().err
+
+
+def _episode_bytes(store) -> dict[str, bytes]:
+    """Every array and the meta (less the path it was decoded from) of every episode."""
+    out = {}
+    for name in store.names():
+        folder = store.episodes_dir / name
+        for f in sorted(folder.glob("*.npy")):
+            out[f"{name}/{f.name}"] = f.read_bytes()
+        meta = json.loads((folder / "meta.json").read_text())
+        meta.pop("tub", None)
+        out[f"{name}/meta"] = json.dumps(meta, sort_keys=True).encode()
+    return out
+
+
+def test_same_config_and_seed_give_byte_identical_episodes(tmp_path):
+    """Distillation included: the driving policy is trained anew in each root."""
+    a = collect(tiny_config(tmp_path / "a", eval_episodes=2, eval_max_steps=15))
+    b = collect(tiny_config(tmp_path / "b", eval_episodes=2, eval_max_steps=15))
+    ba, bb = _episode_bytes(a), _episode_bytes(b)
+    assert len(a) == 5 and ba.keys() == bb.keys()
+    assert all(ba[k] == bb[k] for k in ba)
+    pa = next((tmp_path / "a" / "donkey" / "controllers").glob("*.pt")).read_bytes()
+    pb = next((tmp_path / "b" / "donkey" / "controllers").glob("*.pt")).read_bytes()
+    assert pa == pb
+
+
+def test_episodes_record_how_they_ended_and_eval_episodes_their_role(tmp_path):
+    store = collect(tiny_config(tmp_path, "cartpole", controllers=[{"kind": "random"}],
+                                max_steps=200, eval_episodes=3, eval_max_steps=12))
+    metas = [store.load(n).meta for n in store.names()]
+    assert [m["role"] for m in metas] == ["train"] * 3 + ["eval"] * 3
+    for m, n in zip(metas, store.names(), strict=True):
+        ep = store.load(n)
+        if m["end"] == "failure":  # a random policy drops the pole past 48 degrees
+            assert abs(ep.states[-1, 2]) > np.radians(6) or ep.safe[-1] == 0
+        elif m["role"] == "eval":
+            assert m["end"] == "time_limit" and len(ep) == 12
+    assert any(m["end"] == "failure" for m in metas[:3])

@@ -143,3 +143,45 @@ def test_shipped_configs_parse(config, extra, capsys):
         run(argv)
     assert exc.value.code in (0, None)
     assert "class_path" in capsys.readouterr().out
+
+
+def test_each_step_reads_only_its_own_split(tiny_conf, monkeypatch):
+    """Training and early stopping read train / stop, calibrators cal, bounds val, the
+    report test: val and test never choose a checkpoint. A composite pipeline, so that
+    all three training stages are checked."""
+    import safepred.fit as fit
+    from safepred.callbacks import CalibrationCallback, ConformalCallback
+    from lightning.pytorch import Trainer
+
+    from safepred.data.datamodule import WindowDataset
+
+    phase, reads = ["setup"], {}
+    get = WindowDataset.__getitem__
+
+    def spy(self, j):
+        reads.setdefault(phase[0], set()).add(self.split)
+        return get(self, j)
+
+    def during(name, fn):
+        def wrapped(*args, **kwargs):
+            old, phase[0] = phase[0], name
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                phase[0] = old
+        return wrapped
+
+    monkeypatch.setattr(WindowDataset, "__getitem__", spy)
+    monkeypatch.setattr(fit, "_fit_stage", during("fit", fit._fit_stage))
+    monkeypatch.setattr(CalibrationCallback, "on_test_start",
+                        during("calibrate", CalibrationCallback.on_test_start))
+    monkeypatch.setattr(ConformalCallback, "on_test_start",
+                        during("bounds", ConformalCallback.on_test_start))
+    monkeypatch.setattr(Trainer, "test", during("test", Trainer.test))
+    run(["--config", str(tiny_conf), "--model=safepred.tasks.CompositeLatentTask",
+         "--model.init_args.latent_dim=16", "--model.init_args.hidden=16", "--register=false"])
+    assert reads["fit"] == {"train", "stop"}
+    assert reads["calibrate"] == {"cal"}
+    assert reads["bounds"] == {"val"}
+    assert reads["test"] == {"test"}
+    assert set(reads) == {"fit", "calibrate", "bounds", "test"}

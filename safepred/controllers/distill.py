@@ -7,6 +7,8 @@ the expert's action, so the learner also learns to recover from its own mistakes
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -19,6 +21,20 @@ from safepred.systems.base import System
 def _resize_stack(stack: np.ndarray, size: int) -> np.ndarray:
     t = frames_to_tensor(stack[None], size)[0]  # (3F, s, s)
     return (t * 255).round().clamp(0, 255).to(torch.uint8).numpy()
+
+
+@contextlib.contextmanager
+def deterministic(threads: int = 1):
+    """Bit-reproducible CPU training inside the block: one thread (a multi-threaded CPU
+    reduction sums in a schedule-dependent order) and deterministic algorithms only."""
+    old_threads, old_det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(old_det)
+        torch.set_num_threads(old_threads)
 
 
 def distill(
@@ -44,7 +60,17 @@ def distill(
         expert_noise: noise on the executed expert action in round 0, to visit off-centre
             states whose corrective labels the learner needs.
         frames, policy_size: the learner's input (stacked frames, resized side).
+
+    The same arguments give the same policy, bit for bit, on one machine (see
+    ``deterministic``), so the same collect config and seed give the same episodes.
     """
+    with deterministic():
+        return _distill(system, iterations, episodes_per_iteration, max_steps, epochs, frames,
+                        policy_size, beta, expert_noise, batch_size, lr, seed, progress)
+
+
+def _distill(system, iterations, episodes_per_iteration, max_steps, epochs, frames,
+             policy_size, beta, expert_noise, batch_size, lr, seed, progress):
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     space = system.action_space
