@@ -3,9 +3,12 @@ seed_everything: 0
 collect:
   system: cartpole
   root: data/cartpole
-  # calibrators and conformal bounds rest on whole episodes: cal, val and test 30 each
-  episodes: 150
+  # training episodes (train / stop); cal / val / test get many more, shorter evaluation
+  # episodes (calibration and bounds rest on the number of independent episodes)
+  episodes: 100
   max_steps: 300
+  eval_episodes: 400
+  eval_max_steps: 150
   image_size: 64
   num_envs: 2
   seed: 0
@@ -20,7 +23,10 @@ data:
   horizons: [10, 20, 30]
   window: 4
   batch_size: 64
-  splits: [0.4, 0.2, 0.2, 0.2]
+  # with evaluation episodes: train / stop from the training episodes, cal / val / test
+  # 1:2:1 from the evaluation episodes (100 / 200 / 100)
+  splits: [0.4, 0.15, 0.3, 0.15]
+  stop_fraction: 0.2
 # A single frame shows no velocity: the default is a sequence model over VAE latents.
 model:
   class_path: safepred.tasks.MonolithicSequenceTask
@@ -28,3 +34,4 @@ model:
 trainer:
   max_epochs: 10
   accelerator: cpu
+stage_max_epochs: {encoder: 6}

@@ -6,10 +6,13 @@ seed_everything: 0
 collect:
   system: donkey
   root: data/donkey
-  # calibrators and conformal bounds rest on whole episodes (windows of one episode are
-  # correlated): many shorter episodes give cal, val and test 32 episodes each
-  episodes: 160
+  # training episodes (train / stop); calibrators and conformal bounds rest on whole
+  # episodes (windows of one episode are correlated), so cal / val / test get many more,
+  # shorter evaluation episodes: they cost simulation and inference, not training
+  episodes: 100
   max_steps: 300
+  eval_episodes: 500
+  eval_max_steps: 150
   image_size: 64
   num_envs: 2
   seed: 0
@@ -26,7 +29,11 @@ data:
   horizons: [30, 60, 90]
   window: 4
   batch_size: 128
-  splits: [0.4, 0.2, 0.2, 0.2]
+  # train / cal / val / test; with evaluation episodes train takes the training episodes
+  # (a fifth of them held out for early stopping) and the eval episodes go 1:2:1 to
+  # cal / val / test: 125 / 250 / 125
+  splits: [0.4, 0.15, 0.3, 0.15]
+  stop_fraction: 0.2
 # The best of the variants compared on this data (README, "Choosing the default predictor"):
 # an LSTM over the VAE latents of the window.
 model:
@@ -35,3 +42,6 @@ model:
 trainer:
   max_epochs: 15
   accelerator: cpu
+# the VAE is the costly stage on a CPU (a VAE step per frame); 7 epochs keep `make run`
+# within 15 minutes, set-up included
+stage_max_epochs: {encoder: 7}

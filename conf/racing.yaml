@@ -4,10 +4,13 @@ seed_everything: 0
 collect:
   system: carracing
   root: data/racing
-  # calibrators and conformal bounds rest on whole episodes (windows of one episode are
-  # correlated): 120 episodes give cal, val and test 24 each
-  episodes: 120
+  # training episodes (train / stop); cal / val / test get many more, shorter evaluation
+  # episodes (calibration and bounds rest on the number of independent episodes; CarRacing
+  # renders at ~150 frames/s here, so collection sets how many)
+  episodes: 80
   max_steps: 400
+  eval_episodes: 200
+  eval_max_steps: 300
   image_size: 64
   num_envs: 2
   seed: 0
@@ -22,7 +25,10 @@ data:
   horizons: [60, 120, 180]
   window: 4
   batch_size: 128
-  splits: [0.4, 0.2, 0.2, 0.2]
+  # with evaluation episodes: train / stop from the training episodes, cal / val / test
+  # 1:2:1 from the evaluation episodes (50 / 100 / 50)
+  splits: [0.4, 0.15, 0.3, 0.15]
+  stop_fraction: 0.2
 # The best of the variants compared on this data (README, "Choosing the default predictor"):
 # a Transformer over the VAE latents of the window.
 model:
@@ -31,3 +37,4 @@ model:
 trainer:
   max_epochs: 10
   accelerator: cpu
+stage_max_epochs: {encoder: 6}

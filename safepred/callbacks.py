@@ -18,8 +18,14 @@ import torch
 from lightning.pytorch.loggers import MLFlowLogger
 
 from safepred.calibration.calibrators import CALIBRATORS, select_calibrator
-from safepred.calibration.conformal import concali, empirical_coverage, resplit_coverage
+from safepred.calibration.conformal import (
+    check_settings,
+    concali,
+    empirical_coverage,
+    resplit_coverage,
+)
 from safepred.calibration.metrics import brier_score, ece
+from safepred.errors import ConfigError
 
 
 @dataclass
@@ -32,6 +38,15 @@ class CalibrationConfig:
     enir_max: int = 4000
     seed: int = 0
     folds: int = 3
+
+    def __post_init__(self) -> None:
+        bad = [n for n in self.names if n not in CALIBRATORS]
+        if bad:
+            raise ConfigError(f"calibration.names {bad} unknown; choose from {list(CALIBRATORS)} "
+                              "(the raw scores, 'none', always compete)")
+        if not 0 < self.holdout < 1 or self.bins < 1 or self.folds < 2 or self.enir_max < 10:
+            raise ConfigError("calibration: holdout must be in (0, 1), bins >= 1, folds >= 2, "
+                              "enir_max >= 10")
 
 
 @dataclass
@@ -47,6 +62,14 @@ class ConformalConfig:
     seed: int = 0
     #: random halvings of the val + test episodes for the re-split coverage (0: off)
     resplits: int = 20
+
+    def __post_init__(self) -> None:
+        try:
+            check_settings(self.alpha, self.q, self.m, self.n, self.methods)
+        except ValueError as exc:
+            raise ConfigError(f"{exc} (--conformal.*)") from None
+        if self.bins < 1 or self.resplits < 0:
+            raise ConfigError("conformal.bins must be >= 1 and conformal.resplits >= 0")
 
 
 @torch.no_grad()
@@ -96,7 +119,8 @@ class CalibrationCallback(L.Callback):
             pl_module.selections.append(select_calibrator(
                 p[ok, j], y[ok, j], self.names, self.holdout, self.bins, self.enir_max,
                 self.seed, None if groups is None else groups[ok], self.folds))
-        pl_module.calibrators = [s.chosen for s in pl_module.selections]
+        # as lookup tables: what is reported is exactly what is saved and deployed
+        pl_module.calibrators = [s.chosen.as_table() for s in pl_module.selections]
         client, run_id = _mlflow(trainer)
         if client is None:
             return

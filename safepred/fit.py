@@ -81,6 +81,10 @@ class SafepredCLI(LightningCLI):
 
     def before_instantiate_classes(self) -> None:
         cfg = self.config
+        # settings are checked where they are declared, before any data is collected
+        for key, cls in (("calibration", CalibrationConfig), ("conformal", ConformalConfig),
+                         ("uda", UDAConfig)):
+            from_dict(cls, _plain(cfg[key]), key)
         self.collect_config = None
         if cfg.get("collect"):
             self.collect_config = from_dict(CollectConfig, _plain(cfg["collect"]), "collect")
@@ -90,12 +94,17 @@ class SafepredCLI(LightningCLI):
 
 
 def _plain(value: Any) -> Any:
-    """A jsonargparse Namespace (or dataclass) as plain dicts and lists."""
+    """A jsonargparse Namespace (or dataclass) as plain dicts and lists, all the way down
+    (jsonargparse leaves defaults such as ``collect.controllers`` as dataclass objects)."""
     if hasattr(value, "as_dict"):
-        return value.as_dict()
-    if dataclasses.is_dataclass(value):
+        value = value.as_dict()
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return dataclasses.asdict(value)
-    return dict(value)
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
 
 
 def _part_tags(task: SafetyTask) -> dict[str, str]:
@@ -145,6 +154,8 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
     tags = {"system": system, "pipeline": pipeline,
             "model": str(model_cfg["class_path"]).rsplit(".", 1)[-1],
             "horizons": ",".join(map(str, dm.horizons)), "label": dm.label,
+            "episode_ends": "failure absorbing, time limit / end of recording masked",
+            "balance": "class weights per horizon" if dm.balance else "none",
             "seed": str(cli.config.get("seed_everything")), **_part_tags(task)}
     logger = make_logger_for(cli, system, tags)
     data_key = {"store": store.manifest.get("config"), "episodes": dm.names, "window": dm.window,
@@ -198,7 +209,8 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
     tester = cli.instantiate_trainer(logger=logger, callbacks=callbacks)
     tester.test(task, dataloaders=dm.test_dataloader())
     dm.use_latents(None)
-    results = dict(getattr(task, "test_results", {}))
+    results = dict(dm.summary())
+    results.update(getattr(task, "test_results", {}))
     results.update(getattr(task, "calibration_results", {}))
     results["calibrators"] = [c.name for c in task.calibrators]
     uda_cfg = from_dict(UDAConfig, _plain(cli.config["uda"]), "uda")
@@ -207,6 +219,9 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
     if tester.is_global_zero:
         if isinstance(logger, MLFlowLogger):
             logger.experiment.set_tag(logger.run_id, "uda", "memo" if uda_cfg.enabled else "none")
+            for key, value in dm.summary().items():
+                if value == value:  # not NaN
+                    logger.experiment.log_metric(logger.run_id, key, value)
             if cli.config.get("register"):
                 results["model_uri"] = _register(task, dm, system, logger, cli.config["alias"])
         print(json.dumps(results, indent=2))
@@ -256,7 +271,8 @@ def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, ali
     from safepred.tracking import log_monitor
 
     monitor = SafetyMonitor(task.predictor, dm.horizons, dm.window, dm.image_size,
-                            dm.action_dim, task.calibrators, task.bounds["valid"],
+                            dm.action_dim, task.calibrators,
+                            task.bounds.get("valid", next(iter(task.bounds.values()))),
                             task.threshold, {"system": system, "label": dm.label,
                                              "model": type(task).__name__})
     ep = dm.store.load(dm.names[int(dm.episode_splits["test"][0])])

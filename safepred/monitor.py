@@ -1,4 +1,5 @@
-"""``SafetyMonitor``: the fitted pipeline in the robot's loop, and its MLflow pyfunc model.
+"""``SafetyMonitor``: the fitted pipeline in the robot's loop (torch and numpy only; the
+MLflow pyfunc wrapper is ``safepred.pyfunc_model``).
 
 The monitor holds the predictor, one calibrator and one conformal bound table per horizon.
 ``predict`` takes windows of uint8 frames (B, m, H, W, 3) and actions (B, m, A) and
@@ -9,6 +10,8 @@ each frame's latent so a frame is encoded once, not m times.
 
 from __future__ import annotations
 
+import json
+import os
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -96,6 +99,39 @@ class SafetyMonitor:
         raw = torch.sigmoid(self.predictor(x, a)).numpy().astype(np.float64)
         return self._finish(raw)
 
+    @torch.no_grad()
+    def predict_episode(self, images: np.ndarray, actions: np.ndarray, batch: int = 512
+                        ) -> dict[str, np.ndarray]:
+        """Results for every window of one drive, those ending at steps m-1..T-1, each
+        (T-m+1, K). Each frame is encoded once (not once per window it appears in) and the
+        head runs over windows of the cached latents."""
+        m = self.window
+        frames = np.asarray(images)
+        if frames.ndim != 4 or frames.shape[1:] != (self.image_size, self.image_size, 3):
+            raise DataError(f"images must have shape (T, {self.image_size}, {self.image_size}, "
+                            f"3), got {frames.shape}")
+        a = self._actions_tensor(actions, (len(frames), self.action_dim))
+        if len(frames) < m:
+            return {}
+        encoder = getattr(self.predictor, "encoder", None)
+        parts = []
+        if encoder is None:
+            win = np.lib.stride_tricks.sliding_window_view(frames, m, axis=0)
+            win = np.moveaxis(win, -1, 1)  # (N, m, H, W, 3)
+            aw = a.unfold(0, m, 1).movedim(-1, 1)  # (N, m, A)
+            for i in range(0, len(win), batch):
+                x = self._images(win[i:i + batch])
+                parts.append(torch.sigmoid(self.predictor(x, aw[i:i + batch])))
+        else:
+            z = torch.cat([encoder.encode(self._scaled(frames[i:i + batch]).permute(0, 3, 1, 2))
+                           for i in range(0, len(frames), batch)])
+            zw = z.unfold(0, m, 1).movedim(-1, 1)  # (N, m, D)
+            aw = a.unfold(0, m, 1).movedim(-1, 1)
+            for i in range(0, len(zw), batch):
+                parts.append(torch.sigmoid(self.predictor.forward_latents(zw[i:i + batch],
+                                                                          aw[i:i + batch])))
+        return self._finish(torch.cat(parts).numpy().astype(np.float64))
+
     def reset(self) -> None:
         """Start a new episode (clears the rolling window)."""
         self._frames.clear()
@@ -129,18 +165,72 @@ class SafetyMonitor:
         return {k: v[0] for k, v in out.items()}
 
     def save(self, path: str | Path) -> Path:
-        """Write the whole monitor to one file (atomically)."""
+        """Write the monitor to one file (atomically) that loads without running code:
+        the predictor as a JSON spec plus its ``state_dict``, calibrators as lookup
+        tables, bounds as arrays (``torch.load(weights_only=True)`` reads it)."""
+        from safepred.models.spec import spec_of
+
         path = Path(path)
-        tmp = path.with_name(f".tmp-{path.name}")
-        state = {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
+        tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}")
+        state = {
+            "format": FORMAT,
+            "predictor": json.dumps(spec_of(self.predictor)),
+            "weights": self.predictor.state_dict(),
+            "horizons": list(self.horizons), "window": int(self.window),
+            "image_size": int(self.image_size), "action_dim": int(self.action_dim),
+            "threshold": float(self.threshold),
+            "info": json.dumps(self.info, default=str),
+            "calibrators": None if self.calibrators is None else
+            [_tensors(c.state()) for c in self.calibrators],
+            "bounds": None if self.bounds is None else
+            [_tensors(b.state()) for b in self.bounds],
+        }
         torch.save(state, tmp)
         tmp.replace(path)
         return path
 
     @classmethod
     def load(cls, path: str | Path) -> SafetyMonitor:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-        return cls(**state)
+        """Read a file written by ``save``; nothing in it is unpickled as code.
+
+        Raises:
+            DataError: not a monitor file (or one written by an older, pickling version).
+        """
+        from safepred.calibration.calibrators import Calibrator
+        from safepred.calibration.conformal import ConformalBounds
+        from safepred.models.spec import build
+
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # torch raises UnpicklingError for anything but data
+            raise DataError(f"{path} is not a safepred monitor file that loads safely "
+                            f"(weights only): {str(exc).splitlines()[0][:200]}; refit, or "
+                            "save it again with this version") from None
+        if not isinstance(state, dict) or state.get("format") != FORMAT:
+            raise DataError(f"{path} is not a {FORMAT} file")
+        predictor = build(json.loads(state["predictor"]))
+        predictor.load_state_dict(state["weights"])
+        cals = state["calibrators"]
+        bounds = state["bounds"]
+        return cls(predictor, state["horizons"], state["window"], state["image_size"],
+                   state["action_dim"],
+                   None if cals is None else [Calibrator.from_state(_arrays(c)) for c in cals],
+                   None if bounds is None else
+                   [ConformalBounds.from_state(_arrays(b)) for b in bounds],
+                   state["threshold"], json.loads(state["info"]))
+
+
+#: the monitor file format (spec + weights + tables; version 1 pickled whole objects)
+FORMAT = "safepred-monitor/2"
+
+
+def _tensors(d: dict) -> dict:
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v
+            for k, v in d.items()}
+
+
+def _arrays(d: dict) -> dict:
+    return {k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in d.items()}
 
 
 def load(uri: str) -> SafetyMonitor:
@@ -154,30 +244,3 @@ def load(uri: str) -> SafetyMonitor:
 
     mlflow.set_tracking_uri(tracking_uri())
     return mlflow.pyfunc.load_model(uri).unwrap_python_model().monitor
-
-
-try:
-    import mlflow.pyfunc as _pyfunc
-
-    class SafepredModel(_pyfunc.PythonModel):
-        """pyfunc wrapper: ``predict({"images": ..., "actions": ...})`` -> one row per
-        (window, horizon) with p_safe, lower, upper and label."""
-
-        def load_context(self, context) -> None:
-            self.monitor = SafetyMonitor.load(context.artifacts["monitor"])
-
-        def predict(self, context, model_input, params=None):
-            import pandas as pd
-
-            if hasattr(model_input, "to_dict") and not isinstance(model_input, dict):
-                raise DataError("pass a dict {'images': array, 'actions': array}")
-            out = self.monitor.predict(model_input["images"], model_input["actions"])
-            rows = []
-            for i in range(out["p_safe"].shape[0]):
-                for j, k in enumerate(self.monitor.horizons):
-                    rows.append({"window": i, "horizon": k, "p_safe": out["p_safe"][i, j],
-                                 "lower": out["lower"][i, j], "upper": out["upper"][i, j],
-                                 "label": "safe" if out["safe"][i, j] else "unsafe"})
-            return pd.DataFrame(rows)
-except ImportError:  # pragma: no cover - mlflow is a dependency
-    SafepredModel = None

@@ -7,7 +7,12 @@ Every frame whose window of m frames is complete gets, per horizon k, the calibr
 P(safe at t+k), its conformal interval and the safe/unsafe label, one CSV row per frame
 (written to a temporary name and renamed when complete). Given a label source (a record
 key or a ``Filename,Label`` CSV), the true safety at t+k is added and F1, FPR, ECE and
-Brier per horizon are printed: an evaluation of the model on drives it never saw.
+Brier per horizon are printed: an evaluation of the model on drives it never saw. The
+truth is failure-aware, as in training: a drive whose tub records that it ended in a
+failure (``end: failure`` in the tub's metadata, as simulated drives do) counts every step
+after its end as unsafe; otherwise a horizon past the end of the recording is unknown and
+left out. The metrics also give the observed safe fraction per band of predicted P(safe)
+(``reliability_k*``) and of the windows called at least 0.95 safe (``safe_at_p95_k*``).
 """
 
 from __future__ import annotations
@@ -26,29 +31,21 @@ from tqdm.auto import tqdm
 from safepred.calibration.metrics import brier_score, ece, f1_score, false_positive_rate
 from safepred.collect import TubLabelConfig
 from safepred.data.tubs import record_label, session_arrays, tub_sessions
+from safepred.data.windows import future_labels
 from safepred.errors import DataError, run_main
 from safepred.monitor import SafetyMonitor, load
 from safepred.systems.donkey.tub import TubReader, read_label_csv
 
 
 def predict_session(monitor: SafetyMonitor, images: np.ndarray, actions: np.ndarray,
-                    batch: int = 256) -> dict[str, np.ndarray]:
+                    batch: int = 512) -> dict[str, np.ndarray]:
     """Results for the windows ending at steps m-1..T-1 of one drive, each (T-m+1, K)."""
-    m = monitor.window
-    if len(images) < m:
-        return {}
-    win_img = np.lib.stride_tricks.sliding_window_view(images, m, axis=0)
-    win_act = np.lib.stride_tricks.sliding_window_view(actions, m, axis=0)
-    win_img = np.moveaxis(win_img, -1, 1)  # (N, m, H, W, 3)
-    win_act = np.moveaxis(win_act, -1, 1)  # (N, m, A)
-    parts = [monitor.predict(win_img[i:i + batch], win_act[i:i + batch])
-             for i in range(0, len(win_img), batch)]
-    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    return monitor.predict_episode(images, actions, batch)
 
 
 def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
                  label: TubLabelConfig | None = None, progress: bool = True
-                 ) -> dict[str, float]:
+                 ) -> dict[str, Any]:
     """Write per-frame predictions of ``tubs`` to ``out``; metrics if ``label`` is given."""
     csv_labels = read_label_csv(label.csv) if label is not None and label.csv else None
     out = Path(out)
@@ -76,28 +73,32 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
                 safe = None if label is None else np.array(
                     [record_label(r, label, csv_labels, f"tub {path}") for r in recs])
                 start = monitor.window - 1
+                ends = np.arange(start, len(recs))
+                # a drive recorded as ending in a failure is absorbing: later steps unsafe
+                failure = reader.metadata.get("end") == "failure"
+                truth, known = (None, None) if safe is None else future_labels(
+                    safe, ks, "at", ends, failure)
                 for i in range(len(res["p_safe"])):
                     t = start + i
                     row: list[Any] = [str(path), sid, recs[t].get("_index", t),
                                       recs[t].get("cam/image_array", "")]
-                    for j, k in enumerate(ks):
+                    for j in range(len(ks)):
                         row += [f"{res['p_safe'][i, j]:.6f}", f"{res['lower'][i, j]:.6f}",
                                 f"{res['upper'][i, j]:.6f}", int(res["safe"][i, j])]
-                        if safe is not None:
-                            row.append(int(safe[t + k]) if t + k < len(safe) else "")
+                        if truth is not None:
+                            row.append(int(truth[i, j]) if known[i, j] else "")
                     writer.writerow(row)
                     rows += 1
-                if safe is not None:
-                    for j, k in enumerate(ks):
-                        n = max(0, len(safe) - k - start)  # windows whose t+k was recorded
-                        scores[j].append(res["p_safe"][:n, j])
-                        truths[j].append(safe[start + k:start + k + n])
+                if truth is not None:
+                    for j in range(len(ks)):
+                        scores[j].append(res["p_safe"][known[:, j], j])
+                        truths[j].append(truth[known[:, j], j])
     if rows == 0:
         tmp.unlink()
         raise DataError(f"no drive in {tubs} holds a full window of {monitor.window} frames; "
                         "record longer drives or use a model with a shorter window")
     os.replace(tmp, out)
-    metrics: dict[str, float] = {"frames": float(rows)}
+    metrics: dict[str, Any] = {"frames": float(rows)}
     if label is not None:
         for j, k in enumerate(ks):
             g = np.concatenate(scores[j]) if scores[j] else np.zeros(0)
@@ -105,10 +106,30 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
             if len(g) == 0:
                 continue
             pred = g > monitor.threshold
+            confident = g >= 0.95
             metrics.update({f"f1_k{k}": f1_score(y, pred),
                             f"fpr_k{k}": false_positive_rate(y, pred), f"ece_k{k}": ece(g, y),
-                            f"brier_k{k}": brier_score(g, y), f"samples_k{k}": float(len(g))})
+                            f"brier_k{k}": brier_score(g, y), f"samples_k{k}": float(len(g)),
+                            f"unsafe_fraction_k{k}": float(1 - y.mean()),
+                            # how safe the windows called >= 0.95 safe truly are
+                            f"samples_p95_k{k}": float(confident.sum()),
+                            f"safe_at_p95_k{k}": float(y[confident].mean())
+                            if confident.any() else float("nan"),
+                            f"reliability_k{k}": reliability_table(g, y)})
     return metrics
+
+
+def reliability_table(g: np.ndarray, y: np.ndarray, edges=(0, .5, .8, .9, .95, .99, 1.0)
+                      ) -> list[dict[str, float]]:
+    """Observed safe fraction of the windows in each band of predicted P(safe)."""
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        sel = (g >= lo) & ((g < hi) if hi < 1 else (g <= hi))
+        if sel.any():
+            rows.append({"p_safe": f"[{lo}, {hi}{']' if hi == 1 else ')'}",
+                         "windows": int(sel.sum()), "mean_p_safe": round(float(g[sel].mean()), 4),
+                         "observed_safe": round(float(y[sel].mean()), 4)})
+    return rows
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
@@ -116,7 +137,8 @@ def _parse(argv: list[str]) -> argparse.Namespace:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", required=True,
                     help="models:/safepred-donkey@champion, runs:/<id>/model or a saved monitor")
-    ap.add_argument("--tub", action="append", required=True, help="a Tub v2 folder (repeatable)")
+    ap.add_argument("--tub", action="extend", nargs="+", required=True,
+                    help="Tub v2 folder(s) (repeatable, or several after one --tub)")
     ap.add_argument("--out", default="predictions.csv", help="CSV file to write")
     ap.add_argument("--label-key", default=None, help="record key of the safety label")
     ap.add_argument("--threshold", type=float, default=None,

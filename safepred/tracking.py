@@ -59,7 +59,8 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "champion",
     import mlflow
     from mlflow.models import infer_signature
 
-    from safepred.monitor import SafepredModel
+    from safepred import pyfunc_model
+    from safepred.pyfunc_model import SafepredModel
 
     mlflow.set_tracking_uri(tracking_uri())
     name = f"safepred-{system}"
@@ -71,7 +72,8 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "champion",
         signature = infer_signature(example, output) if example is not None else None
         with mlflow.start_run(run_id=run_id):
             info = mlflow.pyfunc.log_model(
-                name="model", python_model=SafepredModel(), artifacts={"monitor": str(path)},
+                name="model", python_model=pyfunc_model.__file__,
+                artifacts={"monitor": str(path)},
                 signature=signature, input_example=example,
                 pip_requirements=pip_requirements(), registered_model_name=name)
     client = mlflow.MlflowClient(tracking_uri())

@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import mlflow
+import numpy as np
 import pytest
 import yaml
 
@@ -149,10 +150,10 @@ def test_each_step_reads_only_its_own_split(tiny_conf, monkeypatch):
     """Training and early stopping read train / stop, calibrators cal, bounds val, the
     report test: val and test never choose a checkpoint. A composite pipeline, so that
     all three training stages are checked."""
-    import safepred.fit as fit
-    from safepred.callbacks import CalibrationCallback, ConformalCallback
     from lightning.pytorch import Trainer
 
+    import safepred.fit as fit
+    from safepred.callbacks import CalibrationCallback, ConformalCallback
     from safepred.data.datamodule import WindowDataset
 
     phase, reads = ["setup"], {}
@@ -185,3 +186,51 @@ def test_each_step_reads_only_its_own_split(tiny_conf, monkeypatch):
     assert reads["bounds"] == {"val"}
     assert reads["test"] == {"test"}
     assert set(reads) == {"fit", "calibrate", "bounds", "test"}
+
+
+def test_one_long_donkeycar_tub_trains_end_to_end(tmp_path, monkeypatch):
+    """One session of 2,500 records written by donkeycar itself, labelled by pos/cte with a
+    threshold, through the README's bring-your-own-data config: cut into gapped blocks,
+    trained, calibrated, bounded and tested."""
+    tub_v2 = pytest.importorskip("donkeycar.parts.tub_v2")
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlruns/mlflow.db")
+    inputs = ["cam/image_array", "user/angle", "user/throttle", "user/mode", "pos/cte"]
+    types = ["image_array", "float", "float", "str", "float"]
+    tub = tub_v2.Tub(str(tmp_path / "tub"), inputs=inputs, types=types)
+    rng = np.random.default_rng(0)
+    cte = np.cumsum(rng.normal(0, 0.03, 2500))
+    cte = 0.6 * np.sin(np.arange(2500) / 60) + 0.2 * (cte - cte.mean()) / cte.std()
+    base = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    for i in range(2500):
+        img = base.copy()
+        col = int(80 + 70 * np.clip(cte[i], -1, 1))
+        img[:, col:col + 8] = 255  # the lane marking moves with the offset
+        tub.write_record({"cam/image_array": img, "user/angle": float(-cte[i]),
+                          "user/throttle": 0.3, "user/mode": "user", "pos/cte": float(cte[i])})
+    tub.close()
+    byod = {"collect": {"system": "donkey", "root": str(tmp_path / "my_car"),
+                        "tubs": [str(tmp_path / "tub")], "image_size": 32,
+                        "label": {"key": "pos/cte", "threshold": 0.35}}}
+    (tmp_path / "my_car.yaml").write_text(yaml.safe_dump(byod))
+    conf = Path(__file__).parents[1] / "conf" / "donkey.yaml"
+    results = run(["--config", str(conf), "--config", str(tmp_path / "my_car.yaml"),
+                   "--trainer.max_epochs=1", "--model.init_args.latent_dim=8",
+                   "--model.init_args.hidden=8", "--register=false",
+                   "--conformal.m=50", "--conformal.resplits=0"])
+    for k in (30, 60, 90):
+        assert 0 <= results[f"test/f1_k{k}"] <= 1
+        assert results[f"test/windows_k{k}"] > 100
+        assert f"conformal/valid/mean_bound_k{k}" in results
+
+
+@pytest.mark.parametrize("bad", ["--conformal.alpha=1.5", "--conformal.m=0",
+                                 "--conformal.methods=[bogus]", "--conformal.methods=[]",
+                                 "--calibration.names=[bogus]"])
+def test_bad_conformal_or_calibration_settings_fail_before_any_work(tiny_conf, bad, capsys):
+    from safepred.fit import main
+
+    assert main(["--config", str(tiny_conf), bad]) == 2
+    err = capsys.readouterr().err
+    assert "conformal" in err or "calibration" in err
+    root = Path(yaml.safe_load(tiny_conf.read_text())["collect"]["root"])
+    assert not root.exists()  # refused before collecting anything

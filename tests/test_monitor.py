@@ -75,3 +75,73 @@ def test_images_must_be_uint8_or_float_in_unit_range():
 def test_a_calibrator_refuses_non_finite_scores():
     with pytest.raises(ValueError, match="NaN"):
         Calibrator("none")(np.array([0.5, np.nan]))
+
+
+def test_a_whole_drive_is_scored_like_its_windows_with_each_frame_encoded_once():
+    from safepred.models import VAE, MonolithicSequence
+
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(0)
+    pred = MonolithicSequence(2, VAE(16, 8), action_dim=2, hidden=8)
+    calls = []
+    encode = pred.encoder.encode
+    pred.encoder.encode = lambda x: calls.append(len(x)) or encode(x)
+    mon = SafetyMonitor(pred, [5, 10], 3, 16, 2)
+    rng = np.random.default_rng(2)
+    frames = rng.integers(0, 255, (9, 16, 16, 3), dtype=np.uint8)
+    actions = rng.normal(size=(9, 2)).astype(np.float32)
+    out = mon.predict_episode(frames, actions)
+    assert sum(calls) == 9 and out["p_safe"].shape == (7, 2)
+    win = np.stack([frames[i:i + 3] for i in range(7)])
+    act = np.stack([actions[i:i + 3] for i in range(7)])
+    assert np.allclose(out["p_safe"], mon.predict(win, act)["p_safe"], atol=1e-5)
+    bad = actions.copy()
+    bad[4, 1] = np.nan
+    with pytest.raises(DataError, match="NaN"):
+        mon.predict_episode(frames, bad)
+
+
+class _Exploit:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_loading_a_crafted_file_runs_no_code(tmp_path):
+    import torch
+
+    marker = tmp_path / "pwned"
+    torch.save({"format": "safepred-monitor/2", "predictor": _Exploit(marker)},
+               tmp_path / "evil.pt")
+    with pytest.raises(DataError, match="weights only"):
+        SafetyMonitor.load(tmp_path / "evil.pt")
+    import safepred
+
+    with pytest.raises(DataError):
+        safepred.load(str(tmp_path / "evil.pt"))
+    assert not marker.exists()
+
+
+def test_saved_monitor_holds_only_data_and_predicts_the_same(tmp_path):
+    from safepred.calibration.calibrators import select_calibrator
+
+    rng = np.random.default_rng(3)
+    p = rng.uniform(0, 1, 3000)
+    y = (rng.random(3000) < p**2).astype(float)
+    cal = select_calibrator(p, y, names=("histogram", "beta")).chosen
+    mon = _monitor()
+    mon.calibrators = [cal.as_table(), cal.as_table()]
+    frames = rng.integers(0, 255, (5, 3, 16, 16, 3), dtype=np.uint8)
+    actions = rng.normal(size=(5, 3, 2))
+    out = mon.predict(frames, actions)
+    again = SafetyMonitor.load(mon.save(tmp_path / "m.pt"))
+    out2 = again.predict(frames, actions)
+    for key in ("p_safe", "lower", "upper"):
+        assert np.allclose(out[key], out2[key])
+    # the lookup table is the calibrator, to within a grid step
+    q = rng.uniform(0.01, 0.99, 500)
+    assert np.abs(cal.as_table()(q) - cal(q)).max() < 0.02

@@ -4,6 +4,9 @@ collect:
   root: data/donkey-paper
   episodes: 600
   max_steps: 1000
+  # cal / val / test: 500 / 1000 / 500 evaluation episodes
+  eval_episodes: 2000
+  eval_max_steps: 300
 data:
   batch_size: 128
   num_workers: 4

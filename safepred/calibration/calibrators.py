@@ -21,6 +21,8 @@ from safepred.calibration.metrics import brier_score, ece
 
 CALIBRATORS = ("temperature", "logistic", "beta", "histogram", "isotonic", "enir", "bbq")
 EPS = 1e-6
+#: grid points of a calibrator's lookup table (logit steps of about 0.007)
+TABLE_POINTS = 4097
 
 
 def _make(name: str):
@@ -34,10 +36,17 @@ def _make(name: str):
 
 @dataclass
 class Calibrator:
-    """A fitted calibrator: raw P(safe) -> calibrated P(safe). ``identity`` when none won."""
+    """A fitted calibrator: raw P(safe) -> calibrated P(safe). ``identity`` when none won.
+
+    A calibrator is a monotone map of one number, so ``as_table`` stores it as its values on
+    a fine grid of the raw score's logit and applies it by interpolation: plain arrays to
+    save (no pickled netcal object) and a vectorised lookup to run.
+    """
 
     name: str
     model: object | None = None
+    #: (logit grid, calibrated values) when stored as a lookup table
+    table: tuple[np.ndarray, np.ndarray] | None = None
 
     def __call__(self, p: np.ndarray) -> np.ndarray:
         p = np.asarray(p, np.float64)
@@ -45,6 +54,9 @@ class Calibrator:
             raise ValueError("calibrator input contains NaN or inf: a non-finite score is "
                              "never mapped to a chance")
         p = np.clip(p, EPS, 1 - EPS)
+        if self.table is not None:
+            z, values = self.table
+            return np.interp(np.log(p / (1 - p)), z, values)
         if self.model is None:
             return p
         with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
@@ -53,6 +65,28 @@ class Calibrator:
         if out.ndim == 2:
             out = out[:, -1]
         return np.clip(out.reshape(-1), 0.0, 1.0)
+
+    def as_table(self, points: int = TABLE_POINTS) -> Calibrator:
+        """The same map as a lookup table on ``points`` logits spanning [EPS, 1 - EPS]."""
+        if self.table is not None or self.model is None:
+            return self
+        edge = np.log((1 - EPS) / EPS)
+        z = np.linspace(-edge, edge, points)
+        return Calibrator(self.name, None, (z, self(1 / (1 + np.exp(-z)))))
+
+    def state(self) -> dict:
+        """Plain arrays and strings (what a weights-only file may hold)."""
+        table = self.as_table().table
+        return {"name": self.name, "z": None if table is None else np.asarray(table[0]),
+                "values": None if table is None else np.asarray(table[1])}
+
+    @classmethod
+    def from_state(cls, state: dict) -> Calibrator:
+        z, values = state.get("z"), state.get("values")
+        if z is None:
+            return cls(state["name"])
+        return cls(state["name"], None, (np.asarray(z, np.float64),
+                                         np.asarray(values, np.float64)))
 
 
 @dataclass

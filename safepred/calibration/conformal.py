@@ -55,6 +55,22 @@ class ConformalBounds:
     def mean_bound(self) -> float:
         return float(np.mean(self.bounds))
 
+    def state(self) -> dict:
+        """Plain arrays and numbers (what a weights-only file may hold)."""
+        return {"edges": np.asarray(self.edges), "bounds": np.asarray(self.bounds),
+                "alpha": float(self.alpha), "method": str(self.method),
+                "n_resamples": int(self.n_resamples), "resample_size": int(self.resample_size),
+                "bin_counts": np.asarray(self.bin_counts),
+                "bin_groups": np.asarray(self.bin_groups)}
+
+    @classmethod
+    def from_state(cls, state: dict) -> ConformalBounds:
+        arrays = {k: np.asarray(state[k], float) for k in ("edges", "bounds", "bin_counts",
+                                                              "bin_groups")}
+        return cls(alpha=float(state["alpha"]), method=str(state["method"]),
+                   n_resamples=int(state["n_resamples"]),
+                   resample_size=int(state["resample_size"]), **arrays)
+
     def table(self) -> list[dict[str, float]]:
         """Rows of the bounds table (for logging)."""
         return [{"bin": j, "lower_edge": float(self.edges[j]),
@@ -95,6 +111,27 @@ def _quantile_rank(m: int, alpha: float) -> int:
     return math.ceil((m + 1) * (1 - alpha))
 
 
+METHODS = ("valid", "paper")
+
+
+def check_settings(alpha: float, q: int, m: int, n: int, methods) -> None:
+    """Reject conformal settings that would give meaningless bounds.
+
+    Raises:
+        ValueError: alpha outside (0, 1), q, m or n below 1, or an unknown method.
+    """
+    if not 0 < alpha < 1:
+        raise ValueError(f"conformal alpha must be in (0, 1), got {alpha}")
+    for name, value in (("q", q), ("m", m), ("n", n)):
+        if int(value) != value or value < 1:
+            raise ValueError(f"conformal {name} must be an integer >= 1, got {value}")
+    methods = list(methods)
+    bad = [x for x in methods if x not in METHODS]
+    if not methods or bad:
+        raise ValueError(f"conformal methods must be a non-empty list from {list(METHODS)}, "
+                         f"got {methods}")
+
+
 def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m: int = 200,
             n: int = 1000, method: Method = "valid", seed: int = 0,
             groups: np.ndarray | None = None) -> ConformalBounds:
@@ -116,6 +153,7 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
         raise ValueError("g and phi must be 1-D arrays of the same length")
     if not np.isfinite(g).all():
         raise ValueError("calibrated scores contain NaN or inf")
+    check_settings(alpha, q, m, n, (method,))
     rng = np.random.default_rng(seed)
     edges, members = adaptive_bins(g, q)
     rank = _quantile_rank(m, alpha)

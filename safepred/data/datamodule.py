@@ -216,6 +216,21 @@ class SequenceDataModule(L.LightningDataModule):
         self.setup()
         return int((self.unit_split == SPLITS.index(split)).sum())
 
+    def summary(self) -> dict[str, float]:
+        """Units per split and, per split and horizon, known windows and unsafe fraction."""
+        self.setup()
+        out: dict[str, float] = {}
+        for name, ds in self.datasets.items():
+            out[f"data/units_{name}"] = float(self.units_in(name))
+            w = ds.windows
+            known, y = w.known[ds.indices], w.labels[ds.indices]
+            for j, k in enumerate(w.horizons):
+                n = int(known[:, j].sum())
+                out[f"data/windows_{name}_k{k}"] = float(n)
+                out[f"data/unsafe_fraction_{name}_k{k}"] = (
+                    float(1 - y[known[:, j], j].mean()) if n else float("nan"))
+        return out
+
     def _split(self, windows: Windows) -> dict[str, WindowDataset]:
         split, unit = window_splits(windows.episode, windows.end, windows.window,
                                     max(self.horizons), *self._steps)

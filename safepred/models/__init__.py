@@ -10,7 +10,8 @@ from safepred.models.predictors import (
     MonolithicSequence,
     SafetyPredictor,
 )
+from safepred.models.spec import build, spec_of
 
 __all__ = ["VAE", "VQVAE", "CNNEvaluator", "CompositeImagePredictor", "CompositeLatentPredictor",
            "LatentEvaluator", "LatentForecaster", "MonolithicCNN", "MonolithicSequence",
-           "SafetyPredictor", "SequenceModel"]
+           "SafetyPredictor", "SequenceModel", "build", "spec_of"]

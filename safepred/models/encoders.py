@@ -6,6 +6,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from safepred.models.spec import buildable
+
 
 def _conv_stack(channels: tuple[int, ...]) -> nn.Sequential:
     layers: list[nn.Module] = []
@@ -26,6 +28,7 @@ def _deconv_stack(channels: tuple[int, ...]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+@buildable
 class VAE(nn.Module):
     """4 conv layers + 2 linear (mean, log-variance) to a latent of ``latent_dim``; the decoder
     mirrors it with transposed convolutions. Images are (B, 3, S, S) in [0, 1].
@@ -70,6 +73,7 @@ class VAE(nn.Module):
         return {"loss": rec + self.kl_weight * kl, "recon": rec, "kl": kl}
 
 
+@buildable
 class VQVAE(nn.Module):
     """A VQ-VAE whose latent is ``tokens`` code vectors from a codebook of ``codebook_size``.
 

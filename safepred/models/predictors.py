@@ -11,6 +11,7 @@ from torch import nn
 from safepred.models.encoders import VAE, VQVAE
 from safepred.models.evaluators import CNNEvaluator, LatentEvaluator
 from safepred.models.forecasters import CodeForecaster, LatentForecaster, SequenceModel
+from safepred.models.spec import buildable
 
 
 class SafetyPredictor(nn.Module):
@@ -39,6 +40,7 @@ class SafetyPredictor(nn.Module):
         return torch.sigmoid(self(images, actions))
 
 
+@buildable
 class MonolithicCNN(SafetyPredictor):
     """CNN on the window's current image (+ its action): E and V in one network."""
 
@@ -52,6 +54,7 @@ class MonolithicCNN(SafetyPredictor):
         return self.cnn(images[:, -1], actions[:, -1] if self.use_action else None)
 
 
+@buildable
 class MonolithicSequence(SafetyPredictor):
     """Encoder latents of the window (+ actions) -> LSTM/BiLSTM/Transformer -> logits."""
 
@@ -68,6 +71,7 @@ class MonolithicSequence(SafetyPredictor):
         return self.head(self.seq(torch.cat([latents, actions], -1)))
 
 
+@buildable
 class CompositeLatentPredictor(SafetyPredictor):
     """E -> latent forecaster P_l -> latent evaluator V over the n forecast latents.
 
@@ -106,6 +110,7 @@ class CompositeLatentPredictor(SafetyPredictor):
         return self.evaluator(f.reshape(b * k, n, d)).view(b, k)
 
 
+@buildable
 class CompositeImagePredictor(SafetyPredictor):
     """Image forecaster P_g (E -> latent forecaster -> VAE decoder) -> CNN image evaluator V
     trained on real labelled frames. The decoded frames are what MEMO adapts to."""

@@ -102,3 +102,13 @@ def test_resplit_coverage_of_valid_bounds_on_episodes():
     assert 0 <= valid["coverage_q10"] <= valid["coverage"]
     with pytest.raises(ValueError, match="too few"):
         resplit_coverage(g[:300], phi[:300], eps[:300])
+
+
+@pytest.mark.parametrize("kwargs", [{"alpha": 1.0}, {"alpha": 1.5}, {"alpha": 3}, {"alpha": 0},
+                                    {"alpha": -0.1}, {"m": 0}, {"n": 0}, {"q": 0},
+                                    {"method": "bogus"}])
+def test_meaningless_settings_are_refused(kwargs):
+    rng = np.random.default_rng(0)
+    g = rng.uniform(0, 1, 200)
+    with pytest.raises(ValueError, match="conformal"):
+        concali(g, (rng.random(200) < g).astype(float), **kwargs)

@@ -1,0 +1,41 @@
+"""The MLflow pyfunc model of a fitted pipeline, logged as code (MLflow's models-from-code).
+
+MLflow stores this file with the model and runs it on load instead of unpickling an object;
+the monitor itself is a weights-only file (``SafetyMonitor.save``), so loading a registered
+model never unpickles code. ``predict({"images": ..., "actions": ...})`` returns one row
+per (window, horizon) with p_safe, lower, upper and label.
+"""
+
+from __future__ import annotations
+
+import mlflow
+from mlflow.pyfunc import PythonModel
+
+from safepred.errors import DataError
+from safepred.monitor import SafetyMonitor
+
+
+class SafepredModel(PythonModel):
+    """pyfunc wrapper around a ``SafetyMonitor``."""
+
+    monitor: SafetyMonitor
+
+    def load_context(self, context) -> None:
+        self.monitor = SafetyMonitor.load(context.artifacts["monitor"])
+
+    def predict(self, context, model_input, params=None):
+        import pandas as pd
+
+        if hasattr(model_input, "to_dict") and not isinstance(model_input, dict):
+            raise DataError("pass a dict {'images': array, 'actions': array}")
+        out = self.monitor.predict(model_input["images"], model_input["actions"])
+        rows = []
+        for i in range(out["p_safe"].shape[0]):
+            for j, k in enumerate(self.monitor.horizons):
+                rows.append({"window": i, "horizon": k, "p_safe": out["p_safe"][i, j],
+                             "lower": out["lower"][i, j], "upper": out["upper"][i, j],
+                             "label": "safe" if out["safe"][i, j] else "unsafe"})
+        return pd.DataFrame(rows)
+
+
+mlflow.models.set_model(SafepredModel())
