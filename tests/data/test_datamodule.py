@@ -89,7 +89,8 @@ def test_one_long_recording_is_split_in_gapped_blocks(tmp_path):
         ds = dm.datasets[split]
         lo = ds.windows.end[ds.indices] - window + 1
         hi = np.minimum(ds.windows.end[ds.indices] + max(horizons), n - 1)
-        steps = np.unique(np.concatenate([np.arange(a, b + 1) for a, b in zip(lo, hi, strict=True)]))
+        spans = [np.arange(a, b + 1) for a, b in zip(lo, hi, strict=True)]
+        steps = np.unique(np.concatenate(spans))
         assert (owner[steps] == -1).all(), f"{split} shares a step with another split"
         owner[steps] = i
         reach[split] = steps
