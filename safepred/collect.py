@@ -122,7 +122,7 @@ class CollectConfig:
     def provenance(self) -> dict[str, Any]:
         """The settings that determine the data (not how fast it is collected)."""
         d = to_dict(self)
-        for k in ("num_envs", "episodes", "eval_episodes", "progress"):
+        for k in ("num_envs", "episodes", "eval_episodes", "progress", "root"):
             d.pop(k)
         return d
 

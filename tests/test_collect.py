@@ -112,3 +112,16 @@ def test_episodes_record_how_they_ended_and_eval_episodes_their_role(tmp_path):
         elif m["role"] == "eval":
             assert m["end"] == "time_limit" and len(ep) == 12
     assert any(m["end"] == "failure" for m in metas[:3])
+
+
+def test_a_moved_data_root_is_recognised_by_content(tmp_path):
+    cfg = tiny_config(tmp_path / "a", "cartpole", controllers=[{"kind": "random"}])
+    first = collect(cfg)
+    images = first.load(1).images.copy()
+    (tmp_path / "a").rename(tmp_path / "b")
+    moved = collect(tiny_config(tmp_path / "b", "cartpole", controllers=[{"kind": "random"}]))
+    assert len(moved) == 3 and np.array_equal(moved.load(1).images, images)
+    with pytest.raises(DataError) as exc:
+        collect(tiny_config(tmp_path / "b", "cartpole", controllers=[{"kind": "random"}],
+                            seed=4))
+    assert "delete" not in str(exc.value) and "['seed']" in str(exc.value)

@@ -85,16 +85,17 @@ class EpisodeStore:
         root = Path(root)
         if (root / "manifest.json").exists():
             store = cls.open(root)
-            old, new = store.manifest.get("config"), manifest.get("config")
+            # where the data lie is not what they are: a moved root is the same data
+            old = {k: v for k, v in (store.manifest.get("config") or {}).items() if k != "root"}
+            new = {k: v for k, v in (manifest.get("config") or {}).items() if k != "root"}
             if json.dumps(old, sort_keys=True, default=str) != json.dumps(
                 new, sort_keys=True, default=str
             ):
-                diff = sorted(
-                    k for k in set(old or {}) | set(new or {}) if (old or {}).get(k) != new.get(k)
-                )
+                diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
                 raise DataError(
                     f"{root} already holds episodes collected with a different config "
-                    f"(differs in {diff}); use another data root or delete {root} to start over"
+                    f"(differs in {diff}); give the new config its own data root "
+                    "(collect.root), and the episodes already there stay as they are"
                 )
             return store
         (root / "episodes").mkdir(parents=True, exist_ok=True)

@@ -197,6 +197,11 @@ class TubReader:
             raise DataError(f"{mpath} has a corrupt line: {exc}") from exc
         self.input_types = dict(zip(self.inputs, self.types, strict=False))
         self.catalog_paths: list[str] = list(cat["paths"])
+        root = self.path.resolve()
+        for name in self.catalog_paths:
+            if not (root / name).resolve().is_relative_to(root) or Path(name).is_absolute():
+                raise DataError(f"{mpath} lists catalog {name!r} outside the tub folder; a "
+                                "tub's catalogs must lie inside it")
         self.current_index: int = int(cat["current_index"])
         self.max_len: int = int(cat.get("max_len", 1000))
         self.deleted_indexes: set[int] = set(cat.get("deleted_indexes", []))
@@ -232,8 +237,14 @@ class TubReader:
         return [k for k, t in self.input_types.items() if t in IMAGE_TYPES]
 
     def load_image(self, record: dict[str, Any], key: str = "cam/image_array") -> np.ndarray:
-        """The image of ``record[key]`` as an array."""
-        ipath = self.path / "images" / record[key]
+        """The image of ``record[key]`` as an array (only from the tub's ``images/``)."""
+        images = (self.path / "images").resolve()
+        name = str(record[key])
+        ipath = (images / name).resolve()
+        if Path(name).is_absolute() or not ipath.is_relative_to(images):
+            raise DataError(f"tub {self.path}: record {record.get('_index')} names image "
+                            f"{name!r} outside {images}; a tub's images must lie in its images/ "
+                            "folder")
         try:
             with Image.open(ipath) as im:
                 return np.asarray(im.convert("RGB") if im.mode != "I;16" else im)

@@ -120,3 +120,28 @@ def test_decode_with_key_threshold_csv_and_cache(tmp_path):
     with pytest.raises(DataError, match="no key 'safety/safe'"):
         decode_tubs([str(tub)], tmp_path / "out", 32,
                     TubLabelConfig(key="safety/safe", threshold=None), progress=False)
+
+
+@pytest.mark.parametrize("escape", ["../outside.jpg", "ABSOLUTE"])
+def test_tub_files_are_confined_to_their_folder(tmp_path, escape):
+    tub = _write(tmp_path / "tub", n=3, max_len=10)
+    outside = tmp_path / "outside.jpg"
+    (tub / "images" / "0_cam_image_array_.jpg").rename(outside)  # a real image, elsewhere
+    name = str(outside) if escape == "ABSOLUTE" else escape
+    cat = tub / "catalog_0.catalog"
+    lines = cat.read_text().splitlines()
+    rec = json.loads(lines[0])
+    rec["cam/image_array"] = name
+    lines[0] = json.dumps(rec, sort_keys=True)
+    cat.write_text("\n".join(lines) + "\n")
+    reader = TubReader(tub)
+    with pytest.raises(DataError, match="outside"):
+        reader.load_image(next(iter(reader)))
+    # catalogs too
+    manifest = (tub / "manifest.json").read_text().splitlines()
+    c = json.loads(manifest[4])
+    c["paths"] = [str(tmp_path / "x.catalog") if escape == "ABSOLUTE" else "../x.catalog"]
+    manifest[4] = json.dumps(c)
+    (tub / "manifest.json").write_text("\n".join(manifest) + "\n")
+    with pytest.raises(DataError, match="outside the tub folder"):
+        TubReader(tub)
