@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -18,6 +19,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from filelock import FileLock, Timeout
 from tqdm.auto import tqdm
 
 from safepred.config import (
@@ -175,7 +177,7 @@ def prepare_controllers(cfg: CollectConfig) -> None:
                       d.frames, d.policy_size, d.beta, d.expert_noise, seed=d.seed,
                       progress=cfg.progress)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}")
     learner.save(tmp)
     tmp.replace(path)
     system.close()
@@ -304,9 +306,26 @@ def store_path(cfg: CollectConfig) -> Path:
 
 
 def collect(cfg: CollectConfig) -> EpisodeStore:
-    """Collect (or resume) the configured episodes and return the store for training."""
+    """Collect (or resume) the configured episodes and return the store for training.
+
+    Two runs on one data root take turns (a file lock): the second waits and then finds
+    the episodes the first one wrote, so it collects only what is still missing.
+    """
     root = Path(cfg.root)
     root.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(str(root / ".collect.lock"))
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        print(f"[safepred] another run is collecting into {root}; waiting for it", flush=True)
+        lock.acquire()
+    try:
+        return _collect(cfg, root)
+    finally:
+        lock.release()
+
+
+def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
     if cfg.system == "donkey" and cfg.tubs:
         from safepred.data.tubs import decode_tubs
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -306,7 +307,7 @@ def _fit_stage(cli: SafepredCLI, task: SafetyTask, logger, loaders, ckpt: Path,
             task.load_state_dict(state["state_dict"])
         if trainer.is_global_zero:
             ckpt.parent.mkdir(parents=True, exist_ok=True)
-            tmp_ckpt = ckpt.with_suffix(".tmp")
+            tmp_ckpt = ckpt.with_name(f".tmp-{ckpt.name}-{os.getpid()}")
             torch.save(task.stage_module(task.stage).state_dict(), tmp_ckpt)
             tmp_ckpt.replace(ckpt)
 

@@ -49,7 +49,7 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
     """Write per-frame predictions of ``tubs`` to ``out``; metrics if ``label`` is given."""
     csv_labels = read_label_csv(label.csv) if label is not None and label.csv else None
     out = Path(out)
-    tmp = out.with_name(f".{out.name}.tmp")
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     ks = monitor.horizons
     header = ["tub", "session", "index", "image"]
     for k in ks:

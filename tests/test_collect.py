@@ -125,3 +125,26 @@ def test_a_moved_data_root_is_recognised_by_content(tmp_path):
         collect(tiny_config(tmp_path / "b", "cartpole", controllers=[{"kind": "random"}],
                             seed=4))
     assert "delete" not in str(exc.value) and "['seed']" in str(exc.value)
+
+
+def test_two_runs_collecting_one_root_at_once_both_succeed(tmp_path):
+    """Tubs, decoding and the distilled policy included (donkey): the second run waits for
+    the first and reuses what it wrote; nothing half-written reads as complete."""
+    import subprocess
+    import sys
+
+    cfg = {"collect": {"system": "donkey", "root": str(tmp_path / "d"), "episodes": 4,
+                       "max_steps": 20, "image_size": 32, "progress": False,
+                       "distill": {"iterations": 1, "episodes_per_iteration": 1,
+                                   "max_steps": 20, "epochs": 1}}}
+    conf = tmp_path / "c.yaml"
+    conf.write_text(json.dumps(cfg))
+    cmd = [sys.executable, "-m", "safepred.collect", "--config", str(conf)]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+    assert all(json.loads(o[0][o[0].index("{"):])["episodes"] == 4 for o in outs)
+    (store_dir,) = [p for p in (tmp_path / "d").glob("store-*") if p.is_dir()]
+    assert (store_dir / "DONE").is_file() and (store_dir / "manifest.json").is_file()
+    assert not list((tmp_path / "d").glob(".tmp-*"))

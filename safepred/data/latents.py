@@ -13,9 +13,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from filelock import FileLock
 from tqdm.auto import tqdm
 
-from safepred.data.store import EpisodeStore
+from safepred.data.store import EpisodeStore, writer_alive
 
 Encoder = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray | None]]
 
@@ -26,6 +27,18 @@ def cache_latents(store: EpisodeStore, encode: Encoder, out: str | Path, batch: 
     out = Path(out)
     if (out / "DONE").is_file():
         return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # two runs (or DDP ranks) with one encoder: the second waits and reuses the first's cache
+    with FileLock(str(out) + ".lock"):
+        if not (out / "DONE").is_file():
+            _cache(store, encode, out, batch, progress)
+    return out
+
+
+def _cache(store: EpisodeStore, encode: Encoder, out: Path, batch: int, progress: bool) -> None:
+    for stale in out.parent.glob(f".tmp-{out.name}-*"):
+        if not writer_alive(stale.name):
+            shutil.rmtree(stale, ignore_errors=True)
     tmp = out.with_name(f".tmp-{out.name}-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -41,17 +54,9 @@ def cache_latents(store: EpisodeStore, encode: Encoder, out: str | Path, batch: 
         if codes:
             np.save(tmp / f"{name}.codes.npy", np.concatenate(codes).astype(np.int64))
     (tmp / "DONE").write_text("ok\n")
-    if not (out / "DONE").is_file():
-        shutil.rmtree(out, ignore_errors=True)  # an interrupted earlier attempt
-        try:
-            os.replace(tmp, out)
-            return out
-        except OSError:
-            if not (out / "DONE").is_file():
-                raise
-    # another process (a DDP rank with the same encoder) finished first: keep its copy
-    shutil.rmtree(tmp, ignore_errors=True)
-    return out
+    if out.exists():  # an incomplete leftover (no DONE) of a writer that died
+        shutil.rmtree(out)
+    os.replace(tmp, out)
 
 
 def load_latents(folder: str | Path, name: str) -> tuple[np.ndarray, np.ndarray | None]:

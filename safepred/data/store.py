@@ -50,7 +50,7 @@ def write_json_atomic(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
-def _writer_alive(tmp_name: str) -> bool:
+def writer_alive(tmp_name: str) -> bool:
     """Whether the process that is writing ``.tmp-<name>-<pid>`` still runs."""
     try:
         pid = int(tmp_name.rsplit("-", 1)[1])
@@ -123,7 +123,7 @@ class EpisodeStore:
         store = cls(root, manifest)
         store.episodes_dir.mkdir(exist_ok=True)
         for leftover in store.episodes_dir.glob(".tmp-*"):
-            if not _writer_alive(leftover.name):
+            if not writer_alive(leftover.name):
                 shutil.rmtree(leftover, ignore_errors=True)
         return store
 

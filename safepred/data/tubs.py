@@ -8,14 +8,16 @@ never is. Each tub (each session within a tub) becomes one episode.
 from __future__ import annotations
 
 import hashlib
+import os
 import shutil
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from filelock import FileLock
 from tqdm.auto import tqdm
 
-from safepred.data.store import Episode, EpisodeStore
+from safepred.data.store import Episode, EpisodeStore, writer_alive
 from safepred.errors import DataError
 from safepred.systems.base import resize_frame
 from safepred.systems.donkey.tub import TubReader, read_label_csv
@@ -106,9 +108,25 @@ def decode_tubs(tubs: list[str], root: str | Path, image_size: int, label,
     if label.csv:
         h.update(Path(label.csv).read_bytes())
     target = Path(root) / f"store-{h.hexdigest()}"
-    if (target / "manifest.json").is_file() and (target / "DONE").is_file():
+    if _complete(target):
         return EpisodeStore.open(target)
-    tmp = target.with_name(f".tmp-{target.name}")
+    # two runs decoding the same tubs: the second waits for the first and reuses its store
+    with FileLock(str(target) + ".lock"):
+        if not _complete(target):
+            _decode(readers, target, image_size, label, csv_labels, tubs, progress)
+    return EpisodeStore.open(target)
+
+
+def _complete(target: Path) -> bool:
+    return (target / "manifest.json").is_file() and (target / "DONE").is_file()
+
+
+def _decode(readers, target: Path, image_size: int, label, csv_labels, tubs, progress) -> None:
+    """Decode into a temporary folder of this process, then rename it into place."""
+    for stale in target.parent.glob(f".tmp-{target.name}-*"):
+        if not writer_alive(stale.name):
+            shutil.rmtree(stale, ignore_errors=True)
+    tmp = target.with_name(f".tmp-{target.name}-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     manifest = {"system": "donkey", "state_names": list(STATE_KEYS), "action_dim": 2,
                 "image_shape": [image_size, image_size, 3], "tubs": [str(t) for t in tubs],
@@ -128,6 +146,6 @@ def decode_tubs(tubs: list[str], root: str | Path, image_size: int, label,
             store.write_episode(index, Episode(images, actions, states, safe, meta))
             index += 1
     (tmp / "DONE").write_text("ok\n")
-    shutil.rmtree(target, ignore_errors=True)
+    if target.exists():  # an incomplete leftover (no DONE) of a writer that died
+        shutil.rmtree(target)
     tmp.replace(target)
-    return EpisodeStore.open(target)
