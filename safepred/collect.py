@@ -357,6 +357,29 @@ def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
     return EpisodeStore.open(store_path(cfg))
 
 
+def _die_with_parent(parent: int) -> None:
+    """Worker initializer: end this worker when the collecting process is gone (killed, even
+    with -9), instead of writing on and then waiting forever for work."""
+    import threading
+
+    try:  # Linux: the kernel signals us when the parent dies
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+    def watch() -> None:  # everywhere else: poll
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    if os.getppid() != parent:
+        os._exit(1)
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def _run_parallel(cfg: CollectConfig, todo: list[int]) -> None:
     raw = to_dict(cfg)
     n = min(cfg.num_envs, len(todo))
@@ -375,7 +398,8 @@ def _run_parallel(cfg: CollectConfig, todo: list[int]) -> None:
             tick(_worker(chunk))
     else:
         # a worker that dies raises BrokenProcessPool here instead of hanging the run
-        with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"),
+                                 initializer=_die_with_parent, initargs=(os.getpid(),)) as pool:
             for future in as_completed([pool.submit(_worker, c) for c in chunks]):
                 tick(future.result())
     bar.close()

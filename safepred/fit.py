@@ -159,6 +159,28 @@ def run(argv: list[str] | None = None) -> dict[str, float]:
             "balance": "class weights per horizon" if dm.balance else "none",
             "seed": str(cli.config.get("seed_everything")), **_part_tags(task)}
     logger = make_logger_for(cli, system, tags)
+    try:
+        results = _pipeline(cli, task, dm, store, system, logger)
+    except (KeyboardInterrupt, SystemExit):
+        # Ctrl-C or SIGTERM (see main); Lightning turns the interrupt into SystemExit
+        _close(logger, "KILLED")
+        raise
+    except BaseException:
+        _close(logger, "FAILED")
+        raise
+    _close(logger, "FINISHED")
+    return results
+
+
+def _close(logger, status: str) -> None:
+    """End the fit's MLflow run once, with its outcome."""
+    if hasattr(logger, "close"):
+        logger.close(status)
+
+
+def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, store, system: str,
+              logger) -> dict[str, Any]:
+    """Train every stage, calibrate, bound, test, register: the fit inside its run."""
     data_key = {"store": store.manifest.get("config"), "episodes": dm.names, "window": dm.window,
                 "horizons": dm.horizons, "label": dm.label, "splits": dm.splits, "seed": dm.seed,
                 "stop_fraction": dm.stop_fraction, "block_length": dm.block_length,
@@ -313,7 +335,17 @@ def _fit_stage(cli: SafepredCLI, task: SafetyTask, logger, loaders, ckpt: Path,
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_main(run, argv)
+    import signal
+
+    def terminated(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    # a plain `kill` ends the run as KILLED in MLflow instead of leaving it RUNNING
+    previous = signal.signal(signal.SIGTERM, terminated)
+    try:
+        return run_main(run, argv)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

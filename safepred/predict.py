@@ -71,7 +71,8 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
                 if not res:
                     continue
                 safe = None if label is None else np.array(
-                    [record_label(r, label, csv_labels, f"tub {path}") for r in recs])
+                    [record_label(r, label, csv_labels, f"tub {path}", reader.path.name)
+                     for r in recs])
                 start = monitor.window - 1
                 ends = np.arange(start, len(recs))
                 # a drive recorded as ending in a failure is absorbing: later steps unsafe

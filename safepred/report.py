@@ -18,16 +18,22 @@ import mlflow
 from safepred.errors import ConfigError, run_main
 from safepred.tracking import tracking_uri
 
+SORTS = ("f1", "fpr", "ece_raw", "ece_calibrated", "brier_raw", "brier_calibrated")
 
-def runs_table(experiment: str, metrics: list[str], sort: str | None = None) -> str:
-    """A Markdown table of ``experiment``'s finished runs."""
+
+def runs_table(experiment: str, metrics: list[str], sort: str | None = None,
+               unfinished: bool = False) -> str:
+    """A Markdown table of ``experiment``'s finished runs (all runs with ``unfinished``)."""
+    for name in [*metrics, *([sort] if sort else [])]:
+        if name not in SORTS:
+            raise ConfigError(f"unknown test metric {name!r}; choose from {list(SORTS)}")
     client = mlflow.MlflowClient(tracking_uri())
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         names = [e.name for e in client.search_experiments()]
         raise ConfigError(f"no experiment {experiment!r} in {tracking_uri()}; found {names}")
     runs = [r for r in client.search_runs([exp.experiment_id], order_by=["start_time DESC"])
-            if r.info.status == "FINISHED"]
+            if unfinished or r.info.status == "FINISHED"]
     if not runs:
         raise ConfigError(f"experiment {experiment!r} has no finished run")
     horizons = runs[0].data.tags.get("horizons", "").split(",")
@@ -40,11 +46,15 @@ def runs_table(experiment: str, metrics: list[str], sort: str | None = None) -> 
     cols += [("valid cov.", "conformal/valid/coverage"),
              ("re-split cov.", "conformal/valid/resplit_coverage")]
     head = ["run", "model", "encoder", "forecaster", "evaluator", *[c[0] for c in cols]]
+    if unfinished:
+        head.insert(1, "status")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in runs:
         t, m = r.data.tags, r.data.metrics
         cells = [r.info.run_id[:8], t.get("model", "?"), t.get("encoder", ""),
                  t.get("forecaster", ""), t.get("evaluator", "")]
+        if unfinished:
+            cells.insert(1, r.info.status)
         cells += [f"{m[key]:.3f}" if key in m else "" for _, key in cols]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -57,8 +67,10 @@ def _main(argv: list[str]) -> None:
     ap.add_argument("--metric", action="append", default=None,
                     help="test metric per horizon (f1, fpr, ece_raw, brier_calibrated, ...)")
     ap.add_argument("--sort", default=None, help="sort by this metric at the longest horizon")
+    ap.add_argument("--all", action="store_true",
+                    help="also list runs that did not finish (RUNNING, FAILED, KILLED)")
     args = ap.parse_args(argv)
-    print(runs_table(args.experiment, args.metric or ["f1", "fpr"], args.sort))
+    print(runs_table(args.experiment, args.metric or ["f1", "fpr"], args.sort, args.all))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -30,16 +30,36 @@ def artifact_location() -> str:
 
 
 def make_logger(experiment: str, tags: dict[str, str] | None = None, run_name: str | None = None):
-    """An MLFlowLogger on the project store, creating the experiment with its artifact root."""
+    """A ``RunLogger`` on the project store, creating the experiment with its artifact root."""
     import mlflow
-    from lightning.pytorch.loggers import MLFlowLogger
 
     uri = tracking_uri()
     client = mlflow.MlflowClient(uri)
     if client.get_experiment_by_name(experiment) is None:
         client.create_experiment(experiment, artifact_location=artifact_location())
-    return MLFlowLogger(experiment_name=experiment, tracking_uri=uri, tags=tags,
-                        run_name=run_name, log_model=False)
+    return _run_logger_class()(experiment_name=experiment, tracking_uri=uri, tags=tags,
+                               run_name=run_name, log_model=False)
+
+
+def _run_logger_class():
+    from lightning.pytorch.loggers import MLFlowLogger
+    from lightning.pytorch.utilities import rank_zero_only
+
+    class RunLogger(MLFlowLogger):
+        """An MLFlowLogger whose run spans the whole fit. Each trainer (one per stage, then
+        the test) would end the run when it finishes, so a fit killed later would read
+        FINISHED; here trainers leave it open and ``close`` ends it once, with the fit's
+        real outcome (FINISHED, FAILED or KILLED)."""
+
+        def finalize(self, status: str = "success") -> None:
+            pass
+
+        @rank_zero_only
+        def close(self, status: str) -> None:
+            if self._initialized:
+                self.experiment.set_terminated(self.run_id, status)
+
+    return RunLogger
 
 
 def pip_requirements() -> list[str]:

@@ -148,3 +148,42 @@ def test_two_runs_collecting_one_root_at_once_both_succeed(tmp_path):
     (store_dir,) = [p for p in (tmp_path / "d").glob("store-*") if p.is_dir()]
     assert (store_dir / "DONE").is_file() and (store_dir / "manifest.json").is_file()
     assert not list((tmp_path / "d").glob(".tmp-*"))
+
+
+def test_workers_end_when_the_collecting_process_is_killed(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg = {"collect": {"system": "cartpole", "root": str(tmp_path / "c"), "episodes": 400,
+                       "max_steps": 200, "image_size": 32, "progress": False, "num_envs": 2,
+                       "controllers": [{"kind": "random"}]}}
+    conf = tmp_path / "c.yaml"
+    conf.write_text(json.dumps(cfg))
+    proc = subprocess.Popen([sys.executable, "-m", "safepred.collect", "--config", str(conf)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def children():
+        out = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True)
+        return [int(x) for x in out.stdout.split()]
+
+    deadline = time.time() + 120
+    while time.time() < deadline and len(children()) < 2:
+        time.sleep(0.2)
+    workers = children()
+    assert len(workers) >= 2
+    time.sleep(1.0)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 20
+    alive = workers
+    while time.time() < deadline and alive:
+        time.sleep(0.2)
+        alive = [w for w in workers if os.path.exists(f"/proc/{w}")
+                 and open(f"/proc/{w}/stat").read().split()[2] != "Z"]
+    assert not alive
+    n_eps = len(list((tmp_path / "c" / "episodes_store" / "episodes").glob("ep_*")))
+    time.sleep(2)
+    assert len(list((tmp_path / "c" / "episodes_store" / "episodes").glob("ep_*"))) == n_eps

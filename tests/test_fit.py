@@ -234,3 +234,42 @@ def test_bad_conformal_or_calibration_settings_fail_before_any_work(tiny_conf, b
     assert "conformal" in err or "calibration" in err
     root = Path(yaml.safe_load(tiny_conf.read_text())["collect"]["root"])
     assert not root.exists()  # refused before collecting anything
+
+
+def test_the_run_status_tells_how_the_fit_ended(tiny_conf, monkeypatch, tmp_path):
+    """One run per fit, closed once: FAILED when it raises after its stages, KILLED when
+    it is terminated mid-way (a stage that finished does not close the run)."""
+    import signal
+    import time
+
+    from safepred.callbacks import CalibrationCallback
+
+    def broken(self, trainer, pl_module):
+        raise RuntimeError("calibration broke")
+
+    with monkeypatch.context() as m:
+        m.setattr(CalibrationCallback, "on_test_start", broken)
+        with pytest.raises(RuntimeError, match="calibration broke"):
+            run(["--config", str(tiny_conf), "--register=false"])
+    client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
+    exp = client.get_experiment_by_name("donkey")
+    (failed,) = client.search_runs([exp.experiment_id])
+    assert failed.info.status == "FAILED"
+    # terminated while a later stage trains: KILLED, not FINISHED
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    cmd = [sys.executable, "-m", "safepred.fit", "--config", str(tiny_conf),
+           "--model=safepred.tasks.CompositeLatentTask", "--model.init_args.latent_dim=16",
+           "--trainer.max_epochs=200", "--stage_max_epochs={encoder: 1}"]
+    stages = Path(yaml.safe_load(tiny_conf.read_text())["collect"]["root"]) / "stages"
+    before = set(stages.glob("encoder-*.pt"))
+    with open(tmp_path / "fit.log", "w") as log:
+        proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+        deadline = time.time() + 240
+        while time.time() < deadline and not set(stages.glob("encoder-*.pt")) - before:
+            assert proc.poll() is None, (tmp_path / "fit.log").read_text()[-2000:]
+            time.sleep(0.5)
+        time.sleep(3)  # the encoder's trainer has finished; the forecaster trains
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=120)
+    runs = client.search_runs([exp.experiment_id], order_by=["start_time DESC"])
+    assert runs[0].info.status == "KILLED"

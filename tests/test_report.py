@@ -31,3 +31,17 @@ def test_unknown_experiment_is_named(store, capsys):
         runs_table("racing", ["f1"])
     assert main(["--experiment", "racing"]) == 2
     assert "found ['donkey'" in capsys.readouterr().err
+
+
+def test_unfinished_runs_are_left_out_unless_asked(store, capsys):
+    client = mlflow.MlflowClient(store)
+    exp = client.get_experiment_by_name("donkey").experiment_id
+    client.create_run(exp, tags={"model": "KilledTask", "horizons": "30,60"})  # RUNNING
+    assert "KilledTask" not in runs_table("donkey", ["f1"])
+    table = runs_table("donkey", ["f1"], unfinished=True)
+    assert "KilledTask" in table and "RUNNING" in table
+
+
+def test_an_unknown_metric_is_an_error_naming_the_choices(store, capsys):
+    assert main(["--experiment", "donkey", "--sort", "bogus"]) == 2
+    assert "unknown test metric 'bogus'" in capsys.readouterr().err

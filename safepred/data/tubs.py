@@ -20,19 +20,21 @@ from tqdm.auto import tqdm
 from safepred.data.store import Episode, EpisodeStore, writer_alive
 from safepred.errors import DataError
 from safepred.systems.base import resize_frame
-from safepred.systems.donkey.tub import TubReader, read_label_csv
+from safepred.systems.donkey.tub import TubReader, label_of, read_label_csv
 
 STATE_KEYS = ("pos/pos_x", "pos/pos_y", "pos/pos_z", "pos/speed", "pos/cte")
 
 
 def record_label(record: dict[str, Any], label, csv_labels: dict[str, int] | None,
-                 where: str) -> int:
-    """The 0/1 safety label of one tub record (from a key, or a Filename,Label CSV)."""
+                 where: str, tub: str = "") -> int:
+    """The 0/1 safety label of one tub record (from a key, or a Filename,Label CSV; ``tub``
+    is the tub folder's name, which a CSV row may give)."""
     if csv_labels is not None:
         name = record.get("cam/image_array")
-        if name not in csv_labels:
+        value = label_of(csv_labels, tub, name)
+        if value is None:
             raise DataError(f"{where}: image {name} has no row in label CSV {label.csv}")
-        return csv_labels[name]
+        return value
     if label.key not in record:
         raise DataError(
             f"{where}: record {record.get('_index')} has no key {label.key!r} for the safety "
@@ -94,13 +96,7 @@ def decode_tubs(tubs: list[str], root: str | Path, image_size: int, label,
     readers = [TubReader(t) for t in tubs]
     csv_labels = read_label_csv(label.csv) if label.csv else None
     if csv_labels is not None:
-        known = {r.get("cam/image_array") for rd in readers for r in rd}
-        unknown = sorted(set(csv_labels) - known)
-        if unknown:
-            raise DataError(
-                f"label CSV {label.csv} names {len(unknown)} image(s) found in no tub, e.g. "
-                f"{unknown[:3]}; check the tub paths or the CSV"
-            )
+        _check_csv(csv_labels, readers, label.csv)
     h = hashlib.blake2b(digest_size=10)
     for rd in readers:
         h.update(rd.content_hash().encode())
@@ -115,6 +111,26 @@ def decode_tubs(tubs: list[str], root: str | Path, image_size: int, label,
         if not _complete(target):
             _decode(readers, target, image_size, label, csv_labels, tubs, progress)
     return EpisodeStore.open(target)
+
+
+def _check_csv(csv_labels: dict[str, int], readers: list[TubReader], csv: str) -> None:
+    """Every CSV row names an image of exactly one tub."""
+    tubs_of: dict[str, set[str]] = {}
+    for rd in readers:
+        for r in rd:
+            name = r.get("cam/image_array")
+            tubs_of.setdefault(name, set()).add(rd.path.name)
+            tubs_of.setdefault(f"{rd.path.name}/{name}", set()).add(rd.path.name)
+    unknown = sorted(k for k in csv_labels if k not in tubs_of)
+    if unknown:
+        raise DataError(f"label CSV {csv} names {len(unknown)} image(s) found in no tub, e.g. "
+                        f"{unknown[:3]}; check the tub paths or the CSV")
+    for key in csv_labels:
+        if "/" not in key and len(tubs_of[key]) > 1:
+            raise DataError(
+                f"label CSV {csv}: {key!r} is an image of several tubs "
+                f"{sorted(tubs_of[key])}; name its tub in Filename, e.g. "
+                f"{sorted(tubs_of[key])[0]}/{key}")
 
 
 def _complete(target: Path) -> bool:
@@ -141,7 +157,8 @@ def _decode(readers, target: Path, image_size: int, label, csv_labels, tubs, pro
             images, actions = session_arrays(rd, recs, image_size)
             states = np.array([[float(r.get(k, 0.0)) for k in STATE_KEYS] for r in recs],
                               np.float32)
-            safe = np.array([record_label(r, label, csv_labels, where) for r in recs], np.uint8)
+            safe = np.array([record_label(r, label, csv_labels, where, rd.path.name)
+                             for r in recs], np.uint8)
             meta = dict(rd.metadata, tub=str(rd.path), session=sid)
             store.write_episode(index, Episode(images, actions, states, safe, meta))
             index += 1

@@ -271,11 +271,18 @@ class TubReader:
 
 
 def read_label_csv(path: str | Path) -> dict[str, int]:
-    """Read a ``Filename,Label`` CSV (1 = safe, 0 = unsafe) into {image file name: label}."""
+    """Read a ``Filename,Label`` CSV (1 = safe, 0 = unsafe) into {key: label}.
+
+    donkeycar repeats image names in every tub, so a ``Filename`` may name its tub:
+    ``tub_2023_04_18/images/12_cam_image_array_.jpg`` (or ``tub_2023_04_18/12_...jpg``) is
+    keyed ``tub_2023_04_18/12_cam_image_array_.jpg``; a bare file name is keyed by itself
+    (see ``label_of``). A key given twice is an error naming both lines.
+    """
     p = Path(path)
     if not p.is_file():
         raise DataError(f"label CSV {p} does not exist")
     out: dict[str, int] = {}
+    lines: dict[str, int] = {}
     with open(p, newline="") as fh:
         reader = csv.DictReader(fh)
         if reader.fieldnames is None or not {"Filename", "Label"} <= set(reader.fieldnames):
@@ -284,5 +291,16 @@ def read_label_csv(path: str | Path) -> dict[str, int]:
             label = row["Label"].strip()
             if label not in ("0", "1"):
                 raise DataError(f"{p} line {row_no}: Label must be 0 or 1, got {label!r}")
-            out[Path(row["Filename"].strip()).name] = int(label)
+            parts = [x for x in Path(row["Filename"].strip()).parts if x not in ("images", "/")]
+            key = "/".join(parts[-2:])
+            if key in lines:
+                raise DataError(f"{p} lines {lines[key]} and {row_no} both label {key!r}; keep "
+                                "one row per image")
+            out[key], lines[key] = int(label), row_no
     return out
+
+
+def label_of(csv_labels: dict[str, int], tub: str, name: str) -> int | None:
+    """The CSV label of image ``name`` of the tub folder named ``tub`` (None: no row)."""
+    qualified = csv_labels.get(f"{tub}/{name}")
+    return qualified if qualified is not None else csv_labels.get(name)

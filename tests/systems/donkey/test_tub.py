@@ -145,3 +145,24 @@ def test_tub_files_are_confined_to_their_folder(tmp_path, escape):
     (tub / "manifest.json").write_text("\n".join(manifest) + "\n")
     with pytest.raises(DataError, match="outside the tub folder"):
         TubReader(tub)
+
+
+def test_label_csv_rows_name_their_tub_when_image_names_repeat(tmp_path):
+    a, b = _write(tmp_path / "tub_a", n=4), _write(tmp_path / "tub_b", n=4)
+    names = [f"{i}_cam_image_array_.jpg" for i in range(4)]
+    csv = tmp_path / "labels.csv"
+    csv.write_text("Filename,Label\n" + "".join(f"{n},1\n" for n in names))
+    with pytest.raises(DataError, match="several tubs"):  # donkeycar repeats names per tub
+        decode_tubs([str(a), str(b)], tmp_path / "o1", 32, TubLabelConfig(csv=str(csv)),
+                    progress=False)
+    csv.write_text("Filename,Label\n" + "".join(f"tub_a/images/{n},1\n" for n in names)
+                   + "".join(f"tub_b/{n},{i % 2}\n" for i, n in enumerate(names)))
+    store = decode_tubs([str(a), str(b)], tmp_path / "o2", 32, TubLabelConfig(csv=str(csv)),
+                        progress=False)
+    assert store.load(0).safe.tolist() == [1, 1, 1, 1]
+    assert store.load(1).safe.tolist() == [0, 1, 0, 1]
+    csv.write_text("Filename,Label\ntub_a/0_cam_image_array_.jpg,1\n"
+                   "tub_a/images/0_cam_image_array_.jpg,0\n")
+    with pytest.raises(DataError, match="lines 2 and 3 both label"):
+        decode_tubs([str(a)], tmp_path / "o3", 32, TubLabelConfig(csv=str(csv)),
+                    progress=False)
