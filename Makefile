@@ -35,6 +35,7 @@ bench: setup
 	$(BIN)/python benchmarks/collect.py
 	$(BIN)/python benchmarks/train_overhead.py
 	$(BIN)/python benchmarks/calibration.py
+	$(BIN)/python benchmarks/scoring.py
 
 clean:
 	rm -rf $(VENV) data mlruns
