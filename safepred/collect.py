@@ -113,6 +113,9 @@ class CollectConfig:
             raise ConfigError(f"unknown system {self.system!r}; choose one of {list(SYSTEMS)}")
         if self.episodes < 1 or self.max_steps < 1 or self.num_envs < 1:
             raise ConfigError("collect.episodes, max_steps and num_envs must be >= 1")
+        if self.image_size < 16 or self.image_size % 16:
+            raise ConfigError(f"collect.image_size must be a multiple of 16 (the encoders halve "
+                              f"it four times), got {self.image_size}; e.g. 64")
         if self.eval_episodes < 0 or (self.eval_max_steps is not None
                                       and self.eval_max_steps < 1):
             raise ConfigError("collect.eval_episodes must be >= 0 and eval_max_steps >= 1")
@@ -430,6 +433,9 @@ def _collect_and_summarize(argv: list[str]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from safepred.console import quiet
+
+    quiet()
     return run_main(_collect_and_summarize, sys.argv[1:] if argv is None else argv)
 
 

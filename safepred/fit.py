@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from jsonargparse import ArgumentError
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
@@ -32,9 +33,11 @@ from safepred.callbacks import (
 )
 from safepred.collect import CollectConfig, collect
 from safepred.config import digest, from_dict
+from safepred.console import quiet
 from safepred.data.datamodule import SequenceDataModule, uint8_to_chw
 from safepred.data.latents import cache_latents
-from safepred.errors import run_main
+from safepred.data.store import EpisodeStore
+from safepred.errors import ConfigError, run_main
 from safepred.tasks.base import SafetyTask
 from safepred.uda import UDAConfig, shifted_store, uda_report
 
@@ -80,18 +83,70 @@ class SafepredCLI(LightningCLI):
         parser.link_arguments("data", "model.init_args.image_size",
                               compute_fn=lambda dm: dm.image_size, apply_on="instantiate")
 
+    def parse_arguments(self, parser: LightningArgumentParser, args) -> None:
+        """Parse, turning a bad key into one line that names the closest valid key
+        (instead of jsonargparse's usage dump)."""
+        parser.exit_on_error = False
+        try:
+            super().parse_arguments(parser, args)
+        except ArgumentError as exc:
+            raise ConfigError(explain_parse_error(str(exc), parser)) from None
+
     def before_instantiate_classes(self) -> None:
         cfg = self.config
         # settings are checked where they are declared, before any data is collected
         for key, cls in (("calibration", CalibrationConfig), ("conformal", ConformalConfig),
                          ("uda", UDAConfig)):
             from_dict(cls, _plain(cfg[key]), key)
+        data = cfg["data"]
+        horizons = list(data["horizons"] or [])
+        if not horizons or any(int(k) != k or k < 1 for k in horizons):
+            raise ConfigError(f"data.horizons must be a non-empty list of integers >= 1, got "
+                              f"{horizons}; e.g. [30, 60, 90]")
+        if data["window"] < 1:
+            raise ConfigError(f"data.window must be >= 1, got {data['window']}")
         self.collect_config = None
         if cfg.get("collect"):
             self.collect_config = from_dict(CollectConfig, _plain(cfg["collect"]), "collect")
             store = collect(self.collect_config)
             if cfg["data"]["root"] is None:
                 cfg["data"]["root"] = str(store.root)
+        if cfg["data"]["root"] is not None:
+            EpisodeStore.open(cfg["data"]["root"])  # a missing store: one clear error, now
+
+
+def explain_parse_error(message: str, parser) -> str:
+    """One line for a parse error: the bad key and the closest valid one."""
+    import difflib
+    import importlib
+    import inspect
+    import re
+
+    options = sorted({o.lstrip("-") for o in getattr(parser, "_option_string_actions", {})
+                      if o.startswith("--")})
+    bad = re.search(r"unrecognized arguments: (\S+)", message)
+    if bad:
+        key = bad.group(1).lstrip("-").split("=")[0]
+        close = difflib.get_close_matches(key, options, n=1, cutoff=0.6)
+        return f"unknown config key {key!r}" + (f"; did you mean {close[0]!r}?" if close else
+                                                "; see --help for the valid keys")
+    bad = re.search(r"class_path '([\w.]+)':\s*Option '(\w+)' is not accepted", message)
+    if bad:
+        path, key = bad.groups()
+        module, name = path.rsplit(".", 1)
+        params = [p for p in inspect.signature(
+            getattr(importlib.import_module(module), name)).parameters if p != "self"]
+        close = difflib.get_close_matches(key, params, n=1, cutoff=0.5)
+        hint = f"did you mean 'model.init_args.{close[0]}'?" if close else \
+            f"valid: {params}"
+        return f"unknown config key 'model.init_args.{key}' for {name}; {hint}"
+    bad = re.search(r"Key '([\w.]+)' is not expected", message)
+    if bad:
+        key = bad.group(1)
+        close = difflib.get_close_matches(key, options, n=1, cutoff=0.6)
+        return f"unknown config key {key!r}" + (f"; did you mean {close[0]!r}?" if close else "")
+    lines = [ln.strip() for ln in message.splitlines() if ln.strip()]
+    return " ".join(lines[:6])[:600]
 
 
 def _plain(value: Any) -> Any:
@@ -230,7 +285,7 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, store,
     callbacks = [CalibrationCallback(dm.cal_dataloader(), **cal_cfg),
                  ConformalCallback(dm.bounds_dataloader(), **conf_cfg)]
     tester = cli.instantiate_trainer(logger=logger, callbacks=callbacks)
-    tester.test(task, dataloaders=dm.test_dataloader())
+    tester.test(task, dataloaders=dm.test_dataloader(), verbose=False)
     dm.use_latents(None)
     results = dict(dm.summary())
     results.update(getattr(task, "test_results", {}))
@@ -342,6 +397,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # a plain `kill` ends the run as KILLED in MLflow instead of leaving it RUNNING
     previous = signal.signal(signal.SIGTERM, terminated)
+    quiet()
     try:
         return run_main(run, argv)
     finally:

@@ -238,9 +238,16 @@ def load(uri: str) -> SafetyMonitor:
     a saved monitor file, as a ``SafetyMonitor``."""
     if Path(uri).is_file():
         return SafetyMonitor.load(uri)
+    if not uri.startswith(("models:/", "runs:/", "mlflow-artifacts:/")):
+        raise DataError(f"{uri} is neither a monitor file nor a models:/ or runs:/ URI")
     import mlflow.pyfunc
 
-    from safepred.tracking import tracking_uri
+    from safepred.tracking import DEFAULT_URI, tracking_uri
 
+    uri_store = os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_URI)
+    if uri_store.startswith("sqlite:///") and not Path(uri_store[10:]).is_file():
+        # opening it would create an empty store wherever this runs
+        raise DataError(f"no MLflow store at {uri_store[10:]} to load {uri} from; run from "
+                        "the folder of your fits or set MLFLOW_TRACKING_URI")
     mlflow.set_tracking_uri(tracking_uri())
     return mlflow.pyfunc.load_model(uri).unwrap_python_model().monitor

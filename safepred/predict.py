@@ -164,6 +164,9 @@ def _main(argv: list[str]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from safepred.console import quiet
+
+    quiet()
     return run_main(_main, sys.argv[1:] if argv is None else argv)
 
 

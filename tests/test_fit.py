@@ -72,9 +72,32 @@ def test_fit_trains_stages_tests_logs_and_reuses(tiny_conf, tmp_path, capsys):
 
 
 def test_unknown_model_is_rejected(tiny_conf):
-    with pytest.raises(SystemExit) as exc:
-        run(["--config", str(tiny_conf), "--model=safepred.tasks.NoSuchTask"])
-    assert exc.value.code != 0
+    from safepred.fit import main
+
+    assert main(["--config", str(tiny_conf), "--model=safepred.tasks.NoSuchTask"]) == 2
+
+
+@pytest.mark.parametrize("typo, hint", [
+    ("--data.windw=3", "did you mean 'data.window'"),
+    ("--model.init_args.hiden=3", "did you mean 'model.init_args.hidden'"),
+    ("--conformal.alfa=0.1", "did you mean 'conformal.alpha'")])
+def test_a_typo_gets_one_line_naming_the_closest_key(tiny_conf, typo, hint, capsys):
+    from safepred.fit import main
+
+    assert main(["--config", str(tiny_conf), typo]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and hint in err[0]
+
+
+@pytest.mark.parametrize("bad, says", [("--data.horizons=[]", "data.horizons must be"),
+                                       ("--collect.image_size=0", "collect.image_size"),
+                                       ("--data.root=/no/such/store", "no episode store")])
+def test_bad_values_get_one_clear_error(tiny_conf, bad, says, capsys):
+    from safepred.fit import main
+
+    assert main(["--config", str(tiny_conf), bad]) == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err
 
 
 def test_ddp_on_cpu_with_two_processes(tiny_conf, tmp_path):
@@ -273,3 +296,16 @@ def test_the_run_status_tells_how_the_fit_ended(tiny_conf, monkeypatch, tmp_path
         proc.wait(timeout=120)
     runs = client.search_runs([exp.experiment_id], order_by=["start_time DESC"])
     assert runs[0].info.status == "KILLED"
+
+
+def test_a_fit_is_quiet_but_keeps_the_projects_own_warnings(tiny_conf):
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    env.pop("SAFEPRED_VERBOSE", None)
+    cmd = [sys.executable, "-m", "safepred.fit", "--config", str(tiny_conf), "--register=false",
+           "--trainer.enable_progress_bar=false"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = proc.stdout + proc.stderr
+    for noise in ("💡 Tip", "GPU available", "Add type hints", "not writable"):
+        assert noise not in out, noise
+    assert "episodes (or blocks) in the cal/val splits" in out  # ours: few cal/val episodes

@@ -120,7 +120,7 @@ class WindowDataset(Dataset):
             item["images"] = uint8_to_chw(frames)
             return item
         lat, codes = self._load_latents()[e]
-        item["latents"] = torch.from_numpy(np.ascontiguousarray(lat[sl]))
+        item["latents"] = torch.from_numpy(np.array(lat[sl]))  # a copy: the cache is read-only
         n, last = self.out_steps, len(lat) - 1
         # the forecaster's targets; those past the episode's end are clipped and masked
         future = [np.minimum(np.arange(end + k - n + 1, end + k + 1), last)
