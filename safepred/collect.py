@@ -432,11 +432,26 @@ def _collect_and_summarize(argv: list[str]) -> None:
     print(json.dumps(summarize(store, horizons), indent=2))
 
 
+HELP = """usage: python -m safepred.collect --config conf/<system>.yaml [--config more.yaml]
+                                [--collect.<key>=<value> ...]
+
+Collect (or resume) the episodes of the config's `collect:` section into its data root:
+""" + (__doc__ or "") + """
+Keys of `collect:` (see safepred.collect.CollectConfig): system, root, episodes, max_steps,
+eval_episodes, eval_max_steps, image_size, num_envs, seed, system_kwargs, controllers,
+distill, tubs, label, progress.
+"""
+
+
 def main(argv: list[str] | None = None) -> int:
     from safepred.console import quiet
 
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        print(HELP)
+        return 0
     quiet()
-    return run_main(_collect_and_summarize, sys.argv[1:] if argv is None else argv)
+    return run_main(_collect_and_summarize, argv)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ from tqdm.auto import tqdm
 from safepred.calibration.metrics import brier_score, ece, f1_score, false_positive_rate
 from safepred.collect import TubLabelConfig
 from safepred.data.tubs import record_label, session_arrays, tub_sessions
+from safepred.data.store import writer_alive
 from safepred.data.windows import future_labels
 from safepred.errors import DataError, run_main
 from safepred.monitor import SafetyMonitor, load
@@ -50,6 +51,9 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
     csv_labels = read_label_csv(label.csv) if label is not None and label.csv else None
     out = Path(out)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    for stale in out.parent.glob(f".{out.name}.tmp-*"):  # left by a run that died
+        if not writer_alive(stale.name):
+            stale.unlink(missing_ok=True)
     ks = monitor.horizons
     header = ["tub", "session", "index", "image"]
     for k in ks:

@@ -187,3 +187,8 @@ def test_workers_end_when_the_collecting_process_is_killed(tmp_path):
     n_eps = len(list((tmp_path / "c" / "episodes_store" / "episodes").glob("ep_*")))
     time.sleep(2)
     assert len(list((tmp_path / "c" / "episodes_store" / "episodes").glob("ep_*"))) == n_eps
+
+
+def test_help_prints_usage_and_exits_0(capsys):
+    assert main(["--help"]) == 0
+    assert "usage: python -m safepred.collect --config" in capsys.readouterr().out
