@@ -30,8 +30,8 @@ from tqdm.auto import tqdm
 
 from safepred.calibration.metrics import brier_score, ece, f1_score, false_positive_rate
 from safepred.collect import TubLabelConfig
-from safepred.data.tubs import record_label, session_arrays, tub_sessions
 from safepred.data.store import writer_alive
+from safepred.data.tubs import record_label, session_arrays, tub_sessions
 from safepred.data.windows import future_labels
 from safepred.errors import DataError, run_main
 from safepred.monitor import SafetyMonitor, load
