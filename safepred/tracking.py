@@ -70,6 +70,20 @@ def pip_requirements() -> list[str]:
     return [f"{p}=={version(p)}" for p in pins] + ["safepred"]
 
 
+def _signature(example: dict, output):
+    """Input dtypes fixed (uint8 frames, float32 actions), every size left free: a wrong
+    shape then reaches the monitor's own check, whose message is one line, instead of
+    MLflow's schema error, which prints the whole input."""
+    import numpy as np
+    from mlflow.models import ModelSignature, infer_signature
+    from mlflow.types.schema import Schema, TensorSpec
+
+    inferred = infer_signature(example, output)
+    inputs = Schema([TensorSpec(np.dtype(np.uint8), (-1, -1, -1, -1, 3), "images"),
+                     TensorSpec(np.dtype(np.float32), (-1, -1, -1), "actions")])
+    return ModelSignature(inputs=inputs, outputs=inferred.outputs)
+
+
 def log_monitor(monitor, run_id: str, system: str, alias: str = "champion",
                 example: dict | None = None) -> str:
     """Log the monitor as one pyfunc model in ``run_id`` and register it as
@@ -77,7 +91,6 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "champion",
     import tempfile
 
     import mlflow
-    from mlflow.models import infer_signature
 
     from safepred import pyfunc_model
     from safepred.pyfunc_model import SafepredModel
@@ -89,7 +102,7 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "champion",
         model = SafepredModel()
         model.monitor = monitor
         output = model.predict(None, example) if example is not None else None
-        signature = infer_signature(example, output) if example is not None else None
+        signature = _signature(example, output) if example is not None else None
         with mlflow.start_run(run_id=run_id):
             info = mlflow.pyfunc.log_model(
                 name="model", python_model=pyfunc_model.__file__,

@@ -130,6 +130,12 @@ def test_registered_model_loads_in_a_fresh_process_and_predicts(tiny_conf, tmp_p
         "mon.reset(); r = None\n"
         "for i in range(2): r = mon.step(x['images'][0, i], x['actions'][0, i])\n"
         "assert np.allclose(r['p_safe'], out['p_safe'][0], atol=1e-5)\n"
+        "try:\n"
+        "    m.predict({'images': np.zeros((2, 2, 16, 16, 3), np.uint8),"
+        " 'actions': x['actions']})\n"
+        "    raise SystemExit('a wrong image size was accepted')\n"
+        "except Exception as e:\n"
+        "    assert 'images must have shape' in str(e) and len(str(e)) < 400, str(e)[:500]\n"
         "print('OK', df.p_safe.round(3).tolist())\n"
     )
     env = dict(os.environ, PYTHONPATH=os.getcwd())
