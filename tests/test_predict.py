@@ -57,3 +57,14 @@ def test_predict_names_the_problem(monitor_file, tmp_path, capsys):
     assert main(["--model", str(monitor_file), "--tub", str(short), "--out", str(out),
                  "--no-progress"]) == 2
     assert "full window" in capsys.readouterr().err and not out.exists()
+
+
+def test_loading_from_a_missing_store_creates_nothing(tmp_path, monkeypatch):
+    import safepred
+    from safepred.errors import DataError
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    with pytest.raises(DataError, match="no MLflow store"):
+        safepred.load("models:/safepred-donkey@champion")
+    assert not (tmp_path / "mlruns").exists()
