@@ -50,7 +50,8 @@ class SafetyMonitor:
     @staticmethod
     def _scaled(x: np.ndarray) -> torch.Tensor:
         if x.dtype == np.uint8:
-            return torch.from_numpy(np.ascontiguousarray(x)).float().div_(255.0)
+            x = np.ascontiguousarray(x) if x.flags.writeable else np.array(x)  # memmaps
+            return torch.from_numpy(x).float().div_(255.0)
         if not np.issubdtype(x.dtype, np.floating):
             raise DataError(f"images must be uint8 (0..255) or float in [0, 1], got dtype "
                             f"{x.dtype}; convert with images.astype(np.uint8)")
@@ -59,7 +60,7 @@ class SafetyMonitor:
         if x.size and (x.min() < 0.0 or x.max() > 1.0):
             raise DataError(f"float images must lie in [0, 1], got values in [{x.min():.3g}, "
                             f"{x.max():.3g}]; pass uint8 frames or divide by 255")
-        return torch.from_numpy(np.ascontiguousarray(x, np.float32))
+        return torch.from_numpy(np.array(x, np.float32))
 
     def _actions_tensor(self, actions: np.ndarray, shape: tuple[int, ...]) -> torch.Tensor:
         """Validated finite float32 actions of ``shape`` (a copy: inputs may be read-only)."""

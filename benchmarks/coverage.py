@@ -1,0 +1,84 @@
+"""Coverage audit of a fitted model on fresh episodes that no fitting ever saw.
+
+Collects ``--episodes`` new episodes of the config's system with a new seed (the same
+driving policy: the distilled controller is copied from the config's data root, and its
+distillation is deterministic anyway), scores every window with the registered monitor
+(each frame encoded once), labels them failure-aware, and prints per horizon the valid
+bound's per-bin coverage (``empirical_coverage``: M resamples of N of the fresh windows
+in each val bin), the bound, and the windows and episodes behind each bin.
+
+    python benchmarks/coverage.py --config conf/donkey.yaml \\
+        --model models:/safepred-donkey@champion --episodes 300 --seed 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+import safepred
+from safepred.calibration.conformal import empirical_coverage
+from safepred.collect import CollectConfig, collect
+from safepred.config import from_dict, load_yaml
+from safepred.data.windows import future_labels
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--episodes", type=int, default=300)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--root", default=None, help="where the audit episodes go")
+    args = ap.parse_args()
+    raw = load_yaml([args.config])["collect"]
+    source = Path(raw["root"])
+    root = Path(args.root or f"{raw['root']}-audit-seed{args.seed}")
+    if (source / "controllers").is_dir() and not (root / "controllers").exists():
+        shutil.copytree(source / "controllers", root / "controllers")
+    raw.update(root=str(root), seed=args.seed, episodes=args.episodes, eval_episodes=0)
+    store = collect(from_dict(CollectConfig, raw, "collect"))
+    monitor = safepred.load(args.model)
+    label = monitor.info.get("label", "at")
+    scores = [[] for _ in monitor.horizons]
+    truth = [[] for _ in monitor.horizons]
+    groups = [[] for _ in monitor.horizons]
+    for e, name in enumerate(store.names()):
+        ep = store.load(name)
+        out = monitor.predict_episode(np.asarray(ep.images), np.asarray(ep.actions))
+        if not out:
+            continue
+        ends = np.arange(monitor.window - 1, len(ep))
+        y, known = future_labels(np.asarray(ep.safe), monitor.horizons, label, ends,
+                                 ep.meta.get("end") == "failure")
+        for j in range(len(monitor.horizons)):
+            scores[j].append(out["p_safe"][known[:, j], j])
+            truth[j].append(y[known[:, j], j])
+            groups[j].append(np.full(int(known[:, j].sum()), e))
+    print(f"{len(store)} fresh episodes (seed {args.seed}), model {args.model}")
+    for j, k in enumerate(monitor.horizons):
+        g, phi = np.concatenate(scores[j]), np.concatenate(truth[j]).astype(float)
+        eps = np.concatenate(groups[j])
+        bounds = monitor.bounds[j]
+        cov = empirical_coverage(bounds, g, phi, seed=100 + j)
+        bins = bounds.bin_of(g)
+        print(f"\nk={k}: {len(g)} windows, unsafe {1 - phi.mean():.3f}; coverage "
+              f"{cov['coverage']:.3f}; mean bound {bounds.mean_bound:.3f}, widest "
+              f"{bounds.bounds.max():.3f}; bins below {1 - bounds.alpha:.2f}: "
+              f"{int(np.sum(cov['per_bin'] < 1 - bounds.alpha))}")
+        print("  bin  p_safe range    bound  windows  episodes  mean g  observed  coverage")
+        for b in range(len(bounds.bounds)):
+            sel = bins == b
+            if not sel.any():
+                continue
+            print(f"  {b:3d}  [{bounds.edges[b]:.3f}, {bounds.edges[b + 1]:.3f})  "
+                  f"{bounds.bounds[b]:.3f}  {int(sel.sum()):7d}  {len(np.unique(eps[sel])):8d}  "
+                  f"{g[sel].mean():.3f}   {phi[sel].mean():.3f}     {cov['per_bin'][b]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
