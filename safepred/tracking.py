@@ -71,17 +71,13 @@ def pip_requirements() -> list[str]:
 
 
 def _signature(example: dict, output):
-    """Input dtypes fixed (uint8 frames, float32 actions), every size left free: a wrong
-    shape then reaches the monitor's own check, whose message is one line, instead of
-    MLflow's schema error, which prints the whole input."""
-    import numpy as np
+    """The outputs' schema only. The inputs are checked by the monitor itself (uint8 or
+    float frames in [0, 1], finite actions of any float dtype, shapes), whose errors are
+    one line; MLflow's own input check would refuse valid float frames and print the
+    whole input on any mismatch. The logged input example documents the inputs."""
     from mlflow.models import ModelSignature, infer_signature
-    from mlflow.types.schema import Schema, TensorSpec
 
-    inferred = infer_signature(example, output)
-    inputs = Schema([TensorSpec(np.dtype(np.uint8), (-1, -1, -1, -1, 3), "images"),
-                     TensorSpec(np.dtype(np.float32), (-1, -1, -1), "actions")])
-    return ModelSignature(inputs=inputs, outputs=inferred.outputs)
+    return ModelSignature(inputs=None, outputs=infer_signature(example, output).outputs)
 
 
 def log_monitor(monitor, run_id: str, system: str, alias: str = "champion",

@@ -136,6 +136,9 @@ def test_registered_model_loads_in_a_fresh_process_and_predicts(tiny_conf, tmp_p
         "    raise SystemExit('a wrong image size was accepted')\n"
         "except Exception as e:\n"
         "    assert 'images must have shape' in str(e) and len(str(e)) < 400, str(e)[:500]\n"
+        "f = m.predict({'images': x['images'].astype(np.float32) / 255,"
+        " 'actions': x['actions'].astype(np.float64)})\n"
+        "assert np.allclose(f.p_safe, df.p_safe, atol=1e-6)\n"
         "print('OK', df.p_safe.round(3).tolist())\n"
     )
     env = dict(os.environ, PYTHONPATH=os.getcwd())
