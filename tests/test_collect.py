@@ -145,7 +145,7 @@ def test_two_runs_collecting_one_root_at_once_both_succeed(tmp_path):
     outs = [p.communicate(timeout=300) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
     assert all(json.loads(o[0][o[0].index("{"):])["episodes"] == 4 for o in outs)
-    (store_dir,) = [p for p in (tmp_path / "d").glob("store-*") if p.is_dir()]
+    (store_dir,) = (tmp_path / "d").glob("store-*")  # the lock files are hidden
     assert (store_dir / "DONE").is_file() and (store_dir / "manifest.json").is_file()
     assert not list((tmp_path / "d").glob(".tmp-*"))
 

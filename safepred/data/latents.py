@@ -29,7 +29,7 @@ def cache_latents(store: EpisodeStore, encode: Encoder, out: str | Path, batch: 
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
     # two runs (or DDP ranks) with one encoder: the second waits and reuses the first's cache
-    with FileLock(str(out) + ".lock"):
+    with FileLock(str(out.with_name(f".{out.name}.lock"))):
         if not (out / "DONE").is_file():
             _cache(store, encode, out, batch, progress)
     return out

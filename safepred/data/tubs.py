@@ -107,7 +107,8 @@ def decode_tubs(tubs: list[str], root: str | Path, image_size: int, label,
     if _complete(target):
         return EpisodeStore.open(target)
     # two runs decoding the same tubs: the second waits for the first and reuses its store
-    with FileLock(str(target) + ".lock"):
+    # hidden, so that a glob for store-* finds stores only
+    with FileLock(str(target.with_name(f".{target.name}.lock"))):
         if not _complete(target):
             _decode(readers, target, image_size, label, csv_labels, tubs, progress)
     return EpisodeStore.open(target)
