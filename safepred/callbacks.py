@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from lightning.pytorch.loggers import MLFlowLogger
 
-from safepred.calibration.calibrators import CALIBRATORS, select_calibrator
+from safepred.calibration.calibrators import CALIBRATORS, CRITERIA, select_calibrator
 from safepred.calibration.conformal import (
     check_settings,
     concali,
@@ -38,8 +38,13 @@ class CalibrationConfig:
     enir_max: int = 4000
     seed: int = 0
     folds: int = 3
+    #: ece (lowest equal-count ECE, Brier among ties within noise), brier or logloss
+    criterion: str = "ece"
 
     def __post_init__(self) -> None:
+        if self.criterion not in CRITERIA:
+            raise ConfigError(f"calibration.criterion must be one of {list(CRITERIA)}, got "
+                              f"{self.criterion!r}")
         bad = [n for n in self.names if n not in CALIBRATORS]
         if bad:
             raise ConfigError(f"calibration.names {bad} unknown; choose from {list(CALIBRATORS)} "
@@ -106,9 +111,11 @@ class CalibrationCallback(L.Callback):
     """Fit and choose a calibrator per horizon on the cal split before testing."""
 
     def __init__(self, cal_loader, names: tuple[str, ...] = CALIBRATORS, holdout: float = 0.3,
-                 bins: int = 10, enir_max: int = 4000, seed: int = 0, folds: int = 3) -> None:
+                 bins: int = 10, enir_max: int = 4000, seed: int = 0, folds: int = 3,
+                 criterion: str = "ece") -> None:
         self.cal_loader, self.names, self.holdout = cal_loader, tuple(names), holdout
         self.bins, self.enir_max, self.seed, self.folds = bins, enir_max, seed, folds
+        self.criterion = criterion
 
     def on_test_start(self, trainer, pl_module) -> None:
         p, y, known = predict_loader(pl_module, self.cal_loader)
@@ -118,7 +125,7 @@ class CalibrationCallback(L.Callback):
             ok = known[:, j]
             pl_module.selections.append(select_calibrator(
                 p[ok, j], y[ok, j], self.names, self.holdout, self.bins, self.enir_max,
-                self.seed, None if groups is None else groups[ok], self.folds))
+                self.seed, None if groups is None else groups[ok], self.folds, self.criterion))
         # as lookup tables: what is reported is exactly what is saved and deployed
         pl_module.calibrators = [s.chosen.as_table() for s in pl_module.selections]
         client, run_id = _mlflow(trainer)
@@ -127,7 +134,7 @@ class CalibrationCallback(L.Callback):
         for k, sel in zip(pl_module.horizons, pl_module.selections, strict=True):
             client.set_tag(run_id, f"calibrator_k{k}", sel.chosen.name)
             for name, res in sel.candidates.items():
-                for metric in ("ece", "brier"):
+                for metric in ("ece", "brier", "logloss"):
                     if metric in res:
                         client.log_metric(run_id, f"calibration/{name}_{metric}_k{k}",
                                           float(res[metric]))

@@ -109,19 +109,70 @@ def _fit(name: str, p: np.ndarray, y: np.ndarray, enir_max: int, rng) -> Calibra
     return Calibrator(name, model)
 
 
+CRITERIA = ("ece", "brier", "logloss")
+
+
+def _logloss(p: np.ndarray, y: np.ndarray) -> float:
+    p = np.clip(p, EPS, 1 - EPS)
+    return float(-np.mean(y * np.log(p) + (1 - y) * np.log(1 - p)))
+
+
+#: the order in which tied candidates are preferred: the simplest map first
+SIMPLICITY = ("none", "temperature", "logistic", "beta", "isotonic", "histogram", "bbq", "enir")
+
+
+def _resamples(n: int, groups: np.ndarray | None, rng, repeats: int = 50) -> list[np.ndarray]:
+    """Index sets of ``repeats`` resamples of whole episodes (of samples if none known)."""
+    if groups is None:
+        groups = np.arange(n)
+    units, inverse = np.unique(groups, return_inverse=True)
+    members = [np.flatnonzero(inverse == u) for u in range(len(units))]
+    return [np.concatenate([members[u] for u in rng.integers(0, len(units), len(units))])
+            for _ in range(repeats)]
+
+
+def _choose(results: dict, outputs: dict, y: np.ndarray, groups, bins: int, rng) -> str:
+    """Lowest equal-count ECE, ties within noise broken by Brier, Brier ties within noise by
+    simplicity (so the raw scores stay unless a calibrator is better beyond noise)."""
+    scored = [k for k, v in results.items() if "ece" in v]
+    draws = _resamples(len(y), groups, rng)
+    best = min(scored, key=lambda k: results[k]["ece"])
+    se = float(np.std([ece(outputs[best][i], y[i], bins, adaptive=True) for i in draws]))
+    results[best]["ece_se"] = se
+    ties = [k for k in scored if results[k]["ece"] <= results[best]["ece"] + se]
+    top = min(ties, key=lambda k: results[k]["brier"])
+    close = []
+    for k in ties:
+        diff = [np.mean((outputs[k][i] - y[i]) ** 2) - np.mean((outputs[top][i] - y[i]) ** 2)
+                for i in draws]
+        if results[k]["brier"] - results[top]["brier"] <= np.std(diff):
+            close.append(k)
+    rank = {k: i for i, k in enumerate(SIMPLICITY)}
+    return min(close, key=lambda k: rank.get(k, len(rank)))
+
+
 def select_calibrator(p_cal: np.ndarray, y_cal: np.ndarray, names=CALIBRATORS,
                       holdout: float = 0.3, bins: int = 10, enir_max: int = 4000,
                       seed: int = 0, groups: np.ndarray | None = None,
-                      folds: int = 3) -> Selection:
-    """Choose the calibrator with the lowest out-of-fold ECE on the cal split, then refit
-    it on the whole cal split. Test data never enter here.
+                      folds: int = 3, criterion: str = "ece") -> Selection:
+    """Choose a calibrator on the cal split by its out-of-fold scores, then refit it on the
+    whole cal split. Test data never enter here.
 
     With ``groups`` (the episode of each sample) the folds are whole episodes, so a
     calibrator is never judged on windows of episodes it was fitted on; every candidate's
-    calibrated scores are pooled over the folds before its ECE and Brier are computed,
-    which is steadier than one small held-out part. ``none`` (the raw scores) competes too.
-    Without groups a single random ``holdout`` share is used.
+    calibrated scores are pooled over the folds before they are scored. ``none`` (the raw
+    scores) competes too. Without groups a single random ``holdout`` share is used.
+
+    ``criterion="ece"`` (the default): the lowest ECE, measured in equal-count bins of the
+    held-out scores (equal-width bins are the very bins a histogram calibrator fits, so it
+    would win by construction); the candidates within one standard error (over resampled
+    episodes) of the best tie, then those within one standard error of the paired Brier
+    difference of the lowest Brier among them, and the simplest of those wins (the raw
+    scores first). ``brier`` and ``logloss`` choose by that proper score alone.
     """
+    if criterion not in CRITERIA:
+        raise ValueError(f"calibration criterion must be one of {list(CRITERIA)}, got "
+                         f"{criterion!r}")
     p_cal = np.asarray(p_cal, float)
     y_cal = np.asarray(y_cal, float)
     rng = np.random.default_rng(seed)
@@ -136,8 +187,14 @@ def select_calibrator(p_cal: np.ndarray, y_cal: np.ndarray, names=CALIBRATORS,
     evaluated = np.concatenate([np.flatnonzero(h) for h in splits])
     raw = np.clip(p_cal[evaluated], EPS, 1 - EPS)
     y_eval = y_cal[evaluated]
-    results: dict[str, dict[str, float | str]] = {
-        "none": {"ece": ece(raw, y_eval, bins), "brier": brier_score(raw, y_eval)}}
+    g_eval = None if groups is None else np.asarray(groups)[evaluated]
+
+    def scores(out: np.ndarray) -> dict[str, float]:
+        return {"ece": ece(out, y_eval, bins, adaptive=True), "brier": brier_score(out, y_eval),
+                "logloss": _logloss(out, y_eval)}
+
+    outputs = {"none": raw}
+    results: dict[str, dict[str, float | str]] = {"none": scores(raw)}
     for name in names:
         try:
             pooled = []
@@ -150,12 +207,16 @@ def select_calibrator(p_cal: np.ndarray, y_cal: np.ndarray, names=CALIBRATORS,
             if np.allclose(out, raw, atol=1e-6):
                 results[name] = {"skipped": "returned its input unchanged"}
                 continue
-            results[name] = {"ece": ece(out, y_eval, bins), "brier": brier_score(out, y_eval)}
+            results[name] = scores(out)
+            outputs[name] = out
             if name == "enir":
                 results[name]["subsample"] = float(min(enir_max, len(p_cal)))
         except Exception as exc:  # a failing calibrator is logged and skipped
             results[name] = {"skipped": f"{type(exc).__name__}: {exc}"[:200]}
-    scored = {k: v["ece"] for k, v in results.items() if "ece" in v}
-    best = min(scored, key=scored.get)
+    if criterion == "ece":
+        best = _choose(results, outputs, y_eval, g_eval, bins, rng)
+    else:
+        best = min((k for k, v in results.items() if "ece" in v),
+                   key=lambda k: results[k][criterion])
     chosen = Calibrator("none") if best == "none" else _fit(best, p_cal, y_cal, enir_max, rng)
     return Selection(chosen, results)

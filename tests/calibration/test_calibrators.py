@@ -42,4 +42,34 @@ def test_grouped_selection_refuses_a_calibrator_that_only_fits_its_own_episodes(
     sel = select_calibrator(raw, y, names=("histogram", "isotonic", "temperature"), groups=ep)
     scores = {k: v["ece"] for k, v in sel.candidates.items() if "ece" in v}
     assert set(scores) >= {"none", "histogram"}
-    assert sel.candidates[sel.chosen.name]["ece"] == min(scores.values())
+    se = next(v["ece_se"] for v in sel.candidates.values() if "ece_se" in v)
+    assert sel.candidates[sel.chosen.name]["ece"] <= min(scores.values()) + se
+    assert sel.chosen.name in {"none", "temperature"}  # not the bins fitted to its episodes
+
+
+def _episodes(seed, n_eps=60, per=100, sharpen=1.0):
+    """Episodes with their own chance of safety; raw scores = the chance, sharpened."""
+    rng = np.random.default_rng(seed)
+    chance = np.repeat(rng.beta(2, 2, n_eps), per) + rng.normal(0, 0.05, n_eps * per)
+    chance = np.clip(chance, 0.02, 0.98)
+    z = np.log(chance / (1 - chance))
+    raw = 1 / (1 + np.exp(-sharpen * z))
+    y = (rng.random(len(chance)) < chance).astype(float)
+    return raw, y, np.repeat(np.arange(n_eps), per)
+
+
+def test_histogram_binning_no_longer_wins_by_being_scored_in_its_own_bins():
+    chosen = []
+    for seed in range(8):
+        raw, y, ep = _episodes(seed, sharpen=1.6)  # over-confident: a smooth map fixes it
+        chosen.append(select_calibrator(raw, y, groups=ep, enir_max=1000).chosen.name)
+    assert chosen.count("histogram") <= 2, chosen
+
+
+def test_calibrator_choice_is_never_worse_than_identity_on_fresh_data():
+    for seed in range(5):
+        raw, y, ep = _episodes(seed)  # already calibrated
+        fresh_raw, fresh_y, _ = _episodes(100 + seed)
+        cal = select_calibrator(raw, y, groups=ep, enir_max=1000).chosen
+        assert ece(cal(fresh_raw), fresh_y, adaptive=True) <= \
+            ece(fresh_raw, fresh_y, adaptive=True) + 0.005, cal.name
