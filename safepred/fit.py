@@ -106,13 +106,14 @@ class SafepredCLI(LightningCLI):
         if data["window"] < 1:
             raise ConfigError(f"data.window must be >= 1, got {data['window']}")
         self.collect_config = None
+        given = cfg["data"]["root"]
         if cfg.get("collect"):
             self.collect_config = from_dict(CollectConfig, _plain(cfg["collect"]), "collect")
             store = collect(self.collect_config)
-            if cfg["data"]["root"] is None:
+            if given is None:
                 cfg["data"]["root"] = str(store.root)
-        if cfg["data"]["root"] is not None:
-            EpisodeStore.open(cfg["data"]["root"])  # a missing store: one clear error, now
+        if given is not None:
+            EpisodeStore.open(given)  # a missing store: one clear error, now
 
 
 def explain_parse_error(message: str, parser) -> str:
@@ -287,7 +288,8 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, store,
     tester = cli.instantiate_trainer(logger=logger, callbacks=callbacks)
     tester.test(task, dataloaders=dm.test_dataloader(), verbose=False)
     dm.use_latents(None)
-    results = dict(dm.summary())
+    summary = dm.summary()
+    results = dict(summary)
     results.update(getattr(task, "test_results", {}))
     results.update(getattr(task, "calibration_results", {}))
     results["calibrators"] = [c.name for c in task.calibrators]
@@ -297,7 +299,7 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, store,
     if tester.is_global_zero:
         if isinstance(logger, MLFlowLogger):
             logger.experiment.set_tag(logger.run_id, "uda", "memo" if uda_cfg.enabled else "none")
-            for key, value in dm.summary().items():
+            for key, value in summary.items():
                 if value == value:  # not NaN
                     logger.experiment.log_metric(logger.run_id, key, value)
             if cli.config.get("register"):

@@ -115,11 +115,11 @@ class SafetyMonitor:
         if len(frames) < m:
             return {}
         encoder = getattr(self.predictor, "encoder", None)
+        aw = a.unfold(0, m, 1).movedim(-1, 1)  # (N, m, A)
         parts = []
         if encoder is None:
             win = np.lib.stride_tricks.sliding_window_view(frames, m, axis=0)
             win = np.moveaxis(win, -1, 1)  # (N, m, H, W, 3)
-            aw = a.unfold(0, m, 1).movedim(-1, 1)  # (N, m, A)
             for i in range(0, len(win), batch):
                 x = self._images(win[i:i + batch])
                 parts.append(torch.sigmoid(self.predictor(x, aw[i:i + batch])))
@@ -127,7 +127,6 @@ class SafetyMonitor:
             z = torch.cat([encoder.encode(self._scaled(frames[i:i + batch]).permute(0, 3, 1, 2))
                            for i in range(0, len(frames), batch)])
             zw = z.unfold(0, m, 1).movedim(-1, 1)  # (N, m, D)
-            aw = a.unfold(0, m, 1).movedim(-1, 1)
             for i in range(0, len(zw), batch):
                 parts.append(torch.sigmoid(self.predictor.forward_latents(zw[i:i + batch],
                                                                           aw[i:i + batch])))

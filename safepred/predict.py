@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from safepred.calibration.metrics import brier_score, ece, f1_score, false_positive_rate
 from safepred.collect import TubLabelConfig
-from safepred.data.store import writer_alive
+from safepred.data.store import remove_stale
 from safepred.data.tubs import record_label, session_arrays, tub_sessions
 from safepred.data.windows import future_labels
 from safepred.errors import DataError, run_main
@@ -51,9 +51,7 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
     csv_labels = read_label_csv(label.csv) if label is not None and label.csv else None
     out = Path(out)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    for stale in out.parent.glob(f".{out.name}.tmp-*"):  # left by a run that died
-        if not writer_alive(stale.name):
-            stale.unlink(missing_ok=True)
+    remove_stale(out.parent, f".{out.name}.tmp-")  # left by a run that died
     ks = monitor.horizons
     header = ["tub", "session", "index", "image"]
     for k in ks:
@@ -82,7 +80,7 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
                 # a drive recorded as ending in a failure is absorbing: later steps unsafe
                 failure = reader.metadata.get("end") == "failure"
                 truth, known = (None, None) if safe is None else future_labels(
-                    safe, ks, "at", ends, failure)
+                    safe, ks, monitor.info.get("label", "at"), ends, failure)
                 for i in range(len(res["p_safe"])):
                     t = start + i
                     row: list[Any] = [str(path), sid, recs[t].get("_index", t),

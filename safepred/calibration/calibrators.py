@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from safepred.calibration.metrics import brier_score, ece
+from safepred.calibration.metrics import brier_score, ece, log_loss
 
 CALIBRATORS = ("temperature", "logistic", "beta", "histogram", "isotonic", "enir", "bbq")
 EPS = 1e-6
@@ -112,11 +112,6 @@ def _fit(name: str, p: np.ndarray, y: np.ndarray, enir_max: int, rng) -> Calibra
 CRITERIA = ("ece", "brier", "logloss")
 
 
-def _logloss(p: np.ndarray, y: np.ndarray) -> float:
-    p = np.clip(p, EPS, 1 - EPS)
-    return float(-np.mean(y * np.log(p) + (1 - y) * np.log(1 - p)))
-
-
 #: the order in which tied candidates are preferred: the simplest map first
 SIMPLICITY = ("none", "temperature", "logistic", "beta", "isotonic", "histogram", "bbq", "enir")
 
@@ -143,7 +138,7 @@ def _choose(results: dict, outputs: dict, y: np.ndarray, groups, bins: int, rng)
     top = min(ties, key=lambda k: results[k]["brier"])
     close = []
     for k in ties:
-        diff = [np.mean((outputs[k][i] - y[i]) ** 2) - np.mean((outputs[top][i] - y[i]) ** 2)
+        diff = [brier_score(outputs[k][i], y[i]) - brier_score(outputs[top][i], y[i])
                 for i in draws]
         if results[k]["brier"] - results[top]["brier"] <= np.std(diff):
             close.append(k)
@@ -191,7 +186,7 @@ def select_calibrator(p_cal: np.ndarray, y_cal: np.ndarray, names=CALIBRATORS,
 
     def scores(out: np.ndarray) -> dict[str, float]:
         return {"ece": ece(out, y_eval, bins, adaptive=True), "brier": brier_score(out, y_eval),
-                "logloss": _logloss(out, y_eval)}
+                "logloss": log_loss(out, y_eval, EPS)}
 
     outputs = {"none": raw}
     results: dict[str, dict[str, float | str]] = {"none": scores(raw)}

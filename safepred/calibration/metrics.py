@@ -36,6 +36,13 @@ def brier_score(p_safe: np.ndarray, y_true: np.ndarray) -> float:
     return float(np.mean((np.asarray(p_safe, float) - np.asarray(y_true, float)) ** 2))
 
 
+def log_loss(p_safe: np.ndarray, y_true: np.ndarray, eps: float = 1e-6) -> float:
+    """Mean negative log-likelihood of the outcomes under P(safe) (clipped to [eps, 1-eps])."""
+    p = np.clip(np.asarray(p_safe, float), eps, 1 - eps)
+    y = np.asarray(y_true, float)
+    return float(-np.mean(y * np.log(p) + (1 - y) * np.log(1 - p)))
+
+
 def ece(p_safe: np.ndarray, y_true: np.ndarray, bins: int = 10, adaptive: bool = False
         ) -> float:
     """Expected calibration error of P(safe) with ``bins`` equal-width (or equal-count) bins.

@@ -300,7 +300,7 @@ class SequenceDataModule(L.LightningDataModule):
     def val_dataloader(self) -> DataLoader:
         """Lightning's validation loop: the ``stop`` split (early stopping, checkpoints).
         Never the conformal ``val`` split, which only the bounds read."""
-        return self._loader("stop", False)
+        return self.stop_dataloader()
 
     def stop_dataloader(self) -> DataLoader:
         """The early-stopping split."""

@@ -16,7 +16,7 @@ import numpy as np
 from filelock import FileLock
 from tqdm.auto import tqdm
 
-from safepred.data.store import EpisodeStore, writer_alive
+from safepred.data.store import EpisodeStore, remove_stale
 
 Encoder = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray | None]]
 
@@ -36,9 +36,7 @@ def cache_latents(store: EpisodeStore, encode: Encoder, out: str | Path, batch: 
 
 
 def _cache(store: EpisodeStore, encode: Encoder, out: Path, batch: int, progress: bool) -> None:
-    for stale in out.parent.glob(f".tmp-{out.name}-*"):
-        if not writer_alive(stale.name):
-            shutil.rmtree(stale, ignore_errors=True)
+    remove_stale(out.parent, f".tmp-{out.name}-")
     tmp = out.with_name(f".tmp-{out.name}-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)

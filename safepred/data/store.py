@@ -67,6 +67,16 @@ def writer_alive(tmp_name: str) -> bool:
     return True
 
 
+def remove_stale(folder: Path, prefix: str) -> None:
+    """Remove the ``<prefix>*-<pid>`` temp files or folders in ``folder`` whose writer died."""
+    for leftover in Path(folder).glob(f"{prefix}*"):
+        if not writer_alive(leftover.name):
+            if leftover.is_dir():
+                shutil.rmtree(leftover, ignore_errors=True)
+            else:
+                leftover.unlink(missing_ok=True)
+
+
 class EpisodeStore:
     """A folder of episodes for one system. Use ``create`` or ``open``."""
 
@@ -122,9 +132,7 @@ class EpisodeStore:
             raise DataError(f"{mpath} is not a {FORMAT} manifest")
         store = cls(root, manifest)
         store.episodes_dir.mkdir(exist_ok=True)
-        for leftover in store.episodes_dir.glob(".tmp-*"):
-            if not writer_alive(leftover.name):
-                shutil.rmtree(leftover, ignore_errors=True)
+        remove_stale(store.episodes_dir, ".tmp-")
         return store
 
     def names(self) -> list[str]:

@@ -17,7 +17,7 @@ import numpy as np
 from filelock import FileLock
 from tqdm.auto import tqdm
 
-from safepred.data.store import Episode, EpisodeStore, writer_alive
+from safepred.data.store import Episode, EpisodeStore, remove_stale
 from safepred.errors import DataError
 from safepred.systems.base import resize_frame
 from safepred.systems.donkey.tub import TubReader, label_of, read_label_csv
@@ -140,9 +140,7 @@ def _complete(target: Path) -> bool:
 
 def _decode(readers, target: Path, image_size: int, label, csv_labels, tubs, progress) -> None:
     """Decode into a temporary folder of this process, then rename it into place."""
-    for stale in target.parent.glob(f".tmp-{target.name}-*"):
-        if not writer_alive(stale.name):
-            shutil.rmtree(stale, ignore_errors=True)
+    remove_stale(target.parent, f".tmp-{target.name}-")
     tmp = target.with_name(f".tmp-{target.name}-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     manifest = {"system": "donkey", "state_names": list(STATE_KEYS), "action_dim": 2,

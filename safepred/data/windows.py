@@ -77,7 +77,7 @@ def future_labels(safe: np.ndarray, horizons: list[int] | tuple[int, ...], label
         for k in horizons:
             stop = np.minimum(ends + k, t - 1)
             seen_unsafe = (unsafe[stop + 1] - unsafe[ends]) > 0
-            labels.append(((unsafe[ends + k + 1] - unsafe[ends]) == 0) & (ends + k < t))
+            labels.append((unsafe[ends + k + 1] - unsafe[ends]) == 0)
             known.append((ends + k < t) | failure | seen_unsafe)
     else:
         raise DataError(f"label must be 'at' or 'through', got {label!r}")

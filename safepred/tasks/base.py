@@ -127,13 +127,19 @@ class SafetyTask(L.LightningModule):
                                 "episode store (re-collect or re-decode the affected episodes)")
 
     @staticmethod
-    def _bce(logits: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def _weighted_mean(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """Mean of ``values`` weighed by ``weights`` (B, K), broadcast over trailing dims."""
+        w = weights.view(*weights.shape, *[1] * (values.dim() - weights.dim())).expand_as(values)
+        return (values * w).sum() / w.sum().clamp_min(1e-8)
+
+    @classmethod
+    def _bce(cls, logits: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """Cross-entropy over the known labels only, weighed per horizon and class when the
         batch carries weights (masked labels weigh nothing)."""
         y = batch["labels"]
         w = batch.get("weight", batch.get("mask", torch.ones_like(y)))
         loss = F.binary_cross_entropy_with_logits(logits, y, reduction="none")
-        return (loss * w).sum() / w.sum().clamp_min(1e-8)
+        return cls._weighted_mean(loss, w)
 
     def _loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
         p = self.predictor
@@ -144,11 +150,8 @@ class SafetyTask(L.LightningModule):
             fm = batch.get("future_mask", torch.ones(out.shape[:2], device=out.device))
             if "future_codes" in batch and out.dim() == 5:
                 ce = F.cross_entropy(out.movedim(-1, 1), batch["future_codes"], reduction="none")
-                w = fm.view(*fm.shape, *[1] * (ce.dim() - 2)).expand_as(ce)
-                return (ce * w).sum() / w.sum().clamp_min(1e-8), None
-            se = (out - batch["future"]).pow(2)
-            w = fm.view(*fm.shape, *[1] * (se.dim() - 2)).expand_as(se)
-            return (se * w).sum() / w.sum().clamp_min(1e-8), None
+                return self._weighted_mean(ce, fm), None
+            return self._weighted_mean((out - batch["future"]).pow(2), fm), None
         if self.stage == "evaluator":
             if "latents" in batch:
                 logits = p.evaluator(batch["latents"])[:, None]
