@@ -20,11 +20,11 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
+from safepred.cli import build  # noqa: E402
 from safepred.collect import (
     CollectConfig,  # noqa: E402
     collect,  # noqa: E402
 )
-from safepred.config import from_dict  # noqa: E402
 from safepred.systems.base import resize_frame  # noqa: E402
 from safepred.systems.carracing import ZOOM_FRAMES  # noqa: E402
 from safepred.systems.donkey.sim import DonkeySim  # noqa: E402
@@ -60,7 +60,7 @@ def raw_fps(system: str, episodes: int, steps: int) -> float:
 
 def collect_fps(system: str, episodes: int, steps: int, num_envs: int) -> float:
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = from_dict(CollectConfig, {
+        cfg = build(CollectConfig, {
             "system": system, "root": tmp, "episodes": episodes, "max_steps": steps,
             "num_envs": num_envs, "progress": False, "controllers": [{"kind": "random"}],
         }, "collect")

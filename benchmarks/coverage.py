@@ -14,6 +14,7 @@ in each val bin), the bound, and the windows and episodes behind each bin.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -21,8 +22,7 @@ import numpy as np
 
 import safepred
 from safepred.calibration.conformal import empirical_coverage
-from safepred.collect import CollectConfig, collect
-from safepred.config import from_dict, load_yaml
+from safepred.collect import collect, config_from_args
 from safepred.data.windows import future_labels
 
 
@@ -35,13 +35,13 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--root", default=None, help="where the audit episodes go")
     args = ap.parse_args()
-    raw = load_yaml([args.config])["collect"]
-    source = Path(raw["root"])
-    root = Path(args.root or f"{raw['root']}-audit-seed{args.seed}")
+    base = config_from_args(["--config", args.config])
+    source = Path(base.root)
+    root = Path(args.root or f"{base.root}-audit-seed{args.seed}")
     if (source / "controllers").is_dir() and not (root / "controllers").exists():
         shutil.copytree(source / "controllers", root / "controllers")
-    raw.update(root=str(root), seed=args.seed, episodes=args.episodes, eval_episodes=0)
-    store = collect(from_dict(CollectConfig, raw, "collect"))
+    store = collect(dataclasses.replace(base, root=str(root), seed=args.seed,
+                                        episodes=args.episodes, eval_episodes=0))
     monitor = safepred.load(args.model)
     label = monitor.info.get("label", "at")
     scores = [[] for _ in monitor.horizons]

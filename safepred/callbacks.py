@@ -1,86 +1,38 @@
 """Callbacks that turn a trained label predictor into a calibrated, bounded chance predictor.
 
-``CalibrationCallback`` fits netcal calibrators on the cal split (one per horizon) and
-keeps the lowest held-out ECE; ``ConformalCallback`` fits conformal bounds on the val
-split, then, on test, reports ECE/Brier before and after calibration and the empirical
-coverage and mean bound of both conformal methods. Nothing reported is measured on data
-used to choose it: cal chooses calibrators, val fits bounds, test only reports.
+They drive the pipeline's post-processors (``calibration.postprocess``) and keep no results
+of their own: ``CalibrationCallback`` fits the ``Calibration`` on the cal split when testing
+starts; ``ConformalCallback`` then fits the ``Conformal`` bounds on the val split (of the
+calibrated scores: it needs the calibration fitted, and says so if it is not) and, at the
+end of the test epoch, reports coverage and mean bound of each method on test. Both log
+through ``trainer.logger``. Nothing reported is measured on data used to choose it: cal
+chooses calibrators, val fits bounds, test only reports.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
 
 import lightning as L
 import numpy as np
 import torch
-from lightning.pytorch.loggers import MLFlowLogger
 
-from safepred.calibration.calibrators import CALIBRATORS, CRITERIA, select_calibrator
-from safepred.calibration.conformal import (
-    check_settings,
-    concali,
-    empirical_coverage,
-    resplit_coverage,
+from safepred.calibration.conformal import empirical_coverage, resplit_coverage
+from safepred.calibration.metrics import ece
+from safepred.calibration.postprocess import (  # noqa: F401  (configs are part of this API)
+    Calibration,
+    CalibrationConfig,
+    Conformal,
+    ConformalConfig,
 )
-from safepred.calibration.metrics import brier_score, ece
 from safepred.errors import ConfigError
-
-
-@dataclass
-class CalibrationConfig:
-    """Calibrator selection settings (``--calibration.*``)."""
-
-    names: list[str] = field(default_factory=lambda: list(CALIBRATORS))
-    holdout: float = 0.3
-    bins: int = 10
-    enir_max: int = 4000
-    seed: int = 0
-    folds: int = 3
-    #: ece (lowest equal-count ECE, Brier among ties within noise), brier or logloss
-    criterion: str = "ece"
-
-    def __post_init__(self) -> None:
-        if self.criterion not in CRITERIA:
-            raise ConfigError(f"calibration.criterion must be one of {list(CRITERIA)}, got "
-                              f"{self.criterion!r}")
-        bad = [n for n in self.names if n not in CALIBRATORS]
-        if bad:
-            raise ConfigError(f"calibration.names {bad} unknown; choose from {list(CALIBRATORS)} "
-                              "(the raw scores, 'none', always compete)")
-        if not 0 < self.holdout < 1 or self.bins < 1 or self.folds < 2 or self.enir_max < 10:
-            raise ConfigError("calibration: holdout must be in (0, 1), bins >= 1, folds >= 2, "
-                              "enir_max >= 10")
-
-
-@dataclass
-class ConformalConfig:
-    """Conformal bound settings (``--conformal.*``); the paper's are alpha 0.05, M 200, N 1000."""
-
-    alpha: float = 0.05
-    q: int = 10
-    m: int = 200
-    n: int = 1000
-    methods: list[str] = field(default_factory=lambda: ["valid", "paper"])
-    bins: int = 10
-    seed: int = 0
-    #: random halvings of the val + test episodes for the re-split coverage (0: off)
-    resplits: int = 20
-
-    def __post_init__(self) -> None:
-        try:
-            check_settings(self.alpha, self.q, self.m, self.n, self.methods)
-        except ValueError as exc:
-            raise ConfigError(f"{exc} (--conformal.*)") from None
-        if self.bins < 1 or self.resplits < 0:
-            raise ConfigError("conformal.bins must be >= 1 and conformal.resplits >= 0")
 
 
 @torch.no_grad()
 def predict_loader(task, loader) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Raw P(safe) (n, K), labels (n, K) and which labels are known (n, K) of every window
-    in ``loader``, through ``task.logits`` (cached latents when the loader serves them)."""
+    in ``loader``, through ``task.logits`` (cached latents when the loader serves them),
+    on the task's device."""
     task.eval()
     device = next(task.parameters()).device
     probs, labels, known = [], [], []
@@ -95,153 +47,156 @@ def predict_loader(task, loader) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def episodes_of(loader) -> np.ndarray | None:
     """The independent unit (episode or block) of each sample of an unshuffled window
     loader (None if unknown)."""
-    ds = loader.dataset
-    groups = getattr(ds, "groups", None)
+    groups = getattr(loader.dataset, "groups", None)
     return None if groups is None else np.asarray(groups)
 
 
-def _mlflow(trainer: L.Trainer):
+def log_metrics(trainer: L.Trainer, metrics: dict[str, float]) -> None:
+    """Finite ``metrics`` to the trainer's logger (whatever logger it is)."""
+    finite = {k: float(v) for k, v in metrics.items() if np.isfinite(v)}
+    if trainer.logger is not None and trainer.is_global_zero and finite:
+        trainer.logger.log_metrics(finite)
+
+
+def log_file(trainer: L.Trainer, name: str, content, tag: dict[str, str] | None = None) -> None:
+    """A text (str) or matplotlib figure to the run: an MLflow artifact under MLflow, a file
+    in the logger's ``log_dir`` otherwise; ``tag`` as run tags (MLflow) or hyperparameters."""
     logger = trainer.logger
-    if isinstance(logger, MLFlowLogger) and trainer.is_global_zero:
-        return logger.experiment, logger.run_id
-    return None, None
+    if logger is None or not trainer.is_global_zero:
+        return
+    from pathlib import Path
+
+    from lightning.pytorch.loggers import MLFlowLogger
+
+    if isinstance(logger, MLFlowLogger):
+        client, run_id = logger.experiment, logger.run_id
+        for k, v in (tag or {}).items():
+            client.set_tag(run_id, k, v)
+        if content is not None:
+            (client.log_text if isinstance(content, str) else client.log_figure)(
+                run_id, content, name)
+        return
+    if tag:
+        logger.log_hyperparams(tag)
+    folder = getattr(logger, "log_dir", None)
+    if content is not None and folder:
+        path = Path(folder) / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(content, str):
+            path.write_text(content)
+        else:
+            content.savefig(path)
 
 
 class CalibrationCallback(L.Callback):
-    """Fit and choose a calibrator per horizon on the cal split before testing."""
+    """Fit ``calibration`` (a calibrator per horizon) on the cal split before testing."""
 
-    def __init__(self, cal_loader, names: tuple[str, ...] = CALIBRATORS, holdout: float = 0.3,
-                 bins: int = 10, enir_max: int = 4000, seed: int = 0, folds: int = 3,
-                 criterion: str = "ece") -> None:
-        self.cal_loader, self.names, self.holdout = cal_loader, tuple(names), holdout
-        self.bins, self.enir_max, self.seed, self.folds = bins, enir_max, seed, folds
-        self.criterion = criterion
+    def __init__(self, calibration: Calibration, cal_loader) -> None:
+        self.calibration, self.cal_loader = calibration, cal_loader
 
     def on_test_start(self, trainer, pl_module) -> None:
         p, y, known = predict_loader(pl_module, self.cal_loader)
-        groups = episodes_of(self.cal_loader)
-        pl_module.selections = []
-        for j in range(p.shape[1]):
-            ok = known[:, j]
-            pl_module.selections.append(select_calibrator(
-                p[ok, j], y[ok, j], self.names, self.holdout, self.bins, self.enir_max,
-                self.seed, None if groups is None else groups[ok], self.folds, self.criterion))
-        # as lookup tables: what is reported is exactly what is saved and deployed
-        pl_module.calibrators = [s.chosen.as_table() for s in pl_module.selections]
-        client, run_id = _mlflow(trainer)
-        if client is None:
-            return
-        for k, sel in zip(pl_module.horizons, pl_module.selections, strict=True):
-            client.set_tag(run_id, f"calibrator_k{k}", sel.chosen.name)
+        self.calibration.fit(p, y, episodes_of(self.cal_loader), known)
+        tags, metrics = {}, {}
+        for k, sel in zip(pl_module.horizons, self.calibration.selections, strict=True):
+            tags[f"calibrator_k{k}"] = sel.chosen.name
             for name, res in sel.candidates.items():
                 for metric in ("ece", "brier", "logloss"):
                     if metric in res:
-                        client.log_metric(run_id, f"calibration/{name}_{metric}_k{k}",
-                                          float(res[metric]))
-            client.log_text(run_id, json.dumps(sel.candidates, indent=2),
-                            f"calibration/candidates_k{k}.json")
-        client.set_tag(run_id, "calibrator", ",".join(c.name for c in pl_module.calibrators))
-        if "enir" in self.names:
-            client.set_tag(run_id, "enir_subsample", str(self.enir_max))
-
-
-def _test_episodes(trainer: L.Trainer) -> np.ndarray | None:
-    loaders = trainer.test_dataloaders
-    if isinstance(loaders, (list, tuple)):
-        loaders = loaders[0] if len(loaders) == 1 else None
-    return episodes_of(loaders) if loaders is not None else None
+                        metrics[f"calibration/{name}_{metric}_k{k}"] = float(res[metric])
+            log_file(trainer, f"calibration/candidates_k{k}.json",
+                     json.dumps(sel.candidates, indent=2))
+        tags["calibrator"] = ",".join(c.name for c in self.calibration.calibrators)
+        if "enir" in self.calibration.config.names:
+            tags["enir_subsample"] = str(self.calibration.config.enir_max)
+        log_file(trainer, "", None, tags)
+        log_metrics(trainer, metrics)
 
 
 class ConformalCallback(L.Callback):
-    """Fit bounds on val (both methods), report calibration and coverage on test."""
+    """Fit ``conformal`` on val (of calibrated scores when ``calibration`` is given; it must
+    be fitted first, by ``CalibrationCallback``), report coverage on test."""
 
-    def __init__(self, val_loader, alpha: float = 0.05, q: int = 10, m: int = 200,
-                 n: int = 1000, methods: tuple[str, ...] = ("valid", "paper"),
-                 bins: int = 10, seed: int = 0, resplits: int = 20) -> None:
-        self.val_loader, self.alpha, self.q, self.m, self.n = val_loader, alpha, q, m, n
-        self.methods, self.bins, self.seed = tuple(methods), bins, seed
-        self.resplits = resplits
+    def __init__(self, conformal: Conformal, val_loader,
+                 calibration: Calibration | None = None) -> None:
+        self.conformal, self.val_loader, self.calibration = conformal, val_loader, calibration
+        self._val: tuple | None = None
+        self._test: list[dict[str, torch.Tensor]] = []
 
-    def on_test_start(self, trainer, pl_module) -> None:
+    def _calibrated(self, p: np.ndarray) -> np.ndarray:
+        return self.calibration(p) if self.calibration is not None else p
+
+    def on_test_epoch_start(self, trainer, pl_module) -> None:
+        # after every callback's on_test_start: either order of the two callbacks works
+        if self.calibration is not None and not self.calibration.fitted:
+            raise ConfigError("ConformalCallback needs the calibration fitted first (the "
+                              "bounds are of calibrated scores): add CalibrationCallback with "
+                              "the same Calibration to the trainer's callbacks")
         p, y, known = predict_loader(pl_module, self.val_loader)
         groups = episodes_of(self.val_loader)
-        self._val = p, y, known, groups
-        cals = getattr(pl_module, "calibrators", None)
-        pl_module.bounds = {}
-        for method in self.methods:
-            per_k = []
-            for j in range(p.shape[1]):
-                ok = known[:, j]
-                g = cals[j](p[ok, j]) if cals else p[ok, j]
-                q = max(1, min(self.q, len(g) // 2))
-                per_k.append(concali(g, y[ok, j], self.alpha, q, self.m, self.n, method,
-                                     self.seed + j, None if groups is None else groups[ok]))
-            pl_module.bounds[method] = per_k
+        self.conformal.fit(self._calibrated(p), y, groups, known)
+        self._val, self._test = (p, y, known, groups), []
 
-    def on_test_end(self, trainer, pl_module) -> None:
-        p, y = pl_module.last_probs, pl_module.last_labels
-        known = getattr(pl_module, "last_known", np.ones(p.shape, bool))
-        cals = getattr(pl_module, "calibrators", None)
+    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx,
+                          dataloader_idx: int = 0) -> None:
+        self._test.append(outputs)
+
+    def on_test_epoch_end(self, trainer, pl_module) -> None:
+        if not self._test:
+            return
+        p = torch.cat([o["probs"] for o in self._test]).numpy()
+        y = torch.cat([o["labels"] for o in self._test]).numpy()
+        known = torch.cat([o["known"] for o in self._test]).numpy()
+        self._test = []
+        c, bounds = self.conformal.config, self.conformal.bounds
+        g_all = self._calibrated(p)
         results: dict[str, float] = {}
-        figures = []
         for j, k in enumerate(pl_module.horizons):
             ok = known[:, j]
-            pj, yj = p[ok, j], y[ok, j]
-            g = cals[j](pj) if cals else pj
-            results[f"test/ece_raw_k{k}"] = ece(pj, yj, self.bins)
-            results[f"test/ece_calibrated_k{k}"] = ece(g, yj, self.bins)
-            results[f"test/brier_raw_k{k}"] = brier_score(pj, yj)
-            results[f"test/brier_calibrated_k{k}"] = brier_score(g, yj)
+            pj, gj, yj = p[ok, j], g_all[ok, j], y[ok, j]
             results[f"test/windows_k{k}"] = float(ok.sum())
             results[f"test/unsafe_fraction_k{k}"] = float(1 - yj.mean()) if len(yj) else np.nan
             per_bin = {}
-            for method, bounds in pl_module.bounds.items():
-                cov = empirical_coverage(bounds[j], g, yj, self.seed + 100 + j)
+            for method, b in bounds.items():
+                cov = empirical_coverage(b[j], gj, yj, c.seed + 100 + j)
                 results[f"conformal/{method}/coverage_k{k}"] = float(cov["coverage"])
-                results[f"conformal/{method}/mean_bound_k{k}"] = bounds[j].mean_bound
+                results[f"conformal/{method}/mean_bound_k{k}"] = b[j].mean_bound
                 per_bin[method] = cov["per_bin"]
-            figures.append((k, reliability_figure(pj, g, yj, pl_module.bounds, j, k,
-                                                  self.bins, per_bin)))
-        for method in pl_module.bounds:
+            log_file(trainer, f"figures/reliability_k{k}.png",
+                     reliability_figure(pj, gj, yj, bounds, j, k, c.bins, per_bin))
+        for method in bounds:
             cov = [results[f"conformal/{method}/coverage_k{k}"] for k in pl_module.horizons]
             results[f"conformal/{method}/coverage"] = float(np.nanmean(cov))
-        results.update(self._resplit(trainer, pl_module, p, y))
-        pl_module.calibration_results = results
-        client, run_id = _mlflow(trainer)
-        if client is None:
-            return
-        for key, value in results.items():
-            if np.isfinite(value):
-                client.log_metric(run_id, key, float(value))
+        results.update(self._resplit(trainer, pl_module, p, y, known))
+        pl_module.log_dict({k: float(v) for k, v in results.items()})
         tables = {m: {f"k{k}": b[j].table() for j, k in enumerate(pl_module.horizons)}
-                  for m, b in pl_module.bounds.items()}
-        client.log_text(run_id, json.dumps(tables, indent=2), "conformal/bounds.json")
-        for k, fig in figures:
-            client.log_figure(run_id, fig, f"figures/reliability_k{k}.png")
+                  for m, b in bounds.items()}
+        log_file(trainer, "conformal/bounds.json", json.dumps(tables, indent=2))
 
-    def _resplit(self, trainer, pl_module, p_test, y_test) -> dict[str, float]:
+    def _resplit(self, trainer, pl_module, p_test, y_test, k_test) -> dict[str, float]:
         """Coverage over random halvings of the val + test episodes (see
         ``resplit_coverage``); the calibrators stay those chosen on cal."""
+        c = self.conformal.config
         pv, yv, kv, gv = self._val
-        gt = _test_episodes(trainer)
-        if self.resplits <= 0 or gv is None or gt is None or len(gt) != len(p_test):
+        loaders = trainer.test_dataloaders
+        if isinstance(loaders, (list, tuple)):
+            loaders = loaders[0] if len(loaders) == 1 else None
+        gt = episodes_of(loaders) if loaders is not None else None
+        if c.resplits <= 0 or gv is None or gt is None or len(gt) != len(p_test):
             return {}
-        p = np.concatenate([pv, p_test])
+        g = self._calibrated(np.concatenate([pv, p_test]))
         y = np.concatenate([yv, y_test])
-        kt = getattr(pl_module, "last_known", np.ones(p_test.shape, bool))
-        known = np.concatenate([kv, kt])
+        known = np.concatenate([kv, k_test])
         groups = np.concatenate([gv, gt])  # global unit ids, disjoint by split
         if len(np.unique(groups)) < 4:
             return {}
-        cals = getattr(pl_module, "calibrators", None)
         out: dict[str, float] = {}
-        for method in pl_module.bounds:
+        for method in self.conformal.bounds:
             covs = []
             for j, k in enumerate(pl_module.horizons):
                 ok = known[:, j]
-                g = cals[j](p[ok, j]) if cals else p[ok, j]
-                res = resplit_coverage(g, y[ok, j], groups[ok], self.alpha, self.q, self.m,
-                                       self.n, method, self.resplits, self.seed + j)
+                res = resplit_coverage(g[ok, j], y[ok, j], groups[ok], c.alpha, c.q, c.m, c.n,
+                                       method, c.resplits, c.seed + j)
                 for key, value in res.items():
                     out[f"conformal/{method}/resplit_{key}_k{k}"] = value
                 covs.append(res["coverage"])

@@ -8,6 +8,7 @@ the store. Reruns resume: finished episodes are kept, missing ones are collected
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -22,17 +23,10 @@ import numpy as np
 from filelock import FileLock, Timeout
 from tqdm.auto import tqdm
 
-from safepred.config import (
-    apply_override,
-    digest,
-    from_dict,
-    load_yaml,
-    parse_overrides,
-    to_dict,
-)
 from safepred.controllers.base import Controller, NoisyController, RandomController
 from safepred.data.store import Episode, EpisodeStore
 from safepred.errors import ConfigError, run_main
+from safepred.keys import digest
 from safepred.systems import SYSTEMS, make_system
 from safepred.systems.base import System
 
@@ -126,9 +120,10 @@ class CollectConfig:
 
     def provenance(self) -> dict[str, Any]:
         """The settings that determine the data (not how fast it is collected)."""
-        d = to_dict(self)
+        d = dataclasses.asdict(self)
         for k in ("num_envs", "episodes", "eval_episodes", "progress", "root"):
             d.pop(k)
+        d["episode_seeds"] = "SeedSequence([seed, index])"
         return d
 
     def indices(self) -> list[int]:
@@ -136,23 +131,33 @@ class CollectConfig:
         return list(range(self.episodes)) + [EVAL_OFFSET + j for j in range(self.eval_episodes)]
 
 
+def episode_seed(seed: int, index: int) -> int:
+    """The simulator / controller seed of episode ``index``: an independent stream per
+    (collection seed, episode), spawned by ``numpy.random.SeedSequence``."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
 #: index of the first evaluation episode (so adding training episodes never renames them)
 EVAL_OFFSET = 1_000_000
 
 
-def config_from_args(argv: list[str]) -> CollectConfig:
+def parser():
+    """``python -m safepred.collect``'s parser: the ``collect`` section (and the fit's other
+    sections, read past, so ``conf/<system>.yaml`` serves both)."""
+    from safepred.cli import FIT_KEYS, make_parser
+
+    p = make_parser("python -m safepred.collect", __doc__,
+                    fit_keys=[k for k in FIT_KEYS if k != "collect"])
+    p.add_argument("--collect", type=CollectConfig, required=True,
+                   help="what to collect and where (CollectConfig)")
+    return p
+
+
+def config_from_args(argv: list[str] | None) -> CollectConfig:
     """``--config a.yaml [--config b.yaml] [--collect.key=value ...]`` -> CollectConfig."""
-    configs, overrides = parse_overrides(argv)
-    if not configs:
-        raise ConfigError("pass --config conf/<system>.yaml")
-    raw = load_yaml(configs)
-    for key, value in overrides:
-        if not key.startswith("collect."):
-            raise ConfigError(f"--{key}: collect only takes --collect.<key> overrides")
-        apply_override(raw, key, value)
-    if "collect" not in raw:
-        raise ConfigError(f"{configs} has no `collect:` section")
-    return from_dict(CollectConfig, raw["collect"], "collect")
+    from safepred.cli import parse
+
+    return parse(parser(), argv).collect
 
 
 # ----------------------------------------------------------------------------- controllers
@@ -161,7 +166,7 @@ def config_from_args(argv: list[str]) -> CollectConfig:
 def controller_cache(cfg: CollectConfig) -> Path:
     """Where the distilled policy for this system and distillation config is kept."""
     key = digest({"system": cfg.system, "kwargs": cfg.system_kwargs,
-                   "size": cfg.image_size, "distill": to_dict(cfg.distill)})
+                   "size": cfg.image_size, "distill": dataclasses.asdict(cfg.distill)})
     return Path(cfg.root) / "controllers" / f"distilled-{key}.pt"
 
 
@@ -271,12 +276,11 @@ def write_tub(path: Path, camera: list[np.ndarray], actions: np.ndarray, states:
                        "pos/pos_y": s[1], "pos/speed": s[3]})
 
 
-def _worker(args: tuple[dict[str, Any], list[int]]) -> list[tuple[int, int]]:
-    raw, indices = args
+def _worker(args: tuple[CollectConfig, list[int]]) -> list[tuple[int, int]]:
+    cfg, indices = args
     import torch
 
     torch.set_num_threads(1)
-    cfg = from_dict(CollectConfig, raw, "collect")
     system = make_system(cfg.system, cfg.image_size, **cfg.system_kwargs)
     plan = assign_controllers(cfg)
     eval_plan = assign_controllers(cfg, cfg.eval_episodes)
@@ -288,7 +292,7 @@ def _worker(args: tuple[dict[str, Any], list[int]]) -> list[tuple[int, int]]:
         c = eval_plan[i - EVAL_OFFSET] if role == "eval" else plan[i]
         steps = (cfg.eval_max_steps or cfg.max_steps) if role == "eval" else cfg.max_steps
         spec = cfg.controllers[c]
-        seed = cfg.seed * 1_000_003 + i
+        seed = episode_seed(cfg.seed, i)
         ctrl = build_controller(spec, cfg, system, seed)
         images, actions, states, safe, camera, end = run_episode(system, ctrl, seed, steps)
         meta = {"controller": ctrl.name, "controller_index": c, "seed": seed,
@@ -384,9 +388,8 @@ def _die_with_parent(parent: int) -> None:
 
 
 def _run_parallel(cfg: CollectConfig, todo: list[int]) -> None:
-    raw = to_dict(cfg)
     n = min(cfg.num_envs, len(todo))
-    chunks = [(raw, [i]) for i in todo]
+    chunks = [(cfg, [i]) for i in todo]
     bar = tqdm(total=len(todo), desc=f"collect {cfg.system}", unit="ep", disable=not cfg.progress)
     frames, start = 0, time.perf_counter()
 
@@ -426,34 +429,21 @@ def summarize(store: EpisodeStore, horizons: list[int] | None = None) -> dict[st
     return out
 
 
-def _collect_and_summarize(argv: list[str]) -> None:
-    store = collect(config_from_args(argv))
-    horizons = (load_yaml(parse_overrides(argv)[0]).get("data") or {}).get("horizons")
+def _collect_and_summarize(argv: list[str] | None) -> None:
+    from safepred.cli import parse
+
+    cfg = parse(parser(), argv)
+    store = collect(cfg.collect)
+    horizons = (cfg.data or {}).get("horizons") if isinstance(cfg.data, dict) else None
     print(json.dumps(summarize(store, horizons), indent=2))
-
-
-HELP = """usage: python -m safepred.collect --config conf/<system>.yaml [--config more.yaml]
-                                [--collect.<key>=<value> ...]
-
-Collect (or resume) the episodes of the config's `collect:` section into its data root:
-""" + (__doc__ or "") + """
-Keys of `collect:` (see safepred.collect.CollectConfig): system, root, episodes, max_steps,
-eval_episodes, eval_max_steps, image_size, num_envs, seed, system_kwargs, controllers,
-distill, tubs, label, progress.
-"""
 
 
 def main(argv: list[str] | None = None) -> int:
     from safepred.console import quiet
 
-    argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help") for a in argv):
-        print(HELP)
-        return 0
     quiet()
-    return run_main(_collect_and_summarize, argv)
+    return run_main(_collect_and_summarize, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":
     raise SystemExit(main())
-

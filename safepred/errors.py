@@ -19,6 +19,10 @@ def run_main(fn, *args) -> int:
 
     try:
         fn(*args)
+    except SystemExit as exc:  # --help / --print_config
+        if exc.code in (0, None):
+            return 0
+        raise
     except SafepredError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from safepred.atomic import atomic_path
 from safepred.errors import DataError
 
 
@@ -171,7 +172,6 @@ class SafetyMonitor:
         from safepred.models.spec import spec_of
 
         path = Path(path)
-        tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}")
         state = {
             "format": FORMAT,
             "predictor": json.dumps(spec_of(self.predictor)),
@@ -185,8 +185,8 @@ class SafetyMonitor:
             "bounds": None if self.bounds is None else
             [_tensors(b.state()) for b in self.bounds],
         }
-        torch.save(state, tmp)
-        tmp.replace(path)
+        with atomic_path(path) as tmp:
+            torch.save(state, tmp)
         return path
 
     @classmethod

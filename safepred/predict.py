@@ -17,10 +17,8 @@ left out. The metrics also give the observed safe fraction per band of predicted
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -28,9 +26,9 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from safepred.atomic import atomic_path, remove_stale
 from safepred.calibration.metrics import brier_score, ece, f1_score, false_positive_rate
 from safepred.collect import TubLabelConfig
-from safepred.data.store import remove_stale
 from safepred.data.tubs import record_label, session_arrays, tub_sessions
 from safepred.data.windows import future_labels
 from safepred.errors import DataError, run_main
@@ -50,8 +48,6 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
     """Write per-frame predictions of ``tubs`` to ``out``; metrics if ``label`` is given."""
     csv_labels = read_label_csv(label.csv) if label is not None and label.csv else None
     out = Path(out)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    remove_stale(out.parent, f".{out.name}.tmp-")  # left by a run that died
     ks = monitor.horizons
     header = ["tub", "session", "index", "image"]
     for k in ks:
@@ -61,46 +57,48 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
     scores: list[list[np.ndarray]] = [[] for _ in ks]
     truths: list[list[np.ndarray]] = [[] for _ in ks]
     rows = 0
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with open(tmp, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(header)
-        for path in tqdm(tubs, desc="predict", disable=not progress):
-            reader = TubReader(path)
-            for sid, recs in tub_sessions(reader).items():
-                images, actions = session_arrays(reader, recs, monitor.image_size)
-                res = predict_session(monitor, images, actions)
-                if not res:
-                    continue
-                safe = None if label is None else np.array(
-                    [record_label(r, label, csv_labels, f"tub {path}", reader.path.name)
-                     for r in recs])
-                start = monitor.window - 1
-                ends = np.arange(start, len(recs))
-                # a drive recorded as ending in a failure is absorbing: later steps unsafe
-                failure = reader.metadata.get("end") == "failure"
-                truth, known = (None, None) if safe is None else future_labels(
-                    safe, ks, monitor.info.get("label", "at"), ends, failure)
-                for i in range(len(res["p_safe"])):
-                    t = start + i
-                    row: list[Any] = [str(path), sid, recs[t].get("_index", t),
-                                      recs[t].get("cam/image_array", "")]
-                    for j in range(len(ks)):
-                        row += [f"{res['p_safe'][i, j]:.6f}", f"{res['lower'][i, j]:.6f}",
-                                f"{res['upper'][i, j]:.6f}", int(res["safe"][i, j])]
-                        if truth is not None:
-                            row.append(int(truth[i, j]) if known[i, j] else "")
-                    writer.writerow(row)
-                    rows += 1
-                if truth is not None:
-                    for j in range(len(ks)):
-                        scores[j].append(res["p_safe"][known[:, j], j])
-                        truths[j].append(truth[known[:, j], j])
-    if rows == 0:
-        tmp.unlink()
-        raise DataError(f"no drive in {tubs} holds a full window of {monitor.window} frames; "
-                        "record longer drives or use a model with a shorter window")
-    os.replace(tmp, out)
+    # temps of the older ``.<name>.tmp-<pid>`` naming, left by a run that died
+    remove_stale(out.parent, f".{out.name}.tmp-")
+    # atomic_path removes this run's temp when it raises (no rows included)
+    with atomic_path(out) as tmp:
+        with open(tmp, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(header)
+            for path in tqdm(tubs, desc="predict", disable=not progress):
+                reader = TubReader(path)
+                for sid, recs in tub_sessions(reader).items():
+                    images, actions = session_arrays(reader, recs, monitor.image_size)
+                    res = predict_session(monitor, images, actions)
+                    if not res:
+                        continue
+                    safe = None if label is None else np.array(
+                        [record_label(r, label, csv_labels, f"tub {path}", reader.path.name)
+                         for r in recs])
+                    start = monitor.window - 1
+                    ends = np.arange(start, len(recs))
+                    # a drive recorded as ending in a failure is absorbing: later steps unsafe
+                    failure = reader.metadata.get("end") == "failure"
+                    truth, known = (None, None) if safe is None else future_labels(
+                        safe, ks, monitor.info.get("label", "at"), ends, failure)
+                    for i in range(len(res["p_safe"])):
+                        t = start + i
+                        row: list[Any] = [str(path), sid, recs[t].get("_index", t),
+                                          recs[t].get("cam/image_array", "")]
+                        for j in range(len(ks)):
+                            row += [f"{res['p_safe'][i, j]:.6f}", f"{res['lower'][i, j]:.6f}",
+                                    f"{res['upper'][i, j]:.6f}", int(res["safe"][i, j])]
+                            if truth is not None:
+                                row.append(int(truth[i, j]) if known[i, j] else "")
+                        writer.writerow(row)
+                        rows += 1
+                    if truth is not None:
+                        for j in range(len(ks)):
+                            scores[j].append(res["p_safe"][known[:, j], j])
+                            truths[j].append(truth[known[:, j], j])
+        if rows == 0:
+            raise DataError(f"no drive in {tubs} holds a full window of {monitor.window} "
+                            "frames; record longer drives or use a model with a shorter "
+                            "window")
     metrics: dict[str, Any] = {"frames": float(rows)}
     if label is not None:
         for j, k in enumerate(ks):
@@ -135,33 +133,32 @@ def reliability_table(g: np.ndarray, y: np.ndarray, edges=(0, .5, .8, .9, .95, .
     return rows
 
 
-def _parse(argv: list[str]) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="python -m safepred.predict", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", required=True,
-                    help="models:/safepred-donkey@champion, runs:/<id>/model or a saved monitor")
-    ap.add_argument("--tub", action="extend", nargs="+", required=True,
-                    help="Tub v2 folder(s) (repeatable, or several after one --tub)")
-    ap.add_argument("--out", default="predictions.csv", help="CSV file to write")
-    ap.add_argument("--label-key", default=None, help="record key of the safety label")
-    ap.add_argument("--threshold", type=float, default=None,
-                    help="safe iff |record[key]| <= threshold (omit for a 0/1 key)")
-    ap.add_argument("--label-csv", default=None, help="a Filename,Label CSV of safety labels")
-    ap.add_argument("--no-progress", action="store_true")
-    return ap.parse_args(argv)
+def parser():
+    """``python -m safepred.predict``'s parser."""
+    from safepred.cli import make_parser
+
+    p = make_parser("python -m safepred.predict", __doc__)
+    p.add_argument("--model", type=str, required=True,
+                   help="models:/safepred-donkey@champion, runs:/<id>/model or a saved monitor")
+    p.add_argument("--tub", type=str, nargs="+", required=True,
+                   help="Tub v2 folder(s): several after one --tub (a shell glob works)")
+    p.add_argument("--out", type=str, default="predictions.csv", help="CSV file to write")
+    p.add_argument("--label", type=TubLabelConfig | None, default=None,
+                   help="where the true label comes from, to report F1 / FPR / ECE: "
+                        "--label.key pos/cte --label.threshold 0.35, or --label.csv FILE")
+    p.add_argument("--progress", type=bool, default=True, help="show a progress bar")
+    return p
 
 
 def _main(argv: list[str]) -> None:
-    args = _parse(argv)
+    from safepred.cli import parse
+
+    args = parse(parser(), argv)
     for tub in args.tub:
         if not Path(tub).is_dir():
             raise DataError(f"tub folder {tub} does not exist; pass a Tub v2 folder to --tub")
-    label = None
-    if args.label_csv or args.label_key:
-        label = TubLabelConfig(key=args.label_key or "pos/cte", threshold=args.threshold,
-                               csv=args.label_csv)
-    metrics = predict_tubs(load(args.model), args.tub, args.out, label,
-                           progress=not args.no_progress)
+    metrics = predict_tubs(load(args.model), args.tub, args.out, args.label,
+                           progress=args.progress)
     print(json.dumps({"out": str(args.out), **metrics}, indent=2))
 
 

@@ -10,7 +10,6 @@ UI shows the same runs.
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 import mlflow
@@ -60,17 +59,26 @@ def runs_table(experiment: str, metrics: list[str], sort: str | None = None,
     return "\n".join(lines)
 
 
+def parser():
+    """``python -m safepred.report``'s parser."""
+    from safepred.cli import make_parser
+
+    p = make_parser("python -m safepred.report", __doc__)
+    p.add_argument("--experiment", type=str, required=True, help="e.g. donkey (one per system)")
+    p.add_argument("--metric", type=list[str], default=["f1", "fpr"],
+                   help="test metrics per horizon, e.g. [f1,fpr,ece_raw,brier_calibrated]")
+    p.add_argument("--sort", type=str | None, default=None,
+                   help="sort by this metric at the longest horizon")
+    p.add_argument("--all", type=bool, default=False,
+                   help="also list runs that did not finish (RUNNING, FAILED, KILLED)")
+    return p
+
+
 def _main(argv: list[str]) -> None:
-    ap = argparse.ArgumentParser(prog="python -m safepred.report", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--experiment", required=True, help="e.g. donkey (one per system)")
-    ap.add_argument("--metric", action="append", default=None,
-                    help="test metric per horizon (f1, fpr, ece_raw, brier_calibrated, ...)")
-    ap.add_argument("--sort", default=None, help="sort by this metric at the longest horizon")
-    ap.add_argument("--all", action="store_true",
-                    help="also list runs that did not finish (RUNNING, FAILED, KILLED)")
-    args = ap.parse_args(argv)
-    print(runs_table(args.experiment, args.metric or ["f1", "fpr"], args.sort, args.all))
+    from safepred.cli import parse
+
+    args = parse(parser(), argv)
+    print(runs_table(args.experiment, args.metric, args.sort, args.all))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,7 +12,6 @@ evaluator with MEMO.
 from __future__ import annotations
 
 import dataclasses
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,24 +47,50 @@ def _frames(store: EpisodeStore, names: list[str], n: int, rng) -> tuple[np.ndar
     return imgs, safe
 
 
-def shifted_store(collect_cfg, episodes: int) -> EpisodeStore | None:
-    """Fresh episodes under randomized lighting and texture, driven by the same (already
-    distilled) controllers; every built-in system has ``randomize_appearance``. None for
-    recorded tubs."""
-    from safepred.collect import collect, controller_cache
+#: the stream of seeds of the shifted episodes (``SeedSequence([seed, SHIFT_STREAM])``), so
+#: they are drawn apart from the collection's own episodes
+SHIFT_STREAM = 1
 
+
+def shifted_config(collect_cfg, episodes: int):
+    """The collection settings of fresh episodes under randomized lighting and texture
+    (every built-in system has ``randomize_appearance``), under ``<root>/ood-shifted``;
+    None for recorded tubs."""
     if collect_cfg.tubs:
         return None
     kwargs = dict(collect_cfg.system_kwargs, randomize_appearance=True)
-    cfg = dataclasses.replace(collect_cfg, root=str(Path(collect_cfg.root) / "ood-shifted"),
-                              episodes=episodes, seed=collect_cfg.seed + 7777,
-                              system_kwargs=kwargs)
-    policy, shifted_policy = controller_cache(collect_cfg), controller_cache(cfg)
-    if policy.is_file() and not shifted_policy.is_file():
-        # the controller whose safety is predicted, not one distilled anew under the shift
-        shifted_policy.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(policy, shifted_policy)
-    return collect(cfg)
+    seed = int(np.random.SeedSequence([collect_cfg.seed, SHIFT_STREAM]).generate_state(1)[0])
+    return dataclasses.replace(collect_cfg, root=str(Path(collect_cfg.root) / "ood-shifted"),
+                               episodes=episodes, eval_episodes=0, seed=seed,
+                               system_kwargs=kwargs)
+
+
+def shift_evaluation(task, dm, latent_dir, ood: EpisodeStore | None, cfg: UDAConfig,
+                     fit_stage) -> dict[str, float]:
+    """Normal / OOD / Mix F1 and FPR of the image, latent and MEMO image evaluators of a
+    composite image model; ``fit_stage(task, loaders, ckpt)`` trains the latent evaluator
+    it is compared with (on the same frozen encoder, on true latents of real frames)."""
+    from safepred.errors import ConfigError
+    from safepred.models.evaluators import CNNEvaluator
+    from safepred.tasks.composite import CompositeLatentTask
+
+    evaluator = getattr(task.predictor, "evaluator", None)
+    if not isinstance(evaluator, CNNEvaluator) or latent_dir is None:
+        raise ConfigError("uda needs a model with a VAE and a CNN image evaluator: use "
+                          "--config conf/variants/composite_image.yaml")
+    lat = CompositeLatentTask(dm.horizons, latent_dim=task.predictor.encoder.latent_dim,
+                              image_size=dm.image_size, action_dim=dm.action_dim)
+    lat.predictor.encoder.load_state_dict(task.predictor.encoder.state_dict())
+    lat.stage = "evaluator"
+    ds = dm.evaluator_datasets(1, latent_dir)
+    ckpt = Path(latent_dir).parent / f"uda-latent-evaluator-{Path(latent_dir).name}.pt"
+    if ckpt.is_file():
+        lat.stage_module("evaluator").load_state_dict(torch.load(ckpt, weights_only=True))
+    else:
+        fit_stage(lat, (dm.loader(ds["train"], True), dm.loader(ds["stop"], False)), ckpt)
+    test_names = [dm.names[i] for i in dm.episode_splits["test"]]
+    return uda_report(task.predictor.encoder, evaluator, lat.predictor.evaluator, dm.store,
+                      test_names, ood, cfg)
 
 
 @torch.no_grad()

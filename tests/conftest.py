@@ -6,8 +6,8 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 import pytest  # noqa: E402
 
+from safepred.cli import build  # noqa: E402
 from safepred.collect import CollectConfig, collect  # noqa: E402
-from safepred.config import from_dict  # noqa: E402
 
 
 def tiny_config(tmp_path, system="donkey", **overrides) -> CollectConfig:
@@ -23,7 +23,7 @@ def tiny_config(tmp_path, system="donkey", **overrides) -> CollectConfig:
         "controllers": [{"kind": "distilled"}, {"kind": "distilled", "noise": 0.3}],
     }
     raw.update(overrides)
-    return from_dict(CollectConfig, raw, "collect")
+    return build(CollectConfig, raw, "collect")
 
 
 @pytest.fixture(scope="session")

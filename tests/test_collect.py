@@ -65,7 +65,7 @@ def test_cli_bad_key_gives_one_clear_error(tmp_path, capsys):
                                             "episdes": 2}}))
     assert main(["--config", str(conf)]) == 2
     err = capsys.readouterr().err
-    assert "collect.episdes" in err and "did you mean 'episodes'" in err
+    assert "collect.episdes" in err and "did you mean 'collect.episodes'" in err
     assert main(["--config", str(tmp_path / "missing.yaml")]) == 2
     assert main(["--config", str(conf), "--collect.tubs=[/no/such/tub]",
                  "--collect.episdes=1"]) == 2
@@ -191,4 +191,6 @@ def test_workers_end_when_the_collecting_process_is_killed(tmp_path):
 
 def test_help_prints_usage_and_exits_0(capsys):
     assert main(["--help"]) == 0
-    assert "usage: python -m safepred.collect --config" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "usage: python -m safepred.collect [--config CONFIG]" in out
+    assert "--collect.eval_episodes" in out and "--print_config" in out

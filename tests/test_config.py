@@ -1,27 +1,36 @@
+"""Config sections are typed dataclasses built by jsonargparse: unknown keys and wrong types
+are one line naming the problem, in the library and on every command line."""
+
 import pytest
 
+from safepred.cli import build
 from safepred.collect import CollectConfig, config_from_args
-from safepred.config import from_dict
 from safepred.errors import ConfigError
 
 
 def test_unknown_key_names_the_closest_valid_one():
-    with pytest.raises(ConfigError, match=r"collect.episods.*did you mean 'episodes'"):
-        from_dict(CollectConfig, {"system": "donkey", "root": "x", "episods": 3}, "collect")
+    with pytest.raises(ConfigError, match=r"collect.episods.*did you mean 'collect.episodes'"):
+        build(CollectConfig, {"system": "donkey", "root": "x", "episods": 3}, "collect")
 
 
 def test_nested_unknown_key_and_wrong_type():
-    with pytest.raises(ConfigError, match=r"collect.controllers\[0\].nois"):
-        from_dict(CollectConfig, {"system": "donkey", "root": "x",
-                                  "controllers": [{"nois": 0.1}]}, "collect")
-    with pytest.raises(ConfigError, match="collect.episodes must be int"):
-        from_dict(CollectConfig, {"system": "donkey", "root": "x", "episodes": "many"},
-                  "collect")
+    with pytest.raises(ConfigError, match=r"nois"):
+        build(CollectConfig, {"system": "donkey", "root": "x",
+                              "controllers": [{"nois": 0.1}]}, "collect")
+    with pytest.raises(ConfigError, match="episodes"):
+        build(CollectConfig, {"system": "donkey", "root": "x", "episodes": "many"}, "collect")
 
 
 def test_unknown_system_is_rejected():
     with pytest.raises(ConfigError, match="unknown system 'tank'"):
-        from_dict(CollectConfig, {"system": "tank", "root": "x"}, "collect")
+        build(CollectConfig, {"system": "tank", "root": "x"}, "collect")
+
+
+def test_nested_sections_are_built_as_dataclasses():
+    cfg = build(CollectConfig, {"system": "donkey", "root": "x",
+                                "controllers": [{"kind": "random", "noise": 0.1}]}, "collect")
+    assert cfg.controllers[0].noise == 0.1 and cfg.distill.iterations == 3
+    assert type(cfg.controllers[0]).__name__ == "ControllerConfig"
 
 
 def test_dotted_overrides_and_several_configs(tmp_path):
@@ -34,6 +43,34 @@ def test_dotted_overrides_and_several_configs(tmp_path):
     assert (cfg.system, cfg.episodes, cfg.max_steps, cfg.distill.epochs) == ("cartpole", 5, 7, 2)
 
 
+def test_a_fit_config_serves_collect_and_typos_are_one_line(tmp_path):
+    from pathlib import Path
+
+    conf = Path(__file__).parents[1] / "conf" / "donkey.yaml"
+    assert config_from_args(["--config", str(conf)]).episodes == 100
+    with pytest.raises(ConfigError, match=r"collect.episdes.*did you mean 'collect.episodes'"):
+        config_from_args(["--config", str(conf), "--collect.episdes=3"])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("colect: {system: donkey}\n")
+    with pytest.raises(ConfigError, match="colect"):
+        config_from_args(["--config", str(conf), "--config", str(bad)])
+
+
+def test_the_fit_keys_other_commands_read_past_are_the_fits_own(capsys):
+    """collect reads a fit config past its other sections: FIT_KEYS must be exactly the
+    top-level keys of the fit's own parser."""
+    import yaml
+
+    from safepred.cli import FIT_KEYS
+    from safepred.fit import run
+
+    with pytest.raises(SystemExit):
+        run(["--print_config"])
+    keys = set(yaml.safe_load(capsys.readouterr().out))
+    assert keys - {"config"} <= set(FIT_KEYS)
+    assert set(FIT_KEYS) - keys <= {"optimizer", "lr_scheduler"}  # Lightning adds these
+
+
 def test_missing_config_file():
-    with pytest.raises(ConfigError, match="does not exist"):
+    with pytest.raises(ConfigError, match="nope.yaml"):
         config_from_args(["--config", "nope.yaml"])

@@ -184,7 +184,7 @@ def test_each_step_reads_only_its_own_split(tiny_conf, monkeypatch):
     all three training stages are checked."""
     from lightning.pytorch import Trainer
 
-    import safepred.fit as fit
+    import safepred.staging as staging
     from safepred.callbacks import CalibrationCallback, ConformalCallback
     from safepred.data.datamodule import WindowDataset
 
@@ -205,11 +205,11 @@ def test_each_step_reads_only_its_own_split(tiny_conf, monkeypatch):
         return wrapped
 
     monkeypatch.setattr(WindowDataset, "__getitem__", spy)
-    monkeypatch.setattr(fit, "_fit_stage", during("fit", fit._fit_stage))
+    monkeypatch.setattr(staging, "fit_stage", during("fit", staging.fit_stage))
     monkeypatch.setattr(CalibrationCallback, "on_test_start",
                         during("calibrate", CalibrationCallback.on_test_start))
-    monkeypatch.setattr(ConformalCallback, "on_test_start",
-                        during("bounds", ConformalCallback.on_test_start))
+    monkeypatch.setattr(ConformalCallback, "on_test_epoch_start",
+                        during("bounds", ConformalCallback.on_test_epoch_start))
     monkeypatch.setattr(Trainer, "test", during("test", Trainer.test))
     run(["--config", str(tiny_conf), "--model=safepred.tasks.CompositeLatentTask",
          "--model.init_args.latent_dim=16", "--model.init_args.hidden=16", "--register=false"])
@@ -318,3 +318,32 @@ def test_a_fit_is_quiet_but_keeps_the_projects_own_warnings(tiny_conf):
     for noise in ("💡 Tip", "GPU available", "Add type hints", "not writable"):
         assert noise not in out, noise
     assert "episodes (or blocks) in the cal/val splits" in out  # ours: few cal/val episodes
+
+
+def test_paper_bounds_only_run_end_to_end_and_register(tiny_conf):
+    """With only the paper's method the fit runs, registers and serves the paper's bounds."""
+    import safepred
+
+    results = run(["--config", str(tiny_conf), "--conformal.methods=[paper]",
+                   "--conformal.resplits=2"])
+    assert "conformal/paper/coverage_k3" in results
+    assert not any(k.startswith("conformal/valid") for k in results)
+    monitor = safepred.load(results["model_uri"])
+    assert len(monitor.bounds) == 2
+
+
+def test_metrics_reach_any_logger(tiny_conf, tmp_path):
+    """Under another Lightning logger (CSV) the test, calibration and coverage metrics are
+    there too: they go through trainer.logger, not an MLflow client."""
+    import csv
+
+    run(["--config", str(tiny_conf), "--register=false",
+         "--trainer.logger=lightning.pytorch.loggers.CSVLogger",
+         f"--trainer.logger.init_args.save_dir={tmp_path / 'csv'}"])
+    names = set()
+    for path in (tmp_path / "csv").rglob("metrics.csv"):
+        with open(path) as f:
+            names |= set(next(csv.reader(f)))
+    for key in ("test/f1_k3", "test/ece_calibrated_k6", "conformal/valid/coverage_k3",
+                "calibration/none_ece_k3", "encoder/val_loss"):
+        assert key in names, key

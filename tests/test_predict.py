@@ -37,7 +37,7 @@ def test_predict_writes_one_row_per_full_window_and_scores_labels(monitor_file, 
     tub = _tub(tmp_path / "tub")
     out = tmp_path / "pred.csv"
     code = main(["--model", str(monitor_file), "--tub", str(tub), "--out", str(out),
-                 "--label-key", "pos/cte", "--threshold", "0.55", "--no-progress"])
+                 "--label.key", "pos/cte", "--label.threshold", "0.55", "--progress=false"])
     assert code == 0
     rows = list(csv.DictReader(out.open()))
     assert len(rows) == T - WINDOW + 1
@@ -55,7 +55,7 @@ def test_predict_names_the_problem(monitor_file, tmp_path, capsys):
     short = _tub(tmp_path / "short", n=WINDOW - 1)
     out = tmp_path / "p.csv"
     assert main(["--model", str(monitor_file), "--tub", str(short), "--out", str(out),
-                 "--no-progress"]) == 2
+                 "--progress=false"]) == 2
     assert "full window" in capsys.readouterr().err and not out.exists()
 
 

@@ -62,3 +62,124 @@ def ece(p_safe: np.ndarray, y_true: np.ndarray, bins: int = 10, adaptive: bool =
         if len(g):
             total += len(g) * abs(y[g].mean() - p[g].mean())
     return float(total / len(p)) if len(p) else float("nan")
+
+
+# ------------------------------------------------------------------ torchmetrics, per horizon
+
+
+def _masked(probs, labels, known):
+    import torch
+
+    k = torch.ones_like(labels, dtype=torch.bool) if known is None else known.bool()
+    return probs.double(), labels > 0.5, k
+
+
+def _metric_base():
+    from torchmetrics import Metric
+
+    return Metric
+
+
+class _Confusion(_metric_base()):
+    """Confusion counts (safe = 1 positive) per horizon over the known labels."""
+
+    full_state_update = False
+
+    def __init__(self, horizons: int, threshold: float = 0.5) -> None:
+        import torch
+
+        super().__init__()
+        self.threshold = threshold
+        for name in ("tp", "fp", "fn", "tn"):
+            self.add_state(name, torch.zeros(horizons, dtype=torch.long), dist_reduce_fx="sum")
+
+    def update(self, probs, labels, known=None) -> None:
+        p, y, k = _masked(probs, labels, known)
+        pred = p > self.threshold
+        self.tp += (pred & y & k).sum(0)
+        self.fp += (pred & ~y & k).sum(0)
+        self.fn += (~pred & y & k).sum(0)
+        self.tn += (~pred & ~y & k).sum(0)
+
+
+class F1(_Confusion):
+    """F1 of the safe class per horizon (0 without any positive), as ``f1_score``."""
+
+    def compute(self):
+        import torch
+
+        den = 2 * self.tp + self.fp + self.fn
+        return torch.where(den > 0, 2 * self.tp / den.clamp_min(1), torch.zeros_like(den,
+                                                                                 dtype=torch.double))
+
+
+class FPR(_Confusion):
+    """Unsafe windows passed as safe per horizon (nan without unsafe ones), as
+    ``false_positive_rate``."""
+
+    def compute(self):
+        import torch
+
+        den = self.fp + self.tn
+        return torch.where(den > 0, self.fp / den.clamp_min(1),
+                           torch.full_like(den, float("nan"), dtype=torch.double))
+
+
+class ECE(_metric_base()):
+    """Equal-width-bin ECE of P(safe) per horizon, as ``ece`` (bin sums, so it syncs)."""
+
+    full_state_update = False
+
+    def __init__(self, horizons: int, bins: int = 10) -> None:
+        import torch
+
+        super().__init__()
+        self.bins = bins
+        for name in ("count", "sum_p", "sum_y"):
+            self.add_state(name, torch.zeros(horizons, bins, dtype=torch.double),
+                           dist_reduce_fx="sum")
+
+    def update(self, probs, labels, known=None) -> None:
+        import torch
+
+        p, y, k = _masked(probs, labels, known)
+        idx = (p * self.bins).long().clamp(0, self.bins - 1)
+        one = torch.nn.functional.one_hot(idx, self.bins).double() * k[..., None]
+        self.count += one.sum(0)
+        self.sum_p += (one * p[..., None]).sum(0)
+        self.sum_y += (one * y.double()[..., None]).sum(0)
+
+    def compute(self):
+        n = self.count.sum(1)
+        return (self.sum_y - self.sum_p).abs().sum(1) / n.where(n > 0, float("nan"))
+
+
+class Brier(_metric_base()):
+    """Brier score of P(safe) per horizon, as ``brier_score``."""
+
+    full_state_update = False
+
+    def __init__(self, horizons: int) -> None:
+        import torch
+
+        super().__init__()
+        self.add_state("sq", torch.zeros(horizons, dtype=torch.double), dist_reduce_fx="sum")
+        self.add_state("n", torch.zeros(horizons, dtype=torch.double), dist_reduce_fx="sum")
+
+    def update(self, probs, labels, known=None) -> None:
+        p, y, k = _masked(probs, labels, known)
+        self.sq += ((p - y.double()) ** 2 * k).sum(0)
+        self.n += k.double().sum(0)
+
+    def compute(self):
+        return self.sq / self.n.where(self.n > 0, float("nan"))
+
+
+def safety_metrics(horizons: int, threshold: float = 0.5, bins: int = 10):
+    """F1, FPR, ECE and Brier per horizon as one torchmetrics ``MetricCollection`` (clone it
+    per split; its states are sums, so DDP ranks sync exactly)."""
+    from torchmetrics import MetricCollection
+
+    return MetricCollection({"f1": F1(horizons, threshold), "fpr": FPR(horizons, threshold),
+                             "ece": ECE(horizons, bins), "brier": Brier(horizons)},
+                            compute_groups=False)

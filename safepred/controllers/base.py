@@ -7,6 +7,23 @@ from abc import ABC, abstractmethod
 import numpy as np
 
 
+def noise_rng(seed: int) -> np.random.Generator:
+    """The generator of a perturbation's noise for ``seed``.
+
+    Streams of one episode seed: the root ``SeedSequence(seed)``, i.e.
+    ``default_rng(seed)``, is the base controller's (``RandomController``); its first
+    spawned child, ``SeedSequence(seed).spawn(1)[0]``, is the perturbation noise of
+    ``NoisyController``. The two are independent, and both fixed by ``seed``.
+
+    Args:
+        seed: the episode seed given to ``reset`` (or the constructor).
+
+    Returns:
+        A generator drawing from the noise stream.
+    """
+    return np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
+
+
 class Controller(ABC):
     """Acts from camera frames only: ``act(frame) -> action``; ``reset`` between episodes."""
 
@@ -53,6 +70,8 @@ class NoisyController(Controller):
         steer_bias: constant added to the first action component (a mis-trimmed servo).
         action_bias: constants added to every action component (e.g. a stuck throttle).
         low, high: action bounds for clipping; ``discrete_actions`` > 0 for integer actions.
+        seed: seeds the noise through ``noise_rng``, a stream independent of the base
+            controller's for the same seed (``reset(seed)`` reseeds both).
     """
 
     def __init__(self, base: Controller, noise: float = 0.0, epsilon: float = 0.0,
@@ -66,13 +85,13 @@ class NoisyController(Controller):
         self.name = f"{base.name}+noise{noise}+eps{epsilon}+bias{steer_bias}"
         if action_bias is not None:
             self.name += f"+abias{list(action_bias)}"
-        self.rng = np.random.default_rng(seed)
+        self.rng = noise_rng(seed)
         self._drift = 0.0
 
     def reset(self, seed: int | None = None) -> None:
         self.base.reset(seed)
         if seed is not None:
-            self.rng = np.random.default_rng(seed + 7919)
+            self.rng = noise_rng(seed)
         self._drift = 0.0
 
     def act(self, frame: np.ndarray) -> np.ndarray:

@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from safepred.atomic import atomic_path
 from safepred.controllers.base import Controller
 
 
@@ -92,8 +93,10 @@ class ImagePolicyController(Controller):
         return y.numpy().astype(np.float32)
 
     def save(self, path) -> None:
-        torch.save({"hparams": self.policy.hparams(), "state_dict": self.policy.state_dict()},
-                   path)
+        """Write the policy's hparams and weights to ``path`` (atomically)."""
+        with atomic_path(path) as tmp:
+            torch.save({"hparams": self.policy.hparams(),
+                        "state_dict": self.policy.state_dict()}, tmp)
 
     @classmethod
     def load(cls, path, name: str = "distilled") -> ImagePolicyController:

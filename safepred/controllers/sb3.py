@@ -6,7 +6,6 @@ to train the paper's DQN controller (slow on a CPU: CarRacing steps at ~50-80/s)
 
 from __future__ import annotations
 
-import argparse
 from collections import deque
 from pathlib import Path
 
@@ -109,20 +108,38 @@ def train_dqn(system: str, steps: int, out: str | Path, size: int = 64, frames: 
     return out
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--system", required=True, choices=["cartpole", "carracing", "donkey"])
-    parser.add_argument("--steps", type=int, default=100_000)
-    parser.add_argument("--out", required=True)
-    parser.add_argument("--size", type=int, default=64)
-    parser.add_argument("--frames", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    if args.system == "donkey":
-        raise SystemExit("DQN needs discrete actions; donkey is continuous: train PPO/SAC instead")
+def parser():
+    """``python -m safepred.controllers.sb3``'s parser."""
+    from typing import Literal
+
+    from safepred.cli import make_parser
+
+    p = make_parser("python -m safepred.controllers.sb3", __doc__)
+    p.add_argument("--system", type=Literal["cartpole", "carracing"], required=True,
+                   help="a system with discrete actions (DQN)")
+    p.add_argument("--steps", type=int, default=100_000, help="training steps")
+    p.add_argument("--out", type=str, required=True, help="where to save the SB3 zip")
+    p.add_argument("--size", type=int, default=64, help="image size")
+    p.add_argument("--frames", type=int, default=2, help="stacked frames")
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def _main(argv: list[str] | None) -> None:
+    from safepred.cli import parse
+
+    args = parse(parser(), argv)
     path = train_dqn(args.system, args.steps, args.out, args.size, args.frames, args.seed)
     print(f"saved {path}")
 
 
+def main(argv: list[str] | None = None) -> int:
+    import sys
+
+    from safepred.errors import run_main
+
+    return run_main(_main, sys.argv[1:] if argv is None else argv)
+
+
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -216,6 +216,14 @@ class SequenceDataModule(L.LightningDataModule):
         self.setup()
         return int((self.unit_split == SPLITS.index(split)).sum())
 
+    def cache_key(self) -> dict:
+        """What decides the samples every stage trains on (part of each stage's cache key)."""
+        return {"store": self.store.manifest.get("config"), "episodes": self.names,
+                "window": self.window, "horizons": self.horizons, "label": self.label,
+                "splits": self.splits, "seed": self.seed, "stop_fraction": self.stop_fraction,
+                "block_length": self.block_length, "balance": self.balance,
+                "labels": "censored/1"}
+
     def summary(self) -> dict[str, float]:
         """Units per split and, per split and horizon, known windows and unsafe fraction."""
         self.setup()

@@ -7,8 +7,6 @@ temporary name and renamed when complete.
 
 from __future__ import annotations
 
-import os
-import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -16,7 +14,8 @@ import numpy as np
 from filelock import FileLock
 from tqdm.auto import tqdm
 
-from safepred.data.store import EpisodeStore, remove_stale
+from safepred.atomic import atomic_path
+from safepred.data.store import EpisodeStore
 
 Encoder = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray | None]]
 
@@ -36,25 +35,21 @@ def cache_latents(store: EpisodeStore, encode: Encoder, out: str | Path, batch: 
 
 
 def _cache(store: EpisodeStore, encode: Encoder, out: Path, batch: int, progress: bool) -> None:
-    remove_stale(out.parent, f".tmp-{out.name}-")
-    tmp = out.with_name(f".tmp-{out.name}-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    for name in tqdm(store.names(), desc="cache latents", disable=not progress):
-        images = store.load(name).images
-        lat, codes = [], []
-        for start in range(0, len(images), batch):
-            z, c = encode(np.asarray(images[start : start + batch]))
-            lat.append(z)
-            if c is not None:
-                codes.append(c)
-        np.save(tmp / f"{name}.npy", np.concatenate(lat).astype(np.float32))
-        if codes:
-            np.save(tmp / f"{name}.codes.npy", np.concatenate(codes).astype(np.int64))
-    (tmp / "DONE").write_text("ok\n")
-    if out.exists():  # an incomplete leftover (no DONE) of a writer that died
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    # replace_folder: an ``out`` without DONE is an incomplete leftover of a writer that died
+    with atomic_path(out, replace_folder=True) as tmp:
+        tmp.mkdir()
+        for name in tqdm(store.names(), desc="cache latents", disable=not progress):
+            images = store.load(name).images
+            lat, codes = [], []
+            for start in range(0, len(images), batch):
+                z, c = encode(np.asarray(images[start : start + batch]))
+                lat.append(z)
+                if c is not None:
+                    codes.append(c)
+            np.save(tmp / f"{name}.npy", np.concatenate(lat).astype(np.float32))
+            if codes:
+                np.save(tmp / f"{name}.codes.npy", np.concatenate(codes).astype(np.int64))
+        (tmp / "DONE").write_text("ok\n")
 
 
 def load_latents(folder: str | Path, name: str) -> tuple[np.ndarray, np.ndarray | None]:

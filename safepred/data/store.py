@@ -13,8 +13,6 @@ never leaves a half-written episode that reads as valid.
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from safepred import __version__
+from safepred.atomic import atomic_path, remove_stale, write_json_atomic
 from safepred.errors import DataError
 
 FORMAT = "safepred-episodes/1"
@@ -41,40 +40,6 @@ class Episode:
 
     def __len__(self) -> int:
         return len(self.safe)
-
-
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Write JSON to ``path`` through a temporary file and a rename."""
-    tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
-    os.replace(tmp, path)
-
-
-def writer_alive(tmp_name: str) -> bool:
-    """Whether the process that is writing ``.tmp-<name>-<pid>`` still runs."""
-    try:
-        pid = int(tmp_name.rsplit("-", 1)[1])
-    except (IndexError, ValueError):
-        return False
-    if pid == os.getpid():
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def remove_stale(folder: Path, prefix: str) -> None:
-    """Remove the ``<prefix>*-<pid>`` temp files or folders in ``folder`` whose writer died."""
-    for leftover in Path(folder).glob(f"{prefix}*"):
-        if not writer_alive(leftover.name):
-            if leftover.is_dir():
-                shutil.rmtree(leftover, ignore_errors=True)
-            else:
-                leftover.unlink(missing_ok=True)
 
 
 class EpisodeStore:
@@ -151,15 +116,13 @@ class EpisodeStore:
         if final.exists():
             raise DataError(f"episode {final} already exists")
         self._check(episode, str(final))
-        tmp = self.episodes_dir / f".tmp-ep_{index:06d}-{os.getpid()}"
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir(parents=True)
-        for name, dtype in ARRAYS.items():
-            np.save(tmp / f"{name}.npy", np.ascontiguousarray(getattr(episode, name), dtype=dtype))
-        meta = dict(episode.meta, length=len(episode))
-        (tmp / "meta.json").write_text(json.dumps(meta, sort_keys=True, default=str))
-        os.replace(tmp, final)
+        with atomic_path(final) as tmp:
+            tmp.mkdir()
+            for name, dtype in ARRAYS.items():
+                np.save(tmp / f"{name}.npy",
+                        np.ascontiguousarray(getattr(episode, name), dtype=dtype))
+            meta = dict(episode.meta, length=len(episode))
+            (tmp / "meta.json").write_text(json.dumps(meta, sort_keys=True, default=str))
         return final
 
     def load(self, name: str | int, mmap: bool = True) -> Episode:

@@ -8,8 +8,6 @@ never is. Each tub (each session within a tub) becomes one episode.
 from __future__ import annotations
 
 import hashlib
-import os
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +15,8 @@ import numpy as np
 from filelock import FileLock
 from tqdm.auto import tqdm
 
-from safepred.data.store import Episode, EpisodeStore, remove_stale
+from safepred.atomic import atomic_path
+from safepred.data.store import Episode, EpisodeStore
 from safepred.errors import DataError
 from safepred.systems.base import resize_frame
 from safepred.systems.donkey.tub import TubReader, label_of, read_label_csv
@@ -140,28 +139,24 @@ def _complete(target: Path) -> bool:
 
 def _decode(readers, target: Path, image_size: int, label, csv_labels, tubs, progress) -> None:
     """Decode into a temporary folder of this process, then rename it into place."""
-    remove_stale(target.parent, f".tmp-{target.name}-")
-    tmp = target.with_name(f".tmp-{target.name}-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
     manifest = {"system": "donkey", "state_names": list(STATE_KEYS), "action_dim": 2,
                 "image_shape": [image_size, image_size, 3], "tubs": [str(t) for t in tubs],
                 "label_source": f"csv {label.csv}" if label.csv else
                 f"{label.key} threshold {label.threshold}",
                 "config": {"tubs": [str(t) for t in tubs], "image_size": image_size}}
-    store = EpisodeStore.create(tmp, manifest)
-    index = 0
-    for rd in tqdm(readers, desc="decode tubs", disable=not progress):
-        for sid, recs in tub_sessions(rd).items():
-            where = f"tub {rd.path}"
-            images, actions = session_arrays(rd, recs, image_size)
-            states = np.array([[float(r.get(k, 0.0)) for k in STATE_KEYS] for r in recs],
-                              np.float32)
-            safe = np.array([record_label(r, label, csv_labels, where, rd.path.name)
-                             for r in recs], np.uint8)
-            meta = dict(rd.metadata, tub=str(rd.path), session=sid)
-            store.write_episode(index, Episode(images, actions, states, safe, meta))
-            index += 1
-    (tmp / "DONE").write_text("ok\n")
-    if target.exists():  # an incomplete leftover (no DONE) of a writer that died
-        shutil.rmtree(target)
-    tmp.replace(target)
+    # replace_folder: a ``target`` without DONE is an incomplete leftover of a writer that died
+    with atomic_path(target, replace_folder=True) as tmp:
+        store = EpisodeStore.create(tmp, manifest)
+        index = 0
+        for rd in tqdm(readers, desc="decode tubs", disable=not progress):
+            for sid, recs in tub_sessions(rd).items():
+                where = f"tub {rd.path}"
+                images, actions = session_arrays(rd, recs, image_size)
+                states = np.array([[float(r.get(k, 0.0)) for k in STATE_KEYS] for r in recs],
+                                  np.float32)
+                safe = np.array([record_label(r, label, csv_labels, where, rd.path.name)
+                                 for r in recs], np.uint8)
+                meta = dict(rd.metadata, tub=str(rd.path), session=sid)
+                store.write_episode(index, Episode(images, actions, states, safe, meta))
+                index += 1
+        (tmp / "DONE").write_text("ok\n")

@@ -56,6 +56,11 @@ class VAE(nn.Module):
         """Deterministic latent (the posterior mean) of images (B, 3, S, S)."""
         return self.mu(self.enc(x).flatten(1))
 
+    def encode_with_codes(self, x: torch.Tensor) -> tuple[torch.Tensor, None]:
+        """Latents of images and their discrete codes (a VAE has none): what the latent
+        cache stores for the stages that read latents."""
+        return self.encode(x), None
+
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         h = self.fc_dec(z).view(-1, self.channels[-1], self.grid, self.grid)
         return self.dec(h)
@@ -119,6 +124,11 @@ class VQVAE(nn.Module):
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         return self.embed(self.codes(x))
+
+    def encode_with_codes(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Latents of images and their discrete codes (what the VQ-Transformer forecasts)."""
+        codes = self.codes(x)
+        return self.embed(codes), codes
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         h = self.fc_dec(z).view(-1, self.channels[-1], self.grid, self.grid)

@@ -12,12 +12,23 @@ from safepred.models.encoders import VAE, VQVAE
 from safepred.models.evaluators import CNNEvaluator, LatentEvaluator
 from safepred.models.forecasters import CodeForecaster, LatentForecaster, SequenceModel
 from safepred.models.spec import buildable
+from safepred.models.stages import (
+    ENCODER,
+    FORECASTER,
+    IMAGE_EVALUATOR,
+    IMAGE_PREDICTOR,
+    LATENT_EVALUATOR,
+    LATENT_PREDICTOR,
+    Stage,
+)
 
 
 class SafetyPredictor(nn.Module):
-    """Base class: ``forward(images, actions) -> logits (B, K)``; ``stages`` to train, in order."""
+    """Base class: ``forward(images, actions) -> logits (B, K)``; ``stages`` to train, in
+    order (see ``models.stages``); ``out_steps`` latents per horizon reach the evaluator."""
 
-    stages: tuple[str, ...] = ("predictor",)
+    stages: tuple[Stage, ...] = (IMAGE_PREDICTOR,)
+    out_steps: int = 1
 
     def __init__(self, horizons: int) -> None:
         super().__init__()
@@ -58,7 +69,7 @@ class MonolithicCNN(SafetyPredictor):
 class MonolithicSequence(SafetyPredictor):
     """Encoder latents of the window (+ actions) -> LSTM/BiLSTM/Transformer -> logits."""
 
-    stages = ("encoder", "predictor")
+    stages = (ENCODER, LATENT_PREDICTOR)
 
     def __init__(self, horizons: int, encoder: VAE | VQVAE, action_dim: int = 2,
                  kind: str = "lstm", hidden: int = 64) -> None:
@@ -79,7 +90,7 @@ class CompositeLatentPredictor(SafetyPredictor):
     future frames' discrete codes; their codebook vectors go to the evaluator.
     """
 
-    stages = ("encoder", "forecaster", "evaluator")
+    stages = (ENCODER, FORECASTER, LATENT_EVALUATOR)
 
     def __init__(self, horizons: int, encoder: VAE | VQVAE, action_dim: int = 2,
                  forecaster: str = "lstm", out_steps: int = 1, hidden: int = 128,
@@ -115,7 +126,7 @@ class CompositeImagePredictor(SafetyPredictor):
     """Image forecaster P_g (E -> latent forecaster -> VAE decoder) -> CNN image evaluator V
     trained on real labelled frames. The decoded frames are what MEMO adapts to."""
 
-    stages = ("encoder", "forecaster", "evaluator")
+    stages = (ENCODER, FORECASTER, IMAGE_EVALUATOR)
 
     def __init__(self, horizons: int, encoder: VAE, action_dim: int = 2,
                  forecaster: str = "lstm", hidden: int = 128, evaluator_hidden: int = 128

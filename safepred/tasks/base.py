@@ -1,12 +1,12 @@
 """``SafetyTask``: trains one stage of a predictor at a time and tests the whole pipeline.
 
-``stage`` names what ``training_step`` optimises: ``encoder`` (VAE/VQ-VAE loss),
-``forecaster`` (MSE on true future latents, or cross-entropy on future codes),
-``evaluator`` (cross-entropy on safety labels of real frames or true latents) or
-``predictor`` (cross-entropy of the predictor's logits at every horizon). Losses are on
-logits (BCE-with-logits = 2-class cross-entropy, no softmax before the loss). Testing
-runs the full window -> P(safe) call, over cached latents when the batch has them.
-Labels a censored episode end leaves unknown (``mask`` 0) enter no loss and no metric.
+``stage`` names the stage being trained; the predictor declares its stages
+(``models.stages``): the part each trains, what it reads and its loss. Losses are on
+logits (BCE-with-logits = 2-class cross-entropy, no softmax before the loss). Testing runs
+the full window -> P(safe) call, over cached latents when the batch has them, and reports
+F1 / FPR / ECE / Brier per horizon through torchmetrics (raw and, once the pipeline's
+calibration is fitted, calibrated). Labels a censored episode end leaves unknown
+(``mask`` 0) enter no loss and no metric.
 """
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ from __future__ import annotations
 from typing import Any
 
 import lightning as L
-import numpy as np
 import torch
-import torch.nn.functional as F
+from torch import nn
 
-from safepred.calibration.metrics import f1_score, false_positive_rate
+from safepred.calibration.metrics import safety_metrics
 from safepred.errors import DataError
 from safepred.models.predictors import SafetyPredictor
+from safepred.models.stages import Stage, window_logits
 
 
 class SafetyTask(L.LightningModule):
@@ -31,6 +31,11 @@ class SafetyTask(L.LightningModule):
         lr: Adam learning rate.
         lr_factor, lr_patience: ReduceLROnPlateau on the stage's validation loss.
         threshold: P(safe) above which a sample is labelled safe for F1/FPR.
+
+    Attributes:
+        calibration: the pipeline's calibrator choice (``calibration.postprocess``), set
+            by whoever assembles the pipeline and fitted by ``CalibrationCallback``.
+        conformal: the pipeline's conformal bounds, fitted by ``ConformalCallback``.
     """
 
     predictor: SafetyPredictor
@@ -41,53 +46,71 @@ class SafetyTask(L.LightningModule):
         self.horizons = list(horizons)
         self.lr, self.lr_factor, self.lr_patience = lr, lr_factor, lr_patience
         self.threshold = threshold
-        self._stage = "predictor"
-        self._outputs: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {}
-
-    #: hyperparameters that change how a stage trains without changing its modules' shapes
-    #: (shapes are covered by the module's own ``repr``)
-    stage_hparams: dict[str, tuple[str, ...]] = {
-        "encoder": ("kl_weight",), "forecaster": ("out_steps",), "evaluator": ("out_steps",)}
+        self.calibration = None
+        self.conformal = None
+        self._stage: str | None = None
+        k = len(self.horizons)
+        # early-stopping split: a window stage scores every horizon, a step stage one label
+        self.stop_metrics = nn.ModuleDict({
+            "windows": safety_metrics(k, threshold), "steps": safety_metrics(1, threshold)})
+        self.test_metrics = nn.ModuleDict({
+            "raw": safety_metrics(k, threshold), "calibrated": safety_metrics(k, threshold)})
 
     @property
-    def stages(self) -> tuple[str, ...]:
+    def out_steps(self) -> int:
+        """Latents per horizon that reach the evaluator (1 unless the predictor says)."""
+        return self.predictor.out_steps
+
+    @property
+    def stages(self) -> tuple[Stage, ...]:
+        """The predictor's training stages, in order."""
         return self.predictor.stages
+
+    @property
+    def current(self) -> Stage:
+        """The declaration of the stage being trained (the last one when none is set)."""
+        by_name = {s.name: s for s in self.stages}
+        return by_name[self._stage] if self._stage in by_name else self.stages[-1]
 
     @property
     def stage(self) -> str:
         """The stage being trained; only its parameters require gradients, so the other
         parts cost no backward pass and DDP sees no unused parameters."""
-        return self._stage
+        return self.current.name
 
     @stage.setter
-    def stage(self, stage: str) -> None:
-        self._stage = stage
-        if "predictor" not in self._modules:
-            return
+    def stage(self, stage: str | Stage) -> None:
+        name = stage.name if isinstance(stage, Stage) else stage
+        if name not in {s.name for s in self.stages}:
+            raise ValueError(f"{type(self.predictor).__name__} has no stage {name!r}; its "
+                             f"stages: {[s.name for s in self.stages]}")
+        self._stage = name
         trained = {id(q) for q in self.stage_parameters()}
         for q in self.predictor.parameters():
             q.requires_grad_(id(q) in trained)
 
-    def stage_module(self, stage: str) -> torch.nn.Module:
-        """The part of the predictor that ``stage`` trains (``predictor``: all of it)."""
-        return self.predictor if stage == "predictor" else getattr(self.predictor, stage)
+    def stage_module(self, stage: str) -> nn.Module:
+        """The part of the predictor that ``stage`` trains."""
+        return self._declared(stage).trained(self.predictor)
 
     def stage_inputs(self, stage: str) -> tuple[str, ...]:
         """The earlier stages whose weights ``stage``'s training data depend on."""
-        if stage == "encoder" or getattr(self.predictor, "encoder", None) is None:
-            return ()
-        if stage == "evaluator" and not hasattr(self.predictor.evaluator, "rnn"):
-            return ()  # an image evaluator learns from real labelled frames only
-        return ("encoder",)
+        return self._declared(stage).after
 
     def stage_spec(self, stage: str) -> dict[str, Any]:
         """What decides ``stage``'s trained weights, besides its inputs, data and trainer:
         the module's architecture and the stage's own training hyperparameters."""
         module = self.stage_module(stage)
         hp = dict(self.hparams)
-        names = ("lr", "lr_factor", "lr_patience", *self.stage_hparams.get(stage, ()))
+        names = ("lr", "lr_factor", "lr_patience", *self._declared(stage).hparams)
         return {"module": f"{type(module).__name__}: {module!r}",
                 "hparams": {n: hp.get(n) for n in names}}
+
+    def _declared(self, stage: str) -> Stage:
+        for s in self.stages:
+            if s.name == stage:
+                return s
+        raise ValueError(f"no stage {stage!r}; stages: {[s.name for s in self.stages]}")
 
     def monitor(self) -> str:
         """The metric early stopping, checkpointing and the LR schedule watch."""
@@ -96,25 +119,16 @@ class SafetyTask(L.LightningModule):
     def train(self, mode: bool = True):
         super().train(mode)
         encoder = getattr(self.predictor, "encoder", None)
-        if encoder is not None and self.stage != "encoder":
+        if encoder is not None and self.current.frozen_encoder:
             encoder.eval()  # a trained encoder stays frozen (BatchNorm statistics included)
         return self
 
-    def stage_parameters(self) -> list[torch.nn.Parameter]:
-        p = self.predictor
-        if self.stage == "encoder":
-            return list(p.encoder.parameters())
-        if self.stage == "forecaster":
-            return list(p.forecaster.parameters())
-        if self.stage == "evaluator":
-            return list(p.evaluator.parameters())
-        encoder = getattr(p, "encoder", None)
-        enc = {id(q) for q in encoder.parameters()} if encoder is not None else set()
-        return [q for q in p.parameters() if id(q) not in enc]
+    def stage_parameters(self) -> list[nn.Parameter]:
+        """The parameters the current stage optimises."""
+        return self.current.parameters(self.predictor)
 
     def configure_optimizers(self) -> dict[str, Any]:
-        params = self.stage_parameters()
-        opt = torch.optim.Adam(params, lr=self.lr)
+        opt = torch.optim.Adam(self.stage_parameters(), lr=self.lr)
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=self.lr_factor,
                                                            patience=self.lr_patience)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "monitor": self.monitor()}}
@@ -126,58 +140,20 @@ class SafetyTask(L.LightningModule):
                 raise DataError(f"non-finite values (NaN/inf) in batch field {key!r}; check the "
                                 "episode store (re-collect or re-decode the affected episodes)")
 
-    @staticmethod
-    def _weighted_mean(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        """Mean of ``values`` weighed by ``weights`` (B, K), broadcast over trailing dims."""
-        w = weights.view(*weights.shape, *[1] * (values.dim() - weights.dim())).expand_as(values)
-        return (values * w).sum() / w.sum().clamp_min(1e-8)
-
-    @classmethod
-    def _bce(cls, logits: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Cross-entropy over the known labels only, weighed per horizon and class when the
-        batch carries weights (masked labels weigh nothing)."""
-        y = batch["labels"]
-        w = batch.get("weight", batch.get("mask", torch.ones_like(y)))
-        loss = F.binary_cross_entropy_with_logits(logits, y, reduction="none")
-        return cls._weighted_mean(loss, w)
-
-    def _loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
-        p = self.predictor
-        if self.stage == "encoder":
-            return p.encoder.loss(batch["images"][:, -1])["loss"], None
-        if self.stage == "forecaster":
-            out = p.forecaster(batch["latents"], batch["actions"])
-            fm = batch.get("future_mask", torch.ones(out.shape[:2], device=out.device))
-            if "future_codes" in batch and out.dim() == 5:
-                ce = F.cross_entropy(out.movedim(-1, 1), batch["future_codes"], reduction="none")
-                return self._weighted_mean(ce, fm), None
-            return self._weighted_mean((out - batch["future"]).pow(2), fm), None
-        if self.stage == "evaluator":
-            if "latents" in batch:
-                logits = p.evaluator(batch["latents"])[:, None]
-            else:
-                logits = p.evaluator(batch["images"][:, -1])
-            return self._bce(logits, batch), logits
-        logits = self.logits(batch)
-        return self._bce(logits, batch), logits
-
     def logits(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """The whole predictor's logits (B, K): over cached latents when the batch has them
-        (each frame encoded once per episode, not once per window), else over images."""
-        if "latents" in batch:
-            return self.predictor.forward_latents(batch["latents"], batch["actions"])
-        return self.predictor(batch["images"], batch["actions"])
+        """The whole predictor's logits (B, K), over cached latents when the batch has them."""
+        return window_logits(self.predictor, batch)
 
     def _common_step(self, batch: dict[str, torch.Tensor], split: str) -> torch.Tensor:
         self._check(batch)
-        loss, logits = self._loss(batch)
+        stage = self.current
+        loss, logits = stage.loss(self.predictor, batch)
         bs = len(batch["labels"])
-        self.log(f"{self.stage}/{split}_loss", loss, prog_bar=True, batch_size=bs,
+        self.log(f"{stage.name}/{split}_loss", loss, prog_bar=True, batch_size=bs,
                  sync_dist=split != "train")
         if logits is not None and split != "train":
-            mask = batch.get("mask", torch.ones_like(batch["labels"]))
-            self._outputs.setdefault(split, []).append(
-                (torch.sigmoid(logits).detach().cpu(), batch["labels"].cpu(), mask.cpu()))
+            self.stop_metrics[stage.samples].update(
+                torch.sigmoid(logits.detach()), batch["labels"], batch.get("mask"))
         return loss
 
     def training_step(self, batch, batch_idx):
@@ -187,33 +163,41 @@ class SafetyTask(L.LightningModule):
         return self._common_step(batch, "val")
 
     def on_validation_epoch_end(self) -> None:
-        self._log_label_metrics("val", f"{self.stage}/val")
+        metrics = self.stop_metrics[self.current.samples]
+        if metrics["f1"].update_count:
+            names = self.horizons if self.current.samples == "windows" else [0]
+            self._log_per_horizon(metrics.compute(), f"{self.stage}/val", names)
+        metrics.reset()
 
-    def test_step(self, batch, batch_idx):
+    def test_step(self, batch, batch_idx) -> dict[str, torch.Tensor]:
+        """Scores the window; returns raw P(safe), labels and which labels are known (what
+        ``ConformalCallback`` gathers for coverage)."""
         self._check(batch)
         probs = torch.sigmoid(self.logits(batch))
-        mask = batch.get("mask", torch.ones_like(batch["labels"]))
-        self._outputs.setdefault("test", []).append(
-            (probs.cpu(), batch["labels"].cpu(), mask.cpu()))
+        known = batch.get("mask", torch.ones_like(batch["labels"])) > 0
+        self.test_metrics["raw"].update(probs, batch["labels"], known)
+        if self.calibration is not None and self.calibration.fitted:
+            calibrated = torch.as_tensor(self.calibration(probs.cpu().numpy()),
+                                         device=probs.device)
+            self.test_metrics["calibrated"].update(calibrated, batch["labels"], known)
+        return {"probs": probs.detach().cpu(), "labels": batch["labels"].cpu(),
+                "known": known.cpu()}
 
     def on_test_epoch_end(self) -> None:
-        self.test_results = self._log_label_metrics("test", "test")
+        raw = self.test_metrics["raw"].compute()
+        self._log_per_horizon({"f1": raw["f1"], "fpr": raw["fpr"], "ece_raw": raw["ece"],
+                               "brier_raw": raw["brier"]}, "test", self.horizons)
+        if self.test_metrics["calibrated"]["f1"].update_count:
+            cal = self.test_metrics["calibrated"].compute()
+            self._log_per_horizon({"ece_calibrated": cal["ece"],
+                                   "brier_calibrated": cal["brier"]}, "test", self.horizons)
+        for metrics in self.test_metrics.values():
+            metrics.reset()
 
-    def _log_label_metrics(self, split: str, prefix: str) -> dict[str, float]:
-        outs = self._outputs.pop(split, [])
-        if not outs:
-            return {}
-        probs = torch.cat([o[0] for o in outs]).numpy()
-        labels = torch.cat([o[1] for o in outs]).numpy()
-        known = torch.cat([o[2] for o in outs]).numpy() > 0
-        names = self.horizons if probs.shape[1] == len(self.horizons) else [0]
-        results = {}
-        for j, k in enumerate(names):
-            y, pred = labels[known[:, j], j], probs[known[:, j], j] > self.threshold
-            results[f"{prefix}/f1_k{k}"] = f1_score(y, pred)
-            results[f"{prefix}/fpr_k{k}"] = false_positive_rate(y, pred)
-        for key, value in results.items():
-            if not np.isnan(value):
-                self.log(key, float(value))
-        self.last_probs, self.last_labels, self.last_known = probs, labels, known
-        return results
+    def _log_per_horizon(self, values: dict[str, torch.Tensor], prefix: str,
+                         horizons: list[int]) -> None:
+        for name, per_k in values.items():
+            per_k = per_k.reshape(-1)  # torchmetrics squeezes a single horizon to a scalar
+            for j, k in enumerate(horizons):
+                # NaN (e.g. FPR without unsafe windows) is logged too: MLflow stores it
+                self.log(f"{prefix}/{name}_k{k}", float(per_k[j]))

@@ -27,7 +27,6 @@ class CompositeLatentTask(SafetyTask):
         enc = make_encoder(encoder, image_size, latent_dim, kl_weight)
         self.predictor = CompositeLatentPredictor(len(horizons), enc, action_dim, forecaster,
                                                   out_steps, hidden, evaluator_hidden)
-        self.out_steps = out_steps
 
 
 class CompositeImageTask(SafetyTask):
@@ -45,4 +44,3 @@ class CompositeImageTask(SafetyTask):
         enc = make_encoder("vae", image_size, latent_dim, kl_weight)
         self.predictor = CompositeImagePredictor(len(horizons), enc, action_dim, forecaster,
                                                  hidden, evaluator_hidden)
-        self.out_steps = 1

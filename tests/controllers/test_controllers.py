@@ -75,7 +75,7 @@ def test_train_dqn_command_saves_a_loadable_controller(tmp_path):
 
     out = tmp_path / "dqn.zip"
     # SB3 NatureCNN needs frames of at least 36 px
-    main(["--system", "cartpole", "--steps", "60", "--out", str(out), "--size", "36"])
+    assert main(["--system", "cartpole", "--steps", "60", "--out", str(out), "--size", "36"]) == 0
     ctrl = SB3Controller(out, "dqn", size=36, frames=2)
     ctrl.reset()
     assert ctrl.act(np.zeros((64, 64, 3), np.uint8))[0] in (0.0, 1.0)

@@ -64,26 +64,22 @@ TASKS = [
 @pytest.mark.parametrize("make", TASKS)
 def test_every_stage_trains_one_step_and_predicts_the_right_shape(make):
     task = make()
-    n_out = getattr(task, "out_steps", 1)
+    n_out = task.out_steps
     for stage in task.stages:
         task.stage = stage
         before = [p.detach().clone() for p in task.stage_parameters()]
-        if stage == "evaluator":
-            latent = hasattr(task.predictor.evaluator, "rnn")
-            ds = EvalSynthetic(n_out)
-            if latent:
-                ds.items = [dict(it, latents=it["latents"][:n_out]) for it in ds.items]
-            else:
-                ds.items = [{k: v for k, v in it.items() if k != "latents"} for it in ds.items]
-        else:
-            ds = Synthetic(n_out)
-            if stage in ("encoder",) or task.stages == ("predictor",):
-                ds.items = [{k: v for k, v in it.items() if k != "latents"} for it in ds.items]
+        # the batch the declaration asks for: labelled steps or windows, images or latents
+        ds = EvalSynthetic(n_out) if stage.samples == "steps" else Synthetic(n_out)
+        if stage.reads == "latents" and stage.samples == "steps":
+            ds.items = [dict(it, latents=it["latents"][:n_out]) for it in ds.items]
+        if stage.reads == "images":
+            ds.items = [{k: v for k, v in it.items() if k != "latents"} for it in ds.items]
         trainer = L.Trainer(fast_dev_run=1, logger=False, enable_progress_bar=False,
                             enable_model_summary=False, accelerator="cpu")
         trainer.fit(task, DataLoader(ds, batch_size=4), DataLoader(ds, batch_size=4))
         after = list(task.stage_parameters())
-        assert any(not torch.equal(b, a) for b, a in zip(before, after, strict=True)), stage
+        assert any(not torch.equal(b, a) for b, a in zip(before, after, strict=True)), \
+            stage.name
     task.eval()
     out = task.predictor.predict_proba(torch.rand(5, M, 3, S, S), torch.rand(5, M, A))
     assert out.shape == (5, len(HORIZONS)) and ((out >= 0) & (out <= 1)).all()
@@ -127,3 +123,20 @@ def test_stage_specs_cover_only_what_decides_each_stage():
     seq = MonolithicSequenceTask(HORIZONS, latent_dim=D, image_size=S)
     assert seq.stage_spec("encoder") == a.stage_spec("encoder")
     assert MonolithicCNNTask(HORIZONS, image_size=S).stage_inputs("predictor") == ()
+
+
+def test_stages_are_declared_where_the_predictor_is():
+    """Every predictor declares its stages; a stage that reads latents comes after one
+    that trains the encoder, and only declared names can be set."""
+    for make in TASKS:
+        task = make()
+        names = [s.name for s in task.stages]
+        assert len(set(names)) == len(names)
+        for i, stage in enumerate(task.stages):
+            assert set(stage.after) <= set(names[:i])
+            if stage.reads == "latents":
+                assert "encoder" in stage.after
+            assert stage.parameters(task.predictor)
+    task = MonolithicCNNTask(HORIZONS, image_size=S)
+    with pytest.raises(ValueError, match="no stage 'encoder'"):
+        task.stage = "encoder"

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from safepred.atomic import remove_stale, tmp_name
 from safepred.errors import DataError
 
 IMAGE_TYPES = ("image_array", "gray16_array")
@@ -54,9 +55,9 @@ class TubWriter:
             raise DataError(f"tub {self.path} already exists; choose a new folder or delete it")
         if len(inputs) != len(types):
             raise DataError("a tub needs one type per input key")
-        self.tmp = self.path.with_name(f".tmp-{self.path.name}-{os.getpid()}")
-        if self.tmp.exists():
-            shutil.rmtree(self.tmp)
+        # an open/close object, so no ``atomic_path`` block: its naming and stale cleanup
+        remove_stale(self.path.parent, f".tmp-{self.path.name}-")
+        self.tmp = tmp_name(self.path)
         (self.tmp / "images").mkdir(parents=True)
         self.inputs, self.types = list(inputs), list(types)
         self.input_types = dict(zip(inputs, types, strict=True))

@@ -1,0 +1,144 @@
+"""The pipeline's post-processors: what turns a label predictor's scores into calibrated
+chances with a bound. Each has ``fit(scores, labels, groups, known)``: scores and labels
+are (n, K) arrays (one column per horizon), ``groups`` the independent unit (episode or
+block) of each row, ``known`` which labels a censored end left known. Both are saved with
+the registered model (``SafetyMonitor``); the callbacks only call ``fit`` at their moment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from safepred.calibration.calibrators import (
+    CALIBRATORS,
+    CRITERIA,
+    Calibrator,
+    Selection,
+    select_calibrator,
+)
+from safepred.calibration.conformal import ConformalBounds, check_settings, concali
+from safepred.errors import ConfigError
+
+
+@dataclass
+class CalibrationConfig:
+    """Calibrator selection settings (``--calibration.*``)."""
+
+    names: list[str] = field(default_factory=lambda: list(CALIBRATORS))
+    holdout: float = 0.3
+    bins: int = 10
+    enir_max: int = 4000
+    seed: int = 0
+    folds: int = 3
+    #: ece (lowest equal-count ECE, Brier among ties within noise), brier or logloss
+    criterion: str = "ece"
+
+    def __post_init__(self) -> None:
+        if self.criterion not in CRITERIA:
+            raise ConfigError(f"calibration.criterion must be one of {list(CRITERIA)}, got "
+                              f"{self.criterion!r}")
+        bad = [n for n in self.names if n not in CALIBRATORS]
+        if bad:
+            raise ConfigError(f"calibration.names {bad} unknown; choose from {list(CALIBRATORS)} "
+                              "(the raw scores, 'none', always compete)")
+        if not 0 < self.holdout < 1 or self.bins < 1 or self.folds < 2 or self.enir_max < 10:
+            raise ConfigError("calibration: holdout must be in (0, 1), bins >= 1, folds >= 2, "
+                              "enir_max >= 10")
+
+
+@dataclass
+class ConformalConfig:
+    """Conformal bound settings (``--conformal.*``); the paper's are alpha 0.05, M 200, N 1000."""
+
+    alpha: float = 0.05
+    q: int = 10
+    m: int = 200
+    n: int = 1000
+    methods: list[str] = field(default_factory=lambda: ["valid", "paper"])
+    bins: int = 10
+    seed: int = 0
+    #: random halvings of the val + test episodes for the re-split coverage (0: off)
+    resplits: int = 20
+
+    def __post_init__(self) -> None:
+        try:
+            check_settings(self.alpha, self.q, self.m, self.n, self.methods)
+        except ValueError as exc:
+            raise ConfigError(f"{exc} (--conformal.*)") from None
+        if self.bins < 1 or self.resplits < 0:
+            raise ConfigError("conformal.bins must be >= 1 and conformal.resplits >= 0")
+
+
+def _columns(scores, labels, groups, known):
+    scores, labels = np.asarray(scores, float), np.asarray(labels, float)
+    if scores.ndim != 2 or scores.shape != labels.shape:
+        raise ValueError(f"scores and labels must be (n, K) arrays of one shape, got "
+                         f"{scores.shape} and {labels.shape}")
+    known = np.ones(scores.shape, bool) if known is None else np.asarray(known, bool)
+    groups = None if groups is None else np.asarray(groups)
+    for j in range(scores.shape[1]):
+        ok = known[:, j]
+        yield j, scores[ok, j], labels[ok, j], None if groups is None else groups[ok]
+
+
+class Calibration:
+    """Per horizon, the calibrator with the lowest held-out ECE (``select_calibrator``);
+    fitted on cal. Applied as lookup tables, so what is reported is what is deployed."""
+
+    def __init__(self, config: CalibrationConfig | None = None) -> None:
+        self.config = config or CalibrationConfig()
+        self.selections: list[Selection] = []
+        self.calibrators: list[Calibrator] = []
+
+    @property
+    def fitted(self) -> bool:
+        return bool(self.calibrators)
+
+    def fit(self, scores, labels, groups=None, known=None) -> Calibration:
+        """Choose and fit one calibrator per horizon (column)."""
+        c = self.config
+        self.selections = [
+            select_calibrator(p, y, tuple(c.names), c.holdout, c.bins, c.enir_max, c.seed, g,
+                              c.folds, c.criterion)
+            for _, p, y, g in _columns(scores, labels, groups, known)]
+        self.calibrators = [s.chosen.as_table() for s in self.selections]
+        return self
+
+    def __call__(self, scores: np.ndarray) -> np.ndarray:
+        """Calibrated P(safe) of raw scores (n, K)."""
+        if not self.fitted:
+            raise RuntimeError("Calibration.fit has not run (CalibrationCallback fits it on "
+                               "the cal split before testing)")
+        scores = np.asarray(scores, float)
+        return np.stack([cal(scores[:, j]) for j, cal in enumerate(self.calibrators)], 1)
+
+
+class Conformal:
+    """Conformal bounds of calibrated P(safe) per horizon and method; fitted on val only,
+    after the calibration (the bounds are of the calibrated scores)."""
+
+    def __init__(self, config: ConformalConfig | None = None) -> None:
+        self.config = config or ConformalConfig()
+        self.bounds: dict[str, list[ConformalBounds]] = {}
+
+    @property
+    def fitted(self) -> bool:
+        return bool(self.bounds)
+
+    @property
+    def deployed(self) -> list[ConformalBounds]:
+        """The bounds the monitor serves: ``valid`` when fitted, else the first method's."""
+        return self.bounds.get("valid") or next(iter(self.bounds.values()))
+
+    def fit(self, scores, labels, groups=None, known=None) -> Conformal:
+        """Fit every configured method per horizon on calibrated ``scores``."""
+        c = self.config
+        self.bounds = {method: [] for method in c.methods}
+        for j, g, y, grp in _columns(scores, labels, groups, known):
+            q = max(1, min(c.q, len(g) // 2))
+            for method in c.methods:
+                self.bounds[method].append(concali(g, y, c.alpha, q, c.m, c.n, method,
+                                                   c.seed + j, grp))
+        return self

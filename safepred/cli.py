@@ -1,0 +1,144 @@
+"""One command-line convention for every entry point: jsonargparse, as LightningCLI uses.
+
+Every command takes several ``--config`` files, dotted overrides (``--collect.episodes=4``),
+``--help`` and ``--print_config``; typed sections are dataclasses, parsed and built once;
+a bad key or value is one line that names the closest valid key.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+import inspect
+import re
+from argparse import SUPPRESS
+from collections.abc import Iterable
+from typing import Any, TypeVar
+
+from jsonargparse import ActionConfigFile, ArgumentError, ArgumentParser, Namespace
+
+from safepred.errors import ConfigError, SafepredError
+
+T = TypeVar("T")
+
+#: top-level keys of a ``safepred.fit`` config that the other commands read past (so one
+#: ``conf/<system>.yaml`` serves them all); tests check it against the fit's parser
+FIT_KEYS = ("seed_everything", "trainer", "model", "data", "optimizer", "lr_scheduler",
+            "collect", "experiment", "calibration", "conformal", "uda", "register", "alias",
+            "stage_max_epochs", "early_stopping")
+
+
+def make_parser(prog: str, description: str | None, *, fit_keys: Iterable[str] = ()
+                ) -> ArgumentParser:
+    """A parser with ``--config`` (repeatable) and ``--print_config``; ``fit_keys`` are the
+    fit config sections this command accepts in its config files and ignores."""
+    from argparse import RawDescriptionHelpFormatter
+
+    from jsonargparse import DefaultHelpFormatter
+
+    class Formatter(DefaultHelpFormatter, RawDescriptionHelpFormatter):
+        pass
+
+    parser = ArgumentParser(prog=prog, description=description, exit_on_error=False,
+                            formatter_class=Formatter)
+    parser.add_argument("--config", action=ActionConfigFile,
+                        help="a YAML config file (repeatable; later files override)")
+    for key in fit_keys:  # read by safepred.fit, ignored here (and kept out of --help)
+        parser.add_argument(f"--{key}", type=Any, default=None, help=SUPPRESS)
+    return parser
+
+
+def parse(parser: ArgumentParser, argv: list[str] | None) -> Namespace:
+    """Parse ``argv`` and build its typed sections; one clear error for bad input."""
+    try:
+        cfg = parser.parse_args(argv)
+    except ArgumentError as exc:
+        raise ConfigError(explain_parse_error(str(exc), parser)) from None
+    return instantiate(parser, cfg)
+
+
+def instantiate(parser: ArgumentParser, cfg: Namespace) -> Namespace:
+    """``parser.instantiate(cfg)``, with a setting check's own message (e.g. a dataclass
+    ``__post_init__``) raised as it is instead of jsonargparse's union report."""
+    try:
+        return parser.instantiate(cfg)
+    except (ValueError, TypeError) as exc:
+        raise _own_error(exc) from None
+
+
+def build(cls: type[T], value: Any, key: str) -> T:
+    """Build the dataclass ``cls`` of config section ``key`` from a mapping (or the parsed
+    namespace) the same way the commands do: types checked, unknown keys refused."""
+    parser = ArgumentParser(exit_on_error=False)
+    parser.add_argument(f"--{key}", type=cls, required=True)
+    if isinstance(value, Namespace):
+        value = value.as_dict()
+    try:
+        cfg = parser.parse_object({key: _plain(value)})
+    except ArgumentError as exc:
+        raise ConfigError(explain_parse_error(str(exc), parser)) from None
+    return instantiate(parser, cfg)[key]
+
+
+def _plain(value: Any) -> Any:
+    """Dataclasses inside ``value`` as mappings (jsonargparse leaves defaults as objects)."""
+    import dataclasses
+
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, Namespace):
+        return _plain(value.as_dict())
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _own_error(exc: BaseException) -> ConfigError:
+    seen = exc
+    while seen is not None:
+        if isinstance(seen, SafepredError):
+            return seen if isinstance(seen, ConfigError) else ConfigError(str(seen))
+        seen = seen.__cause__ or seen.__context__
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    own = [ln[2:] for ln in lines if ln.startswith("- ") and "Expected a <class 'NoneType'>"
+           not in ln]
+    return ConfigError(" ".join(own or lines[:3])[:600])
+
+
+def explain_parse_error(message: str, parser: ArgumentParser) -> str:
+    """One line for a parse error: the bad key and the closest valid one."""
+    options = sorted({o.lstrip("-") for o in getattr(parser, "_option_string_actions", {})
+                      if o.startswith("--")})
+    bad = re.search(r"unrecognized arguments: (\S+)", message)
+    if bad:
+        key = bad.group(1).lstrip("-").split("=")[0]
+        close = difflib.get_close_matches(key, options, n=1, cutoff=0.6)
+        return f"unknown config key {key!r}" + (f"; did you mean {close[0]!r}?" if close else
+                                                "; see --help for the valid keys")
+    bad = re.search(r"class_path '([\w.]+)':\s*Option '(\w+)' is not accepted", message)
+    if bad:
+        path, key = bad.groups()
+        module, name = path.rsplit(".", 1)
+        params = [p for p in inspect.signature(
+            getattr(importlib.import_module(module), name)).parameters if p != "self"]
+        close = difflib.get_close_matches(key, params, n=1, cutoff=0.5)
+        hint = f"did you mean 'model.init_args.{close[0]}'?" if close else \
+            f"valid: {params}"
+        return f"unknown config key 'model.init_args.{key}' for {name}; {hint}"
+    bad = re.search(r"Group '([\w.]+)' does not accept option '(\w+)'", message)
+    if bad:
+        message = f"Key '{bad.group(1)}.{bad.group(2)}' is not expected"
+    bad = re.search(r"Key '([\w.]+)' is not expected", message)
+    if bad:
+        key = bad.group(1)
+        close = difflib.get_close_matches(key, options, n=1, cutoff=0.6)
+        return f"unknown config key {key!r}" + (f"; did you mean {close[0]!r}?" if close else
+                                                "; see --help for the valid keys")
+    bad = re.search(r'required: ([\w.,\s"]+)', message) or \
+        re.search(r'Key "([\w.]+)" is required', message)
+    if bad:
+        return f"missing required setting {bad.group(1).strip()}; see --help"
+    lines = [ln.strip() for ln in message.splitlines() if ln.strip()]
+    return " ".join(lines[:6])[:600]
