@@ -9,6 +9,6 @@ __version__ = "0.1.0"
 
 def load(uri: str):
     """Load a registered model (``models:/safepred-donkey@champion``) as a SafetyMonitor."""
-    from safepred.monitor import load as _load
+    from safepred.tracking import load as _load
 
     return _load(uri)

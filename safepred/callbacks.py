@@ -18,8 +18,9 @@ import numpy as np
 import torch
 
 from safepred.calibration.conformal import empirical_coverage, resplit_coverage
-from safepred.calibration.metrics import ece
+from safepred.calibration.metrics import ece, f1_score, false_positive_rate
 from safepred.calibration.postprocess import (  # noqa: F401  (configs are part of this API)
+    Alarm,
     Calibration,
     CalibrationConfig,
     Conformal,
@@ -98,6 +99,13 @@ class CalibrationCallback(L.Callback):
         p, y, known = predict_loader(pl_module, self.cal_loader)
         self.calibration.fit(p, y, episodes_of(self.cal_loader), known)
         tags, metrics = {}, {}
+        for j, k in enumerate(pl_module.horizons):
+            # the selection split's F1 / FPR (held out from training and early stopping):
+            # what a sweep or the champion rule compares, so that test chooses nothing
+            ok = known[:, j]
+            pred = p[ok, j] > pl_module.threshold
+            metrics[f"cal/f1_k{k}"] = f1_score(y[ok, j], pred)
+            metrics[f"cal/fpr_k{k}"] = false_positive_rate(y[ok, j], pred)
         for k, sel in zip(pl_module.horizons, self.calibration.selections, strict=True):
             tags[f"calibrator_k{k}"] = sel.chosen.name
             for name, res in sel.candidates.items():
@@ -118,8 +126,10 @@ class ConformalCallback(L.Callback):
     be fitted first, by ``CalibrationCallback``), report coverage on test."""
 
     def __init__(self, conformal: Conformal, val_loader,
-                 calibration: Calibration | None = None) -> None:
+                 calibration: Calibration | None = None, bins_loader=None) -> None:
         self.conformal, self.val_loader, self.calibration = conformal, val_loader, calibration
+        #: where the valid method's bin count is chosen when ``q`` is null (cal, not val)
+        self.bins_loader = bins_loader
         self._val: tuple | None = None
         self._test: list[dict[str, torch.Tensor]] = []
 
@@ -132,6 +142,12 @@ class ConformalCallback(L.Callback):
             raise ConfigError("ConformalCallback needs the calibration fitted first (the "
                               "bounds are of calibrated scores): add CalibrationCallback with "
                               "the same Calibration to the trainer's callbacks")
+        if self.conformal.config.q is None and self.bins_loader is not None:
+            pc, yc, kc = predict_loader(pl_module, self.bins_loader)
+            chosen = self.conformal.choose_bins(self._calibrated(pc), yc,
+                                                episodes_of(self.bins_loader), kc)
+            log_file(trainer, "", None, {f"conformal_q_k{k}": str(q) for k, q in
+                                         zip(pl_module.horizons, chosen, strict=True)})
         p, y, known = predict_loader(pl_module, self.val_loader)
         groups = episodes_of(self.val_loader)
         self.conformal.fit(self._calibrated(p), y, groups, known)
@@ -195,13 +211,61 @@ class ConformalCallback(L.Callback):
             covs = []
             for j, k in enumerate(pl_module.horizons):
                 ok = known[:, j]
-                res = resplit_coverage(g[ok, j], y[ok, j], groups[ok], c.alpha, c.q, c.m, c.n,
-                                       method, c.resplits, c.seed + j)
+                res = resplit_coverage(g[ok, j], y[ok, j], groups[ok], c.alpha,
+                                       self.conformal.q_for(method, j), c.m, c.n, method,
+                                       c.resplits, c.seed + j)
                 for key, value in res.items():
                     out[f"conformal/{method}/resplit_{key}_k{k}"] = value
                 covs.append(res["coverage"])
             out[f"conformal/{method}/resplit_coverage"] = float(np.mean(covs))
         return out
+
+
+class AlarmCallback(L.Callback):
+    """Choose the alarm thresholds on cal (calibrated P(safe), or the lower ends of the
+    fitted bounds) and report test F1 / FPR with an alarm as the "unsafe" call."""
+
+    def __init__(self, alarm: Alarm, cal_loader, calibration: Calibration | None = None,
+                 conformal: Conformal | None = None) -> None:
+        self.alarm, self.cal_loader = alarm, cal_loader
+        self.calibration, self.conformal = calibration, conformal
+        self._test: list[dict[str, torch.Tensor]] = []
+
+    def _scores(self, p: np.ndarray) -> np.ndarray:
+        g = self.calibration(p) if self.calibration is not None else p
+        if self.alarm.config.on == "lower":
+            if self.conformal is None or not self.conformal.fitted:
+                raise ConfigError("alarms on the lower end need the conformal bounds: add "
+                                  "ConformalCallback with the same Conformal")
+            g = np.stack([b.interval(g[:, j])[0]
+                          for j, b in enumerate(self.conformal.deployed)], 1)
+        return g
+
+    def on_test_epoch_start(self, trainer, pl_module) -> None:
+        self._test = []
+
+    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx,
+                          dataloader_idx: int = 0) -> None:
+        self._test.append(outputs)
+
+    def on_test_epoch_end(self, trainer, pl_module) -> None:
+        # at the epoch's end the calibration and the bounds are fitted, whatever the order
+        p, y, known = predict_loader(pl_module, self.cal_loader)
+        self.alarm.fit(self._scores(p), y, episodes_of(self.cal_loader), known)
+        if not self._test:
+            return
+        pt = torch.cat([o["probs"] for o in self._test]).numpy()
+        yt = torch.cat([o["labels"] for o in self._test]).numpy()
+        kt = torch.cat([o["known"] for o in self._test]).numpy()
+        self._test = []
+        alarms = self.alarm(self._scores(pt))
+        results = {}
+        for j, k in enumerate(pl_module.horizons):
+            ok = kt[:, j]
+            results[f"test/f1_alarm_k{k}"] = f1_score(yt[ok, j], ~alarms[ok, j])
+            results[f"test/fpr_alarm_k{k}"] = false_positive_rate(yt[ok, j], ~alarms[ok, j])
+            results[f"alarm/threshold_k{k}"] = self.alarm.thresholds[j]
+        pl_module.log_dict(results)
 
 
 def reliability_figure(raw, cal, y, bounds, j, k, bins, per_bin):

@@ -22,12 +22,19 @@ from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_warn
 
 from safepred.calibration.postprocess import (
+    Alarm,
     Calibration,
     CalibrationConfig,
     Conformal,
     ConformalConfig,
+    MonitorConfig,
 )
-from safepred.callbacks import CalibrationCallback, ConformalCallback, log_metrics
+from safepred.callbacks import (
+    AlarmCallback,
+    CalibrationCallback,
+    ConformalCallback,
+    log_metrics,
+)
 from safepred.cli import build, explain_parse_error
 from safepred.collect import CollectConfig, collect
 from safepred.console import quiet
@@ -40,7 +47,8 @@ from safepred.uda import UDAConfig
 
 #: the fit's own sections beside LightningCLI's, built once before any work
 SECTIONS = {"collect": CollectConfig, "calibration": CalibrationConfig,
-            "conformal": ConformalConfig, "uda": UDAConfig, "early_stopping": EarlyStoppingConfig}
+            "conformal": ConformalConfig, "uda": UDAConfig, "early_stopping": EarlyStoppingConfig,
+            "monitor": MonitorConfig}
 
 
 class SaveConfigToMLflow(SaveConfigCallback):
@@ -75,6 +83,8 @@ class SafepredCLI(LightningCLI):
         parser.add_argument("--early_stopping", type=EarlyStoppingConfig,
                             default=EarlyStoppingConfig(),
                             help="early stopping of every stage on the stop split")
+        parser.add_argument("--monitor", type=MonitorConfig, default=MonitorConfig(),
+                            help="the registered monitor's alarms (max_fpr) and shift signal")
         parser.add_argument("--register", type=bool, default=True,
                             help="log the pipeline as a pyfunc model and register it")
         parser.add_argument("--alias", type=str, default="champion",
@@ -192,9 +202,13 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
     # val and test are scored over the cached latents (each frame encoded once)
     task.calibration = Calibration(sections["calibration"])
     task.conformal = Conformal(sections["conformal"])
+    task.alarm = Alarm(sections["monitor"], default=task.threshold)
     dm.use_latents(latent_dir, task.out_steps)
     callbacks = [CalibrationCallback(task.calibration, dm.cal_dataloader()),
-                 ConformalCallback(task.conformal, dm.bounds_dataloader(), task.calibration)]
+                 ConformalCallback(task.conformal, dm.bounds_dataloader(), task.calibration,
+                                   bins_loader=dm.cal_dataloader()),
+                 AlarmCallback(task.alarm, dm.cal_dataloader(), task.calibration,
+                               task.conformal)]
     tester = cli.instantiate_trainer(logger=logger, callbacks=callbacks)
     tester.test(task, dataloaders=dm.test_dataloader(), verbose=False)
     dm.use_latents(None)
@@ -216,7 +230,9 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
             logger.experiment.set_tag(logger.run_id, "uda", "memo" if uda.enabled else "none")
         log_metrics(tester, summary)
         if cli.config.get("register") and isinstance(logger, MLFlowLogger):
-            results["model_uri"] = _register(task, dm, system, logger, cli.config["alias"])
+            shift = _shift_signal(dm, latent_dir, sections["monitor"])
+            results["model_uri"] = _register(task, dm, system, logger, cli.config["alias"],
+                                             shift)
         print(json.dumps(results, indent=2))
     return results
 
@@ -247,7 +263,22 @@ def _fit_unlogged(cli: SafepredCLI, task: SafetyTask, loaders, ckpt: Path) -> No
               loaders, ckpt, None, cli.sections["early_stopping"])
 
 
-def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, alias: str) -> str:
+def _shift_signal(dm: SequenceDataModule, latent_dir: Path | None, cfg: MonitorConfig):
+    """The shift score fitted on the cal episodes' frame latents (None without an encoder)."""
+    if latent_dir is None:
+        return None
+    import numpy as np
+
+    from safepred.adaptation.shift import LatentShift
+    from safepred.data.latents import load_latents
+
+    names = [dm.names[i] for i in dm.episode_splits["cal"]]
+    z = np.concatenate([load_latents(latent_dir, n)[0] for n in names])
+    return LatentShift(cfg.shift_quantile).fit(z)
+
+
+def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, alias: str,
+              shift=None) -> str:
     """Package predictor + fitted post-processors as one pyfunc model and register it."""
     import numpy as np
 
@@ -257,7 +288,8 @@ def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, ali
     monitor = SafetyMonitor(task.predictor, dm.horizons, dm.window, dm.image_size,
                             dm.action_dim, task.calibration.calibrators,
                             task.conformal.deployed, task.threshold,
-                            {"system": system, "label": dm.label, "model": type(task).__name__})
+                            {"system": system, "label": dm.label, "model": type(task).__name__},
+                            task.alarm.thresholds or None, task.alarm.config.on, shift)
     ep = dm.store.load(dm.names[int(dm.episode_splits["test"][0])])
     example = {"images": np.ascontiguousarray(ep.images[: dm.window])[None],
                "actions": np.ascontiguousarray(ep.actions[: dm.window])[None]}

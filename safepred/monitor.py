@@ -1,17 +1,20 @@
 """``SafetyMonitor``: the fitted pipeline in the robot's loop (torch and numpy only; the
 MLflow pyfunc wrapper is ``safepred.pyfunc_model``).
 
-The monitor holds the predictor, one calibrator and one conformal bound table per horizon.
+The monitor holds the predictor, one calibrator and one conformal bound table per horizon,
+the alarm thresholds and, for predictors with an encoder, a per-frame shift score.
 ``predict`` takes windows of uint8 frames (B, m, H, W, 3) and actions (B, m, A) and
-returns per horizon p_safe (calibrated), lower, upper and the safe/unsafe label. ``step``
-runs online, frame by frame, keeping a rolling window; predictors with an encoder cache
-each frame's latent so a frame is encoded once, not m times.
+returns per horizon p_safe (calibrated), lower, upper, the safe/unsafe label and
+``alarm``. ``step`` runs online, frame by frame: each frame is encoded once (its latent is
+kept in a rolling window) and only the head runs over the window. Given the robot's own
+safety at each step (``step(..., safe=...)``), the monitor resolves its predictions k
+steps later and, with ``enable_online``, adapts its intervals to drift (adaptive
+conformal inference, ``calibration.online``) for the whole deployment.
 """
 
 from __future__ import annotations
 
 import json
-import os
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -19,7 +22,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from safepred.adaptation.shift import LatentShift
 from safepred.atomic import atomic_path
+from safepred.calibration.online import OnlineBounds, OnlineConfig
 from safepred.errors import DataError
 
 
@@ -29,15 +34,34 @@ class SafetyMonitor:
     def __init__(self, predictor: torch.nn.Module, horizons: list[int], window: int,
                  image_size: int, action_dim: int, calibrators: list | None = None,
                  bounds: list | None = None, threshold: float = 0.5,
-                 info: dict[str, Any] | None = None) -> None:
+                 info: dict[str, Any] | None = None, alarm: list[float] | None = None,
+                 alarm_on: str = "p_safe", shift: LatentShift | None = None) -> None:
         self.predictor = predictor.eval()
         self.horizons, self.window = list(horizons), window
         self.image_size, self.action_dim = image_size, action_dim
         self.calibrators, self.bounds = calibrators, bounds
         self.threshold, self.info = threshold, dict(info or {})
+        #: per-horizon thresholds: an alarm when the score (``alarm_on``) is at or below
+        self.alarm = list(alarm) if alarm is not None else [threshold] * len(self.horizons)
+        self.alarm_on = alarm_on
+        self.shift = shift
+        self.label = self.info.get("label", "at")
+        self.encoder = getattr(predictor, "encoder", None)
+        self.online: OnlineBounds | None = None
         self._frames: deque = deque(maxlen=window)
         self._latents: deque = deque(maxlen=window)
         self._actions: deque = deque(maxlen=window)
+        self._t = 0
+        self._last_unsafe = -1
+        self._pending: list[deque] = [deque() for _ in self.horizons]
+
+    def enable_online(self, config: OnlineConfig | None = None) -> OnlineBounds:
+        """Adapt the intervals to drift from the monitor's own delayed outcomes (see
+        ``calibration.online``); returns the online state (reset by ``reset_deployment``)."""
+        if not self.bounds:
+            raise DataError("online intervals need the fitted conformal bounds")
+        self.online = OnlineBounds(self.bounds, config=config or OnlineConfig(enabled=True))
+        return self.online
 
     def _images(self, images: np.ndarray) -> torch.Tensor:
         """Validated frames (B, m, 3, H, W) in [0, 1]: uint8 0..255, or float in [0, 1]."""
@@ -86,12 +110,23 @@ class SafetyMonitor:
         for j in range(p.shape[1]):
             if self.calibrators:
                 p[:, j] = self.calibrators[j](raw[:, j])
-            if self.bounds:
+            if self.online is not None:
+                lower[:, j], upper[:, j] = self.online.interval(j, p[:, j])
+            elif self.bounds:
                 lower[:, j], upper[:, j] = self.bounds[j].interval(p[:, j])
             else:
                 lower[:, j], upper[:, j] = p[:, j], p[:, j]
+        score = lower if self.alarm_on == "lower" else p
         return {"p_safe": p, "lower": lower, "upper": upper,
-                "safe": (p > self.threshold).astype(np.int64), "raw": raw}
+                "safe": (p > self.threshold).astype(np.int64),
+                "alarm": score <= np.asarray(self.alarm)[None], "raw": raw}
+
+    def _with_shift(self, out: dict[str, np.ndarray], latents: torch.Tensor | None
+                    ) -> dict[str, np.ndarray]:
+        if self.shift is not None and self.shift.fitted and latents is not None:
+            score = self.shift.score(latents.numpy())
+            out["shift_score"], out["shifted"] = score, score > self.shift.threshold
+        return out
 
     @torch.no_grad()
     def predict(self, images: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
@@ -131,17 +166,59 @@ class SafetyMonitor:
             for i in range(0, len(zw), batch):
                 parts.append(torch.sigmoid(self.predictor.forward_latents(zw[i:i + batch],
                                                                           aw[i:i + batch])))
+            return self._with_shift(self._finish(torch.cat(parts).numpy().astype(np.float64)),
+                                    z[m - 1:])
         return self._finish(torch.cat(parts).numpy().astype(np.float64))
 
     def reset(self) -> None:
-        """Start a new episode (clears the rolling window)."""
+        """Start a new episode: clears the rolling window and the predictions still waiting
+        for their outcome (their episode ended; use ``end_episode`` to resolve them). The
+        online intervals keep adapting across episodes (``reset_deployment`` resets them)."""
         self._frames.clear()
         self._latents.clear()
         self._actions.clear()
+        for pending in self._pending:
+            pending.clear()
+        self._last_unsafe = self._t - 1
+
+    def reset_deployment(self) -> None:
+        """A new deployment: a new episode, and the online intervals back to the fitted ones."""
+        self.reset()
+        if self.online is not None:
+            self.online.reset()
+
+    def end_episode(self, failure: bool) -> None:
+        """The episode ended: after a failure every waiting prediction's outcome is unsafe
+        (a failure is absorbing); after a time limit they are unknown and dropped."""
+        if failure and self.online is not None:
+            for j, pending in enumerate(self._pending):
+                for _, g in pending:
+                    self.online.update(j, g, 0.0)
+        self.reset()
+
+    def _resolve(self, safe: bool) -> None:
+        """Record this step's safety and resolve the predictions whose horizon it ends."""
+        if not safe:
+            self._last_unsafe = self._t
+        for j, k in enumerate(self.horizons):
+            pending = self._pending[j]
+            while pending and pending[0][0] + k <= self._t:
+                i, g = pending.popleft()
+                if self.label == "through":
+                    outcome = float(self._last_unsafe < i)  # safe over [i, i + k]
+                else:
+                    outcome = float(safe)
+                if self.online is not None:
+                    self.online.update(j, g, outcome)
 
     @torch.no_grad()
-    def step(self, frame: np.ndarray, action: np.ndarray) -> dict[str, np.ndarray] | None:
-        """Push one frame and action; returns results (K,) once the window is full."""
+    def step(self, frame: np.ndarray, action: np.ndarray, safe: bool | None = None
+             ) -> dict[str, np.ndarray] | None:
+        """Push one frame and action; returns results (K,) once the window is full.
+
+        ``safe``: whether the robot is safe at this step, when it knows; the predictions
+        made k steps ago are then resolved (what the online intervals learn from).
+        """
         f = np.asarray(frame)
         want = (self.image_size, self.image_size, 3)
         if f.shape != want:
@@ -149,20 +226,27 @@ class SafetyMonitor:
                             f"{self.image_size}x{self.image_size}")
         x = self._scaled(f[None]).permute(0, 3, 1, 2)
         a = self._actions_tensor(np.reshape(action, -1), (self.action_dim,))
-        self._actions.append(a.numpy())
-        encoder = getattr(self.predictor, "encoder", None)
-        if encoder is not None:
-            self._latents.append(encoder.encode(x)[0])
+        self._t += 1
+        if safe is not None:
+            self._resolve(bool(safe))
+        self._actions.append(a)
+        z = None
+        if self.encoder is not None:
+            z = self.encoder.encode(x)
+            self._latents.append(z[0])
         else:
             self._frames.append(x[0])
         if len(self._actions) < self.window:
             return None
-        a = torch.as_tensor(np.stack(self._actions))[None]
-        if encoder is not None:
-            logits = self.predictor.forward_latents(torch.stack(list(self._latents))[None], a)
+        a = torch.stack(tuple(self._actions))[None]
+        if self.encoder is not None:
+            logits = self.predictor.forward_latents(torch.stack(tuple(self._latents))[None], a)
         else:
-            logits = self.predictor(torch.stack(list(self._frames))[None], a)
-        out = self._finish(torch.sigmoid(logits).numpy().astype(np.float64))
+            logits = self.predictor(torch.stack(tuple(self._frames))[None], a)
+        out = self._with_shift(self._finish(torch.sigmoid(logits).numpy().astype(np.float64)),
+                               z)
+        for j, pending in enumerate(self._pending):
+            pending.append((self._t, float(out["p_safe"][0, j])))
         return {k: v[0] for k, v in out.items()}
 
     def save(self, path: str | Path) -> Path:
@@ -184,6 +268,9 @@ class SafetyMonitor:
             [_tensors(c.state()) for c in self.calibrators],
             "bounds": None if self.bounds is None else
             [_tensors(b.state()) for b in self.bounds],
+            "alarm": [float(t) for t in self.alarm], "alarm_on": str(self.alarm_on),
+            "shift": None if self.shift is None or not self.shift.fitted else
+            _tensors(self.shift.state()),
         }
         with atomic_path(path) as tmp:
             torch.save(state, tmp)
@@ -217,7 +304,10 @@ class SafetyMonitor:
                    None if cals is None else [Calibrator.from_state(_arrays(c)) for c in cals],
                    None if bounds is None else
                    [ConformalBounds.from_state(_arrays(b)) for b in bounds],
-                   state["threshold"], json.loads(state["info"]))
+                   state["threshold"], json.loads(state["info"]), state.get("alarm"),
+                   state.get("alarm_on", "p_safe"),
+                   None if state.get("shift") is None else
+                   LatentShift.from_state(_arrays(state["shift"])))
 
 
 #: the monitor file format (spec + weights + tables; version 1 pickled whole objects)
@@ -233,21 +323,7 @@ def _arrays(d: dict) -> dict:
     return {k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in d.items()}
 
 
-def load(uri: str) -> SafetyMonitor:
-    """A registered or logged model (``models:/safepred-donkey@champion``, ``runs:/...``) or
-    a saved monitor file, as a ``SafetyMonitor``."""
-    if Path(uri).is_file():
-        return SafetyMonitor.load(uri)
-    if not uri.startswith(("models:/", "runs:/", "mlflow-artifacts:/")):
-        raise DataError(f"{uri} is neither a monitor file nor a models:/ or runs:/ URI")
-    import mlflow.pyfunc
+if __name__ == "__main__":  # ``python -m safepred.monitor``: replay a model (safepred.replay)
+    from safepred.replay import main
 
-    from safepred.tracking import DEFAULT_URI, tracking_uri
-
-    uri_store = os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_URI)
-    if uri_store.startswith("sqlite:///") and not Path(uri_store[10:]).is_file():
-        # opening it would create an empty store wherever this runs
-        raise DataError(f"no MLflow store at {uri_store[10:]} to load {uri} from; run from "
-                        "the folder of your fits or set MLFLOW_TRACKING_URI")
-    mlflow.set_tracking_uri(tracking_uri())
-    return mlflow.pyfunc.load_model(uri).unwrap_python_model().monitor
+    raise SystemExit(main())

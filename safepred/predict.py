@@ -32,8 +32,9 @@ from safepred.collect import TubLabelConfig
 from safepred.data.tubs import record_label, session_arrays, tub_sessions
 from safepred.data.windows import future_labels
 from safepred.errors import DataError, run_main
-from safepred.monitor import SafetyMonitor, load
+from safepred.monitor import SafetyMonitor
 from safepred.systems.donkey.tub import TubReader, read_label_csv
+from safepred.tracking import load
 
 
 def predict_session(monitor: SafetyMonitor, images: np.ndarray, actions: np.ndarray,

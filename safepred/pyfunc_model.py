@@ -3,7 +3,7 @@
 MLflow stores this file with the model and runs it on load instead of unpickling an object;
 the monitor itself is a weights-only file (``SafetyMonitor.save``), so loading a registered
 model never unpickles code. ``predict({"images": ..., "actions": ...})`` returns one row
-per (window, horizon) with p_safe, lower, upper and label.
+per (window, horizon) with p_safe, lower, upper, label and alarm.
 """
 
 from __future__ import annotations
@@ -34,7 +34,8 @@ class SafepredModel(PythonModel):
             for j, k in enumerate(self.monitor.horizons):
                 rows.append({"window": i, "horizon": k, "p_safe": out["p_safe"][i, j],
                              "lower": out["lower"][i, j], "upper": out["upper"][i, j],
-                             "label": "safe" if out["safe"][i, j] else "unsafe"})
+                             "label": "safe" if out["safe"][i, j] else "unsafe",
+                             "alarm": bool(out["alarm"][i, j])})
         return pd.DataFrame(rows)
 
 

@@ -109,3 +109,24 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "champion",
     version = info.registered_model_version
     client.set_registered_model_alias(name, alias, version)
     return f"models:/{name}@{alias}"
+
+
+def load(uri: str):
+    """A registered or logged model (``models:/safepred-donkey@champion``, ``runs:/...``) or
+    a saved monitor file, as a ``SafetyMonitor``."""
+    from safepred.errors import DataError
+    from safepred.monitor import SafetyMonitor
+
+    if Path(uri).is_file():
+        return SafetyMonitor.load(uri)
+    if not uri.startswith(("models:/", "runs:/", "mlflow-artifacts:/")):
+        raise DataError(f"{uri} is neither a monitor file nor a models:/ or runs:/ URI")
+    import mlflow.pyfunc
+
+    uri_store = os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_URI)
+    if uri_store.startswith("sqlite:///") and not Path(uri_store[10:]).is_file():
+        # opening it would create an empty store wherever this runs
+        raise DataError(f"no MLflow store at {uri_store[10:]} to load {uri} from; run from "
+                        "the folder of your fits or set MLFLOW_TRACKING_URI")
+    mlflow.set_tracking_uri(tracking_uri())
+    return mlflow.pyfunc.load_model(uri).unwrap_python_model().monitor

@@ -145,3 +145,68 @@ def test_saved_monitor_holds_only_data_and_predicts_the_same(tmp_path):
     # the lookup table is the calibrator, to within a grid step
     q = rng.uniform(0.01, 0.99, 500)
     assert np.abs(cal.as_table()(q) - cal(q)).max() < 0.02
+
+
+def _encoder_monitor(label="at", online=False):
+    import torch
+
+    from safepred.adaptation.shift import LatentShift
+    from safepred.models import VAE, MonolithicSequence
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    g = rng.uniform(0, 1, 2000)
+    bounds = [concali(g, (rng.random(2000) < g).astype(float), q=5, m=50, n=100)] * 2
+    pred = MonolithicSequence(2, VAE(16, 8), action_dim=2, hidden=8)
+    mon = SafetyMonitor(pred, [2, 4], 3, 16, 2, [Calibrator("none")] * 2, bounds,
+                        info={"label": label}, alarm=[0.45, 0.55],
+                        shift=LatentShift().fit(rng.normal(size=(200, 8))))
+    if online:
+        mon.enable_online()
+    return mon
+
+
+def test_step_over_an_episode_gives_the_numbers_of_predict_over_its_windows(tmp_path):
+    mon = _encoder_monitor()
+    rng = np.random.default_rng(2)
+    frames = rng.integers(0, 255, (12, 16, 16, 3), dtype=np.uint8)
+    actions = rng.normal(size=(12, 2)).astype(np.float32)
+    steps = [mon.step(f, a) for f, a in zip(frames, actions, strict=True)][2:]
+    windows = np.stack([frames[i:i + 3] for i in range(10)])
+    win_actions = np.stack([actions[i:i + 3] for i in range(10)])
+    batch = mon.predict(windows, win_actions)
+    episode = mon.predict_episode(frames, actions)
+    for key in ("p_safe", "lower", "upper", "alarm"):
+        stepped = np.stack([s[key] for s in steps])
+        assert np.allclose(stepped, batch[key], atol=1e-5), key
+        assert np.allclose(stepped, episode[key], atol=1e-5), key
+    assert np.allclose([s["shift_score"] for s in steps], episode["shift_score"], atol=1e-4)
+    assert (batch["alarm"] == (batch["p_safe"] <= np.array([0.45, 0.55]))).all()
+    loaded = SafetyMonitor.load(mon.save(tmp_path / "m.pt"))
+    assert loaded.alarm == [0.45, 0.55] and loaded.shift.threshold == mon.shift.threshold
+
+
+@pytest.mark.parametrize("label", ["at", "through"])
+def test_delayed_outcomes_are_the_training_labels(label):
+    """Each prediction is resolved k steps later with exactly the label training gives
+    its window (``future_labels``), failures absorbing at the episode's end."""
+    from safepred.data.windows import future_labels
+
+    mon = _encoder_monitor(label, online=True)
+    seen = []
+    mon.online.update = lambda j, g, y: seen.append((j, g, y))
+    rng = np.random.default_rng(3)
+    safe = (rng.random(15) > 0.3).astype(np.uint8)
+    frames = rng.integers(0, 255, (15, 16, 16, 3), dtype=np.uint8)
+    preds = []
+    for t in range(15):
+        r = mon.step(frames[t], [0.0, 0.0], safe=bool(safe[t]))
+        if r is not None:
+            preds.append(r["p_safe"])
+    mon.end_episode(failure=True)
+    y, known = future_labels(safe, [2, 4], label, np.arange(2, 15), failure=True)
+    for j in range(2):
+        got = [(g, o) for jj, g, o in seen if jj == j]
+        assert len(got) == int(known[:, j].sum()) == 13
+        assert np.allclose([g for g, _ in got], [p[j] for p in preds])
+        assert [o for _, o in got] == list(y[:, j].astype(float))

@@ -158,6 +158,9 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
     edges, members = adaptive_bins(g, q)
     rank = _quantile_rank(m, alpha)
     bounds = np.empty(len(members))
+    rho = None
+    if method == "valid" and groups is not None:
+        rho = pooled_correlation(phi, np.asarray(groups), members, m, rng)[1]
     for j, idx in enumerate(members):
         gj, pj = g[idx], phi[idx]
         draws = rng.integers(0, len(idx), (m, n))
@@ -165,8 +168,8 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
         if method == "paper":
             p_mean = pj[draws].mean(1)
         elif method == "valid":
-            size = np.full(m, float(len(idx))) if groups is None else \
-                _effective_sizes(pj, np.asarray(groups)[idx], m, rng)
+            size = np.full(m, float(len(idx))) if rho is None else \
+                effective_sizes(groups, idx, rho)
             k = pj.mean() * size
             chance = rng.beta(k + 0.5, size - k + 0.5)
             whole = np.maximum(1, np.round(size)).astype(np.int64)
@@ -182,28 +185,48 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
     return ConformalBounds(edges, bounds, alpha, method, m, n, counts, n_groups)
 
 
-def _effective_sizes(phi: np.ndarray, groups: np.ndarray, m: int, rng) -> np.ndarray:
-    """M draws of the number of independent samples a bin of correlated windows is worth.
+def pooled_correlation(phi: np.ndarray, groups: np.ndarray, members: list[np.ndarray],
+                       m: int, rng) -> tuple[float, np.ndarray]:
+    """The within-episode correlation of outcomes, pooled over all bins: its estimate and
+    ``m`` episode-bootstrap draws of it.
 
-    The bin's mean phi is as uncertain as that of n_eff independent samples,
-    n_eff = p(1 - p) / Var(mean phi), with the cluster-robust variance over the bin's c
-    episodes; n_eff lies between n^2 / sum(n_e^2) (windows of an episode all alike) and n.
-    That variance is estimated from c episodes only, so each draw takes it from its scaled
-    chi-square(c - 1) posterior; with no event in the bin (p = 0 or 1) or one episode,
-    nothing is known about the correlation and the lower end is used.
+    In bin b an episode with n_e windows adds n_e p_b (1 - p_b) (1 + (n_e - 1) rho) to the
+    variance of the bin's outcome sum, so the squared deviations of the episodes' sums from
+    their expectations estimate rho from every bin at once (a moment estimator of the
+    intraclass correlation): a bin of few episodes, or with no event at all, borrows the
+    correlation the other bins show instead of guessing its own. The draws resample whole
+    episodes, the independent units. No bin with an event at all: nothing is known, rho = 1.
     """
     _, inv = np.unique(groups, return_inverse=True)
-    c = int(inv.max()) + 1
-    counts = np.bincount(inv, minlength=c).astype(float)
-    n = counts.sum()
-    p = phi.mean()
-    floor = n * n / (counts * counts).sum()
-    if not 0 < p < 1 or c < 2:
-        return np.full(m, floor)
-    sums = np.bincount(inv, weights=phi, minlength=c)
-    var = ((sums - counts * p) ** 2).sum() / n ** 2 * c / (c - 1)
-    n_eff = p * (1 - p) / max(var, 1e-12)
-    return np.clip(n_eff * rng.chisquare(c - 1, m) / (c - 1), floor, n)
+    c, q = int(inv.max()) + 1, len(members)
+    counts, sums = np.zeros((c, q)), np.zeros((c, q))
+    for j, idx in enumerate(members):
+        counts[:, j] = np.bincount(inv[idx], minlength=c)
+        sums[:, j] = np.bincount(inv[idx], weights=phi[idx], minlength=c)
+    weights = np.vstack([np.ones(c), rng.multinomial(c, np.full(c, 1 / c), m)])  # (1+m, c)
+    n_b = weights @ counts
+    p_b = (weights @ sums) / np.maximum(n_b, 1)
+    dev = np.einsum("re,ejr->rj", weights, (sums[..., None] - counts[..., None]
+                                            * p_b.T[None]) ** 2)
+    present = weights @ (counts > 0)
+    dev *= present / np.maximum(present - 1, 1)  # the bin mean is estimated
+    pq = p_b * (1 - p_b)
+    iid = (pq * n_b).sum(1)
+    pairs = (pq * (weights @ (counts * (counts - 1)))).sum(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho = np.where(pairs > 0, (dev.sum(1) - iid) / pairs, np.where(iid > 0, 0.0, 1.0))
+    rho = np.clip(rho, 0.0, 1.0)
+    return float(rho[0]), rho[1:]
+
+
+def effective_sizes(groups: np.ndarray, idx: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """The number of independent samples a bin of correlated windows is worth, for each
+    correlation in ``rho``: n^2 / sum_e n_e (1 + (n_e - 1) rho), between n^2 / sum n_e^2
+    (windows of an episode all alike) and n (independent)."""
+    _, per_episode = np.unique(np.asarray(groups)[idx], return_counts=True)
+    n = float(per_episode.sum())
+    pairs = float((per_episode * (per_episode - 1.0)).sum())
+    return n * n / (n + np.asarray(rho, float) * pairs)
 
 
 def empirical_coverage(bounds: ConformalBounds, g: np.ndarray, phi: np.ndarray,

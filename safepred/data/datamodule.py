@@ -218,7 +218,10 @@ class SequenceDataModule(L.LightningDataModule):
 
     def cache_key(self) -> dict:
         """What decides the samples every stage trains on (part of each stage's cache key)."""
+        # a decoded tub store is named by its tubs' content digest (its manifest lists
+        # only the tub paths): the name tells re-recorded tubs apart
         return {"store": self.store.manifest.get("config"), "episodes": self.names,
+                "store_name": Path(self.root).name,
                 "window": self.window, "horizons": self.horizons, "label": self.label,
                 "splits": self.splits, "seed": self.seed, "stop_fraction": self.stop_fraction,
                 "block_length": self.block_length, "balance": self.balance,

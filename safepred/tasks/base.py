@@ -36,6 +36,7 @@ class SafetyTask(L.LightningModule):
         calibration: the pipeline's calibrator choice (``calibration.postprocess``), set
             by whoever assembles the pipeline and fitted by ``CalibrationCallback``.
         conformal: the pipeline's conformal bounds, fitted by ``ConformalCallback``.
+        alarm: the pipeline's alarm thresholds, fitted by ``AlarmCallback``.
     """
 
     predictor: SafetyPredictor
@@ -48,6 +49,7 @@ class SafetyTask(L.LightningModule):
         self.threshold = threshold
         self.calibration = None
         self.conformal = None
+        self.alarm = None
         self._stage: str | None = None
         k = len(self.horizons)
         # early-stopping split: a window stage scores every horizon, a step stage one label

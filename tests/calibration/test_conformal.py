@@ -112,3 +112,62 @@ def test_meaningless_settings_are_refused(kwargs):
     g = rng.uniform(0, 1, 200)
     with pytest.raises(ValueError, match="conformal"):
         concali(g, (rng.random(200) < g).astype(float), **kwargs)
+
+
+def _drifting_episodes(rng, n_eps, length=120):
+    """Each episode's chance drifts along it and the predictor has an episode-level error:
+    windows of an episode are correlated, so bins hold few independent draws."""
+    start = rng.uniform(0.05, 0.95, n_eps)
+    drift = rng.normal(0, 0.1, n_eps)
+    p = np.clip(start[:, None] + drift[:, None] * np.linspace(0, 1, length)[None],
+                0.01, 0.99).ravel()
+    g = np.clip(p + np.repeat(rng.normal(0, 0.05, n_eps), length)
+                + rng.normal(0, 0.02, len(p)), 0, 1)
+    return g, (rng.random(len(p)) < p).astype(float), np.repeat(np.arange(n_eps), length)
+
+
+@pytest.mark.parametrize("n_eps", [30, 300])
+def test_valid_bounds_cover_fresh_episodes_bin_by_bin(n_eps):
+    """Per-bin coverage of fresh episodes >= 1 - alpha in every bin, over repeated draws of
+    val and test (a binomial tolerance on the repeats), with the pooled correlation."""
+    repeats, q = 16, 5
+    per_bin = []
+    for r in range(repeats):
+        rng = np.random.default_rng(100 * n_eps + r)
+        gv, pv, ev = _drifting_episodes(rng, n_eps)
+        gt, pt, _ = _drifting_episodes(rng, n_eps)
+        b = concali(gv, pv, ALPHA, q=q, m=200, n=1000, method="valid", seed=r, groups=ev)
+        per_bin.append(empirical_coverage(b, gt, pt, seed=r)["per_bin"])
+    per_bin = np.array(per_bin)
+    tol = 2.5 * math.sqrt(ALPHA * (1 - ALPHA) / repeats)
+    assert (np.nanmean(per_bin, 0) >= 1 - ALPHA - tol).all(), np.nanmean(per_bin, 0)
+    assert np.nanmean(per_bin) >= 1 - ALPHA
+
+
+def test_an_event_free_bin_borrows_the_correlation_and_shrinks_with_episodes():
+    """A bin with no unsafe window gets its correlation from the other bins (not the fully
+    correlated worst case), so its bound shrinks as its episodes grow."""
+    from safepred.calibration.conformal import pooled_correlation
+
+    widths = []
+    for n_safe in (10, 40, 160):
+        rng = np.random.default_rng(n_safe)
+        g, phi, eps = _drifting_episodes(rng, 60)
+        g = np.clip(g, 0, 0.9)
+        safe_g = np.ones(n_safe * 50)  # episodes of all-safe windows, scored 1
+        safe_eps = 1000 + np.repeat(np.arange(n_safe), 50)
+        g, phi = np.concatenate([g, safe_g]), np.concatenate([phi, np.ones(len(safe_g))])
+        eps = np.concatenate([eps, safe_eps])
+        b = concali(g, phi, ALPHA, q=8, m=200, n=1000, method="valid", seed=0, groups=eps)
+        widths.append(float(b.bounds[b.bin_of(np.array([0.995]))][0]))
+    assert widths[0] > widths[1] > widths[2], widths
+    # the pooled estimate sees the correlation of the bins that have events
+    rng = np.random.default_rng(0)
+    g, phi, eps = _drifting_episodes(rng, 200)
+    from safepred.calibration.conformal import adaptive_bins
+
+    rho, draws = pooled_correlation(phi, eps, adaptive_bins(g, 5)[1], 50, rng)
+    assert 0 < rho < 1 and draws.shape == (50,)
+    iid_rho, _ = pooled_correlation(phi, np.arange(len(phi)) // 1, adaptive_bins(g, 5)[1], 5,
+                                    rng)
+    assert iid_rho == 0.0  # one window per episode: nothing to correlate

@@ -1,0 +1,114 @@
+"""Conformal bounds on synthetic data with known chances: coverage bin by bin, and how wide
+the valid bound is against the oracle (the smallest per-bin bound with exactly 1 - alpha
+coverage of fresh data).
+
+``python benchmarks/conformal_synthetic.py [--repeats 40]``
+
+1. Independent windows, p ~ U(0, 1), the predictor off by +0.02, Q = 10 bins of 300 to
+   6,000 windows: per-bin coverage of fresh test data of the val split's size, mean valid
+   bound, mean oracle bound, their ratio.
+2. Correlated episodes (windows of an episode share a chance, the predictor has an
+   episode-level error), 30 and 300 val episodes, Q from the episodes (about 20 per bin)
+   and Q = 10: per-bin coverage of fresh episodes (mean over repeats, and the lowest bin).
+
+Every number is over ``--repeats`` independent draws of val and test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+
+from safepred.calibration.conformal import concali, empirical_coverage
+
+ALPHA = 0.05
+
+
+def iid(n: int, rng, bias: float = 0.02):
+    p = rng.uniform(0, 1, n)
+    return np.clip(p + bias, 0, 1), (rng.random(n) < p).astype(float)
+
+
+def episodes(n_eps: int, rng, length: int = 150):
+    """Chance per episode drifts along it; the predictor sees it with an episode-level
+    error; outcomes are correlated within an episode through the shared chance."""
+    start = rng.uniform(0.05, 0.95, n_eps)
+    drift = rng.normal(0, 0.1, n_eps)
+    t = np.linspace(0, 1, length)
+    p = np.clip(start[:, None] + drift[:, None] * t[None], 0.01, 0.99).ravel()
+    error = np.repeat(rng.normal(0, 0.05, n_eps), length)
+    g = np.clip(p + error + rng.normal(0, 0.02, len(p)), 0, 1)
+    return g, (rng.random(len(p)) < p).astype(float), np.repeat(np.arange(n_eps), length)
+
+
+def oracle_bounds(edges: np.ndarray, bin_size: int, rng, draws: int = 200,
+                  m: int = 200, n: int = 1000) -> np.ndarray:
+    """Per bin of ``edges``: the 1 - alpha quantile of the coverage statistic over fresh
+    test sets (the bound that covers exactly 1 - alpha of them)."""
+    q = len(edges) - 1
+    out = np.empty(q)
+    for j in range(q):
+        deltas = []
+        for _ in range(draws // 10):
+            g, y = iid(bin_size * q * 3, rng)
+            sel = np.flatnonzero((g >= edges[j]) & (g < edges[j + 1]))[:bin_size]
+            pick = rng.integers(0, len(sel), (m, n))
+            deltas.append(np.abs(g[sel][pick].mean(1) - y[sel][pick].mean(1)))
+        out[j] = np.quantile(np.concatenate(deltas), 1 - ALPHA)
+    return out
+
+
+def part_iid(repeats: int) -> None:
+    print("| bin size | per-bin coverage (mean / lowest bin) | valid mean bound | oracle | ratio |")
+    print("|---|---|---|---|---|")
+    for size in (300, 600, 2000, 6000):
+        covs, widths = [], []
+        edges = None
+        for r in range(repeats):
+            rng = np.random.default_rng(10_000 * size + r)
+            gv, yv = iid(size * 10, rng)
+            gt, yt = iid(size * 10, rng)
+            b = concali(gv, yv, ALPHA, 10, 200, 1000, "valid", r)
+            covs.append(empirical_coverage(b, gt, yt, r)["per_bin"])
+            widths.append(b.bounds)
+            edges = b.edges if edges is None else edges
+        per_bin = np.nanmean(np.array(covs), 0)
+        oracle = oracle_bounds(edges, size, np.random.default_rng(size))
+        valid = float(np.mean(widths))
+        print(f"| {size} | {per_bin.mean():.3f} / {per_bin.min():.3f} | {valid:.4f} | "
+              f"{oracle.mean():.4f} | {valid / oracle.mean():.2f} |")
+
+
+def part_episodes(repeats: int) -> None:
+    print("\n| val episodes | Q | per-bin coverage (mean / lowest bin) | valid mean bound |")
+    print("|---|---|---|---|")
+    for n_eps in (30, 300):
+        for q in (max(1, n_eps // 20), 10):
+            covs, widths = [], []
+            for r in range(repeats):
+                rng = np.random.default_rng(1_000 * n_eps + r)
+                gv, yv, ev = episodes(n_eps, rng)
+                gt, yt, _ = episodes(n_eps, rng)
+                b = concali(gv, yv, ALPHA, q, 200, 1000, "valid", r, ev)
+                per = empirical_coverage(b, gt, yt, r)["per_bin"]
+                covs.append(per)
+                widths.append(b.mean_bound)
+            per_bin = np.nanmean(np.array(covs), 0)
+            tol = 2 * math.sqrt(ALPHA * (1 - ALPHA) / repeats)
+            print(f"| {n_eps} | {q} | {per_bin.mean():.3f} / {per_bin.min():.3f} "
+                  f"(tolerance {tol:.3f}) | {np.mean(widths):.4f} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=40)
+    args = ap.parse_args()
+    part_iid(args.repeats)
+    part_episodes(args.repeats)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,80 @@
+"""The monitor in the robot's loop: per-frame cost of ``SafetyMonitor.step`` against its
+limit (one encoder pass for the new frame plus the head over the window) and against
+re-predicting the whole window each frame.
+
+Side by side in one run, one torch thread, the default Donkey predictor's shapes (64x64
+frames, VAE with 32 latents, LSTM head, three horizons) with calibrators (lookup tables),
+conformal bounds and the shift score as the fit registers them; untrained weights (speed
+only); windows m = 4 and m = 32.
+
+    python benchmarks/monitor.py
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from safepred.adaptation.shift import LatentShift
+from safepred.calibration.calibrators import select_calibrator
+from safepred.calibration.conformal import concali
+from safepred.models import VAE, MonolithicSequence
+from safepred.monitor import SafetyMonitor
+
+
+def _times(fn, n: int) -> np.ndarray:
+    out = np.empty(n)
+    for i in range(n):
+        start = time.perf_counter()
+        fn(i)
+        out[i] = time.perf_counter() - start
+    return out * 1e3
+
+
+def bench(m: int, n: int = 400) -> dict[str, float]:
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    size = 64
+    pred = MonolithicSequence(3, VAE(size, 32), action_dim=2, kind="lstm", hidden=64).eval()
+    p = rng.uniform(0, 1, 3000)
+    y = (rng.random(3000) < p).astype(float)
+    cals = [select_calibrator(p, y, ("logistic", "isotonic"), seed=0).chosen.as_table()
+            for _ in range(3)]
+    bounds = [concali(p, y, 0.05, 10, 50, 200, "valid", 0) for _ in range(3)]
+    shift = LatentShift().fit(rng.normal(size=(500, 32)))
+    mon = SafetyMonitor(pred, [30, 60, 90], m, size, 2, cals, bounds, shift=shift)
+    frames = rng.integers(0, 256, (n + m, size, size, 3), dtype=np.uint8)
+    actions = rng.normal(size=(n + m, 2)).astype(np.float32)
+    with torch.no_grad():
+        for t in range(m):  # fill the window
+            mon.step(frames[t], actions[t])
+        step = _times(lambda i: mon.step(frames[m + i], actions[m + i]), n)
+        x = torch.from_numpy(frames[:1]).float().div_(255).permute(0, 3, 1, 2)
+        enc = _times(lambda i: pred.encoder.encode(x), n)
+        z, a = torch.randn(1, m, 32), torch.randn(1, m, 2)
+        head = _times(lambda i: pred.forward_latents(z, a), n)
+        win, wa = frames[None, :m], actions[None, :m]
+        window = _times(lambda i: mon.predict(win, wa), max(50, n // 4))
+    limit = np.median(enc) + np.median(head)
+    return {"m": m, "step_p50": np.median(step), "step_p99": np.quantile(step, 0.99),
+            "encoder": np.median(enc), "head": np.median(head), "limit": limit,
+            "window": np.median(window), "step_over_limit": np.median(step) / limit,
+            "speedup_vs_window": np.median(window) / np.median(step)}
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    print("| m | step p50 (ms) | step p99 | encoder pass | head | limit (enc + head) | "
+          "re-predict window | step / limit | re-predict / step |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for m in (4, 32):
+        r = bench(m)
+        print(f"| {r['m']} | {r['step_p50']:.2f} | {r['step_p99']:.2f} | {r['encoder']:.2f} | "
+              f"{r['head']:.2f} | {r['limit']:.2f} | {r['window']:.2f} | "
+              f"{r['step_over_limit']:.2f}x | {r['speedup_vs_window']:.1f}x |")
+
+
+if __name__ == "__main__":
+    main()
