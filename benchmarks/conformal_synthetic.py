@@ -7,9 +7,10 @@ coverage of fresh data).
 1. Independent windows, p ~ U(0, 1), the predictor off by +0.02, Q = 10 bins of 300 to
    6,000 windows: per-bin coverage of fresh test data of the val split's size, mean valid
    bound, mean oracle bound, their ratio.
-2. Correlated episodes (windows of an episode share a chance, the predictor has an
-   episode-level error), 30 and 300 val episodes, Q from the episodes (about 20 per bin)
-   and Q = 10: per-bin coverage of fresh episodes (mean over repeats, and the lowest bin).
+2. Correlated episodes (an episode's chance drifts along it, the predictor has an
+   episode-level error), 30 and 300 val episodes, Q chosen on a cal draw (as the fit does
+   with ``conformal.q: null``) and Q = 10: mean per-bin coverage of fresh episodes (over
+   draws, and the lowest draw), mean valid bound.
 
 Every number is over ``--repeats`` independent draws of val and test.
 """
@@ -82,23 +83,29 @@ def part_iid(repeats: int) -> None:
 
 
 def part_episodes(repeats: int) -> None:
+    from safepred.calibration.postprocess import Conformal, ConformalConfig
+
     print("\n| val episodes | Q | per-bin coverage (mean / lowest bin) | valid mean bound |")
     print("|---|---|---|---|")
     for n_eps in (30, 300):
-        for q in (max(1, n_eps // 20), 10):
-            covs, widths = [], []
+        for rule in ("chosen on cal", 10):
+            covs, widths, qs = [], [], []
             for r in range(repeats):
                 rng = np.random.default_rng(1_000 * n_eps + r)
+                gc, yc, ec = episodes(n_eps, rng)  # cal: where the fit chooses Q
                 gv, yv, ev = episodes(n_eps, rng)
                 gt, yt, _ = episodes(n_eps, rng)
+                q = rule if isinstance(rule, int) else Conformal(ConformalConfig(
+                    m=100, n=500)).choose_bins(gc[:, None], yc[:, None], ec)[0]
+                qs.append(q)
                 b = concali(gv, yv, ALPHA, q, 200, 1000, "valid", r, ev)
-                per = empirical_coverage(b, gt, yt, r)["per_bin"]
-                covs.append(per)
+                covs.append(np.nanmean(empirical_coverage(b, gt, yt, r)["per_bin"]))
                 widths.append(b.mean_bound)
-            per_bin = np.nanmean(np.array(covs), 0)
             tol = 2 * math.sqrt(ALPHA * (1 - ALPHA) / repeats)
-            print(f"| {n_eps} | {q} | {per_bin.mean():.3f} / {per_bin.min():.3f} "
-                  f"(tolerance {tol:.3f}) | {np.mean(widths):.4f} |")
+            label = f"{rule} (median {int(np.median(qs))})" if not isinstance(rule, int) \
+                else str(rule)
+            print(f"| {n_eps} | {label} | {np.mean(covs):.3f} / {np.min(covs):.3f} of "
+                  f"{repeats} draws (tolerance {tol:.3f}) | {np.mean(widths):.4f} |")
 
 
 def main() -> None:

@@ -34,6 +34,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--root", default=None, help="where the audit episodes go")
+    ap.add_argument("--figure", default="coverage_audit.png", help="per-bin coverage figure")
     args = ap.parse_args()
     base = config_from_args(["--config", args.config])
     source = Path(base.root)
@@ -60,13 +61,39 @@ def main() -> None:
             truth[j].append(y[known[:, j], j])
             groups[j].append(np.full(int(known[:, j].sum()), e))
     print(f"{len(store)} fresh episodes (seed {args.seed}), model {args.model}")
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(4.5 * len(monitor.horizons), 3.5))
+    axes = np.atleast_1d(fig.subplots(1, len(monitor.horizons)))
+    for j, k in enumerate(monitor.horizons):
+        g, phi = np.concatenate(scores[j]), np.concatenate(truth[j]).astype(float)
+        methods = {"valid": monitor.bounds[j],
+                   **{m: b[j] for m, b in monitor.other_bounds.items()}}
+        for i, (method, b) in enumerate(methods.items()):
+            per_bin = empirical_coverage(b, g, phi, seed=100 + j)["per_bin"]
+            mids = (b.edges[:-1] + b.edges[1:]) / 2
+            axes[j].plot(mids, per_bin, "o-" if i == 0 else "s--", label=method)
+        axes[j].axhline(1 - monitor.bounds[j].alpha, color="r", lw=1, ls=":")
+        axes[j].set(title=f"k={k}: per-bin coverage, fresh episodes", xlabel="P(safe) bin",
+                    ylabel="coverage", ylim=(0, 1.02))
+        axes[j].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(args.figure, dpi=90)
+    print(f"figure: {args.figure}")
     for j, k in enumerate(monitor.horizons):
         g, phi = np.concatenate(scores[j]), np.concatenate(truth[j]).astype(float)
         eps = np.concatenate(groups[j])
+        for method, others in monitor.other_bounds.items():
+            other = others[j]
+            oc = empirical_coverage(other, g, phi, seed=100 + j)
+            print(f"\nk={k} {method}: coverage {oc['coverage']:.3f}; mean bound "
+                  f"{other.mean_bound:.3f}, widest {other.bounds.max():.3f}; bins below "
+                  f"{1 - other.alpha:.2f}: {int(np.sum(oc['per_bin'] < 1 - other.alpha))} "
+                  f"of {int(np.isfinite(oc['per_bin']).sum())}")
         bounds = monitor.bounds[j]
         cov = empirical_coverage(bounds, g, phi, seed=100 + j)
         bins = bounds.bin_of(g)
-        print(f"\nk={k}: {len(g)} windows, unsafe {1 - phi.mean():.3f}; coverage "
+        print(f"\nk={k} valid: {len(g)} windows, unsafe {1 - phi.mean():.3f}; coverage "
               f"{cov['coverage']:.3f}; mean bound {bounds.mean_bound:.3f}, widest "
               f"{bounds.bounds.max():.3f}; bins below {1 - bounds.alpha:.2f}: "
               f"{int(np.sum(cov['per_bin'] < 1 - bounds.alpha))}")

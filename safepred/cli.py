@@ -25,7 +25,7 @@ T = TypeVar("T")
 #: ``conf/<system>.yaml`` serves them all); tests check it against the fit's parser
 FIT_KEYS = ("seed_everything", "trainer", "model", "data", "optimizer", "lr_scheduler",
             "collect", "experiment", "calibration", "conformal", "uda", "register", "alias",
-            "stage_max_epochs", "early_stopping", "monitor")
+            "stage_max_epochs", "early_stopping", "monitor", "champion", "max_fpr", "tags")
 
 
 def make_parser(prog: str, description: str | None, *, fit_keys: Iterable[str] = ()

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from jsonargparse import ArgumentError
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
@@ -41,6 +41,7 @@ from safepred.console import quiet
 from safepred.data.datamodule import SequenceDataModule
 from safepred.data.store import EpisodeStore
 from safepred.errors import ConfigError, run_main
+from safepred.keys import digest
 from safepred.staging import EarlyStoppingConfig, train_stages
 from safepred.tasks.base import SafetyTask
 from safepred.uda import UDAConfig
@@ -87,8 +88,17 @@ class SafepredCLI(LightningCLI):
                             help="the registered monitor's alarms (max_fpr) and shift signal")
         parser.add_argument("--register", type=bool, default=True,
                             help="log the pipeline as a pyfunc model and register it")
-        parser.add_argument("--alias", type=str, default="champion",
+        parser.add_argument("--alias", type=str, default="challenger",
                             help="registry alias given to the new model version")
+        parser.add_argument("--champion", type=Literal["compare", "force", "never"],
+                            default="compare",
+                            help="move the 'champion' alias to the new version only if it "
+                                 "beats the champion on the cal split of the same data "
+                                 "(compare), always (force) or never")
+        parser.add_argument("--max_fpr", type=float | None, default=None,
+                            help="the selection rule's FPR bound (champion and sweep)")
+        parser.add_argument("--tags", type=dict[str, str] | None, default=None,
+                            help="extra run tags (a sweep sets its parent run and variant)")
         parser.add_argument("--stage_max_epochs", type=dict[str, int] | None, default=None,
                             help="per-stage max_epochs, e.g. {encoder: 500} (the paper's VAE)")
         parser.link_arguments("data.horizons", "model.init_args.horizons")
@@ -123,6 +133,13 @@ class SafepredCLI(LightningCLI):
             store = collect(self.sections["collect"])
             if given is None:
                 data["root"] = str(store.root)
+            # collecting (distilling a policy) draws from torch's generator: seed again, so
+            # the model starts the same whether or not its data had to be collected first
+            seed = cfg.get("seed_everything")
+            if isinstance(seed, int) and not isinstance(seed, bool):
+                from lightning.pytorch import seed_everything
+
+                seed_everything(seed, workers=True, verbose=False)
         if given is not None:
             EpisodeStore.open(given)  # a missing store: one clear error, now
 
@@ -138,6 +155,9 @@ def _run_tags(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
             "episode_ends": "failure absorbing, time limit / end of recording masked",
             "balance": "class weights per horizon" if dm.balance else "none",
             "seed": str(cli.config.get("seed_everything")),
+            # what the selection split is made of: models with equal keys are comparable
+            "data_key": digest({"data": dm.cache_key(), "split": "cal"}),
+            **(cli.config.get("tags") or {}),
             "encoder": parts.get("encoder", "none"),
             "forecaster": str(task.hparams.get("forecaster", "none")),
             "evaluator": parts.get("evaluator",
@@ -231,8 +251,7 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
         log_metrics(tester, summary)
         if cli.config.get("register") and isinstance(logger, MLFlowLogger):
             shift = _shift_signal(dm, latent_dir, sections["monitor"])
-            results["model_uri"] = _register(task, dm, system, logger, cli.config["alias"],
-                                             shift)
+            results["model_uri"] = _register(task, dm, system, logger, cli.config, shift)
         print(json.dumps(results, indent=2))
     return results
 
@@ -277,7 +296,7 @@ def _shift_signal(dm: SequenceDataModule, latent_dir: Path | None, cfg: MonitorC
     return LatentShift(cfg.shift_quantile).fit(z)
 
 
-def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, alias: str,
+def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, config,
               shift=None) -> str:
     """Package predictor + fitted post-processors as one pyfunc model and register it."""
     import numpy as np
@@ -290,10 +309,13 @@ def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, ali
                             task.conformal.deployed, task.threshold,
                             {"system": system, "label": dm.label, "model": type(task).__name__},
                             task.alarm.thresholds or None, task.alarm.config.on, shift)
+    monitor.other_bounds = {m: b for m, b in task.conformal.bounds.items()
+                            if b is not task.conformal.deployed}
     ep = dm.store.load(dm.names[int(dm.episode_splits["test"][0])])
     example = {"images": np.ascontiguousarray(ep.images[: dm.window])[None],
                "actions": np.ascontiguousarray(ep.actions[: dm.window])[None]}
-    return log_monitor(monitor, logger.run_id, system, alias, example)
+    return log_monitor(monitor, logger.run_id, system, config["alias"], example,
+                       config["champion"], config.get("max_fpr"))
 
 
 def make_logger_for(cli: SafepredCLI, system: str, tags: dict[str, str]):

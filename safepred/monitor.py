@@ -45,6 +45,8 @@ class SafetyMonitor:
         self.alarm = list(alarm) if alarm is not None else [threshold] * len(self.horizons)
         self.alarm_on = alarm_on
         self.shift = shift
+        #: bounds of other conformal methods, kept for audits (``paper``); not served
+        self.other_bounds: dict[str, list] = {}
         self.label = self.info.get("label", "at")
         self.encoder = getattr(predictor, "encoder", None)
         self.online: OnlineBounds | None = None
@@ -271,6 +273,8 @@ class SafetyMonitor:
             "alarm": [float(t) for t in self.alarm], "alarm_on": str(self.alarm_on),
             "shift": None if self.shift is None or not self.shift.fitted else
             _tensors(self.shift.state()),
+            "other_bounds": {m: [_tensors(b.state()) for b in bs]
+                             for m, bs in self.other_bounds.items()},
         }
         with atomic_path(path) as tmp:
             torch.save(state, tmp)
@@ -299,7 +303,7 @@ class SafetyMonitor:
         predictor.load_state_dict(state["weights"])
         cals = state["calibrators"]
         bounds = state["bounds"]
-        return cls(predictor, state["horizons"], state["window"], state["image_size"],
+        monitor = cls(predictor, state["horizons"], state["window"], state["image_size"],
                    state["action_dim"],
                    None if cals is None else [Calibrator.from_state(_arrays(c)) for c in cals],
                    None if bounds is None else
@@ -308,6 +312,9 @@ class SafetyMonitor:
                    state.get("alarm_on", "p_safe"),
                    None if state.get("shift") is None else
                    LatentShift.from_state(_arrays(state["shift"])))
+        monitor.other_bounds = {m: [ConformalBounds.from_state(_arrays(b)) for b in bs]
+                                for m, bs in (state.get("other_bounds") or {}).items()}
+        return monitor
 
 
 #: the monitor file format (spec + weights + tables; version 1 pickled whole objects)

@@ -1,8 +1,10 @@
 """Replay a registered monitor in the robot's loop: ``python -m safepred.monitor``.
 
-    python -m safepred.monitor --model models:/safepred-donkey@champion \\
-        --config conf/donkey.yaml --episodes 20 [--shift] [--online true]
-    python -m safepred.monitor --model models:/safepred-donkey@champion --tub /data/tub_1
+    python -m safepred.monitor --config conf/donkey.yaml \\
+        --model_uri models:/safepred-donkey@champion --episodes 20 [--shift true] \\
+        [--online.enabled true]
+    python -m safepred.monitor --model_uri models:/safepred-donkey@champion \\
+        --tub [/data/tub_1] --label.key pos/cte --label.threshold 0.35
 
 Simulator episodes (fresh ones, with a seed nothing was fitted on; ``--shift``: under the
 shifted appearance) or recorded Tub v2 drives are fed to ``SafetyMonitor.step`` frame by
@@ -41,8 +43,9 @@ def parser():
                     fit_keys=[k for k in FIT_KEYS if k not in ("collect", "monitor")])
     from safepred.collect import CollectConfig, TubLabelConfig
 
-    p.add_argument("--model", type=str, required=True,
-                   help="models:/safepred-<system>@champion, runs:/<id>/model or a monitor file")
+    p.add_argument("--model_uri", type=str, required=True,
+                   help="models:/safepred-<system>@champion, runs:/<id>/model or a monitor file "
+                        "(--model is the fit config's model section, read past here)")
     p.add_argument("--collect", type=CollectConfig | None, default=None,
                    help="the system's collection settings (from --config conf/<system>.yaml)")
     p.add_argument("--monitor", type=dict | None, default=None, help="read by the fit; ignored")
@@ -238,7 +241,7 @@ def _main(argv: list[str] | None) -> None:
     from safepred.tracking import load
 
     args = parse(parser(), argv)
-    monitor = load(args.model)
+    monitor = load(args.model_uri)
     args.image_size = monitor.image_size
     system = monitor.info.get("system", "custom")
     out = Path(args.out)
@@ -278,7 +281,7 @@ def _log(system: str, args, out: Path, metrics: dict[str, float]) -> None:
 
     mlflow.set_tracking_uri(tracking_uri())
     mlflow.set_experiment(f"{system}-monitor")
-    with mlflow.start_run(tags={"model": args.model, "shift": str(args.shift),
+    with mlflow.start_run(tags={"model_uri": args.model_uri, "shift": str(args.shift),
                                 "online": str(args.online.enabled), "seed": str(args.seed)}):
         mlflow.log_metrics({k: v for k, v in metrics.items() if np.isfinite(v)})
         mlflow.log_params({"episodes": args.episodes, "gamma": args.online.gamma,

@@ -80,10 +80,74 @@ def _signature(example: dict, output):
     return ModelSignature(inputs=None, outputs=infer_signature(example, output).outputs)
 
 
-def log_monitor(monitor, run_id: str, system: str, alias: str = "champion",
-                example: dict | None = None) -> str:
+def selection_score(metrics: dict[str, float], max_fpr: float | None = None
+                    ) -> tuple[float, float] | None:
+    """The selection rule on the selection split (``cal/*`` metrics only): (mean F1, mean
+    FPR) over the horizons, or None when the run has none. A model is better when its FPR
+    keeps within ``max_fpr`` (if given) and its F1 is higher."""
+    f1 = [v for k, v in metrics.items() if k.startswith("cal/f1_k")]
+    fpr = [v for k, v in metrics.items() if k.startswith("cal/fpr_k") and v == v]
+    if not f1:
+        return None
+    return float(sum(f1) / len(f1)), float(sum(fpr) / len(fpr)) if fpr else 0.0
+
+
+def beats(new: tuple[float, float], old: tuple[float, float], max_fpr: float | None) -> bool:
+    """Whether selection score ``new`` beats ``old`` under the rule of ``selection_score``."""
+    if max_fpr is not None and (new[1] <= max_fpr) != (old[1] <= max_fpr):
+        return new[1] <= max_fpr
+    if max_fpr is None or new[1] <= max_fpr:
+        return new[0] > old[0]
+    return new[1] < old[1]  # neither within the bound: the lower FPR
+
+
+def promote(client, name: str, version: str, run_id: str, mode: str = "compare",
+            max_fpr: float | None = None) -> tuple[bool, str]:
+    """Move ``champion`` to ``version`` only if it beats the current champion on the
+    selection split of the same data (``mode``: ``compare``, ``force`` or ``never``); the
+    comparison is recorded as tags on the version. Returns (promoted, why)."""
+    run = client.get_run(run_id)
+    mine = selection_score(run.data.metrics)
+    try:
+        current = client.get_model_version_by_alias(name, "champion")
+    except Exception:  # no champion yet
+        current = None
+    if mode == "never":
+        promoted, why = False, "promotion disabled (--champion=never)"
+    elif mode == "force":
+        promoted, why = True, "forced (--champion=force)"
+    elif current is None:
+        promoted = mine is not None
+        why = "no champion yet" if promoted else \
+            "no selection metrics (cal/*) to judge the model by"
+    else:
+        theirs_run = client.get_run(current.run_id)
+        theirs = selection_score(theirs_run.data.metrics)
+        same = theirs_run.data.tags.get("data_key") == run.data.tags.get("data_key")
+        if mine is None or theirs is None:
+            promoted, why = False, "no selection metrics (cal/*) on one of the two runs"
+        elif not same:
+            promoted, why = False, (f"champion v{current.version} was fitted on other data "
+                                    "(data_key differs): not comparable; --champion=force "
+                                    "replaces it")
+        else:
+            promoted = beats(mine, theirs, max_fpr)
+            why = (f"cal F1 {mine[0]:.4f} / FPR {mine[1]:.4f} vs champion v{current.version} "
+                   f"{theirs[0]:.4f} / {theirs[1]:.4f}: "
+                   + ("better" if promoted else "not better, champion kept"))
+    client.set_model_version_tag(name, version, "champion_decision", why)
+    client.set_model_version_tag(name, version, "promoted", str(promoted).lower())
+    if promoted:
+        client.set_registered_model_alias(name, "champion", version)
+    return promoted, why
+
+
+def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
+                example: dict | None = None, champion: str = "compare",
+                max_fpr: float | None = None) -> str:
     """Log the monitor as one pyfunc model in ``run_id`` and register it as
-    ``safepred-<system>`` with ``alias``. Returns the model URI with the alias."""
+    ``safepred-<system>`` with ``alias`` (``challenger``); ``champion`` moves to it only
+    when it wins (``promote``). Returns the model URI with the alias."""
     import tempfile
 
     import mlflow
@@ -108,6 +172,9 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "champion",
     client = mlflow.MlflowClient(tracking_uri())
     version = info.registered_model_version
     client.set_registered_model_alias(name, alias, version)
+    promoted, why = promote(client, name, version, run_id, champion, max_fpr)
+    print(f"[safepred] {name} v{version} registered as {alias}; champion: "
+          f"{'moved to it' if promoted else 'unchanged'} ({why})")
     return f"models:/{name}@{alias}"
 
 

@@ -58,7 +58,7 @@ def test_fit_trains_stages_tests_logs_and_reuses(tiny_conf, tmp_path, capsys):
     assert "calibrator_k3" in run_info.data.tags
     figs = [a.path for a in client.list_artifacts(run_info.info.run_id, "figures")]
     assert "figures/reliability_k3.png" in figs
-    assert results["model_uri"] == "models:/safepred-donkey@champion"
+    assert results["model_uri"] == "models:/safepred-donkey@challenger"
     version = client.get_model_version_by_alias("safepred-donkey", "champion")
     assert version.run_id == run_info.info.run_id
     capsys.readouterr()
@@ -347,3 +347,42 @@ def test_metrics_reach_any_logger(tiny_conf, tmp_path):
     for key in ("test/f1_k3", "test/ece_calibrated_k6", "conformal/valid/coverage_k3",
                 "calibration/none_ece_k3", "encoder/val_loss"):
         assert key in names, key
+
+
+def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(tiny_conf,
+                                                                               tmp_path):
+    """``python -m safepred.monitor``: fresh simulator episodes frame by frame, a CSV per
+    drive, figures, online intervals, the shift signal's AUROC, an MLflow run of its own."""
+    from safepred.replay import main as replay_main
+
+    results = run(["--config", str(tiny_conf), "--monitor.max_fpr=0.2"])
+    out = tmp_path / "replay"
+    code = replay_main(["--config", str(tiny_conf), "--model_uri", results["model_uri"],
+                        "--episodes", "3", "--shift", "true", "--online.enabled", "true",
+                        "--online.min_count", "5", "--figures", "1", "--out", str(out),
+                        "--progress", "false"])
+    assert code == 0
+    csvs = sorted(out.glob("*.csv"))
+    assert len(csvs) == 3 and len(list(out.glob("*.png"))) == 1
+    head = csvs[0].read_text().splitlines()[0].split(",")
+    assert {"p_safe_k3", "lower_k6", "alarm_k3", "true_k6", "shift_score"} <= set(head)
+    client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
+    exp = client.get_experiment_by_name("donkey-monitor")
+    (replayed,) = client.search_runs([exp.experiment_id])
+    m = replayed.data.metrics
+    assert "shift_auroc" in m and 0 <= m["shift_auroc"] <= 1
+    assert "static_coverage_k3" in m and "fpr_alarm_k3" in m
+    assert any(k.startswith("online_coverage") for k in m)
+
+
+def test_a_fit_gives_the_same_model_whether_or_not_it_collected_its_data(tiny_conf):
+    """Collecting (distilling the policy) uses torch's generator; the fit seeds again after
+    it, so the second fit on the collected data (its stages removed) trains the same."""
+    import shutil
+
+    first = run(["--config", str(tiny_conf), "--register=false"])
+    root = Path(yaml.safe_load(tiny_conf.read_text())["collect"]["root"])
+    shutil.rmtree(root / "stages")
+    second = run(["--config", str(tiny_conf), "--register=false"])
+    for key in ("test/f1_k3", "test/ece_raw_k6", "conformal/valid/mean_bound_k3"):
+        assert first[key] == pytest.approx(second[key], abs=1e-6), key

@@ -127,10 +127,23 @@ def _resamples(n: int, groups: np.ndarray | None, rng, repeats: int = 50) -> lis
 
 
 def _choose(results: dict, outputs: dict, y: np.ndarray, groups, bins: int, rng) -> str:
-    """Lowest equal-count ECE, ties within noise broken by Brier, Brier ties within noise by
-    simplicity (so the raw scores stay unless a calibrator is better beyond noise)."""
-    scored = [k for k, v in results.items() if "ece" in v]
+    """Lowest equal-count ECE among the candidates whose Brier score is not worse than the
+    raw scores' beyond noise (a monotone map barely changes resolution, so a higher Brier
+    means worse calibration, whatever a binned ECE says); ties within noise broken by
+    Brier, Brier ties within noise by simplicity (so the raw scores stay unless a
+    calibrator is better beyond noise)."""
     draws = _resamples(len(y), groups, rng)
+    scored = []
+    for k, v in results.items():
+        if "ece" not in v:
+            continue
+        if k != "none":
+            diff = [brier_score(outputs[k][i], y[i]) - brier_score(outputs["none"][i], y[i])
+                    for i in draws]
+            if v["brier"] - results["none"]["brier"] > np.std(diff):
+                v["excluded"] = "Brier worse than the raw scores' beyond noise"
+                continue
+        scored.append(k)
     best = min(scored, key=lambda k: results[k]["ece"])
     se = float(np.std([ece(outputs[best][i], y[i], bins, adaptive=True) for i in draws]))
     results[best]["ece_se"] = se
@@ -158,12 +171,14 @@ def select_calibrator(p_cal: np.ndarray, y_cal: np.ndarray, names=CALIBRATORS,
     calibrated scores are pooled over the folds before they are scored. ``none`` (the raw
     scores) competes too. Without groups a single random ``holdout`` share is used.
 
-    ``criterion="ece"`` (the default): the lowest ECE, measured in equal-count bins of the
-    held-out scores (equal-width bins are the very bins a histogram calibrator fits, so it
-    would win by construction); the candidates within one standard error (over resampled
-    episodes) of the best tie, then those within one standard error of the paired Brier
-    difference of the lowest Brier among them, and the simplest of those wins (the raw
-    scores first). ``brier`` and ``logloss`` choose by that proper score alone.
+    ``criterion="ece"`` (the default): among the candidates whose held-out Brier score is
+    not worse than the raw scores' beyond one standard error, the lowest ECE, measured in
+    equal-count bins of the held-out scores (equal-width bins are the very bins a
+    histogram calibrator fits, so it would win by construction); the candidates within
+    one standard error (over resampled episodes) of the best tie, then those within one
+    standard error of the paired Brier difference of the lowest Brier among them, and the
+    simplest of those wins (the raw scores first). ``brier`` and ``logloss`` choose by that
+    proper score alone.
     """
     if criterion not in CRITERIA:
         raise ValueError(f"calibration criterion must be one of {list(CRITERIA)}, got "

@@ -26,7 +26,7 @@ class OnlineConfig:
 
     enabled: bool = False
     #: step of the bound per resolved prediction (in probability units)
-    gamma: float = 0.005
+    gamma: float = 0.02
     #: resolved predictions per bin that make its recent gap
     recent: int = 200
     #: resolved predictions a bin needs before its bound adapts

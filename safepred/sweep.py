@@ -1,0 +1,246 @@
+"""Compare predictor variants like the paper, decide like an engineer:
+``python -m safepred.sweep --config conf/donkey.yaml --variants all --seeds 3``.
+
+One MLflow parent run per sweep, a nested child run per variant x seed (each a full
+``safepred.fit``: stages are reused across variants sharing them, so variants with the same
+encoder settings and seed train it once). A finished child is not rerun. Variants are
+ranked on the selection split (cal: held out from training and early stopping; test
+chooses nothing): the highest mean F1 over horizons and seeds among the variants whose
+mean FPR is at most ``--max_fpr`` (all variants when no bound is given or none meets it,
+then by lowest FPR). Test metrics are reported for all, with their spread over seeds.
+Arguments other than the sweep's own (``--variants``, ``--seeds``, ``--max_fpr``,
+``--name``) go to every child fit unchanged (``--trainer.max_epochs=1``, ...).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safepred.errors import ConfigError, run_main
+
+VARIANTS = Path(__file__).resolve().parents[1] / "conf" / "variants"
+OWN = ("--variants", "--seeds", "--max_fpr", "--name")
+
+
+def parser():
+    """``python -m safepred.sweep``'s own settings (the rest goes to each child fit)."""
+    from safepred.cli import FIT_KEYS, make_parser
+
+    p = make_parser("python -m safepred.sweep", __doc__,
+                    fit_keys=[k for k in FIT_KEYS if k != "max_fpr"])
+    p.add_argument("--variants", type=list[str] | str, default="all",
+                   help=f"names from conf/variants/ or 'all' ({', '.join(variant_names())})")
+    p.add_argument("--seeds", type=int | list[int], default=3,
+                   help="a count (seeds 0..n-1) or a list of seeds")
+    p.add_argument("--max_fpr", type=float | None, default=None,
+                   help="the selection rule's bound on the mean cal FPR")
+    p.add_argument("--name", type=str | None, default=None,
+                   help="the sweep's name (default: from the config, variants and seeds)")
+    return p
+
+
+def variant_names() -> list[str]:
+    return sorted(p.stem for p in VARIANTS.glob("*.yaml"))
+
+
+def split_argv(argv: list[str]) -> tuple[list[str], list[str]]:
+    """(the sweep's own arguments and the config files, the arguments for each fit)."""
+    own, fit = [], []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        takes_value = "=" not in arg and i + 1 < len(argv) and not argv[i + 1].startswith("--")
+        group = argv[i:i + 2] if takes_value else argv[i:i + 1]
+        name = arg.split("=")[0]
+        if name in OWN or name in ("-h", "--help", "--print_config"):
+            own += group
+        elif name == "--config":
+            own += group
+            fit += group
+        else:
+            fit += group
+        i += len(group)
+    return own, fit
+
+
+def select(per_variant: dict[str, list[dict[str, float]]], max_fpr: float | None
+           ) -> tuple[list[str], dict[str, tuple[float, float]]]:
+    """Rank variants by the selection rule over their seeds' selection-split metrics. Each
+    metrics dict must hold only ``cal/*`` keys (what the selection may read)."""
+    scores = {}
+    for variant, runs in per_variant.items():
+        bad = [k for m in runs for k in m if not k.startswith("cal/")]
+        if bad:
+            raise ValueError(f"selection may read the cal split only, got {sorted(set(bad))}")
+        f1 = [np.mean([v for k, v in m.items() if k.startswith("cal/f1_k")]) for m in runs]
+        fpr = [np.nanmean([v for k, v in m.items() if k.startswith("cal/fpr_k")]) for m in runs]
+        scores[variant] = (float(np.mean(f1)), float(np.nanmean(fpr)))
+    ok = [v for v, s in scores.items() if max_fpr is None or s[1] <= max_fpr]
+    if ok:
+        ranked = sorted(ok, key=lambda v: -scores[v][0])
+        rest = sorted(set(scores) - set(ok), key=lambda v: scores[v][1])
+    else:
+        ranked, rest = sorted(scores, key=lambda v: scores[v][1]), []
+    return ranked + rest, scores
+
+
+def _seeds(value) -> list[int]:
+    if isinstance(value, int):
+        if value < 1:
+            raise ConfigError(f"--seeds must be a count >= 1 or a list, got {value}")
+        return list(range(value))
+    return [int(s) for s in value]
+
+
+def _children(client, experiment_id: str, sweep: str) -> dict[tuple[str, int], Any]:
+    runs = client.search_runs([experiment_id], f"tags.sweep = '{sweep}'")
+    out = {}
+    for r in runs:
+        if r.info.status == "FINISHED" and "variant" in r.data.tags:
+            out.setdefault((r.data.tags["variant"], int(r.data.tags["seed"])), r)
+    return out
+
+
+def sweep(argv: list[str]) -> dict[str, Any]:
+    """Run (or resume) a sweep; returns its ranking, table and chosen default."""
+    import mlflow
+    import yaml
+
+    from safepred.cli import parse
+    from safepred.fit import run as fit_run
+    from safepred.tracking import artifact_location, tracking_uri
+
+    own, fit_args = split_argv(argv)
+    args = parse(parser(), own)
+    names = variant_names() if args.variants in ("all", ["all"]) else \
+        ([args.variants] if isinstance(args.variants, str) else list(args.variants))
+    unknown = [n for n in names if not (VARIANTS / f"{n}.yaml").is_file()]
+    if unknown:
+        raise ConfigError(f"unknown variants {unknown}; choose from {variant_names()} or all")
+    seeds = _seeds(args.seeds)
+    system = ((args.collect or {}).get("system") if isinstance(args.collect, dict) else None) \
+        or "custom"
+    name = args.name or f"{system}-{'+'.join(names)}-seeds{'.'.join(map(str, seeds))}"
+    experiment = f"{system}-sweeps"
+    client = mlflow.MlflowClient(tracking_uri())
+    exp = client.get_experiment_by_name(experiment)
+    exp_id = exp.experiment_id if exp else client.create_experiment(
+        experiment, artifact_location=artifact_location())
+    parents = client.search_runs([exp_id], f"tags.sweep_parent = '{name}'")
+    parent = parents[0] if parents else client.create_run(
+        exp_id, run_name=name, tags={"sweep_parent": name, "variants": ",".join(names),
+                                     "seeds": ",".join(map(str, seeds))})
+    parent_id = parent.info.run_id
+    done = _children(client, exp_id, name)
+    total = len(names) * len(seeds)
+    for i, (variant, seed) in enumerate((v, s) for v in names for s in seeds):
+        tag = f"[sweep {i + 1}/{total}] {variant} seed {seed}"
+        if (variant, seed) in done:
+            print(f"{tag}: finished before, reused", flush=True)
+            continue
+        print(f"{tag}: fitting", flush=True)
+        tags = {"mlflow.parentRunId": parent_id, "sweep": name, "variant": variant,
+                "seed": str(seed)}
+        fit_run([*fit_args, "--config", str(VARIANTS / f"{variant}.yaml"),
+                 f"--seed_everything={seed}", f"--experiment={experiment}",
+                 "--register=false", f"--tags={json.dumps(tags)}"])
+    done = _children(client, exp_id, name)
+    ranked, scores = select({v: [{k: x for k, x in done[(v, s)].data.metrics.items()
+                                  if k.startswith("cal/")} for s in seeds]
+                             for v in names}, args.max_fpr)
+    table = sweep_table({v: [done[(v, s)] for s in seeds] for v in names}, ranked, scores)
+    figures = sweep_figures({v: [done[(v, s)] for s in seeds] for v in names})
+    client.log_text(parent_id, table, "sweep/table.md")
+    for fname, fig in figures.items():
+        client.log_figure(parent_id, fig, f"sweep/{fname}.png")
+    client.set_tag(parent_id, "chosen", ranked[0])
+    client.log_text(parent_id, yaml.safe_dump({"ranking": ranked, "selection_scores": {
+        v: {"cal_f1": s[0], "cal_fpr": s[1]} for v, s in scores.items()},
+        "rule": f"highest mean cal F1 with mean cal FPR <= {args.max_fpr}"}), "sweep/choice.yaml")
+    client.set_terminated(parent_id, "FINISHED")
+    print(table)
+    print(f"chosen: {ranked[0]} (selection on cal; test chose nothing)")
+    return {"parent_run": parent_id, "ranking": ranked, "table": table, "chosen": ranked[0]}
+
+
+def _horizons(runs) -> list[str]:
+    return runs[0].data.tags.get("horizons", "").split(",")
+
+
+def sweep_table(per_variant: dict[str, list], ranked: list[str],
+                scores: dict[str, tuple[float, float]]) -> str:
+    """The ranked Markdown table: selection score, then per horizon the test metrics as
+    mean ± spread (sd over seeds)."""
+    first = next(iter(per_variant.values()))
+    ks = _horizons(first)
+
+    def cell(runs, key):
+        vals = [r.data.metrics[key] for r in runs if key in r.data.metrics]
+        if not vals:
+            return ""
+        return f"{np.mean(vals):.3f} ± {np.std(vals):.3f}" if len(vals) > 1 else \
+            f"{vals[0]:.3f}"
+
+    head = ["rank", "variant", "cal F1 (select)", "cal FPR"]
+    for k in ks:
+        head += [f"F1 k{k}", f"FPR k{k}", f"ECE raw→cal k{k}", f"Brier cal k{k}",
+                 f"valid cov./bound k{k}", f"paper cov. k{k}"]
+    head += ["calibrators"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for rank, v in enumerate(ranked, 1):
+        runs = per_variant[v]
+        row = [str(rank), v, f"{scores[v][0]:.3f}", f"{scores[v][1]:.3f}"]
+        for k in ks:
+            row += [cell(runs, f"test/f1_k{k}"), cell(runs, f"test/fpr_k{k}"),
+                    f"{cell(runs, f'test/ece_raw_k{k}')} → "
+                    f"{cell(runs, f'test/ece_calibrated_k{k}')}",
+                    cell(runs, f"test/brier_calibrated_k{k}"),
+                    f"{cell(runs, f'conformal/valid/coverage_k{k}')} / "
+                    f"{cell(runs, f'conformal/valid/mean_bound_k{k}')}",
+                    cell(runs, f"conformal/paper/coverage_k{k}")]
+        cals = sorted({r.data.tags.get("calibrator", "") for r in runs})
+        row.append("; ".join(cals))
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def sweep_figures(per_variant: dict[str, list]) -> dict[str, Any]:
+    """F1 and FPR against the horizon (mean, with the seeds' spread) and valid bound
+    against coverage, per variant."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(12, 4))
+    ax_f1, ax_fpr, ax_cov = fig.subplots(1, 3)
+    for v, runs in per_variant.items():
+        ks = [int(k) for k in _horizons(runs)]
+        for ax, metric in ((ax_f1, "f1"), (ax_fpr, "fpr")):
+            vals = np.array([[r.data.metrics.get(f"test/{metric}_k{k}", np.nan) for k in ks]
+                             for r in runs])
+            ax.errorbar(ks, np.nanmean(vals, 0), yerr=np.nanstd(vals, 0), marker="o",
+                        capsize=3, label=v)
+            ax.set(xlabel="horizon k", ylabel=f"test {metric.upper()}")
+        cov = [r.data.metrics.get(f"conformal/valid/coverage_k{k}", np.nan)
+               for r in runs for k in ks]
+        bound = [r.data.metrics.get(f"conformal/valid/mean_bound_k{k}", np.nan)
+                 for r in runs for k in ks]
+        ax_cov.scatter(bound, cov, label=v, s=15)
+    ax_cov.set(xlabel="mean valid bound", ylabel="valid coverage (test)")
+    ax_f1.legend(fontsize=7)
+    fig.tight_layout()
+    return {"f1_fpr_vs_horizon": fig}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from safepred.console import quiet
+
+    quiet()
+    return run_main(sweep, sys.argv[1:] if argv is None else argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

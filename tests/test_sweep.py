@@ -1,0 +1,103 @@
+"""The sweep: one parent run, a nested child per variant x seed, resumable, selection on
+the cal split only; and the champion rule: a model must win to take ``champion``."""
+
+import os
+
+import mlflow
+import numpy as np
+import pytest
+
+from safepred.sweep import select, split_argv
+from safepred.tracking import promote
+
+
+def test_split_argv_keeps_the_sweeps_own_arguments():
+    own, fit = split_argv(["--config", "a.yaml", "--variants", "[cnn,lstm]", "--seeds=2",
+                           "--trainer.max_epochs=1", "--model.init_args.hidden", "8"])
+    assert own == ["--config", "a.yaml", "--variants", "[cnn,lstm]", "--seeds=2"]
+    assert fit == ["--config", "a.yaml", "--trainer.max_epochs=1",
+                   "--model.init_args.hidden", "8"]
+
+
+def test_selection_reads_the_cal_split_only():
+    runs = {"a": [{"cal/f1_k3": 0.9, "cal/fpr_k3": 0.2}, {"cal/f1_k3": 0.8, "cal/fpr_k3": 0.2}],
+            "b": [{"cal/f1_k3": 0.7, "cal/fpr_k3": 0.05}, {"cal/f1_k3": 0.7, "cal/fpr_k3": 0.05}]}
+    assert select(runs, None)[0] == ["a", "b"]
+    assert select(runs, 0.1)[0] == ["b", "a"]  # a breaks the FPR bound
+    with pytest.raises(ValueError, match="cal split only"):
+        select({"a": [{"cal/f1_k3": 0.9, "test/f1_k3": 0.1}]}, None)
+
+
+def test_a_sweep_makes_one_parent_and_a_child_per_variant_and_seed(tmp_path, monkeypatch,
+                                                                   capsys):
+    import yaml
+
+    from tests.test_fit import TINY
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlruns/mlflow.db")
+    conf = dict(TINY, collect=dict(TINY["collect"], root=str(tmp_path / "data")),
+                model={"class_path": "safepred.tasks.MonolithicSequenceTask"})
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(conf))
+    from safepred import sweep as sweep_module
+
+    queried = []
+    real_select = sweep_module.select
+
+    def spy(per_variant, max_fpr):
+        queried.extend(k for runs in per_variant.values() for m in runs for k in m)
+        return real_select(per_variant, max_fpr)
+
+    monkeypatch.setattr(sweep_module, "select", spy)
+    argv = ["--config", str(path), "--variants", "[cnn,lstm]", "--seeds", "2",
+            "--model.init_args.hidden=8"]
+    out = sweep_module.sweep(argv)
+    client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
+    exp = client.get_experiment_by_name("donkey-sweeps")
+    runs = client.search_runs([exp.experiment_id])
+    parents = [r for r in runs if "sweep_parent" in r.data.tags]
+    children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == out["parent_run"]]
+    assert len(parents) == 1 and len(children) == 4
+    assert {(r.data.tags["variant"], r.data.tags["seed"]) for r in children} == \
+        {("cnn", "0"), ("cnn", "1"), ("lstm", "0"), ("lstm", "1")}
+    assert queried and all(k.startswith("cal/") for k in queried)
+    assert "F1 k3" in out["table"] and "±" in out["table"]
+    arts = [a.path for a in client.list_artifacts(out["parent_run"], "sweep")]
+    assert "sweep/table.md" in arts and "sweep/f1_fpr_vs_horizon.png" in arts
+    capsys.readouterr()
+    again = sweep_module.sweep(argv)  # resumes: every child finished before
+    assert capsys.readouterr().out.count("finished before, reused") == 4
+    assert again["parent_run"] == out["parent_run"] and again["ranking"] == out["ranking"]
+    assert len(client.search_runs([exp.experiment_id])) == 5
+
+
+def _version(client, name, cal_f1, cal_fpr, data_key="d1"):
+    run = client.create_run(client.create_experiment(f"e{np.random.randint(1e9)}"),
+                            tags={"data_key": data_key})
+    client.log_metric(run.info.run_id, "cal/f1_k3", cal_f1)
+    client.log_metric(run.info.run_id, "cal/fpr_k3", cal_fpr)
+    client.set_terminated(run.info.run_id)
+    v = client.create_model_version(name, f"runs:/{run.info.run_id}/model", run.info.run_id)
+    return v.version, run.info.run_id
+
+
+def test_a_worse_model_does_not_take_champion_and_a_better_one_does(tmp_path):
+    client = mlflow.MlflowClient(f"sqlite:///{tmp_path}/mlflow.db")
+    client.create_registered_model("m")
+    v1, r1 = _version(client, "m", 0.80, 0.05)
+    assert promote(client, "m", v1, r1)[0]  # no champion yet
+    v2, r2 = _version(client, "m", 0.70, 0.05)  # worse
+    promoted, why = promote(client, "m", v2, r2)
+    assert not promoted and "champion kept" in why
+    assert client.get_model_version_by_alias("m", "champion").version == v1
+    assert client.get_model_version("m", v2).tags["promoted"] == "false"
+    v3, r3 = _version(client, "m", 0.90, 0.05)  # better
+    assert promote(client, "m", v3, r3)[0]
+    assert client.get_model_version_by_alias("m", "champion").version == v3
+    v4, r4 = _version(client, "m", 0.95, 0.05, data_key="other")  # other data
+    promoted, why = promote(client, "m", v4, r4)
+    assert not promoted and "other data" in why
+    assert promote(client, "m", v4, r4, mode="force")[0]
+    assert client.get_model_version_by_alias("m", "champion").version == v4
+    v5, r5 = _version(client, "m", 0.99, 0.30, data_key="other")  # breaks the FPR bound
+    assert not promote(client, "m", v5, r5, max_fpr=0.1)[0]
