@@ -71,13 +71,39 @@ def parser():
                    help="sort by this metric at the longest horizon")
     p.add_argument("--all", type=bool, default=False,
                    help="also list runs that did not finish (RUNNING, FAILED, KILLED)")
+    p.add_argument("--sweep", type=str | None, default=None,
+                   help="print this sweep's ranked table instead (its name; --experiment "
+                        "<system>-sweeps)")
     return p
+
+
+def sweep_table(experiment: str, sweep: str) -> str:
+    """The ranked table a sweep wrote to its parent run, and the variant it chose."""
+    client = mlflow.MlflowClient(tracking_uri())
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        raise ConfigError(f"no experiment {experiment!r} in {tracking_uri()}")
+    parents = client.search_runs([exp.experiment_id], f"tags.sweep_parent = '{sweep}'")
+    if not parents:
+        names = sorted({r.data.tags.get("sweep_parent") for r in client.search_runs(
+            [exp.experiment_id]) if "sweep_parent" in r.data.tags})
+        raise ConfigError(f"no sweep {sweep!r} in {experiment!r}; found {names}")
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = client.download_artifacts(parents[0].info.run_id, "sweep/table.md", tmp)
+        table = Path(path).read_text()
+    return f"{table}\nchosen: {parents[0].data.tags.get('chosen', '?')}"
 
 
 def _main(argv: list[str]) -> None:
     from safepred.cli import parse
 
     args = parse(parser(), argv)
+    if args.sweep:
+        print(sweep_table(args.experiment, args.sweep))
+        return
     print(runs_table(args.experiment, args.metric, args.sort, args.all))
 
 

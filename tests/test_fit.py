@@ -123,7 +123,8 @@ def test_registered_model_loads_in_a_fresh_process_and_predicts(tiny_conf, tmp_p
         "x = {'images': np.zeros((2, 2, 32, 32, 3), np.uint8),"
         " 'actions': np.zeros((2, 2, 2), np.float32)}\n"
         "df = m.predict(x)\n"
-        "assert list(df.columns) == ['window', 'horizon', 'p_safe', 'lower', 'upper', 'label']\n"
+        "assert list(df.columns) == ['window', 'horizon', 'p_safe', 'lower', 'upper', 'label',"
+        " 'alarm']\n"
         "assert len(df) == 4 and (df.lower <= df.p_safe).all() and (df.p_safe <= df.upper).all()\n"
         "mon = safepred.load('models:/safepred-donkey@champion')\n"
         "out = mon.predict(x['images'], x['actions'])\n"
@@ -179,13 +180,14 @@ def test_shipped_configs_parse(config, extra, capsys):
 
 
 def test_each_step_reads_only_its_own_split(tiny_conf, monkeypatch):
-    """Training and early stopping read train / stop, calibrators cal, bounds val, the
-    report test: val and test never choose a checkpoint. A composite pipeline, so that
+    """Training and early stopping read train / stop, calibrators and alarms cal, bounds
+    val (and cal for their bin count), the report test: val and test never choose a
+    checkpoint, and only the bounds read val. A composite pipeline, so that
     all three training stages are checked."""
     from lightning.pytorch import Trainer
 
     import safepred.staging as staging
-    from safepred.callbacks import CalibrationCallback, ConformalCallback
+    from safepred.callbacks import AlarmCallback, CalibrationCallback, ConformalCallback
     from safepred.data.datamodule import WindowDataset
 
     phase, reads = ["setup"], {}
@@ -210,14 +212,18 @@ def test_each_step_reads_only_its_own_split(tiny_conf, monkeypatch):
                         during("calibrate", CalibrationCallback.on_test_start))
     monkeypatch.setattr(ConformalCallback, "on_test_epoch_start",
                         during("bounds", ConformalCallback.on_test_epoch_start))
+    monkeypatch.setattr(AlarmCallback, "on_test_epoch_end",
+                        during("alarm", AlarmCallback.on_test_epoch_end))
     monkeypatch.setattr(Trainer, "test", during("test", Trainer.test))
     run(["--config", str(tiny_conf), "--model=safepred.tasks.CompositeLatentTask",
          "--model.init_args.latent_dim=16", "--model.init_args.hidden=16", "--register=false"])
     assert reads["fit"] == {"train", "stop"}
     assert reads["calibrate"] == {"cal"}
-    assert reads["bounds"] == {"val"}
+    # the bounds read val, and cal to choose their bin count (conformal.q: null)
+    assert reads["bounds"] == {"cal", "val"}
+    assert reads["alarm"] == {"cal"}  # alarm thresholds are chosen on cal
     assert reads["test"] == {"test"}
-    assert set(reads) == {"fit", "calibrate", "bounds", "test"}
+    assert set(reads) == {"fit", "calibrate", "bounds", "alarm", "test"}
 
 
 def test_one_long_donkeycar_tub_trains_end_to_end(tmp_path, monkeypatch):

@@ -69,6 +69,13 @@ def test_a_sweep_makes_one_parent_and_a_child_per_variant_and_seed(tmp_path, mon
     assert capsys.readouterr().out.count("finished before, reused") == 4
     assert again["parent_run"] == out["parent_run"] and again["ranking"] == out["ranking"]
     assert len(client.search_runs([exp.experiment_id])) == 5
+    from safepred.report import main as report_main
+
+    capsys.readouterr()
+    name = parents[0].data.tags["sweep_parent"]
+    assert report_main(["--experiment", "donkey-sweeps", "--sweep", name]) == 0
+    printed = capsys.readouterr().out
+    assert "F1 k3" in printed and f"chosen: {out['chosen']}" in printed
 
 
 def _version(client, name, cal_f1, cal_fpr, data_key="d1"):
