@@ -24,15 +24,6 @@ from safepred.models import VAE, MonolithicSequence
 from safepred.monitor import SafetyMonitor
 
 
-def _times(fn, n: int) -> np.ndarray:
-    out = np.empty(n)
-    for i in range(n):
-        start = time.perf_counter()
-        fn(i)
-        out[i] = time.perf_counter() - start
-    return out * 1e3
-
-
 def bench(m: int, n: int = 400) -> dict[str, float]:
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
@@ -47,16 +38,28 @@ def bench(m: int, n: int = 400) -> dict[str, float]:
     mon = SafetyMonitor(pred, [30, 60, 90], m, size, 2, cals, bounds, shift=shift)
     frames = rng.integers(0, 256, (n + m, size, size, 3), dtype=np.uint8)
     actions = rng.normal(size=(n + m, 2)).astype(np.float32)
+    x = torch.from_numpy(frames[:1]).float().div_(255).permute(0, 3, 1, 2)
+    z, a = torch.randn(1, m, 32), torch.randn(1, m, 2)
+    win, wa = frames[None, :m], actions[None, :m]
+    step, enc, head, window = (np.empty(n) for _ in range(4))
     with torch.no_grad():
         for t in range(m):  # fill the window
             mon.step(frames[t], actions[t])
-        step = _times(lambda i: mon.step(frames[m + i], actions[m + i]), n)
-        x = torch.from_numpy(frames[:1]).float().div_(255).permute(0, 3, 1, 2)
-        enc = _times(lambda i: pred.encoder.encode(x), n)
-        z, a = torch.randn(1, m, 32), torch.randn(1, m, 2)
-        head = _times(lambda i: pred.forward_latents(z, a), n)
-        win, wa = frames[None, :m], actions[None, :m]
-        window = _times(lambda i: mon.predict(win, wa), max(50, n // 4))
+        # interleaved, so that every measurement sees the same load on a noisy machine
+        for i in range(n):
+            start = time.perf_counter()
+            mon.step(frames[m + i], actions[m + i])
+            step[i] = time.perf_counter() - start
+            start = time.perf_counter()
+            pred.encoder.encode(x)
+            enc[i] = time.perf_counter() - start
+            start = time.perf_counter()
+            pred.forward_latents(z, a)
+            head[i] = time.perf_counter() - start
+            start = time.perf_counter()
+            mon.predict(win, wa)
+            window[i] = time.perf_counter() - start
+    step, enc, head, window = (v * 1e3 for v in (step, enc, head, window))
     limit = np.median(enc) + np.median(head)
     return {"m": m, "step_p50": np.median(step), "step_p99": np.quantile(step, 0.99),
             "encoder": np.median(enc), "head": np.median(head), "limit": limit,
