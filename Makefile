@@ -36,6 +36,8 @@ bench: setup
 	$(BIN)/python benchmarks/train_overhead.py
 	$(BIN)/python benchmarks/calibration.py
 	$(BIN)/python benchmarks/scoring.py
+	$(BIN)/python benchmarks/monitor.py
+	$(BIN)/python benchmarks/conformal_synthetic.py
 
 clean:
 	rm -rf $(VENV) data mlruns
