@@ -28,6 +28,9 @@ from safepred.keys import digest
 from safepred.models.stages import Stage
 from safepred.tasks.base import SafetyTask
 
+#: every stage name a predictor declares (``models.stages``)
+STAGE_NAMES = ("encoder", "forecaster", "evaluator", "predictor")
+
 #: builds a trainer: (callbacks, max_epochs or None) -> Trainer
 TrainerFactory = Callable[[list[L.Callback], "int | None"], L.Trainer]
 
@@ -99,11 +102,12 @@ def train_stages(task: SafetyTask, dm: SequenceDataModule, make_trainer: Trainer
     the predictor has no encoder). ``key`` holds what decides every stage (data, trainer
     limits, seed); ``epochs`` per-stage ``max_epochs``."""
     early, epochs = early or EarlyStoppingConfig(), epochs or {}
-    unknown = set(epochs) - {s.name for s in task.stages}
+    # a system config's settings serve every variant: a stage another predictor has is
+    # fine (the CNN has no encoder), a name no predictor has is a typo
+    unknown = set(epochs) - set(STAGE_NAMES)
     if unknown:
-        raise ConfigError(f"stage_max_epochs names {sorted(unknown)}, which "
-                          f"{type(task).__name__} has not; its stages: "
-                          f"{[s.name for s in task.stages]}")
+        raise ConfigError(f"stage_max_epochs names {sorted(unknown)}, which no predictor "
+                          f"has; stages are {list(STAGE_NAMES)}")
     latent_dir, keys = None, {}
     for stage in task.stages:
         keys[stage.name] = k = digest({

@@ -91,7 +91,8 @@ def test_a_typo_gets_one_line_naming_the_closest_key(tiny_conf, typo, hint, caps
 
 @pytest.mark.parametrize("bad, says", [("--data.horizons=[]", "data.horizons must be"),
                                        ("--collect.image_size=0", "collect.image_size"),
-                                       ("--data.root=/no/such/store", "no episode store")])
+                                       ("--data.root=/no/such/store", "no episode store"),
+                                       ("--stage_max_epochs={encodr: 1}", "no predictor has")])
 def test_bad_values_get_one_clear_error(tiny_conf, bad, says, capsys):
     from safepred.fit import main
 
