@@ -59,9 +59,23 @@ def log_metrics(trainer: L.Trainer, metrics: dict[str, float]) -> None:
         trainer.logger.log_metrics(finite)
 
 
-def log_file(trainer: L.Trainer, name: str, content, tag: dict[str, str] | None = None) -> None:
+def log_tags(trainer: L.Trainer, tags: dict[str, str]) -> None:
+    """``tags`` as run tags under MLflow, as hyperparameters under any other logger."""
+    logger = trainer.logger
+    if logger is None or not trainer.is_global_zero or not tags:
+        return
+    from lightning.pytorch.loggers import MLFlowLogger
+
+    if isinstance(logger, MLFlowLogger):
+        for k, v in tags.items():
+            logger.experiment.set_tag(logger.run_id, k, v)
+    else:
+        logger.log_hyperparams(tags)
+
+
+def log_file(trainer: L.Trainer, name: str, content) -> None:
     """A text (str) or matplotlib figure to the run: an MLflow artifact under MLflow, a file
-    in the logger's ``log_dir`` otherwise; ``tag`` as run tags (MLflow) or hyperparameters."""
+    in the logger's ``log_dir`` otherwise."""
     logger = trainer.logger
     if logger is None or not trainer.is_global_zero:
         return
@@ -70,23 +84,23 @@ def log_file(trainer: L.Trainer, name: str, content, tag: dict[str, str] | None 
     from lightning.pytorch.loggers import MLFlowLogger
 
     if isinstance(logger, MLFlowLogger):
-        client, run_id = logger.experiment, logger.run_id
-        for k, v in (tag or {}).items():
-            client.set_tag(run_id, k, v)
-        if content is not None:
-            (client.log_text if isinstance(content, str) else client.log_figure)(
-                run_id, content, name)
+        (logger.experiment.log_text if isinstance(content, str) else
+         logger.experiment.log_figure)(logger.run_id, content, name)
         return
-    if tag:
-        logger.log_hyperparams(tag)
     folder = getattr(logger, "log_dir", None)
-    if content is not None and folder:
+    if folder:
         path = Path(folder) / name
         path.parent.mkdir(parents=True, exist_ok=True)
         if isinstance(content, str):
             path.write_text(content)
         else:
             content.savefig(path)
+
+
+def gathered(outputs: list[dict[str, torch.Tensor]]) -> tuple[np.ndarray, ...]:
+    """Raw P(safe), labels and known masks (each (n, K)) of the test steps' outputs."""
+    return tuple(torch.cat([o[key] for o in outputs]).numpy()
+                 for key in ("probs", "labels", "known"))
 
 
 class CalibrationCallback(L.Callback):
@@ -117,7 +131,7 @@ class CalibrationCallback(L.Callback):
         tags["calibrator"] = ",".join(c.name for c in self.calibration.calibrators)
         if "enir" in self.calibration.config.names:
             tags["enir_subsample"] = str(self.calibration.config.enir_max)
-        log_file(trainer, "", None, tags)
+        log_tags(trainer, tags)
         log_metrics(trainer, metrics)
 
 
@@ -146,8 +160,8 @@ class ConformalCallback(L.Callback):
             pc, yc, kc = predict_loader(pl_module, self.bins_loader)
             chosen = self.conformal.choose_bins(self._calibrated(pc), yc,
                                                 episodes_of(self.bins_loader), kc)
-            log_file(trainer, "", None, {f"conformal_q_k{k}": str(q) for k, q in
-                                         zip(pl_module.horizons, chosen, strict=True)})
+            log_tags(trainer, {f"conformal_q_k{k}": str(q)
+                               for k, q in zip(pl_module.horizons, chosen, strict=True)})
         p, y, known = predict_loader(pl_module, self.val_loader)
         groups = episodes_of(self.val_loader)
         self.conformal.fit(self._calibrated(p), y, groups, known)
@@ -160,9 +174,7 @@ class ConformalCallback(L.Callback):
     def on_test_epoch_end(self, trainer, pl_module) -> None:
         if not self._test:
             return
-        p = torch.cat([o["probs"] for o in self._test]).numpy()
-        y = torch.cat([o["labels"] for o in self._test]).numpy()
-        known = torch.cat([o["known"] for o in self._test]).numpy()
+        p, y, known = gathered(self._test)
         self._test = []
         c, bounds = self.conformal.config, self.conformal.bounds
         g_all = self._calibrated(p)
@@ -254,9 +266,7 @@ class AlarmCallback(L.Callback):
         self.alarm.fit(self._scores(p), y, episodes_of(self.cal_loader), known)
         if not self._test:
             return
-        pt = torch.cat([o["probs"] for o in self._test]).numpy()
-        yt = torch.cat([o["labels"] for o in self._test]).numpy()
-        kt = torch.cat([o["known"] for o in self._test]).numpy()
+        pt, yt, kt = gathered(self._test)
         self._test = []
         alarms = self.alarm(self._scores(pt))
         results = {}
