@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import shutil
 from pathlib import Path
 
 import numpy as np
 
 import safepred
 from safepred.calibration.conformal import empirical_coverage
-from safepred.collect import collect, config_from_args
+from safepred.collect import collect, config_from_args, share_controller
 from safepred.data.windows import future_labels
 
 
@@ -37,12 +36,11 @@ def main() -> None:
     ap.add_argument("--figure", default="coverage_audit.png", help="per-bin coverage figure")
     args = ap.parse_args()
     base = config_from_args(["--config", args.config])
-    source = Path(base.root)
     root = Path(args.root or f"{base.root}-audit-seed{args.seed}")
-    if (source / "controllers").is_dir() and not (root / "controllers").exists():
-        shutil.copytree(source / "controllers", root / "controllers")
-    store = collect(dataclasses.replace(base, root=str(root), seed=args.seed,
-                                        episodes=args.episodes, eval_episodes=0))
+    audit = dataclasses.replace(base, root=str(root), seed=args.seed, episodes=args.episodes,
+                                eval_episodes=0)
+    share_controller(base, audit)
+    store = collect(audit)
     monitor = safepred.load(args.model)
     label = monitor.info.get("label", "at")
     scores = [[] for _ in monitor.horizons]

@@ -170,6 +170,19 @@ def controller_cache(cfg: CollectConfig) -> Path:
     return Path(cfg.root) / "controllers" / f"distilled-{key}.pt"
 
 
+def share_controller(source: CollectConfig, target: CollectConfig) -> None:
+    """Give ``target`` the distilled policy of ``source`` (fresh or shifted episodes of the
+    controller whose safety is predicted, not a policy distilled anew), unless it has one."""
+    policy, copy = controller_cache(source), controller_cache(target)
+    if policy.is_file() and not copy.is_file():
+        import shutil
+
+        from safepred.atomic import atomic_path
+
+        with atomic_path(copy) as tmp:
+            shutil.copyfile(policy, tmp)
+
+
 def prepare_controllers(cfg: CollectConfig) -> None:
     """Train the distilled policy once (cached under ``root/controllers``)."""
     if not any(c.kind == "distilled" for c in cfg.controllers):

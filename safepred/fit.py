@@ -259,18 +259,13 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
 def _shifted_store(cfg: CollectConfig | None, uda: UDAConfig) -> EpisodeStore | None:
     """Fresh episodes under a shifted appearance, driven by the controller whose safety is
     predicted (its distilled policy is copied, not distilled anew under the shift)."""
-    import shutil
-
-    from safepred.collect import controller_cache
+    from safepred.collect import share_controller
     from safepred.uda import shifted_config
 
     shifted = shifted_config(cfg, uda.ood_episodes) if cfg is not None else None
     if shifted is None:
         return None
-    policy, shifted_policy = controller_cache(cfg), controller_cache(shifted)
-    if policy.is_file() and not shifted_policy.is_file():
-        shifted_policy.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(policy, shifted_policy)
+    share_controller(cfg, shifted)
     return collect(shifted)
 
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -73,7 +72,7 @@ def _episodes(args):
         return
     if args.collect is None:
         raise ConfigError("pass --config conf/<system>.yaml (the collection settings) or --tub")
-    from safepred.collect import collect
+    from safepred.collect import collect, share_controller
     from safepred.uda import shifted_config
 
     base = args.collect
@@ -83,16 +82,7 @@ def _episodes(args):
     if args.shift:
         cfg = dataclasses.replace(shifted_config(cfg, args.episodes),
                                   root=f"{base.root}-replay-seed{args.seed}-shifted")
-    source, root = Path(base.root) / "controllers", Path(cfg.root) / "controllers"
-    if source.is_dir():  # the controller whose safety is predicted, not a new one
-        root.mkdir(parents=True, exist_ok=True)
-        for f in source.glob("distilled-*.pt"):
-            from safepred.collect import controller_cache
-
-            target = controller_cache(cfg)
-            if not target.exists():
-                shutil.copyfile(f, target)
-            break
+    share_controller(base, cfg)
     store = collect(cfg)
     for name in store.names():
         ep = store.load(name)
