@@ -80,13 +80,16 @@ def select(per_variant: dict[str, list[dict[str, float]]], max_fpr: float | None
         f1 = [np.mean([v for k, v in m.items() if k.startswith("cal/f1_k")]) for m in runs]
         fpr = [np.nanmean([v for k, v in m.items() if k.startswith("cal/fpr_k")]) for m in runs]
         scores[variant] = (float(np.mean(f1)), float(np.nanmean(fpr)))
-    ok = [v for v, s in scores.items() if max_fpr is None or s[1] <= max_fpr]
-    if ok:
-        ranked = sorted(ok, key=lambda v: -scores[v][0])
-        rest = sorted(set(scores) - set(ok), key=lambda v: scores[v][1])
-    else:
-        ranked, rest = sorted(scores, key=lambda v: scores[v][1]), []
-    return ranked + rest, scores
+    # the champion's rule (``tracking.beats``), so a sweep and a registration agree
+    from functools import cmp_to_key
+
+    from safepred.tracking import beats
+
+    def order(a: str, b: str) -> int:
+        return -1 if beats(scores[a], scores[b], max_fpr) else \
+            1 if beats(scores[b], scores[a], max_fpr) else 0
+
+    return sorted(scores, key=cmp_to_key(order)), scores
 
 
 def _seeds(value) -> list[int]:
