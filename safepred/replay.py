@@ -22,7 +22,6 @@ import csv
 import dataclasses
 import json
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -257,8 +256,12 @@ def _shift_auroc(monitor, args) -> dict[str, float]:
     if not scores[True] or not scores[False]:
         return {}
     a, b = np.concatenate(scores[False]), np.concatenate(scores[True])
-    ranks = np.argsort(np.argsort(np.concatenate([a, b]))) + 1
-    auroc = (ranks[len(a):].sum() - len(b) * (len(b) + 1) / 2) / (len(a) * len(b))
+    import torch
+    from torchmetrics.functional.classification import binary_auroc
+
+    auroc = binary_auroc(torch.from_numpy(np.concatenate([a, b])),
+                         torch.cat([torch.zeros(len(a), dtype=torch.long),
+                                    torch.ones(len(b), dtype=torch.long)]))
     return {"shift_auroc": float(auroc),
             "shift_false_alarm_normal": float((a > monitor.shift.threshold).mean()),
             "shift_detected_shifted": float((b > monitor.shift.threshold).mean())}
@@ -276,8 +279,7 @@ def _log(system: str, args, out: Path, metrics: dict[str, float]) -> None:
         mlflow.log_metrics({k: v for k, v in metrics.items() if np.isfinite(v)})
         mlflow.log_params({"episodes": args.episodes, "gamma": args.online.gamma,
                            "recent": args.online.recent})
-        with tempfile.TemporaryDirectory():
-            mlflow.log_artifacts(str(out), "replay")
+        mlflow.log_artifacts(str(out), "replay")
 
 
 def main(argv: list[str] | None = None) -> int:
