@@ -5,7 +5,10 @@ driving policy: the distilled controller is copied from the config's data root, 
 distillation is deterministic anyway), scores every window with the registered monitor
 (each frame encoded once), labels them failure-aware, and prints per horizon the valid
 bound's per-bin coverage (``empirical_coverage``: M resamples of N of the fresh windows
-in each val bin), the bound, and the windows and episodes behind each bin.
+in each val bin), the bound, and the windows and episodes behind each bin; and the raw and
+calibrated ECE and Brier score on the same fresh windows, the ECE change with its
+episode-bootstrap standard error. The episodes are as long as the config's evaluation
+episodes (those calibration and bounds were fitted on) unless ``--max_steps`` says otherwise.
 
     python benchmarks/coverage.py --config conf/donkey.yaml \\
         --model models:/safepred-donkey@champion --episodes 300 --seed 1
@@ -21,6 +24,7 @@ import numpy as np
 
 import safepred
 from safepred.calibration.conformal import empirical_coverage
+from safepred.calibration.metrics import brier_score, ece_change
 from safepred.collect import collect, config_from_args, share_controller
 from safepred.data.windows import future_labels
 
@@ -32,18 +36,23 @@ def main() -> None:
     ap.add_argument("--model", required=True)
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--max_steps", type=int, default=None,
+                    help="episode length (default: the config's evaluation episodes')")
     ap.add_argument("--root", default=None, help="where the audit episodes go")
     ap.add_argument("--figure", default="coverage_audit.png", help="per-bin coverage figure")
     args = ap.parse_args()
     base = config_from_args(["--config", args.config])
     root = Path(args.root or f"{base.root}-audit-seed{args.seed}")
+    steps = args.max_steps or (base.eval_max_steps if base.eval_episodes else None) \
+        or base.max_steps
     audit = dataclasses.replace(base, root=str(root), seed=args.seed, episodes=args.episodes,
-                                eval_episodes=0)
+                                eval_episodes=0, max_steps=steps)
     share_controller(base, audit)
     store = collect(audit)
     monitor = safepred.load(args.model)
     label = monitor.info.get("label", "at")
     scores = [[] for _ in monitor.horizons]
+    raws = [[] for _ in monitor.horizons]
     truth = [[] for _ in monitor.horizons]
     groups = [[] for _ in monitor.horizons]
     for e, name in enumerate(store.names()):
@@ -56,9 +65,11 @@ def main() -> None:
                                  ep.meta.get("end") == "failure")
         for j in range(len(monitor.horizons)):
             scores[j].append(out["p_safe"][known[:, j], j])
+            raws[j].append(out["raw"][known[:, j], j])
             truth[j].append(y[known[:, j], j])
             groups[j].append(np.full(int(known[:, j].sum()), e))
-    print(f"{len(store)} fresh episodes (seed {args.seed}), model {args.model}")
+    print(f"{len(store)} fresh episodes of up to {steps} steps (seed {args.seed}), "
+          f"model {args.model}")
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(4.5 * len(monitor.horizons), 3.5))
@@ -88,6 +99,14 @@ def main() -> None:
                   f"{other.mean_bound:.3f}, widest {other.bounds.max():.3f}; bins below "
                   f"{1 - other.alpha:.2f}: {int(np.sum(oc['per_bin'] < 1 - other.alpha))} "
                   f"of {int(np.isfinite(oc['per_bin']).sum())}")
+        raw = np.concatenate(raws[j])
+        change = ece_change(raw, g, phi, eps, seed=j)
+        name = monitor.calibrators[j].name if monitor.calibrators else "none"
+        print(f"\nk={k} calibration ({name}): "
+              f"ECE raw {change['ece_raw']:.4f} -> calibrated {change['ece_calibrated']:.4f} "
+              f"(change {change['ece_change']:+.4f} +- {change['ece_change_se']:.4f}, "
+              f"calibrated se {change['ece_calibrated_se']:.4f}); Brier raw "
+              f"{brier_score(raw, phi):.4f} -> calibrated {brier_score(g, phi):.4f}")
         bounds = monitor.bounds[j]
         cov = empirical_coverage(bounds, g, phi, seed=100 + j)
         bins = bounds.bin_of(g)

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from safepred.calibration.conformal import empirical_coverage, resplit_coverage
-from safepred.calibration.metrics import ece, f1_score, false_positive_rate
+from safepred.calibration.metrics import ece, ece_change, f1_score, false_positive_rate
 from safepred.calibration.postprocess import (  # noqa: F401  (configs are part of this API)
     Alarm,
     Calibration,
@@ -103,11 +103,47 @@ def gathered(outputs: list[dict[str, torch.Tensor]]) -> tuple[np.ndarray, ...]:
                  for key in ("probs", "labels", "known"))
 
 
+def test_episodes(trainer: L.Trainer, n: int) -> np.ndarray | None:
+    """The episode (unit) of each of the ``n`` test samples, None when not known."""
+    loaders = trainer.test_dataloaders
+    if isinstance(loaders, (list, tuple)):
+        loaders = loaders[0] if len(loaders) == 1 else None
+    groups = episodes_of(loaders) if loaders is not None else None
+    return groups if groups is not None and len(groups) == n else None
+
+
 class CalibrationCallback(L.Callback):
-    """Fit ``calibration`` (a calibrator per horizon) on the cal split before testing."""
+    """Fit ``calibration`` (a calibrator per horizon) on the cal split before testing; after
+    the test epoch, report how calibration changed test ECE, with episode-bootstrap
+    standard errors (``test/ece_change_k*``, ``test/ece_change_se_k*``, ...): a change
+    within about two of them is noise of the test split, not the calibrator's doing."""
 
     def __init__(self, calibration: Calibration, cal_loader) -> None:
         self.calibration, self.cal_loader = calibration, cal_loader
+        self._test: list[dict[str, torch.Tensor]] = []
+
+    def on_test_epoch_start(self, trainer, pl_module) -> None:
+        self._test = []
+
+    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx,
+                          dataloader_idx: int = 0) -> None:
+        self._test.append(outputs)
+
+    def on_test_epoch_end(self, trainer, pl_module) -> None:
+        if not self._test or not self.calibration.fitted:
+            return
+        p, y, known = gathered(self._test)
+        self._test = []
+        groups = test_episodes(trainer, len(p))
+        g = self.calibration(p)
+        results = {}
+        for j, k in enumerate(pl_module.horizons):
+            ok = known[:, j]
+            change = ece_change(p[ok, j], g[ok, j], y[ok, j],
+                                None if groups is None else groups[ok], seed=j)
+            for key in ("ece_change", "ece_change_se", "ece_raw_se", "ece_calibrated_se"):
+                results[f"test/{key}_k{k}"] = change[key]
+        pl_module.log_dict({k: float(v) for k, v in results.items()})
 
     def on_test_start(self, trainer, pl_module) -> None:
         p, y, known = predict_loader(pl_module, self.cal_loader)
@@ -206,11 +242,8 @@ class ConformalCallback(L.Callback):
         ``resplit_coverage``); the calibrators stay those chosen on cal."""
         c = self.conformal.config
         pv, yv, kv, gv = self._val
-        loaders = trainer.test_dataloaders
-        if isinstance(loaders, (list, tuple)):
-            loaders = loaders[0] if len(loaders) == 1 else None
-        gt = episodes_of(loaders) if loaders is not None else None
-        if c.resplits <= 0 or gv is None or gt is None or len(gt) != len(p_test):
+        gt = test_episodes(trainer, len(p_test))
+        if c.resplits <= 0 or gv is None or gt is None:
             return {}
         g = self._calibrated(np.concatenate([pv, p_test]))
         y = np.concatenate([yv, y_test])

@@ -351,7 +351,8 @@ def test_metrics_reach_any_logger(tiny_conf, tmp_path):
     for path in (tmp_path / "csv").rglob("metrics.csv"):
         with open(path) as f:
             names |= set(next(csv.reader(f)))
-    for key in ("test/f1_k3", "test/ece_calibrated_k6", "conformal/valid/coverage_k3",
+    for key in ("test/f1_k3", "test/ece_calibrated_k6", "test/ece_change_k6",
+                "test/ece_change_se_k3", "conformal/valid/coverage_k3",
                 "calibration/none_ece_k3", "encoder/val_loss"):
         assert key in names, key
 

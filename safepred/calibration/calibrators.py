@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from safepred.calibration.metrics import brier_score, ece, log_loss
+from safepred.calibration.metrics import brier_score, ece, episode_resamples, log_loss
 
 CALIBRATORS = ("temperature", "logistic", "beta", "histogram", "isotonic", "enir", "bbq")
 EPS = 1e-6
@@ -116,23 +116,13 @@ CRITERIA = ("ece", "brier", "logloss")
 SIMPLICITY = ("none", "temperature", "logistic", "beta", "isotonic", "histogram", "bbq", "enir")
 
 
-def _resamples(n: int, groups: np.ndarray | None, rng, repeats: int = 50) -> list[np.ndarray]:
-    """Index sets of ``repeats`` resamples of whole episodes (of samples if none known)."""
-    if groups is None:
-        groups = np.arange(n)
-    units, inverse = np.unique(groups, return_inverse=True)
-    members = [np.flatnonzero(inverse == u) for u in range(len(units))]
-    return [np.concatenate([members[u] for u in rng.integers(0, len(units), len(units))])
-            for _ in range(repeats)]
-
-
 def _choose(results: dict, outputs: dict, y: np.ndarray, groups, bins: int, rng) -> str:
     """Lowest equal-count ECE among the candidates whose Brier score is not worse than the
     raw scores' beyond noise (a monotone map barely changes resolution, so a higher Brier
     means worse calibration, whatever a binned ECE says); ties within noise broken by
     Brier, Brier ties within noise by simplicity (so the raw scores stay unless a
     calibrator is better beyond noise)."""
-    draws = _resamples(len(y), groups, rng)
+    draws = episode_resamples(len(y), groups, rng)
     scored = []
     for k, v in results.items():
         if "ece" not in v:

@@ -64,6 +64,43 @@ def ece(p_safe: np.ndarray, y_true: np.ndarray, bins: int = 10, adaptive: bool =
     return float(total / len(p)) if len(p) else float("nan")
 
 
+def episode_resamples(n: int, groups: np.ndarray | None, rng, repeats: int = 50
+                      ) -> list[np.ndarray]:
+    """Index sets of ``repeats`` bootstrap resamples of whole episodes (of single samples
+    when ``groups`` is None): episodes, not windows, are the independent draws."""
+    if groups is None:
+        groups = np.arange(n)
+    units, inverse = np.unique(groups, return_inverse=True)
+    order = np.argsort(inverse, kind="stable")
+    members = np.split(order, np.cumsum(np.bincount(inverse, minlength=len(units)))[:-1])
+    return [np.concatenate([members[u] for u in rng.integers(0, len(units), len(units))])
+            for _ in range(repeats)]
+
+
+def ece_change(raw: np.ndarray, calibrated: np.ndarray, y: np.ndarray,
+               groups: np.ndarray | None, bins: int = 10, repeats: int = 200,
+               seed: int = 0) -> dict[str, float]:
+    """ECE of the raw and the calibrated scores, the change (calibrated - raw) and their
+    standard errors over episode-bootstrap resamples (the change paired: both scores of the
+    same resampled episodes), so that "calibration made ECE worse" can be told from noise.
+
+    Returns ``ece_raw``, ``ece_calibrated``, ``ece_change`` and ``*_se`` of each (equal-width
+    bins, as the test ECE).
+    """
+    raw, calibrated, y = (np.asarray(a, float) for a in (raw, calibrated, y))
+    out = {"ece_raw": ece(raw, y, bins), "ece_calibrated": ece(calibrated, y, bins)}
+    out["ece_change"] = out["ece_calibrated"] - out["ece_raw"]
+    if len(y) == 0:
+        return {**out, "ece_raw_se": np.nan, "ece_calibrated_se": np.nan,
+                "ece_change_se": np.nan}
+    draws = episode_resamples(len(y), groups, np.random.default_rng(seed), repeats)
+    r = np.array([ece(raw[i], y[i], bins) for i in draws])
+    c = np.array([ece(calibrated[i], y[i], bins) for i in draws])
+    out.update(ece_raw_se=float(r.std()), ece_calibrated_se=float(c.std()),
+               ece_change_se=float((c - r).std()))
+    return out
+
+
 # ------------------------------------------------------------------ torchmetrics, per horizon
 
 
