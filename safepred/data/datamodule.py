@@ -14,6 +14,8 @@ from __future__ import annotations
 import os
 import warnings
 from pathlib import Path
+from types import SimpleNamespace
+from typing import NamedTuple
 
 import lightning as L
 import numpy as np
@@ -44,6 +46,14 @@ def class_weights(labels: np.ndarray, known: np.ndarray) -> np.ndarray:
     return out
 
 
+class FramesFile(NamedTuple):
+    """Where an episode's frames lie: a ``.npy`` file, the data's byte offset, its shape."""
+
+    path: str
+    offset: int
+    shape: tuple[int, ...]
+
+
 class WindowDataset(Dataset):
     """Items: images (m, 3, H, W) float in [0, 1], actions (m, A), labels (K,) float.
 
@@ -66,30 +76,39 @@ class WindowDataset(Dataset):
         self.latent_dir: str | None = None
         self.out_steps = 1
         self._latents = None
-        self._fds: dict[int, int] | None = None
 
     def __len__(self) -> int:
         return len(self.indices)
 
     def _load(self):
+        """Each episode's actions and where its frames lie (a memory-mapped frames file is
+        replaced by its ``FramesFile``): the dataset holds no file open between reads, so
+        any number of episodes and datasets stay within the limit of open files."""
         if self._episodes is None:
             store = EpisodeStore.open(self.root)
-            self._episodes = [store.load(n) for n in self.names]
+            self._episodes = []
+            for n in self.names:
+                ep = store.load(n)
+                images = ep.images
+                if isinstance(images, np.memmap):
+                    images = FramesFile(str(images.filename), int(images.offset),
+                                        tuple(images.shape))
+                self._episodes.append(SimpleNamespace(actions=ep.actions, images=images))
+                del ep
         return self._episodes
 
-    def _frames(self, e: int, images: np.ndarray, start: int, stop: int) -> np.ndarray:
-        """Frames start..stop-1 by a positional read of the memory-mappable file: exactly
-        the bytes needed, and no file pages left mapped into this process (which would
-        count towards its RSS as the epoch walks the dataset)."""
-        if not isinstance(images, np.memmap):
+    def _frames(self, e: int, images, start: int, stop: int) -> np.ndarray:
+        """Frames start..stop-1 by a positional read of the frames file: exactly the bytes
+        needed, no file pages left mapped into this process (which would count towards its
+        RSS as the epoch walks the dataset) and no file left open."""
+        if not isinstance(images, FramesFile):
             return np.ascontiguousarray(images[start:stop])
-        if self._fds is None:
-            self._fds = {}
-        fd = self._fds.get(e)
-        if fd is None:
-            fd = self._fds[e] = os.open(images.filename, os.O_RDONLY)
         frame = int(np.prod(images.shape[1:]))
-        buf = os.pread(fd, (stop - start) * frame, images.offset + start * frame)
+        fd = os.open(images.path, os.O_RDONLY)
+        try:
+            buf = os.pread(fd, (stop - start) * frame, images.offset + start * frame)
+        finally:
+            os.close(fd)
         return np.frombuffer(bytearray(buf), np.uint8).reshape(stop - start, *images.shape[1:])
 
     def _load_latents(self):
@@ -136,7 +155,6 @@ class WindowDataset(Dataset):
         state = self.__dict__.copy()
         state["_episodes"] = None  # memmaps are reopened in each worker
         state["_latents"] = None
-        state["_fds"] = None
         return state
 
 

@@ -53,8 +53,11 @@ def _cache(store: EpisodeStore, encode: Encoder, out: Path, batch: int, progress
 
 
 def load_latents(folder: str | Path, name: str) -> tuple[np.ndarray, np.ndarray | None]:
-    """Memory-mapped latents (and codes, if any) of one episode."""
+    """Latents (and codes, if any) of one episode, read into memory: they are the compact
+    form of the frames (a few KB per step at most), and a memory map per episode would hold
+    a file open for as long as a dataset lives (thousands of episodes exhaust a default
+    limit of open files)."""
     folder = Path(folder)
-    lat = np.load(folder / f"{name}.npy", mmap_mode="r")
+    lat = np.load(folder / f"{name}.npy")
     cpath = folder / f"{name}.codes.npy"
-    return lat, (np.load(cpath, mmap_mode="r") if cpath.is_file() else None)
+    return lat, (np.load(cpath) if cpath.is_file() else None)

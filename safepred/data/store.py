@@ -126,7 +126,9 @@ class EpisodeStore:
         return final
 
     def load(self, name: str | int, mmap: bool = True) -> Episode:
-        """Load one episode (memory-mapped by default), validating shapes and dtypes."""
+        """Load one episode, validating shapes and dtypes. With ``mmap`` (the default) the
+        frames are memory-mapped (one open file per episode while the episode is alive); the
+        small arrays are always read into memory, so they hold no file open."""
         if isinstance(name, int):
             name = f"ep_{name:06d}"
         folder = self.episodes_dir / name
@@ -136,7 +138,7 @@ class EpisodeStore:
         for key, dtype in ARRAYS.items():
             path = folder / f"{key}.npy"
             try:
-                arr = np.load(path, mmap_mode="r" if mmap else None)
+                arr = np.load(path, mmap_mode="r" if mmap and key == "images" else None)
             except FileNotFoundError as exc:
                 raise DataError(f"{path} is missing; delete {folder} and collect again") from exc
             except ValueError as exc:

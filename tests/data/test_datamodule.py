@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -99,3 +101,26 @@ def test_one_long_recording_is_split_in_gapped_blocks(tmp_path):
     pos = np.flatnonzero(owner >= 0)
     change = np.flatnonzero(s[1:] != s[:-1])
     assert (pos[change + 1] - pos[change] > window + max(horizons)).all()
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="counts /proc/self/fd")
+def test_datasets_hold_no_file_open_however_many_episodes_and_fits(tmp_path):
+    """A sweep runs fit after fit in one process: no dataset may keep a file open per
+    episode (they piled up to 'Too many open files' in a 27-fit sweep)."""
+    import os
+
+    _store(tmp_path, [30] * 60)
+    before = len(os.listdir("/proc/self/fd"))
+    modules = []
+    for _ in range(3):  # datasets of earlier "fits" still alive
+        dm = SequenceDataModule(str(tmp_path), window=4, horizons=[1, 3], batch_size=8)
+        dm.setup()
+        for split in SPLITS:
+            ds = dm.datasets[split]
+            for j in range(0, len(ds), 7):  # reads frames of every episode of the split
+                assert ds[j]["images"].shape == (4, 3, 8, 8)
+        modules.append(dm)
+    assert len(os.listdir("/proc/self/fd")) - before <= 2
+    ep = modules[0].datasets["test"]
+    e = int(ep.windows.episode[ep.indices[0]])
+    assert (ep[0]["images"] * 255).round().int().unique().tolist() == [e]  # the right frames
