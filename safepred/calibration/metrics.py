@@ -85,7 +85,8 @@ def ece_change(raw: np.ndarray, calibrated: np.ndarray, y: np.ndarray,
     same resampled episodes), so that "calibration made ECE worse" can be told from noise.
 
     Returns ``ece_raw``, ``ece_calibrated``, ``ece_change`` and ``*_se`` of each (equal-width
-    bins, as the test ECE).
+    bins, as the test ECE). An equal-width ECE is a function of per-bin sums, so every
+    resample is a weighted sum of per-episode bin sums: all resamples in one product.
     """
     raw, calibrated, y = (np.asarray(a, float) for a in (raw, calibrated, y))
     out = {"ece_raw": ece(raw, y, bins), "ece_calibrated": ece(calibrated, y, bins)}
@@ -93,9 +94,22 @@ def ece_change(raw: np.ndarray, calibrated: np.ndarray, y: np.ndarray,
     if len(y) == 0:
         return {**out, "ece_raw_se": np.nan, "ece_calibrated_se": np.nan,
                 "ece_change_se": np.nan}
-    draws = episode_resamples(len(y), groups, np.random.default_rng(seed), repeats)
-    r = np.array([ece(raw[i], y[i], bins) for i in draws])
-    c = np.array([ece(calibrated[i], y[i], bins) for i in draws])
+    units, inverse = np.unique(np.arange(len(y)) if groups is None else groups,
+                               return_inverse=True)
+    rng = np.random.default_rng(seed)
+    # how often each episode is drawn in each resample: (repeats, episodes)
+    weights = np.stack([np.bincount(rng.integers(0, len(units), len(units)),
+                                    minlength=len(units)) for _ in range(repeats)])
+
+    def resampled(p: np.ndarray) -> np.ndarray:
+        b = np.clip((p * bins).astype(int), 0, bins - 1)
+        cell = inverse * bins + b
+        sums = [np.bincount(cell, v, len(units) * bins).reshape(len(units), bins)
+                for v in (None, p - y)]
+        count, gap = (weights @ m for m in sums)
+        return np.abs(gap).sum(1) / np.maximum(count.sum(1), 1)
+
+    r, c = resampled(raw), resampled(calibrated)
     out.update(ece_raw_se=float(r.std()), ece_calibrated_se=float(c.std()),
                ece_change_se=float((c - r).std()))
     return out
