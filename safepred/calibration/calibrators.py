@@ -112,16 +112,23 @@ def _fit(name: str, p: np.ndarray, y: np.ndarray, enir_max: int, rng) -> Calibra
 CRITERIA = ("ece", "brier", "logloss")
 
 
-#: the order in which tied candidates are preferred: the simplest map first
-SIMPLICITY = ("none", "temperature", "logistic", "beta", "isotonic", "histogram", "bbq", "enir")
+#: the order in which candidates tied within noise are preferred: the low-variance parametric
+#: maps first, then the raw scores, then the many-parameter maps. The raw scores are not the
+#: free choice: they come from a class-weighted loss (each horizon balanced on train) and from
+#: training episodes, so they carry a systematic offset on evaluation episodes that a cal
+#: split of ~100 episodes cannot show beyond noise, while a two- or three-parameter map costs
+#: almost no variance. Measured (README, "Calibration"): on 500 fresh Donkey episodes every
+#: candidate beat the raw scores, by 0.006-0.020 ECE, at every horizon, including one where
+#: the raw scores had tied on cal.
+SIMPLICITY = ("logistic", "beta", "temperature", "none", "isotonic", "histogram", "bbq", "enir")
 
 
 def _choose(results: dict, outputs: dict, y: np.ndarray, groups, bins: int, rng) -> str:
     """Lowest equal-count ECE among the candidates whose Brier score is not worse than the
     raw scores' beyond noise (a monotone map barely changes resolution, so a higher Brier
     means worse calibration, whatever a binned ECE says); ties within noise broken by
-    Brier, Brier ties within noise by simplicity (so the raw scores stay unless a
-    calibrator is better beyond noise)."""
+    Brier, Brier ties within noise by ``SIMPLICITY`` (a parametric map before the raw
+    scores, the raw scores before a many-parameter map)."""
     draws = episode_resamples(len(y), groups, rng)
     scored = []
     for k, v in results.items():
@@ -167,7 +174,8 @@ def select_calibrator(p_cal: np.ndarray, y_cal: np.ndarray, names=CALIBRATORS,
     histogram calibrator fits, so it would win by construction); the candidates within
     one standard error (over resampled episodes) of the best tie, then those within one
     standard error of the paired Brier difference of the lowest Brier among them, and the
-    simplest of those wins (the raw scores first). ``brier`` and ``logloss`` choose by that
+    first of those in ``SIMPLICITY`` wins (logistic, beta, temperature, the raw scores, then
+    the binning maps). ``brier`` and ``logloss`` choose by that
     proper score alone.
     """
     if criterion not in CRITERIA:

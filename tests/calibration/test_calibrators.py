@@ -47,13 +47,14 @@ def test_grouped_selection_refuses_a_calibrator_that_only_fits_its_own_episodes(
     assert sel.chosen.name in {"none", "temperature"}  # not the bins fitted to its episodes
 
 
-def _episodes(seed, n_eps=60, per=100, sharpen=1.0):
-    """Episodes with their own chance of safety; raw scores = the chance, sharpened."""
+def _episodes(seed, n_eps=60, per=100, sharpen=1.0, offset=0.0):
+    """Episodes with their own chance of safety; raw scores = the chance, sharpened (and
+    shifted by ``offset`` in logit)."""
     rng = np.random.default_rng(seed)
     chance = np.repeat(rng.beta(2, 2, n_eps), per) + rng.normal(0, 0.05, n_eps * per)
     chance = np.clip(chance, 0.02, 0.98)
     z = np.log(chance / (1 - chance))
-    raw = 1 / (1 + np.exp(-sharpen * z))
+    raw = 1 / (1 + np.exp(-(sharpen * z + offset)))
     y = (rng.random(len(chance)) < chance).astype(float)
     return raw, y, np.repeat(np.arange(n_eps), per)
 
@@ -73,3 +74,19 @@ def test_calibrator_choice_is_never_worse_than_identity_on_fresh_data():
         cal = select_calibrator(raw, y, groups=ep, enir_max=1000).chosen
         assert ece(cal(fresh_raw), fresh_y, adaptive=True) <= \
             ece(fresh_raw, fresh_y, adaptive=True) + 0.005, cal.name
+
+
+def test_a_small_offset_the_cal_split_cannot_show_is_still_corrected():
+    """A class-weighted loss leaves the raw scores offset in logit; with 30 cal episodes the
+    offset is within noise of the raw scores' ECE, yet a two-parameter map costs almost no
+    variance: a parametric map is preferred to the raw scores on a tie, and fresh ECE falls."""
+    names, chosen, raw_ece = [], [], []
+    for seed in range(10):
+        raw, y, ep = _episodes(seed, n_eps=30, offset=0.15)
+        fresh_raw, fresh_y, _ = _episodes(100 + seed, n_eps=400, offset=0.15)
+        cal = select_calibrator(raw, y, groups=ep, enir_max=1000).chosen
+        names.append(cal.name)
+        chosen.append(ece(cal(fresh_raw), fresh_y))
+        raw_ece.append(ece(fresh_raw, fresh_y))
+    assert "none" not in names, names
+    assert np.mean(chosen) < 0.5 * np.mean(raw_ece)
