@@ -7,8 +7,11 @@ distillation is deterministic anyway), scores every window with the registered m
 bound's per-bin coverage (``empirical_coverage``: M resamples of N of the fresh windows
 in each val bin), the bound, and the windows and episodes behind each bin; and the raw and
 calibrated ECE and Brier score on the same fresh windows, the ECE change with its
-episode-bootstrap standard error. The episodes are as long as the config's evaluation
-episodes (those calibration and bounds were fitted on) unless ``--max_steps`` says otherwise.
+episode-bootstrap standard error. Besides the coverage of the pooled fresh windows, each
+bin's coverage of fresh test sets as large as the val split (``--test_sets`` draws of that
+many fresh episodes): the size the valid bound is built to cover. The episodes are as long
+as the config's evaluation episodes (those calibration and bounds were fitted on) unless
+``--max_steps`` says otherwise.
 
     python benchmarks/coverage.py --config conf/donkey.yaml \\
         --model models:/safepred-donkey@champion --episodes 300 --seed 1
@@ -29,6 +32,39 @@ from safepred.collect import collect, config_from_args, share_controller
 from safepred.data.windows import future_labels
 
 
+def val_episodes(cfg, config: str) -> int:
+    """How many episodes the config's val split gets (of its evaluation episodes when it
+    has them, else of all episodes)."""
+    import inspect
+
+    import yaml
+
+    from safepred.data.datamodule import SequenceDataModule
+
+    default = inspect.signature(SequenceDataModule).parameters["splits"].default
+    splits = (yaml.safe_load(Path(config).read_text()).get("data") or {}).get("splits",
+                                                                              default)
+    if cfg.eval_episodes:
+        return round(cfg.eval_episodes * splits[2] / sum(splits[1:]))
+    return round(cfg.episodes * splits[2] / sum(splits))
+
+
+def val_sized_coverage(bounds, g: np.ndarray, phi: np.ndarray, eps: np.ndarray, size: int,
+                       draws: int, seed: int) -> np.ndarray:
+    """Per bin, the mean coverage over ``draws`` fresh test sets of ``size`` episodes
+    (drawn without replacement from the fresh episodes; nan where too few)."""
+    out = np.full(len(bounds.bounds), np.nan)
+    units = np.unique(eps)
+    if draws <= 0 or size < 1 or size >= len(units):
+        return out
+    rng = np.random.default_rng(seed)
+    per = np.array([empirical_coverage(bounds, g[m], phi[m], seed=seed + r)["per_bin"]
+                    for r in range(draws)
+                    for m in [np.isin(eps, rng.choice(units, size, replace=False))]])
+    with np.errstate(all="ignore"):
+        return np.nanmean(per, 0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -38,6 +74,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--max_steps", type=int, default=None,
                     help="episode length (default: the config's evaluation episodes')")
+    ap.add_argument("--test_sets", type=int, default=40,
+                    help="draws of val-sized fresh test sets for the per-bin coverage (0: none)")
     ap.add_argument("--root", default=None, help="where the audit episodes go")
     ap.add_argument("--figure", default="coverage_audit.png", help="per-bin coverage figure")
     args = ap.parse_args()
@@ -109,19 +147,23 @@ def main() -> None:
               f"{brier_score(raw, phi):.4f} -> calibrated {brier_score(g, phi):.4f}")
         bounds = monitor.bounds[j]
         cov = empirical_coverage(bounds, g, phi, seed=100 + j)
+        sets = val_sized_coverage(bounds, g, phi, eps, val_episodes(base, args.config),
+                                  args.test_sets, seed=200 + j)
         bins = bounds.bin_of(g)
         print(f"\nk={k} valid: {len(g)} windows, unsafe {1 - phi.mean():.3f}; coverage "
               f"{cov['coverage']:.3f}; mean bound {bounds.mean_bound:.3f}, widest "
               f"{bounds.bounds.max():.3f}; bins below {1 - bounds.alpha:.2f}: "
               f"{int(np.sum(cov['per_bin'] < 1 - bounds.alpha))}")
-        print("  bin  p_safe range    bound  windows  episodes  mean g  observed  coverage")
+        print("  bin  p_safe range    bound  windows  episodes  mean g  observed  coverage"
+              "  val-sized sets")
         for b in range(len(bounds.bounds)):
             sel = bins == b
             if not sel.any():
                 continue
             print(f"  {b:3d}  [{bounds.edges[b]:.3f}, {bounds.edges[b + 1]:.3f})  "
                   f"{bounds.bounds[b]:.3f}  {int(sel.sum()):7d}  {len(np.unique(eps[sel])):8d}  "
-                  f"{g[sel].mean():.3f}   {phi[sel].mean():.3f}     {cov['per_bin'][b]:.2f}")
+                  f"{g[sel].mean():.3f}   {phi[sel].mean():.3f}     {cov['per_bin'][b]:.2f}"
+                  f"      {sets[b]:.3f}")
 
 
 if __name__ == "__main__":

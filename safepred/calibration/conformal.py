@@ -13,8 +13,9 @@ posterior given the val bin (Jeffreys Beta), then a fresh bin of the val bin's s
 that chance, then the N-sample resample of it: the deltas are those of a fresh test bin,
 so the bound covers fresh data of at least the val bin's size. When the samples come in
 correlated groups (windows of the same episode), the bin's size is replaced by the number
-of independent samples it is worth (its effective size, from the spread between episodes),
-since the episodes, not the windows, are the independent draws.
+of independent samples it is worth (its effective size, from the within-episode
+correlation: pooled over bins, and raised towards a bin's own where that is higher,
+``bin_correlation``), since the episodes, not the windows, are the independent draws.
 """
 
 from __future__ import annotations
@@ -160,8 +161,10 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
     bounds = np.empty(len(members))
     rho = None
     if method == "valid" and groups is not None:
-        rho = pooled_correlation(phi, np.asarray(groups), members, m, rng)[1]
+        pooled = pooled_correlation(phi, np.asarray(groups), members, m, rng)[1]
     for j, idx in enumerate(members):
+        if method == "valid" and groups is not None:
+            rho = bin_correlation(phi, np.asarray(groups), idx, pooled, rng)
         gj, pj = g[idx], phi[idx]
         draws = rng.integers(0, len(idx), (m, n))
         g_mean = gj[draws].mean(1)
@@ -217,6 +220,29 @@ def pooled_correlation(phi: np.ndarray, groups: np.ndarray, members: list[np.nda
         rho = np.where(pairs > 0, (dev.sum(1) - iid) / pairs, np.where(iid > 0, 0.0, 1.0))
     rho = np.clip(rho, 0.0, 1.0)
     return float(rho[0]), rho[1:]
+
+
+#: how many episodes of evidence the pooled correlation counts as, when a bin's own
+#: correlation is shrunk towards it
+PRIOR_EPISODES = 20
+
+
+def bin_correlation(phi: np.ndarray, groups: np.ndarray, idx: np.ndarray,
+                    pooled: np.ndarray, rng) -> np.ndarray:
+    """Draws of one bin's within-episode correlation: its own estimate shrunk towards the
+    pooled one (weights: the bin's episodes against ``PRIOR_EPISODES``), never below the
+    pooled one. Correlation differs between bins (windows of drives heading for a failure
+    are far more alike than those of safe cruising: 0.9 against 0.3 on Donkey), and a bin
+    given the pooled value where its own is higher gets too narrow a bound; a bin of few
+    episodes, or without an event, has no estimate of its own worth the name and keeps the
+    pooled draws, as do those whose own estimate is lower."""
+    pj = phi[idx]
+    episodes = len(np.unique(groups[idx]))
+    if episodes < 2 or pj.min() == pj.max():
+        return pooled
+    own = pooled_correlation(phi, groups, [idx], len(pooled), rng)[1]
+    shrunk = (episodes * own + PRIOR_EPISODES * pooled) / (episodes + PRIOR_EPISODES)
+    return np.maximum(pooled, shrunk)
 
 
 def effective_sizes(groups: np.ndarray, idx: np.ndarray, rho: np.ndarray) -> np.ndarray:

@@ -171,3 +171,36 @@ def test_an_event_free_bin_borrows_the_correlation_and_shrinks_with_episodes():
     iid_rho, _ = pooled_correlation(phi, np.arange(len(phi)) // 1, adaptive_bins(g, 5)[1], 5,
                                     rng)
     assert iid_rho == 0.0  # one window per episode: nothing to correlate
+
+
+def test_a_bin_whose_episodes_are_more_alike_gets_its_own_higher_correlation():
+    """Drives heading for a failure have windows far more alike than cruising ones: the
+    correlation pooled over bins understates theirs, so their bin borrows its own
+    (shrunk towards the pooled one); an event-free bin and a less correlated bin keep the
+    pooled correlation."""
+    from safepred.calibration.conformal import (
+        PRIOR_EPISODES,
+        bin_correlation,
+        pooled_correlation,
+    )
+
+    rng = np.random.default_rng(0)
+    eps, length = 200, 40
+    groups = np.repeat(np.arange(eps), length)
+    trouble = np.repeat(np.arange(eps) % 4 == 0, length)
+    chance = np.where(trouble, np.repeat(rng.choice([0.02, 0.7], eps), length), 0.8)
+    phi = (rng.random(len(chance)) < chance).astype(float)
+    phi[np.repeat(np.arange(eps) % 4 == 1, length)] = 1.0  # a bin of only safe windows
+    members = [np.flatnonzero(trouble), np.flatnonzero(np.repeat(np.arange(eps) % 4 == 1,
+                                                                 length)),
+               np.flatnonzero(np.repeat(np.arange(eps) % 4 >= 2, length))]
+    pooled_hat, pooled = pooled_correlation(phi, groups, members, 200, rng)
+    own_hat = pooled_correlation(phi, groups, [members[0]], 200, rng)[0]
+    assert own_hat > pooled_hat + 0.1  # the troubled drives are more alike than the pool
+    rho = bin_correlation(phi, groups, members[0], pooled, rng)
+    assert np.all(rho >= pooled)
+    n = eps // 4
+    expected = (n * own_hat + PRIOR_EPISODES * pooled_hat) / (n + PRIOR_EPISODES)
+    assert np.median(rho) == pytest.approx(expected, abs=0.05)
+    assert bin_correlation(phi, groups, members[1], pooled, rng) is pooled  # no event
+    assert np.array_equal(bin_correlation(phi, groups, members[2], pooled, rng), pooled)
