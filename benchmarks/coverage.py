@@ -51,16 +51,21 @@ def val_episodes(cfg, config: str) -> int:
 
 def val_sized_coverage(bounds, g: np.ndarray, phi: np.ndarray, eps: np.ndarray, size: int,
                        draws: int, seed: int) -> np.ndarray:
-    """Per bin, the mean coverage over ``draws`` fresh test sets of ``size`` episodes
-    (drawn without replacement from the fresh episodes; nan where too few)."""
+    """Per bin, the mean coverage over ``draws`` fresh test sets of ``size`` episodes, each
+    drawn with replacement from the fresh episodes (an episode bootstrap: sets drawn
+    without replacement from a pool not much larger than them would vary less than
+    independent test sets do); nan where a bin gets no window."""
     out = np.full(len(bounds.bounds), np.nan)
-    units = np.unique(eps)
-    if draws <= 0 or size < 1 or size >= len(units):
+    units, inverse = np.unique(eps, return_inverse=True)
+    if draws <= 0 or size < 1:
         return out
+    members = [np.flatnonzero(inverse == u) for u in range(len(units))]
     rng = np.random.default_rng(seed)
-    per = np.array([empirical_coverage(bounds, g[m], phi[m], seed=seed + r)["per_bin"]
-                    for r in range(draws)
-                    for m in [np.isin(eps, rng.choice(units, size, replace=False))]])
+    per = []
+    for r in range(draws):
+        m = np.concatenate([members[u] for u in rng.integers(0, len(units), size)])
+        per.append(empirical_coverage(bounds, g[m], phi[m], seed=seed + r)["per_bin"])
+    per = np.array(per)
     with np.errstate(all="ignore"):
         return np.nanmean(per, 0)
 
