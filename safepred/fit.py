@@ -42,7 +42,7 @@ from safepred.data.datamodule import SequenceDataModule
 from safepred.data.store import EpisodeStore
 from safepred.errors import ConfigError, run_main
 from safepred.keys import digest
-from safepred.staging import EarlyStoppingConfig, train_stages
+from safepred.staging import EarlyStoppingConfig, check_stage_epochs, train_stages
 from safepred.tasks.base import SafetyTask
 from safepred.uda import UDAConfig
 
@@ -128,6 +128,7 @@ class SafepredCLI(LightningCLI):
                               f"{horizons}; e.g. [30, 60, 90]")
         if data["window"] < 1:
             raise ConfigError(f"data.window must be >= 1, got {data['window']}")
+        check_stage_epochs(cfg.get("stage_max_epochs"))
         given = data["root"]
         if self.sections["collect"] is not None:
             store = collect(self.sections["collect"])

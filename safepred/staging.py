@@ -95,6 +95,20 @@ def fit_stage(task: SafetyTask, make_trainer: TrainerFactory, loaders, ckpt: Pat
                 torch.save(task.stage_module(task.stage).state_dict(), part)
 
 
+def check_stage_epochs(epochs: dict[str, int] | None) -> None:
+    """Reject ``stage_max_epochs`` names no predictor has (a typo). A system config's
+    settings serve every variant, so a stage another predictor has is fine (the CNN has no
+    encoder).
+
+    Raises:
+        ConfigError: naming the unknown stages and the known ones.
+    """
+    unknown = set(epochs or {}) - set(STAGE_NAMES)
+    if unknown:
+        raise ConfigError(f"stage_max_epochs names {sorted(unknown)}, which no predictor "
+                          f"has; stages are {list(STAGE_NAMES)}")
+
+
 def train_stages(task: SafetyTask, dm: SequenceDataModule, make_trainer: TrainerFactory,
                  stage_dir: Path, key: dict[str, Any], epochs: dict[str, int] | None = None,
                  early: EarlyStoppingConfig | None = None) -> Path | None:
@@ -102,12 +116,7 @@ def train_stages(task: SafetyTask, dm: SequenceDataModule, make_trainer: Trainer
     the predictor has no encoder). ``key`` holds what decides every stage (data, trainer
     limits, seed); ``epochs`` per-stage ``max_epochs``."""
     early, epochs = early or EarlyStoppingConfig(), epochs or {}
-    # a system config's settings serve every variant: a stage another predictor has is
-    # fine (the CNN has no encoder), a name no predictor has is a typo
-    unknown = set(epochs) - set(STAGE_NAMES)
-    if unknown:
-        raise ConfigError(f"stage_max_epochs names {sorted(unknown)}, which no predictor "
-                          f"has; stages are {list(STAGE_NAMES)}")
+    check_stage_epochs(epochs)
     latent_dir, keys = None, {}
     for stage in task.stages:
         keys[stage.name] = k = digest({

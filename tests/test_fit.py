@@ -264,13 +264,14 @@ def test_one_long_donkeycar_tub_trains_end_to_end(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("bad", ["--conformal.alpha=1.5", "--conformal.m=0",
                                  "--conformal.methods=[bogus]", "--conformal.methods=[]",
-                                 "--calibration.names=[bogus]"])
+                                 "--calibration.names=[bogus]",
+                                 "--stage_max_epochs={encodr: 2}"])
 def test_bad_conformal_or_calibration_settings_fail_before_any_work(tiny_conf, bad, capsys):
     from safepred.fit import main
 
     assert main(["--config", str(tiny_conf), bad]) == 2
     err = capsys.readouterr().err
-    assert "conformal" in err or "calibration" in err
+    assert "conformal" in err or "calibration" in err or "encodr" in err
     root = Path(yaml.safe_load(tiny_conf.read_text())["collect"]["root"])
     assert not root.exists()  # refused before collecting anything
 
