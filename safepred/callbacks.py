@@ -103,7 +103,7 @@ def gathered(outputs: list[dict[str, torch.Tensor]]) -> tuple[np.ndarray, ...]:
                  for key in ("probs", "labels", "known"))
 
 
-def test_episodes(trainer: L.Trainer, n: int) -> np.ndarray | None:
+def episodes_of_test(trainer: L.Trainer, n: int) -> np.ndarray | None:
     """The episode (unit) of each of the ``n`` test samples, None when not known."""
     loaders = trainer.test_dataloaders
     if isinstance(loaders, (list, tuple)):
@@ -134,7 +134,7 @@ class CalibrationCallback(L.Callback):
             return
         p, y, known = gathered(self._test)
         self._test = []
-        groups = test_episodes(trainer, len(p))
+        groups = episodes_of_test(trainer, len(p))
         g = self.calibration(p)
         results = {}
         for j, k in enumerate(pl_module.horizons):
@@ -242,7 +242,7 @@ class ConformalCallback(L.Callback):
         ``resplit_coverage``); the calibrators stay those chosen on cal."""
         c = self.conformal.config
         pv, yv, kv, gv = self._val
-        gt = test_episodes(trainer, len(p_test))
+        gt = episodes_of_test(trainer, len(p_test))
         if c.resplits <= 0 or gv is None or gt is None:
             return {}
         g = self._calibrated(np.concatenate([pv, p_test]))
