@@ -2,8 +2,8 @@
 limit (one encoder pass for the new frame plus the head over the window) and against
 re-predicting the whole window each frame.
 
-Side by side in one run, one torch thread, the default Donkey predictor's shapes (64x64
-frames, VAE with 32 latents, LSTM head, three horizons) with calibrators (lookup tables),
+Side by side in one run, one torch thread, Donkey's shapes (64x64 frames, VAE with
+32 latents, an LSTM head, three horizons) with calibrators (lookup tables),
 conformal bounds and the shift score as the fit registers them; untrained weights (speed
 only); windows m = 4 and m = 32.
 

@@ -34,11 +34,12 @@ data:
   # cal / val / test: 125 / 250 / 125
   splits: [0.4, 0.15, 0.3, 0.15]
   stop_fraction: 0.2
-# The best of the variants compared on this data (README, "Choosing the default predictor"):
-# an LSTM over the VAE latents of the window.
+# The variant the sweep chose on the cal split (README, "Choosing the default predictor":
+# `python -m safepred.sweep --config conf/donkey.yaml --variants all`): a Transformer over
+# the VAE latents of the window.
 model:
   class_path: safepred.tasks.MonolithicSequenceTask
-  init_args: {kind: lstm}
+  init_args: {kind: transformer}
 trainer:
   max_epochs: 15
   accelerator: cpu

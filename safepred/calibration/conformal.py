@@ -173,6 +173,8 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
         elif method == "valid":
             size = np.full(m, float(len(idx))) if rho is None else \
                 effective_sizes(groups, idx, rho)
+            if groups is not None:
+                size = np.minimum(size, event_cap(pj, np.asarray(groups)[idx]))
             k = pj.mean() * size
             chance = rng.beta(k + 0.5, size - k + 0.5)
             whole = np.maximum(1, np.round(size)).astype(np.int64)
@@ -243,6 +245,22 @@ def bin_correlation(phi: np.ndarray, groups: np.ndarray, idx: np.ndarray,
     own = pooled_correlation(phi, groups, [idx], len(pooled), rng)[1]
     shrunk = (episodes * own + PRIOR_EPISODES * pooled) / (episodes + PRIOR_EPISODES)
     return np.maximum(pooled, shrunk)
+
+
+def event_cap(phi: np.ndarray, groups: np.ndarray) -> float:
+    """The most independent samples a bin can be worth given where its rarer outcome lies:
+    its expected count of rare outcomes (size x rare share) may not exceed the number of
+    episodes that show one. A bin whose few safe windows (or few unsafe ones) all come from
+    two or three drives has two or three independent events, whatever the correlation the
+    other bins show; without the cap such a bin near P(safe) 0 or 1 got a bound of 0.007.
+    No cap (inf) for a bin without a rare outcome (event-free bins borrow the pooled
+    correlation)."""
+    share = float(np.mean(phi))
+    rare = min(share, 1.0 - share)
+    if rare <= 0:
+        return float("inf")
+    minority = (phi > 0.5) if share < 0.5 else (phi < 0.5)
+    return len(np.unique(groups[minority])) / rare
 
 
 def effective_sizes(groups: np.ndarray, idx: np.ndarray, rho: np.ndarray) -> np.ndarray:

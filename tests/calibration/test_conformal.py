@@ -204,3 +204,34 @@ def test_a_bin_whose_episodes_are_more_alike_gets_its_own_higher_correlation():
     assert np.median(rho) == pytest.approx(expected, abs=0.05)
     assert bin_correlation(phi, groups, members[1], pooled, rng) is pooled  # no event
     assert np.array_equal(bin_correlation(phi, groups, members[2], pooled, rng), pooled)
+
+
+def test_rare_outcomes_from_a_few_episodes_are_a_few_independent_events():
+    """A bin near P(safe) 0 whose few safe windows all come from two drives holds two
+    independent events: its bound must be far wider than when as many safe windows are
+    spread over forty drives (the correlation pooled from other bins cannot tell)."""
+    from safepred.calibration.conformal import event_cap
+
+    rng = np.random.default_rng(0)
+    eps, length = 200, 30
+    groups = np.repeat(np.arange(eps), length)
+    g = np.full(eps * length, 0.01)
+    spread = np.zeros(eps * length)
+    spread[rng.choice(np.arange(0, eps * length, length) + 3, 40, replace=False)] = 1.0
+    clustered = np.zeros(eps * length)
+    clustered[np.flatnonzero(groups == 7)[:20]] = 1.0
+    clustered[np.flatnonzero(groups == 11)[:20]] = 1.0
+    assert event_cap(clustered, groups) == pytest.approx(2 / (40 / (eps * length)))
+    assert event_cap(np.zeros(10), np.arange(10)) == np.inf
+    wide = concali(g, clustered, 0.05, 1, 200, 1000, "valid", 0, groups).bounds[0]
+    narrow = concali(g, spread, 0.05, 1, 200, 1000, "valid", 0, groups).bounds[0]
+    assert wide > 2 * narrow
+    # the cap covers what it should: fresh draws of the clustered world (2 of 200 drives
+    # mostly safe in this bin) land within the bound far more often than not
+    covered = []
+    for _ in range(40):
+        fresh = np.zeros(eps * length)
+        for e in rng.choice(eps, rng.binomial(eps, 0.01), replace=False):
+            fresh[np.flatnonzero(groups == e)[:20]] = 1.0
+        covered.append(abs(g.mean() - fresh.mean()) <= wide)
+    assert np.mean(covered) >= 0.9
