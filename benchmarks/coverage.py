@@ -27,7 +27,7 @@ import numpy as np
 
 import safepred
 from safepred.calibration.conformal import empirical_coverage
-from safepred.calibration.metrics import brier_score, ece_change
+from safepred.calibration.metrics import brier_score, ece_change, episode_resamples
 from safepred.collect import collect, config_from_args, share_controller
 from safepred.data.windows import future_labels
 
@@ -55,17 +55,11 @@ def val_sized_coverage(bounds, g: np.ndarray, phi: np.ndarray, eps: np.ndarray, 
     drawn with replacement from the fresh episodes (an episode bootstrap: sets drawn
     without replacement from a pool not much larger than them would vary less than
     independent test sets do); nan where a bin gets no window."""
-    out = np.full(len(bounds.bounds), np.nan)
-    units, inverse = np.unique(eps, return_inverse=True)
     if draws <= 0 or size < 1:
-        return out
-    members = [np.flatnonzero(inverse == u) for u in range(len(units))]
-    rng = np.random.default_rng(seed)
-    per = []
-    for r in range(draws):
-        m = np.concatenate([members[u] for u in rng.integers(0, len(units), size)])
-        per.append(empirical_coverage(bounds, g[m], phi[m], seed=seed + r)["per_bin"])
-    per = np.array(per)
+        return np.full(len(bounds.bounds), np.nan)
+    sets = episode_resamples(len(eps), eps, np.random.default_rng(seed), draws, size)
+    per = np.array([empirical_coverage(bounds, g[m], phi[m], seed=seed + r)["per_bin"]
+                    for r, m in enumerate(sets)])
     with np.errstate(all="ignore"):
         return np.nanmean(per, 0)
 
@@ -111,6 +105,7 @@ def main() -> None:
             raws[j].append(out["raw"][known[:, j], j])
             truth[j].append(y[known[:, j], j])
             groups[j].append(np.full(int(known[:, j].sum()), e))
+    val_size = val_episodes(base, args.config)
     print(f"{len(store)} fresh episodes of up to {steps} steps (seed {args.seed}), "
           f"model {args.model}")
     from matplotlib.figure import Figure
@@ -152,8 +147,8 @@ def main() -> None:
               f"{brier_score(raw, phi):.4f} -> calibrated {brier_score(g, phi):.4f}")
         bounds = monitor.bounds[j]
         cov = empirical_coverage(bounds, g, phi, seed=100 + j)
-        sets = val_sized_coverage(bounds, g, phi, eps, val_episodes(base, args.config),
-                                  args.test_sets, seed=200 + j)
+        sets = val_sized_coverage(bounds, g, phi, eps, val_size, args.test_sets,
+                                  seed=200 + j)
         bins = bounds.bin_of(g)
         print(f"\nk={k} valid: {len(g)} windows, unsafe {1 - phi.mean():.3f}; coverage "
               f"{cov['coverage']:.3f}; mean bound {bounds.mean_bound:.3f}, widest "

@@ -103,23 +103,11 @@ def gathered(outputs: list[dict[str, torch.Tensor]]) -> tuple[np.ndarray, ...]:
                  for key in ("probs", "labels", "known"))
 
 
-def episodes_of_test(trainer: L.Trainer, n: int) -> np.ndarray | None:
-    """The episode (unit) of each of the ``n`` test samples, None when not known."""
-    loaders = trainer.test_dataloaders
-    if isinstance(loaders, (list, tuple)):
-        loaders = loaders[0] if len(loaders) == 1 else None
-    groups = episodes_of(loaders) if loaders is not None else None
-    return groups if groups is not None and len(groups) == n else None
+class CollectsTestOutputs(L.Callback):
+    """Keeps the test steps' outputs of one test epoch for a callback that reports on them
+    at its end (``take``): the one place that collects them."""
 
-
-class CalibrationCallback(L.Callback):
-    """Fit ``calibration`` (a calibrator per horizon) on the cal split before testing; after
-    the test epoch, report how calibration changed test ECE, with episode-bootstrap
-    standard errors (``test/ece_change_k*``, ``test/ece_change_se_k*``, ...): a change
-    within about two of them is noise of the test split, not the calibrator's doing."""
-
-    def __init__(self, calibration: Calibration, cal_loader) -> None:
-        self.calibration, self.cal_loader = calibration, cal_loader
+    def __init__(self) -> None:
         self._test: list[dict[str, torch.Tensor]] = []
 
     def on_test_epoch_start(self, trainer, pl_module) -> None:
@@ -129,11 +117,39 @@ class CalibrationCallback(L.Callback):
                           dataloader_idx: int = 0) -> None:
         self._test.append(outputs)
 
+    def take(self) -> tuple[np.ndarray, ...] | None:
+        """The epoch's raw P(safe), labels and known masks (``gathered``), then forgotten;
+        None when no test step ran."""
+        if not self._test:
+            return None
+        out, self._test = gathered(self._test), []
+        return out
+
+
+def episodes_of_test(trainer: L.Trainer, n: int) -> np.ndarray | None:
+    """The episode (unit) of each of the ``n`` test samples, None when not known."""
+    loaders = trainer.test_dataloaders
+    if isinstance(loaders, (list, tuple)):
+        loaders = loaders[0] if len(loaders) == 1 else None
+    groups = episodes_of(loaders) if loaders is not None else None
+    return groups if groups is not None and len(groups) == n else None
+
+
+class CalibrationCallback(CollectsTestOutputs):
+    """Fit ``calibration`` (a calibrator per horizon) on the cal split before testing; after
+    the test epoch, report how calibration changed test ECE, with episode-bootstrap
+    standard errors (``test/ece_change_k*``, ``test/ece_change_se_k*``, ...): a change
+    within about two of them is noise of the test split, not the calibrator's doing."""
+
+    def __init__(self, calibration: Calibration, cal_loader) -> None:
+        super().__init__()
+        self.calibration, self.cal_loader = calibration, cal_loader
+
     def on_test_epoch_end(self, trainer, pl_module) -> None:
-        if not self._test or not self.calibration.fitted:
+        taken = self.take()
+        if taken is None or not self.calibration.fitted:
             return
-        p, y, known = gathered(self._test)
-        self._test = []
+        p, y, known = taken
         groups = episodes_of_test(trainer, len(p))
         g = self.calibration(p)
         results = {}
@@ -171,22 +187,23 @@ class CalibrationCallback(L.Callback):
         log_metrics(trainer, metrics)
 
 
-class ConformalCallback(L.Callback):
+class ConformalCallback(CollectsTestOutputs):
     """Fit ``conformal`` on val (of calibrated scores when ``calibration`` is given; it must
     be fitted first, by ``CalibrationCallback``), report coverage on test."""
 
     def __init__(self, conformal: Conformal, val_loader,
                  calibration: Calibration | None = None, bins_loader=None) -> None:
+        super().__init__()
         self.conformal, self.val_loader, self.calibration = conformal, val_loader, calibration
         #: where the valid method's bin count is chosen when ``q`` is null (cal, not val)
         self.bins_loader = bins_loader
         self._val: tuple | None = None
-        self._test: list[dict[str, torch.Tensor]] = []
 
     def _calibrated(self, p: np.ndarray) -> np.ndarray:
         return self.calibration(p) if self.calibration is not None else p
 
     def on_test_epoch_start(self, trainer, pl_module) -> None:
+        super().on_test_epoch_start(trainer, pl_module)
         # after every callback's on_test_start: either order of the two callbacks works
         if self.calibration is not None and not self.calibration.fitted:
             raise ConfigError("ConformalCallback needs the calibration fitted first (the "
@@ -201,17 +218,13 @@ class ConformalCallback(L.Callback):
         p, y, known = predict_loader(pl_module, self.val_loader)
         groups = episodes_of(self.val_loader)
         self.conformal.fit(self._calibrated(p), y, groups, known)
-        self._val, self._test = (p, y, known, groups), []
-
-    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx,
-                          dataloader_idx: int = 0) -> None:
-        self._test.append(outputs)
+        self._val = (p, y, known, groups)
 
     def on_test_epoch_end(self, trainer, pl_module) -> None:
-        if not self._test:
+        taken = self.take()
+        if taken is None:
             return
-        p, y, known = gathered(self._test)
-        self._test = []
+        p, y, known = taken
         c, bounds = self.conformal.config, self.conformal.bounds
         g_all = self._calibrated(p)
         results: dict[str, float] = {}
@@ -266,15 +279,15 @@ class ConformalCallback(L.Callback):
         return out
 
 
-class AlarmCallback(L.Callback):
+class AlarmCallback(CollectsTestOutputs):
     """Choose the alarm thresholds on cal (calibrated P(safe), or the lower ends of the
     fitted bounds) and report test F1 / FPR with an alarm as the "unsafe" call."""
 
     def __init__(self, alarm: Alarm, cal_loader, calibration: Calibration | None = None,
                  conformal: Conformal | None = None) -> None:
+        super().__init__()
         self.alarm, self.cal_loader = alarm, cal_loader
         self.calibration, self.conformal = calibration, conformal
-        self._test: list[dict[str, torch.Tensor]] = []
 
     def _scores(self, p: np.ndarray) -> np.ndarray:
         g = self.calibration(p) if self.calibration is not None else p
@@ -286,21 +299,14 @@ class AlarmCallback(L.Callback):
                           for j, b in enumerate(self.conformal.deployed)], 1)
         return g
 
-    def on_test_epoch_start(self, trainer, pl_module) -> None:
-        self._test = []
-
-    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx,
-                          dataloader_idx: int = 0) -> None:
-        self._test.append(outputs)
-
     def on_test_epoch_end(self, trainer, pl_module) -> None:
         # at the epoch's end the calibration and the bounds are fitted, whatever the order
         p, y, known = predict_loader(pl_module, self.cal_loader)
         self.alarm.fit(self._scores(p), y, episodes_of(self.cal_loader), known)
-        if not self._test:
+        taken = self.take()
+        if taken is None:
             return
-        pt, yt, kt = gathered(self._test)
-        self._test = []
+        pt, yt, kt = taken
         alarms = self.alarm(self._scores(pt))
         results = {}
         for j, k in enumerate(pl_module.horizons):

@@ -159,22 +159,21 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
     edges, members = adaptive_bins(g, q)
     rank = _quantile_rank(m, alpha)
     bounds = np.empty(len(members))
-    rho = None
-    if method == "valid" and groups is not None:
-        pooled = pooled_correlation(phi, np.asarray(groups), members, m, rng)[1]
+    groups = None if groups is None else np.asarray(groups)
+    correlated = method == "valid" and groups is not None
+    if correlated:
+        pooled = pooled_correlation(phi, groups, members, m, rng)[1]
     for j, idx in enumerate(members):
-        if method == "valid" and groups is not None:
-            rho = bin_correlation(phi, np.asarray(groups), idx, pooled, rng)
+        if correlated:
+            rho = bin_correlation(phi, groups, idx, pooled, rng)
         gj, pj = g[idx], phi[idx]
         draws = rng.integers(0, len(idx), (m, n))
         g_mean = gj[draws].mean(1)
         if method == "paper":
             p_mean = pj[draws].mean(1)
         elif method == "valid":
-            size = np.full(m, float(len(idx))) if rho is None else \
-                effective_sizes(groups, idx, rho)
-            if groups is not None:
-                size = np.minimum(size, event_cap(pj, np.asarray(groups)[idx]))
+            size = np.minimum(effective_sizes(groups, idx, rho), event_cap(pj, groups[idx])) \
+                if correlated else np.full(m, float(len(idx)))
             k = pj.mean() * size
             chance = rng.beta(k + 0.5, size - k + 0.5)
             whole = np.maximum(1, np.round(size)).astype(np.int64)
@@ -185,7 +184,7 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
         delta = np.sort(np.abs(g_mean - p_mean))
         bounds[j] = delta[rank - 1] if rank <= m else 1.0
     counts = np.array([len(i) for i in members])
-    n_groups = np.array([len(np.unique(np.asarray(groups)[i])) for i in members]) \
+    n_groups = np.array([len(np.unique(groups[i])) for i in members]) \
         if groups is not None else np.zeros(0)
     return ConformalBounds(edges, bounds, alpha, method, m, n, counts, n_groups)
 

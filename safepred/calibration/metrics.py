@@ -64,16 +64,18 @@ def ece(p_safe: np.ndarray, y_true: np.ndarray, bins: int = 10, adaptive: bool =
     return float(total / len(p)) if len(p) else float("nan")
 
 
-def episode_resamples(n: int, groups: np.ndarray | None, rng, repeats: int = 50
-                      ) -> list[np.ndarray]:
+def episode_resamples(n: int, groups: np.ndarray | None, rng, repeats: int = 50,
+                      size: int | None = None) -> list[np.ndarray]:
     """Index sets of ``repeats`` bootstrap resamples of whole episodes (of single samples
-    when ``groups`` is None): episodes, not windows, are the independent draws."""
+    when ``groups`` is None), each of ``size`` episodes (default: as many as there are):
+    episodes, not windows, are the independent draws."""
     if groups is None:
         groups = np.arange(n)
     units, inverse = np.unique(groups, return_inverse=True)
     order = np.argsort(inverse, kind="stable")
     members = np.split(order, np.cumsum(np.bincount(inverse, minlength=len(units)))[:-1])
-    return [np.concatenate([members[u] for u in rng.integers(0, len(units), len(units))])
+    size = len(units) if size is None else size
+    return [np.concatenate([members[u] for u in rng.integers(0, len(units), size)])
             for _ in range(repeats)]
 
 
