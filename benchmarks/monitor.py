@@ -3,9 +3,11 @@ limit (one encoder pass for the new frame plus the head over the window) and aga
 re-predicting the whole window each frame.
 
 Side by side in one run, one torch thread, Donkey's shapes (64x64 frames, VAE with
-32 latents, an LSTM head, three horizons) with calibrators (lookup tables),
-conformal bounds and the shift score as the fit registers them; untrained weights (speed
-only); windows m = 4 and m = 32.
+32 latents, the default config's Transformer head, three horizons) with calibrators
+(lookup tables), conformal bounds and the shift score as the fit registers them;
+untrained weights (speed only); windows m = 4 and m = 32. The last column is the most any
+per-frame monitor can save: the window's frames encoded in one batch (plus the head)
+against one frame (plus the head).
 
     python benchmarks/monitor.py
 """
@@ -28,7 +30,8 @@ def bench(m: int, n: int = 400) -> dict[str, float]:
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     size = 64
-    pred = MonolithicSequence(3, VAE(size, 32), action_dim=2, kind="lstm", hidden=64).eval()
+    pred = MonolithicSequence(3, VAE(size, 32), action_dim=2, kind="transformer",
+                              hidden=64).eval()
     p = rng.uniform(0, 1, 3000)
     y = (rng.random(3000) < p).astype(float)
     cals = [select_calibrator(p, y, ("logistic", "isotonic"), seed=0).chosen.as_table()
@@ -39,9 +42,10 @@ def bench(m: int, n: int = 400) -> dict[str, float]:
     frames = rng.integers(0, 256, (n + m, size, size, 3), dtype=np.uint8)
     actions = rng.normal(size=(n + m, 2)).astype(np.float32)
     x = torch.from_numpy(frames[:1]).float().div_(255).permute(0, 3, 1, 2)
+    xm = torch.from_numpy(frames[:m]).float().div_(255).permute(0, 3, 1, 2)
     z, a = torch.randn(1, m, 32), torch.randn(1, m, 2)
     win, wa = frames[None, :m], actions[None, :m]
-    step, enc, head, window = (np.empty(n) for _ in range(4))
+    step, enc, enc_m, head, window = (np.empty(n) for _ in range(5))
     with torch.no_grad():
         for t in range(m):  # fill the window
             mon.step(frames[t], actions[t])
@@ -54,29 +58,38 @@ def bench(m: int, n: int = 400) -> dict[str, float]:
             pred.encoder.encode(x)
             enc[i] = time.perf_counter() - start
             start = time.perf_counter()
+            pred.encoder.encode(xm)
+            enc_m[i] = time.perf_counter() - start
+            start = time.perf_counter()
             pred.forward_latents(z, a)
             head[i] = time.perf_counter() - start
             start = time.perf_counter()
             mon.predict(win, wa)
             window[i] = time.perf_counter() - start
-    step, enc, head, window = (v * 1e3 for v in (step, enc, head, window))
+    step, enc, enc_m, head, window = (v * 1e3 for v in (step, enc, enc_m, head, window))
     limit = np.median(enc) + np.median(head)
+    # the most any per-frame monitor can save over re-predicting: the window's m frames
+    # encoded in one batch (plus the head) against one frame (plus the head)
+    ceiling = (np.median(enc_m) + np.median(head)) / limit
     return {"m": m, "step_p50": np.median(step), "step_p99": np.quantile(step, 0.99),
             "encoder": np.median(enc), "head": np.median(head), "limit": limit,
             "window": np.median(window), "step_over_limit": np.median(step) / limit,
-            "speedup_vs_window": np.median(window) / np.median(step)}
+            "speedup_vs_window": np.median(window) / np.median(step),
+            "encoder_m": np.median(enc_m), "ceiling": ceiling}
 
 
 def main() -> None:
     torch.set_num_threads(1)
     print("| m | step p50 (ms) | step p99 | encoder pass | head | limit (enc + head) | "
-          "re-predict window | step / limit | re-predict / step |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "re-predict window | step / limit | re-predict / step | m frames in one batch | "
+          "ceiling of re-predict / step |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for m in (4, 32):
         r = bench(m)
         print(f"| {r['m']} | {r['step_p50']:.2f} | {r['step_p99']:.2f} | {r['encoder']:.2f} | "
               f"{r['head']:.2f} | {r['limit']:.2f} | {r['window']:.2f} | "
-              f"{r['step_over_limit']:.2f}x | {r['speedup_vs_window']:.1f}x |")
+              f"{r['step_over_limit']:.2f}x | {r['speedup_vs_window']:.1f}x | "
+              f"{r['encoder_m']:.2f} | {r['ceiling']:.1f}x |")
 
 
 if __name__ == "__main__":

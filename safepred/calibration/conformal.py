@@ -172,8 +172,15 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
         if method == "paper":
             p_mean = pj[draws].mean(1)
         elif method == "valid":
-            size = np.minimum(effective_sizes(groups, idx, rho), event_cap(pj, groups[idx])) \
-                if correlated else np.full(m, float(len(idx)))
+            # a fresh bin's scores are fresh windows too: its mean score moves with the
+            # draw of its episodes (where few windows reach the bin's edge, or none of its
+            # outcomes differ, that movement is all that stands between the bound and a
+            # coin flip)
+            bin_groups = None if groups is None else groups[idx]
+            g_mean += fresh_offsets(gj, bin_groups, m, rng) \
+                + fresh_offsets(gj, bin_groups, m, rng)
+            size = effective_sizes(groups, idx, rho) if correlated \
+                else np.full(m, float(len(idx)))
             k = pj.mean() * size
             chance = rng.beta(k + 0.5, size - k + 0.5)
             whole = np.maximum(1, np.round(size)).astype(np.int64)
@@ -246,20 +253,18 @@ def bin_correlation(phi: np.ndarray, groups: np.ndarray, idx: np.ndarray,
     return np.maximum(pooled, shrunk)
 
 
-def event_cap(phi: np.ndarray, groups: np.ndarray) -> float:
-    """The most independent samples a bin can be worth given where its rarer outcome lies:
-    its expected count of rare outcomes (size x rare share) may not exceed the number of
-    episodes that show one. A bin whose few safe windows (or few unsafe ones) all come from
-    two or three drives has two or three independent events, whatever the correlation the
-    other bins show; without the cap such a bin near P(safe) 0 or 1 got a bound of 0.007.
-    No cap (inf) for a bin without a rare outcome (event-free bins borrow the pooled
-    correlation)."""
-    share = float(np.mean(phi))
-    rare = min(share, 1.0 - share)
-    if rare <= 0:
-        return float("inf")
-    minority = (phi > 0.5) if share < 0.5 else (phi < 0.5)
-    return len(np.unique(groups[minority])) / rare
+def fresh_offsets(g: np.ndarray, groups: np.ndarray | None, m: int, rng) -> np.ndarray:
+    """``m`` draws of how far a fresh bin's mean score lies from this bin's: the bin's
+    episodes (its windows, without groups) resampled with replacement, the independent
+    units, as a fresh set of episodes would bring them."""
+    if groups is None:
+        groups = np.arange(len(g))
+    _, inv = np.unique(groups, return_inverse=True)
+    c = int(inv.max()) + 1
+    counts = np.bincount(inv, minlength=c).astype(float)
+    sums = np.bincount(inv, weights=g, minlength=c)
+    weights = rng.multinomial(c, np.full(c, 1 / c), m)  # (m, c)
+    return (weights @ sums) / np.maximum(weights @ counts, 1) - g.mean()
 
 
 def effective_sizes(groups: np.ndarray, idx: np.ndarray, rho: np.ndarray) -> np.ndarray:

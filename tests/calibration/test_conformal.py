@@ -207,27 +207,23 @@ def test_a_bin_whose_episodes_are_more_alike_gets_its_own_higher_correlation():
 
 
 def test_rare_outcomes_from_a_few_episodes_are_a_few_independent_events():
-    """A bin near P(safe) 0 whose few safe windows all come from two drives holds two
-    independent events: its bound must be far wider than when as many safe windows are
-    spread over forty drives (the correlation pooled from other bins cannot tell)."""
-    from safepred.calibration.conformal import event_cap
-
+    """A bin near P(safe) 0 whose few safe windows all come from two drives holds about two
+    independent events: its own correlation says so, and its bound is far wider than when
+    as many safe windows are spread over forty drives."""
     rng = np.random.default_rng(0)
     eps, length = 200, 30
     groups = np.repeat(np.arange(eps), length)
-    g = np.full(eps * length, 0.01)
+    g = np.full(eps * length, 40 / (eps * length))  # calibrated: the bound is all noise
     spread = np.zeros(eps * length)
     spread[rng.choice(np.arange(0, eps * length, length) + 3, 40, replace=False)] = 1.0
     clustered = np.zeros(eps * length)
     clustered[np.flatnonzero(groups == 7)[:20]] = 1.0
     clustered[np.flatnonzero(groups == 11)[:20]] = 1.0
-    assert event_cap(clustered, groups) == pytest.approx(2 / (40 / (eps * length)))
-    assert event_cap(np.zeros(10), np.arange(10)) == np.inf
     wide = concali(g, clustered, 0.05, 1, 200, 1000, "valid", 0, groups).bounds[0]
     narrow = concali(g, spread, 0.05, 1, 200, 1000, "valid", 0, groups).bounds[0]
     assert wide > 2 * narrow
-    # the cap covers what it should: fresh draws of the clustered world (2 of 200 drives
-    # mostly safe in this bin) land within the bound far more often than not
+    # fresh draws of the clustered world (each drive mostly safe in this bin with chance
+    # 0.01) land within the bound far more often than not
     covered = []
     for _ in range(40):
         fresh = np.zeros(eps * length)
@@ -235,3 +231,25 @@ def test_rare_outcomes_from_a_few_episodes_are_a_few_independent_events():
             fresh[np.flatnonzero(groups == e)[:20]] = 1.0
         covered.append(abs(g.mean() - fresh.mean()) <= wide)
     assert np.mean(covered) >= 0.9
+
+
+def test_a_bin_without_a_differing_outcome_covers_fresh_scores_not_a_coin_flip():
+    """A bin where every outcome is unsafe and the calibrator says 0.006: the statistic
+    |mean g - mean phi| is the bin's mean score, and whether a fresh bin's lies under the
+    bound is a coin flip unless the bound allows for a fresh bin's scores moving with the
+    draw of its episodes. Over fresh val and test draws it covers at the 1 - alpha level
+    (a binomial tolerance on the repeats)."""
+    def draw(rng):
+        level = np.repeat(rng.normal(0.0056, 0.0004, 400), 5)  # an episode's score
+        return np.clip(level + rng.normal(0, 0.0003, len(level)), 0, 1), \
+            np.zeros(len(level)), np.repeat(np.arange(400), 5)
+
+    repeats, covered = 40, []
+    for r in range(repeats):
+        rng = np.random.default_rng(r)
+        gv, pv, ev = draw(rng)
+        gt, pt, _ = draw(rng)
+        b = concali(gv, pv, ALPHA, q=1, m=200, n=1000, method="valid", seed=r, groups=ev)
+        covered.append(empirical_coverage(b, gt, pt, seed=r)["per_bin"][0])
+    tol = 2.5 * math.sqrt(ALPHA * (1 - ALPHA) / repeats)
+    assert np.mean(covered) >= 1 - ALPHA - tol, np.mean(covered)
