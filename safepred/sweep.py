@@ -78,8 +78,9 @@ def select(per_variant: dict[str, list[dict[str, float]]], max_fpr: float | None
         if bad:
             raise ValueError(f"selection may read the cal split only, got {sorted(set(bad))}")
         f1 = [np.mean([v for k, v in m.items() if k.startswith("cal/f1_k")]) for m in runs]
-        fpr = [np.nanmean([v for k, v in m.items() if k.startswith("cal/fpr_k")]) for m in runs]
-        scores[variant] = (float(np.mean(f1)), float(np.nanmean(fpr)))
+        fpr = [v for m in runs for k, v in m.items() if k.startswith("cal/fpr_k") and v == v]
+        # an FPR no seed could measure is unknown (nan), not zero (``tracking.beats``)
+        scores[variant] = (float(np.mean(f1)), float(np.mean(fpr)) if fpr else float("nan"))
     # the champion's rule (``tracking.beats``), so a sweep and a registration agree
     from functools import cmp_to_key
 

@@ -83,22 +83,28 @@ def _signature(example: dict, output):
 def selection_score(metrics: dict[str, float], max_fpr: float | None = None
                     ) -> tuple[float, float] | None:
     """The selection rule on the selection split (``cal/*`` metrics only): (mean F1, mean
-    FPR) over the horizons, or None when the run has none. A model is better when its FPR
+    FPR) over the horizons, or None when the run has none. The FPR is nan when no horizon
+    has one (no unsafe window in cal): unknown, not zero. A model is better when its FPR
     keeps within ``max_fpr`` (if given) and its F1 is higher."""
     f1 = [v for k, v in metrics.items() if k.startswith("cal/f1_k")]
     fpr = [v for k, v in metrics.items() if k.startswith("cal/fpr_k") and v == v]
     if not f1:
         return None
-    return float(sum(f1) / len(f1)), float(sum(fpr) / len(fpr)) if fpr else 0.0
+    return float(sum(f1) / len(f1)), float(sum(fpr) / len(fpr)) if fpr else float("nan")
 
 
 def beats(new: tuple[float, float], old: tuple[float, float], max_fpr: float | None) -> bool:
-    """Whether selection score ``new`` beats ``old`` under the rule of ``selection_score``."""
-    if max_fpr is not None and (new[1] <= max_fpr) != (old[1] <= max_fpr):
-        return new[1] <= max_fpr
-    if max_fpr is None or new[1] <= max_fpr:
-        return new[0] > old[0]
-    return new[1] < old[1]  # neither within the bound: the lower FPR
+    """Whether selection score ``new`` beats ``old`` under the rule of ``selection_score``:
+    with ``max_fpr``, a model within the bound beats one that is not (an unknown FPR is
+    not shown to be within it); of two outside it the lower FPR wins; otherwise, and
+    where the FPRs cannot tell, the higher F1."""
+    if max_fpr is not None:
+        new_in, old_in = bool(new[1] <= max_fpr), bool(old[1] <= max_fpr)  # nan: False
+        if new_in != old_in:
+            return new_in
+        if not new_in and new[1] == new[1] and old[1] == old[1] and new[1] != old[1]:
+            return new[1] < old[1]
+    return new[0] > old[0]
 
 
 def promote(client, name: str, version: str, run_id: str, mode: str = "compare",

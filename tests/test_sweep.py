@@ -28,6 +28,21 @@ def test_selection_reads_the_cal_split_only():
         select({"a": [{"cal/f1_k3": 0.9, "test/f1_k3": 0.1}]}, None)
 
 
+def test_an_fpr_no_split_could_measure_is_unknown_not_zero():
+    """A variant whose cal split has no unsafe window has no FPR: it must not pass an FPR
+    bound as if it had none, and F1 decides where the FPRs cannot."""
+    from safepred.tracking import beats, selection_score
+
+    unknown = selection_score({"cal/f1_k3": 0.95, "cal/fpr_k3": float("nan")})
+    assert unknown[0] == 0.95 and unknown[1] != unknown[1]
+    runs = {"a": [{"cal/f1_k3": 0.95, "cal/fpr_k3": float("nan")}],
+            "b": [{"cal/f1_k3": 0.7, "cal/fpr_k3": 0.05}]}
+    assert select(runs, 0.1)[0] == ["b", "a"]  # b is shown within the bound, a is not
+    assert select(runs, None)[0] == ["a", "b"]
+    # both outside the bound: the lower FPR; equal FPRs: the higher F1
+    assert beats((0.5, 0.2), (0.9, 0.3), 0.1) and beats((0.9, 0.2), (0.5, 0.2), 0.1)
+
+
 def test_a_sweep_makes_one_parent_and_a_child_per_variant_and_seed(tmp_path, monkeypatch,
                                                                    capsys):
     import yaml
