@@ -3,7 +3,8 @@
 The stages come from the predictor (``models.stages``): each says what it trains, what its
 samples read and which earlier stages they depend on. A stage's checkpoint is keyed by
 what decides its weights (data, module, hyperparameters, trainer limits, the keys of the
-stages it reads from), so a changed evaluator setting reuses the encoder already trained.
+stages it reads from, and the source of the code that trains it), so a changed evaluator
+setting reuses the encoder already trained, and a stage trained by other code is not.
 After the stage that trains the encoder, every frame's latent is cached once, for the
 stages that read latents and for scoring.
 """
@@ -24,9 +25,14 @@ from safepred.atomic import atomic_path
 from safepred.data.datamodule import SequenceDataModule, uint8_to_chw
 from safepred.data.latents import cache_latents
 from safepred.errors import ConfigError
-from safepred.keys import digest
+from safepred.keys import digest, source_digest
 from safepred.models.stages import Stage
 from safepred.tasks.base import SafetyTask
+
+#: the code that decides a stage's weights (its source is part of every stage's key: a
+#: stage trained by other code, say before a fix to how frames are read, is retrained, not
+#: reused as if it were this code's)
+TRAINING_CODE = ("safepred.staging", "safepred.models", "safepred.tasks", "safepred.data")
 
 #: every stage name a predictor declares (``models.stages``)
 STAGE_NAMES = ("encoder", "forecaster", "evaluator", "predictor")
@@ -122,6 +128,7 @@ def train_stages(task: SafetyTask, dm: SequenceDataModule, make_trainer: Trainer
         keys[stage.name] = k = digest({
             **key, "stage": stage.name, **task.stage_spec(stage.name),
             "inputs": {s: keys[s] for s in stage.after}, "epochs": epochs.get(stage.name),
+            "code": source_digest(*TRAINING_CODE),
             # the defaults are what stages were always trained with: their keys stay valid
             **({"early_stopping": vars(early)} if early != EarlyStoppingConfig() else {})})
         ckpt = stage_dir / f"{stage.name}-{k}.pt"

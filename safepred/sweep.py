@@ -101,11 +101,14 @@ def _seeds(value) -> list[int]:
     return [int(s) for s in value]
 
 
-def _children(client, experiment_id: str, sweep: str) -> dict[tuple[str, int], Any]:
+def _children(client, experiment_id: str, sweep: str, code: str) -> dict[tuple[str, int], Any]:
+    """The sweep's finished children that ran this training code (a child of other code
+    is fitted again: its stages and numbers are not this code's)."""
     runs = client.search_runs([experiment_id], f"tags.sweep = '{sweep}'")
     out = {}
     for r in runs:
-        if r.info.status == "FINISHED" and "variant" in r.data.tags:
+        if r.info.status == "FINISHED" and "variant" in r.data.tags \
+                and r.data.tags.get("code") == code:
             out.setdefault((r.data.tags["variant"], int(r.data.tags["seed"])), r)
     return out
 
@@ -117,6 +120,8 @@ def sweep(argv: list[str]) -> dict[str, Any]:
 
     from safepred.cli import parse
     from safepred.fit import run as fit_run
+    from safepred.keys import source_digest
+    from safepred.staging import TRAINING_CODE
     from safepred.tracking import artifact_location, tracking_uri
 
     own, fit_args = split_argv(argv)
@@ -140,7 +145,8 @@ def sweep(argv: list[str]) -> dict[str, Any]:
         exp_id, run_name=name, tags={"sweep_parent": name, "variants": ",".join(names),
                                      "seeds": ",".join(map(str, seeds))})
     parent_id = parent.info.run_id
-    done = _children(client, exp_id, name)
+    code = source_digest(*TRAINING_CODE)
+    done = _children(client, exp_id, name, code)
     total = len(names) * len(seeds)
     for i, (variant, seed) in enumerate((v, s) for v in names for s in seeds):
         tag = f"[sweep {i + 1}/{total}] {variant} seed {seed}"
@@ -149,11 +155,11 @@ def sweep(argv: list[str]) -> dict[str, Any]:
             continue
         print(f"{tag}: fitting", flush=True)
         tags = {"mlflow.parentRunId": parent_id, "sweep": name, "variant": variant,
-                "seed": str(seed)}
+                "seed": str(seed), "code": code}
         fit_run([*fit_args, "--config", str(VARIANTS / f"{variant}.yaml"),
                  f"--seed_everything={seed}", f"--experiment={experiment}",
                  "--register=false", f"--tags={json.dumps(tags)}"])
-    done = _children(client, exp_id, name)
+    done = _children(client, exp_id, name, code)
     ranked, scores = select({v: [{k: x for k, x in done[(v, s)].data.metrics.items()
                                   if k.startswith("cal/")} for s in seeds]
                              for v in names}, args.max_fpr)

@@ -84,6 +84,12 @@ def test_a_sweep_makes_one_parent_and_a_child_per_variant_and_seed(tmp_path, mon
     assert capsys.readouterr().out.count("finished before, reused") == 4
     assert again["parent_run"] == out["parent_run"] and again["ranking"] == out["ranking"]
     assert len(client.search_runs([exp.experiment_id])) == 5
+    # a child that ran other training code is not this code's result: it is fitted again
+    client.set_tag(children[0].info.run_id, "code", "other")
+    capsys.readouterr()
+    sweep_module.sweep(argv)
+    printed = capsys.readouterr().out
+    assert printed.count("finished before, reused") == 3 and printed.count(": fitting") == 1
     from safepred.report import main as report_main
 
     capsys.readouterr()
