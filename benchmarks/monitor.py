@@ -68,7 +68,7 @@ def bench(m: int, n: int = 400) -> dict[str, float]:
             window[i] = time.perf_counter() - start
     step, enc, enc_m, head, window = (v * 1e3 for v in (step, enc, enc_m, head, window))
     limit = np.median(enc) + np.median(head)
-    # the most any per-frame monitor can save over re-predicting: the window's m frames
+    # what a per-frame monitor at its limit saves over re-predicting at its limit: the m frames
     # encoded in one batch (plus the head) against one frame (plus the head)
     ceiling = (np.median(enc_m) + np.median(head)) / limit
     return {"m": m, "step_p50": np.median(step), "step_p99": np.quantile(step, 0.99),
@@ -82,7 +82,7 @@ def main() -> None:
     torch.set_num_threads(1)
     print("| m | step p50 (ms) | step p99 | encoder pass | head | limit (enc + head) | "
           "re-predict window | step / limit | re-predict / step | m frames in one batch | "
-          "ceiling of re-predict / step |")
+          "limit ratio (m frames + head) / (1 frame + head) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for m in (4, 32):
         r = bench(m)
