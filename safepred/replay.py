@@ -211,16 +211,25 @@ def _figure(name, rows, safe, y, known, ks, path: Path) -> None:
         al = np.array([r[1]["alarm"][j] for r in rows])
         ax.plot(t[al], np.zeros(al.sum()) - 0.05, "r|", ms=8, label="alarm")
         ax.set(ylim=(-0.1, 1.05), ylabel=f"k={k}")
-        ax.legend(loc="lower left", fontsize=7, ncol=4)
+    # one legend above the plots, where it hides no alarm and no outcome
+    axes[0].legend(loc="lower left", bbox_to_anchor=(0, 1.0), fontsize=7, ncol=4,
+                   frameon=False)
     ax = axes[-1]
     ax.plot(np.arange(len(safe)), safe, "k-", lw=1, label="safe now")
+    handles = ax.get_legend_handles_labels()
     if "shift_score" in rows[0][1]:
         s = np.array([float(r[1]["shift_score"]) for r in rows])
+        flagged = np.array([bool(r[1].get("shifted", False)) for r in rows])
         ax2 = ax.twinx()
         ax2.plot(t, s, "m-", lw=1, label="shift score")
+        ax2.plot(t[flagged], s[flagged], "mx", ms=4, label="flagged as shifted")
         ax2.set_ylabel("shift score")
+        more = ax2.get_legend_handles_labels()
+        handles = (handles[0] + more[0], handles[1] + more[1])
+    ax.legend(*handles, loc="lower left", bbox_to_anchor=(0, 1.0), fontsize=7, ncol=3,
+              frameon=False)
     ax.set(xlabel="step", ylabel="safe")
-    axes[0].set_title(f"{name}: monitor replay")
+    fig.suptitle(f"{name}: monitor replay")
     fig.tight_layout()
     fig.savefig(path, dpi=80)
 
