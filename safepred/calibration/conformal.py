@@ -263,8 +263,9 @@ def fresh_offsets(g: np.ndarray, groups: np.ndarray | None, m: int, rng) -> np.n
     c = int(inv.max()) + 1
     counts = np.bincount(inv, minlength=c).astype(float)
     sums = np.bincount(inv, weights=g, minlength=c)
-    weights = rng.multinomial(c, np.full(c, 1 / c), m)  # (m, c)
-    return (weights @ sums) / np.maximum(weights @ counts, 1) - g.mean()
+    drawn = rng.integers(0, c, (m, c))  # each resample's episodes (a gather, not a
+    # multinomial per resample: that is 100x slower for bins of thousands of windows)
+    return sums[drawn].sum(1) / counts[drawn].sum(1) - g.mean()
 
 
 def effective_sizes(groups: np.ndarray, idx: np.ndarray, rho: np.ndarray) -> np.ndarray:
