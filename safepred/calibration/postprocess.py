@@ -57,6 +57,10 @@ class ConformalConfig:
     #: tightest on the cal split (val is never used to choose), the paper's method 10
     q: int | None = None
     q_candidates: list[int] = field(default_factory=lambda: [2, 3, 5, 8, 10, 15, 20])
+    #: the fewest bins whose mean bound on cal is within this share of the tightest win:
+    #: M resamples give each bound a Monte-Carlo noise of several per cent, and more bins
+    #: mean fewer episodes per bin (a noisier choice, wider widest bins)
+    q_tolerance: float = 0.1
     m: int = 200
     n: int = 1000
     methods: list[str] = field(default_factory=lambda: ["valid", "paper"])
@@ -74,8 +78,9 @@ class ConformalConfig:
                                  f"{self.q_candidates}")
         except ValueError as exc:
             raise ConfigError(f"{exc} (--conformal.*)") from None
-        if self.bins < 1 or self.resplits < 0:
-            raise ConfigError("conformal.bins must be >= 1 and conformal.resplits >= 0")
+        if self.bins < 1 or self.resplits < 0 or self.q_tolerance < 0:
+            raise ConfigError("conformal.bins must be >= 1, conformal.resplits >= 0 and "
+                              "conformal.q_tolerance >= 0")
 
 
 def _columns(scores, labels, groups, known):
@@ -151,8 +156,9 @@ class Conformal:
         return 10
 
     def choose_bins(self, scores, labels, groups=None, known=None) -> list[int]:
-        """Per horizon, the candidate bin count whose valid bounds are tightest on these
-        (calibrated, cal-split) scores; a count must leave each bin two samples."""
+        """Per horizon, the fewest candidate bins whose valid mean bound on these
+        (calibrated, cal-split) scores is within ``q_tolerance`` of the tightest; a count
+        must leave each bin two samples."""
         c = self.config
         self.chosen_q = []
         for j, g, y, grp in _columns(scores, labels, groups, known):
@@ -161,7 +167,9 @@ class Conformal:
                 if len(g) >= 2 * q:
                     widths[q] = concali(g, y, c.alpha, q, c.m, c.n, "valid", c.seed + j,
                                         grp).mean_bound
-            self.chosen_q.append(min(widths, key=widths.get) if widths else 1)
+            best = min(widths.values()) if widths else 0.0
+            self.chosen_q.append(min((q for q, w in widths.items()
+                                      if w <= best * (1 + c.q_tolerance)), default=1))
         return self.chosen_q
 
     def fit(self, scores, labels, groups=None, known=None) -> Conformal:

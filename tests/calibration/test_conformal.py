@@ -253,3 +253,24 @@ def test_a_bin_without_a_differing_outcome_covers_fresh_scores_not_a_coin_flip()
         covered.append(empirical_coverage(b, gt, pt, seed=r)["per_bin"][0])
     tol = 2.5 * math.sqrt(ALPHA * (1 - ALPHA) / repeats)
     assert np.mean(covered) >= 1 - ALPHA - tol, np.mean(covered)
+
+
+def test_the_bin_count_is_the_fewest_within_tolerance_of_the_tightest():
+    """Monte-Carlo noise makes the tightest count a coin toss among near-equals; the fewest
+    bins within ``q_tolerance`` of it win (more episodes per bin)."""
+    from safepred.calibration.postprocess import Conformal, ConformalConfig
+    from safepred.errors import ConfigError
+
+    g, y, eps = _drifting_episodes(np.random.default_rng(3), 60)
+    config = ConformalConfig(m=100, n=500, q_tolerance=0.1)
+    q = Conformal(config).choose_bins(g[:, None], y[:, None], eps)[0]
+    widths = {k: concali(g, y, ALPHA, k, 100, 500, "valid", 0, eps).mean_bound
+              for k in config.q_candidates if len(g) >= 2 * k}
+    best = min(widths.values())
+    assert widths[q] <= best * 1.1
+    assert all(widths[k] > best * 1.1 for k in widths if k < q)
+    strict = Conformal(ConformalConfig(m=100, n=500, q_tolerance=0.0)).choose_bins(
+        g[:, None], y[:, None], eps)[0]
+    assert widths[strict] == best and q <= strict
+    with pytest.raises(ConfigError, match="q_tolerance"):
+        ConformalConfig(q_tolerance=-0.1)
