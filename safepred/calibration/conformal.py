@@ -176,9 +176,8 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
             # draw of its episodes (where few windows reach the bin's edge, or none of its
             # outcomes differ, that movement is all that stands between the bound and a
             # coin flip)
-            bin_groups = None if groups is None else groups[idx]
-            g_mean += fresh_offsets(gj, bin_groups, m, rng) \
-                + fresh_offsets(gj, bin_groups, m, rng)
+            offsets = fresh_offsets(gj, None if groups is None else groups[idx], 2 * m, rng)
+            g_mean += offsets[:m] + offsets[m:]  # val's draw, then the fresh bin's
             size = effective_sizes(groups, idx, rho) if correlated \
                 else np.full(m, float(len(idx)))
             k = pj.mean() * size
