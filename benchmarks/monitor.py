@@ -5,9 +5,11 @@ re-predicting the whole window each frame.
 Side by side in one run, one torch thread, Donkey's shapes (64x64 frames, VAE with
 32 latents, the default config's Transformer head, three horizons) with calibrators
 (lookup tables), conformal bounds and the shift score as the fit registers them;
-untrained weights (speed only); windows m = 4 and m = 32. The last column is the most any
-per-frame monitor can save: the window's frames encoded in one batch (plus the head)
-against one frame (plus the head).
+untrained weights (speed only); windows m = 4 and m = 32. The last column is the limit
+ratio: the window's frames encoded in one batch (plus the head) against one frame (plus
+the head), what a per-frame monitor at its limit saves over re-predicting at its limit
+(re-predicting also converts and checks the whole window, so the measured ratio can lie
+a little above it).
 
     python benchmarks/monitor.py
 """
@@ -68,14 +70,12 @@ def bench(m: int, n: int = 400) -> dict[str, float]:
             window[i] = time.perf_counter() - start
     step, enc, enc_m, head, window = (v * 1e3 for v in (step, enc, enc_m, head, window))
     limit = np.median(enc) + np.median(head)
-    # what a per-frame monitor at its limit saves over re-predicting at its limit: the m frames
-    # encoded in one batch (plus the head) against one frame (plus the head)
-    ceiling = (np.median(enc_m) + np.median(head)) / limit
+    limit_ratio = (np.median(enc_m) + np.median(head)) / limit
     return {"m": m, "step_p50": np.median(step), "step_p99": np.quantile(step, 0.99),
             "encoder": np.median(enc), "head": np.median(head), "limit": limit,
             "window": np.median(window), "step_over_limit": np.median(step) / limit,
             "speedup_vs_window": np.median(window) / np.median(step),
-            "encoder_m": np.median(enc_m), "ceiling": ceiling}
+            "encoder_m": np.median(enc_m), "limit_ratio": limit_ratio}
 
 
 def main() -> None:
@@ -89,7 +89,7 @@ def main() -> None:
         print(f"| {r['m']} | {r['step_p50']:.2f} | {r['step_p99']:.2f} | {r['encoder']:.2f} | "
               f"{r['head']:.2f} | {r['limit']:.2f} | {r['window']:.2f} | "
               f"{r['step_over_limit']:.2f}x | {r['speedup_vs_window']:.1f}x | "
-              f"{r['encoder_m']:.2f} | {r['ceiling']:.1f}x |")
+              f"{r['encoder_m']:.2f} | {r['limit_ratio']:.1f}x |")
 
 
 if __name__ == "__main__":
