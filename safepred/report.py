@@ -78,7 +78,17 @@ def parser():
 
 
 def sweep_table(experiment: str, sweep: str) -> str:
-    """The ranked table a sweep wrote to its parent run, and the variant it chose."""
+    """A sweep's ranked table from its children as they stand, and the variant it chose.
+
+    A sweep still running (or stopped before its last child) gets the table of the
+    children finished so far with this training code, which a resume would reuse,
+    and says how many are still to fit. A sweep whose children all ran other code gets
+    the table it stored when it last finished, marked as such.
+    """
+    from safepred.keys import source_digest
+    from safepred.staging import TRAINING_CODE
+    from safepred.sweep import _children, summarise
+
     client = mlflow.MlflowClient(tracking_uri())
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
@@ -88,13 +98,33 @@ def sweep_table(experiment: str, sweep: str) -> str:
         names = sorted({r.data.tags.get("sweep_parent") for r in client.search_runs(
             [exp.experiment_id]) if "sweep_parent" in r.data.tags})
         raise ConfigError(f"no sweep {sweep!r} in {experiment!r}; found {names}")
+    tags = parents[0].data.tags
+    names = tags["variants"].split(",")
+    seeds = [int(s) for s in tags["seeds"].split(",")]
+    max_fpr = None if tags.get("max_fpr", "None") == "None" else float(tags["max_fpr"])
+    done = _children(client, exp.experiment_id, sweep, source_digest(*TRAINING_CODE))
+    done = {key: run for key, run in done.items() if key[0] in names and key[1] in seeds}
+    total = len(names) * len(seeds)
+    if done:
+        _, ranked, _, table = summarise(done, names, seeds, max_fpr)
+        if len(done) == total:
+            return f"{table}\nchosen: {ranked[0]}"
+        return (f"sweep {sweep!r} has not finished: {len(done)} of {total} children fitted "
+                f"by this code (run the sweep again to fit the rest)\n\n{table}\n"
+                f"leading so far: {ranked[0]} (not a choice until every child is in)")
     import tempfile
     from pathlib import Path
 
     with tempfile.TemporaryDirectory() as tmp:
-        path = client.download_artifacts(parents[0].info.run_id, "sweep/table.md", tmp)
+        try:
+            path = client.download_artifacts(parents[0].info.run_id, "sweep/table.md", tmp)
+        except Exception as err:  # noqa: BLE001 - MLflow raises several kinds
+            raise ConfigError(f"sweep {sweep!r} has no child fitted by this code and no "
+                              "stored table; run the sweep to fit them") from err
         table = Path(path).read_text()
-    return f"{table}\nchosen: {parents[0].data.tags.get('chosen', '?')}"
+    return (f"sweep {sweep!r}: no child fitted by this code; the table it stored when it "
+            f"last finished (other code; a resume refits every child):\n\n{table}\n"
+            f"chosen then: {tags.get('chosen', '?')}")
 
 
 def _main(argv: list[str]) -> None:

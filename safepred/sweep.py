@@ -145,6 +145,7 @@ def sweep(argv: list[str]) -> dict[str, Any]:
         exp_id, run_name=name, tags={"sweep_parent": name, "variants": ",".join(names),
                                      "seeds": ",".join(map(str, seeds))})
     parent_id = parent.info.run_id
+    client.set_tag(parent_id, "max_fpr", str(args.max_fpr))
     code = source_digest(*TRAINING_CODE)
     done = _children(client, exp_id, name, code)
     total = len(names) * len(seeds)
@@ -160,11 +161,8 @@ def sweep(argv: list[str]) -> dict[str, Any]:
                  f"--seed_everything={seed}", f"--experiment={experiment}",
                  "--register=false", f"--tags={json.dumps(tags)}"])
     done = _children(client, exp_id, name, code)
-    ranked, scores = select({v: [{k: x for k, x in done[(v, s)].data.metrics.items()
-                                  if k.startswith("cal/")} for s in seeds]
-                             for v in names}, args.max_fpr)
-    table = sweep_table({v: [done[(v, s)] for s in seeds] for v in names}, ranked, scores)
-    figures = sweep_figures({v: [done[(v, s)] for s in seeds] for v in names})
+    per_variant, ranked, scores, table = summarise(done, names, seeds, args.max_fpr)
+    figures = sweep_figures(per_variant)
     client.log_text(parent_id, table, "sweep/table.md")
     for fname, fig in figures.items():
         client.log_figure(parent_id, fig, f"sweep/{fname}.png")
@@ -178,14 +176,54 @@ def sweep(argv: list[str]) -> dict[str, Any]:
     return {"parent_run": parent_id, "ranking": ranked, "table": table, "chosen": ranked[0]}
 
 
+def summarise(done: dict[tuple[str, int], Any], names: list[str], seeds: list[int],
+              max_fpr: float | None) -> tuple[dict[str, list], list[str], dict, str]:
+    """Rank the variants on their finished children and write the table.
+
+    Also serves a sweep that has not finished (``python -m safepred.report --sweep``):
+    a variant is ranked over the seeds it has, a variant with none is left out, and the
+    table says how many of the planned children stand behind each row.
+
+    Args:
+        done: finished children by (variant, seed), as ``_children`` returns them.
+        names: the sweep's variants, in its order.
+        seeds: the sweep's planned seeds.
+        max_fpr: the selection rule's bound on the mean cal FPR.
+
+    Returns:
+        The children per ranked variant, the ranking, the selection scores and the table.
+    """
+    per_variant = {v: [done[(v, s)] for s in seeds if (v, s) in done] for v in names}
+    per_variant = {v: runs for v, runs in per_variant.items() if runs}
+    if not per_variant:
+        raise ConfigError("no child of this sweep has finished with this code; run the "
+                          "sweep to fit them")
+    ranked, scores = select({v: [{k: x for k, x in r.data.metrics.items()
+                                  if k.startswith("cal/")} for r in runs]
+                             for v, runs in per_variant.items()}, max_fpr)
+    table = sweep_table(per_variant, ranked, scores, len(seeds))
+    minutes = sum(_minutes(r) for runs in per_variant.values() for r in runs)
+    finished = sum(len(runs) for runs in per_variant.values())
+    table += (f"\n\n{finished} of {len(names) * len(seeds)} children, {minutes:.0f} min of "
+              "fitting in all (a child that first needs a stage trains it; the variants "
+              "after it that share the stage reuse it)")
+    return per_variant, ranked, scores, table
+
+
+def _minutes(run) -> float:
+    """A finished child's wall time in minutes."""
+    return ((run.info.end_time or run.info.start_time) - run.info.start_time) / 60_000
+
+
 def _horizons(runs) -> list[str]:
     return runs[0].data.tags.get("horizons", "").split(",")
 
 
 def sweep_table(per_variant: dict[str, list], ranked: list[str],
-                scores: dict[str, tuple[float, float]]) -> str:
-    """The ranked Markdown table: selection score, then per horizon the test metrics as
-    mean ± spread (sd over seeds)."""
+                scores: dict[str, tuple[float, float]], planned: int | None = None) -> str:
+    """The ranked Markdown table: selection score, the seeds behind it (of ``planned``)
+    and their fitting minutes, then per horizon the test metrics as mean ± spread (sd
+    over seeds)."""
     first = next(iter(per_variant.values()))
     ks = _horizons(first)
 
@@ -196,7 +234,7 @@ def sweep_table(per_variant: dict[str, list], ranked: list[str],
         return f"{np.mean(vals):.3f} ± {np.std(vals):.3f}" if len(vals) > 1 else \
             f"{vals[0]:.3f}"
 
-    head = ["rank", "variant", "cal F1 (select)", "cal FPR"]
+    head = ["rank", "variant", "cal F1 (select)", "cal FPR", "seeds", "fit min"]
     for k in ks:
         head += [f"F1 k{k}", f"FPR k{k}", f"ECE raw→cal k{k}", f"Brier cal k{k}",
                  f"valid cov./bound k{k}", f"paper cov. k{k}"]
@@ -204,7 +242,9 @@ def sweep_table(per_variant: dict[str, list], ranked: list[str],
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for rank, v in enumerate(ranked, 1):
         runs = per_variant[v]
-        row = [str(rank), v, f"{scores[v][0]:.3f}", f"{scores[v][1]:.3f}"]
+        row = [str(rank), v, f"{scores[v][0]:.3f}", f"{scores[v][1]:.3f}",
+               f"{len(runs)}" + (f" of {planned}" if planned and planned != len(runs) else ""),
+               f"{sum(_minutes(r) for r in runs):.1f}"]
         for k in ks:
             row += [cell(runs, f"test/f1_k{k}"), cell(runs, f"test/fpr_k{k}"),
                     f"{cell(runs, f'test/ece_raw_k{k}')} → "

@@ -86,17 +86,29 @@ def test_a_sweep_makes_one_parent_and_a_child_per_variant_and_seed(tmp_path, mon
     assert len(client.search_runs([exp.experiment_id])) == 5
     # a child that ran other training code is not this code's result: it is fitted again
     client.set_tag(children[0].info.run_id, "code", "other")
-    capsys.readouterr()
+    from safepred.report import main as report_main
+
+    name = parents[0].data.tags["sweep_parent"]
+    capsys.readouterr()  # the report of a sweep not finished: the children so far, marked
+    assert report_main(["--experiment", "donkey-sweeps", "--sweep", name]) == 0
+    printed = capsys.readouterr().out
+    assert "has not finished: 3 of 4 children" in printed and "leading so far" in printed
+    variant = children[0].data.tags["variant"]
+    row = next(line for line in printed.splitlines() if f"| {variant} |" in line)
+    assert "| 1 of 2 |" in row and "chosen" not in printed  # one of its two seeds is in
     sweep_module.sweep(argv)
     printed = capsys.readouterr().out
     assert printed.count("finished before, reused") == 3 and printed.count(": fitting") == 1
-    from safepred.report import main as report_main
-
-    capsys.readouterr()
-    name = parents[0].data.tags["sweep_parent"]
     assert report_main(["--experiment", "donkey-sweeps", "--sweep", name]) == 0
     printed = capsys.readouterr().out
     assert "F1 k3" in printed and f"chosen: {out['chosen']}" in printed
+    assert "4 of 4 children" in printed and "1 of 2" not in printed
+    # every child of other code: the table stored when the sweep last finished, marked
+    for r in client.search_runs([exp.experiment_id], "tags.sweep != ''"):
+        client.set_tag(r.info.run_id, "code", "other")
+    assert report_main(["--experiment", "donkey-sweeps", "--sweep", name]) == 0
+    printed = capsys.readouterr().out
+    assert "no child fitted by this code" in printed and "F1 k3" in printed
 
 
 def _version(client, name, cal_f1, cal_fpr, data_key="d1"):
