@@ -44,6 +44,7 @@ from safepred.errors import ConfigError, run_main
 from safepred.keys import digest
 from safepred.staging import EarlyStoppingConfig, check_stage_epochs, train_stages
 from safepred.tasks.base import SafetyTask
+from safepred.tracking import MAX_FPR
 from safepred.uda import UDAConfig
 
 #: the fit's own sections beside LightningCLI's, built once before any work
@@ -95,8 +96,9 @@ class SafepredCLI(LightningCLI):
                             help="move the 'champion' alias to the new version only if it "
                                  "beats the champion on the cal split of the same data "
                                  "(compare), always (force) or never")
-        parser.add_argument("--max_fpr", type=float | None, default=None,
-                            help="the selection rule's FPR bound (champion and sweep)")
+        parser.add_argument("--max_fpr", type=float | None, default=MAX_FPR,
+                            help="the selection rule's bound on the mean cal FPR (champion "
+                                 "and sweep; null: F1 alone)")
         parser.add_argument("--tags", type=dict[str, str] | None, default=None,
                             help="extra run tags (a sweep sets its parent run and variant)")
         parser.add_argument("--stage_max_epochs", type=dict[str, int] | None, default=None,

@@ -6,8 +6,9 @@ One MLflow parent run per sweep, a nested child run per variant x seed (each a f
 encoder settings and seed train it once). A finished child is not rerun. Variants are
 ranked on the selection split (cal: held out from training and early stopping; test
 chooses nothing): the highest mean F1 over horizons and seeds among the variants whose
-mean FPR is at most ``--max_fpr`` (all variants when no bound is given or none meets it,
-then by lowest FPR). Test metrics are reported for all, with their spread over seeds.
+mean FPR is at most ``--max_fpr`` (default ``tracking.MAX_FPR``, 0.1; when none meets
+it, the lowest FPR; ``--max_fpr=null`` ranks on F1 alone). Test metrics are reported for
+all, with their spread over seeds.
 Arguments other than the sweep's own (``--variants``, ``--seeds``, ``--max_fpr``,
 ``--name``) go to every child fit unchanged (``--trainer.max_epochs=1``, ...).
 """
@@ -30,6 +31,7 @@ OWN = ("--variants", "--seeds", "--max_fpr", "--name")
 def parser():
     """``python -m safepred.sweep``'s own settings (the rest goes to each child fit)."""
     from safepred.cli import FIT_KEYS, make_parser
+    from safepred.tracking import MAX_FPR
 
     p = make_parser("python -m safepred.sweep", __doc__,
                     fit_keys=[k for k in FIT_KEYS if k != "max_fpr"])
@@ -37,8 +39,8 @@ def parser():
                    help=f"names from conf/variants/ or 'all' ({', '.join(variant_names())})")
     p.add_argument("--seeds", type=int | list[int], default=3,
                    help="a count (seeds 0..n-1) or a list of seeds")
-    p.add_argument("--max_fpr", type=float | None, default=None,
-                   help="the selection rule's bound on the mean cal FPR")
+    p.add_argument("--max_fpr", type=float | None, default=MAX_FPR,
+                   help="the selection rule's bound on the mean cal FPR (null: F1 alone)")
     p.add_argument("--name", type=str | None, default=None,
                    help="the sweep's name (default: from the config, variants and seeds)")
     return p

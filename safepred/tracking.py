@@ -80,6 +80,13 @@ def _signature(example: dict, output):
     return ModelSignature(inputs=None, outputs=infer_signature(example, output).outputs)
 
 
+#: The selection rule's default bound on the mean cal FPR (unsafe windows called safe at
+#: P(safe) > 0.5), for the champion and the sweep alike. Without it F1 alone decides, and
+#: F1 of the safe class rewards calling everything safe where most windows are safe: the
+#: CartPole sweep's F1 leader let 80 % of unsafe cal windows pass.
+MAX_FPR = 0.1
+
+
 def selection_score(metrics: dict[str, float], max_fpr: float | None = None
                     ) -> tuple[float, float] | None:
     """The selection rule on the selection split (``cal/*`` metrics only): (mean F1, mean

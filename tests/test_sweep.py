@@ -28,6 +28,22 @@ def test_selection_reads_the_cal_split_only():
         select({"a": [{"cal/f1_k3": 0.9, "test/f1_k3": 0.1}]}, None)
 
 
+def test_by_default_a_model_that_calls_everything_safe_does_not_win_on_f1():
+    """F1 of the safe class is high for a model that never alarms where most windows are
+    safe; the default rule bounds the FPR first (``--max_fpr=null`` restores F1 alone)."""
+    from safepred.cli import parse
+    from safepred.sweep import parser
+    from safepred.tracking import MAX_FPR
+
+    default = parse(parser(), []).max_fpr
+    assert default == MAX_FPR and parse(parser(), ["--max_fpr=null"]).max_fpr is None
+    runs = {"never_alarms": [{"cal/f1_k3": 0.91, "cal/fpr_k3": 0.80}],
+            "alarms": [{"cal/f1_k3": 0.85, "cal/fpr_k3": 0.06}],
+            "alarms_less": [{"cal/f1_k3": 0.88, "cal/fpr_k3": 0.40}]}
+    assert select(runs, default)[0] == ["alarms", "alarms_less", "never_alarms"]
+    assert select(runs, None)[0][0] == "never_alarms"
+
+
 def test_an_fpr_no_split_could_measure_is_unknown_not_zero():
     """A variant whose cal split has no unsafe window has no FPR: it must not pass an FPR
     bound as if it had none, and F1 decides where the FPRs cannot."""
