@@ -74,16 +74,20 @@ def parser():
     p.add_argument("--sweep", type=str | None, default=None,
                    help="print this sweep's ranked table instead (its name; --experiment "
                         "<system>-sweeps)")
+    p.add_argument("--code", type=str | None, default=None,
+                   help="with --sweep: the children of this training code (a child's "
+                        "'code' tag) instead of this code's")
     return p
 
 
-def sweep_table(experiment: str, sweep: str) -> str:
+def sweep_table(experiment: str, sweep: str, code: str | None = None) -> str:
     """A sweep's ranked table from its children as they stand, and the variant it chose.
 
     A sweep still running (or stopped before its last child) gets the table of the
     children finished so far with this training code, which a resume would reuse,
     and says how many are still to fit. A sweep whose children all ran other code gets
-    the table it stored when it last finished, marked as such.
+    the table it stored when it last finished, marked as such. ``code`` (a child's
+    ``code`` tag) renders the children of that training code instead, marked as such.
     """
     from safepred.keys import source_digest
     from safepred.staging import TRAINING_CODE
@@ -102,16 +106,25 @@ def sweep_table(experiment: str, sweep: str) -> str:
     names = tags["variants"].split(",")
     seeds = [int(s) for s in tags["seeds"].split(",")]
     max_fpr = None if tags.get("max_fpr", "None") == "None" else float(tags["max_fpr"])
-    done = _children(client, exp.experiment_id, sweep, source_digest(*TRAINING_CODE))
+    mine = source_digest(*TRAINING_CODE)
+    done = _children(client, exp.experiment_id, sweep, code or mine)
     done = {key: run for key, run in done.items() if key[0] in names and key[1] in seeds}
     total = len(names) * len(seeds)
+    other = "" if (code or mine) == mine else \
+        f"children of training code {code}, not this code ({mine}; a resume refits them)\n\n"
     if done:
         _, ranked, _, table = summarise(done, names, seeds, max_fpr)
         if len(done) == total:
-            return f"{table}\nchosen: {ranked[0]}"
-        return (f"sweep {sweep!r} has not finished: {len(done)} of {total} children fitted "
-                f"by this code (run the sweep again to fit the rest)\n\n{table}\n"
-                f"leading so far: {ranked[0]} (not a choice until every child is in)")
+            return f"{other}{table}\nchosen: {ranked[0]}"
+        return (f"{other}sweep {sweep!r} has not finished: {len(done)} of {total} children "
+                f"fitted by {'that' if other else 'this'} code (run the sweep again to fit "
+                f"the rest)\n\n{table}\nleading so far: {ranked[0]} (not a choice until "
+                "every child is in)")
+    if code:
+        found = sorted({r.data.tags["code"] for r in client.search_runs(
+            [exp.experiment_id], f"tags.sweep = '{sweep}'") if "code" in r.data.tags})
+        raise ConfigError(f"sweep {sweep!r} has no finished child of code {code!r}; its "
+                          f"children ran {found}")
     import tempfile
     from pathlib import Path
 
@@ -132,7 +145,7 @@ def _main(argv: list[str]) -> None:
 
     args = parse(parser(), argv)
     if args.sweep:
-        print(sweep_table(args.experiment, args.sweep))
+        print(sweep_table(args.experiment, args.sweep, args.code))
         return
     print(runs_table(args.experiment, args.metric, args.sort, args.all))
 

@@ -125,6 +125,11 @@ def test_a_sweep_makes_one_parent_and_a_child_per_variant_and_seed(tmp_path, mon
     assert report_main(["--experiment", "donkey-sweeps", "--sweep", name]) == 0
     printed = capsys.readouterr().out
     assert "no child fitted by this code" in printed and "F1 k3" in printed
+    # ... or, asked for, the children of that code as they stand
+    assert report_main(["--experiment", "donkey-sweeps", "--sweep", name, "--code", "other"]) == 0
+    printed = capsys.readouterr().out
+    assert "children of training code other, not this code" in printed
+    assert "4 of 4 children" in printed and "chosen:" in printed
 
 
 def _version(client, name, cal_f1, cal_fpr, data_key="d1"):
