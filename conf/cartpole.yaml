@@ -27,10 +27,12 @@ data:
   # 1:2:1 from the evaluation episodes (100 / 200 / 100)
   splits: [0.4, 0.15, 0.3, 0.15]
   stop_fraction: 0.2
-# A single frame shows no velocity: the default is a sequence model over VAE latents.
+# A single frame shows no velocity: the default is a sequence model over latents, the
+# composite VQ-VAE + Transformer that the sweep chose on cal (lowest cal FPR; no variant
+# keeps the mean cal FPR within 0.1 here). See the README's sweep section.
 model:
-  class_path: safepred.tasks.MonolithicSequenceTask
-  init_args: {kind: lstm}
+  class_path: safepred.tasks.CompositeLatentTask
+  init_args: {forecaster: vq_transformer}
 trainer:
   max_epochs: 10
   accelerator: cpu

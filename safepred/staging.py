@@ -96,6 +96,9 @@ def fit_stage(task: SafetyTask, make_trainer: TrainerFactory, loaders, ckpt: Pat
         if best.best_model_path:
             state = torch.load(best.best_model_path, weights_only=False, map_location="cpu")
             task.load_state_dict(state["state_dict"])
+        # under DDP every rank reads rank 0's checkpoint, in rank 0's temporary folder:
+        # no rank may leave (and delete it) before all have read it (one process: no-op)
+        trainer.strategy.barrier("fit_stage: best weights read")
         if trainer.is_global_zero:
             with atomic_path(ckpt) as part:
                 torch.save(task.stage_module(task.stage).state_dict(), part)

@@ -109,7 +109,10 @@ def test_ddp_on_cpu_with_two_processes(tiny_conf, tmp_path):
            "--model=safepred.tasks.CompositeLatentTask", "--model.init_args.latent_dim=16",
            "--model.init_args.hidden=16", "--trainer.strategy=ddp", "--trainer.devices=2"]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    # each rank's own error first: the rank that crashed is not always the last to print
+    errors = [line for line in proc.stderr.splitlines()
+              if line.startswith("[rank") and "Error:" in line]
+    assert proc.returncode == 0, "\n".join(errors) + "\n" + proc.stderr[-2000:]
     assert "test/f1_k3" in proc.stdout
     start = proc.stdout.index("{")
     results = json.loads(proc.stdout[start: proc.stdout.index("}", start) + 1])
