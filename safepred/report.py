@@ -108,15 +108,15 @@ def sweep_table(experiment: str, sweep: str, code: str | None = None) -> str:
     max_fpr = None if tags.get("max_fpr", "None") == "None" else float(tags["max_fpr"])
     mine = source_digest(*TRAINING_CODE)
     done = _children(client, exp.experiment_id, sweep, code or mine)
-    done = {key: run for key, run in done.items() if key[0] in names and key[1] in seeds}
     total = len(names) * len(seeds)
     other = "" if (code or mine) == mine else \
         f"children of training code {code}, not this code ({mine}; a resume refits them)\n\n"
     if done:
-        _, ranked, _, table = summarise(done, names, seeds, max_fpr)
-        if len(done) == total:
+        per_variant, ranked, _, table = summarise(done, names, seeds, max_fpr)
+        finished = sum(map(len, per_variant.values()))  # the planned ones among them
+        if finished == total:
             return f"{other}{table}\nchosen: {ranked[0]}"
-        return (f"{other}sweep {sweep!r} has not finished: {len(done)} of {total} children "
+        return (f"{other}sweep {sweep!r} has not finished: {finished} of {total} children "
                 f"fitted by {'that' if other else 'this'} code (run the sweep again to fit "
                 f"the rest)\n\n{table}\nleading so far: {ranked[0]} (not a choice until "
                 "every child is in)")
