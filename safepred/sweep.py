@@ -7,7 +7,8 @@ encoder settings and seed train it once). A finished child is not rerun. Variant
 ranked on the selection split (cal: held out from training and early stopping; test
 chooses nothing): the highest mean F1 over horizons and seeds among the variants whose
 mean FPR is at most ``--max_fpr`` (default ``tracking.MAX_FPR``, 0.1; when none meets
-it, the lowest FPR; ``--max_fpr=null`` ranks on F1 alone). Test metrics are reported for
+it, the lowest FPR; ``--max_fpr=null`` ranks on F1 alone); a variant of F1 0, an alarm
+that never stops, ranks below every other. Test metrics are reported for
 all, with their spread over seeds.
 Arguments other than the sweep's own (``--variants``, ``--seeds``, ``--max_fpr``,
 ``--name``) go to every child fit unchanged (``--trainer.max_epochs=1``, ...).

@@ -104,7 +104,12 @@ def beats(new: tuple[float, float], old: tuple[float, float], max_fpr: float | N
     """Whether selection score ``new`` beats ``old`` under the rule of ``selection_score``:
     with ``max_fpr``, a model within the bound beats one that is not (an unknown FPR is
     not shown to be within it); of two outside it the lower FPR wins; otherwise, and
-    where the FPRs cannot tell, the higher F1."""
+    where the FPRs cannot tell, the higher F1. First of all, a model that calls no safe
+    window safe (F1 0: an alarm that never stops, FPR 0 by construction) loses to any
+    that does: it meets every FPR bound and predicts nothing."""
+    new_some, old_some = bool(new[0] > 0), bool(old[0] > 0)  # nan: False
+    if new_some != old_some:
+        return new_some
     if max_fpr is not None:
         new_in, old_in = bool(new[1] <= max_fpr), bool(old[1] <= max_fpr)  # nan: False
         if new_in != old_in:

@@ -59,6 +59,21 @@ def test_an_fpr_no_split_could_measure_is_unknown_not_zero():
     assert beats((0.5, 0.2), (0.9, 0.3), 0.1) and beats((0.9, 0.2), (0.5, 0.2), 0.1)
 
 
+def test_a_model_that_never_calls_a_window_safe_does_not_win_on_fpr():
+    """An alarm that never stops has FPR 0: it meets any bound, and where no variant does,
+    the lowest FPR would pick it. It predicts nothing and loses to any model that calls
+    some safe window safe, in the sweep and for the champion alike."""
+    from safepred.tracking import beats
+
+    runs = {"always_alarms": [{"cal/f1_k3": 0.0, "cal/fpr_k3": 0.0}],
+            "alarms_often": [{"cal/f1_k3": 0.6, "cal/fpr_k3": 0.3}],
+            "alarms_less": [{"cal/f1_k3": 0.9, "cal/fpr_k3": 0.5}]}
+    assert select(runs, 0.1)[0] == ["alarms_often", "alarms_less", "always_alarms"]
+    assert select(runs, None)[0] == ["alarms_less", "alarms_often", "always_alarms"]
+    assert beats((0.1, 0.6), (0.0, 0.0), 0.1) and not beats((0.0, 0.0), (0.1, 0.6), None)
+    assert not beats((float("nan"), 0.0), (0.1, 0.6), 0.1)
+
+
 def test_a_sweep_makes_one_parent_and_a_child_per_variant_and_seed(tmp_path, monkeypatch,
                                                                    capsys):
     import yaml
