@@ -91,18 +91,18 @@ def sweep_table(experiment: str, sweep: str, code: str | None = None) -> str:
     """
     from safepred.keys import source_digest
     from safepred.staging import TRAINING_CODE
-    from safepred.sweep import _children, summarise
+    from safepred.sweep import _children, _parent, summarise
 
     client = mlflow.MlflowClient(tracking_uri())
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         raise ConfigError(f"no experiment {experiment!r} in {tracking_uri()}")
-    parents = client.search_runs([exp.experiment_id], f"tags.sweep_parent = '{sweep}'")
-    if not parents:
+    parent = _parent(client, exp.experiment_id, sweep)
+    if parent is None:
         names = sorted({r.data.tags.get("sweep_parent") for r in client.search_runs(
             [exp.experiment_id]) if "sweep_parent" in r.data.tags})
         raise ConfigError(f"no sweep {sweep!r} in {experiment!r}; found {names}")
-    tags = parents[0].data.tags
+    tags = parent.data.tags
     names = tags["variants"].split(",")
     seeds = [int(s) for s in tags["seeds"].split(",")]
     max_fpr = None if tags.get("max_fpr", "None") == "None" else float(tags["max_fpr"])
@@ -130,7 +130,7 @@ def sweep_table(experiment: str, sweep: str, code: str | None = None) -> str:
 
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            path = client.download_artifacts(parents[0].info.run_id, "sweep/table.md", tmp)
+            path = client.download_artifacts(parent.info.run_id, "sweep/table.md", tmp)
         except Exception as err:  # noqa: BLE001 - MLflow raises several kinds
             raise ConfigError(f"sweep {sweep!r} has no child fitted by this code and no "
                               "stored table; run the sweep to fit them") from err

@@ -104,6 +104,12 @@ def _seeds(value) -> list[int]:
     return [int(s) for s in value]
 
 
+def _parent(client, experiment_id: str, sweep: str):
+    """The sweep's parent run (tagged ``sweep_parent``), or None before its first start."""
+    runs = client.search_runs([experiment_id], f"tags.sweep_parent = '{sweep}'")
+    return runs[0] if runs else None
+
+
 def _children(client, experiment_id: str, sweep: str, code: str) -> dict[tuple[str, int], Any]:
     """The sweep's finished children that ran this training code (a child of other code
     is fitted again: its stages and numbers are not this code's)."""
@@ -143,8 +149,7 @@ def sweep(argv: list[str]) -> dict[str, Any]:
     exp = client.get_experiment_by_name(experiment)
     exp_id = exp.experiment_id if exp else client.create_experiment(
         experiment, artifact_location=artifact_location())
-    parents = client.search_runs([exp_id], f"tags.sweep_parent = '{name}'")
-    parent = parents[0] if parents else client.create_run(
+    parent = _parent(client, exp_id, name) or client.create_run(
         exp_id, run_name=name, tags={"sweep_parent": name, "variants": ",".join(names),
                                      "seeds": ",".join(map(str, seeds))})
     parent_id = parent.info.run_id
