@@ -29,11 +29,12 @@ data:
   # 1:2:1 from the evaluation episodes (50 / 100 / 50)
   splits: [0.4, 0.15, 0.3, 0.15]
   stop_fraction: 0.2
-# The best of the variants compared on this data (README, "Choosing the default predictor"):
-# a Transformer over the VAE latents of the window.
+# The CarRacing sweep's choice on cal (README, "Choosing the default predictor: sweeps"):
+# a bidirectional LSTM over the VAE latents of the window. The LSTM and the Transformer
+# over the same latents are within noise of it (cal FPR 0.182 / 0.182 / 0.188).
 model:
   class_path: safepred.tasks.MonolithicSequenceTask
-  init_args: {kind: transformer}
+  init_args: {kind: bilstm}
 trainer:
   max_epochs: 10
   accelerator: cpu

@@ -15,6 +15,20 @@ from safepred.errors import DataError
 from safepred.monitor import SafetyMonitor
 
 
+def _pixels(images):
+    """Integer frames as uint8: JSON, as MLflow's serving sends it, carries pixels as
+    integers (int64 once parsed); values outside 0..255 are not pixels and are refused."""
+    import numpy as np
+
+    x = np.asarray(images)
+    if np.issubdtype(x.dtype, np.integer) and x.dtype != np.uint8:
+        if x.size and (x.min() < 0 or x.max() > 255):
+            raise DataError(f"integer images must lie in 0..255, got values in [{x.min()}, "
+                            f"{x.max()}]; pass uint8 frames or floats in [0, 1]")
+        x = x.astype(np.uint8)
+    return x
+
+
 class SafepredModel(PythonModel):
     """pyfunc wrapper around a ``SafetyMonitor``."""
 
@@ -28,7 +42,7 @@ class SafepredModel(PythonModel):
 
         if hasattr(model_input, "to_dict") and not isinstance(model_input, dict):
             raise DataError("pass a dict {'images': array, 'actions': array}")
-        out = self.monitor.predict(model_input["images"], model_input["actions"])
+        out = self.monitor.predict(_pixels(model_input["images"]), model_input["actions"])
         rows = []
         for i in range(out["p_safe"].shape[0]):
             for j, k in enumerate(self.monitor.horizons):

@@ -144,6 +144,17 @@ def test_registered_model_loads_in_a_fresh_process_and_predicts(tiny_conf, tmp_p
         "f = m.predict({'images': x['images'].astype(np.float32) / 255,"
         " 'actions': x['actions'].astype(np.float64)})\n"
         "assert np.allclose(f.p_safe, df.p_safe, atol=1e-6)\n"
+        "# MLflow serving: JSON carries pixels as integers (int64 once parsed)\n"
+        "import json\n"
+        "from mlflow.models import validate_serving_input\n"
+        "body = json.dumps({'inputs': {k: v.tolist() for k, v in x.items()}})\n"
+        "s = validate_serving_input('models:/safepred-donkey@champion', body)\n"
+        "assert np.allclose(s.p_safe, df.p_safe, atol=1e-6)\n"
+        "try:\n"
+        "    m.predict({'images': np.full((2, 2, 32, 32, 3), 300), 'actions': x['actions']})\n"
+        "    raise SystemExit('pixels of 300 were accepted')\n"
+        "except Exception as e:\n"
+        "    assert 'integer images must lie in 0..255' in str(e), str(e)[:500]\n"
         "print('OK', df.p_safe.round(3).tolist())\n"
     )
     env = dict(os.environ, PYTHONPATH=os.getcwd())
