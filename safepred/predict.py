@@ -1,7 +1,7 @@
 """``python -m safepred.predict``: run a fitted pipeline over recorded Tub v2 drives.
 
     python -m safepred.predict --model models:/safepred-donkey@champion \\
-        --tub path/to/tub --out predictions.csv [--label-key pos/cte --threshold 0.35]
+        --tub path/to/tub --out predictions.csv [--label.key pos/cte --label.threshold 0.35]
 
 Every frame whose window of m frames is complete gets, per horizon k, the calibrated
 P(safe at t+k), its conformal interval and the safe/unsafe label, one CSV row per frame

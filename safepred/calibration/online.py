@@ -22,7 +22,7 @@ from safepred.calibration.conformal import ConformalBounds
 
 @dataclass
 class OnlineConfig:
-    """Online interval settings (``--monitor.online.*``)."""
+    """Online interval settings (``--online.*`` of ``python -m safepred.monitor``)."""
 
     enabled: bool = False
     #: step of the bound per resolved prediction (in probability units)
