@@ -4,7 +4,7 @@
         --model_uri models:/safepred-donkey@champion --episodes 20 [--shift true] \\
         [--online.enabled true]
     python -m safepred.monitor --model_uri models:/safepred-donkey@champion \\
-        --tub [/data/tub_1] --label.key pos/cte --label.threshold 0.35
+        --tub /data/tub_1 /data/tub_2 --label.key pos/cte --label.threshold 0.35
 
 Simulator episodes (fresh ones, with a seed nothing was fitted on; ``--shift``: under the
 shifted appearance) or recorded Tub v2 drives are fed to ``SafetyMonitor.step`` frame by
@@ -50,9 +50,10 @@ def parser():
     p.add_argument("--episodes", type=int, default=10, help="fresh simulator episodes")
     p.add_argument("--seed", type=int, default=7, help="their seed (nothing was fitted on it)")
     p.add_argument("--shift", type=bool, default=False, help="under the shifted appearance")
-    p.add_argument("--tub", type=list[str] | None, default=None,
-                   help="replay recorded Tub v2 drives instead (needs no --config), with "
-                        "--label.* saying where their true safety comes from")
+    p.add_argument("--tub", type=str, nargs="+", default=None,
+                   help="replay recorded Tub v2 drives instead (needs no --config): "
+                        "folder(s) after one --tub, as in predict, with --label.* saying "
+                        "where their true safety comes from")
     p.add_argument("--label", type=TubLabelConfig | None, default=None,
                    help="the tubs' safety label: --label.key pos/cte --label.threshold 0.35")
     p.add_argument("--online", type=OnlineConfig, default=OnlineConfig(),

@@ -68,3 +68,24 @@ def test_loading_from_a_missing_store_creates_nothing(tmp_path, monkeypatch):
     with pytest.raises(DataError, match="no MLflow store"):
         safepred.load("models:/safepred-donkey@champion")
     assert not (tmp_path / "mlruns").exists()
+
+
+def test_the_monitor_replays_recorded_tubs_frame_by_frame(monitor_file, tmp_path, capsys):
+    """``python -m safepred.monitor --tub A B``: folders as predict takes them, a CSV per
+    drive with the true future safety from the label source; none given is an error."""
+    from safepred.replay import main as replay
+
+    tubs = [str(_tub(tmp_path / "tub_a")), str(_tub(tmp_path / "tub_b"))]
+    out = tmp_path / "replay"
+    code = replay(["--model_uri", str(monitor_file), "--tub", *tubs, "--label.key", "pos/cte",
+                   "--label.threshold", "0.55", "--out", str(out), "--figures", "1",
+                   "--log", "false", "--progress", "false"])
+    assert code == 0, capsys.readouterr().err
+    csvs = sorted(out.glob("*.csv"))
+    assert [c.name.split("-")[0] for c in csvs] == ["tub_a", "tub_b"]
+    rows = list(csv.DictReader(csvs[0].open()))
+    assert len(rows) == T - WINDOW + 1
+    # frame t = 2: cte at t+2 = 0.4 is safe, at t+4 = 0.6 unsafe (as in predict)
+    assert rows[0]["true_k2"] == "1" and rows[0]["true_k4"] == "0"
+    assert replay(["--model_uri", str(monitor_file), "--tub", *tubs, "--log", "false"]) == 2
+    assert "--label.key" in capsys.readouterr().err
