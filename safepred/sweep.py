@@ -122,6 +122,13 @@ def _children(client, experiment_id: str, sweep: str, code: str) -> dict[tuple[s
     return out
 
 
+def _abandoned(client, experiment_id: str, sweep: str) -> list:
+    """The sweep's children still RUNNING: a sweep resumes after the one before it
+    stopped, so these were left by a process that was killed mid-fit."""
+    runs = client.search_runs([experiment_id], f"tags.sweep = '{sweep}'")
+    return [r for r in runs if r.info.status == "RUNNING" and "variant" in r.data.tags]
+
+
 def sweep(argv: list[str]) -> dict[str, Any]:
     """Run (or resume) a sweep; returns its ranking, table and chosen default."""
     import mlflow
@@ -156,6 +163,11 @@ def sweep(argv: list[str]) -> dict[str, Any]:
     client.set_tag(parent_id, "max_fpr", str(args.max_fpr))
     code = source_digest(*TRAINING_CODE)
     done = _children(client, exp_id, name, code)
+    for run in _abandoned(client, exp_id, name):  # the child fits again below
+        client.set_tag(run.info.run_id, "abandoned", "its sweep stopped mid-fit; resumed")
+        client.set_terminated(run.info.run_id, "KILLED")
+        print(f"[sweep] {run.data.tags['variant']} seed {run.data.tags.get('seed')}: a run "
+              "left RUNNING by a stopped sweep, marked KILLED", flush=True)
     total = len(names) * len(seeds)
     for i, (variant, seed) in enumerate((v, s) for v in names for s in seeds):
         tag = f"[sweep {i + 1}/{total}] {variant} seed {seed}"

@@ -111,9 +111,16 @@ def test_a_sweep_makes_one_parent_and_a_child_per_variant_and_seed(tmp_path, mon
     arts = [a.path for a in client.list_artifacts(out["parent_run"], "sweep")]
     assert "sweep/table.md" in arts and "sweep/f1_fpr_vs_horizon.png" in arts
     capsys.readouterr()
+    # a sweep killed mid-fit (SIGKILL, a session's end) leaves its child RUNNING
+    left = client.create_run(exp.experiment_id, tags={
+        k: children[0].data.tags[k] for k in ("mlflow.parentRunId", "sweep", "variant",
+                                              "seed", "code")})
     again = sweep_module.sweep(argv)  # resumes: every child finished before
-    assert capsys.readouterr().out.count("finished before, reused") == 4
+    printed = capsys.readouterr().out
+    assert printed.count("finished before, reused") == 4 and "marked KILLED" in printed
+    assert client.get_run(left.info.run_id).info.status == "KILLED"
     assert again["parent_run"] == out["parent_run"] and again["ranking"] == out["ranking"]
+    client.delete_run(left.info.run_id)
     assert len(client.search_runs([exp.experiment_id])) == 5
     # a child that ran other training code is not this code's result: it is fitted again
     client.set_tag(children[0].info.run_id, "code", "other")
