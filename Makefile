@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 CONFIG ?= conf/donkey.yaml
 export SDL_VIDEODRIVER ?= dummy
 
-.PHONY: setup run test test-all lint bench ui clean
+.PHONY: setup run test test-slow test-all lint bench ui clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -24,6 +24,9 @@ run: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+test-slow: setup
+	$(BIN)/python -m pytest -q -m slow
 
 test-all: setup
 	$(BIN)/python -m pytest -q -m ""

@@ -101,6 +101,7 @@ def test_bad_values_get_one_clear_error(tiny_conf, bad, says, capsys):
     assert says in err and "Traceback" not in err
 
 
+@pytest.mark.slow  # ~40 s on 2 cores: CI runs it (.ci/run), make test does not
 def test_ddp_on_cpu_with_two_processes(tiny_conf, tmp_path):
     """Lightning's distributed strategies run unchanged (gloo on CPU), a composite pipeline
     included: three stages, each its own fit, and the latent cache shared by both ranks."""
@@ -241,6 +242,7 @@ def test_each_step_reads_only_its_own_split(tiny_conf, monkeypatch):
     assert set(reads) == {"fit", "calibrate", "bounds", "alarm", "test"}
 
 
+@pytest.mark.slow  # ~25 s on 2 cores: CI runs it (.ci/run), make test does not
 def test_one_long_donkeycar_tub_trains_end_to_end(tmp_path, monkeypatch):
     """One session of 2,500 records written by donkeycar itself, labelled by pos/cte with a
     threshold, through the README's bring-your-own-data config: cut into gapped blocks,

@@ -13,6 +13,7 @@ def test_there_are_notebooks():
     assert NOTEBOOKS
 
 
+@pytest.mark.slow  # ~27 s on 2 cores: CI runs it (.ci/run), make test does not
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
 def test_notebook_executes(path, tmp_path, monkeypatch):
     monkeypatch.setenv("SAFEPRED_NOTEBOOK_DIR", str(tmp_path))
