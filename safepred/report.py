@@ -91,7 +91,7 @@ def sweep_table(experiment: str, sweep: str, code: str | None = None) -> str:
     """
     from safepred.keys import source_digest
     from safepred.staging import TRAINING_CODE
-    from safepred.sweep import _children, _parent, summarise
+    from safepred.sweep import _child_runs, _children, _parent, summarise
 
     client = mlflow.MlflowClient(tracking_uri())
     exp = client.get_experiment_by_name(experiment)
@@ -121,8 +121,8 @@ def sweep_table(experiment: str, sweep: str, code: str | None = None) -> str:
                 f"the rest)\n\n{table}\nleading so far: {ranked[0]} (not a choice until "
                 "every child is in)")
     if code:
-        found = sorted({r.data.tags["code"] for r in client.search_runs(
-            [exp.experiment_id], f"tags.sweep = '{sweep}'") if "code" in r.data.tags})
+        found = sorted({r.data.tags["code"] for r in _child_runs(
+            client, exp.experiment_id, sweep) if "code" in r.data.tags})
         raise ConfigError(f"sweep {sweep!r} has no finished child of code {code!r}; its "
                           f"children ran {found}")
     import tempfile

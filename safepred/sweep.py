@@ -110,14 +110,18 @@ def _parent(client, experiment_id: str, sweep: str):
     return runs[0] if runs else None
 
 
+def _child_runs(client, experiment_id: str, sweep: str) -> list:
+    """Every child run of the sweep, whatever its status or code."""
+    runs = client.search_runs([experiment_id], f"tags.sweep = '{sweep}'")
+    return [r for r in runs if "variant" in r.data.tags]
+
+
 def _children(client, experiment_id: str, sweep: str, code: str) -> dict[tuple[str, int], Any]:
     """The sweep's finished children that ran this training code (a child of other code
     is fitted again: its stages and numbers are not this code's)."""
-    runs = client.search_runs([experiment_id], f"tags.sweep = '{sweep}'")
     out = {}
-    for r in runs:
-        if r.info.status == "FINISHED" and "variant" in r.data.tags \
-                and r.data.tags.get("code") == code:
+    for r in _child_runs(client, experiment_id, sweep):
+        if r.info.status == "FINISHED" and r.data.tags.get("code") == code:
             out.setdefault((r.data.tags["variant"], int(r.data.tags["seed"])), r)
     return out
 
@@ -125,8 +129,8 @@ def _children(client, experiment_id: str, sweep: str, code: str) -> dict[tuple[s
 def _abandoned(client, experiment_id: str, sweep: str) -> list:
     """The sweep's children still RUNNING: a sweep resumes after the one before it
     stopped, so these were left by a process that was killed mid-fit."""
-    runs = client.search_runs([experiment_id], f"tags.sweep = '{sweep}'")
-    return [r for r in runs if r.info.status == "RUNNING" and "variant" in r.data.tags]
+    return [r for r in _child_runs(client, experiment_id, sweep)
+            if r.info.status == "RUNNING"]
 
 
 def sweep(argv: list[str]) -> dict[str, Any]:

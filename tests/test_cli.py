@@ -2,6 +2,7 @@
 exits 0, --print_config prints them, a typo is one line naming the closest key."""
 
 import importlib
+from pathlib import Path
 
 import pytest
 
@@ -31,13 +32,14 @@ def test_print_config_and_a_typo(capsys):
     assert err.count("\n") == 0 and "did you mean 'experiment'" in err
 
 
-def _readme_commands() -> list[str]:
+README = (Path(__file__).parents[1] / "README.md").read_text()
+
+
+def _readme_commands(text: str) -> list[str]:
     """Every ``python -m safepred.*`` command the README gives, in a code block (a line,
     with its ``\\`` continuations) or inline in the prose (with arguments)."""
     import re
-    from pathlib import Path
 
-    text = (Path(__file__).parents[1] / "README.md").read_text()
     blocks, prose, current, inside = [], [], [], False
     for line in text.splitlines():
         if line.strip().startswith("```"):
@@ -61,7 +63,7 @@ def _readme_commands() -> list[str]:
     return list(dict.fromkeys(commands))
 
 
-README_COMMANDS = _readme_commands()
+README_COMMANDS = _readme_commands(README)
 
 
 def test_the_readme_gives_commands_of_every_kind():
@@ -76,11 +78,10 @@ def test_every_command_in_the_readme_parses(command, tmp_path, capsys):
     given as a bare value) is a broken quick reference: each must get as far as
     its parser's check without an error."""
     import shlex
-    from pathlib import Path
 
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
-    own_data = readme.split("### Bring your own data (donkeycar Tub v2)")[1]
-    (tmp_path / "my_car.yaml").write_text(own_data.split("```yaml\n")[1].split("```")[0])
+    if "my_car.yaml" in command:  # the README's own bring-your-own-data example
+        own_data = README.split("### Bring your own data (donkeycar Tub v2)")[1]
+        (tmp_path / "my_car.yaml").write_text(own_data.split("```yaml\n")[1].split("```")[0])
     argv = shlex.split(command.replace("<system>", "donkey").replace("<name>", "name")
                        .replace("my_car.yaml", str(tmp_path / "my_car.yaml")))[2:]
     module = argv.pop(0)
