@@ -32,6 +32,12 @@ from safepred.collect import collect, config_from_args, share_controller
 from safepred.data.windows import future_labels
 
 
+def _others(monitor) -> dict:
+    """The bounds of the conformal methods the monitor keeps but does not serve."""
+    return {m: b for m, b in monitor.postprocessor.conformal.bounds.items()
+            if b is not monitor.bounds}
+
+
 def val_episodes(cfg, config: str) -> int:
     """How many episodes the config's val split gets (of its evaluation episodes when it
     has them, else of all episodes)."""
@@ -115,7 +121,7 @@ def main() -> None:
     for j, k in enumerate(monitor.horizons):
         g, phi = np.concatenate(scores[j]), np.concatenate(truth[j]).astype(float)
         methods = {"valid": monitor.bounds[j],
-                   **{m: b[j] for m, b in monitor.other_bounds.items()}}
+                   **{m: b[j] for m, b in _others(monitor).items()}}
         for i, (method, b) in enumerate(methods.items()):
             per_bin = empirical_coverage(b, g, phi, seed=100 + j)["per_bin"]
             mids = (b.edges[:-1] + b.edges[1:]) / 2
@@ -130,7 +136,7 @@ def main() -> None:
     for j, k in enumerate(monitor.horizons):
         g, phi = np.concatenate(scores[j]), np.concatenate(truth[j]).astype(float)
         eps = np.concatenate(groups[j])
-        for method, others in monitor.other_bounds.items():
+        for method, others in _others(monitor).items():
             other = others[j]
             oc = empirical_coverage(other, g, phi, seed=100 + j)
             print(f"\nk={k} {method}: coverage {oc['coverage']:.3f}; mean bound "

@@ -24,7 +24,8 @@ import torch
 from safepred.adaptation.shift import LatentShift
 from safepred.calibration.calibrators import select_calibrator
 from safepred.calibration.conformal import concali
-from safepred.models import VAE, MonolithicSequence
+from safepred.calibration.postprocess import PostProcessor
+from safepred.models import MonolithicSequence
 from safepred.monitor import SafetyMonitor
 
 
@@ -32,7 +33,7 @@ def bench(m: int, n: int = 400) -> dict[str, float]:
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     size = 64
-    pred = MonolithicSequence(3, VAE(size, 32), action_dim=2, kind="transformer",
+    pred = MonolithicSequence(3, size, 2, kind="transformer", latent_dim=32,
                               hidden=64).eval()
     p = rng.uniform(0, 1, 3000)
     y = (rng.random(3000) < p).astype(float)
@@ -40,7 +41,8 @@ def bench(m: int, n: int = 400) -> dict[str, float]:
             for _ in range(3)]
     bounds = [concali(p, y, 0.05, 10, 50, 200, "valid", 0) for _ in range(3)]
     shift = LatentShift().fit(rng.normal(size=(500, 32)))
-    mon = SafetyMonitor(pred, [30, 60, 90], m, size, 2, cals, bounds, shift=shift)
+    mon = SafetyMonitor(pred, [30, 60, 90], m, size, 2,
+                        PostProcessor.of(cals, bounds, shift=shift))
     frames = rng.integers(0, 256, (n + m, size, size, 3), dtype=np.uint8)
     actions = rng.normal(size=(n + m, 2)).astype(np.float32)
     x = torch.from_numpy(frames[:1]).float().div_(255).permute(0, 3, 1, 2)

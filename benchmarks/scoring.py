@@ -19,7 +19,7 @@ import time
 import numpy as np
 import torch
 
-from safepred.models import VAE, MonolithicSequence
+from safepred.models import MonolithicSequence
 from safepred.monitor import SafetyMonitor
 
 
@@ -35,7 +35,7 @@ def _best(fn, repeats: int = 3) -> float:
 def main() -> None:
     torch.manual_seed(0)
     m, size, n = 4, 64, 2000
-    pred = MonolithicSequence(3, VAE(size, 32), action_dim=2, kind="lstm", hidden=64).eval()
+    pred = MonolithicSequence(3, size, 2, kind="lstm", latent_dim=32, hidden=64).eval()
     mon = SafetyMonitor(pred, [30, 60, 90], m, size, 2)
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8)

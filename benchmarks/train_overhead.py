@@ -23,7 +23,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, TensorDataset
 
-from safepred.tasks import MonolithicSequenceTask
+from safepred.models import MonolithicSequence
+from safepred.tasks import SafetyTask
 
 
 class _ImagesAsWindows(TensorDataset):
@@ -34,7 +35,7 @@ class _ImagesAsWindows(TensorDataset):
 
 def _task():
     torch.manual_seed(0)
-    task = MonolithicSequenceTask([1], image_size=64, latent_dim=32)
+    task = SafetyTask(MonolithicSequence(1, 64, 2, latent_dim=32), [1])
     task.stage = "encoder"
     return task
 
@@ -48,7 +49,7 @@ def plain_loop(loader, steps: int) -> float:
     for _ in range(steps):
         batch = next(it)
         task._check(batch)  # the same per-step work as SafetyTask.training_step
-        loss = task._loss(batch)[0]
+        loss = task.current.loss(task.predictor, batch)[0]
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -91,11 +92,12 @@ def overhead(steps: int) -> None:
 MEMORY_CHILD = r"""
 import sys, lightning as L, torch
 from safepred.data.datamodule import SequenceDataModule
-from safepred.tasks import MonolithicCNNTask
+from safepred.models import MonolithicCNN
+from safepred.tasks import SafetyTask
 root, batches = sys.argv[1], int(sys.argv[2])
 dm = SequenceDataModule(root, window=4, horizons=[10], batch_size=64, num_workers=0)
 dm.setup()
-task = MonolithicCNNTask([10], image_size=64, action_dim=2)
+task = SafetyTask(MonolithicCNN(1, 64, 2), [10])
 trainer = L.Trainer(max_epochs=1, limit_train_batches=batches, limit_val_batches=2,
                     logger=False, enable_checkpointing=False, enable_progress_bar=False,
                     enable_model_summary=False, accelerator="cpu")

@@ -31,8 +31,9 @@ data:
 # composite VQ-VAE + Transformer that the sweep chose on cal (lowest cal FPR; no variant
 # keeps the mean cal FPR within 0.1 here). See the README's sweep section.
 model:
-  class_path: safepred.tasks.CompositeLatentTask
-  init_args: {forecaster: vq_transformer}
+  predictor:
+    class_path: safepred.models.CompositeLatentPredictor
+    init_args: {forecaster: vq_transformer}
 trainer:
   max_epochs: 10
   accelerator: cpu

@@ -38,8 +38,9 @@ data:
 # `python -m safepred.sweep --config conf/donkey.yaml --variants all`): a Transformer over
 # the VAE latents of the window.
 model:
-  class_path: safepred.tasks.MonolithicSequenceTask
-  init_args: {kind: transformer}
+  predictor:
+    class_path: safepred.models.MonolithicSequence
+    init_args: {kind: transformer}
 trainer:
   max_epochs: 15
   accelerator: cpu

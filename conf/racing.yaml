@@ -33,8 +33,9 @@ data:
 # a bidirectional LSTM over the VAE latents of the window. The LSTM and the Transformer
 # over the same latents are within noise of it (cal FPR 0.182 / 0.182 / 0.188).
 model:
-  class_path: safepred.tasks.MonolithicSequenceTask
-  init_args: {kind: bilstm}
+  predictor:
+    class_path: safepred.models.MonolithicSequence
+    init_args: {kind: bilstm}
 trainer:
   max_epochs: 10
   accelerator: cpu

@@ -1,12 +1,13 @@
-"""Callbacks that turn a trained label predictor into a calibrated, bounded chance predictor.
+"""The callback that fits the task's ``PostProcessor`` and reports what it does on test.
 
-They drive the pipeline's post-processors (``calibration.postprocess``) and keep no results
-of their own: ``CalibrationCallback`` fits the ``Calibration`` on the cal split when testing
-starts; ``ConformalCallback`` then fits the ``Conformal`` bounds on the val split (of the
-calibrated scores: it needs the calibration fitted, and says so if it is not) and, at the
-end of the test epoch, reports coverage and mean bound of each method on test. Both log
-through ``trainer.logger``. Nothing reported is measured on data used to choose it: cal
-chooses calibrators, val fits bounds, test only reports.
+``PostProcessCallback`` fits the post-processor once, when testing starts, in the order
+it declares (``PostProcessor.STEPS``: calibration, bin count and alarms on cal, bounds on
+val, the shift score on the cal frames' latents), then reports on the test split what the
+task's ``test_step`` answered with it: how calibration changed ECE (with episode-bootstrap
+standard errors), coverage and mean bound of each conformal method, the alarm F1 / FPR,
+and the reliability diagrams. It logs through ``trainer.logger``. Nothing reported is
+measured on data used to choose it: cal chooses calibrators, bin counts and alarms, val
+fits bounds, test only reports.
 """
 
 from __future__ import annotations
@@ -19,14 +20,7 @@ import torch
 
 from safepred.calibration.conformal import empirical_coverage, resplit_coverage
 from safepred.calibration.metrics import ece, ece_change, f1_score, false_positive_rate
-from safepred.calibration.postprocess import (  # noqa: F401  (configs are part of this API)
-    Alarm,
-    Calibration,
-    CalibrationConfig,
-    Conformal,
-    ConformalConfig,
-)
-from safepred.errors import ConfigError
+from safepred.calibration.postprocess import PostProcessor, Scored
 
 
 @torch.no_grad()
@@ -97,33 +91,11 @@ def log_file(trainer: L.Trainer, name: str, content) -> None:
             content.savefig(path)
 
 
-def gathered(outputs: list[dict[str, torch.Tensor]]) -> tuple[np.ndarray, ...]:
-    """Raw P(safe), labels and known masks (each (n, K)) of the test steps' outputs."""
-    return tuple(torch.cat([o[key] for o in outputs]).numpy()
-                 for key in ("probs", "labels", "known"))
-
-
-class CollectsTestOutputs(L.Callback):
-    """Keeps the test steps' outputs of one test epoch for a callback that reports on them
-    at its end (``take``): the one place that collects them."""
-
-    def __init__(self) -> None:
-        self._test: list[dict[str, torch.Tensor]] = []
-
-    def on_test_epoch_start(self, trainer, pl_module) -> None:
-        self._test = []
-
-    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx,
-                          dataloader_idx: int = 0) -> None:
-        self._test.append(outputs)
-
-    def take(self) -> tuple[np.ndarray, ...] | None:
-        """The epoch's raw P(safe), labels and known masks (``gathered``), then forgotten;
-        None when no test step ran."""
-        if not self._test:
-            return None
-        out, self._test = gathered(self._test), []
-        return out
+def gathered(outputs: list[dict[str, torch.Tensor]]) -> dict[str, np.ndarray]:
+    """The test steps' outputs (raw P(safe), labels, known masks and, once the
+    post-processor is fitted, calibrated P(safe), lower ends and alarms), each (n, K)."""
+    keys = [k for k in outputs[0] if all(k in o for o in outputs)]
+    return {k: torch.cat([o[k] for o in outputs]).numpy() for k in keys}
 
 
 def episodes_of_test(trainer: L.Trainer, n: int) -> np.ndarray | None:
@@ -135,44 +107,44 @@ def episodes_of_test(trainer: L.Trainer, n: int) -> np.ndarray | None:
     return groups if groups is not None and len(groups) == n else None
 
 
-class CalibrationCallback(CollectsTestOutputs):
-    """Fit ``calibration`` (a calibrator per horizon) on the cal split before testing; after
-    the test epoch, report how calibration changed test ECE, with episode-bootstrap
-    standard errors (``test/ece_change_k*``, ``test/ece_change_se_k*``, ...): a change
-    within about two of them is noise of the test split, not the calibrator's doing."""
+def scored(task, loader) -> Scored:
+    """One split's raw scores, labels, known masks and episodes, through the task."""
+    p, y, known = predict_loader(task, loader)
+    return Scored(p, y, known, episodes_of(loader))
 
-    def __init__(self, calibration: Calibration, cal_loader) -> None:
-        super().__init__()
-        self.calibration, self.cal_loader = calibration, cal_loader
 
-    def on_test_epoch_end(self, trainer, pl_module) -> None:
-        taken = self.take()
-        if taken is None or not self.calibration.fitted:
-            return
-        p, y, known = taken
-        groups = episodes_of_test(trainer, len(p))
-        g = self.calibration(p)
-        results = {}
-        for j, k in enumerate(pl_module.horizons):
-            ok = known[:, j]
-            change = ece_change(p[ok, j], g[ok, j], y[ok, j],
-                                None if groups is None else groups[ok], seed=j)
-            for key in ("ece_change", "ece_change_se", "ece_raw_se", "ece_calibrated_se"):
-                results[f"test/{key}_k{k}"] = change[key]
-        pl_module.log_dict({k: float(v) for k, v in results.items()})
+class PostProcessCallback(L.Callback):
+    """Fit ``pl_module.postprocessor`` on cal and val when testing starts; report on test.
+
+    Args:
+        cal_loader, val_loader: unshuffled window loaders of the cal and val splits.
+        cal_latents: frame latents of the cal episodes (n, D) for the shift score, or None.
+    """
+
+    def __init__(self, cal_loader, val_loader, cal_latents: np.ndarray | None = None) -> None:
+        self.cal_loader, self.val_loader, self.cal_latents = cal_loader, val_loader, cal_latents
+        self._test: list[dict[str, torch.Tensor]] = []
+        self._val: Scored | None = None
 
     def on_test_start(self, trainer, pl_module) -> None:
-        p, y, known = predict_loader(pl_module, self.cal_loader)
-        self.calibration.fit(p, y, episodes_of(self.cal_loader), known)
+        post: PostProcessor = pl_module.postprocessor
+        cal = scored(pl_module, self.cal_loader)
+        self._val = scored(pl_module, self.val_loader)
+        post.fit(cal, self._val, self.cal_latents)
+        self._log_fit(trainer, pl_module, cal)
+
+    def _log_fit(self, trainer, pl_module, cal: Scored) -> None:
+        post: PostProcessor = pl_module.postprocessor
         tags, metrics = {}, {}
         for j, k in enumerate(pl_module.horizons):
             # the selection split's F1 / FPR (held out from training and early stopping):
             # what a sweep or the champion rule compares, so that test chooses nothing
-            ok = known[:, j]
-            pred = p[ok, j] > pl_module.threshold
-            metrics[f"cal/f1_k{k}"] = f1_score(y[ok, j], pred)
-            metrics[f"cal/fpr_k{k}"] = false_positive_rate(y[ok, j], pred)
-        for k, sel in zip(pl_module.horizons, self.calibration.selections, strict=True):
+            ok = cal.known[:, j]
+            pred = cal.probs[ok, j] > pl_module.threshold
+            metrics[f"cal/f1_k{k}"] = f1_score(cal.labels[ok, j], pred)
+            metrics[f"cal/fpr_k{k}"] = false_positive_rate(cal.labels[ok, j], pred)
+            metrics[f"alarm/threshold_k{k}"] = post.alarm.thresholds[j]
+        for k, sel in zip(pl_module.horizons, post.calibration.selections, strict=True):
             tags[f"calibrator_k{k}"] = sel.chosen.name
             for name, res in sel.candidates.items():
                 for metric in ("ece", "brier", "logloss"):
@@ -180,53 +152,62 @@ class CalibrationCallback(CollectsTestOutputs):
                         metrics[f"calibration/{name}_{metric}_k{k}"] = float(res[metric])
             log_file(trainer, f"calibration/candidates_k{k}.json",
                      json.dumps(sel.candidates, indent=2))
-        tags["calibrator"] = ",".join(c.name for c in self.calibration.calibrators)
-        if "enir" in self.calibration.config.names:
-            tags["enir_subsample"] = str(self.calibration.config.enir_max)
+        tags["calibrator"] = ",".join(c.name for c in post.calibration.calibrators)
+        if "enir" in post.calibration.config.names:
+            tags["enir_subsample"] = str(post.calibration.config.enir_max)
+        if post.conformal.chosen_q:
+            tags.update({f"conformal_q_k{k}": str(q)
+                         for k, q in zip(pl_module.horizons, post.conformal.chosen_q,
+                                         strict=True)})
         log_tags(trainer, tags)
         log_metrics(trainer, metrics)
 
-
-class ConformalCallback(CollectsTestOutputs):
-    """Fit ``conformal`` on val (of calibrated scores when ``calibration`` is given; it must
-    be fitted first, by ``CalibrationCallback``), report coverage on test."""
-
-    def __init__(self, conformal: Conformal, val_loader,
-                 calibration: Calibration | None = None, bins_loader=None) -> None:
-        super().__init__()
-        self.conformal, self.val_loader, self.calibration = conformal, val_loader, calibration
-        #: where the valid method's bin count is chosen when ``q`` is null (cal, not val)
-        self.bins_loader = bins_loader
-        self._val: tuple | None = None
-
-    def _calibrated(self, p: np.ndarray) -> np.ndarray:
-        return self.calibration(p) if self.calibration is not None else p
-
     def on_test_epoch_start(self, trainer, pl_module) -> None:
-        super().on_test_epoch_start(trainer, pl_module)
-        # after every callback's on_test_start: either order of the two callbacks works
-        if self.calibration is not None and not self.calibration.fitted:
-            raise ConfigError("ConformalCallback needs the calibration fitted first (the "
-                              "bounds are of calibrated scores): add CalibrationCallback with "
-                              "the same Calibration to the trainer's callbacks")
-        if self.conformal.config.q is None and self.bins_loader is not None:
-            pc, yc, kc = predict_loader(pl_module, self.bins_loader)
-            chosen = self.conformal.choose_bins(self._calibrated(pc), yc,
-                                                episodes_of(self.bins_loader), kc)
-            log_tags(trainer, {f"conformal_q_k{k}": str(q)
-                               for k, q in zip(pl_module.horizons, chosen, strict=True)})
-        p, y, known = predict_loader(pl_module, self.val_loader)
-        groups = episodes_of(self.val_loader)
-        self.conformal.fit(self._calibrated(p), y, groups, known)
-        self._val = (p, y, known, groups)
+        self._test = []
+
+    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx,
+                          dataloader_idx: int = 0) -> None:
+        self._test.append(outputs)
 
     def on_test_epoch_end(self, trainer, pl_module) -> None:
-        taken = self.take()
-        if taken is None:
+        if not self._test or not pl_module.postprocessor.fitted:
             return
-        p, y, known = taken
-        c, bounds = self.conformal.config, self.conformal.bounds
-        g_all = self._calibrated(p)
+        out, self._test = gathered(self._test), []
+        results = {**self._calibration_report(trainer, pl_module, out),
+                   **self._coverage_report(trainer, pl_module, out),
+                   **self._alarm_report(pl_module, out)}
+        pl_module.log_dict({k: float(v) for k, v in results.items()})
+
+    def _calibration_report(self, trainer, pl_module, out) -> dict[str, float]:
+        """How calibration changed test ECE, with episode-bootstrap standard errors: a
+        change within about two of them is noise of the test split."""
+        p, g, y, known = out["probs"], out["calibrated"], out["labels"], out["known"]
+        groups = episodes_of_test(trainer, len(p))
+        results = {}
+        for j, k in enumerate(pl_module.horizons):
+            ok = known[:, j]
+            change = ece_change(p[ok, j], g[ok, j], y[ok, j],
+                                None if groups is None else groups[ok], seed=j)
+            for key in ("ece_change", "ece_change_se", "ece_raw_se", "ece_calibrated_se"):
+                results[f"test/{key}_k{k}"] = change[key]
+        return results
+
+    def _alarm_report(self, pl_module, out) -> dict[str, float]:
+        """Test F1 / FPR with an alarm as the "unsafe" call."""
+        alarms, y, known = out["alarm"].astype(bool), out["labels"], out["known"]
+        results = {}
+        for j, k in enumerate(pl_module.horizons):
+            ok = known[:, j]
+            results[f"test/f1_alarm_k{k}"] = f1_score(y[ok, j], ~alarms[ok, j])
+            results[f"test/fpr_alarm_k{k}"] = false_positive_rate(y[ok, j], ~alarms[ok, j])
+        return results
+
+    def _coverage_report(self, trainer, pl_module, out) -> dict[str, float]:
+        """Coverage and mean bound of each conformal method on test, the reliability
+        figures and the bounds tables."""
+        conformal = pl_module.postprocessor.conformal
+        c, bounds = conformal.config, conformal.bounds
+        p, g_all, y, known = out["probs"], out["calibrated"], out["labels"], out["known"]
         results: dict[str, float] = {}
         for j, k in enumerate(pl_module.horizons):
             ok = known[:, j]
@@ -244,77 +225,39 @@ class ConformalCallback(CollectsTestOutputs):
         for method in bounds:
             cov = [results[f"conformal/{method}/coverage_k{k}"] for k in pl_module.horizons]
             results[f"conformal/{method}/coverage"] = float(np.nanmean(cov))
-        results.update(self._resplit(trainer, pl_module, p, y, known))
-        pl_module.log_dict({k: float(v) for k, v in results.items()})
+        results.update(self._resplit(trainer, pl_module, out))
         tables = {m: {f"k{k}": b[j].table() for j, k in enumerate(pl_module.horizons)}
                   for m, b in bounds.items()}
         log_file(trainer, "conformal/bounds.json", json.dumps(tables, indent=2))
+        return results
 
-    def _resplit(self, trainer, pl_module, p_test, y_test, k_test) -> dict[str, float]:
+    def _resplit(self, trainer, pl_module, out) -> dict[str, float]:
         """Coverage over random halvings of the val + test episodes (see
         ``resplit_coverage``); the calibrators stay those chosen on cal."""
-        c = self.conformal.config
-        pv, yv, kv, gv = self._val
-        gt = episodes_of_test(trainer, len(p_test))
-        if c.resplits <= 0 or gv is None or gt is None:
+        post: PostProcessor = pl_module.postprocessor
+        c, val = post.conformal.config, self._val
+        gt = episodes_of_test(trainer, len(out["probs"]))
+        if c.resplits <= 0 or val is None or val.groups is None or gt is None:
             return {}
-        g = self._calibrated(np.concatenate([pv, p_test]))
-        y = np.concatenate([yv, y_test])
-        known = np.concatenate([kv, k_test])
-        groups = np.concatenate([gv, gt])  # global unit ids, disjoint by split
+        g = np.concatenate([post.calibration(val.probs), out["calibrated"]])
+        y = np.concatenate([val.labels, out["labels"]])
+        known = np.concatenate([val.known, out["known"]])
+        groups = np.concatenate([val.groups, gt])  # global unit ids, disjoint by split
         if len(np.unique(groups)) < 4:
             return {}
-        out: dict[str, float] = {}
-        for method in self.conformal.bounds:
+        results: dict[str, float] = {}
+        for method in post.conformal.bounds:
             covs = []
             for j, k in enumerate(pl_module.horizons):
                 ok = known[:, j]
                 res = resplit_coverage(g[ok, j], y[ok, j], groups[ok], c.alpha,
-                                       self.conformal.q_for(method, j), c.m, c.n, method,
+                                       post.conformal.q_for(method, j), c.m, c.n, method,
                                        c.resplits, c.seed + j)
                 for key, value in res.items():
-                    out[f"conformal/{method}/resplit_{key}_k{k}"] = value
+                    results[f"conformal/{method}/resplit_{key}_k{k}"] = value
                 covs.append(res["coverage"])
-            out[f"conformal/{method}/resplit_coverage"] = float(np.mean(covs))
-        return out
-
-
-class AlarmCallback(CollectsTestOutputs):
-    """Choose the alarm thresholds on cal (calibrated P(safe), or the lower ends of the
-    fitted bounds) and report test F1 / FPR with an alarm as the "unsafe" call."""
-
-    def __init__(self, alarm: Alarm, cal_loader, calibration: Calibration | None = None,
-                 conformal: Conformal | None = None) -> None:
-        super().__init__()
-        self.alarm, self.cal_loader = alarm, cal_loader
-        self.calibration, self.conformal = calibration, conformal
-
-    def _scores(self, p: np.ndarray) -> np.ndarray:
-        g = self.calibration(p) if self.calibration is not None else p
-        if self.alarm.config.on == "lower":
-            if self.conformal is None or not self.conformal.fitted:
-                raise ConfigError("alarms on the lower end need the conformal bounds: add "
-                                  "ConformalCallback with the same Conformal")
-            g = np.stack([b.interval(g[:, j])[0]
-                          for j, b in enumerate(self.conformal.deployed)], 1)
-        return g
-
-    def on_test_epoch_end(self, trainer, pl_module) -> None:
-        # at the epoch's end the calibration and the bounds are fitted, whatever the order
-        p, y, known = predict_loader(pl_module, self.cal_loader)
-        self.alarm.fit(self._scores(p), y, episodes_of(self.cal_loader), known)
-        taken = self.take()
-        if taken is None:
-            return
-        pt, yt, kt = taken
-        alarms = self.alarm(self._scores(pt))
-        results = {}
-        for j, k in enumerate(pl_module.horizons):
-            ok = kt[:, j]
-            results[f"test/f1_alarm_k{k}"] = f1_score(yt[ok, j], ~alarms[ok, j])
-            results[f"test/fpr_alarm_k{k}"] = false_positive_rate(yt[ok, j], ~alarms[ok, j])
-            results[f"alarm/threshold_k{k}"] = self.alarm.thresholds[j]
-        pl_module.log_dict(results)
+            results[f"conformal/{method}/resplit_coverage"] = float(np.mean(covs))
+        return results
 
 
 def reliability_figure(raw, cal, y, bounds, j, k, bins, per_bin):

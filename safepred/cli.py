@@ -12,7 +12,6 @@ import importlib
 import inspect
 import re
 from argparse import SUPPRESS
-from collections.abc import Iterable
 from typing import Any, TypeVar
 
 from jsonargparse import ActionConfigFile, ArgumentError, ArgumentParser, Namespace
@@ -21,17 +20,10 @@ from safepred.errors import ConfigError, SafepredError
 
 T = TypeVar("T")
 
-#: top-level keys of a ``safepred.fit`` config that the other commands read past (so one
-#: ``conf/<system>.yaml`` serves them all); tests check it against the fit's parser
-FIT_KEYS = ("seed_everything", "trainer", "model", "data", "optimizer", "lr_scheduler",
-            "collect", "experiment", "calibration", "conformal", "uda", "register", "alias",
-            "stage_max_epochs", "early_stopping", "monitor", "champion", "max_fpr", "tags")
-
-
-def make_parser(prog: str, description: str | None, *, fit_keys: Iterable[str] = ()
-                ) -> ArgumentParser:
-    """A parser with ``--config`` (repeatable) and ``--print_config``; ``fit_keys`` are the
-    fit config sections this command accepts in its config files and ignores."""
+def make_parser(prog: str, description: str | None) -> ArgumentParser:
+    """A parser with ``--config`` (repeatable) and ``--print_config``. A command that
+    reads the fit's config files defines its own arguments, then calls
+    ``accept_fit_keys`` (so one ``conf/<system>.yaml`` serves every command)."""
     from argparse import RawDescriptionHelpFormatter
 
     from jsonargparse import DefaultHelpFormatter
@@ -43,8 +35,18 @@ def make_parser(prog: str, description: str | None, *, fit_keys: Iterable[str] =
                             formatter_class=Formatter)
     parser.add_argument("--config", action=ActionConfigFile,
                         help="a YAML config file (repeatable; later files override)")
-    for key in fit_keys:  # read by safepred.fit, ignored here (and kept out of --help)
-        parser.add_argument(f"--{key}", type=Any, default=None, help=SUPPRESS)
+    return parser
+
+
+def accept_fit_keys(parser: ArgumentParser) -> ArgumentParser:
+    """Accept (and ignore) the fit config's top-level keys that ``parser`` has no argument
+    for: they are read by ``safepred fit`` (kept out of ``--help``)."""
+    from safepred.fit import keys
+
+    own = {a.dest.split(".")[0] for a in parser._actions}
+    for key in keys():
+        if key not in own:
+            parser.add_argument(f"--{key}", type=Any, default=None, help=SUPPRESS)
     return parser
 
 

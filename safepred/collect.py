@@ -144,13 +144,12 @@ EVAL_OFFSET = 1_000_000
 def parser():
     """``python -m safepred.collect``'s parser: the ``collect`` section (and the fit's other
     sections, read past, so ``conf/<system>.yaml`` serves both)."""
-    from safepred.cli import FIT_KEYS, make_parser
+    from safepred.cli import accept_fit_keys, make_parser
 
-    p = make_parser("python -m safepred.collect", __doc__,
-                    fit_keys=[k for k in FIT_KEYS if k != "collect"])
+    p = make_parser("python -m safepred.collect", __doc__)
     p.add_argument("--collect", type=CollectConfig, required=True,
                    help="what to collect and where (CollectConfig)")
-    return p
+    return accept_fit_keys(p)
 
 
 def config_from_args(argv: list[str] | None) -> CollectConfig:

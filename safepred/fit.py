@@ -2,12 +2,15 @@
 
 LightningCLI conventions: several ``--config`` files, dotted overrides
 (``--trainer.max_epochs=1``, ``--model.init_args.hidden=128``), ``--print_config``,
-``class_path``/``init_args`` for the model, ``seed_everything``. The ``collect`` section
+the predictor as a nested ``class_path``/``init_args`` under ``model.predictor``
+(``--model.predictor=safepred.models.CompositeLatentPredictor``,
+``--model.predictor.init_args.latent_dim=16``), ``seed_everything``. The ``collect`` section
 is run first (it resumes, so existing data is reused), then every stage the predictor
 declares is trained in order (``safepred.staging``; a stage already trained with the same
 config and data is loaded from ``<data root>/stages``). The pipeline's calibration and
-conformal bounds are fitted by their callbacks when testing starts, the pipeline is tested
-on the test split, and everything is logged to one MLflow run.
+conformal bounds, alarms and shift score (the task's ``PostProcessor``) are fitted by one
+callback when testing starts, the pipeline is tested on the test split, and everything is
+logged to one MLflow run.
 """
 
 from __future__ import annotations
@@ -22,19 +25,12 @@ from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_warn
 
 from safepred.calibration.postprocess import (
-    Alarm,
-    Calibration,
     CalibrationConfig,
-    Conformal,
     ConformalConfig,
     MonitorConfig,
+    PostProcessor,
 )
-from safepred.callbacks import (
-    AlarmCallback,
-    CalibrationCallback,
-    ConformalCallback,
-    log_metrics,
-)
+from safepred.callbacks import PostProcessCallback, log_metrics
 from safepred.cli import build, explain_parse_error
 from safepred.collect import CollectConfig, collect
 from safepred.console import quiet
@@ -42,9 +38,9 @@ from safepred.data.datamodule import SequenceDataModule
 from safepred.data.store import EpisodeStore
 from safepred.errors import ConfigError, run_main
 from safepred.keys import digest
+from safepred.selection import MAX_FPR
 from safepred.staging import EarlyStoppingConfig, check_stage_epochs, train_stages
 from safepred.tasks.base import SafetyTask
-from safepred.tracking import MAX_FPR
 from safepred.uda import UDAConfig
 
 #: the fit's own sections beside LightningCLI's, built once before any work
@@ -103,10 +99,13 @@ class SafepredCLI(LightningCLI):
                             help="extra run tags (a sweep sets its parent run and variant)")
         parser.add_argument("--stage_max_epochs", type=dict[str, int] | None, default=None,
                             help="per-stage max_epochs, e.g. {encoder: 500} (the paper's VAE)")
-        parser.link_arguments("data.horizons", "model.init_args.horizons")
-        parser.link_arguments("data", "model.init_args.action_dim",
+        # the predictor's sizes come from the data: horizons (how many), frames, actions
+        parser.link_arguments("data.horizons", "model.horizons")
+        parser.link_arguments("data.horizons", "model.predictor.init_args.horizons",
+                              compute_fn=len)
+        parser.link_arguments("data", "model.predictor.init_args.action_dim",
                               compute_fn=lambda dm: dm.action_dim, apply_on="instantiate")
-        parser.link_arguments("data", "model.init_args.image_size",
+        parser.link_arguments("data", "model.predictor.init_args.image_size",
                               compute_fn=lambda dm: dm.image_size, apply_on="instantiate")
 
     def parse_arguments(self, parser: LightningArgumentParser, args) -> None:
@@ -152,8 +151,9 @@ def _run_tags(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
     """The run's tags: the system, the data's labels and what the predictor is made of."""
     parts = {s.module: type(s.trained(task.predictor)).__name__ for s in task.stages
              if s.module}
+    args = getattr(task.predictor, "_init_arguments", {})
     return {"system": system, "pipeline": "composite" if "forecaster" in parts else "monolithic",
-            "model": str(cli.config["model"]["class_path"]).rsplit(".", 1)[-1],
+            "model": type(task.predictor).__name__,
             "horizons": ",".join(map(str, dm.horizons)), "label": dm.label,
             "episode_ends": "failure absorbing, time limit / end of recording masked",
             "balance": "class weights per horizon" if dm.balance else "none",
@@ -162,16 +162,49 @@ def _run_tags(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
             "data_key": digest({"data": dm.cache_key(), "split": "cal"}),
             **(cli.config.get("tags") or {}),
             "encoder": parts.get("encoder", "none"),
-            "forecaster": str(task.hparams.get("forecaster", "none")),
-            "evaluator": parts.get("evaluator",
-                                   f"{task.hparams.get('kind', 'cnn')} (monolithic)")}
+            "forecaster": str(args.get("forecaster", "none")),
+            "evaluator": parts.get("evaluator", f"{args.get('kind', 'cnn')} (monolithic)")}
 
 
-def run(argv: list[str] | None = None) -> dict[str, float]:
-    """Run the whole fit; returns the test metrics."""
-    cli = SafepredCLI(SafetyTask, SequenceDataModule, subclass_mode_model=True, run=False,
-                      save_config_callback=SaveConfigToMLflow,
-                      save_config_kwargs={"save_to_log_dir": False}, args=argv)
+_CLI_KWARGS = {"save_config_callback": SaveConfigToMLflow,
+               "save_config_kwargs": {"save_to_log_dir": False},
+               "parser_kwargs": {"prog": "python -m safepred.fit", "description": __doc__}}
+
+
+class _Parser(Exception):
+    """Carries the fit's parser out of ``SafepredCLI`` before it parses anything."""
+
+
+def parser() -> LightningArgumentParser:
+    """The fit's own parser, built as the fit builds it (for the commands that read a fit
+    config past its sections, and for the sweep, which adds its settings to it)."""
+
+    class ParserOnly(SafepredCLI):
+        def parse_arguments(self, parser, args) -> None:
+            raise _Parser(parser)
+
+    try:
+        ParserOnly(SafetyTask, SequenceDataModule, run=False, args=[], **_CLI_KWARGS)
+    except _Parser as got:
+        return got.args[0]
+    raise RuntimeError("SafepredCLI parsed without asking parse_arguments")
+
+
+def keys() -> list[str]:
+    """The top-level keys of a fit config (``trainer``, ``model``, ``collect``, ...)."""
+    return sorted({a.dest.split(".")[0] for a in parser()._actions
+                   if a.dest not in ("help", "config", "print_config")})
+
+
+def run(argv: list[str] | Any | None = None) -> dict[str, float]:
+    """Run the whole fit; returns the test metrics. ``argv``: command-line arguments, or
+    a config object (a dict, or the Namespace a fit parser gives, as the sweep passes)."""
+    import warnings
+
+    with warnings.catch_warnings():  # a config object given beside the sweep's own argv
+        warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
+        cli = SafepredCLI(SafetyTask, SequenceDataModule, run=False, args=argv,
+                          **_CLI_KWARGS)
     task: SafetyTask = cli.model
     dm: SequenceDataModule = cli.datamodule
     dm.setup()
@@ -221,24 +254,20 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
 
     latent_dir = train_stages(task, dm, make_trainer, stage_dir, key,
                               cli.config.get("stage_max_epochs"), sections["early_stopping"])
-    # the pipeline's post-processors, fitted by their callbacks when testing starts; cal,
-    # val and test are scored over the cached latents (each frame encoded once)
-    task.calibration = Calibration(sections["calibration"])
-    task.conformal = Conformal(sections["conformal"])
-    task.alarm = Alarm(sections["monitor"], default=task.threshold)
+    # the pipeline's post-processor, fitted when testing starts; cal, val and test are
+    # scored over the cached latents (each frame encoded once)
+    task.postprocessor = PostProcessor(sections["calibration"], sections["conformal"],
+                                       sections["monitor"], task.threshold)
+    callbacks = [PostProcessCallback(dm.cal_dataloader(), dm.bounds_dataloader(),
+                                     _cal_latents(dm, latent_dir))]
     dm.use_latents(latent_dir, task.out_steps)
-    callbacks = [CalibrationCallback(task.calibration, dm.cal_dataloader()),
-                 ConformalCallback(task.conformal, dm.bounds_dataloader(), task.calibration,
-                                   bins_loader=dm.cal_dataloader()),
-                 AlarmCallback(task.alarm, dm.cal_dataloader(), task.calibration,
-                               task.conformal)]
     tester = cli.instantiate_trainer(logger=logger, callbacks=callbacks)
     tester.test(task, dataloaders=dm.test_dataloader(), verbose=False)
     dm.use_latents(None)
     summary = dm.summary()
     results: dict[str, Any] = dict(summary)
     results.update({k: float(v) for k, v in tester.callback_metrics.items()})
-    results["calibrators"] = [c.name for c in task.calibration.calibrators]
+    results["calibrators"] = [c.name for c in task.postprocessor.calibration.calibrators]
     uda = sections["uda"]
     if uda.enabled and tester.is_global_zero:
         from safepred.uda import shift_evaluation
@@ -253,8 +282,7 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
             logger.experiment.set_tag(logger.run_id, "uda", "memo" if uda.enabled else "none")
         log_metrics(tester, summary)
         if cli.config.get("register") and isinstance(logger, MLFlowLogger):
-            shift = _shift_signal(dm, latent_dir, sections["monitor"])
-            results["model_uri"] = _register(task, dm, system, logger, cli.config, shift)
+            results["model_uri"] = _register(task, dm, system, logger, cli.config)
         print(json.dumps(results, indent=2))
     return results
 
@@ -280,35 +308,31 @@ def _fit_unlogged(cli: SafepredCLI, task: SafetyTask, loaders, ckpt: Path) -> No
               loaders, ckpt, None, cli.sections["early_stopping"])
 
 
-def _shift_signal(dm: SequenceDataModule, latent_dir: Path | None, cfg: MonitorConfig):
-    """The shift score fitted on the cal episodes' frame latents (None without an encoder)."""
+def _cal_latents(dm: SequenceDataModule, latent_dir: Path | None):
+    """The cal episodes' frame latents, what the shift score is fitted on (None without an
+    encoder)."""
     if latent_dir is None:
         return None
     import numpy as np
 
-    from safepred.adaptation.shift import LatentShift
     from safepred.data.latents import load_latents
 
     names = [dm.names[i] for i in dm.episode_splits["cal"]]
-    z = np.concatenate([load_latents(latent_dir, n)[0] for n in names])
-    return LatentShift(cfg.shift_quantile).fit(z)
+    return np.concatenate([load_latents(latent_dir, n)[0] for n in names])
 
 
-def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, config,
-              shift=None) -> str:
-    """Package predictor + fitted post-processors as one pyfunc model and register it."""
+def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, config) -> str:
+    """Package the predictor and its fitted post-processor as one pyfunc model and
+    register it."""
     import numpy as np
 
     from safepred.monitor import SafetyMonitor
-    from safepred.tracking import log_monitor
+    from safepred.registry import log_monitor
 
     monitor = SafetyMonitor(task.predictor, dm.horizons, dm.window, dm.image_size,
-                            dm.action_dim, task.calibration.calibrators,
-                            task.conformal.deployed, task.threshold,
-                            {"system": system, "label": dm.label, "model": type(task).__name__},
-                            task.alarm.thresholds or None, task.alarm.config.on, shift)
-    monitor.other_bounds = {m: b for m, b in task.conformal.bounds.items()
-                            if b is not task.conformal.deployed}
+                            dm.action_dim, task.postprocessor,
+                            {"system": system, "label": dm.label,
+                             "model": type(task.predictor).__name__})
     ep = dm.store.load(dm.names[int(dm.episode_splits["test"][0])])
     example = {"images": np.ascontiguousarray(ep.images[: dm.window])[None],
                "actions": np.ascontiguousarray(ep.actions[: dm.window])[None]}

@@ -1,15 +1,16 @@
 """``SafetyMonitor``: the fitted pipeline in the robot's loop (torch and numpy only; the
 MLflow pyfunc wrapper is ``safepred.pyfunc_model``).
 
-The monitor holds the predictor, one calibrator and one conformal bound table per horizon,
-the alarm thresholds and, for predictors with an encoder, a per-frame shift score.
-``predict`` takes windows of uint8 frames (B, m, H, W, 3) and actions (B, m, A) and
-returns per horizon p_safe (calibrated), lower, upper, the safe/unsafe label and
-``alarm``. ``step`` runs online, frame by frame: each frame is encoded once (its latent is
-kept in a rolling window) and only the head runs over the window. Given the robot's own
-safety at each step (``step(..., safe=...)``), the monitor resolves its predictions k
-steps later and, with ``enable_online``, adapts its intervals to drift (adaptive
-conformal inference, ``calibration.online``) for the whole deployment.
+The monitor holds the predictor and its fitted ``PostProcessor`` (a calibrator and a
+conformal bound table per horizon, the alarm thresholds and, for predictors with an
+encoder, a per-frame shift score). ``predict`` takes windows of uint8 frames
+(B, m, H, W, 3) and actions (B, m, A) and returns per horizon p_safe (calibrated), lower,
+upper, the safe/unsafe label and ``alarm``: the post-processor's answer. ``step`` runs
+online, frame by frame: each frame is encoded once (its latent is kept in a rolling
+window) and only the head runs over the window. Given the robot's own safety at each step
+(``step(..., safe=...)``), the monitor resolves its predictions k steps later and, with
+``enable_online``, adapts its intervals to drift (adaptive conformal inference,
+``calibration.online``) for the whole deployment.
 """
 
 from __future__ import annotations
@@ -22,33 +23,33 @@ from typing import Any
 import numpy as np
 import torch
 
-from safepred.adaptation.shift import LatentShift
 from safepred.atomic import atomic_path
 from safepred.calibration.online import OnlineBounds, OnlineConfig
+from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
 
 
 class SafetyMonitor:
-    """Calibrated, bounded safety chances from image windows."""
+    """Calibrated, bounded safety chances from image windows.
+
+    Args:
+        predictor: the trained window -> logits model (``models.predictors``).
+        horizons, window, image_size, action_dim: what its inputs and outputs are.
+        postprocessor: the fitted ``PostProcessor`` (None: raw scores, no bounds, alarms
+            at P(safe) <= 0.5).
+        info: what the model is (system, label mode, ...), saved with it.
+    """
 
     def __init__(self, predictor: torch.nn.Module, horizons: list[int], window: int,
-                 image_size: int, action_dim: int, calibrators: list | None = None,
-                 bounds: list | None = None, threshold: float = 0.5,
-                 info: dict[str, Any] | None = None, alarm: list[float] | None = None,
-                 alarm_on: str = "p_safe", shift: LatentShift | None = None) -> None:
+                 image_size: int, action_dim: int, postprocessor: PostProcessor | None = None,
+                 info: dict[str, Any] | None = None) -> None:
         self.predictor = predictor.eval()
         self.horizons, self.window = list(horizons), window
         self.image_size, self.action_dim = image_size, action_dim
-        self.calibrators, self.bounds = calibrators, bounds
-        self.threshold, self.info = threshold, dict(info or {})
-        #: per-horizon thresholds: an alarm when the score (``alarm_on``) is at or below
-        self.alarm = list(alarm) if alarm is not None else [threshold] * len(self.horizons)
-        self.alarm_on = alarm_on
-        self.shift = shift
-        #: bounds of other conformal methods, kept for audits (``paper``); not served
-        self.other_bounds: dict[str, list] = {}
+        self.postprocessor = postprocessor or PostProcessor()
+        self.info = dict(info or {})
         self.label = self.info.get("label", "at")
-        self.encoder = getattr(predictor, "encoder", None)
+        self.encoder = predictor.encoder
         self.online: OnlineBounds | None = None
         self._frames: deque = deque(maxlen=window)
         self._latents: deque = deque(maxlen=window)
@@ -56,6 +57,25 @@ class SafetyMonitor:
         self._t = 0
         self._last_unsafe = -1
         self._pending: list[deque] = [deque() for _ in self.horizons]
+
+    @property
+    def bounds(self):
+        """The deployed conformal bounds per horizon (None without any)."""
+        return self.postprocessor.bounds
+
+    @property
+    def calibrators(self):
+        """The calibrator per horizon (empty when uncalibrated)."""
+        return self.postprocessor.calibration.calibrators
+
+    @property
+    def shift(self):
+        """The shift score (None without an encoder)."""
+        return self.postprocessor.shift
+
+    @property
+    def threshold(self) -> float:
+        return self.postprocessor.threshold
 
     def enable_online(self, config: OnlineConfig | None = None) -> OnlineBounds:
         """Adapt the intervals to drift from the monitor's own delayed outcomes (see
@@ -103,32 +123,13 @@ class SafetyMonitor:
                             "whose actions are unknown")
         return torch.from_numpy(a)
 
-    def _finish(self, raw: np.ndarray) -> dict[str, np.ndarray]:
+    def _finish(self, raw: np.ndarray, latents: torch.Tensor | None = None
+                ) -> dict[str, np.ndarray]:
         if not np.isfinite(raw).all():
             raise DataError("the predictor returned NaN or inf for a finite input; its "
                             "weights are corrupt: reload or retrain the model")
-        p = raw.copy()
-        lower, upper = p.copy(), p.copy()
-        for j in range(p.shape[1]):
-            if self.calibrators:
-                p[:, j] = self.calibrators[j](raw[:, j])
-            if self.online is not None:
-                lower[:, j], upper[:, j] = self.online.interval(j, p[:, j])
-            elif self.bounds:
-                lower[:, j], upper[:, j] = self.bounds[j].interval(p[:, j])
-            else:
-                lower[:, j], upper[:, j] = p[:, j], p[:, j]
-        score = lower if self.alarm_on == "lower" else p
-        return {"p_safe": p, "lower": lower, "upper": upper,
-                "safe": (p > self.threshold).astype(np.int64),
-                "alarm": score <= np.asarray(self.alarm)[None], "raw": raw}
-
-    def _with_shift(self, out: dict[str, np.ndarray], latents: torch.Tensor | None
-                    ) -> dict[str, np.ndarray]:
-        if self.shift is not None and self.shift.fitted and latents is not None:
-            score = self.shift.score(latents.numpy())
-            out["shift_score"], out["shifted"] = score, score > self.shift.threshold
-        return out
+        return self.postprocessor(raw, self.online,
+                                  None if latents is None else latents.numpy())
 
     @torch.no_grad()
     def predict(self, images: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
@@ -152,7 +153,7 @@ class SafetyMonitor:
         a = self._actions_tensor(actions, (len(frames), self.action_dim))
         if len(frames) < m:
             return {}
-        encoder = getattr(self.predictor, "encoder", None)
+        encoder = self.predictor.encoder
         aw = a.unfold(0, m, 1).movedim(-1, 1)  # (N, m, A)
         parts = []
         if encoder is None:
@@ -168,8 +169,7 @@ class SafetyMonitor:
             for i in range(0, len(zw), batch):
                 parts.append(torch.sigmoid(self.predictor.forward_latents(zw[i:i + batch],
                                                                           aw[i:i + batch])))
-            return self._with_shift(self._finish(torch.cat(parts).numpy().astype(np.float64)),
-                                    z[m - 1:])
+            return self._finish(torch.cat(parts).numpy().astype(np.float64), z[m - 1:])
         return self._finish(torch.cat(parts).numpy().astype(np.float64))
 
     def reset(self) -> None:
@@ -245,16 +245,15 @@ class SafetyMonitor:
             logits = self.predictor.forward_latents(torch.stack(tuple(self._latents))[None], a)
         else:
             logits = self.predictor(torch.stack(tuple(self._frames))[None], a)
-        out = self._with_shift(self._finish(torch.sigmoid(logits).numpy().astype(np.float64)),
-                               z)
+        out = self._finish(torch.sigmoid(logits).numpy().astype(np.float64), z)
         for j, pending in enumerate(self._pending):
             pending.append((self._t, float(out["p_safe"][0, j])))
         return {k: v[0] for k, v in out.items()}
 
     def save(self, path: str | Path) -> Path:
         """Write the monitor to one file (atomically) that loads without running code:
-        the predictor as a JSON spec plus its ``state_dict``, calibrators as lookup
-        tables, bounds as arrays (``torch.load(weights_only=True)`` reads it)."""
+        the predictor as a JSON spec plus its ``state_dict``, the post-processor as plain
+        arrays (``torch.load(weights_only=True)`` reads it)."""
         from safepred.models.spec import spec_of
 
         path = Path(path)
@@ -264,17 +263,8 @@ class SafetyMonitor:
             "weights": self.predictor.state_dict(),
             "horizons": list(self.horizons), "window": int(self.window),
             "image_size": int(self.image_size), "action_dim": int(self.action_dim),
-            "threshold": float(self.threshold),
             "info": json.dumps(self.info, default=str),
-            "calibrators": None if self.calibrators is None else
-            [_tensors(c.state()) for c in self.calibrators],
-            "bounds": None if self.bounds is None else
-            [_tensors(b.state()) for b in self.bounds],
-            "alarm": [float(t) for t in self.alarm], "alarm_on": str(self.alarm_on),
-            "shift": None if self.shift is None or not self.shift.fitted else
-            _tensors(self.shift.state()),
-            "other_bounds": {m: [_tensors(b.state()) for b in bs]
-                             for m, bs in self.other_bounds.items()},
+            "postprocessor": _tensors(self.postprocessor.state()),
         }
         with atomic_path(path) as tmp:
             torch.save(state, tmp)
@@ -285,10 +275,8 @@ class SafetyMonitor:
         """Read a file written by ``save``; nothing in it is unpickled as code.
 
         Raises:
-            DataError: not a monitor file (or one written by an older, pickling version).
+            DataError: not a monitor file (or one written by an older version).
         """
-        from safepred.calibration.calibrators import Calibrator
-        from safepred.calibration.conformal import ConformalBounds
         from safepred.models.spec import build
 
         try:
@@ -298,39 +286,38 @@ class SafetyMonitor:
                             f"(weights only): {str(exc).splitlines()[0][:200]}; refit, or "
                             "save it again with this version") from None
         if not isinstance(state, dict) or state.get("format") != FORMAT:
-            raise DataError(f"{path} is not a {FORMAT} file")
+            found = state.get("format") if isinstance(state, dict) else None
+            raise DataError(f"{path} is not a {FORMAT} file (found {found}); refit the model "
+                            "with this version of safepred")
         predictor = build(json.loads(state["predictor"]))
         predictor.load_state_dict(state["weights"])
-        cals = state["calibrators"]
-        bounds = state["bounds"]
-        monitor = cls(predictor, state["horizons"], state["window"], state["image_size"],
-                   state["action_dim"],
-                   None if cals is None else [Calibrator.from_state(_arrays(c)) for c in cals],
-                   None if bounds is None else
-                   [ConformalBounds.from_state(_arrays(b)) for b in bounds],
-                   state["threshold"], json.loads(state["info"]), state.get("alarm"),
-                   state.get("alarm_on", "p_safe"),
-                   None if state.get("shift") is None else
-                   LatentShift.from_state(_arrays(state["shift"])))
-        monitor.other_bounds = {m: [ConformalBounds.from_state(_arrays(b)) for b in bs]
-                                for m, bs in (state.get("other_bounds") or {}).items()}
-        return monitor
+        return cls(predictor, state["horizons"], state["window"], state["image_size"],
+                   state["action_dim"], PostProcessor.from_state(_arrays(state["postprocessor"])),
+                   json.loads(state["info"]))
 
 
-#: the monitor file format (spec + weights + tables; version 1 pickled whole objects)
-FORMAT = "safepred-monitor/2"
+#: the monitor file format (spec + weights + the post-processor's arrays; version 2 kept
+#: its calibrators, bounds and alarms as separate entries, version 1 pickled objects)
+FORMAT = "safepred-monitor/3"
 
 
-def _tensors(d: dict) -> dict:
-    return {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v
-            for k, v in d.items()}
+def _tensors(value):
+    """``value`` with every numpy array inside it as a tensor (weights-only files)."""
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(value))
+    if isinstance(value, dict):
+        return {k: _tensors(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_tensors(v) for v in value]
+    return value
 
 
-def _arrays(d: dict) -> dict:
-    return {k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in d.items()}
-
-
-if __name__ == "__main__":  # ``python -m safepred.monitor``: replay a model (safepred.replay)
-    from safepred.replay import main
-
-    raise SystemExit(main())
+def _arrays(value):
+    """The inverse of ``_tensors``."""
+    if isinstance(value, torch.Tensor):
+        return value.numpy()
+    if isinstance(value, dict):
+        return {k: _arrays(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_arrays(v) for v in value]
+    return value

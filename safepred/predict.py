@@ -33,8 +33,8 @@ from safepred.data.tubs import record_label, session_arrays, tub_sessions
 from safepred.data.windows import future_labels
 from safepred.errors import DataError, run_main
 from safepred.monitor import SafetyMonitor
+from safepred.registry import load
 from safepred.systems.donkey.tub import TubReader, read_label_csv
-from safepred.tracking import load
 
 
 def predict_session(monitor: SafetyMonitor, images: np.ndarray, actions: np.ndarray,

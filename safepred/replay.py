@@ -1,9 +1,9 @@
-"""Replay a registered monitor in the robot's loop: ``python -m safepred.monitor``.
+"""Replay a registered monitor in the robot's loop: ``safepred replay``.
 
-    python -m safepred.monitor --config conf/donkey.yaml \\
+    python -m safepred.replay --config conf/donkey.yaml \\
         --model_uri models:/safepred-donkey@champion --episodes 20 [--shift true] \\
         [--online.enabled true]
-    python -m safepred.monitor --model_uri models:/safepred-donkey@champion \\
+    python -m safepred.replay --model_uri models:/safepred-donkey@champion \\
         --tub /data/tub_1 /data/tub_2 --label.key pos/cte --label.threshold 0.35
 
 Simulator episodes (fresh ones, with a seed nothing was fitted on; ``--shift``: under the
@@ -34,11 +34,10 @@ from safepred.errors import ConfigError, DataError, run_main
 
 
 def parser():
-    """``python -m safepred.monitor``'s parser."""
-    from safepred.cli import FIT_KEYS, make_parser
+    """``safepred replay``'s parser."""
+    from safepred.cli import accept_fit_keys, make_parser
 
-    p = make_parser("python -m safepred.monitor", __doc__,
-                    fit_keys=[k for k in FIT_KEYS if k not in ("collect", "monitor")])
+    p = make_parser("python -m safepred.replay", __doc__)
     from safepred.collect import CollectConfig, TubLabelConfig
 
     p.add_argument("--model_uri", type=str, required=True,
@@ -46,7 +45,6 @@ def parser():
                         "(--model is the fit config's model section, read past here)")
     p.add_argument("--collect", type=CollectConfig | None, default=None,
                    help="the system's collection settings (from --config conf/<system>.yaml)")
-    p.add_argument("--monitor", type=dict | None, default=None, help="read by the fit; ignored")
     p.add_argument("--episodes", type=int, default=10, help="fresh simulator episodes")
     p.add_argument("--seed", type=int, default=7, help="their seed (nothing was fitted on it)")
     p.add_argument("--shift", type=bool, default=False, help="under the shifted appearance")
@@ -62,7 +60,7 @@ def parser():
     p.add_argument("--out", type=str, default="replay", help="folder for CSVs and figures")
     p.add_argument("--log", type=bool, default=True, help="log the replay to MLflow")
     p.add_argument("--progress", type=bool, default=True)
-    return p
+    return accept_fit_keys(p)
 
 
 def _episodes(args):
@@ -237,7 +235,7 @@ def _figure(name, rows, safe, y, known, ks, path: Path) -> None:
 
 def _main(argv: list[str] | None) -> None:
     from safepred.cli import parse
-    from safepred.tracking import load
+    from safepred.registry import load
 
     args = parse(parser(), argv)
     monitor = load(args.model_uri)

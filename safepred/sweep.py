@@ -6,17 +6,18 @@ One MLflow parent run per sweep, a nested child run per variant x seed (each a f
 encoder settings and seed train it once). A finished child is not rerun. Variants are
 ranked on the selection split (cal: held out from training and early stopping; test
 chooses nothing): the highest mean F1 over horizons and seeds among the variants whose
-mean FPR is at most ``--max_fpr`` (default ``tracking.MAX_FPR``, 0.1; when none meets
+mean FPR is at most ``--max_fpr`` (default ``selection.MAX_FPR``, 0.1; when none meets
 it, the lowest FPR; ``--max_fpr=null`` ranks on F1 alone); a variant of F1 0, an alarm
 that never stops, ranks below every other. Test metrics are reported for
 all, with their spread over seeds.
-Arguments other than the sweep's own (``--variants``, ``--seeds``, ``--max_fpr``,
-``--name``) go to every child fit unchanged (``--trainer.max_epochs=1``, ...).
+The sweep's parser is the fit's with the sweep's own settings (``--variants``,
+``--seeds``, ``--name``) added: the rest of the parsed config (``--trainer.max_epochs=1``,
+...) is every child fit's, given to the fit as a config object with the variant's
+predictor merged in.
 """
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -25,23 +26,22 @@ import numpy as np
 
 from safepred.errors import ConfigError, run_main
 
-VARIANTS = Path(__file__).resolve().parents[1] / "conf" / "variants"
-OWN = ("--variants", "--seeds", "--max_fpr", "--name")
+#: the predictor variants a sweep compares (package data: an installed safepred has them)
+VARIANTS = Path(__file__).resolve().parent / "variants"
+#: the sweep's own settings (the rest of its config is each child fit's)
+OWN = ("variants", "seeds", "name")
 
 
 def parser():
-    """``python -m safepred.sweep``'s own settings (the rest goes to each child fit)."""
-    from safepred.cli import FIT_KEYS, make_parser
-    from safepred.tracking import MAX_FPR
+    """``python -m safepred.sweep``'s parser: the fit's, plus the sweep's own settings."""
+    from safepred.fit import parser as fit_parser
 
-    p = make_parser("python -m safepred.sweep", __doc__,
-                    fit_keys=[k for k in FIT_KEYS if k != "max_fpr"])
+    p = fit_parser()
+    p.prog, p.description = "python -m safepred.sweep", __doc__
     p.add_argument("--variants", type=list[str] | str, default="all",
-                   help=f"names from conf/variants/ or 'all' ({', '.join(variant_names())})")
+                   help=f"names from safepred/variants/ or 'all' ({', '.join(variant_names())})")
     p.add_argument("--seeds", type=int | list[int], default=3,
                    help="a count (seeds 0..n-1) or a list of seeds")
-    p.add_argument("--max_fpr", type=float | None, default=MAX_FPR,
-                   help="the selection rule's bound on the mean cal FPR (null: F1 alone)")
     p.add_argument("--name", type=str | None, default=None,
                    help="the sweep's name (default: from the config, variants and seeds)")
     return p
@@ -51,24 +51,39 @@ def variant_names() -> list[str]:
     return sorted(p.stem for p in VARIANTS.glob("*.yaml"))
 
 
-def split_argv(argv: list[str]) -> tuple[list[str], list[str]]:
-    """(the sweep's own arguments and the config files, the arguments for each fit)."""
-    own, fit = [], []
-    i = 0
-    while i < len(argv):
-        arg = argv[i]
-        takes_value = "=" not in arg and i + 1 < len(argv) and not argv[i + 1].startswith("--")
-        group = argv[i:i + 2] if takes_value else argv[i:i + 1]
-        name = arg.split("=")[0]
-        if name in OWN or name in ("-h", "--help", "--print_config"):
-            own += group
-        elif name == "--config":
-            own += group
-            fit += group
-        else:
-            fit += group
-        i += len(group)
-    return own, fit
+def parse_sweep(argv: list[str]):
+    """(the sweep's parser, its parsed config); one clear error for bad input."""
+    from jsonargparse import ArgumentError
+
+    from safepred.cli import explain_parse_error
+
+    p = parser()
+    p.exit_on_error = False
+    try:
+        return p, p.parse_args(argv)
+    except ArgumentError as exc:
+        raise ConfigError(explain_parse_error(str(exc), p)) from None
+
+
+def child_config(p, base, variant: str, settings: dict[str, Any]):
+    """A child fit's config object: the sweep's config with the variant's predictor
+    merged in (as a later ``--config`` would be), then the sweep's ``settings`` for it."""
+    import warnings
+
+    import yaml
+
+    cfg = base.clone()
+    for key in OWN:
+        cfg.pop(key, None)
+    with warnings.catch_warnings():  # jsonargparse: init_args kept across class_path
+        warnings.simplefilter("ignore")
+        cfg = p.parse_object(yaml.safe_load((VARIANTS / f"{variant}.yaml").read_text()),
+                             cfg)
+    for key in OWN:
+        cfg.pop(key, None)
+    for key, value in settings.items():
+        cfg[key] = value
+    return cfg
 
 
 def select(per_variant: dict[str, list[dict[str, float]]], max_fpr: float | None
@@ -82,12 +97,12 @@ def select(per_variant: dict[str, list[dict[str, float]]], max_fpr: float | None
             raise ValueError(f"selection may read the cal split only, got {sorted(set(bad))}")
         f1 = [np.mean([v for k, v in m.items() if k.startswith("cal/f1_k")]) for m in runs]
         fpr = [v for m in runs for k, v in m.items() if k.startswith("cal/fpr_k") and v == v]
-        # an FPR no seed could measure is unknown (nan), not zero (``tracking.beats``)
+        # an FPR no seed could measure is unknown (nan), not zero (``selection.beats``)
         scores[variant] = (float(np.mean(f1)), float(np.mean(fpr)) if fpr else float("nan"))
-    # the champion's rule (``tracking.beats``), so a sweep and a registration agree
+    # the champion's rule (``selection.beats``), so a sweep and a registration agree
     from functools import cmp_to_key
 
-    from safepred.tracking import beats
+    from safepred.selection import beats
 
     def order(a: str, b: str) -> int:
         return -1 if beats(scores[a], scores[b], max_fpr) else \
@@ -138,22 +153,19 @@ def sweep(argv: list[str]) -> dict[str, Any]:
     import mlflow
     import yaml
 
-    from safepred.cli import parse
     from safepred.fit import run as fit_run
     from safepred.keys import source_digest
     from safepred.staging import TRAINING_CODE
     from safepred.tracking import artifact_location, tracking_uri
 
-    own, fit_args = split_argv(argv)
-    args = parse(parser(), own)
+    p, args = parse_sweep(argv)
     names = variant_names() if args.variants in ("all", ["all"]) else \
         ([args.variants] if isinstance(args.variants, str) else list(args.variants))
     unknown = [n for n in names if not (VARIANTS / f"{n}.yaml").is_file()]
     if unknown:
         raise ConfigError(f"unknown variants {unknown}; choose from {variant_names()} or all")
     seeds = _seeds(args.seeds)
-    system = ((args.collect or {}).get("system") if isinstance(args.collect, dict) else None) \
-        or "custom"
+    system = (args.collect.system if args.get("collect") else None) or "custom"
     name = args.name or f"{system}-{'+'.join(names)}-seeds{'.'.join(map(str, seeds))}"
     experiment = f"{system}-sweeps"
     client = mlflow.MlflowClient(tracking_uri())
@@ -181,9 +193,9 @@ def sweep(argv: list[str]) -> dict[str, Any]:
         print(f"{tag}: fitting", flush=True)
         tags = {"mlflow.parentRunId": parent_id, "sweep": name, "variant": variant,
                 "seed": str(seed), "code": code}
-        fit_run([*fit_args, "--config", str(VARIANTS / f"{variant}.yaml"),
-                 f"--seed_everything={seed}", f"--experiment={experiment}",
-                 "--register=false", f"--tags={json.dumps(tags)}"])
+        fit_run(child_config(p, args, variant, {
+            "seed_everything": seed, "experiment": experiment, "register": False,
+            "tags": {**(args.get("tags") or {}), **tags}}))
     done = _children(client, exp_id, name, code)
     per_variant, ranked, scores, table = summarise(done, names, seeds, args.max_fpr)
     figures = sweep_figures(per_variant)

@@ -72,14 +72,16 @@ def shift_evaluation(task, dm, latent_dir, ood: EpisodeStore | None, cfg: UDACon
     it is compared with (on the same frozen encoder, on true latents of real frames)."""
     from safepred.errors import ConfigError
     from safepred.models.evaluators import CNNEvaluator
-    from safepred.tasks.composite import CompositeLatentTask
+    from safepred.models.predictors import CompositeLatentPredictor
+    from safepred.tasks import SafetyTask
 
     evaluator = getattr(task.predictor, "evaluator", None)
     if not isinstance(evaluator, CNNEvaluator) or latent_dir is None:
         raise ConfigError("uda needs a model with a VAE and a CNN image evaluator: use "
-                          "--config conf/variants/composite_image.yaml")
-    lat = CompositeLatentTask(dm.horizons, latent_dim=task.predictor.encoder.latent_dim,
-                              image_size=dm.image_size, action_dim=dm.action_dim)
+                          "--config safepred/variants/composite_image.yaml")
+    lat = SafetyTask(CompositeLatentPredictor(len(dm.horizons), dm.image_size, dm.action_dim,
+                                              latent_dim=task.predictor.encoder.latent_dim),
+                     dm.horizons)
     lat.predictor.encoder.load_state_dict(task.predictor.encoder.state_dict())
     lat.stage = "evaluator"
     ds = dm.evaluator_datasets(1, latent_dir)

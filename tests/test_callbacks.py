@@ -1,19 +1,20 @@
 """Masked labels (horizons cut by a censoring end) enter no loss, metric, calibrator or bound."""
 
 import numpy as np
-import pytest
 import torch
 
 from safepred.calibration.postprocess import (
-    Calibration,
     CalibrationConfig,
-    Conformal,
     ConformalConfig,
+    MonitorConfig,
+    PostProcessor,
+    Scored,
 )
-from safepred.callbacks import CalibrationCallback, ConformalCallback, predict_loader
+from safepred.callbacks import PostProcessCallback, predict_loader
 from safepred.data.datamodule import SequenceDataModule
 from safepred.data.store import Episode, EpisodeStore
-from safepred.tasks import MonolithicCNNTask
+from safepred.models import MonolithicCNN
+from safepred.tasks import SafetyTask
 
 HORIZONS = [2, 6]
 
@@ -39,22 +40,22 @@ def _flip_masked(dm):
     w.labels[~w.known] = 1  # all splits share one Windows index
 
 
-def _test(dm, task, order=("calibration", "conformal"), names=("logistic", "histogram")):
-    """A real Lightning test run with both callbacks: every logged metric, the fitted
-    calibrators and bounds."""
+def _test(dm, task, names=("logistic", "histogram")):
+    """A real Lightning test run with the post-processing callback: every logged metric,
+    the fitted calibrators and bounds."""
     import lightning as L
 
-    task.calibration = Calibration(CalibrationConfig(names=list(names)))
-    task.conformal = Conformal(ConformalConfig(m=50, n=100, resplits=3))
-    made = {"calibration": CalibrationCallback(task.calibration, dm.cal_dataloader()),
-            "conformal": ConformalCallback(task.conformal, dm.bounds_dataloader(),
-                                           task.calibration)}
-    trainer = L.Trainer(logger=False, callbacks=[made[o] for o in order], accelerator="cpu",
-                        enable_progress_bar=False, enable_model_summary=False)
+    task.postprocessor = PostProcessor(CalibrationConfig(names=list(names)),
+                                       ConformalConfig(m=50, n=100, resplits=3))
+    trainer = L.Trainer(logger=False, accelerator="cpu", enable_progress_bar=False,
+                        enable_model_summary=False,
+                        callbacks=[PostProcessCallback(dm.cal_dataloader(),
+                                                       dm.bounds_dataloader())])
     trainer.test(task, dataloaders=dm.test_dataloader(), verbose=False)
+    post = task.postprocessor
     return {**{k: float(v) for k, v in trainer.callback_metrics.items()},
-            "calibrators": [c.name for c in task.calibration.calibrators],
-            "bounds": [b.bounds.tolist() for b in task.conformal.bounds["valid"]]}
+            "calibrators": [c.name for c in post.calibration.calibrators],
+            "bounds": [b.bounds.tolist() for b in post.conformal.bounds["valid"]]}
 
 
 def _everything(dm, task):
@@ -70,7 +71,7 @@ def test_masked_labels_change_nothing(tmp_path):
     known = dm.datasets["test"].windows.known
     assert (~known[:, 1]).sum() > 100  # the long horizon is cut in many windows
     torch.manual_seed(0)
-    task = MonolithicCNNTask(HORIZONS, image_size=16, action_dim=2, hidden=8)
+    task = SafetyTask(MonolithicCNN(len(HORIZONS), 16, 2, hidden=8), HORIZONS)
     before = _everything(dm, task)
     _flip_masked(dm)
     after = _everything(dm, task)
@@ -84,54 +85,78 @@ def test_masked_labels_change_nothing(tmp_path):
     assert (y[~k] == 1).all() and p.shape == k.shape
 
 
-def test_the_callbacks_give_the_same_result_in_either_order(tmp_path):
-    """The bounds need the calibration: they are fitted when the test epoch starts, after
-    every callback's test start, so the two callbacks may be listed in either order."""
-    dm = _datamodule(tmp_path)
-    torch.manual_seed(0)
-    task = MonolithicCNNTask(HORIZONS, image_size=16, action_dim=2, hidden=8)
-    a = _test(dm, task, ("calibration", "conformal"))
-    b = _test(dm, task, ("conformal", "calibration"))
-    assert a.keys() == b.keys() and "conformal/valid/coverage_k2" in a
-    assert "test/ece_calibrated_k6" in a and "test/f1_k2" in a
-    for key, value in a.items():
-        assert np.allclose(b[key], value, equal_nan=True) if not isinstance(value, list) \
-            else b[key] == value, key
+def _scored(rng, n=3000, groups=60, power=1.0):
+    p = rng.uniform(0, 1, (n, 2))
+    y = (rng.random((n, 2)) < p**power).astype(float)
+    return Scored(p, y, np.ones_like(y, bool), rng.integers(0, groups, n))
 
 
-def test_bounds_without_a_fitted_calibration_are_a_clear_error(tmp_path):
-    import lightning as L
+def test_the_postprocessor_fits_in_its_declared_order_and_val_fits_only_the_bounds():
+    """Calibrators, bin counts and alarms come from cal; the bounds from val, of calibrated
+    scores: changing val changes the bounds and nothing else."""
+    rng = np.random.default_rng(0)
+    cal, val = _scored(rng, power=2.0), _scored(rng, power=2.0)
+    settings = (CalibrationConfig(names=["isotonic"]), ConformalConfig(m=50, n=200),
+                MonitorConfig(max_fpr=0.1))
+    a = PostProcessor(*settings).fit(cal, val)
+    other = Scored(val.probs, 1 - val.labels, val.known, val.groups)
+    b = PostProcessor(*settings).fit(cal, other)
+    assert [s for s, _ in PostProcessor.STEPS][:4] == ["calibration", "bins", "bounds", "alarm"]
+    q = np.linspace(0, 1, 101)[:, None].repeat(2, 1)
+    assert np.allclose(a.calibration(q), b.calibration(q))
+    assert a.alarm.thresholds == b.alarm.thresholds and a.conformal.chosen_q == b.conformal.chosen_q
+    assert not np.allclose(a.bounds[0].bounds, b.bounds[0].bounds)
+    # the bounds are of the calibrated val scores: refitting them by hand gives the same
+    from safepred.calibration.conformal import concali
 
-    from safepred.errors import ConfigError
+    g = a.calibration(val.probs)
+    c = settings[1]
+    again = concali(g[:, 0], val.labels[:, 0], c.alpha, a.conformal.chosen_q[0], c.m, c.n,
+                    "valid", c.seed, val.groups)
+    assert np.allclose(again.bounds, a.bounds[0].bounds)
 
-    dm = _datamodule(tmp_path)
-    task = MonolithicCNNTask(HORIZONS, image_size=16, action_dim=2, hidden=8)
-    task.calibration, task.conformal = Calibration(), Conformal(ConformalConfig(m=50, n=100))
-    only = ConformalCallback(task.conformal, dm.bounds_dataloader(), task.calibration)
-    trainer = L.Trainer(logger=False, callbacks=[only], accelerator="cpu",
-                        enable_progress_bar=False, enable_model_summary=False)
-    with pytest.raises(ConfigError, match="CalibrationCallback"):
-        trainer.test(task, dataloaders=dm.test_dataloader(), verbose=False)
+
+def test_one_call_answers_and_a_saved_postprocessor_answers_the_same():
+    from safepred.monitor import _arrays, _tensors
+
+    rng = np.random.default_rng(1)
+    post = PostProcessor(CalibrationConfig(names=["logistic"]), ConformalConfig(m=50, n=100),
+                         MonitorConfig(max_fpr=0.2, on="lower")).fit(
+        _scored(rng), _scored(rng), cal_latents=rng.normal(size=(300, 4)))
+    raw = rng.uniform(0, 1, (50, 2))
+    out = post(raw, latents=rng.normal(size=(50, 4)))
+    assert set(out) == {"p_safe", "lower", "upper", "safe", "alarm", "raw", "shift_score",
+                        "shifted"}
+    assert (out["lower"] <= out["p_safe"]).all() and (out["p_safe"] <= out["upper"]).all()
+    assert (out["alarm"] == (out["lower"] <= np.array(post.alarm.thresholds))).all()
+    again = PostProcessor.from_state(_arrays(_tensors(post.state())))
+    out2 = again(raw, latents=rng.normal(size=(50, 4)))
+    for key in ("p_safe", "lower", "upper", "safe", "alarm"):
+        assert np.array_equal(out[key], out2[key]), key
+    # unfitted: the raw scores, no interval, an alarm at P(safe) <= 0.5
+    bare = PostProcessor()(raw)
+    assert np.array_equal(bare["p_safe"], raw) and np.array_equal(bare["lower"], raw)
+    assert (bare["alarm"] == (raw <= 0.5)).all()
 
 
 def test_the_fitted_post_processors_are_inside_the_saved_model(tmp_path):
-    """The monitor file holds the calibration and bounds the callbacks fitted: loaded, it
-    gives the calibrated scores and intervals of the fitted post-processors."""
+    """The monitor file holds the post-processor the callback fitted: loaded, it gives the
+    calibrated scores, intervals and alarms that the task's test step gave."""
     from safepred.monitor import SafetyMonitor
 
     dm = _datamodule(tmp_path / "data")
     torch.manual_seed(0)
-    task = MonolithicCNNTask(HORIZONS, image_size=16, action_dim=2, hidden=8)
+    task = SafetyTask(MonolithicCNN(len(HORIZONS), 16, 2, hidden=8), HORIZONS)
     _test(dm, task)
-    monitor = SafetyMonitor(task.predictor, HORIZONS, 2, 16, 2, task.calibration.calibrators,
-                            task.conformal.deployed, task.threshold, {})
+    monitor = SafetyMonitor(task.predictor, HORIZONS, 2, 16, 2, task.postprocessor, {})
     loaded = SafetyMonitor.load(monitor.save(tmp_path / "monitor.pt"))
     batch = next(iter(dm.test_dataloader()))
     images = (batch["images"].permute(0, 1, 3, 4, 2).numpy() * 255).round().astype(np.uint8)
     out = loaded.predict(images, batch["actions"].numpy())
-    raw = torch.sigmoid(task.predictor(torch.as_tensor(images).permute(0, 1, 4, 2, 3) / 255.0,
-                                       batch["actions"])).detach().numpy()
-    assert np.allclose(out["p_safe"], task.calibration(raw), atol=1e-5)
-    for j, b in enumerate(task.conformal.deployed):
-        lo, _ = b.interval(out["p_safe"][:, j])
-        assert np.allclose(out["lower"][:, j], lo, atol=1e-6)
+    task.eval()
+    with torch.inference_mode():  # as Lightning's test loop runs it
+        step = task.test_step({"images": torch.as_tensor(images).permute(0, 1, 4, 2, 3) / 255.0,
+                               "actions": batch["actions"], "labels": batch["labels"]}, 0)
+    assert np.allclose(out["p_safe"], step["calibrated"].numpy(), atol=1e-5)
+    assert np.allclose(out["lower"], step["lower"].numpy(), atol=1e-5)
+    assert (out["alarm"] == step["alarm"].numpy()).mean() > 0.99

@@ -32,13 +32,20 @@ def test_print_config_and_a_typo(capsys):
     assert err.count("\n") == 0 and "did you mean 'experiment'" in err
 
 
-README = (Path(__file__).parents[1] / "README.md").read_text()
+ROOT = Path(__file__).parents[1]
+#: the user's guide: the README and every page under docs/
+GUIDE = {p.relative_to(ROOT).as_posix(): p.read_text()
+         for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]}
+OWN_DATA = "### Bring your own data (donkeycar Tub v2)"
 
 
 def _readme_commands(text: str) -> list[str]:
-    """Every ``python -m safepred.*`` command the README gives, in a code block (a line,
-    with its ``\\`` continuations) or inline in the prose (with arguments)."""
+    """Every ``python -m safepred.*`` or ``safepred <command>`` command a page gives, in
+    a code block (a line, with its ``\\`` continuations) or inline in the prose (with
+    arguments), as ``python -m safepred.<module> ...``."""
     import re
+
+    from safepred.__main__ import COMMANDS
 
     blocks, prose, current, inside = [], [], [], False
     for line in text.splitlines():
@@ -51,37 +58,58 @@ def _readme_commands(text: str) -> list[str]:
             current.append(line)
         else:
             prose.append(line)
+
+    def canonical(line: str) -> str | None:
+        words = line.split()
+        if line.startswith("python -m safepred."):
+            return line
+        if len(words) > 2 and words[0] == "safepred" and words[1] in COMMANDS:
+            return " ".join(["python -m", COMMANDS[words[1]][0], *words[2:]])
+        return None
+
     commands = []
     for block in blocks:
         for line in block.replace("\\\n", " ").splitlines():
-            line = line.strip().removeprefix("$ ")
-            if line.startswith("python -m safepred."):
-                commands.append(line.split(" #")[0].strip())
-    for span in re.findall(r"`([^`]*python -m safepred\.[^`]*)`", "\n".join(prose)):
-        if len(span.split()) > 3:  # a bare `python -m safepred.monitor` names it, runs nothing
-            commands.append(" ".join(span.split()))
+            line = canonical(line.strip().removeprefix("$ ").split(" #")[0].strip())
+            if line:
+                commands.append(line)
+    for span in re.findall(r"`((?:python -m )?safepred[ .][^`]*)`", "\n".join(prose)):
+        if len(span.split()) > 3:  # a bare `python -m safepred.replay` names it, runs nothing
+            line = canonical(" ".join(span.split()))
+            if line:
+                commands.append(line)
     return list(dict.fromkeys(commands))
 
 
-README_COMMANDS = _readme_commands(README)
+GUIDE_COMMANDS = [(page, c) for page, text in GUIDE.items() for c in _readme_commands(text)]
 
 
-def test_the_readme_gives_commands_of_every_kind():
-    modules = {c.split()[2] for c in README_COMMANDS}
+def test_the_guide_gives_commands_of_every_kind():
+    modules = {c.split()[2] for _, c in GUIDE_COMMANDS}
     assert {"safepred.fit", "safepred.sweep", "safepred.report", "safepred.predict",
-            "safepred.monitor", "safepred.collect", "safepred.controllers.sb3"} <= modules
+            "safepred.replay", "safepred.collect", "safepred.controllers.sb3"} <= modules
+    assert not any("safepred.monitor" in c for _, c in GUIDE_COMMANDS)  # no entry point
 
 
-@pytest.mark.parametrize("command", README_COMMANDS)
-def test_every_command_in_the_readme_parses(command, tmp_path, capsys):
-    """A README command that its own parser refuses (a required flag left out, a list
-    given as a bare value) is a broken quick reference: each must get as far as
-    its parser's check without an error."""
+def test_the_readme_is_a_guide_not_a_notebook():
+    readme = GUIDE["README.md"]
+    assert len(readme.splitlines()) <= 220
+    assert "make run" in readme and "make test" in readme
+    for page in ("docs/user-guide.md", "docs/method.md", "docs/results.md",
+                 "docs/development.md"):
+        assert page in GUIDE and f"({page})" in readme, page
+
+
+@pytest.mark.parametrize("page, command", GUIDE_COMMANDS)
+def test_every_command_in_the_guide_parses(page, command, tmp_path, capsys):
+    """A command of the guide that its own parser refuses (a required flag left out, a
+    list given as a bare value) is a broken quick reference: each must get as far as its
+    parser's check without an error."""
     import shlex
 
-    if "my_car.yaml" in command:  # the README's own bring-your-own-data example
-        own_data = README.split("### Bring your own data (donkeycar Tub v2)")[1]
-        (tmp_path / "my_car.yaml").write_text(own_data.split("```yaml\n")[1].split("```")[0])
+    if "my_car.yaml" in command:  # the guide's own bring-your-own-data example
+        own = next(t for t in GUIDE.values() if OWN_DATA in t).split(OWN_DATA)[1]
+        (tmp_path / "my_car.yaml").write_text(own.split("```yaml\n")[1].split("```")[0])
     argv = shlex.split(command.replace("<system>", "donkey").replace("<name>", "name")
                        .replace("my_car.yaml", str(tmp_path / "my_car.yaml")))[2:]
     module = argv.pop(0)
@@ -89,7 +117,24 @@ def test_every_command_in_the_readme_parses(command, tmp_path, capsys):
         assert importlib.import_module(module).main([*argv, "--print_config"]) == 0, \
             capsys.readouterr().err
         return
-    entry = importlib.import_module({"safepred.monitor": "safepred.replay"}.get(module, module))
     if module == "safepred.sweep":
-        argv = entry.split_argv(argv)[0]
-    entry.parser().parse_args(argv)  # required flags too (--print_config skips them)
+        from safepred.sweep import parse_sweep
+
+        parse_sweep(argv)
+        return
+    importlib.import_module(module).parser().parse_args(argv)  # required flags too
+
+
+def test_one_console_script_runs_every_command(capsys):
+    """``safepred <command>`` is ``python -m <module>``: the same parser and help."""
+    from safepred.__main__ import COMMANDS, main
+
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert all(name in out for name in COMMANDS)
+    for name, (module, _) in COMMANDS.items():
+        assert main([name, "--help"]) == 0, name
+        assert f"usage: python -m {module}" in capsys.readouterr().out
+    assert main(["replya"]) == 2
+    assert "did you mean 'replay'" in capsys.readouterr().err
+    assert main([]) == 2

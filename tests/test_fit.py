@@ -20,8 +20,8 @@ TINY = {
                             "epochs": 1},
                 "controllers": [{"kind": "distilled"}, {"kind": "distilled", "noise": 0.5}]},
     "data": {"horizons": [3, 6], "window": 2, "batch_size": 16, "splits": [0.4, 0.2, 0.2, 0.2]},
-    "model": {"class_path": "safepred.tasks.MonolithicSequenceTask",
-              "init_args": {"latent_dim": 16, "hidden": 16}},
+    "model": {"predictor": {"class_path": "safepred.models.MonolithicSequence",
+                            "init_args": {"latent_dim": 16, "hidden": 16}}},
     "trainer": {"max_epochs": 1, "accelerator": "cpu", "enable_progress_bar": False,
                 "enable_model_summary": False},
 }
@@ -66,7 +66,7 @@ def test_fit_trains_stages_tests_logs_and_reuses(tiny_conf, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "stage encoder: reusing" in out and "stage predictor: reusing" in out
     # a setting of the sequence model alone retrains that stage but keeps the encoder
-    run(["--config", str(tiny_conf), "--model.init_args.hidden=8", "--register=false"])
+    run(["--config", str(tiny_conf), "--model.predictor.init_args.hidden=8", "--register=false"])
     out = capsys.readouterr().out
     assert "stage encoder: reusing" in out and "stage predictor: reusing" not in out
 
@@ -74,12 +74,13 @@ def test_fit_trains_stages_tests_logs_and_reuses(tiny_conf, tmp_path, capsys):
 def test_unknown_model_is_rejected(tiny_conf):
     from safepred.fit import main
 
-    assert main(["--config", str(tiny_conf), "--model=safepred.tasks.NoSuchTask"]) == 2
+    assert main(["--config", str(tiny_conf),
+                 "--model.predictor=safepred.models.NoSuchPredictor"]) == 2
 
 
 @pytest.mark.parametrize("typo, hint", [
     ("--data.windw=3", "did you mean 'data.window'"),
-    ("--model.init_args.hiden=3", "did you mean 'model.init_args.hidden'"),
+    ("--model.predictor.init_args.hiden=3", "did you mean 'model.init_args.hidden'"),
     ("--conformal.alfa=0.1", "did you mean 'conformal.alpha'")])
 def test_a_typo_gets_one_line_naming_the_closest_key(tiny_conf, typo, hint, capsys):
     from safepred.fit import main
@@ -107,8 +108,9 @@ def test_ddp_on_cpu_with_two_processes(tiny_conf, tmp_path):
     included: three stages, each its own fit, and the latent cache shared by both ranks."""
     env = dict(os.environ, PYTHONPATH=os.getcwd())
     cmd = [sys.executable, "-m", "safepred.fit", "--config", str(tiny_conf),
-           "--model=safepred.tasks.CompositeLatentTask", "--model.init_args.latent_dim=16",
-           "--model.init_args.hidden=16", "--trainer.strategy=ddp", "--trainer.devices=2"]
+           "--model.predictor=safepred.models.CompositeLatentPredictor",
+           "--model.predictor.init_args.latent_dim=16",
+           "--model.predictor.init_args.hidden=16", "--trainer.strategy=ddp", "--trainer.devices=2"]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     # each rank's own error first: the rank that crashed is not always the last to print
     errors = [line for line in proc.stderr.splitlines()
@@ -166,9 +168,11 @@ def test_registered_model_loads_in_a_fresh_process_and_predicts(tiny_conf, tmp_p
 
 
 def test_uda_reports_normal_ood_mix_for_three_evaluators(tiny_conf):
-    results = run(["--config", str(tiny_conf), "--model=safepred.tasks.CompositeImageTask",
-                   "--model.init_args.latent_dim=16", "--uda.enabled=true", "--uda.samples=24",
-                   "--uda.views=2", "--uda.ood_episodes=2", "--register=false"])
+    results = run(["--config", str(tiny_conf),
+                   "--model.predictor=safepred.models.CompositeImagePredictor",
+                   "--model.predictor.init_args.latent_dim=16", "--uda.enabled=true",
+                   "--uda.samples=24", "--uda.views=2", "--uda.ood_episodes=2",
+                   "--register=false"])
     for ev in ("image", "latent", "memo_image"):
         for split in ("normal", "ood", "mix"):
             assert 0 <= results[f"uda/{ev}/{split}_f1"] <= 1
@@ -203,7 +207,8 @@ def test_each_step_reads_only_its_own_split(tiny_conf, monkeypatch):
     from lightning.pytorch import Trainer
 
     import safepred.staging as staging
-    from safepred.callbacks import AlarmCallback, CalibrationCallback, ConformalCallback
+    from safepred.calibration.postprocess import Alarm, Calibration, Conformal
+    from safepred.callbacks import PostProcessCallback
     from safepred.data.datamodule import WindowDataset
 
     phase, reads = ["setup"], {}
@@ -224,22 +229,46 @@ def test_each_step_reads_only_its_own_split(tiny_conf, monkeypatch):
 
     monkeypatch.setattr(WindowDataset, "__getitem__", spy)
     monkeypatch.setattr(staging, "fit_stage", during("fit", staging.fit_stage))
-    monkeypatch.setattr(CalibrationCallback, "on_test_start",
-                        during("calibrate", CalibrationCallback.on_test_start))
-    monkeypatch.setattr(ConformalCallback, "on_test_epoch_start",
-                        during("bounds", ConformalCallback.on_test_epoch_start))
-    monkeypatch.setattr(AlarmCallback, "on_test_epoch_end",
-                        during("alarm", AlarmCallback.on_test_epoch_end))
+    monkeypatch.setattr(PostProcessCallback, "on_test_start",
+                        during("postprocess", PostProcessCallback.on_test_start))
+    # what each part of the post-processor is fitted on: the labels of which split
+    import hashlib
+
+    import safepred.callbacks as callbacks
+
+    def fingerprint(labels):
+        return hashlib.sha1(np.ascontiguousarray(labels).tobytes()).hexdigest()
+
+    split_of, fitted_on = {}, {}
+    scored = callbacks.scored
+
+    def spy_scored(task, loader):
+        out = scored(task, loader)
+        split_of[fingerprint(out.labels)] = loader.dataset.split
+        return out
+
+    def spy_fit(part, fn):
+        def wrapped(self, scores, labels, groups=None, known=None):
+            fitted_on.setdefault(part, set()).add(split_of.get(fingerprint(labels), "?"))
+            return fn(self, scores, labels, groups, known)
+        return wrapped
+
+    monkeypatch.setattr(callbacks, "scored", spy_scored)
+    monkeypatch.setattr(Calibration, "fit", spy_fit("calibration", Calibration.fit))
+    monkeypatch.setattr(Conformal, "fit", spy_fit("bounds", Conformal.fit))
+    monkeypatch.setattr(Conformal, "choose_bins", spy_fit("bins", Conformal.choose_bins))
+    monkeypatch.setattr(Alarm, "fit", spy_fit("alarm", Alarm.fit))
     monkeypatch.setattr(Trainer, "test", during("test", Trainer.test))
-    run(["--config", str(tiny_conf), "--model=safepred.tasks.CompositeLatentTask",
-         "--model.init_args.latent_dim=16", "--model.init_args.hidden=16", "--register=false"])
+    run(["--config", str(tiny_conf), "--model.predictor=safepred.models.CompositeLatentPredictor",
+         "--model.predictor.init_args.latent_dim=16", "--model.predictor.init_args.hidden=16",
+         "--register=false"])
     assert reads["fit"] == {"train", "stop"}
-    assert reads["calibrate"] == {"cal"}
-    # the bounds read val, and cal to choose their bin count (conformal.q: null)
-    assert reads["bounds"] == {"cal", "val"}
-    assert reads["alarm"] == {"cal"}  # alarm thresholds are chosen on cal
+    # the post-processor reads cal (calibrators, bin counts, alarms) and val (bounds only)
+    assert reads["postprocess"] == {"cal", "val"}
+    assert fitted_on == {"calibration": {"cal"}, "bins": {"cal"}, "alarm": {"cal"},
+                         "bounds": {"val"}}
     assert reads["test"] == {"test"}
-    assert set(reads) == {"fit", "calibrate", "bounds", "alarm", "test"}
+    assert set(reads) == {"fit", "postprocess", "test"}
 
 
 @pytest.mark.slow  # ~25 s on 2 cores: CI runs it (.ci/run), make test does not
@@ -269,8 +298,8 @@ def test_one_long_donkeycar_tub_trains_end_to_end(tmp_path, monkeypatch):
     (tmp_path / "my_car.yaml").write_text(yaml.safe_dump(byod))
     conf = Path(__file__).parents[1] / "conf" / "donkey.yaml"
     results = run(["--config", str(conf), "--config", str(tmp_path / "my_car.yaml"),
-                   "--trainer.max_epochs=1", "--model.init_args.latent_dim=8",
-                   "--model.init_args.hidden=8", "--register=false",
+                   "--trainer.max_epochs=1", "--model.predictor.init_args.latent_dim=8",
+                   "--model.predictor.init_args.hidden=8", "--register=false",
                    "--conformal.m=50", "--conformal.resplits=0"])
     for k in (30, 60, 90):
         assert 0 <= results[f"test/f1_k{k}"] <= 1
@@ -298,13 +327,13 @@ def test_the_run_status_tells_how_the_fit_ended(tiny_conf, monkeypatch, tmp_path
     import signal
     import time
 
-    from safepred.callbacks import CalibrationCallback
+    from safepred.callbacks import PostProcessCallback
 
     def broken(self, trainer, pl_module):
         raise RuntimeError("calibration broke")
 
     with monkeypatch.context() as m:
-        m.setattr(CalibrationCallback, "on_test_start", broken)
+        m.setattr(PostProcessCallback, "on_test_start", broken)
         with pytest.raises(RuntimeError, match="calibration broke"):
             run(["--config", str(tiny_conf), "--register=false"])
     client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
@@ -314,7 +343,8 @@ def test_the_run_status_tells_how_the_fit_ended(tiny_conf, monkeypatch, tmp_path
     # terminated while a later stage trains: KILLED, not FINISHED
     env = dict(os.environ, PYTHONPATH=os.getcwd())
     cmd = [sys.executable, "-m", "safepred.fit", "--config", str(tiny_conf),
-           "--model=safepred.tasks.CompositeLatentTask", "--model.init_args.latent_dim=16",
+           "--model.predictor=safepred.models.CompositeLatentPredictor",
+           "--model.predictor.init_args.latent_dim=16",
            "--trainer.max_epochs=200", "--stage_max_epochs={encoder: 1}"]
     stages = Path(yaml.safe_load(tiny_conf.read_text())["collect"]["root"]) / "stages"
     before = set(stages.glob("encoder-*.pt"))

@@ -3,6 +3,7 @@ import pytest
 
 from safepred.calibration.calibrators import Calibrator
 from safepred.calibration.conformal import concali
+from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
 from safepred.models import MonolithicCNN
 from safepred.monitor import SafetyMonitor
@@ -13,7 +14,7 @@ def _monitor():
     g = rng.uniform(0, 1, 2000)
     bounds = [concali(g, (rng.random(2000) < g).astype(float), q=5, m=50, n=100)] * 2
     return SafetyMonitor(MonolithicCNN(2, image_size=16, action_dim=2), [5, 10], 3, 16, 2,
-                         [Calibrator("none")] * 2, bounds)
+                         PostProcessor.of([Calibrator("none")] * 2, bounds))
 
 
 def test_predict_returns_intervals_per_horizon(tmp_path):
@@ -78,11 +79,11 @@ def test_a_calibrator_refuses_non_finite_scores():
 
 
 def test_a_whole_drive_is_scored_like_its_windows_with_each_frame_encoded_once():
-    from safepred.models import VAE, MonolithicSequence
+    from safepred.models import MonolithicSequence
 
     torch = pytest.importorskip("torch")
     torch.manual_seed(0)
-    pred = MonolithicSequence(2, VAE(16, 8), action_dim=2, hidden=8)
+    pred = MonolithicSequence(2, 16, 2, latent_dim=8, hidden=8)
     calls = []
     encode = pred.encoder.encode
     pred.encoder.encode = lambda x: calls.append(len(x)) or encode(x)
@@ -134,7 +135,7 @@ def test_saved_monitor_holds_only_data_and_predicts_the_same(tmp_path):
     y = (rng.random(3000) < p**2).astype(float)
     cal = select_calibrator(p, y, names=("histogram", "beta")).chosen
     mon = _monitor()
-    mon.calibrators = [cal.as_table(), cal.as_table()]
+    mon.postprocessor.calibration.calibrators = [cal.as_table(), cal.as_table()]
     frames = rng.integers(0, 255, (5, 3, 16, 16, 3), dtype=np.uint8)
     actions = rng.normal(size=(5, 3, 2))
     out = mon.predict(frames, actions)
@@ -151,16 +152,16 @@ def _encoder_monitor(label="at", online=False):
     import torch
 
     from safepred.adaptation.shift import LatentShift
-    from safepred.models import VAE, MonolithicSequence
+    from safepred.models import MonolithicSequence
 
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     g = rng.uniform(0, 1, 2000)
     bounds = [concali(g, (rng.random(2000) < g).astype(float), q=5, m=50, n=100)] * 2
-    pred = MonolithicSequence(2, VAE(16, 8), action_dim=2, hidden=8)
-    mon = SafetyMonitor(pred, [2, 4], 3, 16, 2, [Calibrator("none")] * 2, bounds,
-                        info={"label": label}, alarm=[0.45, 0.55],
-                        shift=LatentShift().fit(rng.normal(size=(200, 8))))
+    pred = MonolithicSequence(2, 16, 2, latent_dim=8, hidden=8)
+    post = PostProcessor.of([Calibrator("none")] * 2, bounds, alarm=[0.45, 0.55],
+                            shift=LatentShift().fit(rng.normal(size=(200, 8))))
+    mon = SafetyMonitor(pred, [2, 4], 3, 16, 2, post, info={"label": label})
     if online:
         mon.enable_online()
     return mon
@@ -183,7 +184,8 @@ def test_step_over_an_episode_gives_the_numbers_of_predict_over_its_windows(tmp_
     assert np.allclose([s["shift_score"] for s in steps], episode["shift_score"], atol=1e-4)
     assert (batch["alarm"] == (batch["p_safe"] <= np.array([0.45, 0.55]))).all()
     loaded = SafetyMonitor.load(mon.save(tmp_path / "m.pt"))
-    assert loaded.alarm == [0.45, 0.55] and loaded.shift.threshold == mon.shift.threshold
+    assert loaded.postprocessor.alarm.thresholds == [0.45, 0.55]
+    assert loaded.shift.threshold == mon.shift.threshold
 
 
 @pytest.mark.parametrize("label", ["at", "through"])

@@ -7,16 +7,27 @@ import mlflow
 import numpy as np
 import pytest
 
-from safepred.sweep import select, split_argv
-from safepred.tracking import promote
+from safepred.registry import promote
+from safepred.sweep import select
 
 
-def test_split_argv_keeps_the_sweeps_own_arguments():
-    own, fit = split_argv(["--config", "a.yaml", "--variants", "[cnn,lstm]", "--seeds=2",
-                           "--trainer.max_epochs=1", "--model.init_args.hidden", "8"])
-    assert own == ["--config", "a.yaml", "--variants", "[cnn,lstm]", "--seeds=2"]
-    assert fit == ["--config", "a.yaml", "--trainer.max_epochs=1",
-                   "--model.init_args.hidden", "8"]
+def test_a_child_gets_the_sweeps_config_with_its_variant_and_no_sweep_settings():
+    """The sweep's parser is the fit's plus its own keys; a child's config object is the
+    fit's, the variant's predictor merged in (overrides that suit it kept)."""
+    from safepred.sweep import child_config, parse_sweep
+
+    p, base = parse_sweep(["--config", "conf/donkey.yaml", "--variants", "[cnn,lstm]",
+                           "--seeds=2", "--trainer.max_epochs=1",
+                           "--model.predictor.init_args.hidden=8"])
+    assert base.variants == ["cnn", "lstm"] and base.seeds == 2
+    child = child_config(p, base, "lstm", {"seed_everything": 1, "register": False})
+    assert "variants" not in child and "seeds" not in child
+    predictor = child.model.predictor
+    assert predictor.class_path == "safepred.models.MonolithicSequence"
+    assert predictor.init_args.kind == "lstm" and predictor.init_args.hidden == 8
+    assert child.trainer.max_epochs == 1 and child.seed_everything == 1
+    cnn = child_config(p, base, "cnn", {}).model.predictor
+    assert cnn.class_path == "safepred.models.MonolithicCNN"
 
 
 def test_selection_reads_the_cal_split_only():
@@ -31,12 +42,12 @@ def test_selection_reads_the_cal_split_only():
 def test_by_default_a_model_that_calls_everything_safe_does_not_win_on_f1():
     """F1 of the safe class is high for a model that never alarms where most windows are
     safe; the default rule bounds the FPR first (``--max_fpr=null`` restores F1 alone)."""
-    from safepred.cli import parse
-    from safepred.sweep import parser
-    from safepred.tracking import MAX_FPR
+    from safepred.selection import MAX_FPR
+    from safepred.sweep import parse_sweep
 
-    default = parse(parser(), []).max_fpr
-    assert default == MAX_FPR and parse(parser(), ["--max_fpr=null"]).max_fpr is None
+    default = parse_sweep(["--config", "conf/donkey.yaml"])[1].max_fpr
+    assert default == MAX_FPR
+    assert parse_sweep(["--config", "conf/donkey.yaml", "--max_fpr=null"])[1].max_fpr is None
     runs = {"never_alarms": [{"cal/f1_k3": 0.91, "cal/fpr_k3": 0.80}],
             "alarms": [{"cal/f1_k3": 0.85, "cal/fpr_k3": 0.06}],
             "alarms_less": [{"cal/f1_k3": 0.88, "cal/fpr_k3": 0.40}]}
@@ -47,7 +58,7 @@ def test_by_default_a_model_that_calls_everything_safe_does_not_win_on_f1():
 def test_an_fpr_no_split_could_measure_is_unknown_not_zero():
     """A variant whose cal split has no unsafe window has no FPR: it must not pass an FPR
     bound as if it had none, and F1 decides where the FPRs cannot."""
-    from safepred.tracking import beats, selection_score
+    from safepred.selection import beats, selection_score
 
     unknown = selection_score({"cal/f1_k3": 0.95, "cal/fpr_k3": float("nan")})
     assert unknown[0] == 0.95 and unknown[1] != unknown[1]
@@ -63,7 +74,7 @@ def test_a_model_that_never_calls_a_window_safe_does_not_win_on_fpr():
     """An alarm that never stops has FPR 0: it meets any bound, and where no variant does,
     the lowest FPR would pick it. It predicts nothing and loses to any model that calls
     some safe window safe, in the sweep and for the champion alike."""
-    from safepred.tracking import beats
+    from safepred.selection import beats
 
     runs = {"always_alarms": [{"cal/f1_k3": 0.0, "cal/fpr_k3": 0.0}],
             "alarms_often": [{"cal/f1_k3": 0.6, "cal/fpr_k3": 0.3}],
@@ -82,7 +93,7 @@ def test_a_sweep_makes_one_parent_and_a_child_per_variant_and_seed(tmp_path, mon
 
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlruns/mlflow.db")
     conf = dict(TINY, collect=dict(TINY["collect"], root=str(tmp_path / "data")),
-                model={"class_path": "safepred.tasks.MonolithicSequenceTask"})
+                model={"predictor": {"class_path": "safepred.models.MonolithicSequence"}})
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(conf))
     from safepred import sweep as sweep_module
@@ -96,7 +107,7 @@ def test_a_sweep_makes_one_parent_and_a_child_per_variant_and_seed(tmp_path, mon
 
     monkeypatch.setattr(sweep_module, "select", spy)
     argv = ["--config", str(path), "--variants", "[cnn,lstm]", "--seeds", "2",
-            "--model.init_args.hidden=8"]
+            "--model.predictor.init_args.hidden=8"]
     out = sweep_module.sweep(argv)
     client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
     exp = client.get_experiment_by_name("donkey-sweeps")

@@ -1,8 +1,14 @@
-"""The pipeline's post-processors: what turns a label predictor's scores into calibrated
-chances with a bound. Each has ``fit(scores, labels, groups, known)``: scores and labels
-are (n, K) arrays (one column per horizon), ``groups`` the independent unit (episode or
-block) of each row, ``known`` which labels a censored end left known. Both are saved with
-the registered model (``SafetyMonitor``); the callbacks only call ``fit`` at their moment.
+"""The pipeline's post-processor: what turns a label predictor's raw P(safe) into
+calibrated chances with a bound, an alarm and a shift flag.
+
+``PostProcessor`` is the one object that does it. It is owned by the task, fitted once
+(``fit``, in the order ``STEPS`` declares: calibration, bin count and alarms on cal,
+bounds on val, the shift score on cal frames) and applied by one call (``__call__``) in
+``SafetyTask.test_step``, in ``SafetyMonitor`` and so in the pyfunc model; it is saved
+with the registered model (``state`` / ``from_state``: plain arrays). Its parts each have
+``fit(scores, labels, groups, known)``: scores and labels are (n, K) arrays (one column
+per horizon), ``groups`` the independent unit (episode or block) of each row, ``known``
+which labels a censored end left known.
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from safepred.adaptation.shift import LatentShift
 from safepred.calibration.calibrators import (
     CALIBRATORS,
     CRITERIA,
@@ -121,7 +128,7 @@ class Calibration:
     def __call__(self, scores: np.ndarray) -> np.ndarray:
         """Calibrated P(safe) of raw scores (n, K)."""
         if not self.fitted:
-            raise RuntimeError("Calibration.fit has not run (CalibrationCallback fits it on "
+            raise RuntimeError("Calibration.fit has not run (PostProcessor.fit fits it on "
                                "the cal split before testing)")
         scores = np.asarray(scores, float)
         return np.stack([cal(scores[:, j]) for j, cal in enumerate(self.calibrators)], 1)
@@ -143,9 +150,10 @@ class Conformal:
         return bool(self.bounds)
 
     @property
-    def deployed(self) -> list[ConformalBounds]:
-        """The bounds the monitor serves: ``valid`` when fitted, else the first method's."""
-        return self.bounds.get("valid") or next(iter(self.bounds.values()))
+    def deployed(self) -> list[ConformalBounds] | None:
+        """The bounds the monitor serves: ``valid`` when fitted, else the first method's
+        (None before ``fit``)."""
+        return self.bounds.get("valid") or next(iter(self.bounds.values()), None)
 
     def q_for(self, method: str, j: int) -> int:
         """The bin count of ``method`` at horizon column ``j``."""
@@ -242,3 +250,137 @@ class Alarm:
         """Alarms (n, K) of scores (n, K)."""
         t = np.asarray(self.thresholds if self.fitted else [self.default] * scores.shape[1])
         return np.asarray(scores, float) <= t[None]
+
+
+@dataclass
+class Scored:
+    """One split's raw P(safe) (n, K), labels (n, K), which labels are known (n, K) and
+    the independent unit (episode or block) of each row (n,) or None."""
+
+    probs: np.ndarray
+    labels: np.ndarray
+    known: np.ndarray | None = None
+    groups: np.ndarray | None = None
+
+
+class PostProcessor:
+    """Calibration, conformal bounds, alarm thresholds and the shift score of one model.
+
+    Args:
+        calibration, conformal, monitor: the settings of each part (defaults if None).
+        threshold: P(safe) above which a window is labelled safe.
+    """
+
+    #: what ``fit`` fits, in order, and on which split: the bounds are of calibrated
+    #: scores, alarms on the lower end need the bounds; val is read by the bounds only
+    STEPS = (("calibration", "cal"), ("bins", "cal"), ("bounds", "val"), ("alarm", "cal"),
+             ("shift", "cal frames"))
+
+    def __init__(self, calibration: CalibrationConfig | None = None,
+                 conformal: ConformalConfig | None = None, monitor: MonitorConfig | None = None,
+                 threshold: float = 0.5) -> None:
+        self.threshold = float(threshold)
+        self.calibration = Calibration(calibration)
+        self.conformal = Conformal(conformal)
+        self.alarm = Alarm(monitor, default=self.threshold)
+        self.shift: LatentShift | None = None
+
+    @classmethod
+    def of(cls, calibrators: list[Calibrator] | None = None,
+           bounds: list[ConformalBounds] | None = None, alarm: list[float] | None = None,
+           alarm_on: str = "p_safe", threshold: float = 0.5,
+           shift: LatentShift | None = None) -> PostProcessor:
+        """A post-processor made of parts fitted elsewhere (benchmarks, tests, loading)."""
+        post = cls(monitor=MonitorConfig(on=alarm_on), threshold=threshold)
+        post.calibration.calibrators = list(calibrators or [])
+        post.conformal.bounds = {"valid": list(bounds)} if bounds else {}
+        post.alarm.thresholds = [float(t) for t in alarm or []]
+        post.shift = shift
+        return post
+
+    @property
+    def fitted(self) -> bool:
+        """Whether the calibration (the first step) is fitted."""
+        return self.calibration.fitted
+
+    @property
+    def bounds(self) -> list[ConformalBounds] | None:
+        """The deployed bounds per horizon (None when no bounds are fitted)."""
+        return self.conformal.deployed
+
+    def fit(self, cal: Scored, val: Scored, cal_latents: np.ndarray | None = None
+            ) -> PostProcessor:
+        """Fit every part in the order of ``STEPS``: cal chooses calibrators, bin counts
+        and alarm thresholds, val fits the bounds and nothing else; ``cal_latents``
+        (frame latents of the cal episodes) fit the shift score."""
+        self.calibration.fit(cal.probs, cal.labels, cal.groups, cal.known)
+        g_cal = self.calibration(cal.probs)
+        if self.conformal.config.q is None:
+            self.conformal.choose_bins(g_cal, cal.labels, cal.groups, cal.known)
+        self.conformal.fit(self.calibration(val.probs), val.labels, val.groups, val.known)
+        self.alarm.fit(self._alarm_scores(g_cal, self._static(g_cal)[0]), cal.labels,
+                       cal.groups, cal.known)
+        if cal_latents is not None:
+            self.shift = LatentShift(self.alarm.config.shift_quantile).fit(cal_latents)
+        return self
+
+    def _static(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        bounds = self.bounds
+        if not bounds:
+            return g.copy(), g.copy()
+        ends = [b.interval(g[:, j]) for j, b in enumerate(bounds)]
+        return np.stack([e[0] for e in ends], 1), np.stack([e[1] for e in ends], 1)
+
+    def _alarm_scores(self, g: np.ndarray, lower: np.ndarray) -> np.ndarray:
+        if self.alarm.config.on == "lower":
+            if not self.bounds:
+                raise ConfigError("alarms on the lower end (monitor.on: lower) need the "
+                                  "conformal bounds fitted")
+            return lower
+        return g
+
+    def __call__(self, raw: np.ndarray, online=None, latents: np.ndarray | None = None
+                 ) -> dict[str, np.ndarray]:
+        """Everything the model answers for raw P(safe) (n, K): ``p_safe`` (calibrated),
+        ``lower`` / ``upper`` (the fitted bounds, or ``online``'s adapted ones: an
+        ``OnlineBounds``), ``safe`` (0/1), ``alarm``, ``raw`` and, given the windows' last
+        frame latents (n, D) and a fitted shift score, ``shift_score`` and ``shifted``."""
+        raw = np.asarray(raw, float)
+        p = self.calibration(raw) if self.fitted else raw.copy()
+        if online is not None:
+            ends = [online.interval(j, p[:, j]) for j in range(p.shape[1])]
+            lower, upper = np.stack([e[0] for e in ends], 1), np.stack([e[1] for e in ends], 1)
+        else:
+            lower, upper = self._static(p)
+        out = {"p_safe": p, "lower": lower, "upper": upper,
+               "safe": (p > self.threshold).astype(np.int64),
+               "alarm": self.alarm(self._alarm_scores(p, lower)), "raw": raw}
+        if self.shift is not None and self.shift.fitted and latents is not None:
+            score = self.shift.score(latents)
+            out["shift_score"], out["shifted"] = score, score > self.shift.threshold
+        return out
+
+    def state(self) -> dict:
+        """Plain numbers, strings and arrays (what a weights-only file may hold)."""
+        return {"threshold": self.threshold,
+                "calibrators": [c.state() for c in self.calibration.calibrators],
+                "bounds": {m: [b.state() for b in bs] for m, bs in self.conformal.bounds.items()},
+                "chosen_q": [int(q) for q in self.conformal.chosen_q],
+                "alarm": [float(t) for t in self.alarm.thresholds],
+                "alarm_on": str(self.alarm.config.on),
+                "max_fpr": self.alarm.config.max_fpr,
+                "shift": None if self.shift is None or not self.shift.fitted else
+                self.shift.state()}
+
+    @classmethod
+    def from_state(cls, state: dict) -> PostProcessor:
+        """The post-processor that ``state`` describes (fitted as it was saved)."""
+        post = cls(monitor=MonitorConfig(max_fpr=state.get("max_fpr"), on=state["alarm_on"]),
+                   threshold=state["threshold"])
+        post.calibration.calibrators = [Calibrator.from_state(c) for c in state["calibrators"]]
+        post.conformal.bounds = {m: [ConformalBounds.from_state(b) for b in bs]
+                                 for m, bs in state["bounds"].items()}
+        post.conformal.chosen_q = list(state.get("chosen_q") or [])
+        post.alarm.thresholds = list(state["alarm"])
+        post.shift = None if state.get("shift") is None else LatentShift.from_state(state["shift"])
+        return post

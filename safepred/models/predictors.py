@@ -1,9 +1,15 @@
 """The predictor family. Every predictor maps a window of images (B, m, 3, S, S) and actions
 (B, m, A) to logits of P(safe) at each horizon (B, K), so calibration, conformal bounds,
 packaging and the monitor treat them alike. Predictors with an encoder also expose
-``forward_latents`` so their sequence parts can train on cached latents."""
+``forward_latents`` so their sequence parts can train on cached latents.
+
+Every predictor takes ``horizons`` (how many), ``image_size`` and ``action_dim`` first:
+the fit fills them in from the data. A new predictor type is one class here (a
+``SafetyPredictor`` with its ``stages``) and one variant YAML naming it."""
 
 from __future__ import annotations
+
+from typing import Literal
 
 import torch
 from torch import nn
@@ -23,16 +29,30 @@ from safepred.models.stages import (
 )
 
 
+def make_encoder(kind: str, image_size: int, latent_dim: int, kl_weight: float = 1.0
+                 ) -> VAE | VQVAE:
+    """A VAE (``vae``) or VQ-VAE (``vqvae``) with a flat latent of ``latent_dim``."""
+    if kind == "vae":
+        return VAE(image_size, latent_dim, kl_weight=kl_weight)
+    if kind == "vqvae":
+        tokens = 4
+        return VQVAE(image_size, tokens=tokens, code_dim=latent_dim // tokens)
+    raise ValueError(f"unknown encoder {kind!r}; use vae or vqvae")
+
+
 class SafetyPredictor(nn.Module):
     """Base class: ``forward(images, actions) -> logits (B, K)``; ``stages`` to train, in
-    order (see ``models.stages``); ``out_steps`` latents per horizon reach the evaluator."""
+    order (see ``models.stages``); ``out_steps`` latents per horizon reach the evaluator;
+    ``encoder`` is the per-frame encoder (None for a predictor without one)."""
 
     stages: tuple[Stage, ...] = (IMAGE_PREDICTOR,)
     out_steps: int = 1
 
-    def __init__(self, horizons: int) -> None:
+    def __init__(self, horizons: int, image_size: int = 64, action_dim: int = 2) -> None:
         super().__init__()
-        self.horizons = horizons
+        self.horizons, self.image_size, self.action_dim = horizons, image_size, action_dim
+        #: the per-frame encoder (a submodule once a subclass sets one)
+        self.encoder: nn.Module | None = None
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         """Per-frame latents (B, m, D) of a window of images."""
@@ -57,7 +77,7 @@ class MonolithicCNN(SafetyPredictor):
 
     def __init__(self, horizons: int, image_size: int = 64, action_dim: int = 2,
                  use_action: bool = True, hidden: int = 128) -> None:
-        super().__init__(horizons)
+        super().__init__(horizons, image_size, action_dim)
         self.use_action = use_action
         self.cnn = CNNEvaluator(image_size, action_dim if use_action else 0, horizons, hidden)
 
@@ -71,10 +91,13 @@ class MonolithicSequence(SafetyPredictor):
 
     stages = (ENCODER, LATENT_PREDICTOR)
 
-    def __init__(self, horizons: int, encoder: VAE | VQVAE, action_dim: int = 2,
-                 kind: str = "lstm", hidden: int = 64) -> None:
-        super().__init__(horizons)
-        self.encoder = encoder
+    def __init__(self, horizons: int, image_size: int = 64, action_dim: int = 2,
+                 kind: Literal["lstm", "bilstm", "transformer"] = "lstm",
+                 encoder: Literal["vae", "vqvae"] = "vae", latent_dim: int = 32,
+                 hidden: int = 64, kl_weight: float = 1.0) -> None:
+        super().__init__(horizons, image_size, action_dim)
+        self.kind = kind
+        self.encoder = encoder = make_encoder(encoder, image_size, latent_dim, kl_weight)
         self.seq = SequenceModel(kind, encoder.latent_dim + action_dim, hidden)
         self.head = nn.Linear(self.seq.out_features, horizons)
 
@@ -86,21 +109,24 @@ class MonolithicSequence(SafetyPredictor):
 class CompositeLatentPredictor(SafetyPredictor):
     """E -> latent forecaster P_l -> latent evaluator V over the n forecast latents.
 
-    With a VQ-VAE encoder and ``forecaster="vq_transformer"`` the forecaster predicts the
-    future frames' discrete codes; their codebook vectors go to the evaluator.
+    With ``forecaster="vq_transformer"`` the encoder is a VQ-VAE and the forecaster
+    predicts the future frames' discrete codes; their codebook vectors go to the evaluator.
     """
 
     stages = (ENCODER, FORECASTER, LATENT_EVALUATOR)
 
-    def __init__(self, horizons: int, encoder: VAE | VQVAE, action_dim: int = 2,
-                 forecaster: str = "lstm", out_steps: int = 1, hidden: int = 128,
-                 evaluator_hidden: int = 32) -> None:
-        super().__init__(horizons)
+    def __init__(self, horizons: int, image_size: int = 64, action_dim: int = 2,
+                 forecaster: Literal["lstm", "bilstm", "transformer", "vq_transformer"] = "lstm",
+                 encoder: Literal["vae", "vqvae"] = "vae", latent_dim: int = 32,
+                 out_steps: int = 1, hidden: int = 128, evaluator_hidden: int = 32,
+                 kl_weight: float = 1.0) -> None:
+        super().__init__(horizons, image_size, action_dim)
+        if forecaster == "vq_transformer":
+            encoder = "vqvae"
+        encoder = make_encoder(encoder, image_size, latent_dim, kl_weight)
         self.encoder, self.out_steps, self.kind = encoder, out_steps, forecaster
         d = encoder.latent_dim
         if forecaster == "vq_transformer":
-            if not isinstance(encoder, VQVAE):
-                raise ValueError("forecaster vq_transformer needs a VQVAE encoder")
             self.forecaster = CodeForecaster(d, action_dim, horizons, encoder.tokens,
                                              encoder.codebook_size, out_steps, hidden)
         else:
@@ -128,13 +154,13 @@ class CompositeImagePredictor(SafetyPredictor):
 
     stages = (ENCODER, FORECASTER, IMAGE_EVALUATOR)
 
-    def __init__(self, horizons: int, encoder: VAE, action_dim: int = 2,
-                 forecaster: str = "lstm", hidden: int = 128, evaluator_hidden: int = 128
-                 ) -> None:
-        super().__init__(horizons)
-        if not hasattr(encoder, "decode"):
-            raise ValueError("the composite image predictor needs an encoder with a decoder")
-        self.encoder, self.out_steps = encoder, 1
+    def __init__(self, horizons: int, image_size: int = 64, action_dim: int = 2,
+                 forecaster: Literal["lstm", "bilstm", "transformer"] = "lstm",
+                 latent_dim: int = 32, hidden: int = 128, evaluator_hidden: int = 128,
+                 kl_weight: float = 1.0) -> None:
+        super().__init__(horizons, image_size, action_dim)
+        encoder = make_encoder("vae", image_size, latent_dim, kl_weight)
+        self.encoder, self.out_steps, self.kind = encoder, 1, forecaster
         self.forecaster = LatentForecaster(forecaster, encoder.latent_dim, action_dim, horizons,
                                            1, hidden)
         self.evaluator = CNNEvaluator(encoder.image_size, 0, 1, evaluator_hidden)

@@ -110,7 +110,7 @@ class Stage:
         """The parameters this stage optimises (a trained encoder stays frozen)."""
         if self.module is not None:
             return list(getattr(predictor, self.module).parameters())
-        encoder = getattr(predictor, "encoder", None)
+        encoder = predictor.encoder
         frozen = {id(q) for q in encoder.parameters()} if encoder is not None else set()
         return [q for q in predictor.parameters() if id(q) not in frozen]
 

@@ -1,8 +1,5 @@
-"""LightningModules that train the predictor family (one per model type)."""
+"""The LightningModule that trains any predictor of the family, stage by stage."""
 
 from safepred.tasks.base import SafetyTask
-from safepred.tasks.composite import CompositeImageTask, CompositeLatentTask
-from safepred.tasks.monolithic import MonolithicCNNTask, MonolithicSequenceTask
 
-__all__ = ["CompositeImageTask", "CompositeLatentTask", "MonolithicCNNTask",
-           "MonolithicSequenceTask", "SafetyTask"]
+__all__ = ["SafetyTask"]

@@ -14,42 +14,53 @@ from __future__ import annotations
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
 from torch import nn
 
 from safepred.calibration.metrics import safety_metrics
+from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
 from safepred.models.predictors import SafetyPredictor
 from safepred.models.stages import Stage, window_logits
 
 
 class SafetyTask(L.LightningModule):
-    """Base task. Subclasses build ``self.predictor`` from their init args.
+    """Trains and tests any predictor of the family (``models.predictors``).
+
+    In a config the predictor is a nested ``class_path`` (its ``horizons``, ``image_size``
+    and ``action_dim`` come from the data)::
+
+        model:
+          predictor:
+            class_path: safepred.models.MonolithicSequence
+            init_args: {kind: transformer}
 
     Args:
+        predictor: the plain torch predictor to train, stage by stage.
         horizons: the k values (one output per horizon, metric names use them).
         lr: Adam learning rate.
         lr_factor, lr_patience: ReduceLROnPlateau on the stage's validation loss.
         threshold: P(safe) above which a sample is labelled safe for F1/FPR.
 
     Attributes:
-        calibration: the pipeline's calibrator choice (``calibration.postprocess``), set
-            by whoever assembles the pipeline and fitted by ``CalibrationCallback``.
-        conformal: the pipeline's conformal bounds, fitted by ``ConformalCallback``.
-        alarm: the pipeline's alarm thresholds, fitted by ``AlarmCallback``.
+        postprocessor: the pipeline's ``PostProcessor`` (calibration, bounds, alarms,
+            shift score), fitted by ``PostProcessCallback`` when testing starts and applied
+            in ``test_step``; the fit replaces it with one of its configured settings.
     """
 
-    predictor: SafetyPredictor
-
-    def __init__(self, horizons: list[int], lr: float = 1e-3, lr_factor: float = 0.1,
-                 lr_patience: int = 5, threshold: float = 0.5) -> None:
+    def __init__(self, predictor: SafetyPredictor, horizons: list[int], lr: float = 1e-3,
+                 lr_factor: float = 0.1, lr_patience: int = 5, threshold: float = 0.5) -> None:
         super().__init__()
+        self.save_hyperparameters(ignore=["predictor"])
+        if predictor.horizons != len(horizons):
+            raise ValueError(f"the predictor has {predictor.horizons} outputs for "
+                             f"{len(horizons)} horizons {list(horizons)}")
+        self.predictor = predictor
         self.horizons = list(horizons)
         self.lr, self.lr_factor, self.lr_patience = lr, lr_factor, lr_patience
         self.threshold = threshold
-        self.calibration = None
-        self.conformal = None
-        self.alarm = None
+        self.postprocessor = PostProcessor(threshold=threshold)
         self._stage: str | None = None
         k = len(self.horizons)
         # early-stopping split: a window stage scores every horizon, a step stage one label
@@ -103,7 +114,7 @@ class SafetyTask(L.LightningModule):
         """What decides ``stage``'s trained weights, besides its inputs, data and trainer:
         the module's architecture and the stage's own training hyperparameters."""
         module = self.stage_module(stage)
-        hp = dict(self.hparams)
+        hp = {**getattr(self.predictor, "_init_arguments", {}), **dict(self.hparams)}
         names = ("lr", "lr_factor", "lr_patience", *self._declared(stage).hparams)
         return {"module": f"{type(module).__name__}: {module!r}",
                 "hparams": {n: hp.get(n) for n in names}}
@@ -120,7 +131,7 @@ class SafetyTask(L.LightningModule):
 
     def train(self, mode: bool = True):
         super().train(mode)
-        encoder = getattr(self.predictor, "encoder", None)
+        encoder = self.predictor.encoder
         if encoder is not None and self.current.frozen_encoder:
             encoder.eval()  # a trained encoder stays frozen (BatchNorm statistics included)
         return self
@@ -172,18 +183,23 @@ class SafetyTask(L.LightningModule):
         metrics.reset()
 
     def test_step(self, batch, batch_idx) -> dict[str, torch.Tensor]:
-        """Scores the window; returns raw P(safe), labels and which labels are known (what
-        ``ConformalCallback`` gathers for coverage)."""
+        """Scores the window and applies the fitted post-processor; returns raw and
+        calibrated P(safe), the alarms, labels and which labels are known (what
+        ``PostProcessCallback`` gathers for its report)."""
         self._check(batch)
         probs = torch.sigmoid(self.logits(batch))
         known = batch.get("mask", torch.ones_like(batch["labels"])) > 0
         self.test_metrics["raw"].update(probs, batch["labels"], known)
-        if self.calibration is not None and self.calibration.fitted:
-            calibrated = torch.as_tensor(self.calibration(probs.cpu().numpy()),
-                                         device=probs.device)
-            self.test_metrics["calibrated"].update(calibrated, batch["labels"], known)
-        return {"probs": probs.detach().cpu(), "labels": batch["labels"].cpu(),
-                "known": known.cpu()}
+        out = {"probs": probs.detach().cpu(), "labels": batch["labels"].cpu(),
+               "known": known.cpu()}
+        if self.postprocessor.fitted:
+            answer = self.postprocessor(probs.detach().cpu().numpy().astype(np.float64))
+            calibrated = torch.as_tensor(answer["p_safe"], dtype=probs.dtype)
+            self.test_metrics["calibrated"].update(calibrated.to(probs.device),
+                                                   batch["labels"], known)
+            out.update(calibrated=calibrated, lower=torch.as_tensor(answer["lower"]),
+                       alarm=torch.as_tensor(answer["alarm"]))
+        return out
 
     def on_test_epoch_end(self) -> None:
         raw = self.test_metrics["raw"].compute()

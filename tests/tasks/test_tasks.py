@@ -4,12 +4,13 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from safepred.errors import DataError
-from safepred.tasks import (
-    CompositeImageTask,
-    CompositeLatentTask,
-    MonolithicCNNTask,
-    MonolithicSequenceTask,
+from safepred.models import (
+    CompositeImagePredictor,
+    CompositeLatentPredictor,
+    MonolithicCNN,
+    MonolithicSequence,
 )
+from safepred.tasks import SafetyTask
 
 HORIZONS = [2, 4]
 M, S, A, D = 3, 32, 2, 16
@@ -44,26 +45,29 @@ class EvalSynthetic(Synthetic):
         return item
 
 
+def task(predictor=MonolithicCNN, **kwargs) -> SafetyTask:
+    """The one task around a predictor of the family, sized for the synthetic data."""
+    if predictor is not MonolithicCNN:
+        kwargs.setdefault("latent_dim", D)
+    return SafetyTask(predictor(len(HORIZONS), S, A, **kwargs), HORIZONS)
+
+
 TASKS = [
-    lambda: MonolithicCNNTask(HORIZONS, image_size=S, action_dim=A),
-    lambda: MonolithicSequenceTask(HORIZONS, "lstm", latent_dim=D, image_size=S, action_dim=A),
-    lambda: MonolithicSequenceTask(HORIZONS, "bilstm", latent_dim=D, image_size=S, action_dim=A),
-    lambda: MonolithicSequenceTask(HORIZONS, "transformer", latent_dim=D, image_size=S,
-                                   action_dim=A),
-    lambda: CompositeLatentTask(HORIZONS, "lstm", latent_dim=D, image_size=S, action_dim=A),
-    lambda: CompositeLatentTask(HORIZONS, "bilstm", latent_dim=D, image_size=S, action_dim=A,
-                                out_steps=2),
-    lambda: CompositeLatentTask(HORIZONS, "transformer", latent_dim=D, image_size=S,
-                                action_dim=A),
-    lambda: CompositeLatentTask(HORIZONS, "vq_transformer", latent_dim=D, image_size=S,
-                                action_dim=A),
-    lambda: CompositeImageTask(HORIZONS, "lstm", latent_dim=D, image_size=S, action_dim=A),
+    lambda: task(),
+    lambda: task(MonolithicSequence, kind="lstm"),
+    lambda: task(MonolithicSequence, kind="bilstm"),
+    lambda: task(MonolithicSequence, kind="transformer"),
+    lambda: task(CompositeLatentPredictor, forecaster="lstm"),
+    lambda: task(CompositeLatentPredictor, forecaster="bilstm", out_steps=2),
+    lambda: task(CompositeLatentPredictor, forecaster="transformer"),
+    lambda: task(CompositeLatentPredictor, forecaster="vq_transformer"),
+    lambda: task(CompositeImagePredictor, forecaster="lstm"),
 ]
 
 
 @pytest.mark.parametrize("make", TASKS)
 def test_every_stage_trains_one_step_and_predicts_the_right_shape(make):
-    task = make()
+    task = make()  # noqa: F811
     n_out = task.out_steps
     for stage in task.stages:
         task.stage = stage
@@ -86,57 +90,57 @@ def test_every_stage_trains_one_step_and_predicts_the_right_shape(make):
 
 
 def test_frozen_encoder_does_not_change_in_later_stages():
-    task = MonolithicSequenceTask(HORIZONS, latent_dim=D, image_size=S, action_dim=A)
-    task.stage = "predictor"
-    enc = [p.detach().clone() for p in task.predictor.encoder.parameters()]
+    seq = task(MonolithicSequence)
+    seq.stage = "predictor"
+    enc = [p.detach().clone() for p in seq.predictor.encoder.parameters()]
     ds = Synthetic()
     trainer = L.Trainer(fast_dev_run=2, logger=False, enable_progress_bar=False,
                         enable_model_summary=False, accelerator="cpu")
-    trainer.fit(task, DataLoader(ds, batch_size=4), DataLoader(ds, batch_size=4))
-    assert all(torch.equal(a, b) for a, b in zip(enc, task.predictor.encoder.parameters(),
+    trainer.fit(seq, DataLoader(ds, batch_size=4), DataLoader(ds, batch_size=4))
+    assert all(torch.equal(a, b) for a, b in zip(enc, seq.predictor.encoder.parameters(),
                                                   strict=True))
 
 
 def test_nan_in_a_batch_is_a_clear_error():
-    task = MonolithicCNNTask(HORIZONS, image_size=S, action_dim=A)
+    cnn = task()
     batch = Synthetic().items[0]
     batch = {k: v[None] for k, v in batch.items()}
     batch["images"][0, 0, 0, 0, 0] = float("nan")
     with pytest.raises(DataError, match="NaN.*'images'"):
-        task.training_step(batch, 0)
+        cnn.training_step(batch, 0)
 
 
 def test_stage_specs_cover_only_what_decides_each_stage():
     """Changing the evaluator keeps the encoder's and forecaster's keys (so fit reuses them)."""
-    a = CompositeLatentTask(HORIZONS, latent_dim=D, image_size=S, evaluator_hidden=8)
-    b = CompositeLatentTask(HORIZONS, latent_dim=D, image_size=S, evaluator_hidden=16)
+    a = task(CompositeLatentPredictor, evaluator_hidden=8)
+    b = task(CompositeLatentPredictor, evaluator_hidden=16)
     assert a.stage_spec("encoder") == b.stage_spec("encoder")
     assert a.stage_spec("forecaster") == b.stage_spec("forecaster")
     assert a.stage_spec("evaluator") != b.stage_spec("evaluator")
     assert a.stage_inputs("evaluator") == ("encoder",)  # trained on true latents
-    c = CompositeLatentTask(HORIZONS, latent_dim=D, image_size=S, kl_weight=0.5)
+    c = task(CompositeLatentPredictor, kl_weight=0.5)
     assert c.stage_spec("encoder") != a.stage_spec("encoder")
-    image = CompositeImageTask(HORIZONS, latent_dim=D, image_size=S)
+    image = task(CompositeImagePredictor)
     assert image.stage_inputs("evaluator") == ()  # trained on real frames
     assert image.stage_inputs("forecaster") == ("encoder",)
     # the same VAE settings give the same encoder key under another pipeline
-    seq = MonolithicSequenceTask(HORIZONS, latent_dim=D, image_size=S)
+    seq = task(MonolithicSequence)
     assert seq.stage_spec("encoder") == a.stage_spec("encoder")
-    assert MonolithicCNNTask(HORIZONS, image_size=S).stage_inputs("predictor") == ()
+    assert task().stage_inputs("predictor") == ()
 
 
 def test_stages_are_declared_where_the_predictor_is():
     """Every predictor declares its stages; a stage that reads latents comes after one
     that trains the encoder, and only declared names can be set."""
     for make in TASKS:
-        task = make()
-        names = [s.name for s in task.stages]
+        made = make()
+        names = [s.name for s in made.stages]
         assert len(set(names)) == len(names)
-        for i, stage in enumerate(task.stages):
+        for i, stage in enumerate(made.stages):
             assert set(stage.after) <= set(names[:i])
             if stage.reads == "latents":
                 assert "encoder" in stage.after
-            assert stage.parameters(task.predictor)
-    task = MonolithicCNNTask(HORIZONS, image_size=S)
+            assert stage.parameters(made.predictor)
+    cnn = task()
     with pytest.raises(ValueError, match="no stage 'encoder'"):
-        task.stage = "encoder"
+        cnn.stage = "encoder"

@@ -1,6 +1,0 @@
-# Predictor variant: combine with a system config, e.g.
-#   python -m safepred.fit --config conf/donkey.yaml --config conf/variants/transformer.yaml
-model:
-  class_path: safepred.tasks.MonolithicSequenceTask
-  init_args:
-    kind: transformer
