@@ -156,7 +156,9 @@ def _run_tags(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
             "model": type(task.predictor).__name__,
             "horizons": ",".join(map(str, dm.horizons)), "label": dm.label,
             "episode_ends": "failure absorbing, time limit / end of recording masked",
-            "balance": "class weights per horizon" if dm.balance else "none",
+            "balance": {"weights": "class weights per horizon",
+                        "resample": "balanced resampling (mean over horizons)"}.get(
+                dm.balance, "none"),
             "seed": str(cli.config.get("seed_everything")),
             # what the selection split is made of: models with equal keys are comparable
             "data_key": digest({"data": dm.cache_key(), "split": "cal"}),

@@ -1,6 +1,13 @@
-"""Metrics with safe (1) as the positive class.
+"""Metrics with safe (1) as the positive class, one family: torchmetrics.
 
 FPR = unsafe samples predicted safe / all unsafe samples: the dangerous error.
+
+``F1``, ``FPR``, ``ECE`` and ``Brier`` are torchmetrics ``Metric``s per horizon (their
+states are sums, so DDP ranks sync exactly); the task logs them as one collection
+(``safety_metrics``). ``f1_score``, ``false_positive_rate``, ``ece`` and ``brier_score``
+are thin wrappers that run the same metric on one column of numpy arrays, for the places
+that hold no tensor (cal, alarms, replay, uda). Only the equal-count ECE (``adaptive``,
+what the calibrator selection ranks by) and the log loss have no torchmetrics twin.
 """
 
 from __future__ import annotations
@@ -8,32 +15,30 @@ from __future__ import annotations
 import numpy as np
 
 
-def confusion(y_true: np.ndarray, y_pred: np.ndarray) -> tuple[int, int, int, int]:
-    """(tp, fp, fn, tn) with safe = 1 positive."""
-    y_true = np.asarray(y_true).astype(bool)
-    y_pred = np.asarray(y_pred).astype(bool)
-    tp = int((y_true & y_pred).sum())
-    fp = int((~y_true & y_pred).sum())
-    fn = int((y_true & ~y_pred).sum())
-    tn = int((~y_true & ~y_pred).sum())
-    return tp, fp, fn, tn
+def _one_column(metric_cls, probs, labels, *args) -> float:
+    """``metric_cls`` (one horizon) over numpy ``probs`` and ``labels``, as a float."""
+    import torch
+
+    metric = metric_cls(1, *args)
+    p = torch.as_tensor(np.asarray(probs, np.float64).reshape(-1, 1))
+    y = torch.as_tensor(np.asarray(labels, np.float64).reshape(-1, 1))
+    metric.update(p, y)
+    return float(metric.compute().reshape(-1)[0])
 
 
 def f1_score(y_true: np.ndarray, y_pred: np.ndarray) -> float:
-    """F1 = 2TP / (2TP + FP + FN); 0 when there is no positive at all."""
-    tp, fp, fn, _ = confusion(y_true, y_pred)
-    return 2 * tp / (2 * tp + fp + fn) if tp + fp + fn else 0.0
+    """F1 = 2TP / (2TP + FP + FN) of 0/1 predictions; 0 when there is no positive at all."""
+    return _one_column(F1, np.asarray(y_pred, bool), y_true)
 
 
 def false_positive_rate(y_true: np.ndarray, y_pred: np.ndarray) -> float:
     """FP / (FP + TN): the share of unsafe samples predicted safe (nan without unsafe ones)."""
-    _, fp, _, tn = confusion(y_true, y_pred)
-    return fp / (fp + tn) if fp + tn else float("nan")
+    return _one_column(FPR, np.asarray(y_pred, bool), y_true)
 
 
 def brier_score(p_safe: np.ndarray, y_true: np.ndarray) -> float:
     """Mean squared error between P(safe) and the outcome."""
-    return float(np.mean((np.asarray(p_safe, float) - np.asarray(y_true, float)) ** 2))
+    return _one_column(Brier, p_safe, y_true)
 
 
 def log_loss(p_safe: np.ndarray, y_true: np.ndarray, eps: float = 1e-6) -> float:
@@ -45,20 +50,17 @@ def log_loss(p_safe: np.ndarray, y_true: np.ndarray, eps: float = 1e-6) -> float
 
 def ece(p_safe: np.ndarray, y_true: np.ndarray, bins: int = 10, adaptive: bool = False
         ) -> float:
-    """Expected calibration error of P(safe) with ``bins`` equal-width (or equal-count) bins.
+    """Expected calibration error of P(safe) with ``bins`` equal-width (``ECE``) or
+    equal-count (``adaptive``) bins.
 
     This is the binary-event ECE: per bin |mean outcome - mean P(safe)|, weighted by size.
     """
+    if not adaptive:
+        return _one_column(ECE, p_safe, y_true, bins)
     p = np.asarray(p_safe, float)
     y = np.asarray(y_true, float)
-    if adaptive:
-        order = np.argsort(p, kind="stable")
-        groups = np.array_split(order, bins)
-    else:
-        idx = np.clip((p * bins).astype(int), 0, bins - 1)
-        groups = [np.flatnonzero(idx == b) for b in range(bins)]
     total = 0.0
-    for g in groups:
+    for g in np.array_split(np.argsort(p, kind="stable"), bins):
         if len(g):
             total += len(g) * abs(y[g].mean() - p[g].mean())
     return float(total / len(p)) if len(p) else float("nan")
@@ -196,11 +198,20 @@ class ECE(_metric_base()):
         import torch
 
         p, y, k = _masked(probs, labels, known)
+        horizons = p.shape[1]
+        # one flat bin index per (sample, horizon): bin sums by bincount, no one-hot
         idx = (p * self.bins).long().clamp(0, self.bins - 1)
-        one = torch.nn.functional.one_hot(idx, self.bins).double() * k[..., None]
-        self.count += one.sum(0)
-        self.sum_p += (one * p[..., None]).sum(0)
-        self.sum_y += (one * y.double()[..., None]).sum(0)
+        flat = (idx + torch.arange(horizons, device=p.device) * self.bins).reshape(-1)
+        w = k.double().reshape(-1)
+        size = horizons * self.bins
+
+        def sums(values):
+            return torch.bincount(flat, weights=values.reshape(-1) * w,
+                                  minlength=size).view(horizons, self.bins)
+
+        self.count += sums(torch.ones_like(p))
+        self.sum_p += sums(p)
+        self.sum_y += sums(y.double())
 
     def compute(self):
         n = self.count.sum(1)

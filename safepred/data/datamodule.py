@@ -3,10 +3,11 @@
 Five splits by whole episodes (or gapped blocks of long recordings, see ``data.splits``):
 train, stop (early stopping), cal, val (conformal bounds only), test; no unit feeds two
 splits. Labels whose horizon passes a failure end are unsafe, those past a censoring end
-are masked for that horizon (see ``data.windows``). With ``balance`` the loss weighs each
-horizon's safe and unsafe labels 1:1 (class weights from the train split): a window
-carries one label per horizon, so resampling could balance only one of them. Frames stay
-memory-mapped uint8 and are normalised to [0, 1] on the fly in ``__getitem__``.
+are masked for that horizon (see ``data.windows``). ``balance`` balances safe and unsafe
+train labels per horizon: by loss weights (class weights from the train split), or by
+resampling the train windows with weights raked to balance every horizon at once.
+Frames stay memory-mapped uint8 and are normalised to [0, 1] on the fly in
+``__getitem__``.
 """
 
 from __future__ import annotations
@@ -15,17 +16,17 @@ import os
 import warnings
 from pathlib import Path
 from types import SimpleNamespace
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, WeightedRandomSampler
 
 from safepred.data.splits import SPLITS, assign_splits, make_units, step_splits, window_splits
 from safepred.data.store import EpisodeStore
 from safepred.data.windows import LabelMode, Windows, build_windows
-from safepred.errors import DataError
+from safepred.errors import ConfigError, DataError
 
 
 def uint8_to_chw(frames: np.ndarray) -> torch.Tensor:
@@ -44,6 +45,29 @@ def class_weights(labels: np.ndarray, known: np.ndarray) -> np.ndarray:
         if 0 < n_safe < n:
             out[j] = [n / (2 * (n - n_safe)), n / (2 * n_safe)]
     return out
+
+
+def resample_weights(labels: np.ndarray, known: np.ndarray, iterations: int = 100
+                     ) -> np.ndarray:
+    """Drawing weight of each window such that, drawn by them, every horizon's known safe
+    and unsafe labels weigh the same (as far as one weight per window allows: raking, i.e.
+    iterative proportional fitting over the horizons); a window with no known label is
+    never drawn, a horizon with one class only is left as it is."""
+    y, known = labels > 0.5, known.astype(bool)
+    w = known.any(1).astype(float)
+    for _ in range(iterations):
+        worst = 0.0
+        for j in range(labels.shape[1]):
+            safe, unsafe = known[:, j] & y[:, j], known[:, j] & ~y[:, j]
+            s, u = w[safe].sum(), w[unsafe].sum()
+            if s <= 0 or u <= 0:
+                continue
+            worst = max(worst, abs(s - u) / (s + u))
+            w[safe] *= (s + u) / (2 * s)
+            w[unsafe] *= (s + u) / (2 * u)
+        if worst < 1e-4:
+            break
+    return w / w.mean() if w.any() else w
 
 
 class FramesFile(NamedTuple):
@@ -71,6 +95,8 @@ class WindowDataset(Dataset):
         self.groups = np.asarray(windows.episode[self.indices])
         #: (K, 2) loss weights of unsafe / safe labels, or None (no "weight" in items)
         self.weights: np.ndarray | None = None
+        #: per-item drawing weights of a balanced resampling (``balance: resample``)
+        self.sample_weights: np.ndarray | None = None
         self.split = ""
         self._episodes = None  # opened lazily, once per worker process
         self.latent_dir: str | None = None
@@ -171,18 +197,28 @@ class SequenceDataModule(L.LightningDataModule):
         stop_fraction: share of the train units held out for early stopping (``stop``).
         block_length: cut episodes into blocks of this many steps (``None``: only when the
             store has fewer than 20 episodes, e.g. one long recording).
-        balance: weigh safe and unsafe labels 1:1 per horizon in the loss.
+        balance: ``weights``: weigh safe and unsafe train labels 1:1 per horizon in the
+            loss; ``resample``: draw train windows with replacement by weights that
+            balance every horizon's classes at once (``resample_weights``), losses
+            unweighted; ``none``. Early stopping's loss is class-weighted under both (the
+            objective the balanced training targets).
     """
 
     def __init__(self, root: str | None = None, window: int = 4, horizons: list[int] = (30, 60, 90),
                  label: LabelMode = "at", splits: tuple[float, float, float, float] = (
                      0.55, 0.15, 0.15, 0.15), stop_fraction: float = 0.2,
-                 block_length: int | None = None, balance: bool = True, batch_size: int = 64,
+                 block_length: int | None = None,
+                 balance: Literal["weights", "resample", "none"] | bool = "weights",
+                 batch_size: int = 64,
                  num_workers: int = 0, seed: int = 0) -> None:
         super().__init__()
         self.save_hyperparameters()
         self.root, self.window, self.horizons = root, window, list(horizons)
-        self.label, self.splits, self.balance = label, tuple(splits), balance
+        self.label, self.splits = label, tuple(splits)
+        self.balance = {True: "weights", False: "none"}.get(balance, balance) \
+            if isinstance(balance, bool) else balance
+        if self.balance not in ("weights", "resample", "none"):
+            raise ConfigError(f"data.balance must be weights, resample or none, got {balance!r}")
         self.stop_fraction, self.block_length = stop_fraction, block_length
         self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
         self.datasets: dict[str, WindowDataset] = {}
@@ -270,11 +306,14 @@ class SequenceDataModule(L.LightningDataModule):
             if len(idx) == 0:
                 raise DataError(f"the {name} split has no windows; collect more or longer "
                                 "episodes, or set data.block_length")
-            if name == "train" and self.balance:
+            if name == "train" and self.balance != "none":
                 weights = self._train_weights(windows, idx)
             ds = WindowDataset(self.root, self.names, windows, idx)
             ds.groups, ds.split = unit[idx], name
             ds.weights = weights if name in ("train", "stop") else None
+            if name == "train" and self.balance == "resample":
+                ds.sample_weights = resample_weights(windows.labels[idx], windows.known[idx])
+                ds.weights = None
             out[name] = ds
         return out
 
@@ -316,7 +355,15 @@ class SequenceDataModule(L.LightningDataModule):
         return out
 
     def loader(self, dataset: WindowDataset, shuffle: bool) -> DataLoader:
-        return DataLoader(dataset, batch_size=self.batch_size, shuffle=shuffle,
+        """A loader of ``dataset``; a shuffled one of a resampled train split draws its
+        items by their balancing weights (with replacement, seeded)."""
+        sampler = None
+        if shuffle and dataset.sample_weights is not None:
+            sampler = WeightedRandomSampler(
+                torch.as_tensor(dataset.sample_weights, dtype=torch.double), len(dataset),
+                replacement=True, generator=torch.Generator().manual_seed(self.seed))
+        return DataLoader(dataset, batch_size=self.batch_size,
+                          shuffle=shuffle and sampler is None, sampler=sampler,
                           num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
 
     def _loader(self, split: str, shuffle: bool) -> DataLoader:

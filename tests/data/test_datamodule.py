@@ -124,3 +124,36 @@ def test_datasets_hold_no_file_open_however_many_episodes_and_fits(tmp_path):
     ep = modules[0].datasets["test"]
     e = int(ep.windows.episode[ep.indices[0]])
     assert (ep[0]["images"] * 255).round().int().unique().tolist() == [e]  # the right frames
+
+
+def test_resampling_balances_the_drawn_train_windows_and_weighs_no_loss(tmp_path):
+    """``balance: resample`` draws train windows so that safe and unsafe labels come out
+    about even at every horizon with unweighted losses, where ``weights`` keeps the
+    draw uniform and weighs the loss; the draw is seeded; stop stays class-weighted."""
+    import torch
+
+    _store(tmp_path, [40] * 60, p_unsafe=0.15)
+
+    def drawn(balance, seed=0):
+        dm = SequenceDataModule(str(tmp_path), window=2, horizons=[1, 2], batch_size=64,
+                                balance=balance, seed=seed)
+        dm.setup()
+        labels, masks, weighted = [], [], []
+        torch.manual_seed(0)
+        for batch in dm.train_dataloader():
+            labels.append(batch["labels"])
+            masks.append(batch["mask"])
+            weighted.append("weight" in batch)
+        y, k = torch.cat(labels), torch.cat(masks) > 0
+        return [float(y[k[:, j], j].mean()) for j in range(2)], weighted, dm
+
+    safe_uniform, weighted, dm = drawn("weights")
+    assert min(safe_uniform) > 0.8 and all(weighted)
+    safe_resampled, weighted, dm = drawn("resample")
+    # every horizon near even (a binomial draw of ~1,400 windows: sd about 0.013)
+    assert max(abs(s - 0.5) for s in safe_resampled) < 0.05 and not any(weighted)
+    assert "weight" in dm.datasets["stop"][0]
+    assert drawn("resample")[0] == safe_resampled  # seeded
+    assert drawn(True)[0] == safe_uniform  # the old boolean still means loss weights
+    with pytest.raises(Exception, match="weights, resample or none"):
+        SequenceDataModule(str(tmp_path), balance="oversample")
