@@ -122,13 +122,24 @@ def explain_parse_error(message: str, parser: ArgumentParser) -> str:
     bad = re.search(r"class_path '([\w.]+)':\s*Option '(\w+)' is not accepted", message)
     if bad:
         path, key = bad.groups()
+        owner = re.search(r'Parser key "([\w.]+)"', message)
+        where = f"{owner.group(1) if owner else 'model'}.init_args"
         module, name = path.rsplit(".", 1)
         params = [p for p in inspect.signature(
             getattr(importlib.import_module(module), name)).parameters if p != "self"]
         close = difflib.get_close_matches(key, params, n=1, cutoff=0.5)
-        hint = f"did you mean 'model.init_args.{close[0]}'?" if close else \
-            f"valid: {params}"
-        return f"unknown config key 'model.init_args.{key}' for {name}; {hint}"
+        hint = f"did you mean '{where}.{close[0]}'?" if close else f"valid: {params}"
+        return f"unknown config key '{where}.{key}' for {name}; {hint}"
+    bad = re.search(r'Parser key "([\w.]+)":.*?class_path \'([\w.]+)\'(?!:\s*Option)', message,
+                    re.S)
+    if bad and "not accessible" in message:
+        key, path = bad.groups()
+        from safepred.models import SafetyPredictor
+        from safepred.models.spec import BUILDABLE
+
+        known = sorted(f"{c.__module__}.{n}" for n, c in BUILDABLE.items()
+                       if issubclass(c, SafetyPredictor))
+        return f"{key}: no class {path!r}; the predictors are {', '.join(known)}"
     bad = re.search(r"Group '([\w.]+)' does not accept option '(\w+)'", message)
     if bad:
         message = f"Key '{bad.group(1)}.{bad.group(2)}' is not expected"

@@ -80,7 +80,7 @@ def test_unknown_model_is_rejected(tiny_conf):
 
 @pytest.mark.parametrize("typo, hint", [
     ("--data.windw=3", "did you mean 'data.window'"),
-    ("--model.predictor.init_args.hiden=3", "did you mean 'model.init_args.hidden'"),
+    ("--model.predictor.init_args.hiden=3", "did you mean 'model.predictor.init_args.hidden'"),
     ("--conformal.alfa=0.1", "did you mean 'conformal.alpha'")])
 def test_a_typo_gets_one_line_naming_the_closest_key(tiny_conf, typo, hint, capsys):
     from safepred.fit import main

@@ -1,0 +1,19 @@
+"""safepred: calibrated safety prediction for robots driven by image-based controllers."""
+
+import os
+from importlib.metadata import PackageNotFoundError, version
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+try:
+    __version__ = version("safepred")
+except PackageNotFoundError:  # a source tree that was never installed
+    __version__ = "0+unknown"
+
+
+def load(uri: str):
+    """Load a registered model (``models:/safepred-donkey@champion``), a run's model or a
+    saved monitor file as a ``SafetyMonitor`` (``safepred.registry.load``)."""
+    from safepred.registry import load as _load
+
+    return _load(uri)

@@ -1,0 +1,249 @@
+"""Metrics with safe (1) as the positive class, one family: torchmetrics.
+
+FPR = unsafe samples predicted safe / all unsafe samples: the dangerous error.
+
+``F1``, ``FPR``, ``ECE`` and ``Brier`` are torchmetrics ``Metric``s per horizon (their
+states are sums, so DDP ranks sync exactly); the task logs them as one collection
+(``safety_metrics``). ``f1_score``, ``false_positive_rate``, ``ece`` and ``brier_score``
+are thin wrappers that run the same metric on one column of numpy arrays, for the places
+that hold no tensor (cal, alarms, replay, uda). Only the equal-count ECE (``adaptive``,
+what the calibrator selection ranks by) and the log loss have no torchmetrics twin.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _one_column(metric_cls, probs, labels, *args) -> float:
+    """``metric_cls`` (one horizon) over numpy ``probs`` and ``labels``, as a float."""
+    import torch
+
+    metric = metric_cls(1, *args)
+    p = torch.as_tensor(np.asarray(probs, np.float64).reshape(-1, 1))
+    y = torch.as_tensor(np.asarray(labels, np.float64).reshape(-1, 1))
+    metric.update(p, y)
+    return float(metric.compute().reshape(-1)[0])
+
+
+def f1_score(y_true: np.ndarray, y_pred: np.ndarray) -> float:
+    """F1 = 2TP / (2TP + FP + FN) of 0/1 predictions; 0 when there is no positive at all."""
+    return _one_column(F1, np.asarray(y_pred, bool), y_true)
+
+
+def false_positive_rate(y_true: np.ndarray, y_pred: np.ndarray) -> float:
+    """FP / (FP + TN): the share of unsafe samples predicted safe (nan without unsafe ones)."""
+    return _one_column(FPR, np.asarray(y_pred, bool), y_true)
+
+
+def brier_score(p_safe: np.ndarray, y_true: np.ndarray) -> float:
+    """Mean squared error between P(safe) and the outcome."""
+    return _one_column(Brier, p_safe, y_true)
+
+
+def log_loss(p_safe: np.ndarray, y_true: np.ndarray, eps: float = 1e-6) -> float:
+    """Mean negative log-likelihood of the outcomes under P(safe) (clipped to [eps, 1-eps])."""
+    p = np.clip(np.asarray(p_safe, float), eps, 1 - eps)
+    y = np.asarray(y_true, float)
+    return float(-np.mean(y * np.log(p) + (1 - y) * np.log(1 - p)))
+
+
+def ece(p_safe: np.ndarray, y_true: np.ndarray, bins: int = 10, adaptive: bool = False
+        ) -> float:
+    """Expected calibration error of P(safe) with ``bins`` equal-width (``ECE``) or
+    equal-count (``adaptive``) bins.
+
+    This is the binary-event ECE: per bin |mean outcome - mean P(safe)|, weighted by size.
+    """
+    if not adaptive:
+        return _one_column(ECE, p_safe, y_true, bins)
+    p = np.asarray(p_safe, float)
+    y = np.asarray(y_true, float)
+    total = 0.0
+    for g in np.array_split(np.argsort(p, kind="stable"), bins):
+        if len(g):
+            total += len(g) * abs(y[g].mean() - p[g].mean())
+    return float(total / len(p)) if len(p) else float("nan")
+
+
+def episode_resamples(n: int, groups: np.ndarray | None, rng, repeats: int = 50,
+                      size: int | None = None) -> list[np.ndarray]:
+    """Index sets of ``repeats`` bootstrap resamples of whole episodes (of single samples
+    when ``groups`` is None), each of ``size`` episodes (default: as many as there are):
+    episodes, not windows, are the independent draws."""
+    if groups is None:
+        groups = np.arange(n)
+    units, inverse = np.unique(groups, return_inverse=True)
+    order = np.argsort(inverse, kind="stable")
+    members = np.split(order, np.cumsum(np.bincount(inverse, minlength=len(units)))[:-1])
+    size = len(units) if size is None else size
+    return [np.concatenate([members[u] for u in rng.integers(0, len(units), size)])
+            for _ in range(repeats)]
+
+
+def ece_change(raw: np.ndarray, calibrated: np.ndarray, y: np.ndarray,
+               groups: np.ndarray | None, bins: int = 10, repeats: int = 200,
+               seed: int = 0) -> dict[str, float]:
+    """ECE of the raw and the calibrated scores, the change (calibrated - raw) and their
+    standard errors over episode-bootstrap resamples (the change paired: both scores of the
+    same resampled episodes), so that "calibration made ECE worse" can be told from noise.
+
+    Returns ``ece_raw``, ``ece_calibrated``, ``ece_change`` and ``*_se`` of each (equal-width
+    bins, as the test ECE). An equal-width ECE is a function of per-bin sums, so every
+    resample is a weighted sum of per-episode bin sums: all resamples in one product.
+    """
+    raw, calibrated, y = (np.asarray(a, float) for a in (raw, calibrated, y))
+    out = {"ece_raw": ece(raw, y, bins), "ece_calibrated": ece(calibrated, y, bins)}
+    out["ece_change"] = out["ece_calibrated"] - out["ece_raw"]
+    if len(y) == 0:
+        return {**out, "ece_raw_se": np.nan, "ece_calibrated_se": np.nan,
+                "ece_change_se": np.nan}
+    units, inverse = np.unique(np.arange(len(y)) if groups is None else groups,
+                               return_inverse=True)
+    rng = np.random.default_rng(seed)
+    # how often each episode is drawn in each resample: (repeats, episodes)
+    weights = np.stack([np.bincount(rng.integers(0, len(units), len(units)),
+                                    minlength=len(units)) for _ in range(repeats)])
+
+    def resampled(p: np.ndarray) -> np.ndarray:
+        b = np.clip((p * bins).astype(int), 0, bins - 1)
+        cell = inverse * bins + b
+        sums = [np.bincount(cell, v, len(units) * bins).reshape(len(units), bins)
+                for v in (None, p - y)]
+        count, gap = (weights @ m for m in sums)
+        return np.abs(gap).sum(1) / np.maximum(count.sum(1), 1)
+
+    r, c = resampled(raw), resampled(calibrated)
+    out.update(ece_raw_se=float(r.std()), ece_calibrated_se=float(c.std()),
+               ece_change_se=float((c - r).std()))
+    return out
+
+
+# ------------------------------------------------------------------ torchmetrics, per horizon
+
+
+def _masked(probs, labels, known):
+    import torch
+
+    k = torch.ones_like(labels, dtype=torch.bool) if known is None else known.bool()
+    return probs.double(), labels > 0.5, k
+
+
+def _metric_base():
+    from torchmetrics import Metric
+
+    return Metric
+
+
+class _Confusion(_metric_base()):
+    """Confusion counts (safe = 1 positive) per horizon over the known labels."""
+
+    full_state_update = False
+
+    def __init__(self, horizons: int, threshold: float = 0.5) -> None:
+        import torch
+
+        super().__init__()
+        self.threshold = threshold
+        for name in ("tp", "fp", "fn", "tn"):
+            self.add_state(name, torch.zeros(horizons, dtype=torch.long), dist_reduce_fx="sum")
+
+    def update(self, probs, labels, known=None) -> None:
+        p, y, k = _masked(probs, labels, known)
+        pred = p > self.threshold
+        self.tp += (pred & y & k).sum(0)
+        self.fp += (pred & ~y & k).sum(0)
+        self.fn += (~pred & y & k).sum(0)
+        self.tn += (~pred & ~y & k).sum(0)
+
+
+class F1(_Confusion):
+    """F1 of the safe class per horizon (0 without any positive), as ``f1_score``."""
+
+    def compute(self):
+        import torch
+
+        den = 2 * self.tp + self.fp + self.fn
+        return torch.where(den > 0, 2 * self.tp / den.clamp_min(1), torch.zeros_like(den,
+                                                                                 dtype=torch.double))
+
+
+class FPR(_Confusion):
+    """Unsafe windows passed as safe per horizon (nan without unsafe ones), as
+    ``false_positive_rate``."""
+
+    def compute(self):
+        import torch
+
+        den = self.fp + self.tn
+        return torch.where(den > 0, self.fp / den.clamp_min(1),
+                           torch.full_like(den, float("nan"), dtype=torch.double))
+
+
+class ECE(_metric_base()):
+    """Equal-width-bin ECE of P(safe) per horizon, as ``ece`` (bin sums, so it syncs)."""
+
+    full_state_update = False
+
+    def __init__(self, horizons: int, bins: int = 10) -> None:
+        import torch
+
+        super().__init__()
+        self.bins = bins
+        for name in ("count", "sum_p", "sum_y"):
+            self.add_state(name, torch.zeros(horizons, bins, dtype=torch.double),
+                           dist_reduce_fx="sum")
+
+    def update(self, probs, labels, known=None) -> None:
+        import torch
+
+        p, y, k = _masked(probs, labels, known)
+        horizons = p.shape[1]
+        # one flat bin index per (sample, horizon): bin sums by bincount, no one-hot
+        idx = (p * self.bins).long().clamp(0, self.bins - 1)
+        flat = (idx + torch.arange(horizons, device=p.device) * self.bins).reshape(-1)
+        w = k.double().reshape(-1)
+        size = horizons * self.bins
+
+        def sums(values):
+            return torch.bincount(flat, weights=values.reshape(-1) * w,
+                                  minlength=size).view(horizons, self.bins)
+
+        self.count += sums(torch.ones_like(p))
+        self.sum_p += sums(p)
+        self.sum_y += sums(y.double())
+
+    def compute(self):
+        n = self.count.sum(1)
+        return (self.sum_y - self.sum_p).abs().sum(1) / n.where(n > 0, float("nan"))
+
+
+class Brier(_metric_base()):
+    """Brier score of P(safe) per horizon, as ``brier_score``."""
+
+    full_state_update = False
+
+    def __init__(self, horizons: int) -> None:
+        import torch
+
+        super().__init__()
+        self.add_state("sq", torch.zeros(horizons, dtype=torch.double), dist_reduce_fx="sum")
+        self.add_state("n", torch.zeros(horizons, dtype=torch.double), dist_reduce_fx="sum")
+
+    def update(self, probs, labels, known=None) -> None:
+        p, y, k = _masked(probs, labels, known)
+        self.sq += ((p - y.double()) ** 2 * k).sum(0)
+        self.n += k.double().sum(0)
+
+    def compute(self):
+        return self.sq / self.n.where(self.n > 0, float("nan"))
+
+
+def safety_metrics(horizons: int, threshold: float = 0.5, bins: int = 10):
+    """F1, FPR, ECE and Brier per horizon as one torchmetrics ``MetricCollection`` (clone it
+    per split; its states are sums, so DDP ranks sync exactly)."""
+    from torchmetrics import MetricCollection
+
+    return MetricCollection({"f1": F1(horizons, threshold), "fpr": FPR(horizons, threshold),
+                             "ece": ECE(horizons, bins), "brier": Brier(horizons)},
+                            compute_groups=False)

@@ -1,0 +1,127 @@
+"""Intervals that stay true as the world drifts: adaptive conformal inference on the
+monitor's own delayed outcomes.
+
+A prediction made at step i for horizon k is resolved at step i + k, when the robot knows
+whether it was safe. Per horizon and per bin of the calibrated score, ``OnlineBounds``
+keeps the last ``recent`` resolved predictions and tracks the bound as adaptive conformal
+inference does (Gibbs and Candes 2021, in its quantile-tracking form):
+``c <- max(0, c + gamma * (err - alpha))``, where ``err`` says whether the bin's recent gap
+|mean outcome - mean P(safe)| lies outside ``c``. For any sequence of outcomes, shifted or
+not, the long-run fraction of resolved steps whose gap lies outside the bound tends to
+alpha. The state lives for a deployment (``reset``), not an episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from safepred.calibration.conformal import ConformalBounds
+
+
+@dataclass
+class OnlineConfig:
+    """Online interval settings (``--online.*`` of ``python -m safepred.monitor``)."""
+
+    enabled: bool = False
+    #: step of the bound per resolved prediction (in probability units)
+    gamma: float = 0.02
+    #: resolved predictions per bin that make its recent gap
+    recent: int = 200
+    #: resolved predictions a bin needs before its bound adapts
+    min_count: int = 30
+
+    def __post_init__(self) -> None:
+        from safepred.errors import ConfigError
+
+        if self.gamma <= 0 or self.recent < 2 or not 1 <= self.min_count <= self.recent:
+            raise ConfigError("monitor.online: gamma must be > 0, recent >= 2 and "
+                              "1 <= min_count <= recent")
+
+
+class _Recent:
+    """The last ``size`` (score, outcome) pairs of one bin, with running sums (O(1))."""
+
+    __slots__ = ("g", "y", "n", "i", "sum_g", "sum_y")
+
+    def __init__(self, size: int) -> None:
+        self.g, self.y = np.zeros(size), np.zeros(size)
+        self.n = self.i = 0
+        self.sum_g = self.sum_y = 0.0
+
+    def push(self, g: float, y: float) -> None:
+        if self.n == len(self.g):
+            self.sum_g -= self.g[self.i]
+            self.sum_y -= self.y[self.i]
+        else:
+            self.n += 1
+        self.g[self.i], self.y[self.i] = g, y
+        self.sum_g += g
+        self.sum_y += y
+        self.i = (self.i + 1) % len(self.g)
+
+    def gap(self) -> float:
+        return abs(self.sum_y - self.sum_g) / self.n
+
+
+class OnlineBounds:
+    """Per-horizon, per-bin bounds adapted from delayed outcomes (see the module doc)."""
+
+    def __init__(self, bounds: list[ConformalBounds], alpha: float | None = None,
+                 config: OnlineConfig | None = None) -> None:
+        self.static = bounds
+        self.config = config or OnlineConfig(enabled=True)
+        self.alpha = bounds[0].alpha if alpha is None else alpha
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new deployment: bounds back to the fitted ones, no outcomes seen."""
+        r = self.config.recent
+        self.c = [np.array(b.bounds, float) for b in self.static]
+        self.history = [[_Recent(r) for _ in b.bounds] for b in self.static]
+        self.resolved = [np.zeros(len(b.bounds), int) for b in self.static]
+        self.misses = [np.zeros(len(b.bounds), int) for b in self.static]
+
+    def interval(self, j: int, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[g - c_t, g + c_t] with the current bounds of horizon column ``j``."""
+        g = np.asarray(g, float)
+        c = self.c[j][self.static[j].bin_of(g)]
+        return np.clip(g - c, 0, 1), np.clip(g + c, 0, 1)
+
+    def gap(self, j: int, b: int) -> float:
+        """The bin's recent |mean outcome - mean P(safe)| (nan before ``min_count``)."""
+        h = self.history[j][b]
+        return h.gap() if h.n >= self.config.min_count else float("nan")
+
+    def update(self, j: int, g: float, outcome: float) -> bool | None:
+        """Resolve one prediction ``g`` of horizon column ``j`` with its ``outcome`` (1
+        safe); returns whether its bin's recent gap lay inside the bound (None: too few)."""
+        edges = self.static[j].edges
+        b = min(max(int(np.searchsorted(edges, g, side="right")) - 1, 0), len(edges) - 2)
+        h = self.history[j][b]
+        h.push(float(g), float(outcome))
+        if h.n < self.config.min_count:
+            return None
+        err = h.gap() > self.c[j][b]
+        self.resolved[j][b] += 1
+        self.misses[j][b] += int(err)
+        self.c[j][b] = max(0.0, self.c[j][b] + self.config.gamma * (float(err) - self.alpha))
+        return not err
+
+
+def static_coverage(bounds: ConformalBounds, g: np.ndarray, outcome: np.ndarray,
+                    recent: int = 200, min_count: int = 30) -> np.ndarray:
+    """The same statistic for fixed bounds: per bin, the fraction of resolved steps whose
+    recent gap lies inside the bound (nan where a bin never has ``min_count``)."""
+    q = len(bounds.bounds)
+    hist = [_Recent(recent) for _ in range(q)]
+    inside, total = np.zeros(q), np.zeros(q)
+    for gi, yi, b in zip(np.asarray(g, float), np.asarray(outcome, float),
+                         bounds.bin_of(np.asarray(g, float)), strict=True):
+        hist[b].push(gi, yi)
+        if hist[b].n >= min_count:
+            inside[b] += hist[b].gap() <= bounds.bounds[b]
+            total[b] += 1
+    with np.errstate(invalid="ignore"):
+        return inside / np.where(total > 0, total, np.nan)

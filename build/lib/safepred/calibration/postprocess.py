@@ -1,0 +1,386 @@
+"""The pipeline's post-processor: what turns a label predictor's raw P(safe) into
+calibrated chances with a bound, an alarm and a shift flag.
+
+``PostProcessor`` is the one object that does it. It is owned by the task, fitted once
+(``fit``, in the order ``STEPS`` declares: calibration, bin count and alarms on cal,
+bounds on val, the shift score on cal frames) and applied by one call (``__call__``) in
+``SafetyTask.test_step``, in ``SafetyMonitor`` and so in the pyfunc model; it is saved
+with the registered model (``state`` / ``from_state``: plain arrays). Its parts each have
+``fit(scores, labels, groups, known)``: scores and labels are (n, K) arrays (one column
+per horizon), ``groups`` the independent unit (episode or block) of each row, ``known``
+which labels a censored end left known.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from safepred.adaptation.shift import LatentShift
+from safepred.calibration.calibrators import (
+    CALIBRATORS,
+    CRITERIA,
+    Calibrator,
+    Selection,
+    select_calibrator,
+)
+from safepred.calibration.conformal import ConformalBounds, check_settings, concali
+from safepred.errors import ConfigError
+
+
+@dataclass
+class CalibrationConfig:
+    """Calibrator selection settings (``--calibration.*``)."""
+
+    names: list[str] = field(default_factory=lambda: list(CALIBRATORS))
+    holdout: float = 0.3
+    bins: int = 10
+    enir_max: int = 4000
+    seed: int = 0
+    folds: int = 3
+    #: ece (lowest equal-count ECE, Brier among ties within noise), brier or logloss
+    criterion: str = "ece"
+
+    def __post_init__(self) -> None:
+        if self.criterion not in CRITERIA:
+            raise ConfigError(f"calibration.criterion must be one of {list(CRITERIA)}, got "
+                              f"{self.criterion!r}")
+        bad = [n for n in self.names if n not in CALIBRATORS]
+        if bad:
+            raise ConfigError(f"calibration.names {bad} unknown; choose from {list(CALIBRATORS)} "
+                              "(the raw scores, 'none', always compete)")
+        if not 0 < self.holdout < 1 or self.bins < 1 or self.folds < 2 or self.enir_max < 10:
+            raise ConfigError("calibration: holdout must be in (0, 1), bins >= 1, folds >= 2, "
+                              "enir_max >= 10")
+
+
+@dataclass
+class ConformalConfig:
+    """Conformal bound settings (``--conformal.*``); the paper's are alpha 0.05, M 200, N 1000."""
+
+    alpha: float = 0.05
+    #: bins; None: the valid method takes the count in ``q_candidates`` whose bounds are
+    #: tightest on the cal split (val is never used to choose), the paper's method 10
+    q: int | None = None
+    q_candidates: list[int] = field(default_factory=lambda: [2, 3, 5, 8, 10, 15, 20])
+    #: the fewest bins whose mean bound on cal is within this share of the tightest win:
+    #: M resamples give each bound a Monte-Carlo noise of several per cent, and more bins
+    #: mean fewer episodes per bin (a noisier choice, wider widest bins)
+    q_tolerance: float = 0.1
+    m: int = 200
+    n: int = 1000
+    methods: list[str] = field(default_factory=lambda: ["valid", "paper"])
+    bins: int = 10
+    seed: int = 0
+    #: random halvings of the val + test episodes for the re-split coverage (0: off)
+    resplits: int = 20
+
+    def __post_init__(self) -> None:
+        try:
+            check_settings(self.alpha, 10 if self.q is None else self.q, self.m, self.n,
+                           self.methods)
+            if not self.q_candidates or any(int(c) != c or c < 1 for c in self.q_candidates):
+                raise ValueError(f"conformal q_candidates must be integers >= 1, got "
+                                 f"{self.q_candidates}")
+        except ValueError as exc:
+            raise ConfigError(f"{exc} (--conformal.*)") from None
+        if self.bins < 1 or self.resplits < 0 or self.q_tolerance < 0:
+            raise ConfigError("conformal.bins must be >= 1, conformal.resplits >= 0 and "
+                              "conformal.q_tolerance >= 0")
+
+
+def _columns(scores, labels, groups, known):
+    scores, labels = np.asarray(scores, float), np.asarray(labels, float)
+    if scores.ndim != 2 or scores.shape != labels.shape:
+        raise ValueError(f"scores and labels must be (n, K) arrays of one shape, got "
+                         f"{scores.shape} and {labels.shape}")
+    known = np.ones(scores.shape, bool) if known is None else np.asarray(known, bool)
+    groups = None if groups is None else np.asarray(groups)
+    for j in range(scores.shape[1]):
+        ok = known[:, j]
+        yield j, scores[ok, j], labels[ok, j], None if groups is None else groups[ok]
+
+
+class Calibration:
+    """Per horizon, the calibrator with the lowest held-out ECE (``select_calibrator``);
+    fitted on cal. Applied as lookup tables, so what is reported is what is deployed."""
+
+    def __init__(self, config: CalibrationConfig | None = None) -> None:
+        self.config = config or CalibrationConfig()
+        self.selections: list[Selection] = []
+        self.calibrators: list[Calibrator] = []
+
+    @property
+    def fitted(self) -> bool:
+        return bool(self.calibrators)
+
+    def fit(self, scores, labels, groups=None, known=None) -> Calibration:
+        """Choose and fit one calibrator per horizon (column)."""
+        c = self.config
+        self.selections = [
+            select_calibrator(p, y, tuple(c.names), c.holdout, c.bins, c.enir_max, c.seed, g,
+                              c.folds, c.criterion)
+            for _, p, y, g in _columns(scores, labels, groups, known)]
+        self.calibrators = [s.chosen.as_table() for s in self.selections]
+        return self
+
+    def __call__(self, scores: np.ndarray) -> np.ndarray:
+        """Calibrated P(safe) of raw scores (n, K)."""
+        if not self.fitted:
+            raise RuntimeError("Calibration.fit has not run (PostProcessor.fit fits it on "
+                               "the cal split before testing)")
+        scores = np.asarray(scores, float)
+        return np.stack([cal(scores[:, j]) for j, cal in enumerate(self.calibrators)], 1)
+
+
+class Conformal:
+    """Conformal bounds of calibrated P(safe) per horizon and method; fitted on val only,
+    after the calibration (the bounds are of the calibrated scores). With ``q: null`` the
+    valid method's bin count is chosen first on another split (``choose_bins``, cal)."""
+
+    def __init__(self, config: ConformalConfig | None = None) -> None:
+        self.config = config or ConformalConfig()
+        self.bounds: dict[str, list[ConformalBounds]] = {}
+        #: the valid method's bins per horizon, once chosen (``choose_bins``)
+        self.chosen_q: list[int] = []
+
+    @property
+    def fitted(self) -> bool:
+        return bool(self.bounds)
+
+    @property
+    def deployed(self) -> list[ConformalBounds] | None:
+        """The bounds the monitor serves: ``valid`` when fitted, else the first method's
+        (None before ``fit``)."""
+        return self.bounds.get("valid") or next(iter(self.bounds.values()), None)
+
+    def q_for(self, method: str, j: int) -> int:
+        """The bin count of ``method`` at horizon column ``j``."""
+        if self.config.q is not None:
+            return self.config.q
+        if method == "valid" and self.chosen_q:
+            return self.chosen_q[j]
+        return 10
+
+    def choose_bins(self, scores, labels, groups=None, known=None) -> list[int]:
+        """Per horizon, the fewest candidate bins whose valid mean bound on these
+        (calibrated, cal-split) scores is within ``q_tolerance`` of the tightest; a count
+        must leave each bin two samples."""
+        c = self.config
+        self.chosen_q = []
+        for j, g, y, grp in _columns(scores, labels, groups, known):
+            widths = {}
+            for q in sorted(set(c.q_candidates)):
+                if len(g) >= 2 * q:
+                    widths[q] = concali(g, y, c.alpha, q, c.m, c.n, "valid", c.seed + j,
+                                        grp).mean_bound
+            best = min(widths.values()) if widths else 0.0
+            self.chosen_q.append(min((q for q, w in widths.items()
+                                      if w <= best * (1 + c.q_tolerance)), default=1))
+        return self.chosen_q
+
+    def fit(self, scores, labels, groups=None, known=None) -> Conformal:
+        """Fit every configured method per horizon on calibrated ``scores``."""
+        c = self.config
+        self.bounds = {method: [] for method in c.methods}
+        for j, g, y, grp in _columns(scores, labels, groups, known):
+            for method in c.methods:
+                q = max(1, min(self.q_for(method, j), len(g) // 2))
+                self.bounds[method].append(concali(g, y, c.alpha, q, c.m, c.n, method,
+                                                   c.seed + j, grp))
+        return self
+
+
+@dataclass
+class MonitorConfig:
+    """What the registered monitor does besides its chances (``--monitor.*``): when it
+    raises an alarm, and the false-alarm rate of its shift signal.
+
+    ``max_fpr``: the share of unsafe windows that may pass without an alarm; the threshold
+    is chosen on cal so that fresh unsafe windows pass at most that often (a conformal
+    quantile of the unsafe cal windows' scores). None: alarm iff P(safe) <= the task's
+    threshold (0.5). ``on``: the score compared, calibrated ``p_safe`` or the interval's
+    ``lower`` end (more alarms for the same target when the bound is wide).
+    """
+
+    max_fpr: float | None = None
+    on: str = "p_safe"
+    #: the shift score's threshold: this quantile of the cal frames' scores
+    shift_quantile: float = 0.99
+
+    def __post_init__(self) -> None:
+        if self.max_fpr is not None and not 0 < self.max_fpr < 1:
+            raise ConfigError(f"monitor.max_fpr must be in (0, 1) or null, got {self.max_fpr}")
+        if self.on not in ("p_safe", "lower"):
+            raise ConfigError(f"monitor.on must be p_safe or lower, got {self.on!r}")
+        if not 0 < self.shift_quantile < 1:
+            raise ConfigError("monitor.shift_quantile must be in (0, 1)")
+
+
+class Alarm:
+    """Per-horizon alarm thresholds: an alarm when the score is at or below its threshold."""
+
+    def __init__(self, config: MonitorConfig | None = None, default: float = 0.5) -> None:
+        self.config = config or MonitorConfig()
+        self.thresholds: list[float] = []
+        self.default = default
+
+    @property
+    def fitted(self) -> bool:
+        return bool(self.thresholds)
+
+    def fit(self, scores, labels, groups=None, known=None) -> Alarm:
+        """Thresholds from the unsafe windows' scores (``on``: calibrated P(safe) or the
+        lower ends) of a held-out split (the fit uses cal; val stays with the bounds):
+        with n unsafe windows the threshold is their ceil((n+1)(1-max_fpr))-th smallest
+        score, so a fresh unsafe window scores above it with probability <= max_fpr."""
+        beta = self.config.max_fpr
+        self.thresholds = []
+        for _, g, y, _ in _columns(scores, labels, groups, known):
+            unsafe = np.sort(g[y < 0.5])
+            if beta is None:
+                self.thresholds.append(self.default)
+                continue
+            rank = int(np.ceil((len(unsafe) + 1) * (1 - beta)))
+            self.thresholds.append(float(unsafe[rank - 1]) if rank <= len(unsafe) else 1.0)
+        return self
+
+    def __call__(self, scores: np.ndarray) -> np.ndarray:
+        """Alarms (n, K) of scores (n, K)."""
+        t = np.asarray(self.thresholds if self.fitted else [self.default] * scores.shape[1])
+        return np.asarray(scores, float) <= t[None]
+
+
+@dataclass
+class Scored:
+    """One split's raw P(safe) (n, K), labels (n, K), which labels are known (n, K) and
+    the independent unit (episode or block) of each row (n,) or None."""
+
+    probs: np.ndarray
+    labels: np.ndarray
+    known: np.ndarray | None = None
+    groups: np.ndarray | None = None
+
+
+class PostProcessor:
+    """Calibration, conformal bounds, alarm thresholds and the shift score of one model.
+
+    Args:
+        calibration, conformal, monitor: the settings of each part (defaults if None).
+        threshold: P(safe) above which a window is labelled safe.
+    """
+
+    #: what ``fit`` fits, in order, and on which split: the bounds are of calibrated
+    #: scores, alarms on the lower end need the bounds; val is read by the bounds only
+    STEPS = (("calibration", "cal"), ("bins", "cal"), ("bounds", "val"), ("alarm", "cal"),
+             ("shift", "cal frames"))
+
+    def __init__(self, calibration: CalibrationConfig | None = None,
+                 conformal: ConformalConfig | None = None, monitor: MonitorConfig | None = None,
+                 threshold: float = 0.5) -> None:
+        self.threshold = float(threshold)
+        self.calibration = Calibration(calibration)
+        self.conformal = Conformal(conformal)
+        self.alarm = Alarm(monitor, default=self.threshold)
+        self.shift: LatentShift | None = None
+
+    @classmethod
+    def of(cls, calibrators: list[Calibrator] | None = None,
+           bounds: list[ConformalBounds] | None = None, alarm: list[float] | None = None,
+           alarm_on: str = "p_safe", threshold: float = 0.5,
+           shift: LatentShift | None = None) -> PostProcessor:
+        """A post-processor made of parts fitted elsewhere (benchmarks, tests, loading)."""
+        post = cls(monitor=MonitorConfig(on=alarm_on), threshold=threshold)
+        post.calibration.calibrators = list(calibrators or [])
+        post.conformal.bounds = {"valid": list(bounds)} if bounds else {}
+        post.alarm.thresholds = [float(t) for t in alarm or []]
+        post.shift = shift
+        return post
+
+    @property
+    def fitted(self) -> bool:
+        """Whether the calibration (the first step) is fitted."""
+        return self.calibration.fitted
+
+    @property
+    def bounds(self) -> list[ConformalBounds] | None:
+        """The deployed bounds per horizon (None when no bounds are fitted)."""
+        return self.conformal.deployed
+
+    def fit(self, cal: Scored, val: Scored, cal_latents: np.ndarray | None = None
+            ) -> PostProcessor:
+        """Fit every part in the order of ``STEPS``: cal chooses calibrators, bin counts
+        and alarm thresholds, val fits the bounds and nothing else; ``cal_latents``
+        (frame latents of the cal episodes) fit the shift score."""
+        self.calibration.fit(cal.probs, cal.labels, cal.groups, cal.known)
+        g_cal = self.calibration(cal.probs)
+        if self.conformal.config.q is None:
+            self.conformal.choose_bins(g_cal, cal.labels, cal.groups, cal.known)
+        self.conformal.fit(self.calibration(val.probs), val.labels, val.groups, val.known)
+        self.alarm.fit(self._alarm_scores(g_cal, self._static(g_cal)[0]), cal.labels,
+                       cal.groups, cal.known)
+        if cal_latents is not None:
+            self.shift = LatentShift(self.alarm.config.shift_quantile).fit(cal_latents)
+        return self
+
+    def _static(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        bounds = self.bounds
+        if not bounds:
+            return g.copy(), g.copy()
+        ends = [b.interval(g[:, j]) for j, b in enumerate(bounds)]
+        return np.stack([e[0] for e in ends], 1), np.stack([e[1] for e in ends], 1)
+
+    def _alarm_scores(self, g: np.ndarray, lower: np.ndarray) -> np.ndarray:
+        if self.alarm.config.on == "lower":
+            if not self.bounds:
+                raise ConfigError("alarms on the lower end (monitor.on: lower) need the "
+                                  "conformal bounds fitted")
+            return lower
+        return g
+
+    def __call__(self, raw: np.ndarray, online=None, latents: np.ndarray | None = None
+                 ) -> dict[str, np.ndarray]:
+        """Everything the model answers for raw P(safe) (n, K): ``p_safe`` (calibrated),
+        ``lower`` / ``upper`` (the fitted bounds, or ``online``'s adapted ones: an
+        ``OnlineBounds``), ``safe`` (0/1), ``alarm``, ``raw`` and, given the windows' last
+        frame latents (n, D) and a fitted shift score, ``shift_score`` and ``shifted``."""
+        raw = np.asarray(raw, float)
+        p = self.calibration(raw) if self.fitted else raw.copy()
+        if online is not None:
+            ends = [online.interval(j, p[:, j]) for j in range(p.shape[1])]
+            lower, upper = np.stack([e[0] for e in ends], 1), np.stack([e[1] for e in ends], 1)
+        else:
+            lower, upper = self._static(p)
+        out = {"p_safe": p, "lower": lower, "upper": upper,
+               "safe": (p > self.threshold).astype(np.int64),
+               "alarm": self.alarm(self._alarm_scores(p, lower)), "raw": raw}
+        if self.shift is not None and self.shift.fitted and latents is not None:
+            score = self.shift.score(latents)
+            out["shift_score"], out["shifted"] = score, score > self.shift.threshold
+        return out
+
+    def state(self) -> dict:
+        """Plain numbers, strings and arrays (what a weights-only file may hold)."""
+        return {"threshold": self.threshold,
+                "calibrators": [c.state() for c in self.calibration.calibrators],
+                "bounds": {m: [b.state() for b in bs] for m, bs in self.conformal.bounds.items()},
+                "chosen_q": [int(q) for q in self.conformal.chosen_q],
+                "alarm": [float(t) for t in self.alarm.thresholds],
+                "alarm_on": str(self.alarm.config.on),
+                "max_fpr": self.alarm.config.max_fpr,
+                "shift": None if self.shift is None or not self.shift.fitted else
+                self.shift.state()}
+
+    @classmethod
+    def from_state(cls, state: dict) -> PostProcessor:
+        """The post-processor that ``state`` describes (fitted as it was saved)."""
+        post = cls(monitor=MonitorConfig(max_fpr=state.get("max_fpr"), on=state["alarm_on"]),
+                   threshold=state["threshold"])
+        post.calibration.calibrators = [Calibrator.from_state(c) for c in state["calibrators"]]
+        post.conformal.bounds = {m: [ConformalBounds.from_state(b) for b in bs]
+                                 for m, bs in state["bounds"].items()}
+        post.conformal.chosen_q = list(state.get("chosen_q") or [])
+        post.alarm.thresholds = list(state["alarm"])
+        post.shift = None if state.get("shift") is None else LatentShift.from_state(state["shift"])
+        return post

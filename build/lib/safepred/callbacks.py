@@ -1,0 +1,293 @@
+"""The callback that fits the task's ``PostProcessor`` and reports what it does on test.
+
+``PostProcessCallback`` fits the post-processor once, when testing starts, in the order
+it declares (``PostProcessor.STEPS``: calibration, bin count and alarms on cal, bounds on
+val, the shift score on the cal frames' latents), then reports on the test split what the
+task's ``test_step`` answered with it: how calibration changed ECE (with episode-bootstrap
+standard errors), coverage and mean bound of each conformal method, the alarm F1 / FPR,
+and the reliability diagrams. It logs through ``trainer.logger``. Nothing reported is
+measured on data used to choose it: cal chooses calibrators, bin counts and alarms, val
+fits bounds, test only reports.
+"""
+
+from __future__ import annotations
+
+import json
+
+import lightning as L
+import numpy as np
+import torch
+
+from safepred.calibration.conformal import empirical_coverage, resplit_coverage
+from safepred.calibration.metrics import ece, ece_change, f1_score, false_positive_rate
+from safepred.calibration.postprocess import PostProcessor, Scored
+
+
+@torch.no_grad()
+def predict_loader(task, loader) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Raw P(safe) (n, K), labels (n, K) and which labels are known (n, K) of every window
+    in ``loader``, through ``task.logits`` (cached latents when the loader serves them),
+    on the task's device."""
+    task.eval()
+    device = next(task.parameters()).device
+    probs, labels, known = [], [], []
+    for batch in loader:
+        batch = {k: v.to(device) for k, v in batch.items()}
+        probs.append(torch.sigmoid(task.logits(batch)).cpu().numpy())
+        labels.append(batch["labels"].cpu().numpy())
+        known.append(batch.get("mask", torch.ones_like(batch["labels"])).cpu().numpy() > 0)
+    return np.concatenate(probs), np.concatenate(labels), np.concatenate(known)
+
+
+def episodes_of(loader) -> np.ndarray | None:
+    """The independent unit (episode or block) of each sample of an unshuffled window
+    loader (None if unknown)."""
+    groups = getattr(loader.dataset, "groups", None)
+    return None if groups is None else np.asarray(groups)
+
+
+def log_metrics(trainer: L.Trainer, metrics: dict[str, float]) -> None:
+    """Finite ``metrics`` to the trainer's logger (whatever logger it is)."""
+    finite = {k: float(v) for k, v in metrics.items() if np.isfinite(v)}
+    if trainer.logger is not None and trainer.is_global_zero and finite:
+        trainer.logger.log_metrics(finite)
+
+
+def log_tags(trainer: L.Trainer, tags: dict[str, str]) -> None:
+    """``tags`` as run tags under MLflow, as hyperparameters under any other logger."""
+    logger = trainer.logger
+    if logger is None or not trainer.is_global_zero or not tags:
+        return
+    from lightning.pytorch.loggers import MLFlowLogger
+
+    if isinstance(logger, MLFlowLogger):
+        for k, v in tags.items():
+            logger.experiment.set_tag(logger.run_id, k, v)
+    else:
+        logger.log_hyperparams(tags)
+
+
+def log_file(trainer: L.Trainer, name: str, content) -> None:
+    """A text (str) or matplotlib figure to the run: an MLflow artifact under MLflow, a file
+    in the logger's ``log_dir`` otherwise."""
+    logger = trainer.logger
+    if logger is None or not trainer.is_global_zero:
+        return
+    from pathlib import Path
+
+    from lightning.pytorch.loggers import MLFlowLogger
+
+    if isinstance(logger, MLFlowLogger):
+        (logger.experiment.log_text if isinstance(content, str) else
+         logger.experiment.log_figure)(logger.run_id, content, name)
+        return
+    folder = getattr(logger, "log_dir", None)
+    if folder:
+        path = Path(folder) / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(content, str):
+            path.write_text(content)
+        else:
+            content.savefig(path)
+
+
+def gathered(outputs: list[dict[str, torch.Tensor]]) -> dict[str, np.ndarray]:
+    """The test steps' outputs (raw P(safe), labels, known masks and, once the
+    post-processor is fitted, calibrated P(safe), lower ends and alarms), each (n, K)."""
+    keys = [k for k in outputs[0] if all(k in o for o in outputs)]
+    return {k: torch.cat([o[k] for o in outputs]).numpy() for k in keys}
+
+
+def episodes_of_test(trainer: L.Trainer, n: int) -> np.ndarray | None:
+    """The episode (unit) of each of the ``n`` test samples, None when not known."""
+    loaders = trainer.test_dataloaders
+    if isinstance(loaders, (list, tuple)):
+        loaders = loaders[0] if len(loaders) == 1 else None
+    groups = episodes_of(loaders) if loaders is not None else None
+    return groups if groups is not None and len(groups) == n else None
+
+
+def scored(task, loader) -> Scored:
+    """One split's raw scores, labels, known masks and episodes, through the task."""
+    p, y, known = predict_loader(task, loader)
+    return Scored(p, y, known, episodes_of(loader))
+
+
+class PostProcessCallback(L.Callback):
+    """Fit ``pl_module.postprocessor`` on cal and val when testing starts; report on test.
+
+    Args:
+        cal_loader, val_loader: unshuffled window loaders of the cal and val splits.
+        cal_latents: frame latents of the cal episodes (n, D) for the shift score, or None.
+    """
+
+    def __init__(self, cal_loader, val_loader, cal_latents: np.ndarray | None = None) -> None:
+        self.cal_loader, self.val_loader, self.cal_latents = cal_loader, val_loader, cal_latents
+        self._test: list[dict[str, torch.Tensor]] = []
+        self._val: Scored | None = None
+
+    def on_test_start(self, trainer, pl_module) -> None:
+        post: PostProcessor = pl_module.postprocessor
+        cal = scored(pl_module, self.cal_loader)
+        self._val = scored(pl_module, self.val_loader)
+        post.fit(cal, self._val, self.cal_latents)
+        self._log_fit(trainer, pl_module, cal)
+
+    def _log_fit(self, trainer, pl_module, cal: Scored) -> None:
+        post: PostProcessor = pl_module.postprocessor
+        tags, metrics = {}, {}
+        for j, k in enumerate(pl_module.horizons):
+            # the selection split's F1 / FPR (held out from training and early stopping):
+            # what a sweep or the champion rule compares, so that test chooses nothing
+            ok = cal.known[:, j]
+            pred = cal.probs[ok, j] > pl_module.threshold
+            metrics[f"cal/f1_k{k}"] = f1_score(cal.labels[ok, j], pred)
+            metrics[f"cal/fpr_k{k}"] = false_positive_rate(cal.labels[ok, j], pred)
+            metrics[f"alarm/threshold_k{k}"] = post.alarm.thresholds[j]
+        for k, sel in zip(pl_module.horizons, post.calibration.selections, strict=True):
+            tags[f"calibrator_k{k}"] = sel.chosen.name
+            for name, res in sel.candidates.items():
+                for metric in ("ece", "brier", "logloss"):
+                    if metric in res:
+                        metrics[f"calibration/{name}_{metric}_k{k}"] = float(res[metric])
+            log_file(trainer, f"calibration/candidates_k{k}.json",
+                     json.dumps(sel.candidates, indent=2))
+        tags["calibrator"] = ",".join(c.name for c in post.calibration.calibrators)
+        if "enir" in post.calibration.config.names:
+            tags["enir_subsample"] = str(post.calibration.config.enir_max)
+        if post.conformal.chosen_q:
+            tags.update({f"conformal_q_k{k}": str(q)
+                         for k, q in zip(pl_module.horizons, post.conformal.chosen_q,
+                                         strict=True)})
+        log_tags(trainer, tags)
+        log_metrics(trainer, metrics)
+
+    def on_test_epoch_start(self, trainer, pl_module) -> None:
+        self._test = []
+
+    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx,
+                          dataloader_idx: int = 0) -> None:
+        self._test.append(outputs)
+
+    def on_test_epoch_end(self, trainer, pl_module) -> None:
+        if not self._test or not pl_module.postprocessor.fitted:
+            return
+        out, self._test = gathered(self._test), []
+        results = {**self._calibration_report(trainer, pl_module, out),
+                   **self._coverage_report(trainer, pl_module, out),
+                   **self._alarm_report(pl_module, out)}
+        pl_module.log_dict({k: float(v) for k, v in results.items()})
+
+    def _calibration_report(self, trainer, pl_module, out) -> dict[str, float]:
+        """How calibration changed test ECE, with episode-bootstrap standard errors: a
+        change within about two of them is noise of the test split."""
+        p, g, y, known = out["probs"], out["calibrated"], out["labels"], out["known"]
+        groups = episodes_of_test(trainer, len(p))
+        results = {}
+        for j, k in enumerate(pl_module.horizons):
+            ok = known[:, j]
+            change = ece_change(p[ok, j], g[ok, j], y[ok, j],
+                                None if groups is None else groups[ok], seed=j)
+            for key in ("ece_change", "ece_change_se", "ece_raw_se", "ece_calibrated_se"):
+                results[f"test/{key}_k{k}"] = change[key]
+        return results
+
+    def _alarm_report(self, pl_module, out) -> dict[str, float]:
+        """Test F1 / FPR with an alarm as the "unsafe" call."""
+        alarms, y, known = out["alarm"].astype(bool), out["labels"], out["known"]
+        results = {}
+        for j, k in enumerate(pl_module.horizons):
+            ok = known[:, j]
+            results[f"test/f1_alarm_k{k}"] = f1_score(y[ok, j], ~alarms[ok, j])
+            results[f"test/fpr_alarm_k{k}"] = false_positive_rate(y[ok, j], ~alarms[ok, j])
+        return results
+
+    def _coverage_report(self, trainer, pl_module, out) -> dict[str, float]:
+        """Coverage and mean bound of each conformal method on test, the reliability
+        figures and the bounds tables."""
+        conformal = pl_module.postprocessor.conformal
+        c, bounds = conformal.config, conformal.bounds
+        p, g_all, y, known = out["probs"], out["calibrated"], out["labels"], out["known"]
+        results: dict[str, float] = {}
+        for j, k in enumerate(pl_module.horizons):
+            ok = known[:, j]
+            pj, gj, yj = p[ok, j], g_all[ok, j], y[ok, j]
+            results[f"test/windows_k{k}"] = float(ok.sum())
+            results[f"test/unsafe_fraction_k{k}"] = float(1 - yj.mean()) if len(yj) else np.nan
+            per_bin = {}
+            for method, b in bounds.items():
+                cov = empirical_coverage(b[j], gj, yj, c.seed + 100 + j)
+                results[f"conformal/{method}/coverage_k{k}"] = float(cov["coverage"])
+                results[f"conformal/{method}/mean_bound_k{k}"] = b[j].mean_bound
+                per_bin[method] = cov["per_bin"]
+            log_file(trainer, f"figures/reliability_k{k}.png",
+                     reliability_figure(pj, gj, yj, bounds, j, k, c.bins, per_bin))
+        for method in bounds:
+            cov = [results[f"conformal/{method}/coverage_k{k}"] for k in pl_module.horizons]
+            results[f"conformal/{method}/coverage"] = float(np.nanmean(cov))
+        results.update(self._resplit(trainer, pl_module, out))
+        tables = {m: {f"k{k}": b[j].table() for j, k in enumerate(pl_module.horizons)}
+                  for m, b in bounds.items()}
+        log_file(trainer, "conformal/bounds.json", json.dumps(tables, indent=2))
+        return results
+
+    def _resplit(self, trainer, pl_module, out) -> dict[str, float]:
+        """Coverage over random halvings of the val + test episodes (see
+        ``resplit_coverage``); the calibrators stay those chosen on cal."""
+        post: PostProcessor = pl_module.postprocessor
+        c, val = post.conformal.config, self._val
+        gt = episodes_of_test(trainer, len(out["probs"]))
+        if c.resplits <= 0 or val is None or val.groups is None or gt is None:
+            return {}
+        g = np.concatenate([post.calibration(val.probs), out["calibrated"]])
+        y = np.concatenate([val.labels, out["labels"]])
+        known = np.concatenate([val.known, out["known"]])
+        groups = np.concatenate([val.groups, gt])  # global unit ids, disjoint by split
+        if len(np.unique(groups)) < 4:
+            return {}
+        results: dict[str, float] = {}
+        for method in post.conformal.bounds:
+            covs = []
+            for j, k in enumerate(pl_module.horizons):
+                ok = known[:, j]
+                res = resplit_coverage(g[ok, j], y[ok, j], groups[ok], c.alpha,
+                                       post.conformal.q_for(method, j), c.m, c.n, method,
+                                       c.resplits, c.seed + j)
+                for key, value in res.items():
+                    results[f"conformal/{method}/resplit_{key}_k{k}"] = value
+                covs.append(res["coverage"])
+            results[f"conformal/{method}/resplit_coverage"] = float(np.mean(covs))
+        return results
+
+
+def reliability_figure(raw, cal, y, bounds, j, k, bins, per_bin):
+    """Reliability diagrams before/after calibration with the conformal bounds, and the
+    per-bin test coverage of each conformal method (like the paper's Figure 7)."""
+    from matplotlib.figure import Figure  # no pyplot: the caller's backend stays as it is
+
+    fig = Figure(figsize=(13, 4))
+    axes = fig.subplots(1, 3)
+    edges = np.linspace(0, 1, bins + 1)
+    for ax, scores, title in ((axes[0], raw, "uncalibrated"), (axes[1], cal, "calibrated")):
+        idx = np.clip((scores * bins).astype(int), 0, bins - 1)
+        acc = [y[idx == b].mean() if (idx == b).any() else np.nan for b in range(bins)]
+        ax.bar(edges[:-1], acc, width=1 / bins, align="edge", alpha=0.7, edgecolor="k",
+               label="fraction safe")
+        ax.plot([0, 1], [0, 1], "k--", lw=1)
+        ax.set(title=f"{title}, k={k} (ECE {ece(scores, y, bins):.3f})", xlabel="P(safe)",
+               ylabel="observed safe", xlim=(0, 1), ylim=(0, 1))
+    for method in ("valid", "paper"):
+        if method in bounds:
+            b = bounds[method][j]
+            mids = (b.edges[:-1] + b.edges[1:]) / 2
+            axes[1].errorbar(mids, mids, yerr=b.bounds, fmt="o", ls="none", capsize=3,
+                             label=f"bound ({method})", alpha=0.8)
+    axes[1].legend(loc="upper left", fontsize=8)
+    data = [v[np.isfinite(v)] for v in per_bin.values()]
+    axes[2].boxplot(data, tick_labels=list(per_bin))
+    axes[2].axhline(1 - bounds[next(iter(bounds))][j].alpha, color="r", ls="--", lw=1,
+                    label="1 - alpha")
+    axes[2].set(title="per-bin test coverage", ylim=(0, 1.02))
+    axes[2].legend(loc="lower left", fontsize=8)
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,461 @@
+"""Collect safety-labelled image episodes: ``python -m safepred.collect --config conf/X.yaml``.
+
+Reads the ``collect`` section of the config (see ``CollectConfig``), trains or loads the
+configured image controllers, runs episodes (in ``num_envs`` processes) and writes them
+to the episode store. Donkey episodes are recorded as Tub v2 first and then decoded into
+the store. Reruns resume: finished episodes are kept, missing ones are collected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from filelock import FileLock, Timeout
+from tqdm.auto import tqdm
+
+from safepred.controllers.base import Controller, NoisyController, RandomController
+from safepred.data.store import Episode, EpisodeStore
+from safepred.errors import ConfigError, run_main
+from safepred.keys import digest
+from safepred.systems import SYSTEMS, make_system
+from safepred.systems.base import System
+
+
+@dataclass
+class ControllerConfig:
+    """One controller of the mix, with its perturbations.
+
+    ``kind``: ``distilled`` (a CNN taught by the expert, the default), ``sb3`` (a saved
+    stable-baselines3 policy at ``path``) or ``random``. ``weight``: share of episodes.
+    """
+
+    kind: Literal["distilled", "sb3", "random"] = "distilled"
+    weight: float = 1.0
+    noise: float = 0.0
+    epsilon: float = 0.0
+    steer_bias: float = 0.0
+    action_bias: list[float] | None = None
+    noise_corr: float = 0.9
+    path: str | None = None
+    algo: str = "dqn"
+    frames: int = 2
+
+
+@dataclass
+class DistillConfig:
+    """DAgger settings for the ``distilled`` controllers (see ``controllers.distill``)."""
+
+    iterations: int = 3
+    episodes_per_iteration: int = 4
+    max_steps: int = 400
+    epochs: int = 4
+    frames: int = 1
+    policy_size: int = 32
+    beta: float = 0.5
+    expert_noise: float = 0.1
+    seed: int = 12345
+
+
+@dataclass
+class TubLabelConfig:
+    """Where a real tub's safety label comes from.
+
+    ``key`` with ``threshold``: safe iff |record[key]| <= threshold (e.g. ``pos/cte``).
+    ``key`` with ``threshold: null``: the key holds 0/1. ``csv``: a ``Filename,Label`` file.
+    """
+
+    key: str = "pos/cte"
+    threshold: float | None = 0.35
+    csv: str | None = None
+
+
+@dataclass
+class CollectConfig:
+    """What to collect and where."""
+
+    system: str
+    root: str
+    episodes: int = 20
+    max_steps: int = 500
+    #: extra episodes that only cal / val / test use (calibration and bounds rest on the
+    #: number of independent episodes; these cost simulation and inference, not training)
+    eval_episodes: int = 0
+    #: their length (None: ``max_steps``)
+    eval_max_steps: int | None = None
+    image_size: int = 64
+    num_envs: int = 1
+    seed: int = 0
+    system_kwargs: dict[str, Any] = field(default_factory=dict)
+    controllers: list[ControllerConfig] = field(default_factory=lambda: [ControllerConfig()])
+    distill: DistillConfig = field(default_factory=DistillConfig)
+    tubs: list[str] = field(default_factory=list)
+    label: TubLabelConfig = field(default_factory=TubLabelConfig)
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.system not in SYSTEMS:
+            raise ConfigError(f"unknown system {self.system!r}; choose one of {list(SYSTEMS)}")
+        if self.episodes < 1 or self.max_steps < 1 or self.num_envs < 1:
+            raise ConfigError("collect.episodes, max_steps and num_envs must be >= 1")
+        if self.image_size < 16 or self.image_size % 16:
+            raise ConfigError(f"collect.image_size must be a multiple of 16 (the encoders halve "
+                              f"it four times), got {self.image_size}; e.g. 64")
+        if self.eval_episodes < 0 or (self.eval_max_steps is not None
+                                      and self.eval_max_steps < 1):
+            raise ConfigError("collect.eval_episodes must be >= 0 and eval_max_steps >= 1")
+        if self.tubs and self.system != "donkey":
+            raise ConfigError("collect.tubs (recorded Tub v2 folders) is only for system donkey")
+        if not self.controllers:
+            raise ConfigError("collect.controllers must list at least one controller")
+
+    def provenance(self) -> dict[str, Any]:
+        """The settings that determine the data (not how fast it is collected)."""
+        d = dataclasses.asdict(self)
+        for k in ("num_envs", "episodes", "eval_episodes", "progress", "root"):
+            d.pop(k)
+        d["episode_seeds"] = "SeedSequence([seed, index])"
+        return d
+
+    def indices(self) -> list[int]:
+        """Episode indices: training episodes 0.., evaluation episodes from ``EVAL_OFFSET``."""
+        return list(range(self.episodes)) + [EVAL_OFFSET + j for j in range(self.eval_episodes)]
+
+
+def episode_seed(seed: int, index: int) -> int:
+    """The simulator / controller seed of episode ``index``: an independent stream per
+    (collection seed, episode), spawned by ``numpy.random.SeedSequence``."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
+#: index of the first evaluation episode (so adding training episodes never renames them)
+EVAL_OFFSET = 1_000_000
+
+
+def parser():
+    """``python -m safepred.collect``'s parser: the ``collect`` section (and the fit's other
+    sections, read past, so ``conf/<system>.yaml`` serves both)."""
+    from safepred.cli import accept_fit_keys, make_parser
+
+    p = make_parser("python -m safepred.collect", __doc__)
+    p.add_argument("--collect", type=CollectConfig, required=True,
+                   help="what to collect and where (CollectConfig)")
+    return accept_fit_keys(p)
+
+
+def config_from_args(argv: list[str] | None) -> CollectConfig:
+    """``--config a.yaml [--config b.yaml] [--collect.key=value ...]`` -> CollectConfig."""
+    from safepred.cli import parse
+
+    return parse(parser(), argv).collect
+
+
+# ----------------------------------------------------------------------------- controllers
+
+
+def controller_cache(cfg: CollectConfig) -> Path:
+    """Where the distilled policy for this system and distillation config is kept."""
+    key = digest({"system": cfg.system, "kwargs": cfg.system_kwargs,
+                   "size": cfg.image_size, "distill": dataclasses.asdict(cfg.distill)})
+    return Path(cfg.root) / "controllers" / f"distilled-{key}.pt"
+
+
+def share_controller(source: CollectConfig, target: CollectConfig) -> None:
+    """Give ``target`` the distilled policy of ``source`` (fresh or shifted episodes of the
+    controller whose safety is predicted, not a policy distilled anew), unless it has one."""
+    policy, copy = controller_cache(source), controller_cache(target)
+    if policy.is_file() and not copy.is_file():
+        import shutil
+
+        from safepred.atomic import atomic_path
+
+        with atomic_path(copy) as tmp:
+            shutil.copyfile(policy, tmp)
+
+
+def prepare_controllers(cfg: CollectConfig) -> None:
+    """Train the distilled policy once (cached under ``root/controllers``)."""
+    if not any(c.kind == "distilled" for c in cfg.controllers):
+        return
+    path = controller_cache(cfg)
+    if path.is_file():
+        return
+    from safepred.controllers.distill import distill
+
+    system = make_system(cfg.system, cfg.image_size, **cfg.system_kwargs)
+    d = cfg.distill
+    learner = distill(system, d.iterations, d.episodes_per_iteration, d.max_steps, d.epochs,
+                      d.frames, d.policy_size, d.beta, d.expert_noise, seed=d.seed,
+                      progress=cfg.progress)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}")
+    learner.save(tmp)
+    tmp.replace(path)
+    system.close()
+
+
+def build_controller(spec: ControllerConfig, cfg: CollectConfig, system: System,
+                     seed: int) -> Controller:
+    """The controller of ``spec``, wrapped in its perturbations."""
+    discrete = system.discrete_actions
+    low = None if discrete else system.action_space.low
+    high = None if discrete else system.action_space.high
+    if spec.kind == "distilled":
+        from safepred.controllers.cnn import ImagePolicyController
+
+        base: Controller = ImagePolicyController.load(controller_cache(cfg))
+    elif spec.kind == "sb3":
+        from safepred.controllers.sb3 import SB3Controller
+
+        if not spec.path:
+            raise ConfigError("a controller of kind sb3 needs `path` to a saved SB3 zip")
+        base = SB3Controller(spec.path, spec.algo, cfg.image_size, spec.frames)
+    else:
+        base = RandomController(system.action_dim, discrete, low, high, seed)
+    if spec.noise or spec.epsilon or spec.steer_bias or spec.action_bias:
+        if spec.action_bias is not None and len(spec.action_bias) != system.action_dim:
+            raise ConfigError(f"action_bias needs {system.action_dim} values for {cfg.system}")
+        return NoisyController(base, spec.noise, spec.epsilon, spec.steer_bias, spec.noise_corr,
+                               low=low, high=high, discrete_actions=discrete, seed=seed,
+                               action_bias=spec.action_bias)
+    return base
+
+
+def assign_controllers(cfg: CollectConfig, n: int | None = None) -> list[int]:
+    """Controller index of each of ``n`` (default ``cfg.episodes``) episodes: weighted,
+    interleaved, deterministic."""
+    w = np.array([c.weight for c in cfg.controllers], float)
+    if (w < 0).any() or w.sum() <= 0:
+        raise ConfigError("controller weights must be >= 0 and not all 0")
+    counts = np.zeros(len(w))
+    out = []
+    for _ in range(cfg.episodes if n is None else n):
+        i = int(np.argmin((counts + 1) / np.where(w > 0, w, np.inf)))
+        counts[i] += 1
+        out.append(i)
+    return out
+
+
+# ----------------------------------------------------------------------------- episodes
+
+
+def run_episode(system: System, controller: Controller, seed: int, max_steps: int):
+    """Drive one episode; returns frames, actions, states, safety flags, camera frames and
+    how it ended (``failure``, ``terminated`` or ``time_limit``)."""
+    frame, info = system.reset(seed=seed)
+    controller.reset(seed)
+    frames, actions, states, safe, camera = [], [], [], [], []
+    end = "time_limit"
+    for _ in range(max_steps):
+        action = controller.act(frame)
+        frames.append(frame)
+        actions.append(system.action_vector(action))
+        states.append(info["state"])
+        safe.append(info["safe"])
+        if hasattr(system, "last_camera_frame"):
+            camera.append(system.last_camera_frame)
+        frame, _, terminated, truncated, info = system.step(action)
+        if terminated or truncated:
+            end = system.end_kind(terminated, truncated, info)
+            break
+    return (np.stack(frames), np.stack(actions), np.stack(states),
+            np.asarray(safe, np.uint8), camera, end)
+
+
+def write_tub(path: Path, camera: list[np.ndarray], actions: np.ndarray, states: np.ndarray,
+              controller: str, seed: int, end: str = "time_limit", role: str = "train") -> None:
+    """Record a simulated donkey episode as a Tub v2 (the interchange format)."""
+    from safepred.systems.donkey.tub import TubWriter
+
+    inputs = ["cam/image_array", "user/angle", "user/throttle", "user/mode", "pos/cte",
+              "pos/pos_x", "pos/pos_y", "pos/speed"]
+    types = ["image_array", "float", "float", "str", "float", "float", "float", "float"]
+    meta = {"simulator": "safepred.donkey", "controller": controller, "seed": seed,
+            "end": end, "role": role}
+    with TubWriter(path, inputs, types, meta) as tub:
+        for img, a, s in zip(camera, actions, states, strict=True):
+            tub.write({"cam/image_array": img, "user/angle": a[0], "user/throttle": a[1],
+                       "user/mode": "local", "pos/cte": s[4], "pos/pos_x": s[0],
+                       "pos/pos_y": s[1], "pos/speed": s[3]})
+
+
+def _worker(args: tuple[CollectConfig, list[int]]) -> list[tuple[int, int]]:
+    cfg, indices = args
+    import torch
+
+    torch.set_num_threads(1)
+    system = make_system(cfg.system, cfg.image_size, **cfg.system_kwargs)
+    plan = assign_controllers(cfg)
+    eval_plan = assign_controllers(cfg, cfg.eval_episodes)
+    store = EpisodeStore.open(Path(cfg.root) / "episodes_store") if cfg.system != "donkey" \
+        else None
+    done = []
+    for i in indices:
+        role = "eval" if i >= EVAL_OFFSET else "train"
+        c = eval_plan[i - EVAL_OFFSET] if role == "eval" else plan[i]
+        steps = (cfg.eval_max_steps or cfg.max_steps) if role == "eval" else cfg.max_steps
+        spec = cfg.controllers[c]
+        seed = episode_seed(cfg.seed, i)
+        ctrl = build_controller(spec, cfg, system, seed)
+        images, actions, states, safe, camera, end = run_episode(system, ctrl, seed, steps)
+        meta = {"controller": ctrl.name, "controller_index": c, "seed": seed,
+                "system": cfg.system, "end": end, "role": role}
+        if store is not None:
+            store.write_episode(i, Episode(images, actions, states, safe, meta))
+        else:
+            write_tub(Path(cfg.root) / "tubs" / f"ep_{i:06d}", camera, actions, states,
+                      ctrl.name, seed, end, role)
+        done.append((i, len(safe)))
+    system.close()
+    return done
+
+
+def store_path(cfg: CollectConfig) -> Path:
+    """The episode store of a simulated (non-donkey) collection."""
+    return Path(cfg.root) / "episodes_store"
+
+
+def collect(cfg: CollectConfig) -> EpisodeStore:
+    """Collect (or resume) the configured episodes and return the store for training.
+
+    Two runs on one data root take turns (a file lock): the second waits and then finds
+    the episodes the first one wrote, so it collects only what is still missing.
+    """
+    root = Path(cfg.root)
+    root.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(str(root / ".collect.lock"))
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        print(f"[safepred] another run is collecting into {root}; waiting for it", flush=True)
+        lock.acquire()
+    try:
+        return _collect(cfg, root)
+    finally:
+        lock.release()
+
+
+def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
+    if cfg.system == "donkey" and cfg.tubs:
+        from safepred.data.tubs import decode_tubs
+
+        return decode_tubs(cfg.tubs, root, cfg.image_size, cfg.label, cfg.progress)
+    system = make_system(cfg.system, cfg.image_size, **cfg.system_kwargs)
+    manifest = {"system": cfg.system, "state_names": list(system.state_names),
+                "action_dim": system.action_dim,
+                "image_shape": [cfg.image_size, cfg.image_size, 3],
+                "label_source": "true state (simulator)", "config": cfg.provenance()}
+    system.close()
+    tub_root = root / "tubs"
+    if cfg.system == "donkey":
+        tub_root.mkdir(parents=True, exist_ok=True)
+        EpisodeStore.create(root / "tub_provenance", manifest)  # refuses a changed config
+        todo = [i for i in cfg.indices() if not (tub_root / f"ep_{i:06d}").is_dir()]
+    else:
+        store = EpisodeStore.create(store_path(cfg), manifest)
+        todo = [i for i in cfg.indices() if not store.has(i)]
+    if todo:
+        prepare_controllers(cfg)
+        _run_parallel(cfg, todo)
+    if cfg.system == "donkey":
+        from safepred.data.tubs import decode_tubs
+
+        tubs = [str(tub_root / f"ep_{i:06d}") for i in cfg.indices()]
+        threshold = float(cfg.system_kwargs.get("lane_width", 0.7)) / 2
+        label = TubLabelConfig(key="pos/cte", threshold=threshold)
+        return decode_tubs(tubs, root, cfg.image_size, label, cfg.progress)
+    return EpisodeStore.open(store_path(cfg))
+
+
+def _die_with_parent(parent: int) -> None:
+    """Worker initializer: end this worker when the collecting process is gone (killed, even
+    with -9), instead of writing on and then waiting forever for work."""
+    import threading
+
+    try:  # Linux: the kernel signals us when the parent dies
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+    def watch() -> None:  # everywhere else: poll
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    if os.getppid() != parent:
+        os._exit(1)
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _run_parallel(cfg: CollectConfig, todo: list[int]) -> None:
+    n = min(cfg.num_envs, len(todo))
+    chunks = [(cfg, [i]) for i in todo]
+    bar = tqdm(total=len(todo), desc=f"collect {cfg.system}", unit="ep", disable=not cfg.progress)
+    frames, start = 0, time.perf_counter()
+
+    def tick(done: list[tuple[int, int]]) -> None:
+        nonlocal frames
+        frames += sum(length for _, length in done)
+        bar.update(len(done))
+        bar.set_postfix(fps=f"{frames / (time.perf_counter() - start):.0f}")
+
+    if n == 1:
+        for chunk in chunks:
+            tick(_worker(chunk))
+    else:
+        # a worker that dies raises BrokenProcessPool here instead of hanging the run
+        with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"),
+                                 initializer=_die_with_parent, initargs=(os.getpid(),)) as pool:
+            for future in as_completed([pool.submit(_worker, c) for c in chunks]):
+                tick(future.result())
+    bar.close()
+
+
+def summarize(store: EpisodeStore, horizons: list[int] | None = None) -> dict[str, Any]:
+    """Quality of the collection: episode lengths, safe fraction, unsafe share per horizon."""
+    eps = store.episodes()
+    lengths = np.array([len(e) for e in eps])
+    safe = np.concatenate([np.asarray(e.safe) for e in eps])
+    out: dict[str, Any] = {"episodes": len(eps), "frames": int(lengths.sum()),
+                           "mean_episode_length": float(lengths.mean()),
+                           "fraction_safe": float(safe.mean())}
+    for k in horizons or []:
+        labels = np.concatenate([np.asarray(e.safe)[k:] for e in eps if len(e) > k] or [[]])
+        out[f"unsafe_fraction@k{k}"] = float(1 - labels.mean()) if len(labels) else float("nan")
+    per_ctrl: dict[str, list[float]] = {}
+    for e in eps:
+        per_ctrl.setdefault(e.meta.get("controller", "?"), []).append(float(np.mean(e.safe)))
+    out["fraction_safe_by_controller"] = {k: float(np.mean(v)) for k, v in per_ctrl.items()}
+    return out
+
+
+def _collect_and_summarize(argv: list[str] | None) -> None:
+    from safepred.cli import parse
+
+    cfg = parse(parser(), argv)
+    store = collect(cfg.collect)
+    horizons = (cfg.data or {}).get("horizons") if isinstance(cfg.data, dict) else None
+    print(json.dumps(summarize(store, horizons), indent=2))
+
+
+def main(argv: list[str] | None = None) -> int:
+    from safepred.console import quiet
+
+    quiet()
+    return run_main(_collect_and_summarize, sys.argv[1:] if argv is None else argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

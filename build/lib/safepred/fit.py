@@ -1,0 +1,371 @@
+"""Train, test and log a safety predictor: ``python -m safepred.fit --config conf/donkey.yaml``.
+
+LightningCLI conventions: several ``--config`` files, dotted overrides
+(``--trainer.max_epochs=1``, ``--model.init_args.hidden=128``), ``--print_config``,
+the predictor as a nested ``class_path``/``init_args`` under ``model.predictor``
+(``--model.predictor=safepred.models.CompositeLatentPredictor``,
+``--model.predictor.init_args.latent_dim=16``), ``seed_everything``. The ``collect`` section
+is run first (it resumes, so existing data is reused), then every stage the predictor
+declares is trained in order (``safepred.staging``; a stage already trained with the same
+config and data is loaded from ``<data root>/stages``). The pipeline's calibration and
+conformal bounds, alarms and shift score (the task's ``PostProcessor``) are fitted by one
+callback when testing starts, the pipeline is tested on the test split, and everything is
+logged to one MLflow run.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from jsonargparse import ArgumentError
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
+from lightning.pytorch.loggers import MLFlowLogger
+from lightning.pytorch.utilities import rank_zero_warn
+
+from safepred.calibration.postprocess import (
+    CalibrationConfig,
+    ConformalConfig,
+    MonitorConfig,
+    PostProcessor,
+)
+from safepred.callbacks import PostProcessCallback, log_metrics
+from safepred.cli import build, explain_parse_error
+from safepred.collect import CollectConfig, collect
+from safepred.console import quiet
+from safepred.data.datamodule import SequenceDataModule
+from safepred.data.store import EpisodeStore
+from safepred.errors import ConfigError, run_main
+from safepred.keys import digest
+from safepred.selection import MAX_FPR
+from safepred.staging import EarlyStoppingConfig, check_stage_epochs, train_stages
+from safepred.tasks.base import SafetyTask
+from safepred.uda import UDAConfig
+
+#: the fit's own sections beside LightningCLI's, built once before any work
+SECTIONS = {"collect": CollectConfig, "calibration": CalibrationConfig,
+            "conformal": ConformalConfig, "uda": UDAConfig, "early_stopping": EarlyStoppingConfig,
+            "monitor": MonitorConfig}
+
+
+class SaveConfigToMLflow(SaveConfigCallback):
+    """Save the resolved config as ``config.yaml`` of the MLflow run (LightningCLI's own
+    callback asserts a log_dir, which MLFlowLogger on sqlite has not)."""
+
+    _saved: set[str] = set()
+
+    def save_config(self, trainer, pl_module, stage: str) -> None:
+        logger = trainer.logger
+        if not isinstance(logger, MLFlowLogger) or logger.run_id in self._saved:
+            return
+        text = self.parser.dump(self.config, skip_none=False)
+        logger.experiment.log_text(logger.run_id, text, "config.yaml")
+        self._saved.add(logger.run_id)
+
+
+class SafepredCLI(LightningCLI):
+    """LightningCLI with a ``collect`` section whose store feeds ``data.root``."""
+
+    def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
+        parser.add_argument("--collect", type=CollectConfig | None, default=None,
+                            help="collection settings (see safepred.collect.CollectConfig)")
+        parser.add_argument("--experiment", type=str | None, default=None,
+                            help="MLflow experiment (default: the system's name)")
+        parser.add_argument("--calibration", type=CalibrationConfig,
+                            default=CalibrationConfig(), help="calibrator selection")
+        parser.add_argument("--conformal", type=ConformalConfig, default=ConformalConfig(),
+                            help="conformal bounds (alpha, Q, M, N, methods)")
+        parser.add_argument("--uda", type=UDAConfig, default=UDAConfig(),
+                            help="shift evaluation of the evaluators (composite image model)")
+        parser.add_argument("--early_stopping", type=EarlyStoppingConfig,
+                            default=EarlyStoppingConfig(),
+                            help="early stopping of every stage on the stop split")
+        parser.add_argument("--monitor", type=MonitorConfig, default=MonitorConfig(),
+                            help="the registered monitor's alarms (max_fpr) and shift signal")
+        parser.add_argument("--register", type=bool, default=True,
+                            help="log the pipeline as a pyfunc model and register it")
+        parser.add_argument("--alias", type=str, default="challenger",
+                            help="registry alias given to the new model version")
+        parser.add_argument("--champion", type=Literal["compare", "force", "never"],
+                            default="compare",
+                            help="move the 'champion' alias to the new version only if it "
+                                 "beats the champion on the cal split of the same data "
+                                 "(compare), always (force) or never")
+        parser.add_argument("--max_fpr", type=float | None, default=MAX_FPR,
+                            help="the selection rule's bound on the mean cal FPR (champion "
+                                 "and sweep; null: F1 alone)")
+        parser.add_argument("--tags", type=dict[str, str] | None, default=None,
+                            help="extra run tags (a sweep sets its parent run and variant)")
+        parser.add_argument("--stage_max_epochs", type=dict[str, int] | None, default=None,
+                            help="per-stage max_epochs, e.g. {encoder: 500} (the paper's VAE)")
+        # the predictor's sizes come from the data: horizons (how many), frames, actions
+        parser.link_arguments("data.horizons", "model.horizons")
+        parser.link_arguments("data.horizons", "model.predictor.init_args.horizons",
+                              compute_fn=len)
+        parser.link_arguments("data", "model.predictor.init_args.action_dim",
+                              compute_fn=lambda dm: dm.action_dim, apply_on="instantiate")
+        parser.link_arguments("data", "model.predictor.init_args.image_size",
+                              compute_fn=lambda dm: dm.image_size, apply_on="instantiate")
+
+    def parse_arguments(self, parser: LightningArgumentParser, args) -> None:
+        """Parse, turning a bad key into one line that names the closest valid key
+        (instead of jsonargparse's usage dump)."""
+        parser.exit_on_error = False
+        try:
+            super().parse_arguments(parser, args)
+        except ArgumentError as exc:
+            raise ConfigError(explain_parse_error(str(exc), parser)) from None
+
+    def before_instantiate_classes(self) -> None:
+        cfg = self.config
+        # the fit's own sections are built (and so checked) before any data is collected
+        self.sections = {key: build(cls, cfg[key], key) if cfg.get(key) else None
+                         for key, cls in SECTIONS.items()}
+        data = cfg["data"]
+        horizons = list(data["horizons"] or [])
+        if not horizons or any(int(k) != k or k < 1 for k in horizons):
+            raise ConfigError(f"data.horizons must be a non-empty list of integers >= 1, got "
+                              f"{horizons}; e.g. [30, 60, 90]")
+        if data["window"] < 1:
+            raise ConfigError(f"data.window must be >= 1, got {data['window']}")
+        check_stage_epochs(cfg.get("stage_max_epochs"))
+        given = data["root"]
+        if self.sections["collect"] is not None:
+            store = collect(self.sections["collect"])
+            if given is None:
+                data["root"] = str(store.root)
+            # collecting (distilling a policy) draws from torch's generator: seed again, so
+            # the model starts the same whether or not its data had to be collected first
+            seed = cfg.get("seed_everything")
+            if isinstance(seed, int) and not isinstance(seed, bool):
+                from lightning.pytorch import seed_everything
+
+                seed_everything(seed, workers=True, verbose=False)
+        if given is not None:
+            EpisodeStore.open(given)  # a missing store: one clear error, now
+
+
+def _run_tags(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system: str
+              ) -> dict[str, str]:
+    """The run's tags: the system, the data's labels and what the predictor is made of."""
+    parts = {s.module: type(s.trained(task.predictor)).__name__ for s in task.stages
+             if s.module}
+    args = getattr(task.predictor, "_init_arguments", {})
+    return {"system": system, "pipeline": "composite" if "forecaster" in parts else "monolithic",
+            "model": type(task.predictor).__name__,
+            "horizons": ",".join(map(str, dm.horizons)), "label": dm.label,
+            "episode_ends": "failure absorbing, time limit / end of recording masked",
+            "balance": {"weights": "class weights per horizon",
+                        "resample": "balanced resampling (mean over horizons)"}.get(
+                dm.balance, "none"),
+            "seed": str(cli.config.get("seed_everything")),
+            # what the selection split is made of: models with equal keys are comparable
+            "data_key": digest({"data": dm.cache_key(), "split": "cal"}),
+            **(cli.config.get("tags") or {}),
+            "encoder": parts.get("encoder", "none"),
+            "forecaster": str(args.get("forecaster", "none")),
+            "evaluator": parts.get("evaluator", f"{args.get('kind', 'cnn')} (monolithic)")}
+
+
+_CLI_KWARGS = {"save_config_callback": SaveConfigToMLflow,
+               "save_config_kwargs": {"save_to_log_dir": False},
+               "parser_kwargs": {"prog": "python -m safepred.fit", "description": __doc__}}
+
+
+class _Parser(Exception):
+    """Carries the fit's parser out of ``SafepredCLI`` before it parses anything."""
+
+
+def parser() -> LightningArgumentParser:
+    """The fit's own parser, built as the fit builds it (for the commands that read a fit
+    config past its sections, and for the sweep, which adds its settings to it)."""
+
+    class ParserOnly(SafepredCLI):
+        def parse_arguments(self, parser, args) -> None:
+            raise _Parser(parser)
+
+    try:
+        ParserOnly(SafetyTask, SequenceDataModule, run=False, args=[], **_CLI_KWARGS)
+    except _Parser as got:
+        return got.args[0]
+    raise RuntimeError("SafepredCLI parsed without asking parse_arguments")
+
+
+def keys() -> list[str]:
+    """The top-level keys of a fit config (``trainer``, ``model``, ``collect``, ...)."""
+    return sorted({a.dest.split(".")[0] for a in parser()._actions
+                   if a.dest not in ("help", "config", "print_config")})
+
+
+def run(argv: list[str] | Any | None = None) -> dict[str, float]:
+    """Run the whole fit; returns the test metrics. ``argv``: command-line arguments, or
+    a config object (a dict, or the Namespace a fit parser gives, as the sweep passes)."""
+    import warnings
+
+    with warnings.catch_warnings():  # a config object given beside the sweep's own argv
+        warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
+        cli = SafepredCLI(SafetyTask, SequenceDataModule, run=False, args=argv,
+                          **_CLI_KWARGS)
+    task: SafetyTask = cli.model
+    dm: SequenceDataModule = cli.datamodule
+    dm.setup()
+    few = {s: dm.units_in(s) for s in ("cal", "val") if dm.units_in(s) < 8}
+    if few:
+        rank_zero_warn(f"only {few} episodes (or blocks) in the cal/val splits: calibrator "
+                       "choice and conformal bounds rest on few independent episodes; collect "
+                       "more (collect.eval_episodes)")
+    print("[safepred] units per split: " + ", ".join(
+        f"{s} {dm.units_in(s)}" for s in ("train", "stop", "cal", "val", "test")))
+    system = dm.store.manifest.get("system", "custom")
+    logger = make_logger_for(cli, system, _run_tags(cli, task, dm, system))
+    try:
+        results = _pipeline(cli, task, dm, system, logger)
+    except (KeyboardInterrupt, SystemExit):
+        # Ctrl-C or SIGTERM (see main); Lightning turns the interrupt into SystemExit
+        _close(logger, "KILLED")
+        raise
+    except BaseException:
+        _close(logger, "FAILED")
+        raise
+    _close(logger, "FINISHED")
+    return results
+
+
+def _close(logger, status: str) -> None:
+    """End the fit's MLflow run once, with its outcome (other loggers end on their own)."""
+    if isinstance(logger, MLFlowLogger) and hasattr(logger, "close"):
+        logger.close(status)
+
+
+def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system: str,
+              logger) -> dict[str, Any]:
+    """Train every stage, calibrate, bound, test, register: the fit inside its run."""
+    sections = cli.sections
+    key = {"data": dm.cache_key(),
+           "trainer": {k: v for k, v in dict(cli.config["trainer"]).items()
+                       if k in ("max_epochs", "max_steps", "limit_train_batches",
+                                "fast_dev_run")},
+           "seed": cli.config.get("seed_everything")}
+    stage_dir = Path(dm.root).parent / "stages" if sections["collect"] else \
+        Path(dm.root) / "stages"
+
+    def make_trainer(callbacks, max_epochs):
+        extra = {} if max_epochs is None else {"max_epochs": max_epochs}
+        return cli.instantiate_trainer(logger=logger, callbacks=callbacks, **extra)
+
+    latent_dir = train_stages(task, dm, make_trainer, stage_dir, key,
+                              cli.config.get("stage_max_epochs"), sections["early_stopping"])
+    # the pipeline's post-processor, fitted when testing starts; cal, val and test are
+    # scored over the cached latents (each frame encoded once)
+    task.postprocessor = PostProcessor(sections["calibration"], sections["conformal"],
+                                       sections["monitor"], task.threshold)
+    callbacks = [PostProcessCallback(dm.cal_dataloader(), dm.bounds_dataloader(),
+                                     _cal_latents(dm, latent_dir))]
+    dm.use_latents(latent_dir, task.out_steps)
+    tester = cli.instantiate_trainer(logger=logger, callbacks=callbacks)
+    tester.test(task, dataloaders=dm.test_dataloader(), verbose=False)
+    dm.use_latents(None)
+    summary = dm.summary()
+    results: dict[str, Any] = dict(summary)
+    results.update({k: float(v) for k, v in tester.callback_metrics.items()})
+    results["calibrators"] = [c.name for c in task.postprocessor.calibration.calibrators]
+    uda = sections["uda"]
+    if uda.enabled and tester.is_global_zero:
+        from safepred.uda import shift_evaluation
+
+        out = shift_evaluation(task, dm, latent_dir, _shifted_store(sections["collect"], uda),
+                               uda, lambda lat, loaders, ckpt: _fit_unlogged(cli, lat, loaders,
+                                                                             ckpt))
+        log_metrics(tester, out)
+        results.update(out)
+    if tester.is_global_zero:
+        if isinstance(logger, MLFlowLogger):
+            logger.experiment.set_tag(logger.run_id, "uda", "memo" if uda.enabled else "none")
+        log_metrics(tester, summary)
+        if cli.config.get("register") and isinstance(logger, MLFlowLogger):
+            results["model_uri"] = _register(task, dm, system, logger, cli.config)
+        print(json.dumps(results, indent=2))
+    return results
+
+
+def _shifted_store(cfg: CollectConfig | None, uda: UDAConfig) -> EpisodeStore | None:
+    """Fresh episodes under a shifted appearance, driven by the controller whose safety is
+    predicted (its distilled policy is copied, not distilled anew under the shift)."""
+    from safepred.collect import share_controller
+    from safepred.uda import shifted_config
+
+    shifted = shifted_config(cfg, uda.ood_episodes) if cfg is not None else None
+    if shifted is None:
+        return None
+    share_controller(cfg, shifted)
+    return collect(shifted)
+
+
+def _fit_unlogged(cli: SafepredCLI, task: SafetyTask, loaders, ckpt: Path) -> None:
+    """Train a helper model's stage without logging (its hyperparameters would clash)."""
+    from safepred.staging import fit_stage
+
+    fit_stage(task, lambda cbs, n: cli.instantiate_trainer(logger=False, callbacks=cbs),
+              loaders, ckpt, None, cli.sections["early_stopping"])
+
+
+def _cal_latents(dm: SequenceDataModule, latent_dir: Path | None):
+    """The cal episodes' frame latents, what the shift score is fitted on (None without an
+    encoder)."""
+    if latent_dir is None:
+        return None
+    import numpy as np
+
+    from safepred.data.latents import load_latents
+
+    names = [dm.names[i] for i in dm.episode_splits["cal"]]
+    return np.concatenate([load_latents(latent_dir, n)[0] for n in names])
+
+
+def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, config) -> str:
+    """Package the predictor and its fitted post-processor as one pyfunc model and
+    register it."""
+    import numpy as np
+
+    from safepred.monitor import SafetyMonitor
+    from safepred.registry import log_monitor
+
+    monitor = SafetyMonitor(task.predictor, dm.horizons, dm.window, dm.image_size,
+                            dm.action_dim, task.postprocessor,
+                            {"system": system, "label": dm.label,
+                             "model": type(task.predictor).__name__})
+    ep = dm.store.load(dm.names[int(dm.episode_splits["test"][0])])
+    example = {"images": np.ascontiguousarray(ep.images[: dm.window])[None],
+               "actions": np.ascontiguousarray(ep.actions[: dm.window])[None]}
+    return log_monitor(monitor, logger.run_id, system, config["alias"], example,
+                       config["champion"], config.get("max_fpr"))
+
+
+def make_logger_for(cli: SafepredCLI, system: str, tags: dict[str, str]):
+    """The run's MLflow logger unless the config sets its own ``trainer.logger``."""
+    from safepred.tracking import make_logger
+
+    given = cli.config_init["trainer"].get("logger")
+    if given not in (None, True):
+        return given
+    return make_logger(cli.config.get("experiment") or system, tags)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import signal
+
+    def terminated(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    # a plain `kill` ends the run as KILLED in MLflow instead of leaving it RUNNING
+    previous = signal.signal(signal.SIGTERM, terminated)
+    quiet()
+    try:
+        return run_main(run, argv)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

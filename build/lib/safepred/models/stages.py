@@ -1,0 +1,127 @@
+"""The training stages of a predictor, declared as data.
+
+A predictor lists its ``stages`` in training order. Each names the part it trains, what its
+samples read (raw images, or the latents a trained encoder gives), which earlier stages
+its data depend on, its loss, and the task hyperparameters that change how it trains.
+``safepred.staging`` trains them in order; nothing else needs to know a stage by name.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+Batch = dict[str, torch.Tensor]
+#: a stage's loss: (predictor, batch) -> (loss, logits of P(safe) or None)
+Loss = Callable[[nn.Module, Batch], tuple[torch.Tensor, torch.Tensor | None]]
+
+
+def weighted_mean(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Mean of ``values`` weighed by ``weights`` (B, K), broadcast over trailing dims."""
+    w = weights.view(*weights.shape, *[1] * (values.dim() - weights.dim())).expand_as(values)
+    return (values * w).sum() / w.sum().clamp_min(1e-8)
+
+
+def label_loss(logits: torch.Tensor, batch: Batch) -> torch.Tensor:
+    """Cross-entropy (BCE on logits) over the known labels only, weighed per horizon and
+    class when the batch carries weights (masked labels weigh nothing)."""
+    y = batch["labels"]
+    w = batch.get("weight", batch.get("mask", torch.ones_like(y)))
+    return weighted_mean(F.binary_cross_entropy_with_logits(logits, y, reduction="none"), w)
+
+
+def window_logits(predictor: nn.Module, batch: Batch) -> torch.Tensor:
+    """The whole predictor's logits (B, K): over cached latents when the batch has them
+    (each frame encoded once per episode, not once per window it is in), else over images."""
+    if "latents" in batch:
+        return predictor.forward_latents(batch["latents"], batch["actions"])
+    return predictor(batch["images"], batch["actions"])
+
+
+def reconstruction(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, None]:
+    """The encoder's own loss (VAE / VQ-VAE) on the window's current frame."""
+    return predictor.encoder.loss(batch["images"][:, -1])["loss"], None
+
+
+def forecast(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, None]:
+    """MSE on the true future latents, or cross-entropy on the future codes; forecast
+    steps past the episode's end weigh nothing."""
+    out = predictor.forecaster(batch["latents"], batch["actions"])
+    fm = batch.get("future_mask", torch.ones(out.shape[:2], device=out.device))
+    if "future_codes" in batch and out.dim() == 5:
+        ce = F.cross_entropy(out.movedim(-1, 1), batch["future_codes"], reduction="none")
+        return weighted_mean(ce, fm), None
+    return weighted_mean((out - batch["future"]).pow(2), fm), None
+
+
+def frame_labels(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """An image evaluator on real labelled frames."""
+    logits = predictor.evaluator(batch["images"][:, -1])
+    return label_loss(logits, batch), logits
+
+
+def latent_labels(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """A latent evaluator on the true latents of the steps ending at the labelled step."""
+    logits = predictor.evaluator(batch["latents"])[:, None]
+    return label_loss(logits, batch), logits
+
+
+def window_labels(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """The predictor's logits at every horizon against the window's labels."""
+    logits = window_logits(predictor, batch)
+    return label_loss(logits, batch), logits
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One training stage.
+
+    Args:
+        name: metric prefix and checkpoint name (``encoder/val_loss``).
+        module: the predictor's attribute it trains; None: everything but the encoder.
+        reads: ``images`` or ``latents`` (the cached latents of the trained encoder).
+        samples: ``windows`` (a window and its labels at every horizon) or ``steps``
+            (the labelled steps one evaluator scores, each with the frames ending there).
+        after: the stages whose trained weights its samples depend on.
+        loss: ``(predictor, batch) -> (loss, logits or None)``.
+        hparams: task hyperparameters that change how it trains (cache key).
+        frozen_encoder: keep the encoder in eval mode while this stage trains.
+    """
+
+    name: str
+    module: str | None
+    reads: Literal["images", "latents"]
+    loss: Loss
+    samples: Literal["windows", "steps"] = "windows"
+    after: tuple[str, ...] = ()
+    hparams: tuple[str, ...] = ()
+    frozen_encoder: bool = True
+
+    def trained(self, predictor: nn.Module) -> nn.Module:
+        """The part of ``predictor`` this stage trains."""
+        return predictor if self.module is None else getattr(predictor, self.module)
+
+    def parameters(self, predictor: nn.Module) -> list[nn.Parameter]:
+        """The parameters this stage optimises (a trained encoder stays frozen)."""
+        if self.module is not None:
+            return list(getattr(predictor, self.module).parameters())
+        encoder = predictor.encoder
+        frozen = {id(q) for q in encoder.parameters()} if encoder is not None else set()
+        return [q for q in predictor.parameters() if id(q) not in frozen]
+
+
+ENCODER = Stage("encoder", "encoder", "images", reconstruction, hparams=("kl_weight",),
+                frozen_encoder=False)
+FORECASTER = Stage("forecaster", "forecaster", "latents", forecast, after=("encoder",),
+                   hparams=("out_steps",))
+IMAGE_EVALUATOR = Stage("evaluator", "evaluator", "images", frame_labels, samples="steps",
+                        hparams=("out_steps",))
+LATENT_EVALUATOR = Stage("evaluator", "evaluator", "latents", latent_labels, samples="steps",
+                         after=("encoder",), hparams=("out_steps",))
+IMAGE_PREDICTOR = Stage("predictor", None, "images", window_labels)
+LATENT_PREDICTOR = Stage("predictor", None, "latents", window_labels, after=("encoder",))

@@ -1,0 +1,323 @@
+"""``SafetyMonitor``: the fitted pipeline in the robot's loop (torch and numpy only; the
+MLflow pyfunc wrapper is ``safepred.pyfunc_model``).
+
+The monitor holds the predictor and its fitted ``PostProcessor`` (a calibrator and a
+conformal bound table per horizon, the alarm thresholds and, for predictors with an
+encoder, a per-frame shift score). ``predict`` takes windows of uint8 frames
+(B, m, H, W, 3) and actions (B, m, A) and returns per horizon p_safe (calibrated), lower,
+upper, the safe/unsafe label and ``alarm``: the post-processor's answer. ``step`` runs
+online, frame by frame: each frame is encoded once (its latent is kept in a rolling
+window) and only the head runs over the window. Given the robot's own safety at each step
+(``step(..., safe=...)``), the monitor resolves its predictions k steps later and, with
+``enable_online``, adapts its intervals to drift (adaptive conformal inference,
+``calibration.online``) for the whole deployment.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from safepred.atomic import atomic_path
+from safepred.calibration.online import OnlineBounds, OnlineConfig
+from safepred.calibration.postprocess import PostProcessor
+from safepred.errors import DataError
+
+
+class SafetyMonitor:
+    """Calibrated, bounded safety chances from image windows.
+
+    Args:
+        predictor: the trained window -> logits model (``models.predictors``).
+        horizons, window, image_size, action_dim: what its inputs and outputs are.
+        postprocessor: the fitted ``PostProcessor`` (None: raw scores, no bounds, alarms
+            at P(safe) <= 0.5).
+        info: what the model is (system, label mode, ...), saved with it.
+    """
+
+    def __init__(self, predictor: torch.nn.Module, horizons: list[int], window: int,
+                 image_size: int, action_dim: int, postprocessor: PostProcessor | None = None,
+                 info: dict[str, Any] | None = None) -> None:
+        self.predictor = predictor.eval()
+        self.horizons, self.window = list(horizons), window
+        self.image_size, self.action_dim = image_size, action_dim
+        self.postprocessor = postprocessor or PostProcessor()
+        self.info = dict(info or {})
+        self.label = self.info.get("label", "at")
+        self.encoder = predictor.encoder
+        self.online: OnlineBounds | None = None
+        self._frames: deque = deque(maxlen=window)
+        self._latents: deque = deque(maxlen=window)
+        self._actions: deque = deque(maxlen=window)
+        self._t = 0
+        self._last_unsafe = -1
+        self._pending: list[deque] = [deque() for _ in self.horizons]
+
+    @property
+    def bounds(self):
+        """The deployed conformal bounds per horizon (None without any)."""
+        return self.postprocessor.bounds
+
+    @property
+    def calibrators(self):
+        """The calibrator per horizon (empty when uncalibrated)."""
+        return self.postprocessor.calibration.calibrators
+
+    @property
+    def shift(self):
+        """The shift score (None without an encoder)."""
+        return self.postprocessor.shift
+
+    @property
+    def threshold(self) -> float:
+        return self.postprocessor.threshold
+
+    def enable_online(self, config: OnlineConfig | None = None) -> OnlineBounds:
+        """Adapt the intervals to drift from the monitor's own delayed outcomes (see
+        ``calibration.online``); returns the online state (reset by ``reset_deployment``)."""
+        if not self.bounds:
+            raise DataError("online intervals need the fitted conformal bounds")
+        self.online = OnlineBounds(self.bounds, config=config or OnlineConfig(enabled=True))
+        return self.online
+
+    def _images(self, images: np.ndarray) -> torch.Tensor:
+        """Validated frames (B, m, 3, H, W) in [0, 1]: uint8 0..255, or float in [0, 1]."""
+        x = np.asarray(images)
+        want = (self.window, self.image_size, self.image_size, 3)
+        if x.ndim != 5 or x.shape[1:] != want:
+            raise DataError(f"images must have shape (B, {', '.join(map(str, want))}), got "
+                            f"{x.shape}; resize frames to {self.image_size}x{self.image_size}")
+        return self._scaled(x).permute(0, 1, 4, 2, 3)
+
+    @staticmethod
+    def _scaled(x: np.ndarray) -> torch.Tensor:
+        if x.dtype == np.uint8:
+            x = np.ascontiguousarray(x) if x.flags.writeable else np.array(x)  # memmaps
+            return torch.from_numpy(x).float().div_(255.0)
+        if not np.issubdtype(x.dtype, np.floating):
+            raise DataError(f"images must be uint8 (0..255) or float in [0, 1], got dtype "
+                            f"{x.dtype}; convert with images.astype(np.uint8)")
+        if not np.isfinite(x).all():
+            raise DataError("images contain NaN or inf")
+        if x.size and (x.min() < 0.0 or x.max() > 1.0):
+            raise DataError(f"float images must lie in [0, 1], got values in [{x.min():.3g}, "
+                            f"{x.max():.3g}]; pass uint8 frames or divide by 255")
+        return torch.from_numpy(np.array(x, np.float32))
+
+    def _actions_tensor(self, actions: np.ndarray, shape: tuple[int, ...]) -> torch.Tensor:
+        """Validated finite float32 actions of ``shape`` (a copy: inputs may be read-only)."""
+        try:
+            a = np.array(actions, np.float32)
+        except (TypeError, ValueError) as exc:
+            raise DataError(f"actions must be numbers, got {actions!r:.80}") from exc
+        if a.shape != shape:
+            want = ", ".join(["B", *map(str, shape[1:])] if len(shape) == 3 else map(str, shape))
+            raise DataError(f"actions must have shape ({want}), got {a.shape}")
+        if not np.isfinite(a).all():
+            raise DataError("actions contain NaN or inf; a monitor never scores a window "
+                            "whose actions are unknown")
+        return torch.from_numpy(a)
+
+    def _finish(self, raw: np.ndarray, latents: torch.Tensor | None = None
+                ) -> dict[str, np.ndarray]:
+        if not np.isfinite(raw).all():
+            raise DataError("the predictor returned NaN or inf for a finite input; its "
+                            "weights are corrupt: reload or retrain the model")
+        return self.postprocessor(raw, self.online,
+                                  None if latents is None else latents.numpy())
+
+    @torch.no_grad()
+    def predict(self, images: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
+        """Per-window results, each (B, K) over ``self.horizons``."""
+        x = self._images(images)
+        a = self._actions_tensor(actions, (x.shape[0], self.window, self.action_dim))
+        raw = torch.sigmoid(self.predictor(x, a)).numpy().astype(np.float64)
+        return self._finish(raw)
+
+    @torch.no_grad()
+    def predict_episode(self, images: np.ndarray, actions: np.ndarray, batch: int = 512
+                        ) -> dict[str, np.ndarray]:
+        """Results for every window of one drive, those ending at steps m-1..T-1, each
+        (T-m+1, K). Each frame is encoded once (not once per window it appears in) and the
+        head runs over windows of the cached latents."""
+        m = self.window
+        frames = np.asarray(images)
+        if frames.ndim != 4 or frames.shape[1:] != (self.image_size, self.image_size, 3):
+            raise DataError(f"images must have shape (T, {self.image_size}, {self.image_size}, "
+                            f"3), got {frames.shape}")
+        a = self._actions_tensor(actions, (len(frames), self.action_dim))
+        if len(frames) < m:
+            return {}
+        encoder = self.predictor.encoder
+        aw = a.unfold(0, m, 1).movedim(-1, 1)  # (N, m, A)
+        parts = []
+        if encoder is None:
+            win = np.lib.stride_tricks.sliding_window_view(frames, m, axis=0)
+            win = np.moveaxis(win, -1, 1)  # (N, m, H, W, 3)
+            for i in range(0, len(win), batch):
+                x = self._images(win[i:i + batch])
+                parts.append(torch.sigmoid(self.predictor(x, aw[i:i + batch])))
+        else:
+            z = torch.cat([encoder.encode(self._scaled(frames[i:i + batch]).permute(0, 3, 1, 2))
+                           for i in range(0, len(frames), batch)])
+            zw = z.unfold(0, m, 1).movedim(-1, 1)  # (N, m, D)
+            for i in range(0, len(zw), batch):
+                parts.append(torch.sigmoid(self.predictor.forward_latents(zw[i:i + batch],
+                                                                          aw[i:i + batch])))
+            return self._finish(torch.cat(parts).numpy().astype(np.float64), z[m - 1:])
+        return self._finish(torch.cat(parts).numpy().astype(np.float64))
+
+    def reset(self) -> None:
+        """Start a new episode: clears the rolling window and the predictions still waiting
+        for their outcome (their episode ended; use ``end_episode`` to resolve them). The
+        online intervals keep adapting across episodes (``reset_deployment`` resets them)."""
+        self._frames.clear()
+        self._latents.clear()
+        self._actions.clear()
+        for pending in self._pending:
+            pending.clear()
+        self._last_unsafe = self._t - 1
+
+    def reset_deployment(self) -> None:
+        """A new deployment: a new episode, and the online intervals back to the fitted ones."""
+        self.reset()
+        if self.online is not None:
+            self.online.reset()
+
+    def end_episode(self, failure: bool) -> None:
+        """The episode ended: after a failure every waiting prediction's outcome is unsafe
+        (a failure is absorbing); after a time limit they are unknown and dropped."""
+        if failure and self.online is not None:
+            for j, pending in enumerate(self._pending):
+                for _, g in pending:
+                    self.online.update(j, g, 0.0)
+        self.reset()
+
+    def _resolve(self, safe: bool) -> None:
+        """Record this step's safety and resolve the predictions whose horizon it ends."""
+        if not safe:
+            self._last_unsafe = self._t
+        for j, k in enumerate(self.horizons):
+            pending = self._pending[j]
+            while pending and pending[0][0] + k <= self._t:
+                i, g = pending.popleft()
+                if self.label == "through":
+                    outcome = float(self._last_unsafe < i)  # safe over [i, i + k]
+                else:
+                    outcome = float(safe)
+                if self.online is not None:
+                    self.online.update(j, g, outcome)
+
+    @torch.no_grad()
+    def step(self, frame: np.ndarray, action: np.ndarray, safe: bool | None = None
+             ) -> dict[str, np.ndarray] | None:
+        """Push one frame and action; returns results (K,) once the window is full.
+
+        ``safe``: whether the robot is safe at this step, when it knows; the predictions
+        made k steps ago are then resolved (what the online intervals learn from).
+        """
+        f = np.asarray(frame)
+        want = (self.image_size, self.image_size, 3)
+        if f.shape != want:
+            raise DataError(f"frame must have shape {want}, got {f.shape}; resize frames to "
+                            f"{self.image_size}x{self.image_size}")
+        x = self._scaled(f[None]).permute(0, 3, 1, 2)
+        a = self._actions_tensor(np.reshape(action, -1), (self.action_dim,))
+        self._t += 1
+        if safe is not None:
+            self._resolve(bool(safe))
+        self._actions.append(a)
+        z = None
+        if self.encoder is not None:
+            z = self.encoder.encode(x)
+            self._latents.append(z[0])
+        else:
+            self._frames.append(x[0])
+        if len(self._actions) < self.window:
+            return None
+        a = torch.stack(tuple(self._actions))[None]
+        if self.encoder is not None:
+            logits = self.predictor.forward_latents(torch.stack(tuple(self._latents))[None], a)
+        else:
+            logits = self.predictor(torch.stack(tuple(self._frames))[None], a)
+        out = self._finish(torch.sigmoid(logits).numpy().astype(np.float64), z)
+        for j, pending in enumerate(self._pending):
+            pending.append((self._t, float(out["p_safe"][0, j])))
+        return {k: v[0] for k, v in out.items()}
+
+    def save(self, path: str | Path) -> Path:
+        """Write the monitor to one file (atomically) that loads without running code:
+        the predictor as a JSON spec plus its ``state_dict``, the post-processor as plain
+        arrays (``torch.load(weights_only=True)`` reads it)."""
+        from safepred.models.spec import spec_of
+
+        path = Path(path)
+        state = {
+            "format": FORMAT,
+            "predictor": json.dumps(spec_of(self.predictor)),
+            "weights": self.predictor.state_dict(),
+            "horizons": list(self.horizons), "window": int(self.window),
+            "image_size": int(self.image_size), "action_dim": int(self.action_dim),
+            "info": json.dumps(self.info, default=str),
+            "postprocessor": _tensors(self.postprocessor.state()),
+        }
+        with atomic_path(path) as tmp:
+            torch.save(state, tmp)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> SafetyMonitor:
+        """Read a file written by ``save``; nothing in it is unpickled as code.
+
+        Raises:
+            DataError: not a monitor file (or one written by an older version).
+        """
+        from safepred.models.spec import build
+
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # torch raises UnpicklingError for anything but data
+            raise DataError(f"{path} is not a safepred monitor file that loads safely "
+                            f"(weights only): {str(exc).splitlines()[0][:200]}; refit, or "
+                            "save it again with this version") from None
+        if not isinstance(state, dict) or state.get("format") != FORMAT:
+            found = state.get("format") if isinstance(state, dict) else None
+            raise DataError(f"{path} is not a {FORMAT} file (found {found}); refit the model "
+                            "with this version of safepred")
+        predictor = build(json.loads(state["predictor"]))
+        predictor.load_state_dict(state["weights"])
+        return cls(predictor, state["horizons"], state["window"], state["image_size"],
+                   state["action_dim"], PostProcessor.from_state(_arrays(state["postprocessor"])),
+                   json.loads(state["info"]))
+
+
+#: the monitor file format (spec + weights + the post-processor's arrays; version 2 kept
+#: its calibrators, bounds and alarms as separate entries, version 1 pickled objects)
+FORMAT = "safepred-monitor/3"
+
+
+def _tensors(value):
+    """``value`` with every numpy array inside it as a tensor (weights-only files)."""
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(value))
+    if isinstance(value, dict):
+        return {k: _tensors(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_tensors(v) for v in value]
+    return value
+
+
+def _arrays(value):
+    """The inverse of ``_tensors``."""
+    if isinstance(value, torch.Tensor):
+        return value.numpy()
+    if isinstance(value, dict):
+        return {k: _arrays(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_arrays(v) for v in value]
+    return value

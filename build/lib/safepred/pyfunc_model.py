@@ -1,0 +1,56 @@
+"""The MLflow pyfunc model of a fitted pipeline, logged as code (MLflow's models-from-code).
+
+MLflow stores this file with the model and runs it on load instead of unpickling an object;
+the monitor itself is a weights-only file (``SafetyMonitor.save``), so loading a registered
+model never unpickles code. ``predict({"images": ..., "actions": ...})`` returns one row
+per (window, horizon) with p_safe, lower, upper, label and alarm.
+"""
+
+from __future__ import annotations
+
+import mlflow
+from mlflow.pyfunc import PythonModel
+
+from safepred.errors import DataError
+from safepred.monitor import SafetyMonitor
+
+
+def _pixels(images):
+    """Integer frames as uint8: JSON, as MLflow's serving sends it, carries pixels as
+    integers (int64 once parsed); values outside 0..255 are not pixels and are refused."""
+    import numpy as np
+
+    x = np.asarray(images)
+    if np.issubdtype(x.dtype, np.integer) and x.dtype != np.uint8:
+        if x.size and (x.min() < 0 or x.max() > 255):
+            raise DataError(f"integer images must lie in 0..255, got values in [{x.min()}, "
+                            f"{x.max()}]; pass uint8 frames or floats in [0, 1]")
+        x = x.astype(np.uint8)
+    return x
+
+
+class SafepredModel(PythonModel):
+    """pyfunc wrapper around a ``SafetyMonitor``."""
+
+    monitor: SafetyMonitor
+
+    def load_context(self, context) -> None:
+        self.monitor = SafetyMonitor.load(context.artifacts["monitor"])
+
+    def predict(self, context, model_input, params=None):
+        import pandas as pd
+
+        if hasattr(model_input, "to_dict") and not isinstance(model_input, dict):
+            raise DataError("pass a dict {'images': array, 'actions': array}")
+        out = self.monitor.predict(_pixels(model_input["images"]), model_input["actions"])
+        rows = []
+        for i in range(out["p_safe"].shape[0]):
+            for j, k in enumerate(self.monitor.horizons):
+                rows.append({"window": i, "horizon": k, "p_safe": out["p_safe"][i, j],
+                             "lower": out["lower"][i, j], "upper": out["upper"][i, j],
+                             "label": "safe" if out["safe"][i, j] else "unsafe",
+                             "alarm": bool(out["alarm"][i, j])})
+        return pd.DataFrame(rows)
+
+
+mlflow.models.set_model(SafepredModel())

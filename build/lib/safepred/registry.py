@@ -1,0 +1,126 @@
+"""The model registry: log a fitted monitor as one pyfunc model, register it, promote it
+to ``champion`` when it wins (``selection``), and load it back as a ``SafetyMonitor``."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from safepred.selection import beats, selection_score
+from safepred.tracking import DEFAULT_URI, tracking_uri
+
+
+def pip_requirements() -> list[str]:
+    """Explicit requirements for logged models (inference costs ~9 s and drops ``+cpu``)."""
+    from importlib.metadata import version
+
+    pins = ["torch", "mlflow", "numpy", "netcal", "lightning", "pandas"]
+    return [f"{p}=={version(p)}" for p in pins] + ["safepred"]
+
+
+def _signature(example: dict, output):
+    """The outputs' schema only. The inputs are checked by the monitor itself (uint8 or
+    float frames in [0, 1], finite actions of any float dtype, shapes), whose errors are
+    one line; MLflow's own input check would refuse valid float frames and print the
+    whole input on any mismatch. The logged input example documents the inputs."""
+    from mlflow.models import ModelSignature, infer_signature
+
+    return ModelSignature(inputs=None, outputs=infer_signature(example, output).outputs)
+
+
+def promote(client, name: str, version: str, run_id: str, mode: str = "compare",
+            max_fpr: float | None = None) -> tuple[bool, str]:
+    """Move ``champion`` to ``version`` only if it beats the current champion on the
+    selection split of the same data (``mode``: ``compare``, ``force`` or ``never``); the
+    comparison is recorded as tags on the version. Returns (promoted, why)."""
+    run = client.get_run(run_id)
+    mine = selection_score(run.data.metrics)
+    try:
+        current = client.get_model_version_by_alias(name, "champion")
+    except Exception:  # no champion yet
+        current = None
+    if mode == "never":
+        promoted, why = False, "promotion disabled (--champion=never)"
+    elif mode == "force":
+        promoted, why = True, "forced (--champion=force)"
+    elif current is None:
+        promoted = mine is not None
+        why = "no champion yet" if promoted else \
+            "no selection metrics (cal/*) to judge the model by"
+    else:
+        theirs_run = client.get_run(current.run_id)
+        theirs = selection_score(theirs_run.data.metrics)
+        same = theirs_run.data.tags.get("data_key") == run.data.tags.get("data_key")
+        if mine is None or theirs is None:
+            promoted, why = False, "no selection metrics (cal/*) on one of the two runs"
+        elif not same:
+            promoted, why = False, (f"champion v{current.version} was fitted on other data "
+                                    "(data_key differs): not comparable; --champion=force "
+                                    "replaces it")
+        else:
+            promoted = beats(mine, theirs, max_fpr)
+            why = (f"cal F1 {mine[0]:.4f} / FPR {mine[1]:.4f} vs champion v{current.version} "
+                   f"{theirs[0]:.4f} / {theirs[1]:.4f}: "
+                   + ("better" if promoted else "not better, champion kept"))
+    client.set_model_version_tag(name, version, "champion_decision", why)
+    client.set_model_version_tag(name, version, "promoted", str(promoted).lower())
+    if promoted:
+        client.set_registered_model_alias(name, "champion", version)
+    return promoted, why
+
+
+def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
+                example: dict | None = None, champion: str = "compare",
+                max_fpr: float | None = None) -> str:
+    """Log the monitor as one pyfunc model in ``run_id`` and register it as
+    ``safepred-<system>`` with ``alias`` (``challenger``); ``champion`` moves to it only
+    when it wins (``promote``). Returns the model URI with the alias."""
+    import tempfile
+
+    import mlflow
+
+    from safepred import pyfunc_model
+    from safepred.pyfunc_model import SafepredModel
+
+    mlflow.set_tracking_uri(tracking_uri())
+    name = f"safepred-{system}"
+    with tempfile.TemporaryDirectory() as tmp:
+        path = monitor.save(Path(tmp) / "monitor.pt")
+        model = SafepredModel()
+        model.monitor = monitor
+        output = model.predict(None, example) if example is not None else None
+        signature = _signature(example, output) if example is not None else None
+        with mlflow.start_run(run_id=run_id):
+            info = mlflow.pyfunc.log_model(
+                name="model", python_model=pyfunc_model.__file__,
+                artifacts={"monitor": str(path)},
+                signature=signature, input_example=example,
+                pip_requirements=pip_requirements(), registered_model_name=name)
+    client = mlflow.MlflowClient(tracking_uri())
+    version = info.registered_model_version
+    client.set_registered_model_alias(name, alias, version)
+    promoted, why = promote(client, name, version, run_id, champion, max_fpr)
+    print(f"[safepred] {name} v{version} registered as {alias}; champion: "
+          f"{'moved to it' if promoted else 'unchanged'} ({why})")
+    return f"models:/{name}@{alias}"
+
+
+def load(uri: str):
+    """A registered or logged model (``models:/safepred-donkey@champion``, ``runs:/...``) or
+    a saved monitor file, as a ``SafetyMonitor``."""
+    from safepred.errors import DataError
+    from safepred.monitor import SafetyMonitor
+
+    if Path(uri).is_file():
+        return SafetyMonitor.load(uri)
+    if not uri.startswith(("models:/", "runs:/", "mlflow-artifacts:/")):
+        raise DataError(f"{uri} is neither a monitor file nor a models:/ or runs:/ URI")
+    import mlflow.pyfunc
+
+    uri_store = os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_URI)
+    if uri_store.startswith("sqlite:///") and not Path(uri_store[10:]).is_file():
+        # opening it would create an empty store wherever this runs
+        raise DataError(f"no MLflow store at {uri_store[10:]} to load {uri} from; run from "
+                        "the folder of your fits or set MLFLOW_TRACKING_URI")
+    mlflow.set_tracking_uri(tracking_uri())
+    return mlflow.pyfunc.load_model(uri).unwrap_python_model().monitor

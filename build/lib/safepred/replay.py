@@ -1,0 +1,297 @@
+"""Replay a registered monitor in the robot's loop: ``safepred replay``.
+
+    python -m safepred.replay --config conf/donkey.yaml \\
+        --model_uri models:/safepred-donkey@champion --episodes 20 [--shift true] \\
+        [--online.enabled true]
+    python -m safepred.replay --model_uri models:/safepred-donkey@champion \\
+        --tub /data/tub_1 /data/tub_2 --label.key pos/cte --label.threshold 0.35
+
+Simulator episodes (fresh ones, with a seed nothing was fitted on; ``--shift``: under the
+shifted appearance) or recorded Tub v2 drives are fed to ``SafetyMonitor.step`` frame by
+frame, with the true safety of each step given to it as it happens (so predictions are
+resolved k steps later, and with ``--online`` the intervals adapt across the whole
+deployment). Writes a CSV per drive and a figure per episode (p_safe with its interval,
+the true future safety, alarms and shift scores), and logs them with the coverage of
+static and online intervals, the alarm F1 / FPR and the shift signal to an MLflow run of
+its own (experiment ``<system>-monitor``).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from safepred.calibration.metrics import f1_score, false_positive_rate
+from safepred.calibration.online import OnlineConfig, static_coverage
+from safepred.data.windows import future_labels
+from safepred.errors import ConfigError, DataError, run_main
+
+
+def parser():
+    """``safepred replay``'s parser."""
+    from safepred.cli import accept_fit_keys, make_parser
+
+    p = make_parser("python -m safepred.replay", __doc__)
+    from safepred.collect import CollectConfig, TubLabelConfig
+
+    p.add_argument("--model_uri", type=str, required=True,
+                   help="models:/safepred-<system>@champion, runs:/<id>/model or a monitor file "
+                        "(--model is the fit config's model section, read past here)")
+    p.add_argument("--collect", type=CollectConfig | None, default=None,
+                   help="the system's collection settings (from --config conf/<system>.yaml)")
+    p.add_argument("--episodes", type=int, default=10, help="fresh simulator episodes")
+    p.add_argument("--seed", type=int, default=7, help="their seed (nothing was fitted on it)")
+    p.add_argument("--shift", type=bool, default=False, help="under the shifted appearance")
+    p.add_argument("--tub", type=str, nargs="+", default=None,
+                   help="replay recorded Tub v2 drives instead (needs no --config): "
+                        "folder(s) after one --tub, as in predict, with --label.* saying "
+                        "where their true safety comes from")
+    p.add_argument("--label", type=TubLabelConfig | None, default=None,
+                   help="the tubs' safety label: --label.key pos/cte --label.threshold 0.35")
+    p.add_argument("--online", type=OnlineConfig, default=OnlineConfig(),
+                   help="adaptive conformal intervals (--online.enabled=true)")
+    p.add_argument("--figures", type=int, default=5, help="figures of the first N episodes")
+    p.add_argument("--out", type=str, default="replay", help="folder for CSVs and figures")
+    p.add_argument("--log", type=bool, default=True, help="log the replay to MLflow")
+    p.add_argument("--progress", type=bool, default=True)
+    return accept_fit_keys(p)
+
+
+def _episodes(args):
+    """(name, images, actions, safe, failure) of every drive to replay."""
+    if args.tub:
+        yield from _tub_drives(args.tub, args.label, args.image_size)
+        return
+    if args.collect is None:
+        raise ConfigError("pass --config conf/<system>.yaml (the collection settings) or --tub")
+    from safepred.collect import collect, share_controller
+    from safepred.uda import shifted_config
+
+    base = args.collect
+    cfg = dataclasses.replace(base, root=f"{base.root}-replay-seed{args.seed}",
+                              seed=args.seed, episodes=args.episodes, eval_episodes=0,
+                              progress=args.progress)
+    if args.shift:
+        cfg = dataclasses.replace(shifted_config(cfg, args.episodes),
+                                  root=f"{base.root}-replay-seed{args.seed}-shifted")
+    share_controller(base, cfg)
+    store = collect(cfg)
+    for name in store.names():
+        ep = store.load(name)
+        yield (name, np.asarray(ep.images), np.asarray(ep.actions), np.asarray(ep.safe),
+               ep.meta.get("end") == "failure")
+
+
+def _tub_drives(tubs: list[str], label, image_size: int):
+    """Recorded sessions as drives, their safety from the label source (as in predict)."""
+    from safepred.data.tubs import record_label, session_arrays, tub_sessions
+    from safepred.systems.donkey.tub import TubReader, read_label_csv
+
+    if label is None:
+        raise ConfigError("replaying tubs needs the true safety of each step: --label.key "
+                          "pos/cte --label.threshold 0.35, or --label.csv FILE")
+    csv_labels = read_label_csv(label.csv) if label.csv else None
+    for path in tubs:
+        if not Path(path).is_dir():
+            raise DataError(f"tub folder {path} does not exist; pass a Tub v2 folder to --tub")
+        reader = TubReader(path)
+        failure = reader.metadata.get("end") == "failure"
+        for sid, recs in tub_sessions(reader).items():
+            images, actions = session_arrays(reader, recs, image_size)
+            safe = np.array([record_label(r, label, csv_labels, f"tub {path}",
+                                          reader.path.name) for r in recs], np.uint8)
+            yield f"{Path(path).name}-{sid or 'session'}", images, actions, safe, failure
+
+
+def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
+           progress: bool = True) -> dict[str, float]:
+    """Run ``monitor`` over ``drives`` frame by frame; write CSVs / figures under ``out``;
+    return the replay's metrics."""
+    out.mkdir(parents=True, exist_ok=True)
+    if online.enabled:
+        monitor.enable_online(online)
+    monitor.reset_deployment()
+    ks = monitor.horizons
+    scores = [[] for _ in ks]
+    lowers = [[] for _ in ks]
+    truths = [[] for _ in ks]
+    alarms = [[] for _ in ks]
+    shift_scores, shifted_flags = [], []
+    drives = list(drives)
+    for e, (name, images, actions, safe, failure) in enumerate(
+            tqdm(drives, desc="replay", unit="drive", disable=not progress)):
+        monitor.reset()
+        rows = []
+        for t in range(len(safe)):
+            res = monitor.step(images[t], actions[t], safe=bool(safe[t]))
+            if res is not None:
+                rows.append((t, res))
+        monitor.end_episode(failure)
+        if not rows:
+            continue
+        ends = np.array([t for t, _ in rows])
+        y, known = future_labels(safe, ks, monitor.label, ends, failure)
+        with open(out / f"{name}.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            head = ["t", "safe"]
+            for k in ks:
+                head += [f"p_safe_k{k}", f"lower_k{k}", f"upper_k{k}", f"alarm_k{k}",
+                         f"true_k{k}"]
+            w.writerow(head + ["shift_score", "shifted"])
+            for r, (t, res) in enumerate(rows):
+                cells = [t, int(safe[t])]
+                for j in range(len(ks)):
+                    cells += [f"{res['p_safe'][j]:.4f}", f"{res['lower'][j]:.4f}",
+                              f"{res['upper'][j]:.4f}", int(res["alarm"][j]),
+                              int(y[r, j]) if known[r, j] else ""]
+                cells += [f"{float(res.get('shift_score', np.nan)):.3f}",
+                          int(res.get("shifted", False))]
+                w.writerow(cells)
+        for j in range(len(ks)):
+            ok = known[:, j]
+            scores[j].append(np.array([res["p_safe"][j] for _, res in rows])[ok])
+            lowers[j].append(np.array([res["lower"][j] for _, res in rows])[ok])
+            alarms[j].append(np.array([res["alarm"][j] for _, res in rows])[ok])
+            truths[j].append(y[ok, j])
+        if "shift_score" in rows[0][1]:
+            shift_scores.append(np.array([float(res["shift_score"]) for _, res in rows]))
+            shifted_flags.append(np.array([bool(res["shifted"]) for _, res in rows]))
+        if e < figures:
+            _figure(name, rows, safe, y, known, ks, out / f"{name}.png")
+    metrics: dict[str, float] = {"drives": float(len(drives))}
+    for j, k in enumerate(ks):
+        if not scores[j]:
+            continue
+        g, yt, al = (np.concatenate(scores[j]), np.concatenate(truths[j]),
+                     np.concatenate(alarms[j]))
+        metrics[f"f1_alarm_k{k}"] = f1_score(yt, ~al)
+        metrics[f"fpr_alarm_k{k}"] = false_positive_rate(yt, ~al)
+        metrics[f"windows_k{k}"] = float(len(yt))
+        if monitor.bounds:
+            per_bin = static_coverage(monitor.bounds[j], g, yt, online.recent, online.min_count)
+            metrics[f"static_coverage_k{k}"] = float(np.nanmean(per_bin))
+            metrics[f"static_coverage_min_bin_k{k}"] = float(np.nanmin(per_bin)) \
+                if np.isfinite(per_bin).any() else float("nan")
+        if monitor.online is not None:
+            r, miss = monitor.online.resolved[j], monitor.online.misses[j]
+            with np.errstate(invalid="ignore"):
+                per_bin = 1 - miss / np.where(r > 0, r, np.nan)
+            metrics[f"online_coverage_k{k}"] = float(np.nanmean(per_bin))
+            metrics[f"online_coverage_min_bin_k{k}"] = float(np.nanmin(per_bin))
+            metrics[f"online_mean_bound_k{k}"] = float(np.mean(monitor.online.c[j]))
+    if shift_scores:
+        s = np.concatenate(shift_scores)
+        metrics["shift_score_mean"] = float(s.mean())
+        metrics["shifted_fraction"] = float(np.concatenate(shifted_flags).mean())
+    return metrics
+
+
+def _figure(name, rows, safe, y, known, ks, path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    t = np.array([r[0] for r in rows])
+    fig = Figure(figsize=(11, 2.4 * (len(ks) + 1)))
+    axes = fig.subplots(len(ks) + 1, 1, sharex=True)
+    for j, k in enumerate(ks):
+        ax = axes[j]
+        p = np.array([r[1]["p_safe"][j] for r in rows])
+        lo = np.array([r[1]["lower"][j] for r in rows])
+        hi = np.array([r[1]["upper"][j] for r in rows])
+        ax.fill_between(t, lo, hi, alpha=0.3, label="interval")
+        ax.plot(t, p, lw=1.2, label="P(safe)")
+        ok = known[:, j]
+        ax.plot(t[ok], y[ok, j], "k.", ms=2, label=f"safe at t+{k}")
+        al = np.array([r[1]["alarm"][j] for r in rows])
+        ax.plot(t[al], np.zeros(al.sum()) - 0.05, "r|", ms=8, label="alarm")
+        ax.set(ylim=(-0.1, 1.05), ylabel=f"k={k}")
+    # one legend above the plots, where it hides no alarm and no outcome
+    axes[0].legend(loc="lower left", bbox_to_anchor=(0, 1.0), fontsize=7, ncol=4,
+                   frameon=False)
+    ax = axes[-1]
+    ax.plot(np.arange(len(safe)), safe, "k-", lw=1, label="safe now")
+    handles = ax.get_legend_handles_labels()
+    if "shift_score" in rows[0][1]:
+        s = np.array([float(r[1]["shift_score"]) for r in rows])
+        flagged = np.array([bool(r[1].get("shifted", False)) for r in rows])
+        ax2 = ax.twinx()
+        ax2.plot(t, s, "m-", lw=1, label="shift score")
+        ax2.plot(t[flagged], s[flagged], "mx", ms=4, label="flagged as shifted")
+        ax2.set_ylabel("shift score")
+        more = ax2.get_legend_handles_labels()
+        handles = (handles[0] + more[0], handles[1] + more[1])
+    ax.legend(*handles, loc="lower left", bbox_to_anchor=(0, 1.0), fontsize=7, ncol=3,
+              frameon=False)
+    ax.set(xlabel="step", ylabel="safe")
+    fig.suptitle(f"{name}: monitor replay")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+
+
+def _main(argv: list[str] | None) -> None:
+    from safepred.cli import parse
+    from safepred.registry import load
+
+    args = parse(parser(), argv)
+    monitor = load(args.model_uri)
+    args.image_size = monitor.image_size
+    system = monitor.info.get("system", "custom")
+    out = Path(args.out)
+    metrics = replay(monitor, _episodes(args), out, args.online, args.figures, args.progress)
+    if args.shift and monitor.shift is not None and args.collect is not None:
+        metrics.update(_shift_auroc(monitor, args))
+    if args.log:
+        _log(system, args, out, metrics)
+    print(json.dumps(metrics, indent=2))
+
+
+def _shift_auroc(monitor, args) -> dict[str, float]:
+    """AUROC of the per-frame shift score, shifted frames against normal ones (fresh
+    episodes of the same seed without the shift)."""
+    normal_args = args.clone()
+    normal_args.shift = False
+    scores = {True: [], False: []}
+    for flag, source in ((False, _episodes(normal_args)), (True, _episodes(args))):
+        for _, images, actions, _, _ in source:
+            res = monitor.predict_episode(images, actions)
+            if "shift_score" in res:
+                scores[flag].append(res["shift_score"])
+    if not scores[True] or not scores[False]:
+        return {}
+    a, b = np.concatenate(scores[False]), np.concatenate(scores[True])
+    import torch
+    from torchmetrics.functional.classification import binary_auroc
+
+    auroc = binary_auroc(torch.from_numpy(np.concatenate([a, b])),
+                         torch.cat([torch.zeros(len(a), dtype=torch.long),
+                                    torch.ones(len(b), dtype=torch.long)]))
+    return {"shift_auroc": float(auroc),
+            "shift_false_alarm_normal": float((a > monitor.shift.threshold).mean()),
+            "shift_detected_shifted": float((b > monitor.shift.threshold).mean())}
+
+
+def _log(system: str, args, out: Path, metrics: dict[str, float]) -> None:
+    import mlflow
+
+    from safepred.tracking import tracking_uri
+
+    mlflow.set_tracking_uri(tracking_uri())
+    mlflow.set_experiment(f"{system}-monitor")
+    with mlflow.start_run(tags={"model_uri": args.model_uri, "shift": str(args.shift),
+                                "online": str(args.online.enabled), "seed": str(args.seed)}):
+        mlflow.log_metrics({k: v for k, v in metrics.items() if np.isfinite(v)})
+        mlflow.log_params({"episodes": args.episodes, "gamma": args.online.gamma,
+                           "recent": args.online.recent})
+        mlflow.log_artifacts(str(out), "replay")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from safepred.console import quiet
+
+    quiet()
+    return run_main(_main, sys.argv[1:] if argv is None else argv)

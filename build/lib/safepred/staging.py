@@ -1,0 +1,149 @@
+"""Train a predictor's declared stages in order, reusing a stage already trained.
+
+The stages come from the predictor (``models.stages``): each says what it trains, what its
+samples read and which earlier stages they depend on. A stage's checkpoint is keyed by
+what decides its weights (data, module, hyperparameters, trainer limits, the keys of the
+stages it reads from, and the source of the code that trains it), so a changed evaluator
+setting reuses the encoder already trained, and a stage trained by other code is not.
+After the stage that trains the encoder, every frame's latent is cached once, for the
+stages that read latents and for scoring.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+
+from safepred.atomic import atomic_path
+from safepred.data.datamodule import SequenceDataModule, uint8_to_chw
+from safepred.data.latents import cache_latents
+from safepred.errors import ConfigError
+from safepred.keys import digest, source_digest
+from safepred.models.stages import Stage
+from safepred.tasks.base import SafetyTask
+
+#: the code that decides a stage's weights (its source is part of every stage's key: a
+#: stage trained by other code, say before a fix to how frames are read, is retrained, not
+#: reused as if it were this code's)
+TRAINING_CODE = ("safepred.staging", "safepred.models", "safepred.tasks", "safepred.data")
+
+#: every stage name a predictor declares (``models.stages``)
+STAGE_NAMES = ("encoder", "forecaster", "evaluator", "predictor")
+
+#: builds a trainer: (callbacks, max_epochs or None) -> Trainer
+TrainerFactory = Callable[[list[L.Callback], "int | None"], L.Trainer]
+
+
+@dataclass
+class EarlyStoppingConfig:
+    """Early stopping on the stop split's loss (``--early_stopping.*``)."""
+
+    patience: int = 15
+    min_delta: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if self.patience < 1 or self.min_delta < 0:
+            raise ConfigError("early_stopping.patience must be >= 1 and min_delta >= 0")
+
+
+def stage_loaders(dm: SequenceDataModule, stage: Stage, latent_dir: Path | None,
+                  out_steps: int):
+    """The train and stop loaders of ``stage``: images or cached latents, windows or
+    labelled steps. Early stopping reads the stop split: val is kept for the bounds."""
+    latents = latent_dir if stage.reads == "latents" else None
+    if stage.reads == "latents" and latent_dir is None:
+        raise ValueError(f"stage {stage.name!r} reads latents, but no earlier stage trains "
+                         "an encoder")
+    if stage.samples == "steps":
+        ds = dm.evaluator_datasets(out_steps if latents else 1, latents)
+        return dm.loader(ds["train"], True), dm.loader(ds["stop"], False)
+    dm.use_latents(latents, out_steps)
+    return dm.train_dataloader(), dm.stop_dataloader()
+
+
+def encode_fn(encoder: torch.nn.Module):
+    """uint8 frames (n, S, S, 3) -> (latents, codes or None) as numpy, for the cache."""
+    encoder = encoder.eval()
+
+    @torch.no_grad()
+    def encode(images):
+        device = next(encoder.parameters()).device
+        z, codes = encoder.encode_with_codes(uint8_to_chw(images).to(device))
+        return z.cpu().numpy(), None if codes is None else codes.cpu().numpy()
+
+    return encode
+
+
+def fit_stage(task: SafetyTask, make_trainer: TrainerFactory, loaders, ckpt: Path,
+              max_epochs: int | None, early: EarlyStoppingConfig) -> None:
+    """Train the task's current stage with early stopping on the stop loader, keep its
+    best weights and write them to ``ckpt`` (atomically)."""
+    monitor = task.monitor()
+    with tempfile.TemporaryDirectory() as tmp:
+        best = ModelCheckpoint(dirpath=tmp, filename="best", monitor=monitor, mode="min",
+                               save_top_k=1, enable_version_counter=False)
+        stop = EarlyStopping(monitor=monitor, patience=early.patience,
+                             min_delta=early.min_delta, mode="min")
+        trainer = make_trainer([best, stop], max_epochs)
+        trainer.fit(task, train_dataloaders=loaders[0], val_dataloaders=loaders[1])
+        if best.best_model_path:
+            state = torch.load(best.best_model_path, weights_only=False, map_location="cpu")
+            task.load_state_dict(state["state_dict"])
+        # under DDP every rank reads rank 0's checkpoint, in rank 0's temporary folder:
+        # no rank may leave (and delete it) before all have read it (one process: no-op)
+        trainer.strategy.barrier("fit_stage: best weights read")
+        if trainer.is_global_zero:
+            with atomic_path(ckpt) as part:
+                torch.save(task.stage_module(task.stage).state_dict(), part)
+
+
+def check_stage_epochs(epochs: dict[str, int] | None) -> None:
+    """Reject ``stage_max_epochs`` names no predictor has (a typo). A system config's
+    settings serve every variant, so a stage another predictor has is fine (the CNN has no
+    encoder).
+
+    Raises:
+        ConfigError: naming the unknown stages and the known ones.
+    """
+    unknown = set(epochs or {}) - set(STAGE_NAMES)
+    if unknown:
+        raise ConfigError(f"stage_max_epochs names {sorted(unknown)}, which no predictor "
+                          f"has; stages are {list(STAGE_NAMES)}")
+
+
+def train_stages(task: SafetyTask, dm: SequenceDataModule, make_trainer: TrainerFactory,
+                 stage_dir: Path, key: dict[str, Any], epochs: dict[str, int] | None = None,
+                 early: EarlyStoppingConfig | None = None) -> Path | None:
+    """Train (or load) every stage of ``task`` in order; returns the latent cache (None when
+    the predictor has no encoder). ``key`` holds what decides every stage (data, trainer
+    limits, seed); ``epochs`` per-stage ``max_epochs``."""
+    early, epochs = early or EarlyStoppingConfig(), epochs or {}
+    check_stage_epochs(epochs)
+    latent_dir, keys = None, {}
+    for stage in task.stages:
+        keys[stage.name] = k = digest({
+            **key, "stage": stage.name, **task.stage_spec(stage.name),
+            "inputs": {s: keys[s] for s in stage.after}, "epochs": epochs.get(stage.name),
+            "code": source_digest(*TRAINING_CODE),
+            # the defaults are what stages were always trained with: their keys stay valid
+            **({"early_stopping": vars(early)} if early != EarlyStoppingConfig() else {})})
+        ckpt = stage_dir / f"{stage.name}-{k}.pt"
+        task.stage = stage
+        loaders = stage_loaders(dm, stage, latent_dir, task.out_steps)
+        if ckpt.is_file():
+            task.stage_module(stage.name).load_state_dict(torch.load(ckpt, weights_only=True))
+            print(f"[safepred] stage {stage.name}: reusing {ckpt}")
+        else:
+            fit_stage(task, make_trainer, loaders, ckpt, epochs.get(stage.name), early)
+        if stage.module == "encoder":
+            latent_dir = cache_latents(dm.store, encode_fn(task.predictor.encoder),
+                                       stage_dir / f"latents-{k}")
+    dm.use_latents(None)
+    return latent_dir

@@ -1,0 +1,72 @@
+"""The common shape of a robotic system: image observations, true state, safety, expert."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+import cv2
+import gymnasium as gym
+import numpy as np
+
+
+def resize_frame(frame: np.ndarray, size: int | tuple[int, int]) -> np.ndarray:
+    """Resize an HxWx3 uint8 frame to ``size`` (square int or (width, height)), area-averaged."""
+    wh = (size, size) if isinstance(size, int) else tuple(size)
+    if frame.shape[1] == wh[0] and frame.shape[0] == wh[1]:
+        return np.ascontiguousarray(frame)
+    return cv2.resize(frame, wh, interpolation=cv2.INTER_AREA)
+
+
+class System(gym.Env, ABC):
+    """A gymnasium env whose observation is an image and whose info carries the truth.
+
+    ``step`` and ``reset`` return uint8 frames of shape (image_size, image_size, 3) and an
+    ``info`` dict with ``state`` (float32 vector, the true state) and ``safe`` (phi(state)).
+    ``expert_action`` is privileged: it reads the true state and may only teach controllers.
+    """
+
+    name: str = ""
+    state_names: tuple[str, ...] = ()
+    action_dim: int = 1
+    discrete_actions: int = 0  # > 0: actions are integers in [0, discrete_actions)
+    #: Frames before the controller takes over (e.g. CarRacing's zoom-in animation).
+    warmup_steps: int = 0
+    #: Whether ``terminated`` always means the property was violated (an absorbing
+    #: failure); where it does not, an end counts as a failure only if its state is unsafe.
+    termination_implies_failure: bool = True
+
+    def end_kind(self, terminated: bool, truncated: bool, info: dict[str, Any]) -> str:
+        """How an episode ended (see ``safepred.data.windows.ENDS``)."""
+        if terminated:
+            failed = self.termination_implies_failure or not info.get("safe", True)
+            return "failure" if failed else "terminated"
+        return "time_limit"
+
+    def __init__(self, image_size: int = 64) -> None:
+        self.image_size = image_size
+        self.observation_space = gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
+
+    @abstractmethod
+    def state(self) -> np.ndarray:
+        """The true low-dimensional state as float32."""
+
+    @abstractmethod
+    def is_safe(self, state: np.ndarray) -> bool:
+        """The safety predicate phi(state)."""
+
+    @abstractmethod
+    def expert_action(self) -> np.ndarray:
+        """A privileged action computed from the true state."""
+
+    def info(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The info dict: true state and its safety."""
+        s = self.state()
+        out = {"state": s, "safe": bool(self.is_safe(s))}
+        if extra:
+            out.update(extra)
+        return out
+
+    def action_vector(self, action: Any) -> np.ndarray:
+        """Actions as stored: a float32 vector of length ``action_dim``."""
+        return np.asarray(action, dtype=np.float32).reshape(self.action_dim)
