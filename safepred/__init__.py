@@ -4,6 +4,8 @@ import os
 from importlib.metadata import PackageNotFoundError, version
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+# MLflow's usage telemetry is off unless the user turns it on (MLFLOW_DISABLE_TELEMETRY=false)
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 
 try:
     __version__ = version("safepred")

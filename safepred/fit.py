@@ -349,7 +349,10 @@ def make_logger_for(cli: SafepredCLI, system: str, tags: dict[str, str]):
     given = cli.config_init["trainer"].get("logger")
     if given not in (None, True):
         return given
-    return make_logger(cli.config.get("experiment") or system, tags)
+    name = f"{system}-{tags.get('model', 'model')}-seed{tags.get('seed')}"
+    if tags.get("variant"):
+        name = f"{system}-{tags['variant']}-seed{tags.get('seed')}"
+    return make_logger(cli.config.get("experiment") or system, tags, run_name=name)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -69,6 +69,32 @@ def promote(client, name: str, version: str, run_id: str, mode: str = "compare",
     return promoted, why
 
 
+def mark_orphans(client, name: str) -> list[str]:
+    """Tag ``orphan`` the versions of ``name`` whose registration never finished (no
+    champion decision: the process died between creating the version and its alias and
+    tags) and whose run is no longer RUNNING; returns their versions. Their files are
+    whole, but no fit vouches for them: the description says so."""
+    found = []
+    try:
+        versions = client.search_model_versions(f"name = '{name}'")
+    except Exception:  # no such registered model yet
+        return found
+    for v in versions:
+        if "promoted" in v.tags or v.tags.get("orphan") == "true":
+            continue
+        try:
+            status = client.get_run(v.run_id).info.status
+        except Exception:
+            status = "DELETED"
+        if status != "RUNNING":
+            client.set_model_version_tag(name, v.version, "orphan", "true")
+            client.update_model_version(name, v.version, description=(
+                "registration did not complete (its fit ended first): no alias, no champion "
+                "decision; refit rather than deploy it"))
+            found.append(str(v.version))
+    return found
+
+
 def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
                 example: dict | None = None, champion: str = "compare",
                 max_fpr: float | None = None) -> str:
@@ -84,6 +110,9 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
 
     mlflow.set_tracking_uri(tracking_uri())
     name = f"safepred-{system}"
+    for version in mark_orphans(mlflow.MlflowClient(tracking_uri()), name):
+        print(f"[safepred] {name} v{version}: its registration never finished (the fit "
+              "died); tagged orphan", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         path = monitor.save(Path(tmp) / "monitor.pt")
         model = SafepredModel()

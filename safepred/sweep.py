@@ -156,7 +156,7 @@ def sweep(argv: list[str]) -> dict[str, Any]:
     from safepred.fit import run as fit_run
     from safepred.keys import source_digest
     from safepred.staging import TRAINING_CODE
-    from safepred.tracking import artifact_location, tracking_uri
+    from safepred.tracking import experiment_id, tracking_uri
 
     p, args = parse_sweep(argv)
     names = variant_names() if args.variants in ("all", ["all"]) else \
@@ -169,9 +169,7 @@ def sweep(argv: list[str]) -> dict[str, Any]:
     name = args.name or f"{system}-{'+'.join(names)}-seeds{'.'.join(map(str, seeds))}"
     experiment = f"{system}-sweeps"
     client = mlflow.MlflowClient(tracking_uri())
-    exp = client.get_experiment_by_name(experiment)
-    exp_id = exp.experiment_id if exp else client.create_experiment(
-        experiment, artifact_location=artifact_location())
+    exp_id = experiment_id(experiment)
     parent = _parent(client, exp_id, name) or client.create_run(
         exp_id, run_name=name, tags={"sweep_parent": name, "variants": ",".join(names),
                                      "seeds": ",".join(map(str, seeds))})

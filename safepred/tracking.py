@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 DEFAULT_URI = "sqlite:///mlruns/mlflow.db"
@@ -29,16 +30,76 @@ def artifact_location() -> str:
     return (base / "artifacts").resolve().as_uri()
 
 
-def make_logger(experiment: str, tags: dict[str, str] | None = None, run_name: str | None = None):
-    """A ``RunLogger`` on the project store, creating the experiment with its artifact root."""
+def experiment_id(experiment: str) -> str:
+    """The id of ``experiment`` in the project store, created (with its artifact root) if
+    need be. A file lock spans the store's first creation and the experiment's: MLflow
+    creates a new sqlite store's tables on first use, and two first fits started together
+    would both try ('table ... already exists'), or both create the experiment."""
     import mlflow
+    from filelock import FileLock
 
     uri = tracking_uri()
-    client = mlflow.MlflowClient(uri)
-    if client.get_experiment_by_name(experiment) is None:
-        client.create_experiment(experiment, artifact_location=artifact_location())
-    return _run_logger_class()(experiment_name=experiment, tracking_uri=uri, tags=tags,
-                               run_name=run_name, log_model=False)
+    lock = Path(uri.removeprefix("sqlite:///") + ".lock") if uri.startswith("sqlite:///") \
+        else Path(tempfile.gettempdir()) / "safepred-mlflow.lock"
+    with FileLock(str(lock), timeout=300):
+        client = mlflow.MlflowClient(uri)
+        found = client.get_experiment_by_name(experiment)
+        if found is not None:
+            return found.experiment_id
+        return client.create_experiment(experiment, artifact_location=artifact_location())
+
+
+#: the tags that say which process owns a run (a run still RUNNING whose process is gone
+#: was killed: ``close_dead_runs``)
+PID_TAG, HOST_TAG = "safepred.pid", "safepred.host"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process: it exists
+        return True
+    return True
+
+
+def close_dead_runs(experiment: str) -> list[str]:
+    """Mark KILLED every run of ``experiment`` left RUNNING by a process of this host that
+    no longer exists (kill -9, a full disk, a lost session); returns their ids. Runs of
+    other hosts, of live processes and runs without the process tags are left alone."""
+    import socket
+
+    import mlflow
+
+    client = mlflow.MlflowClient(tracking_uri())
+    found = client.get_experiment_by_name(experiment)
+    if found is None:
+        return []
+    host, closed = socket.gethostname(), []
+    for run in client.search_runs([found.experiment_id], "attributes.status = 'RUNNING'"):
+        tags = run.data.tags
+        pid = tags.get(PID_TAG, "")
+        if tags.get(HOST_TAG) == host and pid.isdigit() and not _alive(int(pid)):
+            client.set_tag(run.info.run_id, "killed", "its process ended without closing "
+                           "it; marked by the next fit")
+            client.set_terminated(run.info.run_id, "KILLED")
+            closed.append(run.info.run_id)
+    return closed
+
+
+def make_logger(experiment: str, tags: dict[str, str] | None = None, run_name: str | None = None):
+    """A ``RunLogger`` on the project store, creating the experiment with its artifact root;
+    runs of this experiment that a dead process left RUNNING are marked KILLED first."""
+    import socket
+
+    experiment_id(experiment)
+    for run_id in close_dead_runs(experiment):
+        print(f"[safepred] run {run_id} of {experiment} was left RUNNING by a process that "
+              "is gone: marked KILLED", flush=True)
+    tags = {**(tags or {}), PID_TAG: str(os.getpid()), HOST_TAG: socket.gethostname()}
+    return _run_logger_class()(experiment_name=experiment, tracking_uri=tracking_uri(),
+                               tags=tags, run_name=run_name, log_model=False)
 
 
 def _run_logger_class():
