@@ -117,6 +117,7 @@ class CollectConfig:
             raise ConfigError("collect.tubs (recorded Tub v2 folders) is only for system donkey")
         if not self.controllers:
             raise ConfigError("collect.controllers must list at least one controller")
+        check_root(self.root, "collect.root")
 
     def provenance(self) -> dict[str, Any]:
         """The settings that determine the data (not how fast it is collected)."""
@@ -135,6 +136,23 @@ def episode_seed(seed: int, index: int) -> int:
     """The simulator / controller seed of episode ``index``: an independent stream per
     (collection seed, episode), spawned by ``numpy.random.SeedSequence``."""
     return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
+#: folders a data root must never be, nor lie in: writing episodes there would scatter
+#: files among the system's own
+SYSTEM_FOLDERS = ("/", "/bin", "/boot", "/dev", "/etc", "/lib", "/lib32", "/lib64", "/proc",
+                  "/sbin", "/sys", "/usr")
+
+
+def check_root(root: str | Path, key: str) -> None:
+    """Refuse a data root that is ``/`` or lies in a system folder."""
+    path = Path(os.path.abspath(os.path.expanduser(str(root))))
+    for folder in SYSTEM_FOLDERS:
+        f = Path(folder)
+        if path == f or (folder != "/" and f in path.parents):
+            raise ConfigError(f"{key} {str(root)!r} is {'' if path == f else 'inside '}the "
+                              f"system folder {folder}; give a folder of your own, e.g. "
+                              "data/donkey")
 
 
 #: index of the first evaluation episode (so adding training episodes never renames them)

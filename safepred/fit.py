@@ -127,8 +127,7 @@ class SafepredCLI(LightningCLI):
         if not horizons or any(int(k) != k or k < 1 for k in horizons):
             raise ConfigError(f"data.horizons must be a non-empty list of integers >= 1, got "
                               f"{horizons}; e.g. [30, 60, 90]")
-        if data["window"] < 1:
-            raise ConfigError(f"data.window must be >= 1, got {data['window']}")
+        check_settings(cfg)
         check_stage_epochs(cfg.get("stage_max_epochs"))
         given = data["root"]
         if self.sections["collect"] is not None:
@@ -144,6 +143,35 @@ class SafepredCLI(LightningCLI):
                 seed_everything(seed, workers=True, verbose=False)
         if given is not None:
             EpisodeStore.open(given)  # a missing store: one clear error, now
+
+
+def check_settings(cfg) -> None:
+    """The fit's numeric settings, checked before any data is collected or trained on."""
+    data, trainer = cfg["data"], cfg["trainer"]
+    if data["window"] < 1:
+        raise ConfigError(f"data.window must be >= 1, got {data['window']}")
+    if data["batch_size"] < 1:
+        raise ConfigError(f"data.batch_size must be >= 1, got {data['batch_size']}")
+    if data["num_workers"] < 0:
+        raise ConfigError(f"data.num_workers must be >= 0, got {data['num_workers']}")
+    splits = list(data["splits"])
+    if len(splits) != 4 or min(splits) < 0 or abs(sum(splits) - 1) > 1e-6:
+        raise ConfigError(f"data.splits must be 4 fractions >= 0 (train, cal, val, test) that "
+                          f"sum to 1, got {splits}; e.g. [0.4, 0.15, 0.3, 0.15]")
+    if not 0 <= data["stop_fraction"] < 1:
+        raise ConfigError(f"data.stop_fraction must be in [0, 1), got {data['stop_fraction']}")
+    if data["block_length"] is not None and data["block_length"] < 1:
+        raise ConfigError(f"data.block_length must be >= 1 or null, got {data['block_length']}")
+    epochs = trainer.get("max_epochs")
+    if epochs is not None and epochs != -1 and epochs < 1:
+        raise ConfigError(f"trainer.max_epochs must be >= 1 (or -1: no limit), got {epochs}")
+    steps = trainer.get("max_steps")
+    if steps is not None and steps != -1 and steps < 1:
+        raise ConfigError(f"trainer.max_steps must be >= 1 (or -1: no limit), got {steps}")
+    if data["root"] is not None:
+        from safepred.collect import check_root
+
+        check_root(data["root"], "data.root")
 
 
 def _run_tags(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system: str

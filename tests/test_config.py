@@ -1,6 +1,8 @@
 """Config sections are typed dataclasses built by jsonargparse: unknown keys and wrong types
 are one line naming the problem, in the library and on every command line."""
 
+from pathlib import Path
+
 import pytest
 
 from safepred.cli import build
@@ -81,3 +83,25 @@ def test_the_fit_keys_other_commands_read_past_are_the_fits_own(capsys, tmp_path
 def test_missing_config_file():
     with pytest.raises(ConfigError, match="nope.yaml"):
         config_from_args(["--config", "nope.yaml"])
+
+
+@pytest.mark.parametrize("override, message", [
+    ("--data.batch_size=0", "data.batch_size must be >= 1"),
+    ("--trainer.max_epochs=-5", "trainer.max_epochs must be >= 1"),
+    ("--data.splits=[0.5,0.5,0.5,0.5]", "sum to 1"),
+    ("--data.stop_fraction=1.5", "data.stop_fraction"),
+    ("--collect.root=/", "system folder /"),
+    ("--collect.root=/etc/safepred", "inside the system folder /etc"),
+])
+def test_numeric_settings_are_refused_before_any_work(override, message, tmp_path,
+                                                      monkeypatch, capsys):
+    """A bad setting is one line, before anything is collected (no data root appears)."""
+    from safepred.fit import main
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlruns/mlflow.db")
+    conf = Path(__file__).parents[1] / "conf" / "donkey.yaml"
+    assert main(["--config", str(conf), override]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and err.count("\n") == 0, err
+    assert not (tmp_path / "data").exists()
