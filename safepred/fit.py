@@ -288,6 +288,7 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
     # scored over the cached latents (each frame encoded once)
     task.postprocessor = PostProcessor(sections["calibration"], sections["conformal"],
                                        sections["monitor"], task.threshold)
+    task.postprocessor.fit_domain(*_train_inputs(dm))
     callbacks = [PostProcessCallback(dm.cal_dataloader(), dm.bounds_dataloader(),
                                      _cal_latents(dm, latent_dir))]
     dm.use_latents(latent_dir, task.out_steps)
@@ -336,6 +337,19 @@ def _fit_unlogged(cli: SafepredCLI, task: SafetyTask, loaders, ckpt: Path) -> No
 
     fit_stage(task, lambda cbs, n: cli.instantiate_trainer(logger=False, callbacks=cbs),
               loaders, ckpt, None, cli.sections["early_stopping"])
+
+
+def _train_inputs(dm: SequenceDataModule):
+    """The training episodes' actions (n, A) and per-frame mean intensities (n,): what
+    the model's valid input domain is fitted on."""
+    import numpy as np
+
+    actions, intensities = [], []
+    for i in dm.episode_splits["train"]:
+        ep = dm.store.load(dm.names[int(i)])
+        actions.append(np.asarray(ep.actions, float))
+        intensities.append(np.asarray(ep.images).reshape(len(ep), -1).mean(1) / 255.0)
+    return np.concatenate(actions), np.concatenate(intensities)
 
 
 def _cal_latents(dm: SequenceDataModule, latent_dir: Path | None):

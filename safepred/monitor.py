@@ -54,6 +54,7 @@ class SafetyMonitor:
         self._frames: deque = deque(maxlen=window)
         self._latents: deque = deque(maxlen=window)
         self._actions: deque = deque(maxlen=window)
+        self._outside: deque = deque(maxlen=window)
         self._t = 0
         self._last_unsafe = -1
         self._pending: list[deque] = [deque() for _ in self.horizons]
@@ -123,21 +124,34 @@ class SafetyMonitor:
                             "whose actions are unknown")
         return torch.from_numpy(a)
 
-    def _finish(self, raw: np.ndarray, latents: torch.Tensor | None = None
-                ) -> dict[str, np.ndarray]:
+    def _in_domain(self, intensities: torch.Tensor, actions: torch.Tensor
+                   ) -> tuple[np.ndarray, torch.Tensor]:
+        """Per step (n,), whether its frame (mean intensity) or action lies outside the
+        model's valid input domain, and the actions clipped into it."""
+        domain = self.postprocessor.domain
+        if domain is None or not domain.fitted:
+            return np.zeros(len(actions), bool), actions
+        flat = actions.reshape(-1, actions.shape[-1]).numpy()
+        outside = domain.outside(intensities.reshape(-1).numpy(), flat)
+        clipped = torch.from_numpy(domain.clip(flat)).reshape(actions.shape)
+        return outside, clipped
+
+    def _finish(self, raw: np.ndarray, latents: torch.Tensor | None = None,
+                outside: np.ndarray | None = None) -> dict[str, np.ndarray]:
         if not np.isfinite(raw).all():
-            raise DataError("the predictor returned NaN or inf for a finite input; its "
-                            "weights are corrupt: reload or retrain the model")
+            raise DataError("the predictor returned NaN or inf for an input inside its "
+                            "domain; its weights are corrupt: reload or retrain the model")
         return self.postprocessor(raw, self.online,
-                                  None if latents is None else latents.numpy())
+                                  None if latents is None else latents.numpy(), outside)
 
     @torch.no_grad()
     def predict(self, images: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
         """Per-window results, each (B, K) over ``self.horizons``."""
         x = self._images(images)
         a = self._actions_tensor(actions, (x.shape[0], self.window, self.action_dim))
+        outside, a = self._in_domain(x.mean((2, 3, 4)), a)
         raw = torch.sigmoid(self.predictor(x, a)).numpy().astype(np.float64)
-        return self._finish(raw)
+        return self._finish(raw, outside=outside.reshape(len(x), -1).any(1))
 
     @torch.no_grad()
     def predict_episode(self, images: np.ndarray, actions: np.ndarray, batch: int = 512
@@ -153,6 +167,10 @@ class SafetyMonitor:
         a = self._actions_tensor(actions, (len(frames), self.action_dim))
         if len(frames) < m:
             return {}
+        scale = 255.0 if frames.dtype == np.uint8 else 1.0
+        intensity = torch.from_numpy(frames.reshape(len(frames), -1).mean(1) / scale)
+        step_outside, a = self._in_domain(intensity, a)
+        outside = np.lib.stride_tricks.sliding_window_view(step_outside, m).any(1)
         encoder = self.predictor.encoder
         aw = a.unfold(0, m, 1).movedim(-1, 1)  # (N, m, A)
         parts = []
@@ -169,8 +187,9 @@ class SafetyMonitor:
             for i in range(0, len(zw), batch):
                 parts.append(torch.sigmoid(self.predictor.forward_latents(zw[i:i + batch],
                                                                           aw[i:i + batch])))
-            return self._finish(torch.cat(parts).numpy().astype(np.float64), z[m - 1:])
-        return self._finish(torch.cat(parts).numpy().astype(np.float64))
+            return self._finish(torch.cat(parts).numpy().astype(np.float64), z[m - 1:],
+                                outside)
+        return self._finish(torch.cat(parts).numpy().astype(np.float64), outside=outside)
 
     def reset(self) -> None:
         """Start a new episode: clears the rolling window and the predictions still waiting
@@ -179,6 +198,7 @@ class SafetyMonitor:
         self._frames.clear()
         self._latents.clear()
         self._actions.clear()
+        self._outside.clear()
         for pending in self._pending:
             pending.clear()
         self._last_unsafe = self._t - 1
@@ -231,7 +251,9 @@ class SafetyMonitor:
         self._t += 1
         if safe is not None:
             self._resolve(bool(safe))
-        self._actions.append(a)
+        outside, a = self._in_domain(x.mean((1, 2, 3)), a[None])
+        self._outside.append(bool(outside[0]))
+        self._actions.append(a[0])
         z = None
         if self.encoder is not None:
             z = self.encoder.encode(x)
@@ -245,7 +267,8 @@ class SafetyMonitor:
             logits = self.predictor.forward_latents(torch.stack(tuple(self._latents))[None], a)
         else:
             logits = self.predictor(torch.stack(tuple(self._frames))[None], a)
-        out = self._finish(torch.sigmoid(logits).numpy().astype(np.float64), z)
+        out = self._finish(torch.sigmoid(logits).numpy().astype(np.float64), z,
+                           np.array([any(self._outside)]))
         for j, pending in enumerate(self._pending):
             pending.append((self._t, float(out["p_safe"][0, j])))
         return {k: v[0] for k, v in out.items()}

@@ -3,7 +3,8 @@
 MLflow stores this file with the model and runs it on load instead of unpickling an object;
 the monitor itself is a weights-only file (``SafetyMonitor.save``), so loading a registered
 model never unpickles code. ``predict({"images": ..., "actions": ...})`` returns one row
-per (window, horizon) with p_safe, lower, upper, label and alarm.
+per (window, horizon) with p_safe, lower, upper, label, alarm and out_of_domain (the
+window lies outside the model's valid input domain: never labelled safe).
 """
 
 from __future__ import annotations
@@ -49,7 +50,9 @@ class SafepredModel(PythonModel):
                 rows.append({"window": i, "horizon": k, "p_safe": out["p_safe"][i, j],
                              "lower": out["lower"][i, j], "upper": out["upper"][i, j],
                              "label": "safe" if out["safe"][i, j] else "unsafe",
-                             "alarm": bool(out["alarm"][i, j])})
+                             "alarm": bool(out["alarm"][i, j]),
+                             "out_of_domain": bool(out["out_of_domain"][i])
+                             if "out_of_domain" in out else False})
         return pd.DataFrame(rows)
 
 

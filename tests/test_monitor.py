@@ -212,3 +212,31 @@ def test_delayed_outcomes_are_the_training_labels(label):
         assert len(got) == int(known[:, j].sum()) == 13
         assert np.allclose([g for g, _ in got], [p[j] for p in preds])
         assert [o for _, o in got] == list(y[:, j].astype(float))
+
+
+def test_inputs_outside_the_training_domain_raise_the_alarm_and_say_why(tmp_path):
+    """A finite action far outside training (1e30) or a frame far darker than any seen
+    gets an alarm with ``out_of_domain`` set, never a confident "safe" nor an overflow
+    error; in-domain windows are untouched; step, predict and predict_episode agree."""
+    mon = _encoder_monitor()
+    rng = np.random.default_rng(4)
+    mon.postprocessor.fit_domain(rng.uniform(-1, 1, (500, 2)), rng.uniform(0.4, 0.6, 500))
+    frames = np.full((10, 16, 16, 3), 128, np.uint8)
+    actions = rng.uniform(-0.5, 0.5, (10, 2)).astype(np.float32)
+    actions[6] = 1e30
+    frames[2] = 0  # a black frame
+    episode = mon.predict_episode(frames, actions)
+    # windows of 3 frames end at steps 2..9: the black frame (step 2) lies in those ending
+    # at 2, 3, 4, the huge action (step 6) in those ending at 6, 7, 8
+    expect = np.array([True, True, True, False, True, True, True, False])
+    assert (episode["out_of_domain"] == expect).all()
+    assert np.isfinite(episode["p_safe"]).all()
+    assert episode["alarm"][expect].all() and (episode["safe"][expect] == 0).all()
+    steps = [mon.step(f, a) for f, a in zip(frames, actions, strict=True)][2:]
+    assert [bool(s["out_of_domain"]) for s in steps] == expect.tolist()
+    windows = np.stack([frames[i:i + 3] for i in range(8)])
+    batch = mon.predict(windows, np.stack([actions[i:i + 3] for i in range(8)]))
+    assert (batch["out_of_domain"] == expect).all()
+    assert np.allclose(batch["p_safe"], episode["p_safe"], atol=1e-5)
+    loaded = SafetyMonitor.load(mon.save(tmp_path / "m.pt"))
+    assert (loaded.predict_episode(frames, actions)["out_of_domain"] == expect).all()

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from safepred.adaptation.domain import InputDomain
 from safepred.adaptation.shift import LatentShift
 from safepred.calibration.calibrators import (
     CALIBRATORS,
@@ -274,7 +275,7 @@ class PostProcessor:
     #: what ``fit`` fits, in order, and on which split: the bounds are of calibrated
     #: scores, alarms on the lower end need the bounds; val is read by the bounds only
     STEPS = (("calibration", "cal"), ("bins", "cal"), ("bounds", "val"), ("alarm", "cal"),
-             ("shift", "cal frames"))
+             ("shift", "cal frames"), ("domain", "train frames and actions"))
 
     def __init__(self, calibration: CalibrationConfig | None = None,
                  conformal: ConformalConfig | None = None, monitor: MonitorConfig | None = None,
@@ -284,6 +285,8 @@ class PostProcessor:
         self.conformal = Conformal(conformal)
         self.alarm = Alarm(monitor, default=self.threshold)
         self.shift: LatentShift | None = None
+        #: the valid input domain (``fit_domain``); outside it the answer is an alarm
+        self.domain: InputDomain | None = None
 
     @classmethod
     def of(cls, calibrators: list[Calibrator] | None = None,
@@ -324,6 +327,12 @@ class PostProcessor:
             self.shift = LatentShift(self.alarm.config.shift_quantile).fit(cal_latents)
         return self
 
+    def fit_domain(self, actions: np.ndarray, intensities: np.ndarray) -> PostProcessor:
+        """The valid input domain from the training frames' actions (n, A) and mean
+        intensities (n,) (the last step of ``STEPS``: it reads no score)."""
+        self.domain = InputDomain().fit(actions, intensities)
+        return self
+
     def _static(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         bounds = self.bounds
         if not bounds:
@@ -339,12 +348,14 @@ class PostProcessor:
             return lower
         return g
 
-    def __call__(self, raw: np.ndarray, online=None, latents: np.ndarray | None = None
-                 ) -> dict[str, np.ndarray]:
+    def __call__(self, raw: np.ndarray, online=None, latents: np.ndarray | None = None,
+                 out_of_domain: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Everything the model answers for raw P(safe) (n, K): ``p_safe`` (calibrated),
         ``lower`` / ``upper`` (the fitted bounds, or ``online``'s adapted ones: an
         ``OnlineBounds``), ``safe`` (0/1), ``alarm``, ``raw`` and, given the windows' last
-        frame latents (n, D) and a fitted shift score, ``shift_score`` and ``shifted``."""
+        frame latents (n, D) and a fitted shift score, ``shift_score`` and ``shifted``.
+        Given ``out_of_domain`` (n,) (``InputDomain.outside``), those windows are never
+        called safe: ``safe`` 0, ``alarm`` raised, ``out_of_domain`` set."""
         raw = np.asarray(raw, float)
         p = self.calibration(raw) if self.fitted else raw.copy()
         if online is not None:
@@ -358,6 +369,11 @@ class PostProcessor:
         if self.shift is not None and self.shift.fitted and latents is not None:
             score = self.shift.score(latents)
             out["shift_score"], out["shifted"] = score, score > self.shift.threshold
+        if out_of_domain is not None:
+            ood = np.asarray(out_of_domain, bool)
+            out["safe"][ood] = 0
+            out["alarm"][ood] = True
+            out["out_of_domain"] = ood
         return out
 
     def state(self) -> dict:
@@ -370,7 +386,8 @@ class PostProcessor:
                 "alarm_on": str(self.alarm.config.on),
                 "max_fpr": self.alarm.config.max_fpr,
                 "shift": None if self.shift is None or not self.shift.fitted else
-                self.shift.state()}
+                self.shift.state(),
+                "domain": None if self.domain is None else self.domain.state()}
 
     @classmethod
     def from_state(cls, state: dict) -> PostProcessor:
@@ -383,4 +400,6 @@ class PostProcessor:
         post.conformal.chosen_q = list(state.get("chosen_q") or [])
         post.alarm.thresholds = list(state["alarm"])
         post.shift = None if state.get("shift") is None else LatentShift.from_state(state["shift"])
+        post.domain = None if state.get("domain") is None else \
+            InputDomain.from_state(state["domain"])
         return post

@@ -1,0 +1,65 @@
+"""The valid input domain of a fitted model: what its training data looked like.
+
+Per action dimension the range seen in training, widened by ``margin`` of its width; per
+frame the range of mean pixel intensity seen in training, widened likewise. A window
+whose actions or frames fall outside is ``out_of_domain``: the monitor raises its alarm
+for it (never a confident "safe") and says why, and its actions are clipped into the
+domain before they reach the network (a finite action of 1e30 would overflow it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class InputDomain:
+    """Ranges of actions and of per-frame mean intensity (in [0, 1]) seen in training."""
+
+    def __init__(self, margin: float = 0.1) -> None:
+        self.margin = float(margin)
+        self.action_low = np.zeros(0)
+        self.action_high = np.zeros(0)
+        self.intensity = np.array([0.0, 1.0])
+
+    @property
+    def fitted(self) -> bool:
+        return self.action_low.size > 0
+
+    def fit(self, actions: np.ndarray, intensities: np.ndarray) -> InputDomain:
+        """``actions`` (n, A) and per-frame mean intensities (n,) of the training frames."""
+        a = np.asarray(actions, float)
+        lo, hi = a.min(0), a.max(0)
+        pad = self.margin * np.maximum(hi - lo, 1e-3)
+        self.action_low, self.action_high = lo - pad, hi + pad
+        m = np.asarray(intensities, float)
+        pad = self.margin * max(float(m.max() - m.min()), 1e-3)
+        self.intensity = np.array([m.min() - pad, m.max() + pad])
+        return self
+
+    def outside(self, intensities: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Which steps (n,) have a frame (its mean intensity in [0, 1], ``intensities``
+        (n,)) or an action (``actions`` (n, A)) outside the domain."""
+        a = np.asarray(actions, float)
+        if not self.fitted:
+            return np.zeros(len(a), bool)
+        bad_action = ((a < self.action_low) | (a > self.action_high)).any(1)
+        m = np.asarray(intensities, float)
+        return bad_action | (m < self.intensity[0]) | (m > self.intensity[1])
+
+    def clip(self, actions: np.ndarray) -> np.ndarray:
+        """Actions clipped into the domain (what the network may safely see)."""
+        if not self.fitted:
+            return actions
+        return np.clip(actions, self.action_low, self.action_high).astype(actions.dtype)
+
+    def state(self) -> dict:
+        return {"margin": self.margin, "action_low": self.action_low,
+                "action_high": self.action_high, "intensity": self.intensity}
+
+    @classmethod
+    def from_state(cls, state: dict) -> InputDomain:
+        out = cls(float(state["margin"]))
+        out.action_low = np.asarray(state["action_low"], float)
+        out.action_high = np.asarray(state["action_high"], float)
+        out.intensity = np.asarray(state["intensity"], float)
+        return out
