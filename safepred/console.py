@@ -40,5 +40,8 @@ def quiet() -> None:
         for handler in log.handlers:
             if not any(isinstance(f, _DropNoise) for f in handler.filters):
                 handler.addFilter(noise)
+    for name in ("mlflow.store.db.utils", "alembic.runtime.migration"):
+        # "Creating initial MLflow database tables...": a new store, nothing to act on
+        logging.getLogger(name).setLevel(logging.WARNING)
     for pattern in _WARNING_NOISE:
         warnings.filterwarnings("ignore", message=pattern)

@@ -9,6 +9,8 @@ window lies outside the model's valid input domain: never labelled safe).
 
 from __future__ import annotations
 
+import os
+
 import mlflow
 from mlflow.pyfunc import PythonModel
 
@@ -39,10 +41,29 @@ class SafepredModel(PythonModel):
         self.monitor = SafetyMonitor.load(context.artifacts["monitor"])
 
     def predict(self, context, model_input, params=None):
+        try:
+            return self._predict(model_input)
+        except DataError as exc:
+            if os.environ.get("_MLFLOW_IS_IN_SERVING_ENVIRONMENT") == "true":
+                # served: a 400 whose message is this one line, not a 500-style report
+                # with a traceback and the server's file paths
+                from mlflow.exceptions import MlflowException
+
+                raise MlflowException.invalid_parameter_value(str(exc)) from None
+            raise
+
+    def _predict(self, model_input):
         import pandas as pd
 
-        if hasattr(model_input, "to_dict") and not isinstance(model_input, dict):
-            raise DataError("pass a dict {'images': array, 'actions': array}")
+        if not isinstance(model_input, dict):
+            raise DataError("pass a dict {'images': array, 'actions': array}, got "
+                            f"{type(model_input).__name__}")
+        missing = [k for k in ("images", "actions") if k not in model_input]
+        if missing:
+            raise DataError(f"the input has no {' and no '.join(map(repr, missing))}; pass a "
+                            "dict {'images': (B, m, H, W, 3) array, 'actions': (B, m, A) array}")
+        if len(model_input["images"]) == 0:
+            raise DataError("the input holds no window (a batch of 0); pass at least one")
         out = self.monitor.predict(_pixels(model_input["images"]), model_input["actions"])
         rows = []
         for i in range(out["p_safe"].shape[0]):

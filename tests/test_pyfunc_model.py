@@ -1,0 +1,42 @@
+"""The pyfunc model: bad requests get the monitor's one-line message, in Python and served."""
+
+import numpy as np
+import pytest
+
+from safepred.errors import DataError
+from safepred.models import MonolithicCNN
+from safepred.monitor import SafetyMonitor
+from safepred.pyfunc_model import SafepredModel
+
+
+def _model():
+    model = SafepredModel()
+    model.monitor = SafetyMonitor(MonolithicCNN(2, 16, 2), [5, 10], 3, 16, 2)
+    return model
+
+
+GOOD = {"images": np.zeros((2, 3, 16, 16, 3), np.uint8), "actions": np.zeros((2, 3, 2))}
+
+
+@pytest.mark.parametrize("bad, says", [
+    ({"images": GOOD["images"]}, "no 'actions'"),
+    ({"actions": GOOD["actions"]}, "no 'images'"),
+    (GOOD["images"], "pass a dict"),
+    ({"images": GOOD["images"][:0], "actions": GOOD["actions"][:0]}, "batch of 0"),
+    ({"images": GOOD["images"], "actions": np.zeros((3, 3, 2))}, "actions must have shape"),
+])
+def test_a_bad_request_is_one_line_naming_the_problem(bad, says, monkeypatch):
+    model = _model()
+    assert len(model.predict(None, GOOD)) == 4
+    with pytest.raises(DataError, match=says) as err:
+        model.predict(None, bad)
+    assert "\n" not in str(err.value)
+    # served (MLflow's scoring server sets this): a 400 with that line and no traceback
+    from mlflow.exceptions import MlflowException
+
+    monkeypatch.setenv("_MLFLOW_IS_IN_SERVING_ENVIRONMENT", "true")
+    with pytest.raises(MlflowException, match=says) as served:
+        model.predict(None, bad)
+    assert served.value.get_http_status_code() == 400
+    body = served.value.serialize_as_json()
+    assert "stack_trace" not in body and "Traceback" not in body
