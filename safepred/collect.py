@@ -391,7 +391,9 @@ def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
         threshold = float(cfg.system_kwargs.get("lane_width", 0.7)) / 2
         label = TubLabelConfig(key="pos/cte", threshold=threshold)
         return decode_tubs(tubs, root, cfg.image_size, label, cfg.progress)
-    return EpisodeStore.open(store_path(cfg))
+    store = EpisodeStore.open(store_path(cfg))
+    store.seal()  # complete now: what verify checks the store against
+    return store
 
 
 def _die_with_parent(parent: int) -> None:

@@ -248,6 +248,7 @@ class SequenceDataModule(L.LightningDataModule):
         if not self.horizons or min(self.horizons) < 1:
             raise DataError(f"data.horizons must be integers >= 1, got {self.horizons}")
         store = self.store
+        store.verify()  # a deleted or truncated episode is named, not trained without
         self.names = store.names()
         if not self.names:
             raise DataError(f"the episode store {store.root} holds no episodes; collect first")

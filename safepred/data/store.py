@@ -24,6 +24,8 @@ from safepred import __version__
 from safepred.atomic import atomic_path, remove_stale, write_json_atomic
 from safepred.errors import DataError
 
+#: the file that records a complete store's episodes and file sizes (``seal``)
+SEAL = "sealed.json"
 FORMAT = "safepred-episodes/1"
 ARRAYS = {"images": np.uint8, "actions": np.float32, "states": np.float32, "safe": np.uint8}
 
@@ -100,6 +102,45 @@ class EpisodeStore:
         remove_stale(store.episodes_dir, ".tmp-")
         return store
 
+    def seal(self) -> None:
+        """Record the complete store: every episode's files and their sizes (``verify``
+        then names any episode that is later deleted, truncated or grown)."""
+        sizes = {name: {p.name: p.stat().st_size for p in sorted((self.episodes_dir / name)
+                                                                  .iterdir())}
+                 for name in self.names()}
+        write_json_atomic(self.root / SEAL, {"episodes": sizes})
+
+    def verify(self) -> None:
+        """Check the store against its seal (a store without one is not checked).
+
+        Raises:
+            DataError: an episode the seal lists is missing, or one of its files has
+                another size than when it was written.
+        """
+        path = self.root / SEAL
+        if not path.is_file():
+            return
+        try:
+            sealed = json.loads(path.read_text())["episodes"]
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise DataError(f"{path} is corrupt ({exc}); delete it and collect again") from None
+        missing = sorted(set(sealed) - set(self.names()))
+        if missing:
+            raise DataError(
+                f"the episode store {self.root} lacks {len(missing)} of the {len(sealed)} "
+                f"episodes it was written with ({', '.join(missing[:3])}"
+                f"{', ...' if len(missing) > 3 else ''}): deleted or moved? Restore them, or "
+                f"delete {self.root} and collect again")
+        for name, files in sealed.items():
+            for file, size in files.items():
+                f = self.episodes_dir / name / file
+                now = f.stat().st_size if f.is_file() else -1
+                if now != size:
+                    raise DataError(
+                        f"{f} has {'gone' if now < 0 else f'{now} bytes'} where it was written "
+                        f"with {size}: damaged; delete {self.episodes_dir / name} and collect "
+                        "again")
+
     def names(self) -> list[str]:
         """Names of the complete episodes, in order."""
         return sorted(p.name for p in self.episodes_dir.glob("ep_*") if p.is_dir())
@@ -167,6 +208,17 @@ class EpisodeStore:
             )
         if ep.images.ndim != 4 or ep.images.shape[-1] != 3:
             raise DataError(f"{where}: images must be (T, H, W, 3), got {ep.images.shape}")
+        safe = np.asarray(ep.safe)
+        if safe.size and safe.max() > 1:
+            step = int(np.flatnonzero(safe > 1)[0])
+            raise DataError(f"{where}: safe holds {int(safe[step])} at step {step}; safety labels "
+                            "are 0 (unsafe) or 1 (safe)")
+        actions = np.asarray(ep.actions)
+        if not np.isfinite(actions).all():
+            step = int(np.flatnonzero(~np.isfinite(actions).all(axis=tuple(
+                range(1, actions.ndim))))[0])
+            raise DataError(f"{where}: actions hold NaN or inf at step {step}; delete the "
+                            "episode and collect it again")
 
     def episodes(self, mmap: bool = True) -> list[Episode]:
         """All complete episodes, memory-mapped."""

@@ -159,4 +159,5 @@ def _decode(readers, target: Path, image_size: int, label, csv_labels, tubs, pro
                 meta = dict(rd.metadata, tub=str(rd.path), session=sid)
                 store.write_episode(index, Episode(images, actions, states, safe, meta))
                 index += 1
+        store.seal()
         (tmp / "DONE").write_text("ok\n")

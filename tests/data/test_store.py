@@ -70,3 +70,41 @@ def test_open_keeps_the_temporary_folder_of_a_live_writer(tmp_path):
         proc.wait()
     EpisodeStore.open(tmp_path)
     assert not live.exists()
+
+
+def _labelled(n=6, safe=None, actions=None):
+    return Episode(np.zeros((n, 8, 8, 3), np.uint8),
+                   np.zeros((n, 2), np.float32) if actions is None else actions,
+                   np.zeros((n, 1), np.float32),
+                   np.ones(n, np.uint8) if safe is None else safe, {"end": "time_limit"})
+
+
+def test_damage_names_itself(tmp_path):
+    """A sealed store names a deleted episode or a file whose size changed; labels other
+    than 0/1 and NaN actions are refused with their episode and step."""
+    import shutil
+
+    store = EpisodeStore.create(tmp_path / "s", {"image_shape": [8, 8, 3]})
+    for i in range(3):
+        store.write_episode(i, _labelled())
+    store.verify()  # no seal yet: nothing to check against
+    store.seal()
+    store.verify()
+    shutil.rmtree(store.episodes_dir / "ep_000001")
+    with pytest.raises(DataError, match=r"lacks 1 of the 3 episodes .*ep_000001"):
+        store.verify()
+    store.write_episode(1, _labelled())
+    store.verify()
+    images = store.episodes_dir / "ep_000002" / "images.npy"
+    images.write_bytes(images.read_bytes()[:-10])
+    with pytest.raises(DataError, match=r"ep_000002/images.npy has \d+ bytes.*damaged"):
+        store.verify()
+    with pytest.raises(DataError, match="safe holds 7 at step 2"):
+        store.write_episode(5, _labelled(safe=np.array([1, 1, 7, 1, 1, 1], np.uint8)))
+    bad = np.zeros((6, 2), np.float32)
+    bad[4, 1] = np.nan
+    with pytest.raises(DataError, match="NaN or inf at step 4"):
+        store.write_episode(6, _labelled(actions=bad))
+    np.save(store.episodes_dir / "ep_000000" / "safe.npy", np.full(6, 7, np.uint8))
+    with pytest.raises(DataError, match="ep_000000: safe holds 7"):
+        store.load(0)
