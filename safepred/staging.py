@@ -118,6 +118,20 @@ def check_stage_epochs(epochs: dict[str, int] | None) -> None:
                           f"has; stages are {list(STAGE_NAMES)}")
 
 
+def _load_stage(task: SafetyTask, stage: str, ckpt: Path) -> bool:
+    """Load a trained stage's weights; a damaged file (truncated, not a state dict of this
+    module) is named in one line and removed, so the stage is trained again."""
+    try:
+        task.stage_module(stage).load_state_dict(torch.load(ckpt, weights_only=True))
+        return True
+    except Exception as exc:  # torch raises several types for a damaged archive
+        reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        print(f"[safepred] stage {stage}: {ckpt} is damaged ({reason}); training it again",
+              flush=True)
+        ckpt.unlink(missing_ok=True)
+        return False
+
+
 def train_stages(task: SafetyTask, dm: SequenceDataModule, make_trainer: TrainerFactory,
                  stage_dir: Path, key: dict[str, Any], epochs: dict[str, int] | None = None,
                  early: EarlyStoppingConfig | None = None) -> Path | None:
@@ -137,10 +151,10 @@ def train_stages(task: SafetyTask, dm: SequenceDataModule, make_trainer: Trainer
         ckpt = stage_dir / f"{stage.name}-{k}.pt"
         task.stage = stage
         loaders = stage_loaders(dm, stage, latent_dir, task.out_steps)
-        if ckpt.is_file():
-            task.stage_module(stage.name).load_state_dict(torch.load(ckpt, weights_only=True))
+        if ckpt.is_file() and _load_stage(task, stage.name, ckpt):
             print(f"[safepred] stage {stage.name}: reusing {ckpt}")
         else:
+            print(f"[safepred] stage {stage.name}: training ({ckpt.name})", flush=True)
             fit_stage(task, make_trainer, loaders, ckpt, epochs.get(stage.name), early)
         if stage.module == "encoder":
             latent_dir = cache_latents(dm.store, encode_fn(task.predictor.encoder),

@@ -69,6 +69,17 @@ def test_fit_trains_stages_tests_logs_and_reuses(tiny_conf, tmp_path, capsys):
     run(["--config", str(tiny_conf), "--model.predictor.init_args.hidden=8", "--register=false"])
     out = capsys.readouterr().out
     assert "stage encoder: reusing" in out and "stage predictor: reusing" not in out
+    assert "stage predictor: training" in out
+    # a truncated stage file and a truncated latent file: named in one line, rebuilt
+    stages = Path(yaml.safe_load(tiny_conf.read_text())["collect"]["root"]) / "stages"
+    for path in (*stages.glob("predictor-*.pt"),
+                 sorted(next(stages.glob("latents-*")).glob("ep_*.npy"))[0]):
+        path.write_bytes(path.read_bytes()[:100])
+    again = run(["--config", str(tiny_conf), "--register=false"])
+    out = capsys.readouterr().out
+    assert "stage predictor: " in out and "is damaged" in out and "training it again" in out
+    assert "latent cache" in out and "encoding again" in out
+    assert "test/f1_k3" in again
 
 
 def test_unknown_model_is_rejected(tiny_conf):

@@ -7,6 +7,7 @@ temporary name and renamed when complete.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -24,14 +25,35 @@ def cache_latents(store: EpisodeStore, encode: Encoder, out: str | Path, batch: 
                   progress: bool = True) -> Path:
     """Encode all frames with ``encode(uint8 (B,H,W,3)) -> (latents, codes|None)``."""
     out = Path(out)
-    if (out / "DONE").is_file():
+    if _intact(out):
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
     # two runs (or DDP ranks) with one encoder: the second waits and reuses the first's cache
     with FileLock(str(out.with_name(f".{out.name}.lock"))):
-        if not (out / "DONE").is_file():
+        if not _intact(out):
             _cache(store, encode, out, batch, progress)
     return out
+
+
+def _intact(out: Path) -> bool:
+    """Whether a complete cache lies at ``out`` with every file of the size it was written
+    with (``DONE`` records them); a damaged one is named in one line and rebuilt."""
+    done = out / "DONE"
+    if not done.is_file():
+        return False
+    try:
+        sizes = json.loads(done.read_text())
+    except json.JSONDecodeError:
+        return True  # a cache of an earlier version: no sizes to check
+    bad = [n for n, size in sizes.items()
+           if not (out / n).is_file() or (out / n).stat().st_size != size]
+    if bad:
+        print(f"[safepred] latent cache {out}: {bad[0]} is damaged or missing"
+              f"{f' (and {len(bad) - 1} more)' if len(bad) > 1 else ''}; encoding again",
+              flush=True)
+        done.unlink()
+        return False
+    return True
 
 
 def _cache(store: EpisodeStore, encode: Encoder, out: Path, batch: int, progress: bool) -> None:
@@ -49,7 +71,8 @@ def _cache(store: EpisodeStore, encode: Encoder, out: Path, batch: int, progress
             np.save(tmp / f"{name}.npy", np.concatenate(lat).astype(np.float32))
             if codes:
                 np.save(tmp / f"{name}.codes.npy", np.concatenate(codes).astype(np.int64))
-        (tmp / "DONE").write_text("ok\n")
+        sizes = {p.name: p.stat().st_size for p in sorted(tmp.iterdir())}
+        (tmp / "DONE").write_text(json.dumps(sizes))
 
 
 def load_latents(folder: str | Path, name: str) -> tuple[np.ndarray, np.ndarray | None]:
