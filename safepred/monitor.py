@@ -91,8 +91,16 @@ class SafetyMonitor:
         x = np.asarray(images)
         want = (self.window, self.image_size, self.image_size, 3)
         if x.ndim != 5 or x.shape[1:] != want:
+            if x.ndim == 5 and x.shape[1] != self.window:
+                fix = f"each window holds the last {self.window} frames of a drive"
+            elif x.ndim == 5 and x.shape[4] != 3:
+                fix = "frames are RGB, channels last (H, W, 3)"
+            elif x.ndim == 5:
+                fix = f"resize frames to {self.image_size}x{self.image_size}"
+            else:
+                fix = "a batch of windows: (windows, frames, height, width, 3)"
             raise DataError(f"images must have shape (B, {', '.join(map(str, want))}), got "
-                            f"{x.shape}; resize frames to {self.image_size}x{self.image_size}")
+                            f"{x.shape}; {fix}")
         return self._scaled(x).permute(0, 1, 4, 2, 3)
 
     @staticmethod
@@ -117,7 +125,10 @@ class SafetyMonitor:
         except (TypeError, ValueError) as exc:
             raise DataError(f"actions must be numbers, got {actions!r:.80}") from exc
         if a.shape != shape:
-            want = ", ".join(["B", *map(str, shape[1:])] if len(shape) == 3 else map(str, shape))
+            want = ", ".join(map(str, shape))
+            if len(shape) == 3 and a.ndim == 3 and a.shape[1:] == shape[1:]:
+                raise DataError(f"actions must have shape ({want}): one row per window of "
+                                f"images ({shape[0]}), got {a.shape[0]}")
             raise DataError(f"actions must have shape ({want}), got {a.shape}")
         if not np.isfinite(a).all():
             raise DataError("actions contain NaN or inf; a monitor never scores a window "

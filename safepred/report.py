@@ -69,7 +69,7 @@ def parser():
                    help="test metrics per horizon, e.g. [f1,fpr,ece_raw,brier_calibrated]")
     p.add_argument("--sort", type=str | None, default=None,
                    help="sort by this metric at the longest horizon")
-    p.add_argument("--all", type=bool, default=False,
+    p.add_argument("--all", type=bool, default=False, nargs="?", const=True,
                    help="also list runs that did not finish (RUNNING, FAILED, KILLED)")
     p.add_argument("--sweep", type=str | None, default=None,
                    help="print this sweep's ranked table instead (its name; --experiment "

@@ -240,3 +240,14 @@ def test_inputs_outside_the_training_domain_raise_the_alarm_and_say_why(tmp_path
     assert np.allclose(batch["p_safe"], episode["p_safe"], atol=1e-5)
     loaded = SafetyMonitor.load(mon.save(tmp_path / "m.pt"))
     assert (loaded.predict_episode(frames, actions)["out_of_domain"] == expect).all()
+
+
+def test_shape_errors_say_what_to_change():
+    mon = _monitor()  # windows of 3 frames of 16x16
+    frames = np.zeros((2, 3, 16, 16, 3), np.uint8)
+    with pytest.raises(DataError, match="last 3 frames"):
+        mon.predict(np.zeros((2, 4, 16, 16, 3), np.uint8), np.zeros((2, 4, 2)))
+    with pytest.raises(DataError, match="resize frames to 16x16"):
+        mon.predict(np.zeros((2, 3, 32, 32, 3), np.uint8), np.zeros((2, 3, 2)))
+    with pytest.raises(DataError, match=r"one row per window of images \(2\), got 3"):
+        mon.predict(frames, np.zeros((3, 3, 2)))
