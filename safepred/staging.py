@@ -11,8 +11,10 @@ stages that read latents and for scoring.
 
 from __future__ import annotations
 
-import tempfile
-from collections.abc import Callable
+import os
+import shutil
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,7 +23,7 @@ import lightning as L
 import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 
-from safepred.atomic import atomic_path
+from safepred.atomic import atomic_path, remove_stale
 from safepred.data.datamodule import SequenceDataModule, uint8_to_chw
 from safepred.data.latents import cache_latents
 from safepred.errors import ConfigError
@@ -81,12 +83,25 @@ def encode_fn(encoder: torch.nn.Module):
     return encode
 
 
+@contextmanager
+def _scratch(folder: Path) -> Iterator[Path]:
+    """A folder that exists for the block and is removed after it."""
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        yield folder
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
 def fit_stage(task: SafetyTask, make_trainer: TrainerFactory, loaders, ckpt: Path,
               max_epochs: int | None, early: EarlyStoppingConfig) -> None:
     """Train the task's current stage with early stopping on the stop loader, keep its
     best weights and write them to ``ckpt`` (atomically)."""
     monitor = task.monitor()
-    with tempfile.TemporaryDirectory() as tmp:
+    # checkpoints of the epochs go beside the stage files, in a folder named by this
+    # process: a run killed mid-stage leaves it, and the next run removes it (its pid is gone)
+    remove_stale(ckpt.parent, ".tmp-ckpt-")
+    with _scratch(ckpt.parent / f".tmp-ckpt-{ckpt.stem}-{os.getpid()}") as tmp:
         best = ModelCheckpoint(dirpath=tmp, filename="best", monitor=monitor, mode="min",
                                save_top_k=1, enable_version_counter=False)
         stop = EarlyStopping(monitor=monitor, patience=early.patience,

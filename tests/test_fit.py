@@ -65,13 +65,20 @@ def test_fit_trains_stages_tests_logs_and_reuses(tiny_conf, tmp_path, capsys):
     run(["--config", str(tiny_conf), "--trainer.max_epochs=1"])
     out = capsys.readouterr().out
     assert "stage encoder: reusing" in out and "stage predictor: reusing" in out
+    # a checkpoint folder that a killed fit left beside the stages is removed by the next
+    stages = Path(yaml.safe_load(tiny_conf.read_text())["collect"]["root"]) / "stages"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    left = stages / f".tmp-ckpt-predictor-0123-{dead.pid}"
+    left.mkdir()
+    (left / "best.ckpt").write_bytes(b"x" * 1000)
     # a setting of the sequence model alone retrains that stage but keeps the encoder
     run(["--config", str(tiny_conf), "--model.predictor.init_args.hidden=8", "--register=false"])
+    assert not left.exists() and not list(stages.glob(".tmp-ckpt-*"))
     out = capsys.readouterr().out
     assert "stage encoder: reusing" in out and "stage predictor: reusing" not in out
     assert "stage predictor: training" in out
     # a truncated stage file and a truncated latent file: named in one line, rebuilt
-    stages = Path(yaml.safe_load(tiny_conf.read_text())["collect"]["root"]) / "stages"
     for path in (*stages.glob("predictor-*.pt"),
                  sorted(next(stages.glob("latents-*")).glob("ep_*.npy"))[0]):
         path.write_bytes(path.read_bytes()[:100])
