@@ -185,7 +185,7 @@ def _run_tags(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
             "horizons": ",".join(map(str, dm.horizons)), "label": dm.label,
             "episode_ends": "failure absorbing, time limit / end of recording masked",
             "balance": {"weights": "class weights per horizon",
-                        "resample": "balanced resampling (mean over horizons)"}.get(
+                        "resample": "balanced resampling (raked over horizons)"}.get(
                 dm.balance, "none"),
             "seed": str(cli.config.get("seed_everything")),
             # what the selection split is made of: models with equal keys are comparable
