@@ -1,5 +1,0 @@
-# Predictor variant: combine with a system config, e.g.
-#   python -m safepred.fit --config conf/donkey.yaml --config safepred/variants/cnn.yaml
-model:
-  predictor:
-    class_path: safepred.models.MonolithicCNN
