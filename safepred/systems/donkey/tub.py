@@ -196,6 +196,12 @@ class TubReader:
             )
         except json.JSONDecodeError as exc:
             raise DataError(f"{mpath} has a corrupt line: {exc}") from exc
+        images = self.path / "images"
+        if images.is_symlink() or (images.exists()
+                                   and not images.resolve().is_relative_to(self.path.resolve())):
+            raise DataError(f"tub {self.path}: images/ is a link to {images.resolve()}, outside "
+                            "the tub; a tub's images must lie in its own images/ folder (copy "
+                            "them in)")
         self.input_types = dict(zip(self.inputs, self.types, strict=False))
         self.catalog_paths: list[str] = list(cat["paths"])
         root = self.path.resolve()
@@ -266,8 +272,9 @@ class TubReader:
         images = self.path / "images"
         if images.is_dir():
             for p in sorted(images.iterdir()):
-                h.update(p.name.encode())
-                h.update(p.read_bytes())
+                if p.is_file() and not p.is_symlink():
+                    h.update(p.name.encode())
+                    h.update(p.read_bytes())
         return h.hexdigest()
 
 

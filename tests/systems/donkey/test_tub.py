@@ -166,3 +166,19 @@ def test_label_csv_rows_name_their_tub_when_image_names_repeat(tmp_path):
     with pytest.raises(DataError, match="lines 2 and 3 both label"):
         decode_tubs([str(a)], tmp_path / "o3", 32, TubLabelConfig(csv=str(csv)),
                     progress=False)
+
+
+def test_a_tub_whose_images_folder_links_elsewhere_is_refused(tmp_path):
+    """images/ as a link (to /etc, or to a folder of jpgs outside the tub) is refused before
+    anything is read or hashed."""
+    import shutil
+
+    tub = _write(tmp_path / "tub", n=3, max_len=10)
+    shutil.move(tub / "images", tmp_path / "elsewhere")
+    for target in (tmp_path / "elsewhere", "/etc"):
+        link = tub / "images"
+        if link.is_symlink():
+            link.unlink()
+        link.symlink_to(target)
+        with pytest.raises(DataError, match="is a link to .*outside the tub"):
+            TubReader(tub)
