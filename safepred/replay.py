@@ -124,6 +124,7 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
     alarms = [[] for _ in ks]
     shift_scores, shifted_flags = [], []
     drives = list(drives)
+    short: list[str] = []
     for e, (name, images, actions, safe, failure) in enumerate(
             tqdm(drives, desc="replay", unit="drive", disable=not progress)):
         monitor.reset()
@@ -134,6 +135,7 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
                 rows.append((t, res))
         monitor.end_episode(failure)
         if not rows:
+            short.append(f"{name} ({len(safe)} frames)")
             continue
         ends = np.array([t for t, _ in rows])
         y, known = future_labels(safe, ks, monitor.label, ends, failure)
@@ -164,7 +166,14 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
             shifted_flags.append(np.array([bool(res["shifted"]) for _, res in rows]))
         if e < figures:
             _figure(name, rows, safe, y, known, ks, out / f"{name}.png")
-    metrics: dict[str, float] = {"drives": float(len(drives))}
+    if short:
+        print(f"[safepred] {len(short)} drive(s) shorter than the model's window of "
+              f"{monitor.window} frames gave no prediction: {', '.join(short[:5])}", flush=True)
+    if len(short) == len(drives):
+        raise DataError(f"no drive is as long as the model's window of {monitor.window} frames "
+                        f"({len(drives)} drive(s) given); replay longer drives")
+    metrics: dict[str, float] = {"drives": float(len(drives)), "drives_too_short":
+                                 float(len(short))}
     for j, k in enumerate(ks):
         if not scores[j]:
             continue

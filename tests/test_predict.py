@@ -71,8 +71,9 @@ def test_loading_from_a_missing_store_creates_nothing(tmp_path, monkeypatch):
 
 
 def test_the_monitor_replays_recorded_tubs_frame_by_frame(monitor_file, tmp_path, capsys):
-    """``python -m safepred.monitor --tub A B``: folders as predict takes them, a CSV per
-    drive with the true future safety from the label source; none given is an error."""
+    """``safepred replay --tub A B``: folders as predict takes them, a CSV per drive with
+    the true future safety from the label source; none given is an error; a drive shorter
+    than the window is named, and none long enough is an error, not an empty result."""
     from safepred.replay import main as replay
 
     tubs = [str(_tub(tmp_path / "tub_a")), str(_tub(tmp_path / "tub_b"))]
@@ -89,3 +90,11 @@ def test_the_monitor_replays_recorded_tubs_frame_by_frame(monitor_file, tmp_path
     assert rows[0]["true_k2"] == "1" and rows[0]["true_k4"] == "0"
     assert replay(["--model_uri", str(monitor_file), "--tub", *tubs, "--log", "false"]) == 2
     assert "--label.key" in capsys.readouterr().err
+    short = str(_tub(tmp_path / "tub_short", n=1))
+    args = ["--model_uri", str(monitor_file), "--label.key", "pos/cte", "--label.threshold",
+            "0.55", "--out", str(tmp_path / "r2"), "--log", "false", "--progress", "false"]
+    capsys.readouterr()
+    assert replay([*args, "--tub", short, tubs[0]]) == 0
+    assert "shorter than the model's window of 3 frames" in capsys.readouterr().out
+    assert replay([*args, "--tub", short]) == 2
+    assert "no drive is as long as the model's window" in capsys.readouterr().err
