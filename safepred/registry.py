@@ -105,7 +105,7 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
 
     import mlflow
 
-    from safepred import pyfunc_model
+    import safepred.pyfunc_model as pyfunc_model
     from safepred.pyfunc_model import SafepredModel
 
     mlflow.set_tracking_uri(tracking_uri())

@@ -389,6 +389,36 @@ def test_the_run_status_tells_how_the_fit_ended(tiny_conf, monkeypatch, tmp_path
     assert runs[0].info.status == "KILLED"
 
 
+@pytest.mark.slow  # ~40 s: a real kill -9 mid-stage, then another fit
+def test_a_fit_killed_hard_is_marked_killed_by_the_next_and_leaves_no_scratch(tiny_conf,
+                                                                             tmp_path):
+    """kill -9 while a stage trains: nothing can close the run, so it stays RUNNING and its
+    epoch checkpoints stay beside the stages; the next fit marks it KILLED and removes
+    them."""
+    import signal
+    import time
+
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    cmd = [sys.executable, "-m", "safepred.fit", "--config", str(tiny_conf),
+           "--trainer.max_epochs=500", "--register=false"]
+    stages = Path(yaml.safe_load(tiny_conf.read_text())["collect"]["root"]) / "stages"
+    with open(tmp_path / "fit.log", "w") as log:
+        proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+        deadline = time.time() + 240
+        while time.time() < deadline and not list(stages.glob(".tmp-ckpt-encoder-*/*.ckpt")):
+            assert proc.poll() is None, (tmp_path / "fit.log").read_text()[-2000:]
+            time.sleep(0.5)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+    client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
+    exp = client.get_experiment_by_name("donkey")
+    (left,) = client.search_runs([exp.experiment_id])
+    assert left.info.status == "RUNNING" and list(stages.glob(".tmp-ckpt-*"))
+    run(["--config", str(tiny_conf), "--register=false"])
+    assert client.get_run(left.info.run_id).info.status == "KILLED"
+    assert not list(stages.glob(".tmp-ckpt-*"))
+
+
 def test_a_fit_is_quiet_but_keeps_the_projects_own_warnings(tiny_conf):
     env = dict(os.environ, PYTHONPATH=os.getcwd())
     env.pop("SAFEPRED_VERBOSE", None)
