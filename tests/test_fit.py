@@ -464,7 +464,7 @@ def test_metrics_reach_any_logger(tiny_conf, tmp_path):
 
 def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(tiny_conf,
                                                                                tmp_path):
-    """``python -m safepred.monitor``: fresh simulator episodes frame by frame, a CSV per
+    """``safepred replay``: fresh simulator episodes frame by frame, a CSV per
     drive, figures, online intervals, the shift signal's AUROC, an MLflow run of its own."""
     from safepred.replay import main as replay_main
 

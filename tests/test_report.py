@@ -11,7 +11,7 @@ def store(tmp_path, monkeypatch):
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     client = mlflow.MlflowClient(uri)
     exp = client.create_experiment("donkey", artifact_location=str(tmp_path / "art"))
-    for model, f1 in (("MonolithicCNNTask", 0.9), ("CompositeLatentTask", 0.8)):
+    for model, f1 in (("MonolithicCNN", 0.9), ("CompositeLatentPredictor", 0.8)):
         run = client.create_run(exp, tags={"model": model, "horizons": "30,60"})
         for k, v in ((30, f1), (60, f1 - 0.1)):
             client.log_metric(run.info.run_id, f"test/f1_k{k}", v)
@@ -22,8 +22,8 @@ def store(tmp_path, monkeypatch):
 def test_table_lists_runs_sorted_by_metric(store):
     table = runs_table("donkey", ["f1"], sort="f1").splitlines()
     assert "f1 k60" in table[0] and len(table) == 4
-    assert "MonolithicCNNTask" in table[2] and "0.800" in table[2]
-    assert "CompositeLatentTask" in table[3]
+    assert "MonolithicCNN" in table[2] and "0.800" in table[2]
+    assert "CompositeLatentPredictor" in table[3]
 
 
 def test_unknown_experiment_is_named(store, capsys):

@@ -22,7 +22,7 @@ from safepred.calibration.conformal import ConformalBounds
 
 @dataclass
 class OnlineConfig:
-    """Online interval settings (``--online.*`` of ``python -m safepred.monitor``)."""
+    """Online interval settings (``--online.*`` of ``safepred replay``)."""
 
     enabled: bool = False
     #: step of the bound per resolved prediction (in probability units)
