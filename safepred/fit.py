@@ -288,7 +288,7 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
     # scored over the cached latents (each frame encoded once)
     task.postprocessor = PostProcessor(sections["calibration"], sections["conformal"],
                                        sections["monitor"], task.threshold)
-    task.postprocessor.fit_domain(*_train_inputs(dm))
+    task.postprocessor.fit_domain(*_train_inputs(dm, task.predictor.encoder))
     callbacks = [PostProcessCallback(dm.cal_dataloader(), dm.bounds_dataloader(),
                                      _cal_latents(dm, latent_dir))]
     dm.use_latents(latent_dir, task.out_steps)
@@ -339,17 +339,23 @@ def _fit_unlogged(cli: SafepredCLI, task: SafetyTask, loaders, ckpt: Path) -> No
               loaders, ckpt, None, cli.sections["early_stopping"])
 
 
-def _train_inputs(dm: SequenceDataModule):
-    """The training episodes' actions (n, A) and per-frame mean intensities (n,): what
-    the model's valid input domain is fitted on."""
+def _train_inputs(dm: SequenceDataModule, encoder=None):
+    """The training episodes' actions (n, A) and per-frame mean intensities (n,), with
+    those ``encoder``'s photometric augmentation reached: what the model's valid input
+    domain is fitted on."""
     import numpy as np
+
+    from safepred.models.encoders import photometric_range
 
     actions, intensities = [], []
     for i in dm.episode_splits["train"]:
         ep = dm.store.load(dm.names[int(i)])
         actions.append(np.asarray(ep.actions, float))
         intensities.append(np.asarray(ep.images).reshape(len(ep), -1).mean(1) / 255.0)
-    return np.concatenate(actions), np.concatenate(intensities)
+    m = np.concatenate(intensities)
+    augment = getattr(encoder, "augment", 0.0) if encoder is not None else 0.0
+    # an encoder trained on perturbed frames has seen the intensities they span
+    return np.concatenate(actions), np.append(m, photometric_range((m.min(), m.max()), augment))
 
 
 def _cal_latents(dm: SequenceDataModule, latent_dir: Path | None):

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from safepred.atomic import atomic_path
-from safepred.calibration.online import OnlineBounds, OnlineConfig
+from safepred.calibration.online import OnlineBounds, OnlineConfig, OnlineRecalibration
 from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
 
@@ -51,6 +51,7 @@ class SafetyMonitor:
         self.label = self.info.get("label", "at")
         self.encoder = predictor.encoder
         self.online: OnlineBounds | None = None
+        self.recalibration: OnlineRecalibration | None = None
         self._frames: deque = deque(maxlen=window)
         self._latents: deque = deque(maxlen=window)
         self._actions: deque = deque(maxlen=window)
@@ -79,11 +80,15 @@ class SafetyMonitor:
         return self.postprocessor.threshold
 
     def enable_online(self, config: OnlineConfig | None = None) -> OnlineBounds:
-        """Adapt the intervals to drift from the monitor's own delayed outcomes (see
-        ``calibration.online``); returns the online state (reset by ``reset_deployment``)."""
+        """Adapt the intervals (and with ``recalibrate`` the chance) to drift from the
+        monitor's own delayed outcomes (see ``calibration.online``); returns the online
+        intervals' state (reset, with the recalibration, by ``reset_deployment``)."""
         if not self.bounds:
             raise DataError("online intervals need the fitted conformal bounds")
-        self.online = OnlineBounds(self.bounds, config=config or OnlineConfig(enabled=True))
+        config = config or OnlineConfig(enabled=True)
+        self.online = OnlineBounds(self.bounds, config=config)
+        self.recalibration = OnlineRecalibration(len(self.horizons), config) \
+            if config.recalibrate else None
         return self.online
 
     def _images(self, images: np.ndarray) -> torch.Tensor:
@@ -153,7 +158,8 @@ class SafetyMonitor:
             raise DataError("the predictor returned NaN or inf for an input inside its "
                             "domain; its weights are corrupt: reload or retrain the model")
         return self.postprocessor(raw, self.online,
-                                  None if latents is None else latents.numpy(), outside)
+                                  None if latents is None else latents.numpy(), outside,
+                                  self.recalibration)
 
     @torch.no_grad()
     def predict(self, images: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
@@ -161,8 +167,13 @@ class SafetyMonitor:
         x = self._images(images)
         a = self._actions_tensor(actions, (x.shape[0], self.window, self.action_dim))
         outside, a = self._in_domain(x.mean((2, 3, 4)), a)
-        raw = torch.sigmoid(self.predictor(x, a)).numpy().astype(np.float64)
-        return self._finish(raw, outside=outside.reshape(len(x), -1).any(1))
+        outside = outside.reshape(len(x), -1).any(1)
+        if self.encoder is None:
+            raw = torch.sigmoid(self.predictor(x, a)).numpy().astype(np.float64)
+            return self._finish(raw, outside=outside)
+        z = self.predictor.encode(x)  # (B, m, D): the last frame's latent gives the shift score
+        raw = torch.sigmoid(self.predictor.forward_latents(z, a)).numpy().astype(np.float64)
+        return self._finish(raw, z[:, -1], outside)
 
     @torch.no_grad()
     def predict_episode(self, images: np.ndarray, actions: np.ndarray, batch: int = 512
@@ -219,15 +230,24 @@ class SafetyMonitor:
         self.reset()
         if self.online is not None:
             self.online.reset()
+        if self.recalibration is not None:
+            self.recalibration.reset()
 
     def end_episode(self, failure: bool) -> None:
         """The episode ended: after a failure every waiting prediction's outcome is unsafe
         (a failure is absorbing); after a time limit they are unknown and dropped."""
-        if failure and self.online is not None:
+        if failure:
             for j, pending in enumerate(self._pending):
-                for _, g in pending:
-                    self.online.update(j, g, 0.0)
+                for _, g, p in pending:
+                    self._learn(j, g, p, 0.0)
         self.reset()
+
+    def _learn(self, j: int, g: float, p: float, outcome: float) -> None:
+        """One resolved prediction: served chance ``g``, fitted chance ``p``."""
+        if self.online is not None:
+            self.online.update(j, g, outcome)
+        if self.recalibration is not None:
+            self.recalibration.update(j, p, outcome)
 
     def _resolve(self, safe: bool) -> None:
         """Record this step's safety and resolve the predictions whose horizon it ends."""
@@ -236,13 +256,12 @@ class SafetyMonitor:
         for j, k in enumerate(self.horizons):
             pending = self._pending[j]
             while pending and pending[0][0] + k <= self._t:
-                i, g = pending.popleft()
+                i, g, p = pending.popleft()
                 if self.label == "through":
                     outcome = float(self._last_unsafe < i)  # safe over [i, i + k]
                 else:
                     outcome = float(safe)
-                if self.online is not None:
-                    self.online.update(j, g, outcome)
+                self._learn(j, g, p, outcome)
 
     @torch.no_grad()
     def step(self, frame: np.ndarray, action: np.ndarray, safe: bool | None = None
@@ -280,8 +299,9 @@ class SafetyMonitor:
             logits = self.predictor(torch.stack(tuple(self._frames))[None], a)
         out = self._finish(torch.sigmoid(logits).numpy().astype(np.float64), z,
                            np.array([any(self._outside)]))
+        fitted = out.get("p_fitted", out["p_safe"])
         for j, pending in enumerate(self._pending):
-            pending.append((self._t, float(out["p_safe"][0, j])))
+            pending.append((self._t, float(out["p_safe"][0, j]), float(fitted[0, j])))
         return {k: v[0] for k, v in out.items()}
 
     def save(self, path: str | Path) -> Path:

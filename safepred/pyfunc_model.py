@@ -3,8 +3,9 @@
 MLflow stores this file with the model and runs it on load instead of unpickling an object;
 the monitor itself is a weights-only file (``SafetyMonitor.save``), so loading a registered
 model never unpickles code. ``predict({"images": ..., "actions": ...})`` returns one row
-per (window, horizon) with p_safe, lower, upper, label, alarm and out_of_domain (the
-window lies outside the model's valid input domain: never labelled safe).
+per (window, horizon) with p_safe, lower, upper, label, alarm, out_of_domain (the
+window lies outside the model's valid input domain: never labelled safe) and shifted (its
+last frame is flagged by the shift score; the alarm then follows ``monitor.when_shifted``).
 """
 
 from __future__ import annotations
@@ -73,7 +74,8 @@ class SafepredModel(PythonModel):
                              "label": "safe" if out["safe"][i, j] else "unsafe",
                              "alarm": bool(out["alarm"][i, j]),
                              "out_of_domain": bool(out["out_of_domain"][i])
-                             if "out_of_domain" in out else False})
+                             if "out_of_domain" in out else False,
+                             "shifted": bool(out["shifted"][i]) if "shifted" in out else False})
         return pd.DataFrame(rows)
 
 

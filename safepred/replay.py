@@ -12,8 +12,10 @@ frame, with the true safety of each step given to it as it happens (so predictio
 resolved k steps later, and with ``--online`` the intervals adapt across the whole
 deployment). Writes a CSV per drive and a figure per episode (p_safe with its interval,
 the true future safety, alarms and shift scores), and logs them with the coverage of
-static and online intervals, the alarm F1 / FPR and the shift signal to an MLflow run of
-its own (experiment ``<system>-monitor``).
+static and online intervals, the ECE of the served chance, the alarm F1 / FPR and the
+shift signal to an MLflow run of its own (experiment ``<system>-monitor``). With
+``--online.recalibrate true`` the chance itself is recalibrated online from the same
+delayed outcomes (``calibration.online.OnlineRecalibration``).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from safepred.calibration.metrics import f1_score, false_positive_rate
+from safepred.calibration.metrics import ece, f1_score, false_positive_rate
 from safepred.calibration.online import OnlineConfig, static_coverage
 from safepred.data.windows import future_labels
 from safepred.errors import ConfigError, DataError, run_main
@@ -56,6 +58,9 @@ def parser():
                    help="the tubs' safety label: --label.key pos/cte --label.threshold 0.35")
     p.add_argument("--online", type=OnlineConfig, default=OnlineConfig(),
                    help="adaptive conformal intervals (--online.enabled=true)")
+    p.add_argument("--when_shifted", type=str | None, default=None,
+                   help="override the model's answer to a window the shift score flags: "
+                        "keep, alarm or lower (see monitor.when_shifted)")
     p.add_argument("--figures", type=int, default=5, help="figures of the first N episodes")
     p.add_argument("--out", type=str, default="replay", help="folder for CSVs and figures")
     p.add_argument("--log", type=bool, default=True, help="log the replay to MLflow")
@@ -181,6 +186,7 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
                      np.concatenate(alarms[j]))
         metrics[f"f1_alarm_k{k}"] = f1_score(yt, ~al)
         metrics[f"fpr_alarm_k{k}"] = false_positive_rate(yt, ~al)
+        metrics[f"ece_k{k}"] = ece(g, yt)
         metrics[f"windows_k{k}"] = float(len(yt))
         if monitor.bounds:
             per_bin = static_coverage(monitor.bounds[j], g, yt, online.recent, online.min_count)
@@ -248,6 +254,9 @@ def _main(argv: list[str] | None) -> None:
 
     args = parse(parser(), argv)
     monitor = load(args.model_uri)
+    if args.when_shifted is not None:
+        alarm = monitor.postprocessor.alarm
+        alarm.config = dataclasses.replace(alarm.config, when_shifted=args.when_shifted)
     args.image_size = monitor.image_size
     system = monitor.info.get("system", "custom")
     out = Path(args.out)
@@ -292,10 +301,12 @@ def _log(system: str, args, out: Path, metrics: dict[str, float]) -> None:
     mlflow.set_tracking_uri(tracking_uri())
     mlflow.set_experiment(f"{system}-monitor")
     with mlflow.start_run(tags={"model_uri": args.model_uri, "shift": str(args.shift),
+                                "when_shifted": str(args.when_shifted or "model"),
                                 "online": str(args.online.enabled), "seed": str(args.seed)}):
         mlflow.log_metrics({k: v for k, v in metrics.items() if np.isfinite(v)})
         mlflow.log_params({"episodes": args.episodes, "gamma": args.online.gamma,
-                           "recent": args.online.recent})
+                           "recent": args.online.recent,
+                           "recalibrate": args.online.recalibrate})
         mlflow.log_artifacts(str(out), "replay")
 
 

@@ -1,6 +1,7 @@
 """Masked labels (horizons cut by a censoring end) enter no loss, metric, calibrator or bound."""
 
 import numpy as np
+import pytest
 import torch
 
 from safepred.calibration.postprocess import (
@@ -13,6 +14,7 @@ from safepred.calibration.postprocess import (
 from safepred.callbacks import PostProcessCallback, predict_loader
 from safepred.data.datamodule import SequenceDataModule
 from safepred.data.store import Episode, EpisodeStore
+from safepred.errors import ConfigError
 from safepred.models import MonolithicCNN
 from safepred.tasks import SafetyTask
 
@@ -137,6 +139,39 @@ def test_one_call_answers_and_a_saved_postprocessor_answers_the_same():
     bare = PostProcessor()(raw)
     assert np.array_equal(bare["p_safe"], raw) and np.array_equal(bare["lower"], raw)
     assert (bare["alarm"] == (raw <= 0.5)).all()
+
+
+def test_a_shifted_window_gets_the_configured_answer_and_the_policy_is_saved():
+    """keep: the usual alarm; alarm: always one when the shift score flags the window;
+    lower: the interval's lower end is compared. Unflagged windows never change."""
+    from safepred.monitor import _arrays, _tensors
+
+    rng = np.random.default_rng(2)
+    cal, val = _scored(rng), _scored(rng)
+    latents = rng.normal(size=(300, 4))
+    raw = rng.uniform(0, 1, (200, 2))
+    near, far = rng.normal(size=(100, 4)), rng.normal(size=(100, 4)) + 50.0
+    z = np.concatenate([near, far])
+    outs = {}
+    for policy in ("keep", "alarm", "lower"):
+        post = PostProcessor(CalibrationConfig(names=["logistic"]), ConformalConfig(m=50, n=100),
+                             MonitorConfig(max_fpr=0.2, when_shifted=policy)).fit(
+            cal, val, cal_latents=latents)
+        outs[policy] = post(raw, latents=z)
+        again = PostProcessor.from_state(_arrays(_tensors(post.state())))
+        assert again.alarm.config.when_shifted == policy
+        assert np.array_equal(again(raw, latents=z)["alarm"], outs[policy]["alarm"])
+    shifted = outs["keep"]["shifted"]
+    assert shifted[100:].all() and shifted[:100].mean() < 0.1
+    keep, alarm, lower = (outs[p]["alarm"] for p in ("keep", "alarm", "lower"))
+    still = ~shifted
+    assert np.array_equal(keep[still], alarm[still]) and np.array_equal(keep[still], lower[still])
+    assert alarm[shifted].all() and not keep[shifted].all()
+    t = np.array(post.alarm.thresholds)
+    expect = keep[shifted] | (outs["lower"]["lower"][shifted] <= t)
+    assert np.array_equal(lower[shifted], expect) and (lower[shifted] >= keep[shifted]).all()
+    with pytest.raises(ConfigError, match="monitor.when_shifted must be one of"):
+        MonitorConfig(when_shifted="ignore")
 
 
 def test_the_fitted_post_processors_are_inside_the_saved_model(tmp_path):

@@ -182,6 +182,7 @@ def test_step_over_an_episode_gives_the_numbers_of_predict_over_its_windows(tmp_
         assert np.allclose(stepped, batch[key], atol=1e-5), key
         assert np.allclose(stepped, episode[key], atol=1e-5), key
     assert np.allclose([s["shift_score"] for s in steps], episode["shift_score"], atol=1e-4)
+    assert np.allclose(batch["shift_score"], episode["shift_score"], atol=1e-4)
     assert (batch["alarm"] == (batch["p_safe"] <= np.array([0.45, 0.55]))).all()
     loaded = SafetyMonitor.load(mon.save(tmp_path / "m.pt"))
     assert loaded.postprocessor.alarm.thresholds == [0.45, 0.55]
@@ -212,6 +213,32 @@ def test_delayed_outcomes_are_the_training_labels(label):
         assert len(got) == int(known[:, j].sum()) == 13
         assert np.allclose([g for g, _ in got], [p[j] for p in preds])
         assert [o for _, o in got] == list(y[:, j].astype(float))
+
+
+def test_online_recalibration_learns_from_delayed_outcomes_and_never_leaks_across_deployments():
+    """A robot that is always safe while the model says otherwise: the served chance rises
+    towards 1 as outcomes resolve, ``adapted`` says so and ``p_fitted`` keeps the fitted
+    chance; a new deployment starts from the fitted calibration again."""
+    from safepred.calibration.online import OnlineConfig
+
+    mon = _encoder_monitor()
+    mon.enable_online(OnlineConfig(enabled=True, recalibrate=True, lr=0.05))
+    rng = np.random.default_rng(5)
+    frames = rng.integers(0, 255, (400, 16, 16, 3), dtype=np.uint8)
+    first = last = None
+    for t in range(400):
+        r = mon.step(frames[t], [0.0, 0.0], safe=True)
+        if r is None:
+            continue
+        first = first or r
+        last = r
+    assert not first["adapted"].any() and last["adapted"].all()
+    assert np.allclose(first["p_safe"], first["p_fitted"])
+    assert (last["p_safe"] > last["p_fitted"] + 0.2).all()
+    assert mon.recalibration.updates.min() > 300
+    mon.reset_deployment()
+    fresh = [mon.step(f, [0.0, 0.0]) for f in frames[:3]][-1]
+    assert not fresh["adapted"].any() and np.allclose(fresh["p_safe"], fresh["p_fitted"])
 
 
 def test_inputs_outside_the_training_domain_raise_the_alarm_and_say_why(tmp_path):

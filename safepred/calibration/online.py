@@ -9,6 +9,16 @@ inference does (Gibbs and Candes 2021, in its quantile-tracking form):
 |mean outcome - mean P(safe)| lies outside ``c``. For any sequence of outcomes, shifted or
 not, the long-run fraction of resolved steps whose gap lies outside the bound tends to
 alpha. The state lives for a deployment (``reset``), not an episode.
+
+``OnlineRecalibration`` (``recalibrate: true``) moves the chance itself: per horizon a
+Platt map p' = sigmoid(a logit(p) + b) of the fitted calibrated chance p, started at the
+identity (a, b) = (1, 0) and moved by one gradient step of the log loss per resolved
+prediction, with a pull of strength ``prior`` back to the identity (so that without
+drift it stays where the fit left it). The intervals are then the adaptive ones around
+p' (binned by p'): the adaptive conformal guarantee holds for any sequence of scores, so
+it holds for the recalibrated ones too; the fitted static bounds do not (they were fitted
+for p, not p'), and the alarm thresholds, fitted for p, become a rule on p' without the
+``max_fpr`` guarantee.
 """
 
 from __future__ import annotations
@@ -31,6 +41,13 @@ class OnlineConfig:
     recent: int = 200
     #: resolved predictions a bin needs before its bound adapts
     min_count: int = 30
+    #: recalibrate the chance online (``OnlineRecalibration``), not only the interval
+    recalibrate: bool = False
+    #: its gradient step per resolved prediction
+    lr: float = 0.02
+    #: its pull back to the fitted calibration per step (a share of the distance; it
+    #: biases a drifted map by about prior / lr of its distance from the identity)
+    prior: float = 0.0001
 
     def __post_init__(self) -> None:
         from safepred.errors import ConfigError
@@ -38,6 +55,43 @@ class OnlineConfig:
         if self.gamma <= 0 or self.recent < 2 or not 1 <= self.min_count <= self.recent:
             raise ConfigError("monitor.online: gamma must be > 0, recent >= 2 and "
                               "1 <= min_count <= recent")
+        if self.lr <= 0 or not 0 <= self.prior < 1:
+            raise ConfigError("monitor.online: lr must be > 0 and prior in [0, 1)")
+
+
+def _logit(p: np.ndarray) -> np.ndarray:
+    p = np.clip(np.asarray(p, float), 1e-3, 1 - 1e-3)
+    return np.log(p) - np.log1p(-p)
+
+
+class OnlineRecalibration:
+    """Per horizon, a Platt map of the calibrated chance tracked online (module doc)."""
+
+    def __init__(self, horizons: int, config: OnlineConfig | None = None) -> None:
+        self.config = config or OnlineConfig(enabled=True, recalibrate=True)
+        self.horizons = horizons
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the fitted calibration (the identity map)."""
+        self.a = np.ones(self.horizons)
+        self.b = np.zeros(self.horizons)
+        self.updates = np.zeros(self.horizons, int)
+
+    def __call__(self, p: np.ndarray) -> np.ndarray:
+        """Recalibrated chances of calibrated ones (n, K)."""
+        z = _logit(p) * self.a[None] + self.b[None]
+        return 1.0 / (1.0 + np.exp(-z))
+
+    def update(self, j: int, p: float, outcome: float) -> None:
+        """One resolved prediction of horizon column ``j``: its calibrated chance ``p``
+        (before this map) and its ``outcome`` (1 safe)."""
+        x = float(_logit(p))
+        q = 1.0 / (1.0 + np.exp(-(self.a[j] * x + self.b[j])))
+        c = self.config
+        self.a[j] -= c.lr * (q - outcome) * x + c.prior * (self.a[j] - 1.0)
+        self.b[j] -= c.lr * (q - outcome) + c.prior * self.b[j]
+        self.updates[j] += 1
 
 
 class _Recent:

@@ -203,12 +203,16 @@ class MonitorConfig:
     quantile of the unsafe cal windows' scores). None: alarm iff P(safe) <= the task's
     threshold (0.5). ``on``: the score compared, calibrated ``p_safe`` or the interval's
     ``lower`` end (more alarms for the same target when the bound is wide).
+    ``when_shifted``: what a window whose last frame the shift score flags gets: ``keep``
+    (the usual alarm), ``alarm`` (always an alarm: the model is lost) or ``lower`` (the
+    alarm compares the interval's lower end, never the chance itself).
     """
 
     max_fpr: float | None = None
     on: str = "p_safe"
     #: the shift score's threshold: this quantile of the cal frames' scores
     shift_quantile: float = 0.99
+    when_shifted: str = "keep"
 
     def __post_init__(self) -> None:
         if self.max_fpr is not None and not 0 < self.max_fpr < 1:
@@ -217,6 +221,13 @@ class MonitorConfig:
             raise ConfigError(f"monitor.on must be p_safe or lower, got {self.on!r}")
         if not 0 < self.shift_quantile < 1:
             raise ConfigError("monitor.shift_quantile must be in (0, 1)")
+        if self.when_shifted not in WHEN_SHIFTED:
+            raise ConfigError(f"monitor.when_shifted must be one of {list(WHEN_SHIFTED)}, got "
+                              f"{self.when_shifted!r}")
+
+
+#: what a shifted window's alarm compares (``MonitorConfig.when_shifted``)
+WHEN_SHIFTED = ("keep", "alarm", "lower")
 
 
 class Alarm:
@@ -251,6 +262,22 @@ class Alarm:
         """Alarms (n, K) of scores (n, K)."""
         t = np.asarray(self.thresholds if self.fitted else [self.default] * scores.shape[1])
         return np.asarray(scores, float) <= t[None]
+
+    def when_shifted(self, alarm: np.ndarray, lower: np.ndarray, shifted: np.ndarray,
+                     policy: str | None = None) -> np.ndarray:
+        """``alarm`` (n, K) with the windows flagged ``shifted`` (n,) answered by ``policy``
+        (default: the config's ``when_shifted``)."""
+        policy = policy or self.config.when_shifted
+        if policy not in WHEN_SHIFTED:
+            raise ConfigError(f"when_shifted must be one of {list(WHEN_SHIFTED)}, got "
+                              f"{policy!r}")
+        out = np.array(alarm, bool)
+        rows = np.asarray(shifted, bool)
+        if policy == "alarm":
+            out[rows] = True
+        elif policy == "lower":
+            out[rows] |= self(lower)[rows]
+        return out
 
 
 @dataclass
@@ -349,15 +376,22 @@ class PostProcessor:
         return g
 
     def __call__(self, raw: np.ndarray, online=None, latents: np.ndarray | None = None,
-                 out_of_domain: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                 out_of_domain: np.ndarray | None = None, recalibration=None
+                 ) -> dict[str, np.ndarray]:
         """Everything the model answers for raw P(safe) (n, K): ``p_safe`` (calibrated),
         ``lower`` / ``upper`` (the fitted bounds, or ``online``'s adapted ones: an
         ``OnlineBounds``), ``safe`` (0/1), ``alarm``, ``raw`` and, given the windows' last
-        frame latents (n, D) and a fitted shift score, ``shift_score`` and ``shifted``.
+        frame latents (n, D) and a fitted shift score, ``shift_score`` and ``shifted`` (and
+        the shifted windows' alarm as ``monitor.when_shifted`` says).
         Given ``out_of_domain`` (n,) (``InputDomain.outside``), those windows are never
-        called safe: ``safe`` 0, ``alarm`` raised, ``out_of_domain`` set."""
+        called safe: ``safe`` 0, ``alarm`` raised, ``out_of_domain`` set. Given
+        ``recalibration`` (an ``OnlineRecalibration``), ``p_safe`` is its map of the fitted
+        chance, which is kept as ``p_fitted``, and ``adapted`` says whether it has moved."""
         raw = np.asarray(raw, float)
         p = self.calibration(raw) if self.fitted else raw.copy()
+        fitted = p
+        if recalibration is not None:
+            p = recalibration(p)
         if online is not None:
             ends = [online.interval(j, p[:, j]) for j in range(p.shape[1])]
             lower, upper = np.stack([e[0] for e in ends], 1), np.stack([e[1] for e in ends], 1)
@@ -366,9 +400,13 @@ class PostProcessor:
         out = {"p_safe": p, "lower": lower, "upper": upper,
                "safe": (p > self.threshold).astype(np.int64),
                "alarm": self.alarm(self._alarm_scores(p, lower)), "raw": raw}
+        if recalibration is not None:
+            out["p_fitted"] = fitted
+            out["adapted"] = np.full(len(p), bool(recalibration.updates.any()))
         if self.shift is not None and self.shift.fitted and latents is not None:
             score = self.shift.score(latents)
             out["shift_score"], out["shifted"] = score, score > self.shift.threshold
+            out["alarm"] = self.alarm.when_shifted(out["alarm"], lower, out["shifted"])
         if out_of_domain is not None:
             ood = np.asarray(out_of_domain, bool)
             out["safe"][ood] = 0
@@ -385,6 +423,7 @@ class PostProcessor:
                 "alarm": [float(t) for t in self.alarm.thresholds],
                 "alarm_on": str(self.alarm.config.on),
                 "max_fpr": self.alarm.config.max_fpr,
+                "when_shifted": str(self.alarm.config.when_shifted),
                 "shift": None if self.shift is None or not self.shift.fitted else
                 self.shift.state(),
                 "domain": None if self.domain is None else self.domain.state()}
@@ -392,7 +431,8 @@ class PostProcessor:
     @classmethod
     def from_state(cls, state: dict) -> PostProcessor:
         """The post-processor that ``state`` describes (fitted as it was saved)."""
-        post = cls(monitor=MonitorConfig(max_fpr=state.get("max_fpr"), on=state["alarm_on"]),
+        post = cls(monitor=MonitorConfig(max_fpr=state.get("max_fpr"), on=state["alarm_on"],
+                                         when_shifted=state.get("when_shifted", "keep")),
                    threshold=state["threshold"])
         post.calibration.calibrators = [Calibrator.from_state(c) for c in state["calibrators"]]
         post.conformal.bounds = {m: [ConformalBounds.from_state(b) for b in bs]

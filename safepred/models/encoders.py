@@ -1,6 +1,15 @@
-"""Image encoders E: a VAE (continuous latents) and a VQ-VAE (discrete codes)."""
+"""Image encoders E: a VAE (continuous latents) and a VQ-VAE (discrete codes).
+
+With ``augment`` > 0 an encoder trains for frames that a camera got wrong: half of each
+batch is photometrically perturbed (``photometric``: exposure, offset, contrast, sensor
+noise) and must still be reconstructed as the clean frame, its latent pulled to the clean
+frame's (a consistency term). The stages after it read latents of clean frames, so a
+degraded frame in the loop lands where they were trained.
+"""
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
@@ -28,6 +37,41 @@ def _deconv_stack(channels: tuple[int, ...]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def photometric(x: torch.Tensor, strength: float, share: float = 0.5) -> torch.Tensor:
+    """Images (B, 3, S, S) in [0, 1], a random ``share`` of them perturbed: exposure gain
+    in [e^-s, e^s], an offset in [-s/2, s/2], contrast cut by up to s, Gaussian noise of sd
+    up to s/10 (s = ``strength``); one draw per image, the same for its three channels."""
+    b = x.shape[0]
+
+    def draw() -> torch.Tensor:
+        return torch.rand(b, 1, 1, 1, device=x.device, dtype=x.dtype)
+
+    mean = x.mean((1, 2, 3), keepdim=True)
+    y = mean + (x - mean) * (1 - strength * draw())
+    y = y * torch.exp(strength * (2 * draw() - 1)) + strength * (draw() - 0.5)
+    y = (y + torch.randn_like(x) * (strength / 10) * draw()).clamp(0, 1)
+    return torch.where(draw() < share, y, x)
+
+
+def photometric_range(intensity: tuple[float, float], strength: float
+                      ) -> tuple[float, float]:
+    """The range of mean intensity that ``photometric`` gives frames whose mean
+    intensities span ``intensity`` (what an augmented encoder was trained on; contrast
+    and noise leave the mean where it was)."""
+    lo, hi = intensity
+    if strength <= 0:
+        return lo, hi
+    return (max(0.0, lo * math.exp(-strength) - strength / 2),
+            min(1.0, hi * math.exp(strength) + strength / 2))
+
+
+def _augmented(encoder: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """The encoder's training inputs: ``x`` perturbed when it trains with ``augment``."""
+    if encoder.training and encoder.augment > 0:
+        return photometric(x, encoder.augment)
+    return x
+
+
 @buildable
 class VAE(nn.Module):
     """4 conv layers + 2 linear (mean, log-variance) to a latent of ``latent_dim``; the decoder
@@ -38,11 +82,13 @@ class VAE(nn.Module):
     """
 
     def __init__(self, image_size: int = 64, latent_dim: int = 32,
-                 channels: tuple[int, ...] = (32, 64, 128, 256), kl_weight: float = 1.0) -> None:
+                 channels: tuple[int, ...] = (32, 64, 128, 256), kl_weight: float = 1.0,
+                 augment: float = 0.0) -> None:
         super().__init__()
         if image_size % 16:
             raise ValueError(f"VAE image_size must be a multiple of 16, got {image_size}")
         self.image_size, self.latent_dim, self.kl_weight = image_size, latent_dim, kl_weight
+        self.augment = float(augment)
         self.channels = tuple(channels)
         self.grid = image_size // 16
         flat = channels[-1] * self.grid**2
@@ -72,10 +118,17 @@ class VAE(nn.Module):
         return self.decode(z), mu, logvar
 
     def loss(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        recon, mu, logvar = self(x)
+        inputs = _augmented(self, x)
+        recon, mu, logvar = self(inputs)
         rec = F.mse_loss(recon, x, reduction="sum") / len(x)
         kl = -0.5 * torch.sum(1 + logvar - mu.pow(2) - logvar.exp()) / len(x)
-        return {"loss": rec + self.kl_weight * kl, "recon": rec, "kl": kl}
+        out = {"loss": rec + self.kl_weight * kl, "recon": rec, "kl": kl}
+        if inputs is not x:
+            with torch.no_grad():
+                clean = self.encode(x)
+            out["consistency"] = (mu - clean).pow(2).sum(1).mean()
+            out["loss"] = out["loss"] + out["consistency"]
+        return out
 
 
 @buildable
@@ -89,10 +142,11 @@ class VQVAE(nn.Module):
 
     def __init__(self, image_size: int = 64, tokens: int = 4, code_dim: int = 8,
                  codebook_size: int = 64, channels: tuple[int, ...] = (32, 64, 128, 256),
-                 beta: float = 0.25) -> None:
+                 beta: float = 0.25, augment: float = 0.0) -> None:
         super().__init__()
         if image_size % 16:
             raise ValueError(f"VQVAE image_size must be a multiple of 16, got {image_size}")
+        self.augment = float(augment)
         self.image_size, self.tokens, self.code_dim = image_size, tokens, code_dim
         self.codebook_size, self.beta, self.channels = codebook_size, beta, tuple(channels)
         self.latent_dim = tokens * code_dim
@@ -135,11 +189,18 @@ class VQVAE(nn.Module):
         return self.dec(h)
 
     def loss(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        ze = self._pre(x)
+        inputs = _augmented(self, x)
+        ze = self._pre(inputs)
         _, zq = self.quantize(ze)
         codebook = F.mse_loss(zq, ze.detach())
         commit = F.mse_loss(ze, zq.detach())
         zq_st = ze + (zq - ze).detach()  # straight-through estimator
         recon = self.decode(zq_st.flatten(1))
         rec = F.mse_loss(recon, x, reduction="sum") / len(x)
-        return {"loss": rec + codebook + self.beta * commit, "recon": rec, "commit": commit}
+        out = {"loss": rec + codebook + self.beta * commit, "recon": rec, "commit": commit}
+        if inputs is not x:
+            with torch.no_grad():
+                clean = self._pre(x)
+            out["consistency"] = (ze - clean).pow(2).sum((1, 2)).mean()
+            out["loss"] = out["loss"] + out["consistency"]
+        return out

@@ -115,7 +115,7 @@ class Stage:
         return [q for q in predictor.parameters() if id(q) not in frozen]
 
 
-ENCODER = Stage("encoder", "encoder", "images", reconstruction, hparams=("kl_weight",),
+ENCODER = Stage("encoder", "encoder", "images", reconstruction, hparams=("kl_weight", "augment"),
                 frozen_encoder=False)
 FORECASTER = Stage("forecaster", "forecaster", "latents", forecast, after=("encoder",),
                    hparams=("out_steps",))

@@ -64,3 +64,48 @@ def test_the_alarm_threshold_meets_its_fpr_target_on_fresh_data():
     assert rate > 0.03  # not trivially "always alarm"
     default = Alarm(default=0.5)
     assert (default(np.array([[0.4], [0.6]]))[:, 0] == [True, False]).all()
+
+
+def _drifting(rng, n, shift):
+    """Fitted chances p and outcomes whose true chance, after the first fifth, is
+    sigmoid(logit(p) + shift): a world the fitted calibration no longer describes."""
+    p = rng.uniform(0.02, 0.98, n)
+    z = np.log(p / (1 - p))
+    z[n // 5:] += shift
+    return p, (rng.random(n) < 1 / (1 + np.exp(-z))).astype(float), 1 / (1 + np.exp(-z))
+
+
+def test_online_recalibration_moves_the_chance_to_the_truth_on_drifting_streams():
+    """Over repeated streams with known chances: after the drift the recalibrated chance
+    is much closer to the true one than the fitted chance is, and it converges."""
+    from safepred.calibration.online import OnlineRecalibration
+
+    before, after = [], []
+    for r in range(6):
+        rng = np.random.default_rng(10 + r)
+        p, y, truth = _drifting(rng, 12_000, 2.0)
+        rec = OnlineRecalibration(1, OnlineConfig(enabled=True, recalibrate=True))
+        served = np.empty_like(p)
+        for i, (pi, yi) in enumerate(zip(p, y, strict=True)):
+            served[i] = rec(np.array([[pi]]))[0, 0]
+            rec.update(0, pi, yi)
+        late = slice(len(p) // 2, None)
+        before.append(np.abs(p[late] - truth[late]).mean())
+        after.append(np.abs(served[late] - truth[late]).mean())
+    assert np.mean(after) < 0.3 * np.mean(before), (before, after)
+    assert np.mean(after) < 0.05
+
+
+def test_without_drift_the_recalibration_stays_near_the_fitted_chance_and_resets():
+    from safepred.calibration.online import OnlineRecalibration
+
+    rng = np.random.default_rng(3)
+    p, y, truth = _drifting(rng, 8000, 0.0)
+    rec = OnlineRecalibration(2, OnlineConfig(enabled=True, recalibrate=True))
+    for pi, yi in zip(p, y, strict=True):
+        rec.update(0, pi, yi)
+    q = rng.uniform(0.05, 0.95, (500, 2))
+    assert np.abs(rec(q) - q).max() < 0.06
+    assert rec.updates[0] == 8000 and rec.updates[1] == 0
+    rec.reset()
+    assert np.allclose(rec(q), np.clip(q, 1e-3, 1 - 1e-3)) and not rec.updates.any()

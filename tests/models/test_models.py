@@ -64,3 +64,46 @@ def test_forecaster_learns_a_latent_dynamic(kind):
         mse = torch.nn.functional.mse_loss(f(x, torch.zeros(512, m, 0)), y).item()
     baseline = torch.nn.functional.mse_loss(x[:, -1][:, None, None], y).item()
     assert mse < 0.1 * baseline
+
+
+def test_photometric_perturbs_a_share_of_the_batch_within_its_range():
+    from safepred.models.encoders import photometric, photometric_range
+
+    torch.manual_seed(0)
+    x = torch.rand(400, 3, 8, 8) * 0.6 + 0.2
+    y = photometric(x, 0.5)
+    assert y.shape == x.shape and y.min() >= 0 and y.max() <= 1
+    changed = (y - x).abs().flatten(1).amax(1) > 0
+    assert 0.4 < changed.float().mean() < 0.6
+    lo, hi = photometric_range((float(x.mean((1, 2, 3)).min()),
+                                float(x.mean((1, 2, 3)).max())), 0.5)
+    means = y.mean((1, 2, 3))
+    assert lo <= float(means.min()) and float(means.max()) <= hi
+    assert photometric_range((0.2, 0.6), 0.0) == (0.2, 0.6)
+
+
+@pytest.mark.parametrize("kind", ["vae", "vqvae"])
+def test_an_augmented_encoder_trains_for_the_clean_frame_and_evaluates_plainly(kind):
+    """Training: a consistency term pulls a perturbed frame's latent to the clean one's;
+    eval mode never perturbs (encode is deterministic)."""
+    from safepred.models.predictors import make_encoder
+
+    torch.manual_seed(0)
+    x = torch.rand(8, 3, 16, 16)
+    plain, augmented = make_encoder(kind, 16, 8), make_encoder(kind, 16, 8, augment=0.5)
+    assert "consistency" not in plain.train().loss(x)
+    out = augmented.train().loss(x)
+    assert out["consistency"] > 0 and torch.isfinite(out["loss"])
+    augmented.eval()
+    assert torch.equal(augmented.encode(x), augmented.encode(x))
+    with pytest.raises(ValueError, match="augment must be >= 0"):
+        make_encoder(kind, 16, 8, augment=-1)
+
+
+def test_augmentation_is_part_of_the_encoder_stage_key():
+    from safepred.models import MonolithicSequence
+    from safepred.tasks import SafetyTask
+
+    specs = [SafetyTask(MonolithicSequence(2, 16, 2, augment=a), [2, 4]).stage_spec("encoder")
+             for a in (0.0, 0.5)]
+    assert specs[0]["hparams"]["augment"] == 0.0 and specs[1]["hparams"]["augment"] == 0.5

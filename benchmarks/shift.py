@@ -1,0 +1,224 @@
+"""A registered monitor under distribution shift, on fresh episodes nothing was fitted on.
+
+Collects ``--episodes`` fresh episodes of the config's system (a seed of its own, the
+config's driving policy, as long as its evaluation episodes) and as many under the
+simulator's randomized appearance (``uda.shifted_config``), then scores every window of
+them with the registered monitor (each frame encoded once) under each condition:
+
+* ``clean``: the fresh episodes as recorded;
+* ``appearance``: the randomized-appearance episodes;
+* ``<family>-<severity>``: the clean episodes' frames under a camera degradation
+  (``adaptation.corruptions``; the driving is the clean episode's, only the monitor's
+  camera degrades). ``TUNING`` families may guide a choice; ``HELD_OUT`` ones are listed
+  apart and nothing is ever chosen on them.
+
+Per condition and horizon: AUROC of P(safe), F1 and FPR of the safe label and of the
+alarm (safe = no alarm; the alarm as the model serves it and under each
+``monitor.when_shifted`` policy), ECE, the share of windows flagged shifted, the valid
+bound's per-bin coverage (M of N resamples per bin, as in ``coverage.py``: bins below
+1 - alpha of those with windows) and the window-weighted mean bound. Then the paper's
+Normal / OOD / Mix table (label F1 and FPR; OOD: the randomized appearance). Writes the
+rows as JSON and a figure of F1 / FPR / ECE against severity.
+
+    python benchmarks/shift.py --config conf/donkey.yaml \\
+        --model models:/safepred-donkey@champion --episodes 100 --seed 21
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchmetrics.functional.classification import binary_auroc
+from tqdm.auto import tqdm
+
+import safepred
+from safepred.adaptation.corruptions import HELD_OUT, SEVERITIES, TUNING, corrupt
+from safepred.calibration.conformal import empirical_coverage
+from safepred.calibration.metrics import ece, f1_score, false_positive_rate
+from safepred.calibration.postprocess import WHEN_SHIFTED
+from safepred.collect import collect, config_from_args, share_controller
+from safepred.data.windows import future_labels
+from safepred.uda import shifted_config
+
+
+def auroc(p: np.ndarray, y: np.ndarray) -> float:
+    """AUROC of P(safe) for the safe outcome (nan with one class only)."""
+    if y.min() == y.max():
+        return float("nan")
+    return float(binary_auroc(torch.from_numpy(p), torch.from_numpy(y.astype(np.int64))))
+
+
+def score_store(monitor, store, condition: str, seed: int) -> list[dict[str, np.ndarray]]:
+    """Per horizon, the concatenated p_safe, lower, alarm, shifted, label and episode of
+    every known window of ``store`` under ``condition``."""
+    family, severity = (condition.rsplit("-", 1) + [None])[:2] \
+        if condition not in ("clean", "appearance") else (None, None)
+    cols = [{k: [] for k in ("p", "lower", "safe", "alarm", "shifted", "ood", "y", "ep")}
+            for _ in monitor.horizons]
+    for e, name in enumerate(store.names()):
+        ep = store.load(name)
+        images = np.asarray(ep.images)
+        if family is not None:
+            images = corrupt(images, family, int(severity), seed=seed * 100003 + e)
+        out = monitor.predict_episode(images, np.asarray(ep.actions))
+        if not out:
+            continue
+        ends = np.arange(monitor.window - 1, len(ep))
+        y, known = future_labels(np.asarray(ep.safe), monitor.horizons, monitor.label, ends,
+                                 ep.meta.get("end") == "failure")
+        shifted = out.get("shifted", np.zeros(len(ends), bool))
+        ood = out.get("out_of_domain", np.zeros(len(ends), bool))
+        for j, c in enumerate(cols):
+            ok = known[:, j]
+            c["p"].append(out["p_safe"][ok, j])
+            c["lower"].append(out["lower"][ok, j])
+            c["safe"].append(out["safe"][ok, j].astype(bool))
+            c["alarm"].append(out["alarm"][ok, j])
+            c["shifted"].append(shifted[ok])
+            c["ood"].append(ood[ok])
+            c["y"].append(y[ok, j].astype(float))
+            c["ep"].append(np.full(int(ok.sum()), e))
+    return [{k: np.concatenate(v) for k, v in c.items()} for c in cols]
+
+
+def metrics(monitor, j: int, c: dict[str, np.ndarray]) -> dict[str, float]:
+    """One condition's numbers at horizon column ``j`` (see the module docstring)."""
+    p, y = c["p"], c["y"]
+    row = {"windows": int(len(y)), "episodes": int(len(np.unique(c["ep"]))),
+           "unsafe": float(1 - y.mean()), "auroc": auroc(p, y),
+           "f1": f1_score(y, c["safe"]), "fpr": false_positive_rate(y, c["safe"]),
+           "ece": ece(p, y), "shifted": float(c["shifted"].mean()),
+           "out_of_domain": float(c["ood"].mean())}
+    # the served alarm already applies the model's own when_shifted: each policy is
+    # applied afresh to the plain alarm (with the input domain's), as it would be served
+    one = _column_alarm(monitor.postprocessor.alarm, j)
+    plain = one((c["p"] if one.config.on == "p_safe" else c["lower"])[:, None])
+    plain[c["ood"]] = True
+    for policy in WHEN_SHIFTED:
+        served = one.when_shifted(plain, c["lower"][:, None], c["shifted"], policy)[:, 0]
+        row[f"alarm_f1_{policy}"] = f1_score(y, ~served)
+        row[f"alarm_fpr_{policy}"] = false_positive_rate(y, ~served)
+    if monitor.bounds:
+        b = monitor.bounds[j]
+        per_bin = empirical_coverage(b, p, y, seed=100 + j)["per_bin"]
+        seen = np.isfinite(per_bin)
+        row["bins_below"] = int(np.sum(per_bin[seen] < 1 - b.alpha))
+        row["bins_seen"] = int(seen.sum())
+        row["coverage_min_bin"] = float(per_bin[seen].min()) if seen.any() else float("nan")
+        row["mean_bound"] = float(b.bounds[b.bin_of(p)].mean())
+    return row
+
+
+def _column_alarm(alarm, j: int):
+    """The alarm of horizon column ``j`` alone (its threshold), to apply a policy to one
+    column."""
+    from safepred.calibration.postprocess import Alarm
+
+    one = Alarm(alarm.config, alarm.default)
+    one.thresholds = [alarm.thresholds[j]] if alarm.fitted else []
+    return one
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=21)
+    ap.add_argument("--families", nargs="+", default=list(TUNING + HELD_OUT))
+    ap.add_argument("--severities", nargs="+", type=int, default=[1, 2, 3])
+    ap.add_argument("--out", default="shift_benchmark.json")
+    ap.add_argument("--figure", default="shift_benchmark.png")
+    args = ap.parse_args()
+    bad = [f for f in args.families if f not in SEVERITIES]
+    if bad:
+        ap.error(f"unknown families {bad}; choose from {list(SEVERITIES)}")
+    base = config_from_args(["--config", args.config])
+    steps = (base.eval_max_steps if base.eval_episodes else None) or base.max_steps
+    fresh = dataclasses.replace(base, root=f"{base.root}-shift-seed{args.seed}",
+                                seed=args.seed, episodes=args.episodes, eval_episodes=0,
+                                max_steps=steps)
+    share_controller(base, fresh)
+    clean = collect(fresh)
+    look = dataclasses.replace(shifted_config(fresh, args.episodes),
+                               root=f"{base.root}-shift-seed{args.seed}-appearance")
+    share_controller(base, look)
+    appearance = collect(look)
+    monitor = safepred.load(args.model)
+    conditions = ["clean", "appearance"] + [f"{f}-{s}" for f in args.families
+                                            for s in args.severities]
+    rows = []
+    pooled = {}
+    for cond in tqdm(conditions, desc="shift", unit="condition"):
+        cols = score_store(monitor, appearance if cond == "appearance" else clean, cond,
+                           args.seed)
+        if cond in ("clean", "appearance"):
+            pooled[cond] = cols
+        family = cond.rsplit("-", 1)[0]
+        group = "held-out" if family in HELD_OUT else "tuning" if family in TUNING else cond
+        for j, k in enumerate(monitor.horizons):
+            rows.append({"condition": cond, "group": group, "k": k,
+                         **metrics(monitor, j, cols[j])})
+    Path(args.out).write_text(json.dumps({"model": args.model, "seed": args.seed,
+                                          "episodes": args.episodes, "rows": rows}, indent=1))
+    print(f"{len(clean)} fresh episodes (seed {args.seed}) and {len(appearance)} under the "
+          f"randomized appearance, up to {steps} steps; model {args.model}; policy served: "
+          f"{monitor.postprocessor.alarm.config.when_shifted}")
+    print("\n| condition | group | k | AUROC | F1 | FPR | ECE | alarm F1 keep / alarm / "
+          "lower | alarm FPR keep / alarm / lower | shifted | outside domain | "
+          "bins below (seen) | mean bound |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['condition']} | {r['group']} | {r['k']} | {r['auroc']:.3f} | "
+              f"{r['f1']:.3f} | {r['fpr']:.3f} | {r['ece']:.3f} | "
+              f"{r['alarm_f1_keep']:.3f} / {r['alarm_f1_alarm']:.3f} / "
+              f"{r['alarm_f1_lower']:.3f} | {r['alarm_fpr_keep']:.3f} / "
+              f"{r['alarm_fpr_alarm']:.3f} / {r['alarm_fpr_lower']:.3f} | "
+              f"{r['shifted']:.2f} | {r['out_of_domain']:.2f} | "
+              f"{r.get('bins_below', 0)} ({r.get('bins_seen', 0)}) | "
+              f"{r.get('mean_bound', float('nan')):.3f} |")
+    print("\nNormal / OOD / Mix (label F1 / FPR; OOD: the randomized appearance)")
+    print("| k | Normal F1 | Normal FPR | OOD F1 | OOD FPR | Mix F1 | Mix FPR |")
+    print("|---|---|---|---|---|---|---|")
+    thr = monitor.postprocessor.threshold
+    for j, k in enumerate(monitor.horizons):
+        parts = {"normal": pooled["clean"][j], "ood": pooled["appearance"][j]}
+        parts["mix"] = {key: np.concatenate([parts["normal"][key], parts["ood"][key]])
+                        for key in ("p", "y")}
+        cells = [f"{f1_score(c['y'], c['p'] > thr):.3f} | "
+                 f"{false_positive_rate(c['y'], c['p'] > thr):.3f}" for c in parts.values()]
+        print(f"| {k} | " + " | ".join(cells) + " |")
+    _figure(rows, monitor.horizons, args.families, args.severities, args.figure)
+    print(f"\nrows: {args.out}; figure: {args.figure}")
+
+
+def _figure(rows, horizons, families, severities, path: str) -> None:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(4.2 * 3, 3.2 * len(horizons)))
+    axes = np.atleast_2d(fig.subplots(len(horizons), 3, squeeze=False))
+    by = {(r["condition"], r["k"]): r for r in rows}
+    for i, k in enumerate(horizons):
+        for a, (key, name) in enumerate((("alarm_f1_keep", "alarm F1"),
+                                         ("alarm_fpr_keep", "alarm FPR"), ("ece", "ECE"))):
+            ax = axes[i, a]
+            clean = by[("clean", k)][key]
+            for f in families:
+                ys = [clean] + [by[(f"{f}-{s}", k)][key] for s in severities]
+                ax.plot([0] + list(severities), ys, "o-" if f in TUNING else "s--", label=f)
+            ax.axhline(by[("appearance", k)][key], color="k", ls=":", lw=1,
+                       label="appearance")
+            ax.set(title=f"k={k}: {name}", xlabel="severity (0: clean)")
+        axes[i, 0].legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+
+
+if __name__ == "__main__":
+    main()

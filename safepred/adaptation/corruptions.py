@@ -1,0 +1,96 @@
+"""Camera degradations of recorded frames: what a real camera does that a simulator's
+frames never show (too little or too much light, low contrast, sensor noise, blur, a
+colour cast, haze, a bad gamma curve).
+
+Each family maps uint8 frames (T, H, W, 3) to uint8 frames of the same shape at a severity
+1 (mild) .. 3 (severe); ``corrupt`` applies one. ``TUNING`` are the families a choice may
+be made on (augmentation settings, adaptation switches); ``HELD_OUT`` are never used to
+choose anything and are reported apart, so that robustness to them is measured, not fitted.
+Noise is drawn from ``seed`` only, so a benchmark's frames are the same on every run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+#: family -> the parameter of severities 1, 2, 3
+SEVERITIES: dict[str, tuple[float, float, float]] = {
+    "dark": (0.3, 0.5, 0.7),         # share of the light removed
+    "bright": (0.3, 0.5, 0.7),       # share of the way to white
+    "contrast": (0.4, 0.6, 0.8),     # share of the contrast removed (towards the frame mean)
+    "noise": (8.0, 16.0, 32.0),      # Gaussian sensor noise, sd in grey levels
+    "blur": (1.0, 2.0, 3.0),         # box blur radius in pixels
+    "color_cast": (0.15, 0.3, 0.45),  # red up, blue down by this share
+    "haze": (0.25, 0.45, 0.65),      # blend towards a light grey
+    "gamma": (1.6, 2.2, 3.0),        # x ** gamma: dark mid-tones, highlights kept
+}
+#: the families a setting may be chosen on
+TUNING = ("dark", "bright", "contrast", "noise")
+#: the families nothing is chosen on (reported separately)
+HELD_OUT = ("blur", "color_cast", "haze", "gamma")
+
+
+def _dark(x: np.ndarray, s: float, rng) -> np.ndarray:
+    return x * (1.0 - s)
+
+
+def _bright(x: np.ndarray, s: float, rng) -> np.ndarray:
+    return x + (255.0 - x) * s
+
+
+def _contrast(x: np.ndarray, s: float, rng) -> np.ndarray:
+    mean = x.mean(axis=(1, 2, 3), keepdims=True)
+    return mean + (x - mean) * (1.0 - s)
+
+
+def _noise(x: np.ndarray, s: float, rng) -> np.ndarray:
+    return x + rng.normal(0.0, s, x.shape)
+
+
+def _blur(x: np.ndarray, s: float, rng) -> np.ndarray:
+    r = int(s)
+    pad = np.pad(x, ((0, 0), (r, r), (r, r), (0, 0)), mode="edge")
+    c = np.cumsum(np.cumsum(pad, 1), 2)
+    c = np.pad(c, ((0, 0), (1, 0), (1, 0), (0, 0)))
+    w = 2 * r + 1
+    h, v = x.shape[1], x.shape[2]
+    box = c[:, w:w + h, w:w + v] - c[:, :h, w:w + v] - c[:, w:w + h, :v] + c[:, :h, :v]
+    return box / (w * w)
+
+
+def _color_cast(x: np.ndarray, s: float, rng) -> np.ndarray:
+    return x * np.array([1.0 + s, 1.0, 1.0 - s])
+
+
+def _haze(x: np.ndarray, s: float, rng) -> np.ndarray:
+    return x * (1.0 - s) + 200.0 * s
+
+
+def _gamma(x: np.ndarray, s: float, rng) -> np.ndarray:
+    return 255.0 * (x / 255.0) ** s
+
+
+FAMILIES: dict[str, Callable[[np.ndarray, float, np.random.Generator], np.ndarray]] = {
+    "dark": _dark, "bright": _bright, "contrast": _contrast, "noise": _noise,
+    "blur": _blur, "color_cast": _color_cast, "haze": _haze, "gamma": _gamma}
+
+
+def corrupt(frames: np.ndarray, family: str, severity: int, seed: int = 0) -> np.ndarray:
+    """``frames`` (T, H, W, 3) uint8 under ``family`` at ``severity`` (1..3), as uint8.
+
+    Raises:
+        ValueError: an unknown family or severity, or frames of another shape or dtype.
+    """
+    if family not in FAMILIES:
+        raise ValueError(f"unknown camera degradation {family!r}; choose from "
+                         f"{list(FAMILIES)}")
+    if severity not in (1, 2, 3):
+        raise ValueError(f"severity must be 1, 2 or 3, got {severity!r}")
+    x = np.asarray(frames)
+    if x.dtype != np.uint8 or x.ndim != 4 or x.shape[-1] != 3:
+        raise ValueError(f"frames must be uint8 (T, H, W, 3), got {x.dtype} {x.shape}")
+    out = FAMILIES[family](x.astype(np.float64), SEVERITIES[family][severity - 1],
+                           np.random.default_rng(seed))
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
