@@ -9,20 +9,25 @@ upper, the safe/unsafe label and ``alarm``: the post-processor's answer. ``step`
 online, frame by frame: each frame is encoded once (its latent is kept in a rolling
 window) and only the head runs over the window. Given the robot's own safety at each step
 (``step(..., safe=...)``), the monitor resolves its predictions k steps later and, with
-``enable_online``, adapts its intervals to drift (adaptive conformal inference,
-``calibration.online``) for the whole deployment.
+``enable_online``, adapts its intervals (and with ``recalibrate`` its chances) to drift
+(``calibration.online``) for the whole deployment. With ``monitor.adapt`` (or
+``set_adaptation``) ``step`` also re-estimates the encoder's normalisation statistics from
+the frames it sees (``adaptation.norm``); ``predict`` and ``predict_episode`` score with
+the statistics as they stand. ``reset_deployment`` undoes every adaptation.
 """
 
 from __future__ import annotations
 
 import json
 from collections import deque
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from safepred.adaptation.norm import NormAdaptation
 from safepred.atomic import atomic_path
 from safepred.calibration.online import OnlineBounds, OnlineConfig, OnlineRecalibration
 from safepred.calibration.postprocess import PostProcessor
@@ -52,6 +57,10 @@ class SafetyMonitor:
         self.encoder = predictor.encoder
         self.online: OnlineBounds | None = None
         self.recalibration: OnlineRecalibration | None = None
+        self.norm: NormAdaptation | None = None
+        self._lost = False
+        config = self.postprocessor.alarm.config
+        self.set_adaptation(config.adapt, config.adapt_momentum)
         self._frames: deque = deque(maxlen=window)
         self._latents: deque = deque(maxlen=window)
         self._actions: deque = deque(maxlen=window)
@@ -90,6 +99,23 @@ class SafetyMonitor:
         self.recalibration = OnlineRecalibration(len(self.horizons), config) \
             if config.recalibrate else None
         return self.online
+
+    def set_adaptation(self, mode: str, momentum: float = 0.1) -> None:
+        """Adapt the encoder's normalisation statistics in ``step``: ``off``, ``always`` or
+        ``shifted`` (while the shift score flags the frames; ``monitor.adapt``). A
+        predictor without an encoder, or one without batch norm, has nothing to adapt."""
+        from safepred.calibration.postprocess import ADAPT
+
+        if mode not in ADAPT:
+            raise DataError(f"adaptation must be one of {list(ADAPT)}, got {mode!r}")
+        if self.norm is not None:
+            self.norm.restore()
+        self.adapt, self.norm, self._lost = mode, None, False
+        if mode != "off" and self.encoder is not None:
+            try:
+                self.norm = NormAdaptation(self.encoder, momentum)
+            except ValueError:
+                self.adapt = "off"
 
     def _images(self, images: np.ndarray) -> torch.Tensor:
         """Validated frames (B, m, 3, H, W) in [0, 1]: uint8 0..255, or float in [0, 1]."""
@@ -232,6 +258,9 @@ class SafetyMonitor:
             self.online.reset()
         if self.recalibration is not None:
             self.recalibration.reset()
+        if self.norm is not None:
+            self.norm.reset()
+        self._lost = False
 
     def end_episode(self, failure: bool) -> None:
         """The episode ended: after a failure every waiting prediction's outcome is unsafe
@@ -286,6 +315,8 @@ class SafetyMonitor:
         self._actions.append(a[0])
         z = None
         if self.encoder is not None:
+            if self.norm is not None and (self.adapt == "always" or self._lost):
+                self.norm.push(x[0])
             z = self.encoder.encode(x)
             self._latents.append(z[0])
         else:
@@ -299,6 +330,9 @@ class SafetyMonitor:
             logits = self.predictor(torch.stack(tuple(self._frames))[None], a)
         out = self._finish(torch.sigmoid(logits).numpy().astype(np.float64), z,
                            np.array([any(self._outside)]))
+        if self.norm is not None:
+            self._lost = bool(out.get("shifted", np.zeros(1, bool))[0])
+            out["adapted"] = out.get("adapted", np.zeros(1, bool)) | (self.norm.frames > 0)
         fitted = out.get("p_fitted", out["p_safe"])
         for j, pending in enumerate(self._pending):
             pending.append((self._t, float(out["p_safe"][0, j]), float(fitted[0, j])))
@@ -320,7 +354,8 @@ class SafetyMonitor:
             "info": json.dumps(self.info, default=str),
             "postprocessor": _tensors(self.postprocessor.state()),
         }
-        with atomic_path(path) as tmp:
+        with atomic_path(path) as tmp, (self.norm.fitted() if self.norm else nullcontext()):
+            state["weights"] = self.predictor.state_dict()  # never the adapted statistics
             torch.save(state, tmp)
         return path
 

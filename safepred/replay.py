@@ -58,6 +58,12 @@ def parser():
                    help="the tubs' safety label: --label.key pos/cte --label.threshold 0.35")
     p.add_argument("--online", type=OnlineConfig, default=OnlineConfig(),
                    help="adaptive conformal intervals (--online.enabled=true)")
+    p.add_argument("--degrade", type=str | None, default=None,
+                   help="a camera degradation of every frame the monitor sees, "
+                        "<family>-<severity> (adaptation.corruptions: dark-2, noise-1, ...)")
+    p.add_argument("--adapt", type=str | None, default=None,
+                   help="override the model's normalisation adaptation: off, always or "
+                        "shifted (see monitor.adapt)")
     p.add_argument("--when_shifted", type=str | None, default=None,
                    help="override the model's answer to a window the shift score flags: "
                         "keep, alarm or lower (see monitor.when_shifted)")
@@ -91,6 +97,30 @@ def _episodes(args):
         ep = store.load(name)
         yield (name, np.asarray(ep.images), np.asarray(ep.actions), np.asarray(ep.safe),
                ep.meta.get("end") == "failure")
+
+
+def _degradation(degrade: str | None) -> tuple[str, int] | None:
+    """(family, severity) of ``--degrade`` (checked before any work)."""
+    if degrade is None:
+        return None
+    from safepred.adaptation.corruptions import FAMILIES
+
+    family, _, severity = degrade.rpartition("-")
+    if family not in FAMILIES or severity not in ("1", "2", "3"):
+        raise ConfigError(f"--degrade must be <family>-<1|2|3> with a family of "
+                          f"{list(FAMILIES)}, got {degrade!r}")
+    return family, int(severity)
+
+
+def _degraded(drives, degrade: tuple[str, int] | None, seed: int):
+    """``drives`` with every frame under the camera degradation ``degrade``."""
+    if degrade is None:
+        yield from drives
+        return
+    from safepred.adaptation.corruptions import corrupt
+
+    for e, (name, images, actions, safe, failure) in enumerate(drives):
+        yield (name, corrupt(images, *degrade, seed * 100003 + e), actions, safe, failure)
 
 
 def _tub_drives(tubs: list[str], label, image_size: int):
@@ -253,14 +283,18 @@ def _main(argv: list[str] | None) -> None:
     from safepred.registry import load
 
     args = parse(parser(), argv)
+    degrade = _degradation(args.degrade)
     monitor = load(args.model_uri)
     if args.when_shifted is not None:
         alarm = monitor.postprocessor.alarm
         alarm.config = dataclasses.replace(alarm.config, when_shifted=args.when_shifted)
+    if args.adapt is not None:
+        monitor.set_adaptation(args.adapt, monitor.postprocessor.alarm.config.adapt_momentum)
     args.image_size = monitor.image_size
     system = monitor.info.get("system", "custom")
     out = Path(args.out)
-    metrics = replay(monitor, _episodes(args), out, args.online, args.figures, args.progress)
+    metrics = replay(monitor, _degraded(_episodes(args), degrade, args.seed), out,
+                     args.online, args.figures, args.progress)
     if args.shift and monitor.shift is not None and args.collect is not None:
         metrics.update(_shift_auroc(monitor, args))
     if args.log:
@@ -302,6 +336,8 @@ def _log(system: str, args, out: Path, metrics: dict[str, float]) -> None:
     mlflow.set_experiment(f"{system}-monitor")
     with mlflow.start_run(tags={"model_uri": args.model_uri, "shift": str(args.shift),
                                 "when_shifted": str(args.when_shifted or "model"),
+                                "adapt": str(args.adapt or "model"),
+                                "degrade": str(args.degrade or "none"),
                                 "online": str(args.online.enabled), "seed": str(args.seed)}):
         mlflow.log_metrics({k: v for k, v in metrics.items() if np.isfinite(v)})
         mlflow.log_params({"episodes": args.episodes, "gamma": args.online.gamma,

@@ -484,8 +484,19 @@ def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(
     (replayed,) = client.search_runs([exp.experiment_id])
     m = replayed.data.metrics
     assert "shift_auroc" in m and 0 <= m["shift_auroc"] <= 1
-    assert "static_coverage_k3" in m and "fpr_alarm_k3" in m
+    assert "static_coverage_k3" in m and "fpr_alarm_k3" in m and "ece_k3" in m
     assert any(k.startswith("online_coverage") for k in m)
+    # under a camera degradation, adapting, recalibrating and alarming when shifted
+    code = replay_main(["--config", str(tiny_conf), "--model_uri", results["model_uri"],
+                        "--episodes", "2", "--degrade", "dark-2", "--adapt", "always",
+                        "--when_shifted", "alarm", "--online.enabled", "true",
+                        "--online.recalibrate", "true", "--figures", "0",
+                        "--out", str(tmp_path / "dark"), "--progress", "false"])
+    assert code == 0
+    runs = client.search_runs([exp.experiment_id], "tags.degrade = 'dark-2'")
+    assert len(runs) == 1 and runs[0].data.tags["adapt"] == "always"
+    assert replay_main(["--config", str(tiny_conf), "--model_uri", results["model_uri"],
+                        "--degrade", "fog-2", "--log", "false"]) == 2
 
 
 def test_a_fit_gives_the_same_model_whether_or_not_it_collected_its_data(tiny_conf):

@@ -205,7 +205,10 @@ class MonitorConfig:
     ``lower`` end (more alarms for the same target when the bound is wide).
     ``when_shifted``: what a window whose last frame the shift score flags gets: ``keep``
     (the usual alarm), ``alarm`` (always an alarm: the model is lost) or ``lower`` (the
-    alarm compares the interval's lower end, never the chance itself).
+    alarm compares the interval's lower end, never the chance itself). ``adapt``: the
+    monitor's test-time adaptation of its encoder's normalisation statistics in the loop
+    (``adaptation.norm``): ``off``, ``always`` (every frame) or ``shifted`` (the frames the
+    shift score flags, until it no longer does), ``adapt_momentum`` per batch of 8 frames.
     """
 
     max_fpr: float | None = None
@@ -213,6 +216,8 @@ class MonitorConfig:
     #: the shift score's threshold: this quantile of the cal frames' scores
     shift_quantile: float = 0.99
     when_shifted: str = "keep"
+    adapt: str = "off"
+    adapt_momentum: float = 0.1
 
     def __post_init__(self) -> None:
         if self.max_fpr is not None and not 0 < self.max_fpr < 1:
@@ -224,10 +229,16 @@ class MonitorConfig:
         if self.when_shifted not in WHEN_SHIFTED:
             raise ConfigError(f"monitor.when_shifted must be one of {list(WHEN_SHIFTED)}, got "
                               f"{self.when_shifted!r}")
+        if self.adapt not in ADAPT:
+            raise ConfigError(f"monitor.adapt must be one of {list(ADAPT)}, got {self.adapt!r}")
+        if not 0 < self.adapt_momentum <= 1:
+            raise ConfigError("monitor.adapt_momentum must be in (0, 1]")
 
 
 #: what a shifted window's alarm compares (``MonitorConfig.when_shifted``)
 WHEN_SHIFTED = ("keep", "alarm", "lower")
+#: when the monitor adapts its encoder's normalisation (``MonitorConfig.adapt``)
+ADAPT = ("off", "always", "shifted")
 
 
 class Alarm:
@@ -424,6 +435,8 @@ class PostProcessor:
                 "alarm_on": str(self.alarm.config.on),
                 "max_fpr": self.alarm.config.max_fpr,
                 "when_shifted": str(self.alarm.config.when_shifted),
+                "adapt": str(self.alarm.config.adapt),
+                "adapt_momentum": float(self.alarm.config.adapt_momentum),
                 "shift": None if self.shift is None or not self.shift.fitted else
                 self.shift.state(),
                 "domain": None if self.domain is None else self.domain.state()}
@@ -432,7 +445,9 @@ class PostProcessor:
     def from_state(cls, state: dict) -> PostProcessor:
         """The post-processor that ``state`` describes (fitted as it was saved)."""
         post = cls(monitor=MonitorConfig(max_fpr=state.get("max_fpr"), on=state["alarm_on"],
-                                         when_shifted=state.get("when_shifted", "keep")),
+                                         when_shifted=state.get("when_shifted", "keep"),
+                                         adapt=state.get("adapt", "off"),
+                                         adapt_momentum=state.get("adapt_momentum", 0.1)),
                    threshold=state["threshold"])
         post.calibration.calibrators = [Calibrator.from_state(c) for c in state["calibrators"]]
         post.conformal.bounds = {m: [ConformalBounds.from_state(b) for b in bs]

@@ -1,0 +1,86 @@
+"""Normalisation-statistics adaptation: it undoes a photometric shift in the encoder's
+features, touches no weight, and is undone exactly."""
+
+import numpy as np
+import pytest
+import torch
+
+from safepred.adaptation.norm import NormAdaptation
+from safepred.models import VAE
+
+
+def _fitted_vae():
+    torch.manual_seed(0)
+    vae = VAE(16, 8)
+    clean = torch.rand(512, 3, 16, 16) * 0.6 + 0.2
+    vae.train()
+    for m in vae.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.momentum = None  # the cumulative average: the statistics of the clean frames
+    with torch.no_grad():
+        for i in range(0, 512, 32):
+            vae.encode(clean[i:i + 32])
+    return vae.eval(), clean
+
+
+def _buffers(module):
+    return {k: v.clone() for k, v in module.state_dict().items()}
+
+
+def test_adapting_to_dark_frames_brings_their_latents_back_to_the_clean_ones():
+    vae, clean = _fitted_vae()
+    dark = clean * 0.4
+    with torch.no_grad():
+        z_clean, z_dark = vae.encode(clean[:64]), vae.encode(dark[:64])
+    norm = NormAdaptation(vae, momentum=0.1, batch=8)
+    for frame in dark:
+        norm.push(frame)
+    with torch.no_grad():
+        z_adapted = vae.encode(dark[:64])
+    before = (z_dark - z_clean).norm(dim=1).mean()
+    after = (z_adapted - z_clean).norm(dim=1).mean()
+    assert after < 0.5 * before, (float(before), float(after))
+    assert norm.frames == 512
+
+
+def test_adaptation_changes_no_weight_and_reset_restores_every_buffer():
+    vae, clean = _fitted_vae()
+    start = _buffers(vae)
+    params = {k: v.clone() for k, v in vae.named_parameters()}
+    norm = NormAdaptation(vae)
+    norm.observe(clean[:16] * 0.3)
+    moved = _buffers(vae)
+    assert any(not torch.equal(start[k], moved[k]) for k in start if "running" in k)
+    assert all(torch.equal(params[k], v) for k, v in vae.named_parameters())
+    assert not vae.training and not any(m.training for m in vae.modules())
+    with norm.fitted():
+        assert all(torch.equal(start[k], v) for k, v in vae.state_dict().items())
+    assert all(torch.equal(moved[k], v) for k, v in vae.state_dict().items())
+    norm.reset()
+    assert all(torch.equal(start[k], v) for k, v in vae.state_dict().items())
+    with pytest.raises(ValueError, match="momentum"):
+        NormAdaptation(vae, momentum=0)
+
+
+def test_the_monitor_adapts_in_step_only_for_its_deployment_and_saves_the_fitted_model(tmp_path):
+    from tests.test_monitor import _encoder_monitor
+
+    mon = _encoder_monitor()
+    fitted = _buffers(mon.predictor)
+    mon.set_adaptation("always")
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 80, (40, 16, 16, 3), dtype=np.uint8)
+    outs = [mon.step(f, [0.0, 0.0]) for f in frames]
+    assert outs[-1]["adapted"].all() and mon.norm.frames == 40
+    saved = mon.save(tmp_path / "m.pt")
+    assert any(not torch.equal(fitted[k], v) for k, v in mon.predictor.state_dict().items())
+    from safepred.monitor import SafetyMonitor
+
+    loaded = SafetyMonitor.load(saved)
+    assert all(torch.equal(fitted[k], v) for k, v in loaded.predictor.state_dict().items())
+    mon.reset_deployment()
+    assert all(torch.equal(fitted[k], v) for k, v in mon.predictor.state_dict().items())
+    first = [mon.step(f, [0.0, 0.0]) for f in frames[:3]][-1]
+    assert not first["adapted"].any()
+    mon.set_adaptation("off")
+    assert mon.norm is None
