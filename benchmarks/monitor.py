@@ -11,6 +11,11 @@ the head), what a per-frame monitor at its limit saves over re-predicting at its
 (re-predicting also converts and checks the whole window, so the measured ratio can lie
 a little above it).
 
+Then the cost of adapting in the loop: ``step`` with normalisation adaptation
+(``adapt: always``, an extra encoder pass per frame in batches of 8), with online
+intervals and recalibration, and with both, each against the plain step, interleaved in
+the same run (m = 4). The target is at most 2x.
+
     python benchmarks/monitor.py
 """
 
@@ -29,12 +34,10 @@ from safepred.models import MonolithicSequence
 from safepred.monitor import SafetyMonitor
 
 
-def bench(m: int, n: int = 400) -> dict[str, float]:
+def _monitor(m: int, size: int = 64) -> tuple[SafetyMonitor, np.ndarray, np.ndarray]:
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    size = 64
-    pred = MonolithicSequence(3, size, 2, kind="transformer", latent_dim=32,
-                              hidden=64).eval()
+    pred = MonolithicSequence(3, size, 2, kind="transformer", latent_dim=32, hidden=64).eval()
     p = rng.uniform(0, 1, 3000)
     y = (rng.random(3000) < p).astype(float)
     cals = [select_calibrator(p, y, ("logistic", "isotonic"), seed=0).chosen.as_table()
@@ -43,8 +46,13 @@ def bench(m: int, n: int = 400) -> dict[str, float]:
     shift = LatentShift().fit(rng.normal(size=(500, 32)))
     mon = SafetyMonitor(pred, [30, 60, 90], m, size, 2,
                         PostProcessor.of(cals, bounds, shift=shift))
-    frames = rng.integers(0, 256, (n + m, size, size, 3), dtype=np.uint8)
-    actions = rng.normal(size=(n + m, 2)).astype(np.float32)
+    return mon, rng.integers(0, 256, (2000, size, size, 3), dtype=np.uint8), \
+        rng.normal(size=(2000, 2)).astype(np.float32)
+
+
+def bench(m: int, n: int = 400) -> dict[str, float]:
+    mon, frames, actions = _monitor(m)
+    pred = mon.predictor
     x = torch.from_numpy(frames[:1]).float().div_(255).permute(0, 3, 1, 2)
     xm = torch.from_numpy(frames[:m]).float().div_(255).permute(0, 3, 1, 2)
     z, a = torch.randn(1, m, 32), torch.randn(1, m, 2)
@@ -80,6 +88,35 @@ def bench(m: int, n: int = 400) -> dict[str, float]:
             "encoder_m": np.median(enc_m), "limit_ratio": limit_ratio}
 
 
+def adaptation_cost(n: int = 400, m: int = 4) -> dict[str, float]:
+    """Median step time of each adaptation setting over the plain step's."""
+    from safepred.calibration.online import OnlineConfig
+
+    setups = {"plain": {}, "adapt": {"adapt": "always"},
+              "online+recalibrate": {"online": True}, "both": {"adapt": "always",
+                                                               "online": True}}
+    monitors = {}
+    for name, how in setups.items():
+        mon, frames, actions = _monitor(m)
+        mon.set_adaptation(how.get("adapt", "off"))
+        if how.get("online"):
+            mon.enable_online(OnlineConfig(enabled=True, recalibrate=True))
+        monitors[name] = mon
+    times = {name: np.empty(n) for name in setups}
+    with torch.no_grad():
+        for t in range(m + 100):  # fill the windows and the pending predictions
+            for mon in monitors.values():
+                mon.step(frames[t], actions[t], safe=bool(t % 3))
+        for i in range(n):
+            t = m + 100 + i
+            for name, mon in monitors.items():
+                start = time.perf_counter()
+                mon.step(frames[t], actions[t], safe=bool(t % 3))
+                times[name][i] = time.perf_counter() - start
+    plain = np.median(times["plain"])
+    return {name: np.median(v) / plain for name, v in times.items()} | {"plain_ms": plain * 1e3}
+
+
 def main() -> None:
     torch.set_num_threads(1)
     print("| m | step p50 (ms) | step p99 | encoder pass | head | limit (enc + head) | "
@@ -92,6 +129,11 @@ def main() -> None:
               f"{r['head']:.2f} | {r['limit']:.2f} | {r['window']:.2f} | "
               f"{r['step_over_limit']:.2f}x | {r['speedup_vs_window']:.1f}x | "
               f"{r['encoder_m']:.2f} | {r['limit_ratio']:.1f}x |")
+    c = adaptation_cost()
+    print(f"\nstep with adaptation / plain step (plain {c['plain_ms']:.2f} ms, m = 4):")
+    print("| normalisation adaptation | online intervals + recalibration | both |")
+    print("|---|---|---|")
+    print(f"| {c['adapt']:.2f}x | {c['online+recalibrate']:.2f}x | {c['both']:.2f}x |")
 
 
 if __name__ == "__main__":
