@@ -3,9 +3,11 @@ frames never show (too little or too much light, low contrast, sensor noise, blu
 colour cast, haze, a bad gamma curve).
 
 Each family maps uint8 frames (T, H, W, 3) to uint8 frames of the same shape at a severity
-1 (mild) .. 3 (severe); ``corrupt`` applies one. ``TUNING`` are the families a choice may
-be made on (augmentation settings, adaptation switches); ``HELD_OUT`` are never used to
-choose anything and are reported apart, so that robustness to them is measured, not fitted.
+1 (mild) .. 3 (severe); ``corrupt`` applies one. ``TUNING`` are the kinds the encoder's
+photometric augmentation imitates, and a choice may be made on them (augmentation
+strength, adaptation switches); ``HELD_OUT`` are unlike anything it does, are never used
+to choose anything and are reported apart, so that robustness to them is measured, not
+fitted.
 Noise is drawn from ``seed`` only, so a benchmark's frames are the same on every run.
 """
 
@@ -26,10 +28,11 @@ SEVERITIES: dict[str, tuple[float, float, float]] = {
     "haze": (0.25, 0.45, 0.65),      # blend towards a light grey
     "gamma": (1.6, 2.2, 3.0),        # x ** gamma: dark mid-tones, highlights kept
 }
-#: the families a setting may be chosen on
-TUNING = ("dark", "bright", "contrast", "noise")
-#: the families nothing is chosen on (reported separately)
-HELD_OUT = ("blur", "color_cast", "haze", "gamma")
+#: the photometric families the encoder augmentation imitates (affine in intensity, or
+#: noise): a setting may be chosen on them
+TUNING = ("dark", "bright", "contrast", "noise", "haze")
+#: the families unlike anything the augmentation does; nothing is chosen on them
+HELD_OUT = ("blur", "color_cast", "gamma")
 
 
 def _dark(x: np.ndarray, s: float, rng) -> np.ndarray:
