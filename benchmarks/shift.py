@@ -12,8 +12,9 @@ them with the registered monitor (each frame encoded once) under each condition:
   camera degrades). ``TUNING`` families may guide a choice; ``HELD_OUT`` ones are listed
   apart and nothing is ever chosen on them.
 
-Per condition and horizon: AUROC of P(safe), F1 and FPR of the safe label and of the
-alarm (safe = no alarm; the alarm as the model serves it and under each
+Per condition and horizon: AUROC of P(safe), F1 and FPR of the served safe label (a
+window outside the valid input domain is never safe), of the model's own label
+(P(safe) > 0.5) and of the alarm (safe = no alarm; the alarm as the model serves it and under each
 ``monitor.when_shifted`` policy), ECE, the share of windows flagged shifted, the valid
 bound's per-bin coverage (M of N resamples per bin, as in ``coverage.py``: bins below
 1 - alpha of those with windows) and the window-weighted mean bound. Then the paper's
@@ -92,6 +93,8 @@ def metrics(monitor, j: int, c: dict[str, np.ndarray]) -> dict[str, float]:
     row = {"windows": int(len(y)), "episodes": int(len(np.unique(c["ep"]))),
            "unsafe": float(1 - y.mean()), "auroc": auroc(p, y),
            "f1": f1_score(y, c["safe"]), "fpr": false_positive_rate(y, c["safe"]),
+           "model_f1": f1_score(y, p > monitor.postprocessor.threshold),
+           "model_fpr": false_positive_rate(y, p > monitor.postprocessor.threshold),
            "ece": ece(p, y), "shifted": float(c["shifted"].mean()),
            "out_of_domain": float(c["ood"].mean())}
     # the served alarm already applies the model's own when_shifted: each policy is
@@ -170,29 +173,30 @@ def main() -> None:
     print(f"{len(clean)} fresh episodes (seed {args.seed}) and {len(appearance)} under the "
           f"randomized appearance, up to {steps} steps; model {args.model}; policy served: "
           f"{monitor.postprocessor.alarm.config.when_shifted}")
-    print("\n| condition | group | k | AUROC | F1 | FPR | ECE | alarm F1 keep / alarm / "
+    print("\n| condition | group | k | AUROC | F1 / FPR | model F1 / FPR | ECE | "
+          "alarm F1 keep / alarm / "
           "lower | alarm FPR keep / alarm / lower | shifted | outside domain | "
           "bins below (seen) | mean bound |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['condition']} | {r['group']} | {r['k']} | {r['auroc']:.3f} | "
-              f"{r['f1']:.3f} | {r['fpr']:.3f} | {r['ece']:.3f} | "
+              f"{r['f1']:.3f} / {r['fpr']:.3f} | {r['model_f1']:.3f} / {r['model_fpr']:.3f} | "
+              f"{r['ece']:.3f} | "
               f"{r['alarm_f1_keep']:.3f} / {r['alarm_f1_alarm']:.3f} / "
               f"{r['alarm_f1_lower']:.3f} | {r['alarm_fpr_keep']:.3f} / "
               f"{r['alarm_fpr_alarm']:.3f} / {r['alarm_fpr_lower']:.3f} | "
               f"{r['shifted']:.2f} | {r['out_of_domain']:.2f} | "
               f"{r.get('bins_below', 0)} ({r.get('bins_seen', 0)}) | "
               f"{r.get('mean_bound', float('nan')):.3f} |")
-    print("\nNormal / OOD / Mix (label F1 / FPR; OOD: the randomized appearance)")
+    print("\nNormal / OOD / Mix (the served label's F1 / FPR; OOD: the randomized appearance)")
     print("| k | Normal F1 | Normal FPR | OOD F1 | OOD FPR | Mix F1 | Mix FPR |")
     print("|---|---|---|---|---|---|---|")
-    thr = monitor.postprocessor.threshold
     for j, k in enumerate(monitor.horizons):
         parts = {"normal": pooled["clean"][j], "ood": pooled["appearance"][j]}
         parts["mix"] = {key: np.concatenate([parts["normal"][key], parts["ood"][key]])
-                        for key in ("p", "y")}
-        cells = [f"{f1_score(c['y'], c['p'] > thr):.3f} | "
-                 f"{false_positive_rate(c['y'], c['p'] > thr):.3f}" for c in parts.values()]
+                        for key in ("safe", "y")}
+        cells = [f"{f1_score(c['y'], c['safe']):.3f} | "
+                 f"{false_positive_rate(c['y'], c['safe']):.3f}" for c in parts.values()]
         print(f"| {k} | " + " | ".join(cells) + " |")
     _figure(rows, monitor.horizons, args.families, args.severities, args.figure)
     print(f"\nrows: {args.out}; figure: {args.figure}")
