@@ -72,6 +72,17 @@ def _augmented(encoder: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return x
 
 
+@torch.no_grad()
+def _clean_target(encoder: nn.Module, fn, x: torch.Tensor) -> torch.Tensor:
+    """``fn(x)`` in eval mode: the clean frames' latents as a fixed target, computed without
+    moving the batch-norm statistics (which must stay those of the batches trained on)."""
+    encoder.eval()
+    try:
+        return fn(x)
+    finally:
+        encoder.train()
+
+
 @buildable
 class VAE(nn.Module):
     """4 conv layers + 2 linear (mean, log-variance) to a latent of ``latent_dim``; the decoder
@@ -124,8 +135,7 @@ class VAE(nn.Module):
         kl = -0.5 * torch.sum(1 + logvar - mu.pow(2) - logvar.exp()) / len(x)
         out = {"loss": rec + self.kl_weight * kl, "recon": rec, "kl": kl}
         if inputs is not x:
-            with torch.no_grad():
-                clean = self.encode(x)
+            clean = _clean_target(self, self.encode, x)
             out["consistency"] = (mu - clean).pow(2).sum(1).mean()
             out["loss"] = out["loss"] + out["consistency"]
         return out
@@ -199,8 +209,7 @@ class VQVAE(nn.Module):
         rec = F.mse_loss(recon, x, reduction="sum") / len(x)
         out = {"loss": rec + codebook + self.beta * commit, "recon": rec, "commit": commit}
         if inputs is not x:
-            with torch.no_grad():
-                clean = self._pre(x)
+            clean = _clean_target(self, self._pre, x)
             out["consistency"] = (ze - clean).pow(2).sum((1, 2)).mean()
             out["loss"] = out["loss"] + out["consistency"]
         return out
