@@ -351,3 +351,7 @@ def main(argv: list[str] | None = None) -> int:
 
     quiet()
     return run_main(_main, sys.argv[1:] if argv is None else argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -138,3 +138,18 @@ def test_one_console_script_runs_every_command(capsys):
     assert main(["replya"]) == 2
     assert "did you mean 'replay'" in capsys.readouterr().err
     assert main([]) == 2
+
+
+def test_python_dash_m_runs_every_command():
+    """``python -m safepred.<module> --help`` (what the guide gives) runs the command: a
+    module without a ``__main__`` block would exit 0 having done nothing."""
+    import subprocess
+    import sys
+
+    from safepred.__main__ import COMMANDS
+
+    for name, (module, _) in COMMANDS.items():
+        proc = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True,
+                              text=True, timeout=120)
+        assert proc.returncode == 0, (name, proc.stderr[-500:])
+        assert f"usage: python -m {module}" in proc.stdout, name
