@@ -166,15 +166,17 @@ class SafetyMonitor:
                             "whose actions are unknown")
         return torch.from_numpy(a)
 
-    def _in_domain(self, intensities: torch.Tensor, actions: torch.Tensor
-                   ) -> tuple[np.ndarray, torch.Tensor]:
+    def _in_domain(self, intensities: torch.Tensor, actions: torch.Tensor,
+                   adapted: bool = False) -> tuple[np.ndarray, torch.Tensor]:
         """Per step (n,), whether its frame (mean intensity) or action lies outside the
-        model's valid input domain, and the actions clipped into it."""
+        model's valid input domain, and the actions clipped into it; ``adapted``: the
+        frame is encoded with normalisation adapted to the stream (``step`` only), which
+        accepts a wider range of exposure."""
         domain = self.postprocessor.domain
         if domain is None or not domain.fitted:
             return np.zeros(len(actions), bool), actions
         flat = actions.reshape(-1, actions.shape[-1]).numpy()
-        outside = domain.outside(intensities.reshape(-1).numpy(), flat)
+        outside = domain.outside(intensities.reshape(-1).numpy(), flat, adapted)
         clipped = torch.from_numpy(domain.clip(flat)).reshape(actions.shape)
         return outside, clipped
 
@@ -310,7 +312,7 @@ class SafetyMonitor:
         self._t += 1
         if safe is not None:
             self._resolve(bool(safe))
-        outside, a = self._in_domain(x.mean((1, 2, 3)), a[None])
+        outside, a = self._in_domain(x.mean((1, 2, 3)), a[None], adapted=self.norm is not None)
         self._outside.append(bool(outside[0]))
         self._actions.append(a[0])
         z = None

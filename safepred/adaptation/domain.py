@@ -11,6 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
+#: the mean intensities a monitor that adapts its normalisation accepts: a frame darker
+#: or brighter than this carries almost no contrast left to adapt to
+ADAPTED_INTENSITY = (0.03, 0.97)
+
 
 class InputDomain:
     """Ranges of actions and of per-frame mean intensity (in [0, 1]) seen in training."""
@@ -36,15 +40,20 @@ class InputDomain:
         self.intensity = np.array([m.min() - pad, m.max() + pad])
         return self
 
-    def outside(self, intensities: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    def outside(self, intensities: np.ndarray, actions: np.ndarray,
+                adapted: bool = False) -> np.ndarray:
         """Which steps (n,) have a frame (its mean intensity in [0, 1], ``intensities``
-        (n,)) or an action (``actions`` (n, A)) outside the domain."""
+        (n,)) or an action (``actions`` (n, A)) outside the domain. ``adapted``: the
+        monitor adapts its normalisation to the stream, which undoes a change of exposure
+        or contrast, so only frames with almost no light or almost all of it
+        (``ADAPTED_INTENSITY``) are outside for their intensity."""
         a = np.asarray(actions, float)
         if not self.fitted:
             return np.zeros(len(a), bool)
         bad_action = ((a < self.action_low) | (a > self.action_high)).any(1)
         m = np.asarray(intensities, float)
-        return bad_action | (m < self.intensity[0]) | (m > self.intensity[1])
+        lo, hi = ADAPTED_INTENSITY if adapted else self.intensity
+        return bad_action | (m < lo) | (m > hi)
 
     def clip(self, actions: np.ndarray) -> np.ndarray:
         """Actions clipped into the domain (what the network may safely see)."""

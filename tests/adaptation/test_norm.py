@@ -84,3 +84,24 @@ def test_the_monitor_adapts_in_step_only_for_its_deployment_and_saves_the_fitted
     assert not first["adapted"].any()
     mon.set_adaptation("off")
     assert mon.norm is None
+
+
+def test_an_adapting_monitor_accepts_a_darker_camera_in_step_but_never_a_black_frame():
+    """The fitted domain flags frames far darker than training; a monitor that adapts its
+    normalisation takes them in ``step`` (where it adapts), not in ``predict`` (where it
+    does not), and a black frame stays outside either way."""
+    from tests.test_monitor import _encoder_monitor
+
+    mon = _encoder_monitor()
+    rng = np.random.default_rng(1)
+    mon.postprocessor.fit_domain(rng.uniform(-1, 1, (500, 2)), rng.uniform(0.4, 0.6, 500))
+    dark = np.full((6, 16, 16, 3), 40, np.uint8)
+    plain = [mon.step(f, [0.0, 0.0]) for f in dark][-1]
+    assert plain["out_of_domain"]
+    mon.set_adaptation("always")
+    adapted = [mon.step(f, [0.0, 0.0]) for f in dark][-1]
+    assert not adapted["out_of_domain"]
+    windows = np.stack([dark[:3]])
+    assert mon.predict(windows, np.zeros((1, 3, 2)))["out_of_domain"].all()
+    black = [mon.step(f, [0.0, 0.0]) for f in np.zeros((3, 16, 16, 3), np.uint8)][-1]
+    assert black["out_of_domain"]
