@@ -47,3 +47,8 @@ trainer:
 # the VAE is the costly stage on a CPU (a VAE step per frame); 7 epochs keep `make run`
 # within 15 minutes, set-up included
 stage_max_epochs: {encoder: 7}
+# In the robot's loop (step), the encoder's batch-norm statistics follow the stream of
+# frames: on fresh drives this undoes darker, lower-contrast or colour-cast cameras and
+# costs nothing on clean frames (docs/results.md, "Adapting in the loop"). Test metrics
+# are unaffected: predict and testing never adapt.
+monitor: {adapt: always}
