@@ -89,7 +89,7 @@ def bench(m: int, n: int = 400) -> dict[str, float]:
 
 
 def adaptation_cost(n: int = 400, m: int = 4) -> dict[str, float]:
-    """Median step time of each adaptation setting over the plain step's."""
+    """Mean step time of each adaptation setting over the plain step's."""
     from safepred.calibration.online import OnlineConfig
 
     setups = {"plain": {}, "adapt": {"adapt": "always"},
@@ -113,8 +113,9 @@ def adaptation_cost(n: int = 400, m: int = 4) -> dict[str, float]:
                 start = time.perf_counter()
                 mon.step(frames[t], actions[t], safe=bool(t % 3))
                 times[name][i] = time.perf_counter() - start
-    plain = np.median(times["plain"])
-    return {name: np.median(v) / plain for name, v in times.items()} | {"plain_ms": plain * 1e3}
+    # the mean, not the median: adaptation pays for a batch of 8 frames every 8th step
+    plain = np.mean(times["plain"])
+    return {name: np.mean(v) / plain for name, v in times.items()} | {"plain_ms": plain * 1e3}
 
 
 def main() -> None:
@@ -130,7 +131,7 @@ def main() -> None:
               f"{r['step_over_limit']:.2f}x | {r['speedup_vs_window']:.1f}x | "
               f"{r['encoder_m']:.2f} | {r['limit_ratio']:.1f}x |")
     c = adaptation_cost()
-    print(f"\nstep with adaptation / plain step (plain {c['plain_ms']:.2f} ms, m = 4):")
+    print(f"\nmean step with adaptation / plain step (plain {c['plain_ms']:.2f} ms, m = 4):")
     print("| normalisation adaptation | online intervals + recalibration | both |")
     print("|---|---|---|")
     print(f"| {c['adapt']:.2f}x | {c['online+recalibrate']:.2f}x | {c['both']:.2f}x |")
