@@ -140,6 +140,7 @@ def test_one_console_script_runs_every_command(capsys):
     assert main([]) == 2
 
 
+@pytest.mark.slow
 def test_python_dash_m_runs_every_command():
     """``python -m safepred.<module> --help`` (what the guide gives) runs the command: a
     module without a ``__main__`` block would exit 0 having done nothing."""
