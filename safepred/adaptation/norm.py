@@ -34,8 +34,7 @@ class NormAdaptation:
                        and m.track_running_stats]
         if not self.layers:
             raise ValueError(f"{type(encoder).__name__} has no batch norm to adapt")
-        self._fitted = [(m.running_mean.clone(), m.running_var.clone(),
-                         m.num_batches_tracked.clone()) for m in self.layers]
+        self._fitted = self._statistics()
         self.frames = 0
 
     def push(self, frame: torch.Tensor) -> None:
@@ -61,12 +60,20 @@ class NormAdaptation:
                 m.momentum = momentum
         self.frames += len(images)
 
-    def reset(self) -> None:
-        """The fitted statistics again (what ``restore`` also does)."""
-        for m, (mean, var, count) in zip(self.layers, self._fitted, strict=True):
+    def _statistics(self) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """A copy of every layer's running mean, variance and batch count."""
+        return [(m.running_mean.clone(), m.running_var.clone(), m.num_batches_tracked.clone())
+                for m in self.layers]
+
+    def _load(self, statistics) -> None:
+        for m, (mean, var, count) in zip(self.layers, statistics, strict=True):
             m.running_mean.copy_(mean)
             m.running_var.copy_(var)
             m.num_batches_tracked.copy_(count)
+
+    def reset(self) -> None:
+        """The fitted statistics again (what ``restore`` also does)."""
+        self._load(self._fitted)
         self.frames = 0
         self._buffer.clear()
 
@@ -76,15 +83,10 @@ class NormAdaptation:
     def fitted(self) -> Iterator[None]:
         """Within the block the encoder has its fitted statistics (to save it), after it
         the adapted ones again."""
-        adapted = [(m.running_mean.clone(), m.running_var.clone(),
-                    m.num_batches_tracked.clone()) for m in self.layers]
-        frames = self.frames
-        self.reset()
+        adapted, frames = self._statistics(), self.frames
+        self._load(self._fitted)
         try:
             yield
         finally:
-            for m, (mean, var, count) in zip(self.layers, adapted, strict=True):
-                m.running_mean.copy_(mean)
-                m.running_var.copy_(var)
-                m.num_batches_tracked.copy_(count)
+            self._load(adapted)
             self.frames = frames
