@@ -12,8 +12,10 @@ window) and only the head runs over the window. Given the robot's own safety at 
 ``enable_online``, adapts its intervals (and with ``recalibrate`` its chances) to drift
 (``calibration.online``) for the whole deployment. With ``monitor.adapt`` (or
 ``set_adaptation``) ``step`` also re-estimates the encoder's normalisation statistics from
-the frames it sees (``adaptation.norm``); ``predict`` and ``predict_episode`` score with
-the statistics as they stand. ``reset_deployment`` undoes every adaptation.
+the frames it sees (``adaptation.norm``), and with ``monitor.memo`` (or ``set_memo``) it adapts
+the head to each window by MEMO before scoring it (``adaptation.memo.WindowMEMO``, the
+weights restored after every window); ``predict`` and ``predict_episode`` score with the
+statistics as they stand and without MEMO. ``reset_deployment`` undoes every adaptation.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from safepred.adaptation.memo import WindowMEMO
 from safepred.adaptation.norm import NormAdaptation
 from safepred.atomic import atomic_path
 from safepred.calibration.online import OnlineBounds, OnlineConfig, OnlineRecalibration
@@ -58,9 +61,12 @@ class SafetyMonitor:
         self.online: OnlineBounds | None = None
         self.recalibration: OnlineRecalibration | None = None
         self.norm: NormAdaptation | None = None
+        self.memo: WindowMEMO | None = None
+        self.memo_mode = "off"
         self._lost = False
         config = self.postprocessor.alarm.config
         self.set_adaptation(config.adapt, config.adapt_momentum)
+        self.set_memo(config.memo, config.memo_views, config.memo_lr)
         self._frames: deque = deque(maxlen=window)
         self._latents: deque = deque(maxlen=window)
         self._actions: deque = deque(maxlen=window)
@@ -116,6 +122,25 @@ class SafetyMonitor:
                 self.norm = NormAdaptation(self.encoder, momentum)
             except ValueError:
                 self.adapt = "off"
+
+    def set_memo(self, mode: str, views: int = 8, lr: float = 5e-3) -> None:
+        """Adapt the head to each window by MEMO in ``step``: ``off``, ``always`` or
+        ``shifted`` (``monitor.memo``). A predictor without an encoder has no latent window
+        to augment (MEMO of an image evaluator is ``safepred.uda``'s offline report)."""
+        from safepred.calibration.postprocess import ADAPT
+
+        if mode not in ADAPT:
+            raise DataError(f"MEMO must be one of {list(ADAPT)}, got {mode!r}")
+        self.memo, self.memo_mode = None, "off"
+        if mode == "off" or self.encoder is None:
+            return
+        shift = self.postprocessor.shift
+        scale = None
+        if shift is not None and shift.fitted:  # the spread of the cal frames' latents
+            cov = np.linalg.inv(shift.precision)
+            scale = torch.from_numpy(np.sqrt(np.clip(np.diag(cov), 1e-12, None))).float()
+        self.memo = WindowMEMO(self.predictor, views, lr, scale=scale)
+        self.memo_mode = mode
 
     def _images(self, images: np.ndarray) -> torch.Tensor:
         """Validated frames (B, m, 3, H, W) in [0, 1]: uint8 0..255, or float in [0, 1]."""
@@ -326,15 +351,19 @@ class SafetyMonitor:
         if len(self._actions) < self.window:
             return None
         a = torch.stack(tuple(self._actions))[None]
+        memo = self.memo is not None and (self.memo_mode == "always" or self._lost)
         if self.encoder is not None:
-            logits = self.predictor.forward_latents(torch.stack(tuple(self._latents))[None], a)
+            z_window = torch.stack(tuple(self._latents))[None]
+            logits = self.memo.logits(z_window, a) if memo else \
+                self.predictor.forward_latents(z_window, a)
         else:
             logits = self.predictor(torch.stack(tuple(self._frames))[None], a)
         out = self._finish(torch.sigmoid(logits).numpy().astype(np.float64), z,
                            np.array([any(self._outside)]))
-        if self.norm is not None:
+        if self.norm is not None or self.memo is not None:
             self._lost = bool(out.get("shifted", np.zeros(1, bool))[0])
-            out["adapted"] = out.get("adapted", np.zeros(1, bool)) | (self.norm.frames > 0)
+            moved = memo or (self.norm is not None and self.norm.frames > 0)
+            out["adapted"] = out.get("adapted", np.zeros(1, bool)) | moved
         fitted = out.get("p_fitted", out["p_safe"])
         for j, pending in enumerate(self._pending):
             pending.append((self._t, float(out["p_safe"][0, j]), float(fitted[0, j])))

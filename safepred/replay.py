@@ -64,6 +64,9 @@ def parser():
     p.add_argument("--adapt", type=str | None, default=None,
                    help="override the model's normalisation adaptation: off, always or "
                         "shifted (see monitor.adapt)")
+    p.add_argument("--memo", type=str | None, default=None,
+                   help="override the model's MEMO of the head in the loop: off, always or "
+                        "shifted (see monitor.memo)")
     p.add_argument("--when_shifted", type=str | None, default=None,
                    help="override the model's answer to a window the shift score flags: "
                         "keep, alarm or lower (see monitor.when_shifted)")
@@ -290,6 +293,9 @@ def _main(argv: list[str] | None) -> None:
         alarm.config = dataclasses.replace(alarm.config, when_shifted=args.when_shifted)
     if args.adapt is not None:
         monitor.set_adaptation(args.adapt, monitor.postprocessor.alarm.config.adapt_momentum)
+    if args.memo is not None:
+        config = monitor.postprocessor.alarm.config
+        monitor.set_memo(args.memo, config.memo_views, config.memo_lr)
     args.image_size = monitor.image_size
     system = monitor.info.get("system", "custom")
     out = Path(args.out)
@@ -337,6 +343,7 @@ def _log(system: str, args, out: Path, metrics: dict[str, float]) -> None:
     with mlflow.start_run(tags={"model_uri": args.model_uri, "shift": str(args.shift),
                                 "when_shifted": str(args.when_shifted or "model"),
                                 "adapt": str(args.adapt or "model"),
+                                "memo": str(args.memo or "model"),
                                 "degrade": str(args.degrade or "none"),
                                 "online": str(args.online.enabled), "seed": str(args.seed)}):
         mlflow.log_metrics({k: v for k, v in metrics.items() if np.isfinite(v)})

@@ -86,11 +86,16 @@ def augment_image(x: torch.Tensor, generator: torch.Generator | None = None) -> 
 
 
 def augment_latent(z: torch.Tensor, generator: torch.Generator | None = None,
-                   jitter: float = 0.1, gain: float = 0.1, drop: float = 0.1) -> torch.Tensor:
-    """One random augmentation of latents (..., D): jitter, per-dimension gain, dropout."""
+                   jitter: float = 0.1, gain: float = 0.1, drop: float = 0.1,
+                   scale: torch.Tensor | None = None) -> torch.Tensor:
+    """One random augmentation of latents (..., D): jitter, per-dimension gain, dropout.
+
+    ``scale``: each dimension's spread (D,) that the jitter is a share of; None: the spread
+    of ``z`` itself (a poor estimate for the few latents of one window)."""
     flat = z.reshape(-1, z.shape[-1])
-    scale = flat.std(0, unbiased=False) if len(flat) > 1 else flat.abs().mean().expand(
-        z.shape[-1])
+    if scale is None:
+        scale = flat.std(0, unbiased=False) if len(flat) > 1 else flat.abs().mean().expand(
+            z.shape[-1])
     noise = torch.randn(z.shape, generator=generator) * jitter * scale.clamp_min(1e-3)
     g = 1 + gain * (2 * torch.rand(z.shape[-1], generator=generator) - 1)
     keep = (torch.rand(z.shape[-1], generator=generator) >= drop).float()
@@ -154,3 +159,64 @@ class MEMO:
     def predict(self, xs: torch.Tensor) -> torch.Tensor:
         """P(safe) of each input in ``xs``, adapting per sample."""
         return torch.stack([self.adapt_and_predict(x) for x in xs])
+
+
+def window_entropy(logits: torch.Tensor) -> torch.Tensor:
+    """The summed Bernoulli entropy, over horizons, of the mean P(safe) over views
+    (logits (B, K))."""
+    p = torch.sigmoid(logits).mean(0).clamp(1e-6, 1 - 1e-6)
+    return -(p * p.log() + (1 - p) * (1 - p).log()).sum()
+
+
+class WindowMEMO:
+    """MEMO in the monitor's loop: the head of a predictor with an encoder adapted, for one
+    window of latents at a time, on ``views`` augmented copies of that window (each frame's
+    latent jittered, scaled per dimension by ``scale``, the spread of the latents the monitor
+    was fitted on), then the window's own logits, then the head's weights restored. The
+    encoder is never touched (``NormAdaptation`` adapts its statistics); every parameter
+    outside it is (the forecaster and evaluator of a composite predictor, the sequence model
+    and head of a monolithic one). Cost per window: one forward and backward pass of the head
+    over ``views`` windows per step, one forward pass over the window.
+    """
+
+    def __init__(self, predictor: nn.Module, views: int = 8, lr: float = 5e-3, steps: int = 1,
+                 scale: torch.Tensor | None = None, seed: int = 0) -> None:
+        if views < 2 or steps < 1 or not lr > 0:
+            raise ValueError(f"MEMO needs views >= 2, steps >= 1 and lr > 0, got {views}, "
+                             f"{steps}, {lr}")
+        self.predictor, self.views, self.lr, self.steps = predictor, views, lr, steps
+        self.scale = scale
+        self.generator = torch.Generator().manual_seed(seed)
+        encoder = {id(p) for p in predictor.encoder.parameters()} \
+            if predictor.encoder is not None else set()
+        self.params = [p for p in predictor.parameters() if id(p) not in encoder]
+        if not self.params:
+            raise ValueError(f"{type(predictor).__name__} has no head to adapt")
+
+    def logits(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Logits (1, K) of one window (latents (1, m, D), actions (1, m, A)) after adapting
+        the head on its augmented views; the head's weights are as before on return."""
+        saved = [p.detach().clone() for p in self.params]
+        flags = [p.requires_grad for p in self.params]
+        opt = torch.optim.SGD(self.params, lr=self.lr)
+        try:
+            with torch.enable_grad():
+                for p in self.params:
+                    p.requires_grad_(True)
+                for _ in range(self.steps):
+                    views = torch.stack([augment_latent(latents[0], self.generator,
+                                                        scale=self.scale)
+                                         for _ in range(self.views)])
+                    loss = window_entropy(self.predictor.forward_latents(
+                        views, actions.expand(self.views, -1, -1)))
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+            with torch.no_grad():
+                return self.predictor.forward_latents(latents, actions)
+        finally:
+            with torch.no_grad():
+                for p, value, flag in zip(self.params, saved, flags, strict=True):
+                    p.copy_(value)
+                    p.grad = None
+                    p.requires_grad_(flag)

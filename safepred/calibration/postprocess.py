@@ -209,6 +209,8 @@ class MonitorConfig:
     monitor's test-time adaptation of its encoder's normalisation statistics in the loop
     (``adaptation.norm``): ``off``, ``always`` (every frame) or ``shifted`` (the frames the
     shift score flags, until it no longer does), ``adapt_momentum`` per batch of 8 frames.
+    ``memo``: MEMO on the head in the loop (``adaptation.memo.WindowMEMO``), with the same
+    choices, ``memo_views`` augmented copies of each window and step size ``memo_lr``.
     """
 
     max_fpr: float | None = None
@@ -218,6 +220,9 @@ class MonitorConfig:
     when_shifted: str = "keep"
     adapt: str = "off"
     adapt_momentum: float = 0.1
+    memo: str = "off"
+    memo_views: int = 8
+    memo_lr: float = 5e-3
 
     def __post_init__(self) -> None:
         if self.max_fpr is not None and not 0 < self.max_fpr < 1:
@@ -233,6 +238,13 @@ class MonitorConfig:
             raise ConfigError(f"monitor.adapt must be one of {list(ADAPT)}, got {self.adapt!r}")
         if not 0 < self.adapt_momentum <= 1:
             raise ConfigError("monitor.adapt_momentum must be in (0, 1]")
+        if self.memo not in ADAPT:
+            raise ConfigError(f"monitor.memo must be one of {list(ADAPT)}, got {self.memo!r}")
+        if int(self.memo_views) != self.memo_views or self.memo_views < 2:
+            raise ConfigError(f"monitor.memo_views must be an integer >= 2, got "
+                              f"{self.memo_views}")
+        if not self.memo_lr > 0:
+            raise ConfigError(f"monitor.memo_lr must be > 0, got {self.memo_lr}")
 
 
 #: what a shifted window's alarm compares (``MonitorConfig.when_shifted``)
@@ -437,6 +449,9 @@ class PostProcessor:
                 "when_shifted": str(self.alarm.config.when_shifted),
                 "adapt": str(self.alarm.config.adapt),
                 "adapt_momentum": float(self.alarm.config.adapt_momentum),
+                "memo": str(self.alarm.config.memo),
+                "memo_views": int(self.alarm.config.memo_views),
+                "memo_lr": float(self.alarm.config.memo_lr),
                 "shift": None if self.shift is None or not self.shift.fitted else
                 self.shift.state(),
                 "domain": None if self.domain is None else self.domain.state()}
@@ -447,7 +462,10 @@ class PostProcessor:
         post = cls(monitor=MonitorConfig(max_fpr=state.get("max_fpr"), on=state["alarm_on"],
                                          when_shifted=state.get("when_shifted", "keep"),
                                          adapt=state.get("adapt", "off"),
-                                         adapt_momentum=state.get("adapt_momentum", 0.1)),
+                                         adapt_momentum=state.get("adapt_momentum", 0.1),
+                                         memo=state.get("memo", "off"),
+                                         memo_views=int(state.get("memo_views", 8)),
+                                         memo_lr=float(state.get("memo_lr", 5e-3))),
                    threshold=state["threshold"])
         post.calibration.calibrators = [Calibrator.from_state(c) for c in state["calibrators"]]
         post.conformal.bounds = {m: [ConformalBounds.from_state(b) for b in bs]

@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from safepred.adaptation.memo import (
@@ -63,3 +64,68 @@ def test_norm_only_adaptation_and_latent_evaluator():
     m2 = MEMO(lat, augment=augment_latent, views=6, steps=1)
     p = m2.predict(torch.randn(3, 2, 8))
     assert p.shape == (3,)
+
+
+def test_window_memo_lowers_the_windows_entropy_and_restores_every_head_weight():
+    from tests.test_monitor import _encoder_monitor
+
+    from safepred.adaptation.memo import WindowMEMO, window_entropy
+
+    mon = _encoder_monitor()
+    predictor = mon.predictor
+    before = {k: v.clone() for k, v in predictor.state_dict().items()}
+    z = torch.randn(1, mon.window, predictor.encoder.latent_dim)
+    a = torch.zeros(1, mon.window, mon.action_dim)
+    with torch.no_grad():
+        plain = predictor.forward_latents(z, a)
+    memo = WindowMEMO(predictor, views=8, lr=0.5, steps=3)
+    adapted = memo.logits(z, a)
+    assert adapted.shape == plain.shape and not torch.allclose(adapted, plain)
+    # MEMO's own objective: the adapted window is more certain than the plain one
+    assert window_entropy(adapted) < window_entropy(plain)
+    assert all(torch.equal(before[k], v) for k, v in predictor.state_dict().items())
+    assert all(p.grad is None for p in predictor.parameters())
+    encoder = {id(p) for p in predictor.encoder.parameters()}
+    assert memo.params and all(id(p) not in encoder for p in memo.params)
+    with pytest.raises(ValueError, match="views"):
+        WindowMEMO(predictor, views=1)
+
+
+def test_the_monitor_runs_memo_in_step_only_and_says_so(tmp_path):
+    import numpy as np
+
+    from tests.test_monitor import _encoder_monitor
+
+    from safepred.monitor import SafetyMonitor
+
+    mon = _encoder_monitor()
+    frames = np.random.default_rng(0).integers(0, 255, (8, 16, 16, 3), dtype=np.uint8)
+    plain = [mon.step(f, [0.0, 0.0]) for f in frames][-1]
+    mon.reset_deployment()
+    mon.set_memo("always", views=4, lr=0.5)
+    memo = [mon.step(f, [0.0, 0.0]) for f in frames][-1]
+    assert memo["adapted"].all() and not np.allclose(memo["p_safe"], plain["p_safe"])
+    # predict scores without MEMO; the weights never moved
+    windows = frames[None, -mon.window:]
+    fresh = _encoder_monitor()
+    assert np.allclose(mon.predict(windows, np.zeros((1, mon.window, 2)))["p_safe"],
+                       fresh.predict(windows, np.zeros((1, mon.window, 2)))["p_safe"])
+    # "shifted": a window is adapted while the shift score flagged the window before it
+    mon.reset_deployment()
+    mon.set_memo("shifted")
+    outs = [o for o in (mon.step(f, [0.0, 0.0]) for f in frames) if o is not None]
+    assert not outs[0]["adapted"].any()
+    assert [bool(o["adapted"].any()) for o in outs[1:]] == \
+        [bool(o["shifted"].any()) for o in outs[:-1]]
+    mon.reset_deployment()
+    mon.postprocessor.shift.threshold = 0.0  # every frame flagged: every window after the first
+    outs = [o for o in (mon.step(f, [0.0, 0.0]) for f in frames) if o is not None]
+    assert [bool(o["adapted"].any()) for o in outs] == [False] + [True] * (len(outs) - 1)
+    # the config travels with the saved monitor
+    from safepred.calibration.postprocess import MonitorConfig
+
+    mon.postprocessor.alarm.config = MonitorConfig(memo="always", memo_views=4)
+    loaded = SafetyMonitor.load(mon.save(tmp_path / "m.pt"))
+    assert loaded.memo_mode == "always" and loaded.memo.views == 4
+    with pytest.raises(Exception, match="memo"):
+        MonitorConfig(memo="sometimes")
