@@ -67,9 +67,8 @@ def test_norm_only_adaptation_and_latent_evaluator():
 
 
 def test_window_memo_lowers_the_windows_entropy_and_restores_every_head_weight():
-    from tests.test_monitor import _encoder_monitor
-
     from safepred.adaptation.memo import WindowMEMO, window_entropy
+    from tests.test_monitor import _encoder_monitor
 
     mon = _encoder_monitor()
     predictor = mon.predictor
@@ -94,9 +93,8 @@ def test_window_memo_lowers_the_windows_entropy_and_restores_every_head_weight()
 def test_the_monitor_runs_memo_in_step_only_and_says_so(tmp_path):
     import numpy as np
 
-    from tests.test_monitor import _encoder_monitor
-
     from safepred.monitor import SafetyMonitor
+    from tests.test_monitor import _encoder_monitor
 
     mon = _encoder_monitor()
     frames = np.random.default_rng(0).integers(0, 255, (8, 16, 16, 3), dtype=np.uint8)
