@@ -18,7 +18,12 @@ import lightning as L
 import numpy as np
 import torch
 
-from safepred.calibration.conformal import empirical_coverage, resplit_coverage
+from safepred.calibration.conformal import (
+    VERDICTS,
+    bin_report,
+    empirical_coverage,
+    resplit_coverage,
+)
 from safepred.calibration.metrics import ece, ece_change, f1_score, false_positive_rate
 from safepred.calibration.postprocess import PostProcessor, Scored
 
@@ -208,7 +213,9 @@ class PostProcessCallback(L.Callback):
         conformal = pl_module.postprocessor.conformal
         c, bounds = conformal.config, conformal.bounds
         p, g_all, y, known = out["probs"], out["calibrated"], out["labels"], out["known"]
+        groups = episodes_of_test(trainer, len(p))
         results: dict[str, float] = {}
+        reports: dict[str, dict[str, list]] = {m: {} for m in bounds}
         for j, k in enumerate(pl_module.horizons):
             ok = known[:, j]
             pj, gj, yj = p[ok, j], g_all[ok, j], y[ok, j]
@@ -220,11 +227,26 @@ class PostProcessCallback(L.Callback):
                 results[f"conformal/{method}/coverage_k{k}"] = float(cov["coverage"])
                 results[f"conformal/{method}/mean_bound_k{k}"] = b[j].mean_bound
                 per_bin[method] = cov["per_bin"]
+                rows = bin_report(b[j], gj, yj, None if groups is None else groups[ok],
+                                  seed=c.seed + 200 + j)
+                reports[method][f"k{k}"] = rows
+                for verdict in VERDICTS:
+                    results[f"conformal/{method}/bins_{verdict}_k{k}"] = float(
+                        sum(r["verdict"] == verdict for r in rows))
             log_file(trainer, f"figures/reliability_k{k}.png",
                      reliability_figure(pj, gj, yj, bounds, j, k, c.bins, per_bin))
         for method in bounds:
             cov = [results[f"conformal/{method}/coverage_k{k}"] for k in pl_module.horizons]
             results[f"conformal/{method}/coverage"] = float(np.nanmean(cov))
+            for verdict in VERDICTS[1:]:
+                results[f"conformal/{method}/bins_{verdict}"] = float(sum(
+                    results[f"conformal/{method}/bins_{verdict}_k{k}"]
+                    for k in pl_module.horizons))
+            log_file(trainer, f"conformal/test_bins_{method}.json",
+                     json.dumps(reports[method], indent=2))
+            log_file(trainer, f"conformal/test_bins_{method}.md",
+                     bins_table(reports[method]))
+        log_tags(trainer, {"conformal_test": coverage_verdict(results, list(bounds))})
         results.update(self._resplit(trainer, pl_module, out))
         tables = {m: {f"k{k}": b[j].table() for j, k in enumerate(pl_module.horizons)}
                   for m, b in bounds.items()}
@@ -258,6 +280,37 @@ class PostProcessCallback(L.Callback):
                 covs.append(res["coverage"])
             results[f"conformal/{method}/resplit_coverage"] = float(np.mean(covs))
         return results
+
+
+def coverage_verdict(results: dict[str, float], methods: list[str]) -> str:
+    """One line for the run's tags: the served (first) method's bins on test."""
+    if not methods:
+        return "no bounds"
+    m = "valid" if "valid" in methods else methods[0]
+    beyond = int(results[f"conformal/{m}/bins_missed_beyond_noise"])
+    within = int(results[f"conformal/{m}/bins_missed_within_noise"])
+    if beyond:
+        return f"{m}: {beyond} bin(s) missed beyond the test split's noise, {within} within it"
+    if within:
+        return f"{m}: every bin covered or missed within the test split's noise ({within})"
+    return f"{m}: every bin covered"
+
+
+def bins_table(report: dict[str, list]) -> str:
+    """The per-bin test report as a Markdown table."""
+    lines = ["| k | bin (P(safe)) | val windows / episodes | bound | test windows / episodes "
+             "| chance | safe rate | gap (95 % episode bootstrap) | verdict |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for k, rows in report.items():
+        for r in rows:
+            gap = "" if "gap" not in r else \
+                f"{r['gap']:+.3f} ({r['gap_low']:+.3f} to {r['gap_high']:+.3f})"
+            rate = "" if "gap" not in r else f"{r['chance']:.3f} | {r['safe_rate']:.3f}"
+            lines.append(f"| {k[1:]} | {r['lower_edge']:.4f}–{r['upper_edge']:.4f} | "
+                         f"{r['val_windows']} / {r['val_episodes']} | {r['bound']:.3f} | "
+                         f"{r['test_windows']} / {r['test_episodes']} | "
+                         f"{rate or ' | '} | {gap} | {r['verdict'].replace('_', ' ')} |")
+    return "\n".join(lines) + "\n"
 
 
 def reliability_figure(raw, cal, y, bounds, j, k, bins, per_bin):

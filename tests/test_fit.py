@@ -53,9 +53,22 @@ def test_fit_trains_stages_tests_logs_and_reuses(tiny_conf, tmp_path, capsys):
     metrics = run_info.data.metrics
     for key in ("test/ece_raw_k3", "test/ece_calibrated_k3", "test/brier_calibrated_k6",
                 "conformal/valid/coverage", "conformal/paper/coverage",
-                "conformal/valid/mean_bound_k6"):
+                "conformal/valid/mean_bound_k6", "conformal/valid/bins_covered_k3",
+                "conformal/valid/bins_missed_beyond_noise"):
         assert key in metrics, key
     assert "calibrator_k3" in run_info.data.tags
+    # the per-bin test report: every bin of every horizon has a verdict, and the tag says
+    # how the served bounds fared on test
+    report = json.loads(Path(mlflow.artifacts.download_artifacts(
+        run_id=run_info.info.run_id, artifact_path="conformal/test_bins_valid.json",
+        tracking_uri=os.environ["MLFLOW_TRACKING_URI"])).read_text())
+    assert set(report) == {"k3", "k6"}
+    assert all(r["verdict"] in ("covered", "missed_within_noise", "missed_beyond_noise",
+                                "empty") for rows in report.values() for r in rows)
+    assert sum(metrics[f"conformal/valid/bins_{v}_k3"] for v in (
+        "covered", "missed_within_noise", "missed_beyond_noise")) == sum(
+        r["verdict"] != "empty" for r in report["k3"])
+    assert run_info.data.tags["conformal_test"].startswith("valid: ")
     figs = [a.path for a in client.list_artifacts(run_info.info.run_id, "figures")]
     assert "figures/reliability_k3.png" in figs
     assert results["model_uri"] == "models:/safepred-donkey@challenger"

@@ -331,3 +331,61 @@ def resplit_coverage(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, alpha: 
     return {"coverage": float(np.nanmean(covs)),
             "coverage_q10": float(np.nanquantile(covs, 0.1)),
             "mean_bound": float(np.mean(widths))}
+
+
+#: a bin's test verdict: its gap within the bound, or outside it but not beyond what the
+#: test split's own episode noise allows, or outside it beyond that noise
+VERDICTS = ("covered", "missed_within_noise", "missed_beyond_noise")
+
+
+#: the fewest test episodes in a bin whose bootstrap may call a miss beyond noise
+MIN_TEST_EPISODES = 10
+
+
+def bin_report(bounds: ConformalBounds, g: np.ndarray, phi: np.ndarray,
+               groups: np.ndarray | None, level: float = 0.95, draws: int = 1000,
+               seed: int = 0) -> list[dict[str, float | str]]:
+    """Per val bin, what a test split says about its bound: the test windows and episodes
+    falling in it, their mean calibrated chance and safe rate, the gap (chance - rate), its
+    ``level`` episode-bootstrap interval (episodes, not windows, are the test split's
+    independent draws), the bound and a verdict (``VERDICTS``): ``covered`` when |gap| <=
+    bound; ``missed_within_noise`` when not, but the interval still reaches [-bound, bound]
+    (a test split of this many episodes cannot tell the miss from its own luck);
+    ``missed_beyond_noise`` when the whole interval lies outside it and at least
+    ``MIN_TEST_EPISODES`` test episodes fall in the bin (the bootstrap of a handful of
+    episodes knows nothing of the draws it never saw: one episode's interval has no width).
+    A bin with no test window gets the verdict ``empty``."""
+    g, phi = np.asarray(g, float), np.asarray(phi, float)
+    groups = np.arange(len(g)) if groups is None else np.asarray(groups)
+    rng = np.random.default_rng(seed)
+    bins = bounds.bin_of(g)
+    rows = []
+    for j, c in enumerate(bounds.bounds):
+        idx = np.flatnonzero(bins == j)
+        row: dict[str, float | str] = {
+            "bin": j, "lower_edge": float(bounds.edges[j]),
+            "upper_edge": float(bounds.edges[j + 1]), "bound": float(c),
+            "val_windows": int(bounds.bin_counts[j]) if len(bounds.bin_counts) else -1,
+            "val_episodes": int(bounds.bin_groups[j]) if len(bounds.bin_groups) else -1,
+            "test_windows": len(idx)}
+        if not len(idx):
+            rows.append({**row, "test_episodes": 0, "verdict": "empty"})
+            continue
+        _, inv = np.unique(groups[idx], return_inverse=True)
+        e = int(inv.max()) + 1
+        counts = np.bincount(inv, minlength=e).astype(float)
+        gap_sums = np.bincount(inv, weights=g[idx] - phi[idx], minlength=e)
+        gap = float(gap_sums.sum() / counts.sum())
+        w = rng.multinomial(e, np.full(e, 1 / e), draws)  # episode-bootstrap weights
+        boot = (w @ gap_sums) / np.maximum(w @ counts, 1)
+        lo, hi = np.quantile(boot, [(1 - level) / 2, (1 + level) / 2])
+        if abs(gap) <= c:
+            verdict = "covered"
+        elif (hi < -c or lo > c) and e >= MIN_TEST_EPISODES:
+            verdict = "missed_beyond_noise"
+        else:
+            verdict = "missed_within_noise"
+        rows.append({**row, "test_episodes": e, "chance": float(g[idx].mean()),
+                     "safe_rate": float(phi[idx].mean()), "gap": gap,
+                     "gap_low": float(lo), "gap_high": float(hi), "verdict": verdict})
+    return rows

@@ -274,3 +274,34 @@ def test_the_bin_count_is_the_fewest_within_tolerance_of_the_tightest():
     assert widths[strict] == best and q <= strict
     with pytest.raises(ConfigError, match="q_tolerance"):
         ConformalConfig(q_tolerance=-0.1)
+
+
+def _alike_episodes(n_episodes: int, per: int, rng, shift: float = 0.0):
+    eps = np.repeat(np.arange(n_episodes), per)
+    chance = np.repeat(rng.uniform(0, 1, n_episodes), per)  # windows of an episode alike
+    phi = (rng.random(len(eps)) < np.clip(chance - shift, 0, 1)).astype(float)
+    return chance, phi, eps
+
+
+def test_bin_report_tells_a_covered_bin_from_a_miss_within_and_beyond_the_tests_noise():
+    from safepred.calibration.conformal import bin_report
+
+    rng = np.random.default_rng(0)
+    g, phi, eps = _alike_episodes(400, 20, rng)
+    bounds = concali(g, phi, q=4, m=100, n=500, groups=eps)
+    # a calibrated test split of as many episodes: nearly every bin covered
+    rows = bin_report(bounds, *_alike_episodes(400, 20, rng))
+    assert [r["bin"] for r in rows] == [0, 1, 2, 3]
+    assert sum(r["verdict"] == "covered" for r in rows) >= 3
+    assert all(r["gap_low"] <= r["gap"] <= r["gap_high"] for r in rows)
+    assert all(r["test_episodes"] <= 400 and r["val_episodes"] > 0 for r in rows)
+    # chances 0.3 too high everywhere: beyond any test split's noise
+    rows = bin_report(bounds, *_alike_episodes(400, 20, rng, shift=0.3))
+    assert all(r["verdict"] == "missed_beyond_noise" for r in rows)
+    # a test split of 6 episodes with chances 0.08 too high: missed, but within its noise
+    g6, phi6, eps6 = _alike_episodes(6, 20, np.random.default_rng(3), shift=0.08)
+    verdicts = {r["verdict"] for r in bin_report(bounds, g6, phi6, eps6)}
+    assert "missed_within_noise" in verdicts and "missed_beyond_noise" not in verdicts
+    # a bin no test window falls in
+    assert bin_report(bounds, np.full(5, 0.01), np.zeros(5), np.arange(5))[-1]["verdict"] \
+        == "empty"
