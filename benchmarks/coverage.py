@@ -13,23 +13,46 @@ many fresh episodes): the size the valid bound is built to cover. The episodes a
 as the config's evaluation episodes (those calibration and bounds were fitted on) unless
 ``--max_steps`` says otherwise.
 
+With ``--draws D``, the repeated-draw audit, the guarantee's real test: the fresh episodes
+are a pool; D times, cal, val and test splits of the config's sizes are drawn from it (whole
+episodes), the post-processor is fitted on that cal and val as the fit would (calibrator
+choice, bin count, valid bounds), and each bin's rate on the rest of the pool (everything
+but cal and val: a population nothing was fitted on) is checked against its interval. Per
+horizon and bin: the miss rate over draws with its 95 % Clopper-Pearson interval, the mean
+and widest bound; per horizon: the mean bound's spread over draws, the population ECE raw
+and calibrated; and the share of draws whose own test split misses two or more bins beyond
+its noise (``conformal.bin_report``): how often one run is a gamble. ``--sizes`` overrides
+the cal / val / test episode counts (to choose them); the predictor stays the model's.
+
     python benchmarks/coverage.py --config conf/donkey.yaml \\
         --model models:/safepred-donkey@champion --episodes 300 --seed 1
+    python benchmarks/coverage.py --config conf/donkey.yaml \\
+        --model models:/safepred-donkey@champion --episodes 1000 --seed 11 --draws 40
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
+import yaml
+from scipy.stats import beta as beta_dist
+from tqdm.auto import tqdm
 
 import safepred
-from safepred.calibration.conformal import empirical_coverage
-from safepred.calibration.metrics import brier_score, ece_change, episode_resamples
+from safepred.calibration.conformal import bin_report, empirical_coverage
+from safepred.calibration.metrics import brier_score, ece, ece_change, episode_resamples
+from safepred.calibration.postprocess import (
+    CalibrationConfig,
+    ConformalConfig,
+    PostProcessor,
+    Scored,
+)
 from safepred.collect import collect, config_from_args, share_controller
-from safepred.data.windows import future_labels
+from safepred.predict import score_store
 
 
 def _others(monitor) -> dict:
@@ -38,12 +61,10 @@ def _others(monitor) -> dict:
             if b is not monitor.bounds}
 
 
-def val_episodes(cfg, config: str) -> int:
-    """How many episodes the config's val split gets (of its evaluation episodes when it
-    has them, else of all episodes)."""
+def split_episodes(cfg, config: str) -> dict[str, int]:
+    """How many episodes the config's cal, val and test splits get (of its evaluation
+    episodes when it has them, else of all episodes)."""
     import inspect
-
-    import yaml
 
     from safepred.data.datamodule import SequenceDataModule
 
@@ -51,8 +72,127 @@ def val_episodes(cfg, config: str) -> int:
     splits = (yaml.safe_load(Path(config).read_text()).get("data") or {}).get("splits",
                                                                               default)
     if cfg.eval_episodes:
-        return round(cfg.eval_episodes * splits[2] / sum(splits[1:]))
-    return round(cfg.episodes * splits[2] / sum(splits))
+        total, shares = cfg.eval_episodes, splits[1:]
+    else:
+        total, shares = cfg.episodes, splits
+    return {name: round(total * share / sum(shares))
+            for name, share in zip(("cal", "val", "test"), splits[1:], strict=True)}
+
+
+def val_episodes(cfg, config: str) -> int:
+    """How many episodes the config's val split gets."""
+    return split_episodes(cfg, config)["val"]
+
+
+def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """The exact binomial interval of a rate of ``k`` in ``n``."""
+    a = (1 - level) / 2
+    lo = 0.0 if k == 0 else float(beta_dist.ppf(a, k, n - k + 1))
+    hi = 1.0 if k == n else float(beta_dist.ppf(1 - a, k + 1, n - k))
+    return lo, hi
+
+
+def repeated_draws(s: dict[str, np.ndarray], horizons: list[int], sizes: dict[str, int],
+                   calibration: CalibrationConfig, conformal: ConformalConfig, draws: int,
+                   seed: int) -> dict:
+    """The repeated-draw audit of the pool ``s`` (``score_store``'s arrays; module doc).
+
+    Returns ``bins``: one row per draw, horizon and bin (bound, population gap, miss);
+    ``draws``: one row per draw and horizon (mean bound, bins, the test split's verdicts,
+    population ECE raw and calibrated)."""
+    episodes = np.unique(s["episode"])
+    n_cal, n_val, n_test = sizes["cal"], sizes["val"], sizes["test"]
+    if len(episodes) < n_cal + n_val + 2 * n_test:
+        raise SystemExit(f"a pool of {len(episodes)} episodes cannot give cal / val / test of "
+                         f"{n_cal} / {n_val} / {n_test} and a population beyond them: collect "
+                         "more (--episodes)")
+    conformal = dataclasses.replace(conformal, methods=["valid"], resplits=0)
+    rng = np.random.default_rng(seed)
+    raw, y, known, ep = s["raw"], s["y"].astype(float), s["known"], s["episode"]
+    bin_rows, draw_rows = [], []
+    for d in tqdm(range(draws), desc="draws"):
+        perm = rng.permutation(episodes)
+        cal_e, val_e = perm[:n_cal], perm[n_cal:n_cal + n_val]
+        rest = perm[n_cal + n_val:]
+        test_e = rest[:n_test]
+
+        def split(units):
+            sel = np.isin(ep, units)
+            return Scored(raw[sel], y[sel], known[sel], ep[sel])
+
+        post = PostProcessor(calibration, conformal).fit(split(cal_e), split(val_e))
+        g = post.calibration(raw)
+        in_pop, in_test = np.isin(ep, rest), np.isin(ep, test_e)
+        for j, k in enumerate(horizons):
+            b = post.bounds[j]
+            pop = in_pop & known[:, j]
+            gp, yp, ep_pop = g[pop, j], y[pop, j], ep[pop]
+            bins = b.bin_of(gp)
+            for i, c in enumerate(b.bounds):
+                sel = bins == i
+                if not sel.any():
+                    continue
+                gap = float(gp[sel].mean() - yp[sel].mean())
+                bin_rows.append({"draw": d, "k": k, "bin": i, "bins": len(b.bounds),
+                                 "bound": float(c), "gap": gap, "miss": abs(gap) > c,
+                                 "windows": int(sel.sum()),
+                                 "episodes": int(len(np.unique(ep_pop[sel]))),
+                                 "val_episodes": int(b.bin_groups[i])})
+            t = in_test & known[:, j]
+            verdicts = [r["verdict"] for r in bin_report(b, g[t, j], y[t, j], ep[t],
+                                                         seed=seed + d)]
+            draw_rows.append({"draw": d, "k": k, "bins": len(b.bounds),
+                              "mean_bound": b.mean_bound, "widest": float(b.bounds.max()),
+                              "test_beyond": verdicts.count("missed_beyond_noise"),
+                              "test_within": verdicts.count("missed_within_noise"),
+                              "ece_raw": ece(raw[pop, j], yp), "ece_calibrated": ece(gp, yp),
+                              "calibrator": post.calibration.calibrators[j].name})
+    return {"bins": bin_rows, "draws": draw_rows}
+
+
+def print_audit(audit: dict, horizons: list[int], alpha: float) -> None:
+    """The audit's tables (see ``repeated_draws``)."""
+    bins, per_draw = audit["bins"], audit["draws"]
+    draws = len({r["draw"] for r in per_draw})
+    print(f"\nrepeated-draw audit: {draws} draws")
+    print("  k   bin  draws  misses  miss rate (95 % CI)     mean bound  widest  "
+          "population episodes  val episodes")
+    for k in horizons:
+        rows = [r for r in bins if r["k"] == k]
+        for i in sorted({r["bin"] for r in rows}):
+            sel = [r for r in rows if r["bin"] == i]
+            miss, n = sum(r["miss"] for r in sel), len(sel)
+            lo, hi = clopper_pearson(miss, n)
+            flag = "  <-- above alpha" if lo > alpha else ""
+            print(f"  {k:<3d} {i:3d}  {n:5d}  {miss:6d}  {miss / n:.3f} ({lo:.3f}-{hi:.3f})"
+                  f"      {np.mean([r['bound'] for r in sel]):.3f}     "
+                  f"{max(r['bound'] for r in sel):.3f}   "
+                  f"{np.mean([r['episodes'] for r in sel]):9.0f}        "
+                  f"{np.mean([r['val_episodes'] for r in sel]):6.0f}{flag}")
+    print("\n  k   bins (draws)        mean bound  sd/mean  widest  ECE raw  ECE calibrated"
+          "  calibrators")
+    for k in horizons:
+        rows = [r for r in per_draw if r["k"] == k]
+        mb = np.array([r["mean_bound"] for r in rows])
+        qs = {}
+        for r in rows:
+            qs[r["bins"]] = qs.get(r["bins"], 0) + 1
+        names = {}
+        for r in rows:
+            names[r["calibrator"]] = names.get(r["calibrator"], 0) + 1
+        print(f"  {k:<3d} {str(qs):18s}  {mb.mean():.3f}       {mb.std() / mb.mean():.3f}"
+              f"    {max(r['widest'] for r in rows):.3f}   "
+              f"{np.mean([r['ece_raw'] for r in rows]):.4f}   "
+              f"{np.mean([r['ece_calibrated'] for r in rows]):.4f}          {names}")
+    beyond = {}
+    for r in per_draw:
+        beyond[r["draw"]] = beyond.get(r["draw"], 0) + r["test_beyond"]
+    gambles = sum(v >= 2 for v in beyond.values())
+    lo, hi = clopper_pearson(gambles, draws)
+    within = sum(r["test_within"] for r in per_draw)
+    print(f"\n  draws whose own test split misses >= 2 bins beyond its noise: {gambles} of "
+          f"{draws} ({gambles / draws:.3f}, 95 % CI {lo:.3f}-{hi:.3f}); bins missed within "
+          f"the test split's noise: {within / draws:.2f} per draw")
 
 
 def val_sized_coverage(bounds, g: np.ndarray, phi: np.ndarray, eps: np.ndarray, size: int,
@@ -82,6 +222,11 @@ def main() -> None:
     ap.add_argument("--test_sets", type=int, default=40,
                     help="draws of val-sized fresh test sets for the per-bin coverage (0: none)")
     ap.add_argument("--root", default=None, help="where the audit episodes go")
+    ap.add_argument("--draws", type=int, default=0,
+                    help="the repeated-draw audit: draws of cal / val / test from the pool")
+    ap.add_argument("--sizes", type=int, nargs=3, default=None, metavar=("CAL", "VAL", "TEST"),
+                    help="episodes of the drawn splits (default: the config's)")
+    ap.add_argument("--out", default=None, help="the audit's rows as JSON")
     ap.add_argument("--figure", default="coverage_audit.png", help="per-bin coverage figure")
     args = ap.parse_args()
     base = config_from_args(["--config", args.config])
@@ -93,24 +238,14 @@ def main() -> None:
     share_controller(base, audit)
     store = collect(audit)
     monitor = safepred.load(args.model)
-    label = monitor.info.get("label", "at")
-    scores = [[] for _ in monitor.horizons]
-    raws = [[] for _ in monitor.horizons]
-    truth = [[] for _ in monitor.horizons]
-    groups = [[] for _ in monitor.horizons]
-    for e, name in enumerate(store.names()):
-        ep = store.load(name)
-        out = monitor.predict_episode(np.asarray(ep.images), np.asarray(ep.actions))
-        if not out:
-            continue
-        ends = np.arange(monitor.window - 1, len(ep))
-        y, known = future_labels(np.asarray(ep.safe), monitor.horizons, label, ends,
-                                 ep.meta.get("end") == "failure")
-        for j in range(len(monitor.horizons)):
-            scores[j].append(out["p_safe"][known[:, j], j])
-            raws[j].append(out["raw"][known[:, j], j])
-            truth[j].append(y[known[:, j], j])
-            groups[j].append(np.full(int(known[:, j].sum()), e))
+    pool = score_store(monitor, store, progress=True)
+    scores, raws, truth, groups = [], [], [], []
+    for j in range(len(monitor.horizons)):
+        ok = pool["known"][:, j]
+        scores.append(pool["p_safe"][ok, j])
+        raws.append(pool["raw"][ok, j])
+        truth.append(pool["y"][ok, j])
+        groups.append(pool["episode"][ok])
     val_size = val_episodes(base, args.config)
     print(f"{len(store)} fresh episodes of up to {steps} steps (seed {args.seed}), "
           f"model {args.model}")
@@ -119,7 +254,7 @@ def main() -> None:
     fig = Figure(figsize=(4.5 * len(monitor.horizons), 3.5))
     axes = np.atleast_1d(fig.subplots(1, len(monitor.horizons)))
     for j, k in enumerate(monitor.horizons):
-        g, phi = np.concatenate(scores[j]), np.concatenate(truth[j]).astype(float)
+        g, phi = scores[j], truth[j].astype(float)
         methods = {"valid": monitor.bounds[j],
                    **{m: b[j] for m, b in _others(monitor).items()}}
         for i, (method, b) in enumerate(methods.items()):
@@ -134,8 +269,8 @@ def main() -> None:
     fig.savefig(args.figure, dpi=90)
     print(f"figure: {args.figure}")
     for j, k in enumerate(monitor.horizons):
-        g, phi = np.concatenate(scores[j]), np.concatenate(truth[j]).astype(float)
-        eps = np.concatenate(groups[j])
+        g, phi = scores[j], truth[j].astype(float)
+        eps = groups[j]
         for method, others in _others(monitor).items():
             other = others[j]
             oc = empirical_coverage(other, g, phi, seed=100 + j)
@@ -143,7 +278,7 @@ def main() -> None:
                   f"{other.mean_bound:.3f}, widest {other.bounds.max():.3f}; bins below "
                   f"{1 - other.alpha:.2f}: {int(np.sum(oc['per_bin'] < 1 - other.alpha))} "
                   f"of {int(np.isfinite(oc['per_bin']).sum())}")
-        raw = np.concatenate(raws[j])
+        raw = raws[j]
         change = ece_change(raw, g, phi, eps, seed=j)
         name = monitor.calibrators[j].name if monitor.calibrators else "none"
         print(f"\nk={k} calibration ({name}): "
@@ -170,6 +305,20 @@ def main() -> None:
                   f"{bounds.bounds[b]:.3f}  {int(sel.sum()):7d}  {len(np.unique(eps[sel])):8d}  "
                   f"{g[sel].mean():.3f}   {phi[sel].mean():.3f}     {cov['per_bin'][b]:.2f}"
                   f"      {sets[b]:.3f}")
+    if args.draws > 0:
+        conf = yaml.safe_load(Path(args.config).read_text()) or {}
+        sizes = dict(zip(("cal", "val", "test"), args.sizes, strict=True)) if args.sizes \
+            else split_episodes(base, args.config)
+        print(f"\ndrawn splits: cal / val / test {sizes['cal']} / {sizes['val']} / "
+              f"{sizes['test']} episodes of {len(np.unique(pool['episode']))}")
+        audit = repeated_draws(pool, monitor.horizons, sizes,
+                               CalibrationConfig(**(conf.get("calibration") or {})),
+                               ConformalConfig(**(conf.get("conformal") or {})),
+                               args.draws, args.seed)
+        print_audit(audit, monitor.horizons, monitor.bounds[0].alpha)
+        if args.out:
+            Path(args.out).write_text(json.dumps({"sizes": sizes, "pool": int(len(store)),
+                                                  "seed": args.seed, **audit}, default=bool))
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ from safepred.calibration.conformal import empirical_coverage
 from safepred.calibration.metrics import ece, f1_score, false_positive_rate
 from safepred.calibration.postprocess import WHEN_SHIFTED
 from safepred.collect import collect, config_from_args, share_controller
-from safepred.data.windows import future_labels
+from safepred.predict import score_store
 from safepred.uda import shifted_config
 
 
@@ -54,37 +54,25 @@ def auroc(p: np.ndarray, y: np.ndarray) -> float:
     return float(binary_auroc(torch.from_numpy(p), torch.from_numpy(y.astype(np.int64))))
 
 
-def score_store(monitor, store, condition: str, seed: int) -> list[dict[str, np.ndarray]]:
-    """Per horizon, the concatenated p_safe, lower, alarm, shifted, label and episode of
-    every known window of ``store`` under ``condition``."""
+def score_condition(monitor, store, condition: str, seed: int) -> list[dict[str, np.ndarray]]:
+    """Per horizon, the p_safe, lower, safe label, alarm, shifted and out-of-domain flags,
+    label and episode of every known window of ``store`` under ``condition``."""
     family, severity = (condition.rsplit("-", 1) + [None])[:2] \
         if condition not in ("clean", "appearance") else (None, None)
-    cols = [{k: [] for k in ("p", "lower", "safe", "alarm", "shifted", "ood", "y", "ep")}
-            for _ in monitor.horizons]
-    for e, name in enumerate(store.names()):
-        ep = store.load(name)
-        images = np.asarray(ep.images)
-        if family is not None:
-            images = corrupt(images, family, int(severity), seed=seed * 100003 + e)
-        out = monitor.predict_episode(images, np.asarray(ep.actions))
-        if not out:
-            continue
-        ends = np.arange(monitor.window - 1, len(ep))
-        y, known = future_labels(np.asarray(ep.safe), monitor.horizons, monitor.label, ends,
-                                 ep.meta.get("end") == "failure")
-        shifted = out.get("shifted", np.zeros(len(ends), bool))
-        ood = out.get("out_of_domain", np.zeros(len(ends), bool))
-        for j, c in enumerate(cols):
-            ok = known[:, j]
-            c["p"].append(out["p_safe"][ok, j])
-            c["lower"].append(out["lower"][ok, j])
-            c["safe"].append(out["safe"][ok, j].astype(bool))
-            c["alarm"].append(out["alarm"][ok, j])
-            c["shifted"].append(shifted[ok])
-            c["ood"].append(ood[ok])
-            c["y"].append(y[ok, j].astype(float))
-            c["ep"].append(np.full(int(ok.sum()), e))
-    return [{k: np.concatenate(v) for k, v in c.items()} for c in cols]
+    images = None if family is None else \
+        (lambda frames, e: corrupt(frames, family, int(severity), seed=seed * 100003 + e))
+    s = score_store(monitor, store, images)
+    n = len(s["episode"])
+    shifted = s.get("shifted", np.zeros(n, bool))
+    ood = s.get("out_of_domain", np.zeros(n, bool))
+    cols = []
+    for j in range(len(monitor.horizons)):
+        ok = s["known"][:, j]
+        cols.append({"p": s["p_safe"][ok, j], "lower": s["lower"][ok, j],
+                     "safe": s["safe"][ok, j].astype(bool), "alarm": s["alarm"][ok, j],
+                     "shifted": shifted[ok], "ood": ood[ok], "y": s["y"][ok, j].astype(float),
+                     "ep": s["episode"][ok]})
+    return cols
 
 
 def metrics(monitor, j: int, c: dict[str, np.ndarray]) -> dict[str, float]:
@@ -159,8 +147,8 @@ def main() -> None:
     rows = []
     pooled = {}
     for cond in tqdm(conditions, desc="shift", unit="condition"):
-        cols = score_store(monitor, appearance if cond == "appearance" else clean, cond,
-                           args.seed)
+        cols = score_condition(monitor, appearance if cond == "appearance" else clean, cond,
+                               args.seed)
         if cond in ("clean", "appearance"):
             pooled[cond] = cols
         family = cond.rsplit("-", 1)[0]
