@@ -278,3 +278,18 @@ def test_shape_errors_say_what_to_change():
         mon.predict(np.zeros((2, 3, 32, 32, 3), np.uint8), np.zeros((2, 3, 2)))
     with pytest.raises(DataError, match=r"one row per window of images \(2\), got 3"):
         mon.predict(frames, np.zeros((3, 3, 2)))
+
+
+def test_a_nearly_constant_training_intensity_still_admits_a_slightly_different_camera():
+    """CartPole's frames are nearly all white background: their mean intensity spans 0.006.
+    The domain widens that by at least ``INTENSITY_FLOOR`` each side, so sensor noise that
+    moves the mean by 0.01 is inside, while a frame 0.1 darker is not."""
+    from safepred.adaptation.domain import INTENSITY_FLOOR, InputDomain
+
+    rng = np.random.default_rng(0)
+    d = InputDomain().fit(rng.uniform(-1, 1, (100, 1)), np.linspace(0.979, 0.985, 100))
+    assert np.allclose(d.intensity, [0.979 - INTENSITY_FLOOR, 0.985 + INTENSITY_FLOOR])
+    a = np.zeros((3, 1))
+    assert d.outside(np.array([0.97, 0.99, 0.88]), a).tolist() == [False, False, True]
+    wide = InputDomain().fit(a, np.array([0.2, 0.8, 0.5]))  # a wide range: 10 % of it
+    assert np.allclose(wide.intensity, [0.14, 0.86])

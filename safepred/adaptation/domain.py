@@ -1,7 +1,10 @@
 """The valid input domain of a fitted model: what its training data looked like.
 
 Per action dimension the range seen in training, widened by ``margin`` of its width; per
-frame the range of mean pixel intensity seen in training, widened likewise. A window
+frame the range of mean pixel intensity seen in training, widened likewise but by at least
+``INTENSITY_FLOOR`` (a simulator whose frames are nearly all background, like CartPole's,
+sees a range of mean intensity 0.006 wide, and a camera noise that leaves the model as good
+as on clean frames would fall outside a range widened by a share of that). A window
 whose actions or frames fall outside is ``out_of_domain``: the monitor raises its alarm
 for it (never a confident "safe") and says why, and its actions are clipped into the
 domain before they reach the network (a finite action of 1e30 would overflow it).
@@ -14,6 +17,9 @@ import numpy as np
 #: the mean intensities a monitor that adapts its normalisation accepts: a frame darker
 #: or brighter than this carries almost no contrast left to adapt to
 ADAPTED_INTENSITY = (0.03, 0.97)
+#: the least that the training frames' range of mean intensity is widened by, each side
+#: (about 5 of 255 grey levels)
+INTENSITY_FLOOR = 0.02
 
 
 class InputDomain:
@@ -36,7 +42,7 @@ class InputDomain:
         pad = self.margin * np.maximum(hi - lo, 1e-3)
         self.action_low, self.action_high = lo - pad, hi + pad
         m = np.asarray(intensities, float)
-        pad = self.margin * max(float(m.max() - m.min()), 1e-3)
+        pad = max(self.margin * float(m.max() - m.min()), INTENSITY_FLOOR)
         self.intensity = np.array([m.min() - pad, m.max() + pad])
         return self
 
