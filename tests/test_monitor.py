@@ -293,3 +293,13 @@ def test_a_nearly_constant_training_intensity_still_admits_a_slightly_different_
     assert d.outside(np.array([0.97, 0.99, 0.88]), a).tolist() == [False, False, True]
     wide = InputDomain().fit(a, np.array([0.2, 0.8, 0.5]))  # a wide range: 10 % of it
     assert np.allclose(wide.intensity, [0.14, 0.86])
+
+
+def test_an_adapting_monitor_never_rejects_frames_as_bright_as_its_training_frames():
+    from safepred.adaptation.domain import InputDomain
+
+    d = InputDomain().fit(np.zeros((10, 1)), np.linspace(0.979, 0.985, 10))  # CartPole
+    a = np.zeros((3, 1))
+    assert d.outside(np.array([0.98, 0.5, 0.995]), a, adapted=True).tolist() == \
+        [False, False, False]
+    assert d.outside(np.array([0.01]), a[:1], adapted=True).all()

@@ -52,13 +52,16 @@ class InputDomain:
         (n,)) or an action (``actions`` (n, A)) outside the domain. ``adapted``: the
         monitor adapts its normalisation to the stream, which undoes a change of exposure
         or contrast, so only frames with almost no light or almost all of it
-        (``ADAPTED_INTENSITY``) are outside for their intensity."""
+        (``ADAPTED_INTENSITY``, or beyond the training range where that reaches further)
+        are outside for their intensity."""
         a = np.asarray(actions, float)
         if not self.fitted:
             return np.zeros(len(a), bool)
         bad_action = ((a < self.action_low) | (a > self.action_high)).any(1)
         m = np.asarray(intensities, float)
-        lo, hi = ADAPTED_INTENSITY if adapted else self.intensity
+        lo, hi = self.intensity
+        if adapted:  # never narrower than training itself (CartPole's frames average 0.98)
+            lo, hi = min(lo, ADAPTED_INTENSITY[0]), max(hi, ADAPTED_INTENSITY[1])
         return bad_action | (m < lo) | (m > hi)
 
     def clip(self, actions: np.ndarray) -> np.ndarray:
