@@ -210,6 +210,17 @@ def val_sized_coverage(bounds, g: np.ndarray, phi: np.ndarray, eps: np.ndarray, 
         return np.nanmean(per, 0)
 
 
+def _pairs(items: list[str]) -> dict:
+    """KEY=VALUE arguments as a dict (values read as YAML: 10, 0.05, [2, 5], null)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"expected KEY=VALUE, got {item!r}")
+        out[key] = yaml.safe_load(value)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -227,6 +238,14 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs=3, default=None, metavar=("CAL", "VAL", "TEST"),
                     help="episodes of the drawn splits (default: the config's)")
     ap.add_argument("--out", default=None, help="the audit's rows as JSON")
+    ap.add_argument("--conformal", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="conformal settings for the drawn fits, over the config's "
+                         "(min_episodes=10 q=5 ...)")
+    ap.add_argument("--calibration", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="calibration settings for the drawn fits, over the config's")
+    ap.add_argument("--scores", default=None,
+                    help="an .npz of the pool's scores: read if it exists, else written "
+                         "(another audit of the same pool and model skips the scoring)")
     ap.add_argument("--figure", default="coverage_audit.png", help="per-bin coverage figure")
     args = ap.parse_args()
     base = config_from_args(["--config", args.config])
@@ -238,7 +257,13 @@ def main() -> None:
     share_controller(base, audit)
     store = collect(audit)
     monitor = safepred.load(args.model)
-    pool = score_store(monitor, store, progress=True)
+    if args.scores and Path(args.scores).exists():
+        with np.load(args.scores) as z:
+            pool = dict(z)
+    else:
+        pool = score_store(monitor, store, progress=True)
+        if args.scores:
+            np.savez(args.scores, **pool)
     scores, raws, truth, groups = [], [], [], []
     for j in range(len(monitor.horizons)):
         ok = pool["known"][:, j]
@@ -311,14 +336,18 @@ def main() -> None:
             else split_episodes(base, args.config)
         print(f"\ndrawn splits: cal / val / test {sizes['cal']} / {sizes['val']} / "
               f"{sizes['test']} episodes of {len(np.unique(pool['episode']))}")
+        settings = {section: {**(conf.get(section) or {}), **_pairs(getattr(args, section))}
+                    for section in ("calibration", "conformal")}
+        print(f"settings of the drawn fits: {settings}")
         audit = repeated_draws(pool, monitor.horizons, sizes,
-                               CalibrationConfig(**(conf.get("calibration") or {})),
-                               ConformalConfig(**(conf.get("conformal") or {})),
+                               CalibrationConfig(**settings["calibration"]),
+                               ConformalConfig(**settings["conformal"]),
                                args.draws, args.seed)
         print_audit(audit, monitor.horizons, monitor.bounds[0].alpha)
         if args.out:
             Path(args.out).write_text(json.dumps({"sizes": sizes, "pool": int(len(store)),
-                                                  "seed": args.seed, **audit}, default=bool))
+                                                  "seed": args.seed, "settings": settings,
+                                                  **audit}, default=bool))
 
 
 if __name__ == "__main__":

@@ -108,6 +108,38 @@ def adaptive_bins(g: np.ndarray, q: int) -> tuple[np.ndarray, list[np.ndarray]]:
     return np.concatenate([[0.0], inner, [1.0]]), groups
 
 
+def rare_episodes(phi: np.ndarray, groups: np.ndarray, idx: np.ndarray) -> int:
+    """How many episodes show a bin's rarer outcome (safe in a bin of mostly unsafe
+    windows, unsafe in one of mostly safe windows)."""
+    g, y = groups[idx], phi[idx] > 0.5
+    rare = y if y.mean() < 0.5 else ~y
+    return int(len(np.unique(g[rare])))
+
+
+def merge_rare_bins(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, edges: np.ndarray,
+                    members: list[np.ndarray], min_episodes: int
+                    ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Adjacent bins merged until each has at least ``min_episodes`` episodes showing its
+    rarer outcome (or one bin is left): a bin whose rare outcome comes from a handful of
+    episodes knows its rate only as well as those few episodes, and one val draw with a
+    fifth of the usual rate would set its bound. The bin with the fewest such episodes goes
+    first, into the neighbour with more episodes of that outcome."""
+    edges, members = list(edges), list(members)
+    while len(members) > 1:
+        rare = [rare_episodes(phi, groups, i) for i in members]
+        j = int(np.argmin(rare))
+        if rare[j] >= min_episodes:
+            break
+        want_safe = bool((phi[members[j]] > 0.5).mean() < 0.5)
+        nbrs = [i for i in (j - 1, j + 1) if 0 <= i < len(members)]
+        other = max(nbrs, key=lambda i, want=want_safe: len(np.unique(
+            groups[members[i]][(phi[members[i]] > 0.5) == want])))
+        lo, hi = min(j, other), max(j, other)
+        members[lo:hi + 1] = [np.concatenate([members[lo], members[hi]])]
+        del edges[hi]
+    return np.asarray(edges), members
+
+
 def _quantile_rank(m: int, alpha: float) -> int:
     return math.ceil((m + 1) * (1 - alpha))
 
@@ -135,7 +167,7 @@ def check_settings(alpha: float, q: int, m: int, n: int, methods) -> None:
 
 def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m: int = 200,
             n: int = 1000, method: Method = "valid", seed: int = 0,
-            groups: np.ndarray | None = None) -> ConformalBounds:
+            groups: np.ndarray | None = None, min_episodes: int = 0) -> ConformalBounds:
     """Fit per-bin bounds on the val split (all bins and resamples vectorised).
 
     Args:
@@ -147,6 +179,8 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
             bin's mean is uncertain by episode, not by window: with ``groups`` the valid
             method uses the bin's effective size (``_effective_sizes``) in place of its
             window count.
+        min_episodes: with ``groups``, the valid method merges adjacent bins until each
+            holds this many episodes showing its rarer outcome (``merge_rare_bins``).
     """
     g = np.asarray(g, float)
     phi = np.asarray(phi, float)
@@ -157,9 +191,11 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
     check_settings(alpha, q, m, n, (method,))
     rng = np.random.default_rng(seed)
     edges, members = adaptive_bins(g, q)
+    groups = None if groups is None else np.asarray(groups)
+    if method == "valid" and groups is not None and min_episodes > 0:
+        edges, members = merge_rare_bins(g, phi, groups, edges, members, min_episodes)
     rank = _quantile_rank(m, alpha)
     bounds = np.empty(len(members))
-    groups = None if groups is None else np.asarray(groups)
     correlated = method == "valid" and groups is not None
     if correlated:
         pooled = pooled_correlation(phi, groups, members, m, rng)[1]
@@ -302,7 +338,8 @@ def empirical_coverage(bounds: ConformalBounds, g: np.ndarray, phi: np.ndarray,
 
 def resplit_coverage(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, alpha: float = 0.05,
                      q: int = 10, m: int = 200, n: int = 1000, method: Method = "valid",
-                     repeats: int = 20, seed: int = 0) -> dict[str, float]:
+                     repeats: int = 20, seed: int = 0, min_episodes: int = 0
+                     ) -> dict[str, float]:
     """Coverage over random re-splits of held-out episodes (not one split).
 
     A bound holds with probability 1 - alpha over the draw of both the fitting and the test
@@ -323,7 +360,8 @@ def resplit_coverage(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, alpha: 
     for r in range(repeats):
         fit = np.isin(groups, rng.permutation(episodes)[: len(episodes) // 2])
         qq = max(1, min(q, int(fit.sum()) // 2))
-        b = concali(g[fit], phi[fit], alpha, qq, m, n, method, seed + r, groups[fit])
+        b = concali(g[fit], phi[fit], alpha, qq, m, n, method, seed + r, groups[fit],
+                    min_episodes)
         cov = empirical_coverage(b, g[~fit], phi[~fit], seed + 1000 + r)["coverage"]
         covs.append(cov)
         widths.append(b.mean_bound)

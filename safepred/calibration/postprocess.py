@@ -76,6 +76,9 @@ class ConformalConfig:
     seed: int = 0
     #: random halvings of the val + test episodes for the re-split coverage (0: off)
     resplits: int = 20
+    #: the valid method merges adjacent bins until each holds this many episodes showing
+    #: its rarer outcome (0: off; ``conformal.merge_rare_bins``)
+    min_episodes: int = 0
 
     def __post_init__(self) -> None:
         try:
@@ -86,9 +89,9 @@ class ConformalConfig:
                                  f"{self.q_candidates}")
         except ValueError as exc:
             raise ConfigError(f"{exc} (--conformal.*)") from None
-        if self.bins < 1 or self.resplits < 0 or self.q_tolerance < 0:
-            raise ConfigError("conformal.bins must be >= 1, conformal.resplits >= 0 and "
-                              "conformal.q_tolerance >= 0")
+        if self.bins < 1 or self.resplits < 0 or self.q_tolerance < 0 or self.min_episodes < 0:
+            raise ConfigError("conformal.bins must be >= 1, conformal.resplits, "
+                              "conformal.q_tolerance and conformal.min_episodes >= 0")
 
 
 def _columns(scores, labels, groups, known):
@@ -175,7 +178,7 @@ class Conformal:
             for q in sorted(set(c.q_candidates)):
                 if len(g) >= 2 * q:
                     widths[q] = concali(g, y, c.alpha, q, c.m, c.n, "valid", c.seed + j,
-                                        grp).mean_bound
+                                        grp, c.min_episodes).mean_bound
             best = min(widths.values()) if widths else 0.0
             self.chosen_q.append(min((q for q, w in widths.items()
                                       if w <= best * (1 + c.q_tolerance)), default=1))
@@ -189,7 +192,7 @@ class Conformal:
             for method in c.methods:
                 q = max(1, min(self.q_for(method, j), len(g) // 2))
                 self.bounds[method].append(concali(g, y, c.alpha, q, c.m, c.n, method,
-                                                   c.seed + j, grp))
+                                                   c.seed + j, grp, c.min_episodes))
         return self
 
 

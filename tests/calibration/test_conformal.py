@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from safepred.calibration.conformal import concali, empirical_coverage
+from safepred.calibration.conformal import adaptive_bins, concali, empirical_coverage
 
 ALPHA = 0.05
 
@@ -305,3 +305,30 @@ def test_bin_report_tells_a_covered_bin_from_a_miss_within_and_beyond_the_tests_
     # a bin no test window falls in
     assert bin_report(bounds, np.full(5, 0.01), np.zeros(5), np.arange(5))[-1]["verdict"] \
         == "empty"
+
+
+def test_bins_whose_rare_outcome_few_episodes_show_are_merged_until_enough_do():
+    from safepred.calibration.conformal import merge_rare_bins, rare_episodes
+
+    rng = np.random.default_rng(0)
+    eps = np.repeat(np.arange(300), 20)
+    # near-certain failure below 0.05: a safe outcome there in 3 episodes only
+    g = np.concatenate([rng.uniform(0, 0.05, 3000), rng.uniform(0.05, 1, 3000)])
+    phi = (rng.random(6000) < g).astype(float)
+    phi[:3000] = 0
+    phi[[5, 25, 45]] = 1  # episodes 0, 1 and 2
+    plain = concali(g, phi, q=8, m=100, n=500, groups=eps)
+    merged = concali(g, phi, q=8, m=100, n=500, groups=eps, min_episodes=10)
+    assert len(merged.bounds) < len(plain.bounds)
+    edges, members = adaptive_bins(g, 8)
+    edges, members = merge_rare_bins(g, phi, eps, edges, members, 10)
+    assert all(rare_episodes(phi, eps, i) >= 10 for i in members)
+    assert sum(len(i) for i in members) == len(g) and len(edges) == len(members) + 1
+    assert np.all(np.diff(edges) > 0)
+    # every bin keeps the windows whose scores lie between its edges
+    b = concali(g, phi, q=8, m=100, n=500, groups=eps, min_episodes=10)
+    assert np.allclose(b.edges, edges)
+    assert sum(b.bin_counts) == len(g)
+    # without groups (or 0) nothing is merged
+    assert len(concali(g, phi, q=8, m=100, n=500, min_episodes=10).bounds) == \
+        len(plain.bounds)
