@@ -12,6 +12,13 @@ coverage of fresh data).
    with ``conformal.q: null``) and Q = 10: mean per-bin coverage of fresh episodes (over
    draws, and the lowest draw), mean valid bound.
 
+3. A rare outcome from few episodes: the lowest bin holds near-certain failures whose
+   few safe outcomes come from 4, 2 or 1 % of the episodes (those recover: a third of
+   their windows there are safe, a rate the predictor gets right on average), 250 val
+   episodes as the Donkey default has, Q = 5, bins as fitted (``conformal.min_episodes``
+   0) and merged until each holds 10 episodes of its rarer outcome: the lowest bin's
+   coverage of fresh val-sized test sets, the mean bound there.
+
 Every number is over ``--repeats`` independent draws of val and test.
 """
 
@@ -108,6 +115,43 @@ def part_episodes(repeats: int) -> None:
                   f"{repeats} draws (tolerance {tol:.3f}) | {np.mean(widths):.4f} |")
 
 
+def rare_episodes(n_eps: int, rng, length: int = 60, recover: float = 0.04):
+    """Episodes whose first half lies in a near-certain failure (P(safe) about 0.013: a
+    share ``recover`` of the episodes is safe in a third of those windows, the others in
+    none) and whose second half spreads over the rest of the range."""
+    half = length // 2
+    rare = rng.random(n_eps) < recover
+    low_p = np.where(rare, 1 / 3, 0.0)[:, None].repeat(half, 1)
+    rate = recover / 3
+    low_g = np.clip(rate + rng.normal(0, 0.002, (n_eps, half)), 0, 0.03)
+    hi_p = rng.uniform(0.1, 0.95, n_eps)[:, None].repeat(half, 1)
+    hi_g = np.clip(hi_p + rng.normal(0, 0.03, (n_eps, half)), 0.05, 1)
+    p = np.concatenate([low_p, hi_p], 1).ravel()
+    g = np.concatenate([low_g, hi_g], 1).ravel()
+    return g, (rng.random(len(p)) < p).astype(float), np.repeat(np.arange(n_eps), length)
+
+
+def part_rare(repeats: int) -> None:
+    print("\n| episodes showing the safe outcome | min_episodes | bins | lowest bin: "
+          "coverage of fresh val-sized test sets | its mean bound |")
+    print("|---|---|---|---|---|")
+    for recover in (0.04, 0.02, 0.01):
+        for min_episodes in (0, 10):
+            covs, widths, bins = [], [], []
+            for r in range(repeats):
+                rng = np.random.default_rng(77_000 + r)
+                gv, yv, ev = rare_episodes(250, rng, recover=recover)
+                gt, yt, _ = rare_episodes(250, rng, recover=recover)
+                b = concali(gv, yv, ALPHA, 5, 200, 1000, "valid", r, ev, min_episodes)
+                covs.append(empirical_coverage(b, gt, yt, r)["per_bin"][0])
+                widths.append(b.bounds[0])
+                bins.append(len(b.bounds))
+            tol = 2 * math.sqrt(ALPHA * (1 - ALPHA) / repeats)
+            print(f"| {recover:.0%} | {min_episodes} | {np.median(bins):.0f} | "
+                  f"{np.nanmean(covs):.3f} over {repeats} draws (tolerance {tol:.3f}) | "
+                  f"{np.mean(widths):.4f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -115,6 +159,7 @@ def main() -> None:
     args = ap.parse_args()
     part_iid(args.repeats)
     part_episodes(args.repeats)
+    part_rare(args.repeats)
 
 
 if __name__ == "__main__":
