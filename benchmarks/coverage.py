@@ -19,10 +19,12 @@ episodes), the post-processor is fitted on that cal and val as the fit would (ca
 choice, bin count, valid bounds), and each bin's rate on the rest of the pool (everything
 but cal and val: a population nothing was fitted on) is checked against its interval. Per
 horizon and bin: the miss rate over draws with its 95 % Clopper-Pearson interval, the mean
-and widest bound; per horizon: the mean bound's spread over draws, the population ECE raw
-and calibrated; and the share of draws whose own test split misses two or more bins beyond
-its noise (``conformal.bin_report``): how often one run is a gamble. ``--sizes`` overrides
-the cal / val / test episode counts (to choose them); the predictor stays the model's.
+and widest bound, and the miss rate on a fresh set of val's size drawn from the rest (the
+size the valid bound is built to cover); per horizon: the mean bound's spread over
+draws, the population ECE raw and calibrated; and the share of draws whose own test
+split misses two or more bins beyond its noise (``conformal.bin_report``): how often one
+run is a gamble. ``--sizes`` overrides the cal / val / test episode counts (to choose
+them); the predictor stays the model's.
 
     python benchmarks/coverage.py --config conf/donkey.yaml \\
         --model models:/safepred-donkey@champion --episodes 300 --seed 1
@@ -115,6 +117,7 @@ def repeated_draws(s: dict[str, np.ndarray], horizons: list[int], sizes: dict[st
         cal_e, val_e = perm[:n_cal], perm[n_cal:n_cal + n_val]
         rest = perm[n_cal + n_val:]
         test_e = rest[:n_test]
+        fresh_e = rng.permutation(rest)[:n_val]  # a fresh set as large as val
 
         def split(units):
             sel = np.isin(ep, units)
@@ -123,18 +126,25 @@ def repeated_draws(s: dict[str, np.ndarray], horizons: list[int], sizes: dict[st
         post = PostProcessor(calibration, conformal).fit(split(cal_e), split(val_e))
         g = post.calibration(raw)
         in_pop, in_test = np.isin(ep, rest), np.isin(ep, test_e)
+        in_fresh = np.isin(ep, fresh_e)
         for j, k in enumerate(horizons):
             b = post.bounds[j]
             pop = in_pop & known[:, j]
             gp, yp, ep_pop = g[pop, j], y[pop, j], ep[pop]
             bins = b.bin_of(gp)
+            f = in_fresh & known[:, j]
+            gf, yf = g[f, j], y[f, j]
+            fresh_bins = b.bin_of(gf)
             for i, c in enumerate(b.bounds):
                 sel = bins == i
                 if not sel.any():
                     continue
                 gap = float(gp[sel].mean() - yp[sel].mean())
+                fs = fresh_bins == i
+                set_gap = float(gf[fs].mean() - yf[fs].mean()) if fs.any() else 0.0
                 bin_rows.append({"draw": d, "k": k, "bin": i, "bins": len(b.bounds),
                                  "bound": float(c), "gap": gap, "miss": abs(gap) > c,
+                                 "set_gap": set_gap, "miss_set": abs(set_gap) > c,
                                  "windows": int(sel.sum()),
                                  "episodes": int(len(np.unique(ep_pop[sel]))),
                                  "val_episodes": int(b.bin_groups[i])})
@@ -155,17 +165,20 @@ def print_audit(audit: dict, horizons: list[int], alpha: float) -> None:
     bins, per_draw = audit["bins"], audit["draws"]
     draws = len({r["draw"] for r in per_draw})
     print(f"\nrepeated-draw audit: {draws} draws")
-    print("  k   bin  draws  misses  miss rate (95 % CI)     mean bound  widest  "
-          "population episodes  val episodes")
+    print("  k   bin  draws  misses  miss rate (95 % CI)     val-sized set: miss rate (95 % CI)"
+          "  mean bound  widest  population episodes  val episodes")
     for k in horizons:
         rows = [r for r in bins if r["k"] == k]
         for i in sorted({r["bin"] for r in rows}):
             sel = [r for r in rows if r["bin"] == i]
             miss, n = sum(r["miss"] for r in sel), len(sel)
             lo, hi = clopper_pearson(miss, n)
-            flag = "  <-- above alpha" if lo > alpha else ""
+            set_miss = sum(r.get("miss_set", False) for r in sel)
+            slo, shi = clopper_pearson(set_miss, n)
+            flag = "  <-- above alpha" if lo > alpha or slo > alpha else ""
             print(f"  {k:<3d} {i:3d}  {n:5d}  {miss:6d}  {miss / n:.3f} ({lo:.3f}-{hi:.3f})"
-                  f"      {np.mean([r['bound'] for r in sel]):.3f}     "
+                  f"      {set_miss / n:.3f} ({slo:.3f}-{shi:.3f})"
+                  f"              {np.mean([r['bound'] for r in sel]):.3f}     "
                   f"{max(r['bound'] for r in sel):.3f}   "
                   f"{np.mean([r['episodes'] for r in sel]):9.0f}        "
                   f"{np.mean([r['val_episodes'] for r in sel]):6.0f}{flag}")
