@@ -13,8 +13,9 @@ a little above it).
 
 Then the cost of adapting in the loop: ``step`` with normalisation adaptation
 (``adapt: always``, an extra encoder pass per frame in batches of 8), with online
-intervals and recalibration, and with both, each against the plain step, interleaved in
-the same run (m = 4). The target is at most 2x.
+intervals and recalibration, with both, with MEMO on the head (``memo: always``, 8
+views, one step) and with MEMO and normalisation adaptation, each against the plain
+step, interleaved in the same run (m = 4). The target is at most 2x.
 
     python benchmarks/monitor.py
 """
@@ -94,11 +95,13 @@ def adaptation_cost(n: int = 400, m: int = 4) -> dict[str, float]:
 
     setups = {"plain": {}, "adapt": {"adapt": "always"},
               "online+recalibrate": {"online": True}, "both": {"adapt": "always",
-                                                               "online": True}}
+                                                               "online": True},
+              "memo": {"memo": "always"}, "memo+adapt": {"memo": "always", "adapt": "always"}}
     monitors = {}
     for name, how in setups.items():
         mon, frames, actions = _monitor(m)
         mon.set_adaptation(how.get("adapt", "off"))
+        mon.set_memo(how.get("memo", "off"))
         if how.get("online"):
             mon.enable_online(OnlineConfig(enabled=True, recalibrate=True))
         monitors[name] = mon
@@ -132,9 +135,11 @@ def main() -> None:
               f"{r['encoder_m']:.2f} | {r['limit_ratio']:.1f}x |")
     c = adaptation_cost()
     print(f"\nmean step with adaptation / plain step (plain {c['plain_ms']:.2f} ms, m = 4):")
-    print("| normalisation adaptation | online intervals + recalibration | both |")
-    print("|---|---|---|")
-    print(f"| {c['adapt']:.2f}x | {c['online+recalibrate']:.2f}x | {c['both']:.2f}x |")
+    print("| normalisation adaptation | online intervals + recalibration | both | MEMO | "
+          "MEMO + normalisation |")
+    print("|---|---|---|---|---|")
+    print(f"| {c['adapt']:.2f}x | {c['online+recalibrate']:.2f}x | {c['both']:.2f}x | "
+          f"{c['memo']:.2f}x | {c['memo+adapt']:.2f}x |")
 
 
 if __name__ == "__main__":
