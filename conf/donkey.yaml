@@ -8,10 +8,13 @@ collect:
   root: data/donkey
   # training episodes (train / stop); calibrators and conformal bounds rest on whole
   # episodes (windows of one episode are correlated), so cal / val / test get many more,
-  # shorter evaluation episodes: they cost simulation and inference, not training
+  # shorter evaluation episodes: they cost simulation and inference, not training. 800
+  # (200 / 400 / 200): over 40 draws from 1,000 fresh drives, bounds fitted on 400 val
+  # episodes are 18 % narrower than on 250 and still miss no bin more often than alpha
+  # allows (docs/results.md, "Repeated-draw audit")
   episodes: 100
   max_steps: 300
-  eval_episodes: 500
+  eval_episodes: 800
   eval_max_steps: 150
   image_size: 64
   num_envs: 2
@@ -31,7 +34,7 @@ data:
   batch_size: 128
   # train / cal / val / test; with evaluation episodes train takes the training episodes
   # (a fifth of them held out for early stopping) and the eval episodes go 1:2:1 to
-  # cal / val / test: 125 / 250 / 125
+  # cal / val / test: 200 / 400 / 200
   splits: [0.4, 0.15, 0.3, 0.15]
   stop_fraction: 0.2
 # The variant the sweep chose on the cal split (README, "Choosing the default predictor":
