@@ -12,10 +12,11 @@ window) and only the head runs over the window. Given the robot's own safety at 
 ``enable_online``, adapts its intervals (and with ``recalibrate`` its chances) to drift
 (``calibration.online``) for the whole deployment. With ``monitor.adapt`` (or
 ``set_adaptation``) ``step`` also re-estimates the encoder's normalisation statistics from
-the frames it sees (``adaptation.norm``), and with ``monitor.memo`` (or ``set_memo``) it adapts
+the frames it sees (``adaptation.norm``); ``predict`` and ``predict_episode`` score with the
+statistics as they stand. With ``monitor.memo`` (or ``set_memo``) every scoring path adapts
 the head to each window by MEMO before scoring it (``adaptation.memo.WindowMEMO``, the
-weights restored after every window); ``predict`` and ``predict_episode`` score with the
-statistics as they stand and without MEMO. ``reset_deployment`` undoes every adaptation.
+weights restored after every window, so it stays stateless); ``adapted`` says where.
+``reset_deployment`` undoes every adaptation.
 """
 
 from __future__ import annotations
@@ -225,8 +226,31 @@ class SafetyMonitor:
             raw = torch.sigmoid(self.predictor(x, a)).numpy().astype(np.float64)
             return self._finish(raw, outside=outside)
         z = self.predictor.encode(x)  # (B, m, D): the last frame's latent gives the shift score
-        raw = torch.sigmoid(self.predictor.forward_latents(z, a)).numpy().astype(np.float64)
-        return self._finish(raw, z[:, -1], outside)
+        logits, memo = self._head(z, a)
+        out = self._finish(torch.sigmoid(logits).numpy().astype(np.float64), z[:, -1], outside)
+        return self._adapted(out, memo)
+
+    def _head(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, np.ndarray]:
+        """The head's logits (B, K) over windows of latents (B, m, D), each window through
+        MEMO where ``monitor.memo`` says so (all, or those whose last frame the shift score
+        flags), and which windows it adapted (B,)."""
+        logits = self.predictor.forward_latents(z, a)
+        memo = np.zeros(len(z), bool)
+        if self.memo is None:
+            return logits, memo
+        if self.memo_mode == "always":
+            memo[:] = True
+        elif self.shift is not None and self.shift.fitted:
+            memo = self.shift.score(z[:, -1].numpy()) > self.shift.threshold
+        for i in np.flatnonzero(memo):  # MEMO adapts per window: one at a time
+            logits[i:i + 1] = self.memo.logits(z[i:i + 1], a[i:i + 1])
+        return logits, memo
+
+    @staticmethod
+    def _adapted(out: dict[str, np.ndarray], memo: np.ndarray) -> dict[str, np.ndarray]:
+        if memo.any():
+            out["adapted"] = out.get("adapted", np.zeros(len(memo), bool)) | memo
+        return out
 
     @torch.no_grad()
     def predict_episode(self, images: np.ndarray, actions: np.ndarray, batch: int = 512
@@ -259,11 +283,14 @@ class SafetyMonitor:
             z = torch.cat([encoder.encode(self._scaled(frames[i:i + batch]).permute(0, 3, 1, 2))
                            for i in range(0, len(frames), batch)])
             zw = z.unfold(0, m, 1).movedim(-1, 1)  # (N, m, D)
+            memos = []
             for i in range(0, len(zw), batch):
-                parts.append(torch.sigmoid(self.predictor.forward_latents(zw[i:i + batch],
-                                                                          aw[i:i + batch])))
-            return self._finish(torch.cat(parts).numpy().astype(np.float64), z[m - 1:],
-                                outside)
+                logits, memo = self._head(zw[i:i + batch], aw[i:i + batch])
+                parts.append(torch.sigmoid(logits))
+                memos.append(memo)
+            out = self._finish(torch.cat(parts).numpy().astype(np.float64), z[m - 1:],
+                               outside)
+            return self._adapted(out, np.concatenate(memos))
         return self._finish(torch.cat(parts).numpy().astype(np.float64), outside=outside)
 
     def reset(self) -> None:

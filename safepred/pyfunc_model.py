@@ -5,7 +5,8 @@ the monitor itself is a weights-only file (``SafetyMonitor.save``), so loading a
 model never unpickles code. ``predict({"images": ..., "actions": ...})`` returns one row
 per (window, horizon) with p_safe, lower, upper, label, alarm, out_of_domain (the
 window lies outside the model's valid input domain: never labelled safe) and shifted (its
-last frame is flagged by the shift score; the alarm then follows ``monitor.when_shifted``).
+last frame is flagged by the shift score; the alarm then follows ``monitor.when_shifted``)
+and adapted (MEMO adapted the head to the window: ``monitor.memo``).
 """
 
 from __future__ import annotations
@@ -75,7 +76,8 @@ class SafepredModel(PythonModel):
                              "alarm": bool(out["alarm"][i, j]),
                              "out_of_domain": bool(out["out_of_domain"][i])
                              if "out_of_domain" in out else False,
-                             "shifted": bool(out["shifted"][i]) if "shifted" in out else False})
+                             "shifted": bool(out["shifted"][i]) if "shifted" in out else False,
+                             "adapted": bool(out["adapted"][i]) if "adapted" in out else False})
         return pd.DataFrame(rows)
 
 

@@ -103,11 +103,21 @@ def test_the_monitor_runs_memo_in_step_only_and_says_so(tmp_path):
     mon.set_memo("always", views=4, lr=0.5)
     memo = [mon.step(f, [0.0, 0.0]) for f in frames][-1]
     assert memo["adapted"].all() and not np.allclose(memo["p_safe"], plain["p_safe"])
-    # predict scores without MEMO; the weights never moved
-    windows = frames[None, -mon.window:]
+    # predict and predict_episode run MEMO per window too (stateless: the weights never
+    # move), and say where
+    windows = np.stack([frames[i:i + mon.window] for i in range(len(frames) - mon.window + 1)])
+    zeros = np.zeros((len(windows), mon.window, 2))
     fresh = _encoder_monitor()
-    assert np.allclose(mon.predict(windows, np.zeros((1, mon.window, 2)))["p_safe"],
-                       fresh.predict(windows, np.zeros((1, mon.window, 2)))["p_safe"])
+    adapted = mon.predict(windows, zeros)
+    plain_p = fresh.predict(windows, zeros)["p_safe"]
+    assert adapted["adapted"].all() and not np.allclose(adapted["p_safe"], plain_p)
+    assert "adapted" not in fresh.predict(windows, zeros)
+    episode = mon.predict_episode(frames, np.zeros((len(frames), 2)))
+    assert episode["adapted"].all() and episode["p_safe"].shape == adapted["p_safe"].shape
+    assert np.allclose(fresh.predict(windows, zeros)["p_safe"], plain_p)
+    assert all(torch.equal(a, b) for a, b in zip(mon.predictor.state_dict().values(),
+                                                  fresh.predictor.state_dict().values(),
+                                                  strict=True))
     # "shifted": a window is adapted while the shift score flagged the window before it
     mon.reset_deployment()
     mon.set_memo("shifted")
