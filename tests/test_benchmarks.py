@@ -1,0 +1,57 @@
+"""The repeated-draw audit (``benchmarks/coverage.py --draws``) on a synthetic pool with
+known chances: the guarantee's own test must find a sound method sound and a broken one
+broken."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+from coverage import clopper_pearson, repeated_draws  # noqa: E402
+
+from safepred.calibration.postprocess import CalibrationConfig, ConformalConfig  # noqa: E402
+
+
+def _pool(n_eps: int = 300, length: int = 30, seed: int = 0, noise: float = 0.0):
+    """Episodes whose windows share a chance; the raw score is that chance (plus noise)."""
+    rng = np.random.default_rng(seed)
+    chance = np.repeat(rng.uniform(0.02, 0.98, n_eps), length)
+    y = (rng.random(len(chance)) < chance).astype(np.uint8)[:, None]
+    raw = np.clip(chance + rng.normal(0, noise, len(chance)), 1e-4, 1 - 1e-4)[:, None]
+    return {"raw": raw, "y": y, "known": np.ones_like(y, bool),
+            "episode": np.repeat(np.arange(n_eps), length)}
+
+
+def test_the_audit_finds_the_valid_bounds_sound_over_draws():
+    audit = repeated_draws(_pool(), [5], {"cal": 60, "val": 100, "test": 40},
+                           CalibrationConfig(names=["logistic"]),
+                           ConformalConfig(q=3, m=60, n=300), draws=12, seed=0)
+    bins, draws = audit["bins"], audit["draws"]
+    assert {r["draw"] for r in bins} == set(range(12)) and len(draws) == 12
+    assert all(r["bins"] == 3 for r in draws)
+    misses = sum(r["miss"] for r in bins)
+    assert misses <= 0.1 * len(bins)  # 36 bin checks, alpha 0.05
+    assert all(r["test_beyond"] <= 1 for r in draws)
+    assert all(0 <= r["ece_calibrated"] < 0.1 for r in draws)
+
+
+def test_the_audit_catches_bounds_too_narrow_for_their_bins():
+    # alpha 0.9: bounds that cover a tenth of fresh bins must miss most population rates
+    audit = repeated_draws(_pool(noise=0.05), [5], {"cal": 60, "val": 100, "test": 40},
+                           CalibrationConfig(names=["logistic"]),
+                           ConformalConfig(alpha=0.9, q=3, m=60, n=300), draws=8, seed=1)
+    assert np.mean([r["miss"] for r in audit["bins"]]) > 0.3
+
+
+def test_a_pool_too_small_for_the_splits_is_refused_with_the_fix():
+    with pytest.raises(SystemExit, match="collect more"):
+        repeated_draws(_pool(n_eps=100), [5], {"cal": 40, "val": 40, "test": 20},
+                       CalibrationConfig(), ConformalConfig(), draws=1, seed=0)
+
+
+def test_clopper_pearson_brackets_the_rate():
+    lo, hi = clopper_pearson(2, 40)
+    assert lo < 0.05 < hi and clopper_pearson(0, 40)[0] == 0.0
