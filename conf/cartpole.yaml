@@ -38,3 +38,8 @@ trainer:
   max_epochs: 10
   accelerator: cpu
 stage_max_epochs: {encoder: 6}
+# In the robot's loop (step), the encoder's batch-norm statistics follow the stream of
+# frames: on fresh CartPole episodes this undoes a darker camera entirely and costs
+# nothing on clean frames (docs/results.md, "CartPole and CarRacing"). Test metrics are
+# unaffected: predict and testing never adapt.
+monitor: {adapt: always}
