@@ -125,9 +125,10 @@ class SafetyMonitor:
                 self.adapt = "off"
 
     def set_memo(self, mode: str, views: int = 8, lr: float = 5e-3) -> None:
-        """Adapt the head to each window by MEMO in ``step``: ``off``, ``always`` or
-        ``shifted`` (``monitor.memo``). A predictor without an encoder has no latent window
-        to augment (MEMO of an image evaluator is ``safepred.uda``'s offline report)."""
+        """Adapt the head to each window by MEMO before scoring it (``step``, ``predict``,
+        ``predict_episode``): ``off``, ``always`` or ``shifted`` (``monitor.memo``). A
+        predictor without an encoder has no latent window to augment (MEMO of an image
+        evaluator is ``safepred.uda``'s offline report)."""
         from safepred.calibration.postprocess import ADAPT
 
         if mode not in ADAPT:

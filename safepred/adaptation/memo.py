@@ -185,8 +185,8 @@ class WindowMEMO:
             raise ValueError(f"MEMO needs views >= 2, steps >= 1 and lr > 0, got {views}, "
                              f"{steps}, {lr}")
         self.predictor, self.views, self.lr, self.steps = predictor, views, lr, steps
-        self.scale = scale
-        self.generator = torch.Generator().manual_seed(seed)
+        self.scale, self.seed = scale, seed
+        self.generator = torch.Generator()
         encoder = {id(p) for p in predictor.encoder.parameters()} \
             if predictor.encoder is not None else set()
         self.params = [p for p in predictor.parameters() if id(p) not in encoder]
@@ -195,7 +195,10 @@ class WindowMEMO:
 
     def logits(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Logits (1, K) of one window (latents (1, m, D), actions (1, m, A)) after adapting
-        the head on its augmented views; the head's weights are as before on return."""
+        the head on its augmented views; the head's weights are as before on return. The
+        views are drawn from ``seed`` afresh for every window, so a window always gets the
+        same answer, whatever was scored before it."""
+        self.generator.manual_seed(self.seed)
         saved = [p.detach().clone() for p in self.params]
         flags = [p.requires_grad for p in self.params]
         opt = torch.optim.SGD(self.params, lr=self.lr)

@@ -114,6 +114,10 @@ def test_the_monitor_runs_memo_in_step_only_and_says_so(tmp_path):
     assert "adapted" not in fresh.predict(windows, zeros)
     episode = mon.predict_episode(frames, np.zeros((len(frames), 2)))
     assert episode["adapted"].all() and episode["p_safe"].shape == adapted["p_safe"].shape
+    # a window's answer does not depend on what was scored before it
+    assert np.allclose(episode["p_safe"], adapted["p_safe"], atol=1e-5)
+    assert np.allclose(mon.predict(windows[::-1], zeros)["p_safe"][::-1], adapted["p_safe"],
+                       atol=1e-5)
     assert np.allclose(fresh.predict(windows, zeros)["p_safe"], plain_p)
     assert all(torch.equal(a, b) for a, b in zip(mon.predictor.state_dict().values(),
                                                   fresh.predictor.state_dict().values(),
