@@ -162,7 +162,7 @@ def test_registered_model_loads_in_a_fresh_process_and_predicts(tiny_conf, tmp_p
         " 'actions': np.zeros((2, 2, 2), np.float32)}\n"
         "df = m.predict(x)\n"
         "assert list(df.columns) == ['window', 'horizon', 'p_safe', 'lower', 'upper', 'label',"
-        " 'alarm', 'out_of_domain', 'shifted']\n"
+        " 'alarm', 'out_of_domain', 'shifted', 'adapted']\n"
         "assert len(df) == 4 and (df.lower <= df.p_safe).all() and (df.p_safe <= df.upper).all()\n"
         "mon = safepred.load('models:/safepred-donkey@champion')\n"
         "out = mon.predict(x['images'], x['actions'])\n"
