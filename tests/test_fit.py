@@ -362,6 +362,7 @@ def test_bad_conformal_or_calibration_settings_fail_before_any_work(tiny_conf, b
     assert not root.exists()  # refused before collecting anything
 
 
+@pytest.mark.slow  # 20-35 s: with the slow tests, to keep the default run under 5 min
 def test_the_run_status_tells_how_the_fit_ended(tiny_conf, monkeypatch, tmp_path):
     """One run per fit, closed once: FAILED when it raises after its stages, KILLED when
     it is terminated mid-way (a stage that finished does not close the run)."""
@@ -432,6 +433,7 @@ def test_a_fit_killed_hard_is_marked_killed_by_the_next_and_leaves_no_scratch(ti
     assert not list(stages.glob(".tmp-ckpt-*"))
 
 
+@pytest.mark.slow  # 20-35 s: with the slow tests, to keep the default run under 5 min
 def test_a_fit_is_quiet_but_keeps_the_projects_own_warnings(tiny_conf):
     env = dict(os.environ, PYTHONPATH=os.getcwd())
     env.pop("SAFEPRED_VERBOSE", None)

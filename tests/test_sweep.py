@@ -85,6 +85,7 @@ def test_a_model_that_never_calls_a_window_safe_does_not_win_on_fpr():
     assert not beats((float("nan"), 0.0), (0.1, 0.6), 0.1)
 
 
+@pytest.mark.slow  # 20-35 s: with the slow tests, to keep the default run under 5 min
 def test_a_sweep_makes_one_parent_and_a_child_per_variant_and_seed(tmp_path, monkeypatch,
                                                                    capsys):
     import yaml

@@ -4,7 +4,10 @@ import os
 import subprocess
 import sys
 
+import pytest
 
+
+@pytest.mark.slow  # 20-35 s: with the slow tests, to keep the default run under 5 min
 def test_two_first_runs_started_together_share_one_new_store(tmp_path):
     """Two processes that open a store that does not exist yet, at the same moment, both
     get it (MLflow alone: one dies with 'table ... already exists') and the same

@@ -59,6 +59,7 @@ def _episodes(seed, n_eps=60, per=100, sharpen=1.0, offset=0.0):
     return raw, y, np.repeat(np.arange(n_eps), per)
 
 
+@pytest.mark.slow  # 20-35 s: with the slow tests, to keep the default run under 5 min
 def test_histogram_binning_no_longer_wins_by_being_scored_in_its_own_bins():
     chosen = []
     for seed in range(8):
@@ -76,6 +77,7 @@ def test_calibrator_choice_is_never_worse_than_identity_on_fresh_data():
             ece(fresh_raw, fresh_y, adaptive=True) + 0.005, cal.name
 
 
+@pytest.mark.slow  # 20-35 s: with the slow tests, to keep the default run under 5 min
 def test_a_small_offset_the_cal_split_cannot_show_is_still_corrected():
     """A class-weighted loss leaves the raw scores offset in logit; with 30 cal episodes the
     offset is within noise of the raw scores' ECE, yet a two-parameter map costs almost no
