@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -79,11 +80,6 @@ def split_episodes(cfg, config: str) -> dict[str, int]:
         total, shares = cfg.episodes, splits
     return {name: round(total * share / sum(shares))
             for name, share in zip(("cal", "val", "test"), splits[1:], strict=True)}
-
-
-def val_episodes(cfg, config: str) -> int:
-    """How many episodes the config's val split gets."""
-    return split_episodes(cfg, config)["val"]
 
 
 def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
@@ -187,19 +183,15 @@ def print_audit(audit: dict, horizons: list[int], alpha: float) -> None:
     for k in horizons:
         rows = [r for r in per_draw if r["k"] == k]
         mb = np.array([r["mean_bound"] for r in rows])
-        qs = {}
-        for r in rows:
-            qs[r["bins"]] = qs.get(r["bins"], 0) + 1
-        names = {}
-        for r in rows:
-            names[r["calibrator"]] = names.get(r["calibrator"], 0) + 1
+        qs = dict(Counter(r["bins"] for r in rows))
+        names = dict(Counter(r["calibrator"] for r in rows))
         print(f"  {k:<3d} {str(qs):18s}  {mb.mean():.3f}       {mb.std() / mb.mean():.3f}"
               f"    {max(r['widest'] for r in rows):.3f}   "
               f"{np.mean([r['ece_raw'] for r in rows]):.4f}   "
               f"{np.mean([r['ece_calibrated'] for r in rows]):.4f}          {names}")
-    beyond = {}
+    beyond = Counter()
     for r in per_draw:
-        beyond[r["draw"]] = beyond.get(r["draw"], 0) + r["test_beyond"]
+        beyond[r["draw"]] += r["test_beyond"]
     gambles = sum(v >= 2 for v in beyond.values())
     lo, hi = clopper_pearson(gambles, draws)
     within = sum(r["test_within"] for r in per_draw)
@@ -284,7 +276,7 @@ def main() -> None:
         raws.append(pool["raw"][ok, j])
         truth.append(pool["y"][ok, j])
         groups.append(pool["episode"][ok])
-    val_size = val_episodes(base, args.config)
+    val_size = split_episodes(base, args.config)["val"]
     print(f"{len(store)} fresh episodes of up to {steps} steps (seed {args.seed}), "
           f"model {args.model}")
     from matplotlib.figure import Figure

@@ -23,7 +23,6 @@ CarRacing the recorded state is the car's pose and speed, not the road ahead eit
 from __future__ import annotations
 
 import argparse
-import warnings
 
 import numpy as np
 import torch
@@ -32,21 +31,7 @@ from torchmetrics.functional.classification import binary_auroc
 
 import safepred
 from safepred.calibration.metrics import brier_score, f1_score, false_positive_rate
-
-
-def _datamodule(config: str):
-    """The fit's data module for ``config`` (collecting nothing new: the data exist)."""
-    from safepred.data.datamodule import SequenceDataModule
-    from safepred.fit import _CLI_KWARGS, SafepredCLI
-    from safepred.tasks.base import SafetyTask
-
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore")
-        cli = SafepredCLI(SafetyTask, SequenceDataModule, run=False,
-                          args=["--config", config], **_CLI_KWARGS)
-    dm = cli.datamodule
-    dm.setup()
-    return dm
+from safepred.fit import make_cli
 
 
 def features(states: list[np.ndarray], actions: list[np.ndarray], episode: np.ndarray,
@@ -74,7 +59,8 @@ def main() -> None:
     ap.add_argument("--model", default=None, help="the pixel model to set beside it")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    dm = _datamodule(args.config)
+    dm = make_cli(["--config", args.config]).datamodule  # the data exist: nothing collected
+    dm.setup()
     store = dm.store
     eps = [store.load(n) for n in dm.names]
     states = [np.asarray(e.states, np.float32) for e in eps]

@@ -226,15 +226,21 @@ def keys() -> list[str]:
                    if a.dest not in ("help", "config", "print_config")})
 
 
-def run(argv: list[str] | Any | None = None) -> dict[str, float]:
-    """Run the whole fit; returns the test metrics. ``argv``: command-line arguments, or
-    a config object (a dict, or the Namespace a fit parser gives, as the sweep passes)."""
+def make_cli(argv: list[str] | Any | None = None) -> SafepredCLI:
+    """The fit's CLI for ``argv`` (as ``run`` takes it) with its task, data module and
+    settings built and nothing run (what a benchmark needs to see the fit's own splits)."""
     import warnings
 
     with warnings.catch_warnings():  # a config object given beside the sweep's own argv
         warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
-        cli = SafepredCLI(SafetyTask, SequenceDataModule, run=False, args=argv,
-                          **_CLI_KWARGS)
+        return SafepredCLI(SafetyTask, SequenceDataModule, run=False, args=argv,
+                           **_CLI_KWARGS)
+
+
+def run(argv: list[str] | Any | None = None) -> dict[str, float]:
+    """Run the whole fit; returns the test metrics. ``argv``: command-line arguments, or
+    a config object (a dict, or the Namespace a fit parser gives, as the sweep passes)."""
+    cli = make_cli(argv)
     task: SafetyTask = cli.model
     dm: SequenceDataModule = cli.datamodule
     dm.setup()

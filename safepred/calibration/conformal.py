@@ -108,12 +108,21 @@ def adaptive_bins(g: np.ndarray, q: int) -> tuple[np.ndarray, list[np.ndarray]]:
     return np.concatenate([[0.0], inner, [1.0]]), groups
 
 
+def _rare_is_safe(phi: np.ndarray, idx: np.ndarray) -> bool:
+    """Whether safe is a bin's rarer outcome (a bin of mostly unsafe windows)."""
+    return bool((phi[idx] > 0.5).mean() < 0.5)
+
+
+def _episodes_showing(phi: np.ndarray, groups: np.ndarray, idx: np.ndarray,
+                      safe: bool) -> int:
+    """How many episodes have a window of outcome ``safe`` among the windows ``idx``."""
+    return int(len(np.unique(groups[idx][(phi[idx] > 0.5) == safe])))
+
+
 def rare_episodes(phi: np.ndarray, groups: np.ndarray, idx: np.ndarray) -> int:
     """How many episodes show a bin's rarer outcome (safe in a bin of mostly unsafe
     windows, unsafe in one of mostly safe windows)."""
-    g, y = groups[idx], phi[idx] > 0.5
-    rare = y if y.mean() < 0.5 else ~y
-    return int(len(np.unique(g[rare])))
+    return _episodes_showing(phi, groups, idx, _rare_is_safe(phi, idx))
 
 
 def merge_rare_bins(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, edges: np.ndarray,
@@ -130,10 +139,9 @@ def merge_rare_bins(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, edges: n
         j = int(np.argmin(rare))
         if rare[j] >= min_episodes:
             break
-        want_safe = bool((phi[members[j]] > 0.5).mean() < 0.5)
+        want = _rare_is_safe(phi, members[j])
         nbrs = [i for i in (j - 1, j + 1) if 0 <= i < len(members)]
-        other = max(nbrs, key=lambda i, want=want_safe: len(np.unique(
-            groups[members[i]][(phi[members[i]] > 0.5) == want])))
+        other = max(nbrs, key=lambda i: _episodes_showing(phi, groups, members[i], want))
         lo, hi = min(j, other), max(j, other)
         members[lo:hi + 1] = [np.concatenate([members[lo], members[hi]])]
         del edges[hi]

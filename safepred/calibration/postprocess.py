@@ -462,13 +462,11 @@ class PostProcessor:
     @classmethod
     def from_state(cls, state: dict) -> PostProcessor:
         """The post-processor that ``state`` describes (fitted as it was saved)."""
+        # settings a file from before them lacks keep the config's defaults
+        later = {k: state[k] for k in ("when_shifted", "adapt", "adapt_momentum", "memo",
+                                       "memo_views", "memo_lr") if k in state}
         post = cls(monitor=MonitorConfig(max_fpr=state.get("max_fpr"), on=state["alarm_on"],
-                                         when_shifted=state.get("when_shifted", "keep"),
-                                         adapt=state.get("adapt", "off"),
-                                         adapt_momentum=state.get("adapt_momentum", 0.1),
-                                         memo=state.get("memo", "off"),
-                                         memo_views=int(state.get("memo_views", 8)),
-                                         memo_lr=float(state.get("memo_lr", 5e-3))),
+                                         **later),
                    threshold=state["threshold"])
         post.calibration.calibrators = [Calibrator.from_state(c) for c in state["calibrators"]]
         post.conformal.bounds = {m: [ConformalBounds.from_state(b) for b in bs]
