@@ -17,8 +17,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from safepred.calibration.metrics import brier_score, ece, episode_resamples, log_loss
-
 CALIBRATORS = ("temperature", "logistic", "beta", "histogram", "isotonic", "enir", "bbq")
 EPS = 1e-6
 #: grid points of a calibrator's lookup table (logit steps of about 0.007)
@@ -129,6 +127,8 @@ def _choose(results: dict, outputs: dict, y: np.ndarray, groups, bins: int, rng)
     means worse calibration, whatever a binned ECE says); ties within noise broken by
     Brier, Brier ties within noise by ``SIMPLICITY`` (a parametric map before the raw
     scores, the raw scores before a many-parameter map)."""
+    from safepred.calibration.metrics import brier_score, ece, episode_resamples
+
     draws = episode_resamples(len(y), groups, rng)
     scored = []
     for k, v in results.items():
@@ -178,6 +178,8 @@ def select_calibrator(p_cal: np.ndarray, y_cal: np.ndarray, names=CALIBRATORS,
     the binning maps). ``brier`` and ``logloss`` choose by that
     proper score alone.
     """
+    from safepred.calibration.metrics import brier_score, ece, log_loss
+
     if criterion not in CRITERIA:
         raise ValueError(f"calibration criterion must be one of {list(CRITERIA)}, got "
                          f"{criterion!r}")

@@ -1,0 +1,1 @@
+"""Parts that put the monitor into other tools' loops (donkeycar)."""
