@@ -1,0 +1,139 @@
+"""The donkeycar part inside donkeycar 5.1.0's own Vehicle loop, fed by a tub that donkeycar
+recorded: outputs every loop, the brake on alarm, threaded mode and a clean shutdown."""
+
+import numpy as np
+import pytest
+
+from safepred.errors import DataError
+from safepred.export import export
+from safepred.integrations.donkeycar import SafetyPart, _weights, area_resize
+
+vehicle = pytest.importorskip("donkeycar.vehicle")
+tub_v2 = pytest.importorskip("donkeycar.parts.tub_v2")
+
+INPUTS = ["cam/image_array", "user/angle", "user/throttle"]
+
+
+def _tub(path, fresh) -> int:
+    """Fresh drives, upscaled to donkeycar's 160x120 camera, written by donkeycar's Tub."""
+    import cv2
+
+    tub = tub_v2.Tub(str(path), inputs=INPUTS, types=["image_array", "float", "float"])
+    n = 0
+    for name in fresh.names():
+        ep = fresh.load(name)
+        for frame, (angle, throttle) in zip(ep.images, ep.actions, strict=True):
+            big = cv2.resize(np.asarray(frame), (160, 120), interpolation=cv2.INTER_NEAREST)
+            tub.write_record({"cam/image_array": big, "user/angle": float(angle),
+                              "user/throttle": float(throttle)})
+            n += 1
+    tub.close()
+    return n
+
+
+class Recorder:
+    """A part that keeps every loop's channels."""
+
+    def __init__(self) -> None:
+        self.rows = []
+
+    def run(self, *values):
+        self.rows.append(values)
+
+
+@pytest.fixture(scope="module")
+def car(fitted_model, tmp_path_factory):
+    root = tmp_path_factory.mktemp("car")
+    bundle = export(fitted_model.monitor, root / "bundle")
+    return root, bundle, _tub(root / "tub", fitted_model.fresh)
+
+
+class Player:
+    """A part that plays a tub back through donkeycar's own reader, one record per loop."""
+
+    def __init__(self, path) -> None:
+        from PIL import Image
+
+        tub = tub_v2.Tub(str(path), read_only=True)
+        self.records = [(np.asarray(Image.open(tub.images_base_path + "/" +
+                                               r["cam/image_array"])),
+                         r["user/angle"], r["user/throttle"]) for r in tub]
+        tub.close()
+        self.i = 0
+
+    def run(self):
+        if self.i >= len(self.records):
+            return None, None, None
+        self.i += 1
+        return self.records[self.i - 1]
+
+
+@pytest.mark.parametrize("source", ["bundle", "registered"])
+def test_the_part_answers_every_loop_and_brakes_on_alarm(car, fitted_model, source,
+                                                         monkeypatch):
+    root, bundle, n = car
+    if source == "registered":
+        monkeypatch.setenv("MLFLOW_TRACKING_URI", fitted_model.store)
+    uri = str(bundle) if source == "bundle" else "models:/safepred-donkey@champion"
+    part = SafetyPart(uri, brake_on_alarm=True, flags=True)
+    V = vehicle.Vehicle()
+    V.add(Player(root / "tub"), outputs=INPUTS)
+    V.add(part, inputs=INPUTS, outputs=part.outputs("throttle"))
+    rec = Recorder()
+    V.add(rec, inputs=["user/throttle", *part.outputs("throttle")])
+    loops, _ = V.start(rate_hz=1000, max_loop_count=n)
+    assert loops == n and len(rec.rows) == n and part.loops == n
+    m = part.monitor.window
+    alarms = 0
+    for i, (given, p, lo, hi, alarm, throttle, shifted, ood) in enumerate(rec.rows):
+        if i < m - 1:  # the window is not full yet
+            assert p is None and alarm is False and throttle == given
+            continue
+        assert 0 <= lo <= p <= hi <= 1 and isinstance(alarm, bool)
+        assert isinstance(shifted, bool) and (alarm or not ood)  # outside: always an alarm
+        assert throttle == (0.0 if alarm else given)
+        alarms += alarm
+    assert 0 < alarms < n  # the brake was exercised both ways on these drives
+    assert not part.on and len(part.monitor._latents) == 0  # shut down: the episode ended
+
+
+def test_threaded_mode_answers_with_the_latest_result_and_stops(car):
+    root, bundle, n = car
+    part = SafetyPart(str(bundle), horizon=6, all_horizons=True)
+    V = vehicle.Vehicle()
+    V.add(Player(root / "tub"), outputs=INPUTS)
+    V.add(part, inputs=INPUTS, outputs=part.outputs("throttle"), threaded=True)
+    rec = Recorder()
+    V.add(rec, inputs=part.outputs("throttle"))
+    V.start(rate_hz=50, max_loop_count=40)
+    answered = [r for r in rec.rows if r[0] is not None]
+    assert len(rec.rows) == 40 and answered, "the threaded part never answered"
+    assert all(len(r[0]) == 2 and all(0 <= p <= 1 for p in r[0]) for r in answered)
+    assert not part.on and V.parts[1]["thread"].join(1) is None
+    assert not V.parts[1]["thread"].is_alive()
+
+
+def test_bad_settings_and_frames_get_one_clear_error(car):
+    _, bundle, _ = car
+    with pytest.raises(DataError, match=r"horizon 7 is not one the model predicts; choose "
+                                        r"from \[3, 6\]"):
+        SafetyPart(str(bundle), horizon=7)
+    part = SafetyPart(str(bundle))
+    with pytest.raises(DataError, match="image_array must be an"):
+        part.run(np.zeros((120, 160, 4), np.uint8), 0.0, 0.3)
+    assert part.run(None, 0.0, 0.3) == (None, None, None, False, 0.3)  # no frame yet
+    grey = part.run(np.zeros((120, 160), np.uint8), 0.0, 0.3)  # grey: repeated to RGB
+    assert grey[-1] == 0.3
+
+
+def test_the_numpy_resize_matches_opencvs_area_resize():
+    import cv2
+
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    rows, cols = _weights(120, 32), _weights(160, 32)
+    ours = np.clip(np.rint(np.einsum("ih,hwc,jw->ijc", rows, frame.astype(float), cols)),
+                   0, 255).astype(np.uint8)
+    theirs = cv2.resize(frame, (32, 32), interpolation=cv2.INTER_AREA)
+    assert np.abs(ours.astype(int) - theirs).max() <= 1
+    assert np.array_equal(area_resize(frame, 32), theirs)
