@@ -34,6 +34,24 @@ def _pixels(images):
     return x
 
 
+def _served_error(line: str):
+    """A 400 whose message stays ``line``: MLflow's scoring server rewrites the message of
+    any error from ``predict`` to "Failed to predict data '<the whole input>'. Error: ...",
+    which echoes the request back (megabytes of pixels) around the one line that matters."""
+    from mlflow.exceptions import INVALID_PARAMETER_VALUE, MlflowException
+
+    class ServedError(MlflowException):
+        @property
+        def message(self) -> str:
+            return line
+
+        @message.setter
+        def message(self, value: str) -> None:  # the server's rewrite is dropped
+            pass
+
+    return ServedError(line, error_code=INVALID_PARAMETER_VALUE)
+
+
 class SafepredModel(PythonModel):
     """pyfunc wrapper around a ``SafetyMonitor``."""
 
@@ -49,9 +67,7 @@ class SafepredModel(PythonModel):
             if os.environ.get("_MLFLOW_IS_IN_SERVING_ENVIRONMENT") == "true":
                 # served: a 400 whose message is this one line, not a 500-style report
                 # with a traceback and the server's file paths
-                from mlflow.exceptions import MlflowException
-
-                raise MlflowException.invalid_parameter_value(str(exc)) from None
+                raise _served_error(str(exc)) from None
             raise
 
     def _predict(self, model_input):

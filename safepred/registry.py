@@ -127,6 +127,11 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
                 pip_requirements=pip_requirements(), registered_model_name=name)
     client = mlflow.MlflowClient(tracking_uri())
     version = info.registered_model_version
+    from safepred.card import model_card
+
+    card = model_card(monitor, client.get_run(run_id), name, version)
+    client.log_text(run_id, card, "model_card.md")
+    client.update_model_version(name, version, description=card)
     client.set_registered_model_alias(name, alias, version)
     promoted, why = promote(client, name, version, run_id, champion, max_fpr)
     print(f"[safepred] {name} v{version} registered as {alias}; champion: "

@@ -1,0 +1,103 @@
+"""The model card of a registered version: what it was trained on, what its own test split
+measured per horizon, how it post-processes, and the domain it is valid in.
+
+``log_monitor`` writes it as the run's ``model_card.md`` and as the registry version's
+description, so a user choosing a version in the MLflow UI sees what it promises.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _num(metrics: dict, key: str, fmt: str = ".3f") -> str:
+    value = metrics.get(key)
+    return "–" if value is None or not np.isfinite(value) else format(value, fmt)
+
+
+def model_card(monitor, run, name: str, version: str) -> str:
+    """The card (Markdown) of ``monitor`` registered as ``name`` v``version`` from ``run``
+    (an MLflow ``Run``: its tags and metrics)."""
+    tags, m = run.data.tags, run.data.metrics
+    post = monitor.postprocessor
+    ks = list(monitor.horizons)
+    alpha = post.conformal.config.alpha
+    units = ", ".join(f"{s} {int(m[f'data/units_{s}'])}" for s in
+                      ("train", "stop", "cal", "val", "test") if f"data/units_{s}" in m)
+    lines = [
+        f"# {name} v{version}",
+        "",
+        f"P(safe) of a **{tags.get('system', monitor.info.get('system', '?'))}** robot "
+        f"{', '.join(map(str, ks))} steps ahead from its last {monitor.window} "
+        f"{monitor.image_size}x{monitor.image_size} camera frames and actions, calibrated, "
+        f"with a conformal interval meant to hold in each bin at {1 - alpha:.0%}.",
+        "",
+        "## Trained on",
+        "",
+        "| | |",
+        "|---|---|",
+        f"| data (store and split key) | `{tags.get('data_key', '?')}` |",
+        f"| episodes (or blocks) per split | {units or '?'} |",
+        f"| label | `{tags.get('label', monitor.label)}` (safe at step t+k, or through it); "
+        f"{tags.get('episode_ends', '')} |",
+        f"| model | {tags.get('model', '?')}: encoder {tags.get('encoder', '?')}, "
+        f"{tags.get('evaluator', '?')} |",
+        f"| seed, commit, run | {tags.get('seed', '?')}, "
+        f"`{tags.get('mlflow.source.git.commit', '?')[:12]}`, `{run.info.run_id}` |",
+        "",
+        "## Its own test split, per horizon",
+        "",
+        "Test episodes were not used to fit or choose anything. The bound columns are for "
+        "the deployed (valid) bounds; a bin verdict says whether the test split's gap in "
+        "that bin stays within the bound, or misses it within or beyond the test split's "
+        "own noise (``conformal.bin_report``).",
+        "",
+        "| horizon | F1 | FPR | alarm F1 | alarm FPR | ECE raw | ECE calibrated | mean bound "
+        "| coverage | bins covered / missed within noise / beyond |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for k in ks:
+        bins = "/".join(_num(m, f"conformal/valid/bins_{v}_k{k}", ".0f")
+                        for v in ("covered", "missed_within_noise", "missed_beyond_noise"))
+        lines.append(
+            f"| {k} | {_num(m, f'test/f1_k{k}')} | {_num(m, f'test/fpr_k{k}')} | "
+            f"{_num(m, f'test/f1_alarm_k{k}')} | {_num(m, f'test/fpr_alarm_k{k}')} | "
+            f"{_num(m, f'test/ece_raw_k{k}')} | {_num(m, f'test/ece_calibrated_k{k}')} | "
+            f"{_num(m, f'conformal/valid/mean_bound_k{k}')} | "
+            f"{_num(m, f'conformal/valid/coverage_k{k}')} | {bins} |")
+    calibrators = [c.name for c in post.calibration.calibrators] or ["none"] * len(ks)
+    bins = post.conformal.chosen_q or [post.conformal.config.q] * len(ks)
+    thresholds = post.alarm.thresholds or [post.threshold] * len(ks)
+    config = post.alarm.config
+    lines += [
+        "",
+        "## How it answers",
+        "",
+        "| horizon | calibrator | conformal bins | alarm when the "
+        f"{'lower end' if config.on == 'lower' else 'chance'} is at or below |",
+        "|---|---|---|---|",
+        *(f"| {k} | {c} | {q} | {t:.3f} |"
+          for k, c, q, t in zip(ks, calibrators, bins, thresholds, strict=False)),
+        "",
+        f"- Bounds: the valid method (episodes as the independent draws), alpha {alpha}, fitted "
+        "on val alone. A single run's bounds are one draw of val: `benchmarks/coverage.py "
+        "--draws 40` audits the guarantee over repeated draws.",
+        "- Alarm: thresholds chosen on cal"
+        + (f" for a false-positive rate at most {config.max_fpr}" if config.max_fpr else "")
+        + f"; when the frames look shifted: `{config.when_shifted}`.",
+        f"- In the loop: normalisation adaptation `{config.adapt}`, MEMO `{config.memo}`.",
+    ]
+    domain, shift = post.domain, post.shift
+    lines += ["", "## Where it is valid", ""]
+    if domain is not None and domain.fitted:
+        acts = ", ".join(f"[{lo:.2f}, {hi:.2f}]" for lo, hi in
+                         zip(domain.action_low, domain.action_high, strict=True))
+        lines.append(f"- Actions per dimension in {acts}, mean frame intensity in "
+                     f"[{domain.intensity[0]:.3f}, {domain.intensity[1]:.3f}] (the training "
+                     "data, with a margin): outside, the answer is an alarm with "
+                     "`out_of_domain` set, never a confident safe.")
+    if shift is not None and shift.fitted:
+        lines.append(f"- Shift score (Mahalanobis distance of a frame's latent from the cal "
+                     f"frames'): above {shift.threshold:.2f}, the cal frames' "
+                     f"{shift.quantile:.0%} quantile, the frame is flagged `shifted`.")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,28 @@
+"""The model card: logged with every registered version, as its description and an artifact,
+with what it was trained on and its own test split's numbers."""
+
+import mlflow
+
+
+def test_every_registered_version_carries_its_card(fitted_model, monkeypatch):
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", fitted_model.store)
+    client = mlflow.MlflowClient(fitted_model.store)
+    v = client.get_model_version_by_alias("safepred-donkey", "champion")
+    card = v.description
+    run = client.get_run(v.run_id)
+    path = mlflow.artifacts.download_artifacts(run_id=v.run_id, artifact_path="model_card.md")
+    assert open(path).read() == card
+    m, tags, mon = run.data.metrics, run.data.tags, fitted_model.monitor
+    assert card.startswith(f"# safepred-donkey v{v.version}")
+    assert f"`{tags['data_key']}`" in card and run.info.run_id in card
+    assert f"test {int(m['data/units_test'])}" in card
+    assert f"val {int(m['data/units_val'])}" in card
+    for j, k in enumerate(mon.horizons):
+        row = next(r for r in card.splitlines()
+                   if r.startswith(f"| {k} | {m[f'test/f1_k{k}']:.3f}"))
+        assert f"{m[f'conformal/valid/mean_bound_k{k}']:.3f}" in row
+        rule = next(r for r in card.splitlines()
+                    if r.startswith(f"| {k} | {mon.calibrators[j].name} |"))
+        assert f"{mon.postprocessor.alarm.thresholds[j]:.3f}" in rule
+    assert f"above {mon.shift.threshold:.2f}" in card
+    assert "`out_of_domain`" in card and "normalisation adaptation `always`" in card
