@@ -21,6 +21,7 @@ COMMANDS = {
     "predict": ("safepred.predict", "score recorded drives with a registered model"),
     "replay": ("safepred.replay", "run a registered monitor frame by frame over drives"),
     "report": ("safepred.report", "compare runs and sweeps from the MLflow store"),
+    "export": ("safepred.export", "write a registered model as a torch-free ONNX bundle"),
     "sweep": ("safepred.sweep", "fit predictor variants over seeds and choose one"),
     "train-policy": ("safepred.controllers.sb3", "train a stable-baselines3 controller"),
 }

@@ -31,7 +31,6 @@ import os
 import shutil
 import sys
 from contextlib import nullcontext
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -226,25 +225,22 @@ def export(monitor, out: str | Path) -> Path:
     return out
 
 
-@dataclass
-class ExportArgs:
-    """``python -m safepred.export`` settings."""
+def parser():
+    """``safepred export``'s parser."""
+    from safepred.cli import make_parser
 
-    #: a registered model (``models:/safepred-donkey@champion``), a run's model or a
-    #: saved monitor file
-    model_uri: str
-    #: the bundle folder to write (replaced if it is a bundle)
-    out: str = "bundle"
+    p = make_parser("python -m safepred.export", __doc__)
+    p.add_argument("--model_uri", type=str, required=True,
+                   help="models:/safepred-<system>@champion, runs:/<id>/model or a monitor file")
+    p.add_argument("--out", type=str, default="bundle",
+                   help="the bundle folder to write (an existing bundle there is replaced)")
+    return p
 
 
-def main(argv: list[str] | None = None) -> Path:
-    """Export a fitted monitor; prints where the bundle went and what it holds."""
-    from jsonargparse import ArgumentParser
+def _main(argv: list[str] | None) -> Path:
+    from safepred.cli import parse
 
-    parser = ArgumentParser(prog="python -m safepred.export",
-                            description="Export a fitted monitor as a torch-free ONNX bundle")
-    parser.add_class_arguments(ExportArgs, as_group=False)
-    args = ExportArgs(**vars(parser.parse_args(argv)))
+    args = parse(parser(), argv)
     if not args.out:
         raise ConfigError("--out must name a folder")
     monitor = safepred.load(args.model_uri)
@@ -260,5 +256,13 @@ def main(argv: list[str] | None = None) -> Path:
     return out
 
 
+def main(argv: list[str] | None = None) -> int:
+    """Export a fitted monitor; prints where the bundle went and what it holds."""
+    from safepred.console import quiet
+
+    quiet()
+    return run_main(_main, sys.argv[1:] if argv is None else argv)
+
+
 if __name__ == "__main__":
-    sys.exit(run_main(main))
+    raise SystemExit(main())

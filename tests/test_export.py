@@ -127,9 +127,10 @@ def test_a_damaged_or_foreign_bundle_names_itself(fitted_model, tmp_path):
 def test_the_export_command_writes_a_bundle_from_a_registered_model(fitted_model, tmp_path,
                                                                      monkeypatch, capsys):
     monkeypatch.setenv("MLFLOW_TRACKING_URI", fitted_model.store)
-    out = main(["--model_uri", "models:/safepred-donkey@champion",
-                "--out", str(tmp_path / "bundle")])
+    assert main(["--model_uri", "models:/safepred-donkey@champion",
+                 "--out", str(tmp_path / "bundle")]) == 0
     assert "exported models:/safepred-donkey@champion" in capsys.readouterr().out
+    out = tmp_path / "bundle"
     assert sorted(p.name for p in out.iterdir()) == ["encoder.onnx", "head.onnx",
                                                      "monitor.json", "observe.onnx"]
     assert not list(tmp_path.glob(".bundle.tmp-*"))
@@ -139,3 +140,5 @@ def test_the_export_command_writes_a_bundle_from_a_registered_model(fitted_model
     assert _same(fitted_model.monitor.predict(x, a), rt.predict(x, a)) <= 1e-4
     with pytest.raises(DataError, match="images must have shape"):
         rt.predict(x[:, :, :8], a)
+    assert main(["--model_uri", str(tmp_path / "nothing.pt"), "--out", str(tmp_path / "b")]) == 2
+    assert "neither a monitor file nor" in capsys.readouterr().err
