@@ -11,7 +11,8 @@
    ``pip install safepred`` resolves), summed from the installed files of this
    environment's distributions.
 
-    python benchmarks/runtime.py --model_uri models:/safepred-donkey@champion
+    python benchmarks/runtime.py --model_uri models:/safepred-donkey@champion \
+        --store data/donkey-replay-seed7/store-<key>   # fresh drives (replay collects them)
     python benchmarks/runtime.py            # Donkey's shapes, untrained weights (speed only)
 """
 
@@ -38,27 +39,35 @@ from safepred.integrations.donkeycar import SafetyPart  # noqa: E402
 from safepred.runtime import OnnxMonitor  # noqa: E402
 
 
-def step_times(torch_monitor, onnx_monitor, frames, actions, n: int) -> dict[str, float]:
-    """Interleaved per-step times (ms) of both monitors and their largest difference."""
-    m = torch_monitor.window
-    for t in range(m):
-        torch_monitor.step(frames[t], actions[t])
-        onnx_monitor.step(frames[t], actions[t])
-    a, b = np.empty(n), np.empty(n)
-    worst, alarms_differ = 0.0, 0
-    for i in range(n):
-        t = (m + i) % len(frames)
-        start = time.perf_counter()
-        x = torch_monitor.step(frames[t], actions[t])
-        a[i] = time.perf_counter() - start
-        start = time.perf_counter()
-        y = onnx_monitor.step(frames[t], actions[t])
-        b[i] = time.perf_counter() - start
-        worst = max(worst, float(np.abs(x["p_safe"] - y["p_safe"]).max()))
-        alarms_differ += int((x["alarm"] != y["alarm"]).any())
+def step_times(torch_monitor, onnx_monitor, episodes, n: int) -> dict[str, float]:
+    """Interleaved per-step times (ms) of both monitors over ``episodes`` ((frames,
+    actions) pairs, each a new episode for both) until ``n`` steps answered, and the
+    largest difference of their chances."""
+    a, b = [], []
+    worst, alarms_differ, alarmed = 0.0, 0, 0
+    for frames, actions in episodes:
+        torch_monitor.reset()
+        onnx_monitor.reset()
+        for frame, action in zip(frames, actions, strict=True):
+            start = time.perf_counter()
+            x = torch_monitor.step(frame, action)
+            middle = time.perf_counter()
+            y = onnx_monitor.step(frame, action)
+            end = time.perf_counter()
+            if x is None:
+                continue
+            a.append(middle - start)
+            b.append(end - middle)
+            worst = max(worst, float(np.abs(x["p_safe"] - y["p_safe"]).max()))
+            alarms_differ += int((x["alarm"] != y["alarm"]).any())
+            alarmed += int(x["alarm"].any())
+        if len(a) >= n:
+            break
+    a, b = np.array(a), np.array(b)
     return {"torch_ms": np.mean(a) * 1e3, "onnx_ms": np.mean(b) * 1e3,
             "torch_p99": np.quantile(a, 0.99) * 1e3, "onnx_p99": np.quantile(b, 0.99) * 1e3,
-            "ratio": np.mean(a) / np.mean(b), "worst": worst, "alarms_differ": alarms_differ}
+            "ratio": np.mean(a) / np.mean(b), "worst": worst, "alarms_differ": alarms_differ,
+            "steps": len(a), "alarmed": alarmed}
 
 
 class _Player:
@@ -138,34 +147,45 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model_uri", default=None, help="a registered model (default: "
                         "Donkey's shapes with untrained weights)")
-    parser.add_argument("--steps", type=int, default=600)
+    parser.add_argument("--store", default=None, help="an episode store whose drives are "
+                        "stepped through (default: random frames)")
+    parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--loops", type=int, default=200)
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.model_uri:
         mon = safepred.load(args.model_uri)
-        rng = np.random.default_rng(0)
-        s = mon.image_size
-        # frames near the training frames' intensity, inside the valid domain
-        frames = rng.integers(60, 200, (1000, s, s, 3), dtype=np.uint8)
-        actions = rng.uniform(-0.3, 0.3, (1000, mon.action_dim)).astype(np.float32)
         what = args.model_uri
     else:
         mon, frames, actions = _monitor(4)
         mon.set_adaptation("always")
         what = "Donkey's shapes, untrained weights"
+    if args.store:
+        from safepred.data.store import EpisodeStore
+
+        store = EpisodeStore.open(args.store)
+        episodes = [(np.asarray(e.images), np.asarray(e.actions))
+                    for e in (store.load(name) for name in store.names())]
+        source = f"{len(episodes)} drives of {args.store}"
+    else:
+        episodes = [(frames[i:i + 200], actions[i:i + 200]) for i in range(0, 2000, 200)]
+        source = "random frames"
+    frames = np.concatenate([f for f, _ in episodes[:3]])
+    actions = np.concatenate([a for _, a in episodes[:3]])
     with tempfile.TemporaryDirectory() as tmp:
         bundle = export(mon, Path(tmp) / "bundle")
         rt = OnnxMonitor.load(bundle)
-        r = step_times(mon, rt, frames, actions, args.steps)
+        r = step_times(mon, rt, episodes, args.steps)
         print(f"{what}: window {mon.window}, {mon.image_size}px frames, horizons "
-              f"{mon.horizons}, adapt {mon.adapt}; one thread, {args.steps} steps interleaved")
+              f"{mon.horizons}, adapt {mon.adapt}; one thread, {r['steps']} steps of {source}, "
+              "interleaved")
         print("| monitor | mean step (ms) | p99 (ms) |")
         print("|---|---|---|")
         print(f"| SafetyMonitor (torch) | {r['torch_ms']:.2f} | {r['torch_p99']:.2f} |")
         print(f"| OnnxMonitor (onnxruntime) | {r['onnx_ms']:.2f} | {r['onnx_p99']:.2f} |")
         print(f"torch / onnx: {r['ratio']:.2f}x; largest |p_safe| difference {r['worst']:.1e}, "
-              f"steps whose alarms differ: {r['alarms_differ']}")
+              f"steps whose alarms differ: {r['alarms_differ']} (of {r['alarmed']} steps with an "
+              "alarm at some horizon)")
         import cv2
 
         small = [cv2.resize(f, (160, 120)) for f in frames[:300]]
