@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
+#: what each label mode means
+LABELS = {"at": "safe at step t+k", "through": "safe at every step from t to t+k"}
+
 
 def _num(metrics: dict, key: str, fmt: str = ".3f") -> str:
     value = metrics.get(key)
@@ -19,6 +22,7 @@ def model_card(monitor, run, name: str, version: str) -> str:
     """The card (Markdown) of ``monitor`` registered as ``name`` v``version`` from ``run``
     (an MLflow ``Run``: its tags and metrics)."""
     tags, m = run.data.tags, run.data.metrics
+    label = tags.get("label", monitor.label)
     post = monitor.postprocessor
     ks = list(monitor.horizons)
     alpha = post.conformal.config.alpha
@@ -38,8 +42,7 @@ def model_card(monitor, run, name: str, version: str) -> str:
         "|---|---|",
         f"| data (store and split key) | `{tags.get('data_key', '?')}` |",
         f"| episodes (or blocks) per split | {units or '?'} |",
-        f"| label | `{tags.get('label', monitor.label)}` (safe at step t+k, or through it); "
-        f"{tags.get('episode_ends', '')} |",
+        f"| label | `{label}`: {LABELS.get(label, label)}; {tags.get('episode_ends', '')} |",
         f"| model | {tags.get('model', '?')}: encoder {tags.get('encoder', '?')}, "
         f"{tags.get('evaluator', '?')} |",
         f"| seed, commit, run | {tags.get('seed', '?')}, "
@@ -50,7 +53,7 @@ def model_card(monitor, run, name: str, version: str) -> str:
         "Test episodes were not used to fit or choose anything. The bound columns are for "
         "the deployed (valid) bounds; a bin verdict says whether the test split's gap in "
         "that bin stays within the bound, or misses it within or beyond the test split's "
-        "own noise (``conformal.bin_report``).",
+        "own noise (`conformal.bin_report`).",
         "",
         "| horizon | F1 | FPR | alarm F1 | alarm FPR | ECE raw | ECE calibrated | mean bound "
         "| coverage | bins covered / missed within noise / beyond |",
@@ -82,8 +85,9 @@ def model_card(monitor, run, name: str, version: str) -> str:
         f"- Bounds: the valid method (episodes as the independent draws), alpha {alpha}, fitted "
         "on val alone. A single run's bounds are one draw of val: `benchmarks/coverage.py "
         "--draws 40` audits the guarantee over repeated draws.",
-        "- Alarm: thresholds chosen on cal"
-        + (f" for a false-positive rate at most {config.max_fpr}" if config.max_fpr else "")
+        (f"- Alarm: thresholds chosen on cal for a false-positive rate at most "
+         f"{config.max_fpr}" if config.max_fpr is not None else
+         f"- Alarm: at the label threshold {post.threshold} (no `monitor.max_fpr` was set)")
         + f"; when the frames look shifted: `{config.when_shifted}`.",
         f"- In the loop: normalisation adaptation `{config.adapt}`, MEMO `{config.memo}`.",
     ]
