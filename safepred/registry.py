@@ -10,12 +10,62 @@ from safepred.selection import beats, selection_score
 from safepred.tracking import DEFAULT_URI, tracking_uri
 
 
-def pip_requirements() -> list[str]:
-    """Explicit requirements for logged models (inference costs ~9 s and drops ``+cpu``)."""
+def pip_requirements(wheel: Path | None = None) -> list[str]:
+    """Explicit requirements for logged models (inference costs ~9 s and drops ``+cpu``):
+    the pinned libraries and safepred itself as the wheel logged with the model
+    (``code_wheel``), so an environment built from the model never takes a package named
+    safepred from a public index; without a wheel, the exact version."""
     from importlib.metadata import version
 
+    import safepred
+
     pins = ["torch", "mlflow", "numpy", "netcal", "lightning", "pandas"]
-    return [f"{p}=={version(p)}" for p in pins] + ["safepred"]
+    own = f"artifacts/{wheel.name}" if wheel is not None else \
+        f"safepred=={safepred.__version__}"
+    return [f"{p}=={version(p)}" for p in pins] + [own]
+
+
+def code_wheel() -> Path | None:
+    """A wheel of the safepred source this process runs, logged with every model (its
+    code travels with it). Built once per state of the source (a hash of its files) and
+    kept under ``$SAFEPRED_CACHE`` (default ``~/.cache/safepred``)/wheels; None when
+    safepred does not run from a source tree or the wheel cannot be built."""
+    import hashlib
+    import shutil
+    import subprocess
+    import sys
+
+    from filelock import FileLock
+
+    import safepred
+
+    root = Path(safepred.__file__).resolve().parents[1]
+    if not (root / "pyproject.toml").is_file():
+        return None
+    digest = hashlib.blake2b(digest_size=8)
+    package = root / "safepred"
+    for path in sorted([root / "pyproject.toml", *package.rglob("*.py"),
+                        *package.rglob("*.yaml")]):
+        digest.update(path.relative_to(root).as_posix().encode())
+        digest.update(path.read_bytes())
+    cache = Path(os.environ.get("SAFEPRED_CACHE", Path.home() / ".cache" / "safepred"))
+    folder = cache / "wheels" / digest.hexdigest()
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(folder) + ".lock"):
+        found = sorted(folder.glob("safepred-*.whl"))
+        if found:
+            return found[0]
+        tmp = folder.with_name(f"{folder.name}.tmp-{os.getpid()}")
+        for isolation in (["--no-build-isolation"], []):  # offline first, then isolated
+            shutil.rmtree(tmp, ignore_errors=True)
+            done = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q",
+                                   *isolation, "-w", str(tmp), str(root)],
+                                  capture_output=True, timeout=600)
+            if done.returncode == 0 and list(tmp.glob("safepred-*.whl")):
+                os.replace(tmp, folder)
+                return sorted(folder.glob("safepred-*.whl"))[0]
+        shutil.rmtree(tmp, ignore_errors=True)
+    return None
 
 
 def _signature(example: dict, output):
@@ -113,6 +163,12 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
     for version in mark_orphans(mlflow.MlflowClient(tracking_uri()), name):
         print(f"[safepred] {name} v{version}: its registration never finished (the fit "
               "died); tagged orphan", flush=True)
+    from safepred import __version__
+
+    wheel = code_wheel()
+    if wheel is None:
+        print("[safepred] could not build a wheel of safepred's source: the model's "
+              f"requirements name safepred=={__version__} instead", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         path = monitor.save(Path(tmp) / "monitor.pt")
         model = SafepredModel()
@@ -122,9 +178,9 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
         with mlflow.start_run(run_id=run_id):
             info = mlflow.pyfunc.log_model(
                 name="model", python_model=pyfunc_model.__file__,
-                artifacts={"monitor": str(path)},
+                artifacts={"monitor": str(path), **({"code": str(wheel)} if wheel else {})},
                 signature=signature, input_example=example,
-                pip_requirements=pip_requirements(), registered_model_name=name)
+                pip_requirements=pip_requirements(wheel), registered_model_name=name)
     client = mlflow.MlflowClient(tracking_uri())
     version = info.registered_model_version
     from safepred.card import model_card

@@ -26,6 +26,17 @@ from safepred.errors import DataError
 
 #: the file that records a complete store's episodes and file sizes (``seal``)
 SEAL = "sealed.json"
+
+
+def content_hash(path: Path) -> str:
+    """The BLAKE2b (128-bit) digest of a file, in hex."""
+    import hashlib
+
+    digest = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 FORMAT = "safepred-episodes/1"
 ARRAYS = {"images": np.uint8, "actions": np.float32, "states": np.float32, "safe": np.uint8}
 
@@ -103,25 +114,31 @@ class EpisodeStore:
         return store
 
     def seal(self) -> None:
-        """Record the complete store: every episode's files and their sizes (``verify``
-        then names any episode that is later deleted, truncated or grown)."""
-        sizes = {name: {p.name: p.stat().st_size for p in sorted((self.episodes_dir / name)
-                                                                  .iterdir())}
-                 for name in self.names()}
-        write_json_atomic(self.root / SEAL, {"episodes": sizes})
+        """Record the complete store: every episode's files, their sizes and a content
+        hash of each (``verify`` then names any episode that is later deleted, truncated,
+        grown or changed in place)."""
+        sizes, hashes = {}, {}
+        for name in self.names():
+            files = sorted((self.episodes_dir / name).iterdir())
+            sizes[name] = {p.name: p.stat().st_size for p in files}
+            hashes[name] = {p.name: content_hash(p) for p in files}
+        write_json_atomic(self.root / SEAL, {"episodes": sizes, "blake2b": hashes})
 
-    def verify(self) -> None:
-        """Check the store against its seal (a store without one is not checked).
+    def verify(self, content: bool = True) -> None:
+        """Check the store against its seal (a store without one is not checked): every
+        episode there, every file of its size and, with ``content``, of its content
+        (a flipped bit is found; about a second per GB).
 
         Raises:
             DataError: an episode the seal lists is missing, or one of its files has
-                another size than when it was written.
+                another size or content than when it was written.
         """
         path = self.root / SEAL
         if not path.is_file():
             return
         try:
-            sealed = json.loads(path.read_text())["episodes"]
+            seal = json.loads(path.read_text())
+            sealed = seal["episodes"]
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
             raise DataError(f"{path} is corrupt ({exc}); delete it and collect again") from None
         missing = sorted(set(sealed) - set(self.names()))
@@ -131,6 +148,7 @@ class EpisodeStore:
                 f"episodes it was written with ({', '.join(missing[:3])}"
                 f"{', ...' if len(missing) > 3 else ''}): deleted or moved? Restore them, or "
                 f"delete {self.root} and collect again")
+        hashes = seal.get("blake2b", {}) if content else {}
         for name, files in sealed.items():
             for file, size in files.items():
                 f = self.episodes_dir / name / file
@@ -140,6 +158,12 @@ class EpisodeStore:
                         f"{f} has {'gone' if now < 0 else f'{now} bytes'} where it was written "
                         f"with {size}: damaged; delete {self.episodes_dir / name} and collect "
                         "again")
+                want = hashes.get(name, {}).get(file)
+                if want is not None and content_hash(f) != want:
+                    raise DataError(
+                        f"{f} has changed since it was written (its content hash differs from "
+                        f"the seal's; same size): damaged; delete {self.episodes_dir / name} "
+                        "and collect again")
 
     def names(self) -> list[str]:
         """Names of the complete episodes, in order."""

@@ -80,8 +80,8 @@ def _labelled(n=6, safe=None, actions=None):
 
 
 def test_damage_names_itself(tmp_path):
-    """A sealed store names a deleted episode or a file whose size changed; labels other
-    than 0/1 and NaN actions are refused with their episode and step."""
+    """A sealed store names a deleted episode, a file whose size changed or a flipped
+    bit; labels other than 0/1 and NaN actions are refused with their episode and step."""
     import shutil
 
     store = EpisodeStore.create(tmp_path / "s", {"image_shape": [8, 8, 3]})
@@ -95,6 +95,16 @@ def test_damage_names_itself(tmp_path):
         store.verify()
     store.write_episode(1, _labelled())
     store.verify()
+    flipped = store.episodes_dir / "ep_000001" / "images.npy"
+    original = flipped.read_bytes()
+    data = bytearray(original)
+    data[-5] ^= 0x01  # one bit of one pixel, the size unchanged
+    flipped.write_bytes(bytes(data))
+    store.verify(content=False)  # sizes alone cannot see it
+    with pytest.raises(DataError, match=r"ep_000001/images.npy has changed since it was "
+                                        r"written .*same size"):
+        store.verify()
+    flipped.write_bytes(original)
     images = store.episodes_dir / "ep_000002" / "images.npy"
     images.write_bytes(images.read_bytes()[:-10])
     with pytest.raises(DataError, match=r"ep_000002/images.npy has \d+ bytes.*damaged"):
