@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import warnings
 
 #: log lines of Lightning that advertise products or state the obvious on a CPU machine
@@ -40,8 +41,25 @@ def quiet() -> None:
         for handler in log.handlers:
             if not any(isinstance(f, _DropNoise) for f in handler.filters):
                 handler.addFilter(noise)
-    for name in ("mlflow.store.db.utils", "alembic.runtime.migration"):
-        # "Creating initial MLflow database tables...": a new store, nothing to act on
+    for name in ("alembic.runtime.migration", "mlflow.pyfunc"):
+        # "Creating initial MLflow database tables...", "Validating input example ...": a
+        # new store, a model being logged: nothing to act on
         logging.getLogger(name).setLevel(logging.WARNING)
+    # its database errors are raised again as exceptions (which the entry points name
+    # in one line); the log adds a traceback of each on the way
+    logging.getLogger("mlflow.store.db.utils").setLevel(logging.CRITICAL)
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     for pattern in _WARNING_NOISE:
         warnings.filterwarnings("ignore", message=pattern)
+    # MLflow shows its own warnings under a filter it sets itself ("once"), which
+    # outranks the ones above: drop the noise where warnings are shown
+    show = warnings.showwarning
+    if not getattr(show, "_safepred_quiet", False):
+        noise = [re.compile(p, re.I) for p in _WARNING_NOISE]
+
+        def quiet_show(message, category, filename, lineno, file=None, line=None):
+            if not any(n.match(str(message)) for n in noise):
+                show(message, category, filename, lineno, file, line)
+
+        quiet_show._safepred_quiet = True
+        warnings.showwarning = quiet_show

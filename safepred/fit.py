@@ -36,7 +36,7 @@ from safepred.collect import CollectConfig, collect
 from safepred.console import quiet
 from safepred.data.datamodule import SequenceDataModule
 from safepred.data.store import EpisodeStore
-from safepred.errors import ConfigError, run_main
+from safepred.errors import ConfigError, DataError, disk_full, run_main
 from safepred.keys import digest
 from safepred.selection import MAX_FPR
 from safepred.staging import EarlyStoppingConfig, check_stage_epochs, train_stages
@@ -259,17 +259,33 @@ def run(argv: list[str] | Any | None = None) -> dict[str, float]:
         # Ctrl-C or SIGTERM (see main); Lightning turns the interrupt into SystemExit
         _close(logger, "KILLED")
         raise
-    except BaseException:
-        _close(logger, "FAILED")
-        raise
-    _close(logger, "FINISHED")
+    except BaseException as exc:
+        closed = _close(logger, "FAILED")
+        where = disk_full(exc)
+        if where is None:
+            raise
+        from safepred.tracking import tracking_uri
+
+        raise DataError(
+            f"the disk is full ({where}): free space where the MLflow store "
+            f"({tracking_uri()}) and the data ({dm.root}) live, and rerun"
+            + ("" if closed else "; this run could not be marked FAILED, so the next fit "
+               "marks it KILLED")) from None
+    if not _close(logger, "FINISHED"):
+        raise DataError("the fit finished but its MLflow run could not be closed (is the "
+                        "store's disk full?); the next fit marks it KILLED")
     return results
 
 
-def _close(logger, status: str) -> None:
-    """End the fit's MLflow run once, with its outcome (other loggers end on their own)."""
+def _close(logger, status: str) -> bool:
+    """End the fit's MLflow run once, with its outcome (other loggers end on their own);
+    False when the store refused (a failure to record the end never hides its cause)."""
     if isinstance(logger, MLFlowLogger) and hasattr(logger, "close"):
-        logger.close(status)
+        try:
+            logger.close(status)
+        except Exception:
+            return False
+    return True
 
 
 def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system: str,

@@ -145,6 +145,27 @@ def mark_orphans(client, name: str) -> list[str]:
     return found
 
 
+def _discard_partial(before) -> None:
+    """Remove what a failed ``log_model`` left (a logged model whose files stopped half
+    way, e.g. on a full disk), so nothing that reads as a model remains; best effort."""
+    import shutil
+    from urllib.parse import urlparse
+    from urllib.request import url2pathname
+
+    import mlflow
+
+    model = mlflow.last_logged_model()
+    if model is None or (before is not None and model.model_id == before.model_id):
+        return
+    location = urlparse(model.artifact_location)
+    if location.scheme in ("", "file"):
+        shutil.rmtree(url2pathname(location.path), ignore_errors=True)
+    try:
+        mlflow.MlflowClient(tracking_uri()).delete_logged_model(model.model_id)
+    except Exception:  # the store may be the full disk itself
+        pass
+
+
 def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
                 example: dict | None = None, champion: str = "compare",
                 max_fpr: float | None = None) -> str:
@@ -175,12 +196,17 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
         model.monitor = monitor
         output = model.predict(None, example) if example is not None else None
         signature = _signature(example, output) if example is not None else None
-        with mlflow.start_run(run_id=run_id):
-            info = mlflow.pyfunc.log_model(
-                name="model", python_model=pyfunc_model.__file__,
-                artifacts={"monitor": str(path), **({"code": str(wheel)} if wheel else {})},
-                signature=signature, input_example=example,
-                pip_requirements=pip_requirements(wheel), registered_model_name=name)
+        before = mlflow.last_logged_model()
+        try:
+            with mlflow.start_run(run_id=run_id):
+                info = mlflow.pyfunc.log_model(
+                    name="model", python_model=pyfunc_model.__file__,
+                    artifacts={"monitor": str(path), **({"code": str(wheel)} if wheel else {})},
+                    signature=signature, input_example=example,
+                    pip_requirements=pip_requirements(wheel), registered_model_name=name)
+        except BaseException:
+            _discard_partial(before)
+            raise
     client = mlflow.MlflowClient(tracking_uri())
     version = info.registered_model_version
     from safepred.card import model_card

@@ -437,14 +437,51 @@ def test_a_fit_killed_hard_is_marked_killed_by_the_next_and_leaves_no_scratch(ti
 def test_a_fit_is_quiet_but_keeps_the_projects_own_warnings(tiny_conf):
     env = dict(os.environ, PYTHONPATH=os.getcwd())
     env.pop("SAFEPRED_VERBOSE", None)
-    cmd = [sys.executable, "-m", "safepred.fit", "--config", str(tiny_conf), "--register=false",
+    cmd = [sys.executable, "-m", "safepred.fit", "--config", str(tiny_conf),
            "--trainer.enable_progress_bar=false"]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = proc.stdout + proc.stderr
-    for noise in ("💡 Tip", "GPU available", "Add type hints", "not writable"):
+    for noise in ("💡 Tip", "GPU available", "Add type hints", "not writable",
+                  "Downloading artifacts", "Validating input example", "\x1b["):
         assert noise not in out, noise
+    assert "Created version '1'" in out  # registered: MLflow's own logging did run
     assert "episodes (or blocks) in the cal/val splits" in out  # ours: few cal/val episodes
+
+
+@pytest.mark.slow  # ~50 s: two fits on a real, tiny file system
+def test_a_full_disk_under_the_store_is_one_line_and_leaves_no_model(tiny_conf, tmp_path):
+    """The MLflow store on a 1.5 MB tmpfs: the fit fills it while logging the model and
+    ends with one line naming the full disk; no version, no model files and no RUNNING
+    run are left, and with room again the next fit registers v1."""
+    fs = tmp_path / "small"
+    fs.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1500k", "tmpfs", str(fs)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    try:
+        env = dict(os.environ, PYTHONPATH=os.getcwd(),
+                   MLFLOW_TRACKING_URI=f"sqlite:///{fs}/mlflow.db")
+        cmd = [sys.executable, "-m", "safepred.fit", "--config", str(tiny_conf)]
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+        assert proc.returncode == 2, proc.stderr[-3000:]
+        last = proc.stderr.strip().splitlines()[-1]
+        assert last.startswith("error: the disk is full") and "free space" in last, last
+        assert "Traceback" not in proc.stderr
+        models = fs / "artifacts" / "models"
+        assert not [p for p in models.rglob("*") if p.is_file()]  # no partial model
+        subprocess.run(["mount", "-o", "remount,size=60m", str(fs)], check=True)
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        client = mlflow.MlflowClient(env["MLFLOW_TRACKING_URI"])
+        exp = client.get_experiment_by_name("donkey")
+        status = sorted(r.info.status for r in client.search_runs([exp.experiment_id]))
+        assert "RUNNING" not in status and status.count("FINISHED") == 1, status
+        (version,) = client.search_model_versions("name = 'safepred-donkey'")
+        assert str(version.version) == "1" and version.tags["promoted"] == "true"
+    finally:
+        # lazily: this process still holds the store open through MLflow's engine
+        subprocess.run(["umount", "-l", str(fs)], capture_output=True)
 
 
 def test_paper_bounds_only_run_end_to_end_and_register(tiny_conf):
