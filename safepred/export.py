@@ -14,7 +14,7 @@ The bundle is a folder: the networks as ONNX graphs and everything else as plain
   predictor without an encoder is one graph, ``predictor.onnx``: frames (B, m, 3, S, S)
   and actions -> raw P(safe).
 - ``monitor.json``: horizons, window, image size, what the model is, the post-processor
-  (calibrators as monotone lookup tables, conformal bounds, alarm thresholds, the shift
+  (calibrators as lookup tables on a fine logit grid, conformal bounds, alarm thresholds, the shift
   score, the valid input domain: the arrays the torch monitor saves), the fitted batch-norm
   statistics, and the SHA-256 of every graph (checked on load).
 

@@ -36,9 +36,12 @@ def _make(name: str):
 class Calibrator:
     """A fitted calibrator: raw P(safe) -> calibrated P(safe). ``identity`` when none won.
 
-    A calibrator is a monotone map of one number, so ``as_table`` stores it as its values on
-    a fine grid of the raw score's logit and applies it by interpolation: plain arrays to
-    save (no pickled netcal object) and a vectorised lookup to run.
+    A calibrator is a map of one number (monotone but for ENIR's and BBQ's averaged
+    binnings), so ``as_table`` stores it as its values on a fine grid of the raw score's
+    logit and applies it by interpolation: plain arrays to save (no pickled netcal
+    object) and a vectorised lookup to run. The table equals the map to 1e-4 except
+    within a grid step (0.007 in logit) of a binning calibrator's jumps, where its error
+    is at most the jump (tested).
     """
 
     name: str

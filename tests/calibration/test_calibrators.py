@@ -92,3 +92,33 @@ def test_a_small_offset_the_cal_split_cannot_show_is_still_corrected():
         raw_ece.append(ece(fresh_raw, fresh_y))
     assert "none" not in names, names
     assert np.mean(chosen) < 0.5 * np.mean(raw_ece)
+
+
+@pytest.mark.parametrize("name", CALIBRATORS)
+def test_the_saved_lookup_table_is_the_calibrator_within_its_bound(name):
+    """What a model saves, and the exported runtime applies, is the calibrator as a table on
+    4,097 logits (monotone but for ENIR's and BBQ's averaged binnings): equal to it (1e-4)
+    except within a grid step of a jump of a binning calibrator, where the error is at
+    most that jump."""
+    from safepred.calibration.calibrators import EPS, TABLE_POINTS
+
+    raw, y = _miscalibrated(4000, 0)
+    cal = _fit(name, raw, y, enir_max=2000, rng=np.random.default_rng(0))
+    table = cal.as_table()
+    z, values = table.table
+    assert len(z) == TABLE_POINTS
+    if name not in ("enir", "bbq"):  # Bayesian averages of binnings need not be monotone
+        assert np.all(np.diff(values) >= -1e-12)
+    q = np.random.default_rng(1).uniform(EPS, 1 - EPS, 20000)
+    err = np.abs(table(q) - cal(q))
+    step = z[1] - z[0]
+    jumps = np.flatnonzero(np.abs(np.diff(values)) > 1e-4)  # cells where the map jumps
+    logit = np.log(q / (1 - q))
+    near = np.zeros(len(q), bool)
+    for j in jumps:
+        near |= np.abs(logit - z[j]) <= 2 * step
+    if name in ("temperature", "logistic", "beta"):
+        assert err.max() < 1e-4, err.max()
+    else:
+        assert err[~near].max() < 1e-4 if (~near).any() else True
+        assert err.max() <= np.abs(np.diff(values)).max() + 1e-9
