@@ -145,6 +145,17 @@ def mark_orphans(client, name: str) -> list[str]:
     return found
 
 
+def _last_logged_model():
+    """The model this process logged last, if the current store knows it (a process
+    that logged into another store before, as the tests do, gets None)."""
+    import mlflow
+
+    try:
+        return mlflow.last_logged_model()
+    except Exception:
+        return None
+
+
 def _discard_partial(before) -> None:
     """Remove what a failed ``log_model`` left (a logged model whose files stopped half
     way, e.g. on a full disk), so nothing that reads as a model remains; best effort."""
@@ -154,7 +165,7 @@ def _discard_partial(before) -> None:
 
     import mlflow
 
-    model = mlflow.last_logged_model()
+    model = _last_logged_model()
     if model is None or (before is not None and model.model_id == before.model_id):
         return
     location = urlparse(model.artifact_location)
@@ -196,7 +207,7 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
         model.monitor = monitor
         output = model.predict(None, example) if example is not None else None
         signature = _signature(example, output) if example is not None else None
-        before = mlflow.last_logged_model()
+        before = _last_logged_model()
         try:
             with mlflow.start_run(run_id=run_id):
                 info = mlflow.pyfunc.log_model(
