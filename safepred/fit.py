@@ -377,7 +377,20 @@ def _train_inputs(dm: SequenceDataModule, encoder=None):
     m = np.concatenate(intensities)
     augment = getattr(encoder, "augment", 0.0) if encoder is not None else 0.0
     # an encoder trained on perturbed frames has seen the intensities they span
-    return np.concatenate(actions), np.append(m, photometric_range((m.min(), m.max()), augment))
+    m = np.append(m, photometric_range((m.min(), m.max()), augment))
+    if getattr(encoder, "colour", 0.0) > 0:  # and those its colour maps give (sampled)
+        import torch
+
+        from safepred.models.encoders import augmented_intensities
+
+        frames = np.concatenate([np.asarray(dm.store.load(dm.names[int(i)]).images)[::10]
+                                 for i in dm.episode_splits["train"][:10]])[:400]
+        x = torch.from_numpy(np.ascontiguousarray(frames)).float().div(255).permute(0, 3, 1, 2)
+        generator = torch.random.fork_rng()
+        with generator:
+            torch.manual_seed(0)
+            m = np.append(m, augmented_intensities(encoder, x, draws=20).numpy())
+    return np.concatenate(actions), m
 
 
 def _cal_latents(dm: SequenceDataModule, latent_dir: Path | None):

@@ -4,7 +4,11 @@ With ``augment`` > 0 an encoder trains for frames that a camera got wrong: half 
 batch is photometrically perturbed (``photometric``: exposure, offset, contrast, sensor
 noise) and must still be reconstructed as the clean frame, its latent pulled to the clean
 frame's (a consistency term). The stages after it read latents of clean frames, so a
-degraded frame in the loop lands where they were trained.
+degraded frame in the loop lands where they were trained. With ``colour`` > 0 the
+perturbed half also gets a random affine map of its colours (``recolour``: a channel mix
+around the identity, sometimes permuted, and an offset per channel): what another track
+palette or another camera's colour response looks like, so the latent learns the scene's
+layout rather than its colours.
 """
 
 from __future__ import annotations
@@ -53,6 +57,24 @@ def photometric(x: torch.Tensor, strength: float, share: float = 0.5) -> torch.T
     return torch.where(draw() < share, y, x)
 
 
+def recolour(x: torch.Tensor, strength: float, share: float = 0.5) -> torch.Tensor:
+    """Images (B, 3, S, S) in [0, 1], a random ``share`` of them through a random affine
+    colour map y = M x + b: M the identity plus Gaussian entries of sd ``strength`` / 2,
+    its rows permuted with probability ``strength`` / 2 (at most 1/2), b uniform in
+    +-``strength`` / 4 per channel; one draw per image."""
+    b = x.shape[0]
+    eye = torch.eye(3, device=x.device, dtype=x.dtype).expand(b, 3, 3)
+    mix = eye + torch.randn(b, 3, 3, device=x.device, dtype=x.dtype) * (strength / 2)
+    permute = torch.rand(b, device=x.device) < min(strength / 2, 0.5)
+    if permute.any():
+        order = torch.argsort(torch.rand(int(permute.sum()), 3, device=x.device), 1)
+        mix[permute] = torch.gather(mix[permute], 1, order[..., None].expand(-1, 3, 3))
+    offset = (torch.rand(b, 3, 1, 1, device=x.device, dtype=x.dtype) - 0.5) * (strength / 2)
+    y = (torch.einsum("bij,bjhw->bihw", mix, x) + offset).clamp(0, 1)
+    keep = torch.rand(b, 1, 1, 1, device=x.device) >= share
+    return torch.where(keep, x, y)
+
+
 def photometric_range(intensity: tuple[float, float], strength: float
                       ) -> tuple[float, float]:
     """The range of mean intensity that ``photometric`` gives frames whose mean
@@ -65,11 +87,30 @@ def photometric_range(intensity: tuple[float, float], strength: float
             min(1.0, hi * math.exp(strength) + strength / 2))
 
 
-def _augmented(encoder: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """The encoder's training inputs: ``x`` perturbed when it trains with ``augment``."""
-    if encoder.training and encoder.augment > 0:
-        return photometric(x, encoder.augment)
-    return x
+def _augmented(encoder: nn.Module, x: torch.Tensor, force: bool = False) -> torch.Tensor:
+    """The encoder's training inputs: ``x`` perturbed (photometric and colour) when it
+    trains with ``augment`` or ``colour`` (or ``force``: what the domain is fitted on)."""
+    if not (encoder.training or force):
+        return x
+    colour = getattr(encoder, "colour", 0.0)
+    if encoder.augment <= 0 and colour <= 0:
+        return x
+    y = photometric(x, encoder.augment, share=1.0) if encoder.augment > 0 else x
+    y = recolour(y, colour, share=1.0) if colour > 0 else y
+    keep = torch.rand(x.shape[0], 1, 1, 1, device=x.device) >= 0.5
+    return torch.where(keep, x, y)
+
+
+@torch.no_grad()
+def augmented_intensities(encoder: nn.Module, frames: torch.Tensor, draws: int = 4
+                          ) -> torch.Tensor:
+    """Mean intensities of ``frames`` (B, 3, S, S) as the encoder's augmentation perturbs
+    them in training, ``draws`` times each: the exposure an augmented encoder was trained
+    on (empty without augmentation)."""
+    if encoder.augment <= 0 and getattr(encoder, "colour", 0.0) <= 0:
+        return frames.new_zeros(0)
+    return torch.cat([_augmented(encoder, frames, force=True).mean((1, 2, 3))
+                      for _ in range(draws)])
 
 
 @torch.no_grad()
@@ -94,12 +135,12 @@ class VAE(nn.Module):
 
     def __init__(self, image_size: int = 64, latent_dim: int = 32,
                  channels: tuple[int, ...] = (32, 64, 128, 256), kl_weight: float = 1.0,
-                 augment: float = 0.0) -> None:
+                 augment: float = 0.0, colour: float = 0.0) -> None:
         super().__init__()
         if image_size % 16:
             raise ValueError(f"VAE image_size must be a multiple of 16, got {image_size}")
         self.image_size, self.latent_dim, self.kl_weight = image_size, latent_dim, kl_weight
-        self.augment = float(augment)
+        self.augment, self.colour = float(augment), float(colour)
         self.channels = tuple(channels)
         self.grid = image_size // 16
         flat = channels[-1] * self.grid**2
@@ -152,11 +193,11 @@ class VQVAE(nn.Module):
 
     def __init__(self, image_size: int = 64, tokens: int = 4, code_dim: int = 8,
                  codebook_size: int = 64, channels: tuple[int, ...] = (32, 64, 128, 256),
-                 beta: float = 0.25, augment: float = 0.0) -> None:
+                 beta: float = 0.25, augment: float = 0.0, colour: float = 0.0) -> None:
         super().__init__()
         if image_size % 16:
             raise ValueError(f"VQVAE image_size must be a multiple of 16, got {image_size}")
-        self.augment = float(augment)
+        self.augment, self.colour = float(augment), float(colour)
         self.image_size, self.tokens, self.code_dim = image_size, tokens, code_dim
         self.codebook_size, self.beta, self.channels = codebook_size, beta, tuple(channels)
         self.latent_dim = tokens * code_dim

@@ -96,8 +96,35 @@ def test_an_augmented_encoder_trains_for_the_clean_frame_and_evaluates_plainly(k
     assert out["consistency"] > 0 and torch.isfinite(out["loss"])
     augmented.eval()
     assert torch.equal(augmented.encode(x), augmented.encode(x))
-    with pytest.raises(ValueError, match="augment must be >= 0"):
+    with pytest.raises(ValueError, match="augment and colour must be >= 0"):
         make_encoder(kind, 16, 8, augment=-1)
+    recoloured = make_encoder(kind, 16, 8, colour=1.0)
+    out = recoloured.train().loss(x)
+    assert out["consistency"] > 0 and torch.isfinite(out["loss"])
+
+
+def test_recolour_maps_a_share_of_the_batch_through_random_affine_colour_maps():
+    """Each perturbed image is one affine map of its colours (so its layout, the pixels'
+    ordering within each mixed channel, survives); the domain sees their intensities."""
+    from safepred.models.encoders import augmented_intensities, recolour
+    from safepred.models.predictors import make_encoder
+
+    torch.manual_seed(0)
+    x = torch.rand(400, 3, 8, 8) * 0.5 + 0.25
+    y = recolour(x, 1.0)
+    assert y.shape == x.shape and y.min() >= 0 and y.max() <= 1
+    changed = (y - x).abs().flatten(1).amax(1) > 0
+    assert 0.4 < changed.float().mean() < 0.6
+    i = int(torch.nonzero(changed)[0, 0])  # one affine map: solve it back from the pixels
+    src = torch.cat([x[i].flatten(1), torch.ones(1, 64)]).T  # (64, 4)
+    inside = ((y[i] > 0) & (y[i] < 1)).all(0).flatten()  # pixels no channel clipped
+    assert inside.sum() > 8
+    fit = torch.linalg.lstsq(src[inside], y[i].flatten(1).T[inside]).solution
+    assert torch.allclose(src[inside] @ fit, y[i].flatten(1).T[inside], atol=1e-4)
+    encoder = make_encoder("vae", 16, 8, colour=1.0)
+    seen = augmented_intensities(encoder, torch.rand(20, 3, 16, 16) * 0.2 + 0.4, draws=5)
+    assert len(seen) == 100 and (seen.max() - seen.min()) > 0.2  # wider than the clean 0.4-0.6
+    assert len(augmented_intensities(make_encoder("vae", 16, 8), x, 2)) == 0
 
 
 def test_augmentation_is_part_of_the_encoder_stage_key():
