@@ -10,7 +10,8 @@ def test_every_registered_version_carries_its_card(fitted_model, monkeypatch):
     v = client.get_model_version_by_alias("safepred-donkey", "champion")
     card = v.description
     run = client.get_run(v.run_id)
-    path = mlflow.artifacts.download_artifacts(run_id=v.run_id, artifact_path="model_card.md")
+    path = mlflow.artifacts.download_artifacts(run_id=v.run_id, artifact_path="model_card.md",
+                                               tracking_uri=fitted_model.store)
     assert open(path).read() == card
     m, tags, mon = run.data.metrics, run.data.tags, fitted_model.monitor
     assert card.startswith(f"# safepred-donkey v{v.version}")

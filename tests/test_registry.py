@@ -9,9 +9,13 @@ import mlflow
 import safepred
 
 
-def test_the_registered_model_ships_a_wheel_of_its_code(fitted_model, monkeypatch):
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", fitted_model.store)
-    local = Path(mlflow.artifacts.download_artifacts("models:/safepred-donkey@champion"))
+def test_the_registered_model_ships_a_wheel_of_its_code(fitted_model, tmp_path):
+    client = mlflow.MlflowClient(fitted_model.store)
+    v = client.get_model_version_by_alias("safepred-donkey", "champion")
+    # the store named explicitly: MLflow keeps the last store a fit set process-wide
+    local = Path(mlflow.artifacts.download_artifacts(artifact_uri=v.source,
+                                                     dst_path=str(tmp_path),
+                                                     tracking_uri=fitted_model.store))
     requirements = (local / "requirements.txt").read_text().split()
     own = [r for r in requirements if "safepred" in r]
     assert own == [f"artifacts/safepred-{safepred.__version__}-py3-none-any.whl"], requirements

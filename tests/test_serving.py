@@ -53,7 +53,12 @@ def test_the_served_model_answers_a_window_and_refuses_bad_ones_in_one_line(fitt
         "missing key": {"images": window["images"]},
         "empty batch": {"images": [], "actions": []},
     }
-    local = mlflow.pyfunc.load_model(uri)
+    before = mlflow.get_tracking_uri()
+    mlflow.set_tracking_uri(fitted_model.store)  # MLflow keeps the last store set process-wide
+    try:
+        local = mlflow.pyfunc.load_model(uri)
+    finally:
+        mlflow.set_tracking_uri(before)
     expected = {}
     for name, body in bad.items():
         with pytest.raises(DataError) as err:
