@@ -4,14 +4,13 @@ with what it was trained on and its own test split's numbers."""
 import mlflow
 
 
-def test_every_registered_version_carries_its_card(fitted_model, monkeypatch):
+def test_every_registered_version_carries_its_card(fitted_model, monkeypatch, tmp_path):
     monkeypatch.setenv("MLFLOW_TRACKING_URI", fitted_model.store)
     client = mlflow.MlflowClient(fitted_model.store)
     v = client.get_model_version_by_alias("safepred-donkey", "champion")
     card = v.description
     run = client.get_run(v.run_id)
-    path = mlflow.artifacts.download_artifacts(run_id=v.run_id, artifact_path="model_card.md",
-                                               tracking_uri=fitted_model.store)
+    path = client.download_artifacts(v.run_id, "model_card.md", str(tmp_path))
     assert open(path).read() == card
     m, tags, mon = run.data.metrics, run.data.tags, fitted_model.monitor
     assert card.startswith(f"# safepred-donkey v{v.version}")

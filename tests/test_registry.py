@@ -3,19 +3,19 @@ by its requirements, so an environment built from it never resolves safepred els
 
 import zipfile
 from pathlib import Path
+from urllib.parse import urlparse
+from urllib.request import url2pathname
 
 import mlflow
 
 import safepred
 
 
-def test_the_registered_model_ships_a_wheel_of_its_code(fitted_model, tmp_path):
-    client = mlflow.MlflowClient(fitted_model.store)
+def test_the_registered_model_ships_a_wheel_of_its_code(fitted_model):
+    client = mlflow.MlflowClient(fitted_model.store)  # this store, whatever MLflow last set
     v = client.get_model_version_by_alias("safepred-donkey", "champion")
-    # the store named explicitly: MLflow keeps the last store a fit set process-wide
-    local = Path(mlflow.artifacts.download_artifacts(artifact_uri=v.source,
-                                                     dst_path=str(tmp_path),
-                                                     tracking_uri=fitted_model.store))
+    location = urlparse(client.get_model_version_download_uri("safepred-donkey", v.version))
+    local = Path(url2pathname(location.path))
     requirements = (local / "requirements.txt").read_text().split()
     own = [r for r in requirements if "safepred" in r]
     assert own == [f"artifacts/safepred-{safepred.__version__}-py3-none-any.whl"], requirements
