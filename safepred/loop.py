@@ -349,8 +349,9 @@ class MonitorLoop:
         if len(self._actions) < self.window:
             return None
         a = np.stack(tuple(self._actions))[None]
-        memo = self.memo_mode == "always" or (self.memo_mode == "shifted" and self._lost)
-        if self.encoded:
+        memo = False
+        if self.encoded:  # as in predict: MEMO where the window's own last frame says so
+            memo = bool(self._memo_windows(z)[0])
             raw = self._chances(np.stack(tuple(self._latents))[None], a, np.array([memo]))
         else:
             raw = self._image_chances(np.stack(tuple(self._frames))[None], a)

@@ -122,17 +122,20 @@ def test_the_monitor_runs_memo_in_step_only_and_says_so(tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(mon.predictor.state_dict().values(),
                                                   fresh.predictor.state_dict().values(),
                                                   strict=True))
-    # "shifted": a window is adapted while the shift score flagged the window before it
+    # "shifted": a window is adapted when the shift score flags its own last frame, in step
+    # as in predict (the same windows, the same answers)
     mon.reset_deployment()
     mon.set_memo("shifted")
+    with torch.no_grad():
+        latents = mon.predictor.encoder.encode(
+            torch.from_numpy(frames[mon.window - 1:]).float().div(255).permute(0, 3, 1, 2))
+    mon.postprocessor.shift.threshold = float(np.median(mon.shift.score(latents.numpy())))
     outs = [o for o in (mon.step(f, [0.0, 0.0]) for f in frames) if o is not None]
-    assert not outs[0]["adapted"].any()
-    assert [bool(o["adapted"].any()) for o in outs[1:]] == \
-        [bool(o["shifted"].any()) for o in outs[:-1]]
-    mon.reset_deployment()
-    mon.postprocessor.shift.threshold = 0.0  # every frame flagged: every window after the first
-    outs = [o for o in (mon.step(f, [0.0, 0.0]) for f in frames) if o is not None]
-    assert [bool(o["adapted"].any()) for o in outs] == [False] + [True] * (len(outs) - 1)
+    flags = [bool(o["shifted"].any()) for o in outs]
+    assert [bool(o["adapted"].any()) for o in outs] == flags and 0 < sum(flags) < len(flags)
+    batch = mon.predict(windows, zeros)
+    assert np.array_equal(batch["adapted"], np.array(flags))
+    assert np.allclose(batch["p_safe"], np.stack([o["p_safe"] for o in outs]), atol=1e-5)
     # the config travels with the saved monitor
     from safepred.calibration.postprocess import MonitorConfig
 
