@@ -9,7 +9,8 @@ It runs a bundle (``safepred.export``) with the loop every monitor shares
 delayed outcomes and online intervals as ``SafetyMonitor``, and, with ``monitor.adapt``,
 the same adaptation of the encoder's batch-norm statistics to the stream of frames. MEMO
 needs gradients and is not available here. Install with ``pip install onnxruntime numpy``
-and ``pip install --no-deps safepred`` (docs/user-guide.md, "On the car").
+and ``pip install --no-deps`` of a safepred checkout or wheel (docs/user-guide.md, "On the
+car").
 """
 
 from __future__ import annotations
