@@ -156,6 +156,64 @@ def repeated_draws(s: dict[str, np.ndarray], horizons: list[int], sizes: dict[st
     return {"bins": bin_rows, "draws": draw_rows}
 
 
+def summarize_audit(audit: dict, horizons: list[int]) -> dict:
+    """Per horizon: draws, the most misses of any bin and its Clopper-Pearson interval,
+    the mean bound, its sd/mean and the widest, calibrated ECE; and the draws whose own
+    test split misses two bins or more beyond its noise."""
+    per_k = {}
+    for k in horizons:
+        rows = [r for r in audit["bins"] if r["k"] == k]
+        worst, n = 0, 0
+        for i in {r["bin"] for r in rows}:
+            sel = [r for r in rows if r["bin"] == i]
+            miss = sum(r["miss"] for r in sel)
+            if miss / len(sel) >= (worst / n if n else -1):
+                worst, n = miss, len(sel)
+        d = [r for r in audit["draws"] if r["k"] == k]
+        mb = np.array([r["mean_bound"] for r in d])
+        per_k[k] = {"draws": len(d), "worst_misses": worst, "worst_draws": n,
+                    "worst_ci": clopper_pearson(worst, n), "mean_bound": float(mb.mean()),
+                    "sd_over_mean": float(mb.std() / mb.mean()),
+                    "widest": max(r["widest"] for r in d),
+                    "ece_calibrated": float(np.mean([r["ece_calibrated"] for r in d]))}
+    beyond = Counter()
+    for r in audit["draws"]:
+        beyond[r["draw"]] += r["test_beyond"]
+    draws = len({r["draw"] for r in audit["draws"]})
+    return {"horizons": per_k, "draws": draws,
+            "gambles": sum(v >= 2 for v in beyond.values())}
+
+
+def attach_audit(client, model_uri: str, summary: dict, how: str) -> str:
+    """Append the audit's summary to the registered version's model card (its
+    description; a later audit replaces it) and tag the version ``audit``; returns the
+    version. ``how``: the pool and the drawn sizes, in words."""
+    name, _, ref = model_uri.removeprefix("models:/").partition("/")
+    if "@" in name:
+        name, ref = name.split("@", 1)
+        version = client.get_model_version_by_alias(name, ref)
+    else:
+        version = client.get_model_version(name, ref)
+    lines = ["## Repeated-draw audit", "", how, "",
+             "| horizon | most misses of a bin (95 % CI) | mean bound | sd / mean | widest | "
+             "ECE calibrated |", "|---|---|---|---|---|---|"]
+    for k, r in summary["horizons"].items():
+        lo, hi = r["worst_ci"]
+        lines.append(f"| {k} | {r['worst_misses']} of {r['worst_draws']} ({lo:.3f}-{hi:.3f}) | "
+                     f"{r['mean_bound']:.3f} | {r['sd_over_mean']:.3f} | {r['widest']:.3f} | "
+                     f"{r['ece_calibrated']:.4f} |")
+    lines += ["", f"Draws whose own test split misses two bins or more beyond its noise: "
+                  f"{summary['gambles']} of {summary['draws']}."]
+    card = (version.description or "").split("\n## Repeated-draw audit")[0].rstrip("\n")
+    client.update_model_version(name, version.version,
+                                description=card + "\n\n" + "\n".join(lines) + "\n")
+    worst = max(r["worst_misses"] / r["worst_draws"] for r in summary["horizons"].values())
+    client.set_model_version_tag(name, version.version, "audit",
+                                 f"{summary['draws']} draws: worst bin miss rate {worst:.3f}, "
+                                 f"{summary['gambles']} gambles")
+    return str(version.version)
+
+
 def print_audit(audit: dict, horizons: list[int], alpha: float) -> None:
     """The audit's tables (see ``repeated_draws``)."""
     bins, per_draw = audit["bins"], audit["draws"]
@@ -252,6 +310,8 @@ def main() -> None:
                     help="an .npz of the pool's scores: read if it exists, else written "
                          "(another audit of the same pool and model skips the scoring)")
     ap.add_argument("--figure", default="coverage_audit.png", help="per-bin coverage figure")
+    ap.add_argument("--attach", action="store_true",
+                    help="append the audit to the registered version's model card")
     args = ap.parse_args()
     base = config_from_args(["--config", args.config])
     root = Path(args.root or f"{base.root}-audit-seed{args.seed}")
@@ -349,6 +409,22 @@ def main() -> None:
                                ConformalConfig(**settings["conformal"]),
                                args.draws, args.seed)
         print_audit(audit, monitor.horizons, monitor.bounds[0].alpha)
+        if args.attach:
+            import mlflow
+
+            if not args.model.startswith("models:/"):
+                raise SystemExit("--attach needs a registered model (models:/<name>/<version> "
+                                 f"or models:/<name>@<alias>), got {args.model}")
+
+            from safepred.tracking import tracking_uri
+
+            how = (f"{args.draws} draws of cal / val / test {sizes['cal']} / {sizes['val']} / "
+                   f"{sizes['test']} episodes from {len(np.unique(pool['episode']))} fresh "
+                   f"episodes (seed {args.seed}), refitted as the fit does; each bin checked "
+                   "against the rest of the pool (`benchmarks/coverage.py`).")
+            version = attach_audit(mlflow.MlflowClient(tracking_uri()), args.model,
+                                   summarize_audit(audit, monitor.horizons), how)
+            print(f"audit attached to {args.model} (version {version})")
         if args.out:
             Path(args.out).write_text(json.dumps({"sizes": sizes, "pool": int(len(store)),
                                                   "seed": args.seed, "settings": settings,

@@ -55,3 +55,31 @@ def test_a_pool_too_small_for_the_splits_is_refused_with_the_fix():
 def test_clopper_pearson_brackets_the_rate():
     lo, hi = clopper_pearson(2, 40)
     assert lo < 0.05 < hi and clopper_pearson(0, 40)[0] == 0.0
+
+
+def test_an_audit_is_attached_to_the_registered_versions_card_once(fitted_model):
+    import mlflow
+    from coverage import attach_audit, summarize_audit
+
+    audit = repeated_draws(_pool(), [5], {"cal": 60, "val": 100, "test": 40},
+                           CalibrationConfig(names=["logistic"]),
+                           ConformalConfig(q=3, m=60, n=300), draws=6, seed=0)
+    summary = summarize_audit(audit, [5])
+    r = summary["horizons"][5]
+    assert r["draws"] == 6 and r["worst_draws"] == 6 and 0 <= r["worst_misses"] <= 6
+    client = mlflow.MlflowClient(fitted_model.store)
+    uri = "models:/safepred-donkey@champion"
+    champion = client.get_model_version_by_alias("safepred-donkey", "champion")
+    card, version = champion.description, champion.version
+    try:
+        for _ in range(2):  # a later audit replaces the earlier one
+            version = attach_audit(client, uri, summary, "6 draws of a synthetic pool")
+        v = client.get_model_version("safepred-donkey", version)
+        assert v.description.startswith(card.rstrip("\n"))  # the card stays whole
+        assert v.description.count("## Repeated-draw audit") == 1
+        assert "6 draws of a synthetic pool" in v.description
+        assert f"| 5 | {r['worst_misses']} of 6" in v.description
+        assert v.tags["audit"].startswith("6 draws: worst bin miss rate")
+    finally:  # the shared model's card as the fit wrote it, for the other tests
+        client.update_model_version("safepred-donkey", version, description=card)
+        client.delete_model_version_tag("safepred-donkey", version, "audit")
