@@ -157,18 +157,17 @@ def repeated_draws(s: dict[str, np.ndarray], horizons: list[int], sizes: dict[st
 
 
 def summarize_audit(audit: dict, horizons: list[int]) -> dict:
-    """Per horizon: draws, the most misses of any bin and its Clopper-Pearson interval,
+    """Per horizon: draws, the bin with the highest miss rate (its misses, draws and
+    Clopper-Pearson interval),
     the mean bound, its sd/mean and the widest, calibrated ECE; and the draws whose own
     test split misses two bins or more beyond its noise."""
     per_k = {}
     for k in horizons:
         rows = [r for r in audit["bins"] if r["k"] == k]
-        worst, n = 0, 0
-        for i in {r["bin"] for r in rows}:
-            sel = [r for r in rows if r["bin"] == i]
-            miss = sum(r["miss"] for r in sel)
-            if miss / len(sel) >= (worst / n if n else -1):
-                worst, n = miss, len(sel)
+        # the bin with the highest miss rate (of equal rates, the one drawn most often)
+        counts = [(sum(r["miss"] for r in rows if r["bin"] == i),
+                   sum(r["bin"] == i for r in rows)) for i in {r["bin"] for r in rows}]
+        worst, n = max(counts, key=lambda mc: (mc[0] / mc[1], mc[1]))
         d = [r for r in audit["draws"] if r["k"] == k]
         mb = np.array([r["mean_bound"] for r in d])
         per_k[k] = {"draws": len(d), "worst_misses": worst, "worst_draws": n,
