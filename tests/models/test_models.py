@@ -66,15 +66,22 @@ def test_forecaster_learns_a_latent_dynamic(kind):
     assert mse < 0.1 * baseline
 
 
-def test_photometric_perturbs_a_share_of_the_batch_within_its_range():
-    from safepred.models.encoders import photometric, photometric_range
-
+def _perturbed_share(perturb, low: float, high: float):
+    """A seeded batch in [low, high), ``perturb`` of it, and which images it changed; the
+    perturbed batch stays in [0, 1] and about half of it is changed."""
     torch.manual_seed(0)
-    x = torch.rand(400, 3, 8, 8) * 0.6 + 0.2
-    y = photometric(x, 0.5)
+    x = torch.rand(400, 3, 8, 8) * (high - low) + low
+    y = perturb(x)
     assert y.shape == x.shape and y.min() >= 0 and y.max() <= 1
     changed = (y - x).abs().flatten(1).amax(1) > 0
     assert 0.4 < changed.float().mean() < 0.6
+    return x, y, changed
+
+
+def test_photometric_perturbs_a_share_of_the_batch_within_its_range():
+    from safepred.models.encoders import photometric, photometric_range
+
+    x, y, _ = _perturbed_share(lambda x: photometric(x, 0.5), 0.2, 0.8)
     lo, hi = photometric_range((float(x.mean((1, 2, 3)).min()),
                                 float(x.mean((1, 2, 3)).max())), 0.5)
     means = y.mean((1, 2, 3))
@@ -109,12 +116,7 @@ def test_recolour_maps_a_share_of_the_batch_through_random_affine_colour_maps():
     from safepred.models.encoders import augmented_intensities, recolour
     from safepred.models.predictors import make_encoder
 
-    torch.manual_seed(0)
-    x = torch.rand(400, 3, 8, 8) * 0.5 + 0.25
-    y = recolour(x, 1.0)
-    assert y.shape == x.shape and y.min() >= 0 and y.max() <= 1
-    changed = (y - x).abs().flatten(1).amax(1) > 0
-    assert 0.4 < changed.float().mean() < 0.6
+    x, y, changed = _perturbed_share(lambda x: recolour(x, 1.0), 0.25, 0.75)
     i = int(torch.nonzero(changed)[0, 0])  # one affine map: solve it back from the pixels
     src = torch.cat([x[i].flatten(1), torch.ones(1, 64)]).T  # (64, 4)
     inside = ((y[i] > 0) & (y[i] < 1)).all(0).flatten()  # pixels no channel clipped
