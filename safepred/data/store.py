@@ -32,11 +32,8 @@ def content_hash(path: Path) -> str:
     """The BLAKE2b (128-bit) digest of a file, in hex."""
     import hashlib
 
-    digest = hashlib.blake2b(digest_size=16)
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+        return hashlib.file_digest(f, lambda: hashlib.blake2b(digest_size=16)).hexdigest()
 FORMAT = "safepred-episodes/1"
 ARRAYS = {"images": np.uint8, "actions": np.float32, "states": np.float32, "safe": np.uint8}
 
