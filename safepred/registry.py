@@ -30,7 +30,6 @@ def code_wheel() -> Path | None:
     code travels with it). Built once per state of the source (a hash of its files) and
     kept under ``$SAFEPRED_CACHE`` (default ``~/.cache/safepred``)/wheels; None when
     safepred does not run from a source tree or the wheel cannot be built."""
-    import hashlib
     import shutil
     import subprocess
     import sys
@@ -38,18 +37,16 @@ def code_wheel() -> Path | None:
     from filelock import FileLock
 
     import safepred
+    from safepred.keys import digest, source_digest
 
     root = Path(safepred.__file__).resolve().parents[1]
     if not (root / "pyproject.toml").is_file():
         return None
-    digest = hashlib.blake2b(digest_size=8)
-    package = root / "safepred"
-    for path in sorted([root / "pyproject.toml", *package.rglob("*.py"),
-                        *package.rglob("*.yaml")]):
-        digest.update(path.relative_to(root).as_posix().encode())
-        digest.update(path.read_bytes())
+    # the code (the stage cache's own source key) and what else goes into the wheel
+    shipped = [root / "pyproject.toml", *sorted((root / "safepred").rglob("*.yaml"))]
+    key = digest([source_digest("safepred"), *(p.read_text() for p in shipped)])
     cache = Path(os.environ.get("SAFEPRED_CACHE", Path.home() / ".cache" / "safepred"))
-    folder = cache / "wheels" / digest.hexdigest()
+    folder = cache / "wheels" / key
     folder.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(str(folder) + ".lock"):
         found = sorted(folder.glob("safepred-*.whl"))
