@@ -369,11 +369,13 @@ def _train_inputs(dm: SequenceDataModule, encoder=None):
 
     from safepred.models.encoders import photometric_range
 
-    actions, intensities = [], []
-    for i in dm.episode_splits["train"]:
+    actions, intensities, sample = [], [], []
+    for n, i in enumerate(dm.episode_splits["train"]):
         ep = dm.store.load(dm.names[int(i)])
         actions.append(np.asarray(ep.actions, float))
         intensities.append(np.asarray(ep.images).reshape(len(ep), -1).mean(1) / 255.0)
+        if n < 10:  # frames for the colour augmentation's sampled intensities
+            sample.append(np.asarray(ep.images[::10]))
     m = np.concatenate(intensities)
     augment = getattr(encoder, "augment", 0.0) if encoder is not None else 0.0
     # an encoder trained on perturbed frames has seen the intensities they span
@@ -383,11 +385,9 @@ def _train_inputs(dm: SequenceDataModule, encoder=None):
 
         from safepred.models.encoders import augmented_intensities
 
-        frames = np.concatenate([np.asarray(dm.store.load(dm.names[int(i)]).images)[::10]
-                                 for i in dm.episode_splits["train"][:10]])[:400]
+        frames = np.concatenate(sample)[:400]
         x = torch.from_numpy(np.ascontiguousarray(frames)).float().div(255).permute(0, 3, 1, 2)
-        generator = torch.random.fork_rng()
-        with generator:
+        with torch.random.fork_rng():
             torch.manual_seed(0)
             m = np.append(m, augmented_intensities(encoder, x, draws=20).numpy())
     return np.concatenate(actions), m
