@@ -237,19 +237,17 @@ def print_audit(audit: dict, horizons: list[int], alpha: float) -> None:
                   f"{np.mean([r['val_episodes'] for r in sel]):6.0f}{flag}")
     print("\n  k   bins (draws)        mean bound  sd/mean  widest  ECE raw  ECE calibrated"
           "  calibrators")
+    summary = summarize_audit(audit, horizons)
     for k in horizons:
         rows = [r for r in per_draw if r["k"] == k]
-        mb = np.array([r["mean_bound"] for r in rows])
+        row = summary["horizons"][k]
         qs = dict(Counter(r["bins"] for r in rows))
         names = dict(Counter(r["calibrator"] for r in rows))
-        print(f"  {k:<3d} {str(qs):18s}  {mb.mean():.3f}       {mb.std() / mb.mean():.3f}"
-              f"    {max(r['widest'] for r in rows):.3f}   "
-              f"{np.mean([r['ece_raw'] for r in rows]):.4f}   "
-              f"{np.mean([r['ece_calibrated'] for r in rows]):.4f}          {names}")
-    beyond = Counter()
-    for r in per_draw:
-        beyond[r["draw"]] += r["test_beyond"]
-    gambles = sum(v >= 2 for v in beyond.values())
+        print(f"  {k:<3d} {str(qs):18s}  {row['mean_bound']:.3f}       "
+              f"{row['sd_over_mean']:.3f}    {row['widest']:.3f}   "
+              f"{np.mean([r['ece_raw'] for r in rows]):.4f}   {row['ece_calibrated']:.4f}"
+              f"          {names}")
+    gambles = summary["gambles"]
     lo, hi = clopper_pearson(gambles, draws)
     within = sum(r["test_within"] for r in per_draw)
     print(f"\n  draws whose own test split misses >= 2 bins beyond its noise: {gambles} of "
