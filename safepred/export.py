@@ -194,8 +194,7 @@ def export(monitor, out: str | Path) -> Path:
             norm_state = {"layers": names, "momentum": monitor.postprocessor.alarm.config
                           .adapt_momentum, "batch": 8,
                           "fitted": [t.numpy().astype(np.float32) for t in stats]}
-            with torch.no_grad():
-                d = predictor.encoder.encode(frames).shape[1]
+            d = predictor.encoder.latent_dim
             _onnx(_Head(predictor), (torch.zeros(2, m, d), torch.zeros(2, m, a_dim)),
                   tmp / "head.onnx", ["latents", "actions"], ["p_safe"],
                   {"latents": {0: "b"}, "actions": {0: "b"}, "p_safe": {0: "b"}})
