@@ -27,13 +27,18 @@ data:
   # 1:2:1 from the evaluation episodes (100 / 200 / 100)
   splits: [0.4, 0.15, 0.3, 0.15]
   stop_fraction: 0.2
-# A single frame shows no velocity: the default is a sequence model over latents, the
-# composite VQ-VAE + Transformer that the sweep chose on cal (lowest cal FPR; no variant
-# keeps the mean cal FPR within 0.1 here). See the README's sweep section.
+# A single frame shows no velocity, and a 64x64 frame shows a 6 degree pole as a shift of
+# a pixel or two, which reconstruction barely weighs: a linear probe reads the pole angle
+# from the VQ-VAE's latents with R^2 0.34 (the frames themselves: 0.85). The default is a
+# Transformer over VAE latents whose encoder is also trained to carry the simulator's true
+# state (state_weight, privileged information at training time only; at run time it reads
+# frames alone). It wins on cal over the VQ-VAE + Transformer the sweep chose before (cal
+# F1 0.92 against 0.86, cal FPR 0.24 against 0.26) and on test reaches the state oracle's
+# AUROC (docs/results.md, "State-oracle ceiling").
 model:
   predictor:
-    class_path: safepred.models.CompositeLatentPredictor
-    init_args: {forecaster: vq_transformer}
+    class_path: safepred.models.MonolithicSequence
+    init_args: {kind: transformer, state_weight: 10.0}
 trainer:
   max_epochs: 10
   accelerator: cpu

@@ -24,7 +24,14 @@ from safepred.calibration.conformal import (
     empirical_coverage,
     resplit_coverage,
 )
-from safepred.calibration.metrics import ece, ece_change, f1_score, false_positive_rate
+from safepred.calibration.metrics import (
+    auroc,
+    ece,
+    ece_change,
+    f1_score,
+    false_positive_rate,
+    fpr_at_recall,
+)
 from safepred.calibration.postprocess import PostProcessor, Scored
 
 
@@ -198,13 +205,16 @@ class PostProcessCallback(L.Callback):
         return results
 
     def _alarm_report(self, pl_module, out) -> dict[str, float]:
-        """Test F1 / FPR with an alarm as the "unsafe" call."""
+        """Test F1 / FPR with an alarm as the "unsafe" call; the raw score's AUROC and its
+        FPR at safe recall 0.9 (what the state oracle is compared on)."""
         alarms, y, known = out["alarm"].astype(bool), out["labels"], out["known"]
         results = {}
         for j, k in enumerate(pl_module.horizons):
             ok = known[:, j]
             results[f"test/f1_alarm_k{k}"] = f1_score(y[ok, j], ~alarms[ok, j])
             results[f"test/fpr_alarm_k{k}"] = false_positive_rate(y[ok, j], ~alarms[ok, j])
+            results[f"test/auroc_k{k}"] = auroc(out["probs"][ok, j], y[ok, j])
+            results[f"test/fpr_at_recall90_k{k}"] = fpr_at_recall(out["probs"][ok, j], y[ok, j])
         return results
 
     def _coverage_report(self, trainer, pl_module, out) -> dict[str, float]:

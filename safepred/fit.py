@@ -38,6 +38,7 @@ from safepred.data.datamodule import SequenceDataModule
 from safepred.data.store import EpisodeStore
 from safepred.errors import ConfigError, DataError, disk_full, run_main
 from safepred.keys import digest
+from safepred.oracle import oracle_metrics
 from safepred.selection import MAX_FPR
 from safepred.staging import EarlyStoppingConfig, check_stage_epochs, train_stages
 from safepred.tasks.base import SafetyTask
@@ -321,6 +322,12 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
     results: dict[str, Any] = dict(summary)
     results.update({k: float(v) for k, v in tester.callback_metrics.items()})
     results["calibrators"] = [c.name for c in task.postprocessor.calibration.calibrators]
+    if tester.is_global_zero:
+        # privileged: the true states score the same test windows (nothing is registered)
+        oracle = oracle_metrics(dm, int(cli.config.get("seed_everything") or 0),
+                                task.threshold)
+        log_metrics(tester, oracle)
+        results.update(oracle)
     uda = sections["uda"]
     if uda.enabled and tester.is_global_zero:
         from safepred.uda import shift_evaluation

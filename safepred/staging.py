@@ -155,6 +155,13 @@ def train_stages(task: SafetyTask, dm: SequenceDataModule, make_trainer: Trainer
     limits, seed); ``epochs`` per-stage ``max_epochs``."""
     early, epochs = early or EarlyStoppingConfig(), epochs or {}
     check_stage_epochs(epochs)
+    encoder = task.predictor.encoder
+    if getattr(encoder, "state_weight", 0) > 0:
+        dm.setup()
+        if dm.state_scale is None:
+            raise ConfigError(f"model.predictor.init_args.state_weight is "
+                              f"{encoder.state_weight}, but the store {dm.root} records no "
+                              "true states (recordings from a car have none): set it to 0")
     latent_dir, keys = None, {}
     for stage in task.stages:
         keys[stage.name] = k = digest({

@@ -257,7 +257,9 @@ def sweep_table(per_variant: dict[str, list], ranked: list[str],
                 scores: dict[str, tuple[float, float]], planned: int | None = None) -> str:
     """The ranked Markdown table: selection score, the seeds behind it (of ``planned``)
     and their fitting minutes, then per horizon the test metrics as mean ± spread (sd
-    over seeds)."""
+    over seeds); last, where the children logged it, the state oracle's row (privileged,
+    never a candidate: its AUROC, F1, FPR and Brier on the same test windows, one value
+    per seed's data)."""
     first = next(iter(per_variant.values()))
     ks = _horizons(first)
 
@@ -270,8 +272,8 @@ def sweep_table(per_variant: dict[str, list], ranked: list[str],
 
     head = ["rank", "variant", "cal F1 (select)", "cal FPR", "seeds", "fit min"]
     for k in ks:
-        head += [f"F1 k{k}", f"FPR k{k}", f"ECE raw→cal k{k}", f"Brier cal k{k}",
-                 f"valid cov./bound k{k}", f"paper cov. k{k}"]
+        head += [f"AUROC k{k}", f"F1 k{k}", f"FPR k{k}", f"ECE raw→cal k{k}",
+                 f"Brier cal k{k}", f"valid cov./bound k{k}", f"paper cov. k{k}"]
     head += ["calibrators"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for rank, v in enumerate(ranked, 1):
@@ -280,7 +282,8 @@ def sweep_table(per_variant: dict[str, list], ranked: list[str],
                f"{len(runs)}" + (f" of {planned}" if planned and planned != len(runs) else ""),
                f"{sum(_minutes(r) for r in runs):.1f}"]
         for k in ks:
-            row += [cell(runs, f"test/f1_k{k}"), cell(runs, f"test/fpr_k{k}"),
+            row += [cell(runs, f"test/auroc_k{k}"), cell(runs, f"test/f1_k{k}"),
+                    cell(runs, f"test/fpr_k{k}"),
                     f"{cell(runs, f'test/ece_raw_k{k}')} → "
                     f"{cell(runs, f'test/ece_calibrated_k{k}')}",
                     cell(runs, f"test/brier_calibrated_k{k}"),
@@ -290,7 +293,27 @@ def sweep_table(per_variant: dict[str, list], ranked: list[str],
         cals = sorted({r.data.tags.get("calibrator", "") for r in runs})
         row.append("; ".join(cals))
         lines.append("| " + " | ".join(row) + " |")
+    oracle = _oracle_runs(per_variant, ks)
+    if oracle:
+        row = ["—", "state oracle (privileged, not deployable)", "", "", str(len(oracle)), ""]
+        for k in ks:
+            row += [cell(oracle, f"oracle/auroc_k{k}"), cell(oracle, f"oracle/f1_k{k}"),
+                    cell(oracle, f"oracle/fpr_k{k}"), "", cell(oracle, f"oracle/brier_k{k}"),
+                    "", ""]
+        lines.append("| " + " | ".join(row + ["raw"]) + " |")
     return "\n".join(lines)
+
+
+def _oracle_runs(per_variant: dict[str, list], ks: list[str]) -> list:
+    """One child per distinct oracle result (the oracle depends on the seed's data, not on
+    the variant): the runs whose ``oracle/*`` metrics stand for the oracle's row."""
+    seen: dict[tuple, Any] = {}
+    for runs in per_variant.values():
+        for r in runs:
+            key = tuple(r.data.metrics.get(f"oracle/auroc_k{k}") for k in ks)
+            if all(v is not None for v in key):
+                seen.setdefault(key, r)
+    return list(seen.values())
 
 
 def sweep_figures(per_variant: dict[str, list]) -> dict[str, Any]:

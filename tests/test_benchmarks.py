@@ -83,3 +83,32 @@ def test_an_audit_is_attached_to_the_registered_versions_card_once(fitted_model)
     finally:  # the shared model's card as the fit wrote it, for the other tests
         client.update_model_version("safepred-donkey", version, description=card)
         client.delete_model_version_tag("safepred-donkey", version, "audit")
+
+
+def test_the_oracle_sits_beside_the_pixel_model_and_the_probe_reads_every_state(
+        fitted_model, monkeypatch, capsys):
+    """The fit logs the privileged oracle beside its own test AUROC; the benchmark scores
+    the same test windows with both and probes the latents for each recorded state."""
+    import oracle
+
+    for k in (3, 6):  # nan where the tiny test split holds one class only
+        for key in (f"oracle/auroc_k{k}", f"test/auroc_k{k}"):
+            v = fitted_model.results[key]
+            assert np.isnan(v) or 0 <= v <= 1
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", fitted_model.store)
+    monkeypatch.setattr(sys, "argv", ["oracle.py", "--config",
+                                      str(fitted_model.root / "tiny.yaml"), "--model",
+                                      "models:/safepred-donkey@champion"])
+    oracle.main()
+    out = capsys.readouterr().out
+    rows = [line.split(" | ") for line in out.splitlines() if line.startswith("| ")]
+    table = {r[0][2:]: r for r in rows}
+    for k in ("3", "6"):  # the fit's oracle, and the pixel model on the same windows
+        assert f"{fitted_model.results[f'oracle/brier_k{k}']:.3f}" == table[k][6]
+        assert f"{fitted_model.results[f'test/f1_k{k}']:.3f}" == table[k][8]
+    from safepred.data.store import EpisodeStore
+
+    store = next((fitted_model.root / "data").glob("store-*"))
+    names = EpisodeStore.open(store).manifest["state_names"]
+    for name in names:  # the tub fields a Donkey store records, pos/cte among them
+        assert len(table[name]) == 5  # R² from four inputs

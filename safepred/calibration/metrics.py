@@ -6,8 +6,10 @@ FPR = unsafe samples predicted safe / all unsafe samples: the dangerous error.
 states are sums, so DDP ranks sync exactly); the task logs them as one collection
 (``safety_metrics``). ``f1_score``, ``false_positive_rate``, ``ece`` and ``brier_score``
 are thin wrappers that run the same metric on one column of numpy arrays, for the places
-that hold no tensor (cal, alarms, replay, uda). Only the equal-count ECE (``adaptive``,
-what the calibrator selection ranks by) and the log loss have no torchmetrics twin.
+that hold no tensor (cal, alarms, replay, uda); ``auroc`` likewise wraps torchmetrics'
+``binary_auroc``, and ``fpr_at_recall`` reads the FPR at a set safe recall. Only the
+equal-count ECE (``adaptive``, what the calibrator selection ranks by) and the log loss
+have no torchmetrics twin.
 """
 
 from __future__ import annotations
@@ -39,6 +41,29 @@ def false_positive_rate(y_true: np.ndarray, y_pred: np.ndarray) -> float:
 def brier_score(p_safe: np.ndarray, y_true: np.ndarray) -> float:
     """Mean squared error between P(safe) and the outcome."""
     return _one_column(Brier, p_safe, y_true)
+
+
+def auroc(p_safe: np.ndarray, y_true: np.ndarray) -> float:
+    """Area under the ROC curve of P(safe) for the safe class (nan with one class only)."""
+    import torch
+    from torchmetrics.functional.classification import binary_auroc
+
+    y = np.asarray(y_true).astype(np.int64)
+    if len(y) == 0 or y.min() == y.max():
+        return float("nan")
+    return float(binary_auroc(torch.as_tensor(np.asarray(p_safe, np.float32)),
+                              torch.as_tensor(y)))
+
+
+def fpr_at_recall(p_safe: np.ndarray, y_true: np.ndarray, recall: float = 0.9) -> float:
+    """The FPR at the highest threshold on P(safe) whose safe recall reaches ``recall``: the
+    unsafe share a rule lets pass when it must wave through that share of safe windows."""
+    p, y = np.asarray(p_safe, float), np.asarray(y_true) > 0.5
+    if not y.any() or y.all():
+        return float("nan")
+    need = max(1, int(np.ceil(recall * y.sum() - 1e-9)))  # safe windows to let through
+    threshold = np.sort(p[y])[::-1][need - 1]
+    return false_positive_rate(y, p >= threshold)
 
 
 def log_loss(p_safe: np.ndarray, y_true: np.ndarray, eps: float = 1e-6) -> float:

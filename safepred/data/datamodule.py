@@ -85,6 +85,11 @@ class WindowDataset(Dataset):
     latents (m, D) instead of images, and ``future`` (K, n, D): the true latents of the n
     frames ending at each horizon, the forecaster's targets (``future_codes`` likewise for
     discrete codes).
+
+    With ``state_scale`` set (the mean and sd of the recorded true states of the train
+    episodes), image items also carry ``state`` (S,): the standardized true state at the
+    window's last step, the privileged target of an encoder's state supervision (training
+    only; nothing at run time reads a state).
     """
 
     def __init__(self, root: str | Path, names: list[str], windows: Windows,
@@ -102,6 +107,7 @@ class WindowDataset(Dataset):
         self.latent_dir: str | None = None
         self.out_steps = 1
         self._latents = None
+        self.state_scale: tuple[np.ndarray, np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -119,7 +125,8 @@ class WindowDataset(Dataset):
                 if isinstance(images, np.memmap):
                     images = FramesFile(str(images.filename), int(images.offset),
                                         tuple(images.shape))
-                self._episodes.append(SimpleNamespace(actions=ep.actions, images=images))
+                self._episodes.append(SimpleNamespace(actions=ep.actions, images=images,
+                                                      states=np.asarray(ep.states)))
                 del ep
         return self._episodes
 
@@ -163,6 +170,10 @@ class WindowDataset(Dataset):
         if self.latent_dir is None:
             frames = self._frames(e, ep.images, sl.start, sl.stop)
             item["images"] = uint8_to_chw(frames)
+            if self.state_scale is not None:
+                mean, sd = self.state_scale
+                item["state"] = torch.from_numpy(
+                    ((ep.states[end] - mean) / sd).astype(np.float32))
             return item
         lat, codes = self._load_latents()[e]
         item["latents"] = torch.from_numpy(np.array(lat[sl]))  # a copy: the cache is read-only
@@ -222,6 +233,8 @@ class SequenceDataModule(L.LightningDataModule):
         self.stop_fraction, self.block_length = stop_fraction, block_length
         self.batch_size, self.num_workers, self.seed = batch_size, num_workers, seed
         self.datasets: dict[str, WindowDataset] = {}
+        #: mean and sd of the train episodes' true states (None: none recorded)
+        self.state_scale: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def store(self) -> EpisodeStore:
@@ -264,7 +277,23 @@ class SequenceDataModule(L.LightningDataModule):
             name: np.unique([u.episode for u, s in zip(self.units, self.unit_split, strict=True)
                              if s == i]) for i, name in enumerate(SPLITS)}
         windows = build_windows(self.safe, self.window, self.horizons, self.label, self.ends)
+        self.state_scale = self._state_scale(eps)
         self.datasets = self._split(windows)
+
+    def _state_scale(self, eps) -> tuple[np.ndarray, np.ndarray] | None:
+        """Mean and sd of the true states of the train episodes (a variable that never
+        changes keeps sd 1); None when the store records none that changes (a real car's
+        tubs, whose state fields stay 0)."""
+        train = self.episode_splits["train"]
+        states = [np.asarray(eps[e].states, np.float64) for e in train]
+        states = [x for x in states if x.ndim == 2 and x.size]
+        if not states:
+            return None
+        x = np.concatenate(states)
+        sd = x.std(0)
+        if not (sd > 0).any():
+            return None
+        return x.mean(0), np.where(sd > 0, sd, 1.0)
 
     def units_in(self, split: str) -> int:
         """How many independent units (episodes or blocks) a split has."""
@@ -312,6 +341,7 @@ class SequenceDataModule(L.LightningDataModule):
             ds = WindowDataset(self.root, self.names, windows, idx)
             ds.groups, ds.split = unit[idx], name
             ds.weights = weights if name in ("train", "stop") else None
+            ds.state_scale = self.state_scale if name in ("train", "stop") else None
             if name == "train" and self.balance == "resample":
                 ds.sample_weights = resample_weights(windows.labels[idx], windows.known[idx])
                 ds.weights = None

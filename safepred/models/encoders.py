@@ -124,19 +124,46 @@ def _clean_target(encoder: nn.Module, fn, x: torch.Tensor) -> torch.Tensor:
         encoder.train()
 
 
+def state_loss(latents: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    """State supervision: the squared error of the latent's first S coordinates against
+    the frame's standardized true state (S,), summed over the state, mean over the batch.
+
+    Privileged information at training time only: the latent is made to carry what the
+    simulator knows (a pole angle a few pixels wide that reconstruction barely weighs), and
+    at run time the encoder still reads frames alone."""
+    s = state.shape[-1]
+    if s > latents.shape[-1]:
+        raise ValueError(f"state supervision needs a latent of at least {s} values (the "
+                         f"recorded state), got {latents.shape[-1]}")
+    return (latents[:, :s] - state).pow(2).sum(1).mean()
+
+
+def _add_state_loss(encoder: nn.Module, out: dict[str, torch.Tensor], latents: torch.Tensor,
+                    state: torch.Tensor | None) -> None:
+    if encoder.state_weight <= 0:
+        return
+    if state is None:
+        raise ValueError("state_weight > 0 needs the true states in the batch: a store that "
+                         "records them (a simulator's), not tubs")
+    out["state"] = state_loss(latents, state)
+    out["loss"] = out["loss"] + encoder.state_weight * out["state"]
+
+
 @buildable
 class VAE(nn.Module):
     """4 conv layers + 2 linear (mean, log-variance) to a latent of ``latent_dim``; the decoder
     mirrors it with transposed convolutions. Images are (B, 3, S, S) in [0, 1].
 
     Loss: reconstruction MSE (summed over pixels, the paper's lambda2 = pixel count) +
-    ``kl_weight`` * KL (lambda1).
+    ``kl_weight`` * KL (lambda1) [+ ``state_weight`` * state supervision, see
+    ``state_loss``].
     """
 
     def __init__(self, image_size: int = 64, latent_dim: int = 32,
                  channels: tuple[int, ...] = (32, 64, 128, 256), kl_weight: float = 1.0,
-                 augment: float = 0.0, colour: float = 0.0) -> None:
+                 augment: float = 0.0, colour: float = 0.0, state_weight: float = 0.0) -> None:
         super().__init__()
+        self.state_weight = float(state_weight)
         if image_size % 16:
             raise ValueError(f"VAE image_size must be a multiple of 16, got {image_size}")
         self.image_size, self.latent_dim, self.kl_weight = image_size, latent_dim, kl_weight
@@ -169,12 +196,14 @@ class VAE(nn.Module):
         z = mu + torch.randn_like(mu) * (0.5 * logvar).exp() if self.training else mu
         return self.decode(z), mu, logvar
 
-    def loss(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+    def loss(self, x: torch.Tensor, state: torch.Tensor | None = None
+             ) -> dict[str, torch.Tensor]:
         inputs = _augmented(self, x)
         recon, mu, logvar = self(inputs)
         rec = F.mse_loss(recon, x, reduction="sum") / len(x)
         kl = -0.5 * torch.sum(1 + logvar - mu.pow(2) - logvar.exp()) / len(x)
         out = {"loss": rec + self.kl_weight * kl, "recon": rec, "kl": kl}
+        _add_state_loss(self, out, mu, state)
         if inputs is not x:
             clean = _clean_target(self, self.encode, x)
             out["consistency"] = (mu - clean).pow(2).sum(1).mean()
@@ -188,13 +217,16 @@ class VQVAE(nn.Module):
 
     The flat latent (tokens * code_dim values, 32 by default) is the concatenation of the
     chosen codebook vectors; ``codes`` gives the discrete indices the VQ-Transformer
-    forecasts. Straight-through gradients; loss = reconstruction + codebook + beta * commitment.
+    forecasts. Straight-through gradients; loss = reconstruction + codebook + beta * commitment
+    [+ ``state_weight`` * state supervision of the vectors before quantization].
     """
 
     def __init__(self, image_size: int = 64, tokens: int = 4, code_dim: int = 8,
                  codebook_size: int = 64, channels: tuple[int, ...] = (32, 64, 128, 256),
-                 beta: float = 0.25, augment: float = 0.0, colour: float = 0.0) -> None:
+                 beta: float = 0.25, augment: float = 0.0, colour: float = 0.0,
+                 state_weight: float = 0.0) -> None:
         super().__init__()
+        self.state_weight = float(state_weight)
         if image_size % 16:
             raise ValueError(f"VQVAE image_size must be a multiple of 16, got {image_size}")
         self.augment, self.colour = float(augment), float(colour)
@@ -239,7 +271,8 @@ class VQVAE(nn.Module):
         h = self.fc_dec(z).view(-1, self.channels[-1], self.grid, self.grid)
         return self.dec(h)
 
-    def loss(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+    def loss(self, x: torch.Tensor, state: torch.Tensor | None = None
+             ) -> dict[str, torch.Tensor]:
         inputs = _augmented(self, x)
         ze = self._pre(inputs)
         _, zq = self.quantize(ze)
@@ -249,6 +282,7 @@ class VQVAE(nn.Module):
         recon = self.decode(zq_st.flatten(1))
         rec = F.mse_loss(recon, x, reduction="sum") / len(x)
         out = {"loss": rec + codebook + self.beta * commit, "recon": rec, "commit": commit}
+        _add_state_loss(self, out, ze.flatten(1), state)
         if inputs is not x:
             clean = _clean_target(self, self._pre, x)
             out["consistency"] = (ze - clean).pow(2).sum((1, 2)).mean()

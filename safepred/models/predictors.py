@@ -30,18 +30,22 @@ from safepred.models.stages import (
 
 
 def make_encoder(kind: str, image_size: int, latent_dim: int, kl_weight: float = 1.0,
-                 augment: float = 0.0, colour: float = 0.0) -> VAE | VQVAE:
+                 augment: float = 0.0, colour: float = 0.0, state_weight: float = 0.0
+                 ) -> VAE | VQVAE:
     """A VAE (``vae``) or VQ-VAE (``vqvae``) with a flat latent of ``latent_dim``, trained
-    with photometric augmentation of strength ``augment`` and colour augmentation of
-    strength ``colour`` (0: none; see ``encoders``)."""
-    if augment < 0 or colour < 0:
-        raise ValueError(f"augment and colour must be >= 0, got {augment}, {colour}")
+    with photometric augmentation of strength ``augment``, colour augmentation of
+    strength ``colour`` and state supervision of weight ``state_weight`` (0: none; see
+    ``encoders``)."""
+    if augment < 0 or colour < 0 or state_weight < 0:
+        raise ValueError(f"augment, colour and state_weight must be >= 0, got {augment}, "
+                         f"{colour}, {state_weight}")
     if kind == "vae":
-        return VAE(image_size, latent_dim, kl_weight=kl_weight, augment=augment, colour=colour)
+        return VAE(image_size, latent_dim, kl_weight=kl_weight, augment=augment, colour=colour,
+                   state_weight=state_weight)
     if kind == "vqvae":
         tokens = 4
         return VQVAE(image_size, tokens=tokens, code_dim=latent_dim // tokens, augment=augment,
-                     colour=colour)
+                     colour=colour, state_weight=state_weight)
     raise ValueError(f"unknown encoder {kind!r}; use vae or vqvae")
 
 
@@ -100,11 +104,11 @@ class MonolithicSequence(SafetyPredictor):
                  kind: Literal["lstm", "bilstm", "transformer"] = "lstm",
                  encoder: Literal["vae", "vqvae"] = "vae", latent_dim: int = 32,
                  hidden: int = 64, kl_weight: float = 1.0, augment: float = 0.0,
-                 colour: float = 0.0) -> None:
+                 colour: float = 0.0, state_weight: float = 0.0) -> None:
         super().__init__(horizons, image_size, action_dim)
         self.kind = kind
         self.encoder = encoder = make_encoder(encoder, image_size, latent_dim, kl_weight,
-                                              augment, colour)
+                                              augment, colour, state_weight)
         self.seq = SequenceModel(kind, encoder.latent_dim + action_dim, hidden)
         self.head = nn.Linear(self.seq.out_features, horizons)
 
@@ -126,11 +130,13 @@ class CompositeLatentPredictor(SafetyPredictor):
                  forecaster: Literal["lstm", "bilstm", "transformer", "vq_transformer"] = "lstm",
                  encoder: Literal["vae", "vqvae"] = "vae", latent_dim: int = 32,
                  out_steps: int = 1, hidden: int = 128, evaluator_hidden: int = 32,
-                 kl_weight: float = 1.0, augment: float = 0.0, colour: float = 0.0) -> None:
+                 kl_weight: float = 1.0, augment: float = 0.0, colour: float = 0.0,
+                 state_weight: float = 0.0) -> None:
         super().__init__(horizons, image_size, action_dim)
         if forecaster == "vq_transformer":
             encoder = "vqvae"
-        encoder = make_encoder(encoder, image_size, latent_dim, kl_weight, augment, colour)
+        encoder = make_encoder(encoder, image_size, latent_dim, kl_weight, augment, colour,
+                               state_weight)
         self.encoder, self.out_steps, self.kind = encoder, out_steps, forecaster
         d = encoder.latent_dim
         if forecaster == "vq_transformer":
@@ -164,9 +170,11 @@ class CompositeImagePredictor(SafetyPredictor):
     def __init__(self, horizons: int, image_size: int = 64, action_dim: int = 2,
                  forecaster: Literal["lstm", "bilstm", "transformer"] = "lstm",
                  latent_dim: int = 32, hidden: int = 128, evaluator_hidden: int = 128,
-                 kl_weight: float = 1.0, augment: float = 0.0, colour: float = 0.0) -> None:
+                 kl_weight: float = 1.0, augment: float = 0.0, colour: float = 0.0,
+                 state_weight: float = 0.0) -> None:
         super().__init__(horizons, image_size, action_dim)
-        encoder = make_encoder("vae", image_size, latent_dim, kl_weight, augment, colour)
+        encoder = make_encoder("vae", image_size, latent_dim, kl_weight, augment, colour,
+                               state_weight)
         self.encoder, self.out_steps, self.kind = encoder, 1, forecaster
         self.forecaster = LatentForecaster(forecaster, encoder.latent_dim, action_dim, horizons,
                                            1, hidden)

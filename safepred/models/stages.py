@@ -44,8 +44,9 @@ def window_logits(predictor: nn.Module, batch: Batch) -> torch.Tensor:
 
 
 def reconstruction(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, None]:
-    """The encoder's own loss (VAE / VQ-VAE) on the window's current frame."""
-    return predictor.encoder.loss(batch["images"][:, -1])["loss"], None
+    """The encoder's own loss (VAE / VQ-VAE) on the window's current frame (and its true
+    state, which the encoder's state supervision reads)."""
+    return predictor.encoder.loss(batch["images"][:, -1], batch.get("state"))["loss"], None
 
 
 def forecast(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, None]:
@@ -115,8 +116,8 @@ class Stage:
         return [q for q in predictor.parameters() if id(q) not in frozen]
 
 
-ENCODER = Stage("encoder", "encoder", "images", reconstruction, hparams=("kl_weight", "augment"),
-                frozen_encoder=False)
+ENCODER = Stage("encoder", "encoder", "images", reconstruction,
+                hparams=("kl_weight", "augment", "colour", "state_weight"), frozen_encoder=False)
 FORECASTER = Stage("forecaster", "forecaster", "latents", forecast, after=("encoder",),
                    hparams=("out_steps",))
 IMAGE_EVALUATOR = Stage("evaluator", "evaluator", "images", frame_labels, samples="steps",

@@ -157,3 +157,32 @@ def test_resampling_balances_the_drawn_train_windows_and_weighs_no_loss(tmp_path
     assert drawn(True)[0] == safe_uniform  # the old boolean still means loss weights
     with pytest.raises(Exception, match="weights, resample or none"):
         SequenceDataModule(str(tmp_path), balance="oversample")
+
+
+def test_train_and_stop_items_carry_the_true_state_standardized_on_train(tmp_path):
+    """State supervision's target: the window's last state, scaled by the train episodes'
+    mean and sd; cal, val and test items (which no encoder trains on) carry none."""
+    store = EpisodeStore.create(tmp_path, {"image_shape": [8, 8, 3]})
+    rng = np.random.default_rng(0)
+    for e in range(30):
+        states = (rng.normal(size=(30, 2)) * [1.0, 10.0] + [0.0, 5.0]).astype(np.float32)
+        store.write_episode(e, Episode(np.zeros((30, 8, 8, 3), np.uint8),
+                                       np.zeros((30, 2), np.float32), states,
+                                       (rng.random(30) > 0.3).astype(np.uint8),
+                                       {"end": "time_limit"}))
+    dm = SequenceDataModule(str(tmp_path), window=4, horizons=[1, 3], batch_size=8)
+    dm.setup()
+    mean, sd = dm.state_scale
+    train = np.concatenate([store.load(dm.names[e]).states for e in dm.episode_splits["train"]])
+    assert np.allclose(mean, train.mean(0)) and np.allclose(sd, train.std(0))
+    ds = dm.datasets["train"]
+    item = ds[0]
+    e, end = int(ds.windows.episode[ds.indices[0]]), int(ds.windows.end[ds.indices[0]])
+    want = (store.load(dm.names[e]).states[end] - mean) / sd
+    assert np.allclose(item["state"].numpy(), want, atol=1e-5)
+    assert "state" in dm.datasets["stop"][0]
+    assert all("state" not in dm.datasets[s][0] for s in ("cal", "val", "test"))
+    _store(tmp_path / "flat", [30] * 30)  # states all 0, as a real car's tubs record them
+    flat = SequenceDataModule(str(tmp_path / "flat"), window=4, horizons=[1])
+    flat.setup()
+    assert flat.state_scale is None and "state" not in flat.datasets["train"][0]

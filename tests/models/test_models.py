@@ -103,7 +103,7 @@ def test_an_augmented_encoder_trains_for_the_clean_frame_and_evaluates_plainly(k
     assert out["consistency"] > 0 and torch.isfinite(out["loss"])
     augmented.eval()
     assert torch.equal(augmented.encode(x), augmented.encode(x))
-    with pytest.raises(ValueError, match="augment and colour must be >= 0"):
+    with pytest.raises(ValueError, match="augment, colour and state_weight must be >= 0"):
         make_encoder(kind, 16, 8, augment=-1)
     recoloured = make_encoder(kind, 16, 8, colour=1.0)
     out = recoloured.train().loss(x)
@@ -133,6 +133,33 @@ def test_augmentation_is_part_of_the_encoder_stage_key():
     from safepred.models import MonolithicSequence
     from safepred.tasks import SafetyTask
 
-    specs = [SafetyTask(MonolithicSequence(2, 16, 2, augment=a), [2, 4]).stage_spec("encoder")
-             for a in (0.0, 0.5)]
-    assert specs[0]["hparams"]["augment"] == 0.0 and specs[1]["hparams"]["augment"] == 0.5
+    for name in ("augment", "colour", "state_weight"):
+        specs = [SafetyTask(MonolithicSequence(2, 16, 2, **{name: a}), [2, 4]).stage_spec(
+            "encoder") for a in (0.0, 0.5)]
+        assert specs[0]["hparams"][name] == 0.0 and specs[1]["hparams"][name] == 0.5
+
+
+@pytest.mark.parametrize("kind", ["vae", "vqvae"])
+def test_state_supervision_pulls_the_latent_to_the_true_state(kind):
+    """The first S latent values learn the frame's standardized true state (a privileged
+    target, training only); without the state in the batch it is a clear error, and an
+    encoder without it ignores a state it is given."""
+    from safepred.models.predictors import make_encoder
+
+    torch.manual_seed(0)
+    x = torch.rand(16, 3, 16, 16)
+    state = x[:, 0].mean((1, 2), keepdim=False)[:, None] * 4 - 2  # what the frame shows
+    state = torch.cat([state, -state], 1)
+    encoder = make_encoder(kind, 16, 8, state_weight=10.0).train()
+    opt = torch.optim.Adam(encoder.parameters(), lr=1e-3)
+    first = encoder.loss(x, state)["state"].item()
+    for _ in range(60):
+        opt.zero_grad()
+        encoder.loss(x, state)["loss"].backward()
+        opt.step()
+    assert encoder.loss(x, state)["state"].item() < 0.2 * first
+    with pytest.raises(ValueError, match="needs the true states"):
+        encoder.loss(x)
+    assert "state" not in make_encoder(kind, 16, 8).train().loss(x, state)
+    with pytest.raises(ValueError, match="state_weight must be >= 0"):
+        make_encoder(kind, 16, 8, state_weight=-1)

@@ -144,3 +144,21 @@ def test_stages_are_declared_where_the_predictor_is():
     cnn = task()
     with pytest.raises(ValueError, match="no stage 'encoder'"):
         cnn.stage = "encoder"
+
+
+def test_state_supervision_on_a_store_without_true_states_is_one_clear_error(tmp_path):
+    """A real car's tubs record no state: state_weight > 0 there is refused before any
+    training, naming the setting and the fix."""
+    from safepred.data.datamodule import SequenceDataModule
+    from safepred.errors import ConfigError
+    from safepred.staging import train_stages
+    from tests.data.test_datamodule import _store
+
+    _store(tmp_path / "tubs", [30] * 30)  # states all 0
+    dm = SequenceDataModule(str(tmp_path / "tubs"), window=3, horizons=HORIZONS)
+    t = SafetyTask(MonolithicSequence(len(HORIZONS), 16, A, latent_dim=8, state_weight=1.0),
+                   HORIZONS)
+    with pytest.raises(ConfigError, match=r"state_weight is 1.0, but the store .* records "
+                                          r"no true states .*: set it to 0"):
+        train_stages(t, dm, lambda callbacks, epochs: None, tmp_path / "stages", {})
+    assert not (tmp_path / "stages").exists()

@@ -1,0 +1,84 @@
+"""The state oracle: how well the future is predicted from the simulator's true state.
+
+A privileged classifier, never a deployable model: the simulators record each step's true
+state, and a gradient-boosted classifier (scikit-learn's histogram gradient boosting,
+classes weighed 1:1, as the pixel predictors are trained) given the last m true states and
+actions of a window is fitted per horizon on the windows of the train split, then scores
+the test split's windows, the very windows the pixel model's ``test/*`` metrics count.
+The fit logs its metrics as ``oracle/*`` beside the pixel model's; the sweep table sets
+them in a row of their own.
+
+The oracle is a ceiling only where the recorded state is the whole Markov state: on
+CartPole (cart position and velocity, pole angle and angular velocity) it is; Donkey's
+recorded numbers (pose, speed, cross-track error, steering) and CarRacing's pose and
+speed say nothing of the road ahead, which the frames show.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from safepred.calibration.metrics import (
+    auroc,
+    brier_score,
+    f1_score,
+    false_positive_rate,
+    fpr_at_recall,
+)
+
+
+def window_features(states: list[np.ndarray], actions: list[np.ndarray], episode: np.ndarray,
+                    end: np.ndarray, window: int) -> np.ndarray:
+    """Per window, its last ``window`` true states and actions, flattened (n, window (S + A))."""
+    return np.asarray([np.concatenate([states[e][t - window + 1:t + 1].ravel(),
+                                       actions[e][t - window + 1:t + 1].ravel()])
+                       for e, t in zip(episode, end, strict=True)], np.float32)
+
+
+def oracle_scores(dm, seed: int = 0) -> dict[int, tuple[np.ndarray, np.ndarray]] | None:
+    """Per horizon, the oracle's P(safe) on the test split's windows with a known label and
+    those labels; None when the store records no true state (a real car's tubs).
+
+    Args:
+        dm: a set-up ``SequenceDataModule``.
+        seed: the classifier's random state.
+    """
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    dm.setup()
+    if dm.state_scale is None:
+        return None
+    store = dm.store
+    eps = [store.load(n) for n in dm.names]
+    states = [np.asarray(e.states, np.float32) for e in eps]
+    actions = [np.asarray(e.actions, np.float32) for e in eps]
+    train, test = dm.datasets["train"], dm.datasets["test"]
+    x = [window_features(states, actions, ds.windows.episode[ds.indices],
+                         ds.windows.end[ds.indices], ds.windows.window) for ds in (train, test)]
+    out = {}
+    for j, k in enumerate(train.windows.horizons):
+        ok_tr = train.windows.known[train.indices, j]
+        ok_te = test.windows.known[test.indices, j]
+        y_tr = train.windows.labels[train.indices, j][ok_tr]
+        y_te = test.windows.labels[test.indices, j][ok_te].astype(float)
+        if not ok_te.any() or len(np.unique(y_tr)) < 2:
+            continue
+        clf = HistGradientBoostingClassifier(class_weight="balanced", random_state=seed)
+        clf.fit(x[0][ok_tr], y_tr)
+        out[k] = clf.predict_proba(x[1][ok_te])[:, list(clf.classes_).index(1)], y_te
+    return out
+
+
+def ranking_metrics(p_safe: np.ndarray, y: np.ndarray, threshold: float = 0.5
+                    ) -> dict[str, float]:
+    """AUROC, F1 and FPR at P(safe) > ``threshold``, FPR at safe recall 0.9, and Brier."""
+    return {"auroc": auroc(p_safe, y), "f1": f1_score(y, p_safe > threshold),
+            "fpr": false_positive_rate(y, p_safe > threshold),
+            "fpr_at_recall90": fpr_at_recall(p_safe, y), "brier": brier_score(p_safe, y)}
+
+
+def oracle_metrics(dm, seed: int = 0, threshold: float = 0.5) -> dict[str, float]:
+    """``oracle/<metric>_k<k>`` of ``ranking_metrics`` per horizon (empty without states)."""
+    scores = oracle_scores(dm, seed)
+    return {f"oracle/{name}_k{k}": value for k, (p, y) in (scores or {}).items()
+            for name, value in ranking_metrics(p, y, threshold).items()}

@@ -1,0 +1,51 @@
+import numpy as np
+import pytest
+
+from safepred.calibration.metrics import auroc, fpr_at_recall
+from safepred.data.datamodule import SequenceDataModule
+from safepred.data.store import Episode, EpisodeStore
+from safepred.oracle import oracle_metrics, oracle_scores
+from tests.data.test_datamodule import _store
+
+
+def _drifting(path, episodes=40, steps=40, seed=0):
+    """Episodes whose true state (a random walk) decides safety: |x| <= 1."""
+    store = EpisodeStore.create(path, {"image_shape": [8, 8, 3]})
+    rng = np.random.default_rng(seed)
+    for e in range(episodes):
+        x = np.cumsum(rng.normal(0, 0.25, steps)).astype(np.float32)[:, None]
+        store.write_episode(e, Episode(np.zeros((steps, 8, 8, 3), np.uint8),
+                                       rng.normal(size=(steps, 1)).astype(np.float32), x,
+                                       (np.abs(x[:, 0]) <= 1).astype(np.uint8),
+                                       {"end": "time_limit"}))
+
+
+def test_the_oracle_reads_the_true_state_of_the_test_windows(tmp_path):
+    _drifting(tmp_path / "s")
+    dm = SequenceDataModule(str(tmp_path / "s"), window=3, horizons=[1, 5])
+    scores = oracle_scores(dm)
+    test = dm.datasets["test"]
+    for j, k in enumerate([1, 5]):
+        p, y = scores[k]
+        assert len(p) == int(test.windows.known[test.indices, j].sum())  # the test windows
+    metrics = oracle_metrics(dm)
+    assert metrics["oracle/auroc_k1"] > 0.9 > metrics["oracle/auroc_k5"] > 0.6
+    assert set(metrics) == {f"oracle/{m}_k{k}" for k in (1, 5) for m in
+                            ("auroc", "f1", "fpr", "fpr_at_recall90", "brier")}
+
+
+def test_no_true_state_no_oracle(tmp_path):
+    _store(tmp_path / "tubs", [30] * 30)  # states all 0, as a real car's tubs record them
+    dm = SequenceDataModule(str(tmp_path / "tubs"), window=3, horizons=[1])
+    assert oracle_scores(dm) is None and oracle_metrics(dm) == {}
+
+
+def test_auroc_and_the_fpr_at_a_safe_recall():
+    y = np.array([1, 1, 1, 1, 0, 0, 0, 0, 1, 0])
+    p = np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1, 0.65])
+    # 5 safe, 5 unsafe: 19 of the 25 pairs ranked right
+    assert auroc(p, y) == pytest.approx((4 * 5 - 1) / 25)
+    # recall 0.8 of the safe (4 of 5) needs threshold 0.6: unsafe 0.65 passes -> 1 of 5
+    assert fpr_at_recall(p, y, 0.8) == pytest.approx(0.2)
+    assert fpr_at_recall(p, y, 1.0) == pytest.approx(1.0)  # down to 0.1: every unsafe passes
+    assert np.isnan(auroc(p, np.ones(10))) and np.isnan(fpr_at_recall(p, np.ones(10)))
