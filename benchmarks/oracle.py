@@ -30,14 +30,7 @@ from sklearn.metrics import r2_score
 
 import safepred
 from safepred.fit import make_cli
-from safepred.oracle import oracle_scores, ranking_metrics
-
-
-def window_rows(per_step: list[np.ndarray], episode: np.ndarray, end: np.ndarray,
-                window: int) -> np.ndarray:
-    """Per window, the rows ``t - window + 1 .. t`` of its episode's ``per_step``, flattened."""
-    return np.stack([per_step[e][t - window + 1:t + 1].ravel()
-                     for e, t in zip(episode, end, strict=True)])
+from safepred.oracle import oracle_scores, ranking_metrics, window_rows
 
 
 def grey_half(images: np.ndarray) -> np.ndarray:

@@ -27,12 +27,18 @@ from safepred.calibration.metrics import (
 )
 
 
+def window_rows(per_step: list[np.ndarray], episode: np.ndarray, end: np.ndarray,
+                window: int) -> np.ndarray:
+    """Per window, the rows ``t - window + 1 .. t`` of its episode's ``per_step``, flattened."""
+    return np.stack([per_step[e][t - window + 1:t + 1].ravel()
+                     for e, t in zip(episode, end, strict=True)])
+
+
 def window_features(states: list[np.ndarray], actions: list[np.ndarray], episode: np.ndarray,
                     end: np.ndarray, window: int) -> np.ndarray:
     """Per window, its last ``window`` true states and actions, flattened (n, window (S + A))."""
-    return np.asarray([np.concatenate([states[e][t - window + 1:t + 1].ravel(),
-                                       actions[e][t - window + 1:t + 1].ravel()])
-                       for e, t in zip(episode, end, strict=True)], np.float32)
+    return np.concatenate([window_rows(states, episode, end, window),
+                           window_rows(actions, episode, end, window)], 1).astype(np.float32)
 
 
 def oracle_scores(dm, seed: int = 0) -> dict[int, tuple[np.ndarray, np.ndarray]] | None:
