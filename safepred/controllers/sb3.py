@@ -96,12 +96,15 @@ def train_dqn(system: str, steps: int, out: str | Path, size: int = 64, frames: 
               seed: int = 0, buffer_size: int = 50_000, max_steps: int = 500) -> Path:
     """Train an SB3 DQN with CnnPolicy from pixels (CarRacing uses its 5 discrete actions)."""
     from stable_baselines3 import DQN
+    from stable_baselines3.common.logger import Logger
 
     kwargs = {"continuous": False} if system == "carracing" else {}
     env = make_system(system, image_size=size, **kwargs)
     wrapped = gym.wrappers.TimeLimit(PixelEnv(env, size, frames), max_episode_steps=max_steps)
     model = DQN("CnnPolicy", wrapped, buffer_size=buffer_size, learning_starts=min(1000, steps),
                 seed=seed, verbose=0, device="cpu")
+    # a logger that writes nothing: SB3's default makes a /tmp/SB3-<time> folder per run
+    model.set_logger(Logger(folder=None, output_formats=[]))
     model.learn(total_timesteps=steps, progress_bar=False)
     out = Path(out)
     model.save(str(out))

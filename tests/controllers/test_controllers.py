@@ -50,16 +50,16 @@ def test_perturbations_respect_bounds_and_change_actions():
     assert {float(disc.act(None)[0]) for _ in range(50)} == {0.0, 1.0}
 
 
-def test_sb3_policy_loads_as_image_controller(tmp_path):
+def test_sb3_policy_loads_as_image_controller(tmp_path, monkeypatch):
+    """A trained DQN acts as a controller; training it leaves no SB3 log folder behind."""
     pytest.importorskip("stable_baselines3")
-    from stable_baselines3 import DQN
+    import tempfile
 
-    from safepred.controllers.sb3 import PixelEnv, SB3Controller
+    from safepred.controllers.sb3 import SB3Controller, train_dqn
 
-    env = PixelEnv(CartPole(image_size=36), size=36, frames=2)
-    model = DQN("CnnPolicy", env, buffer_size=500, learning_starts=50, seed=0, device="cpu")
-    model.learn(total_timesteps=80)
-    model.save(tmp_path / "dqn.zip")
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where SB3 would log
+    train_dqn("cartpole", 80, tmp_path / "dqn.zip", size=36, buffer_size=500)
+    assert not list(tmp_path.glob("SB3-*"))
     ctrl = SB3Controller(tmp_path / "dqn.zip", "dqn", size=36, frames=2)
     frame, _ = CartPole(image_size=64).reset(seed=0)
     ctrl.reset()
