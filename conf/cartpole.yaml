@@ -29,12 +29,14 @@ data:
   stop_fraction: 0.2
 # A single frame shows no velocity, and a 64x64 frame shows a 6 degree pole as a shift of
 # a pixel or two, which reconstruction barely weighs: a linear probe reads the pole angle
-# from the VQ-VAE's latents with R^2 0.34 (the frames themselves: 0.85). The default is a
-# Transformer over VAE latents whose encoder is also trained to carry the simulator's true
-# state (state_weight, privileged information at training time only; at run time it reads
-# frames alone). It wins on cal over the VQ-VAE + Transformer the sweep chose before (cal
-# F1 0.92 against 0.86, cal FPR 0.24 against 0.26) and on test reaches the state oracle's
-# AUROC (docs/results.md, "State-oracle ceiling").
+# from the former default's VQ-VAE codes with R^2 0.34 (from the frames themselves: 0.85).
+# The default is a Transformer over VAE latents whose encoder is also trained to carry the
+# simulator's true state (state_weight: privileged information at training time only; at
+# run time it reads frames alone). Over 3 seeds it has the lowest mean cal FPR, 0.246,
+# against 0.249 without state supervision (within the seeds' spread) and 0.259 for the
+# former VQ-VAE + Transformer, and on test it reaches the state oracle's AUROC
+# (docs/results.md, "State-oracle ceiling"). Variants stacked on this config inherit
+# state_weight; --model.predictor.init_args.state_weight=0 turns it off.
 model:
   predictor:
     class_path: safepred.models.MonolithicSequence
