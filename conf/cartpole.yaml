@@ -34,7 +34,7 @@ data:
 # simulator's true state (state_weight: privileged information at training time only; at
 # run time it reads frames alone). Over 3 seeds it has the lowest mean cal FPR, 0.246,
 # against 0.249 without state supervision (within the seeds' spread) and 0.259 for the
-# former VQ-VAE + Transformer, and on test it reaches the state oracle's AUROC
+# former VQ-VAE + Transformer (seed 0), and on test it reaches the state oracle's AUROC
 # (docs/results.md, "State-oracle ceiling"). Variants stacked on this config inherit
 # state_weight; --model.predictor.init_args.state_weight=0 turns it off.
 model:
