@@ -322,12 +322,12 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
     results: dict[str, Any] = dict(summary)
     results.update({k: float(v) for k, v in tester.callback_metrics.items()})
     results["calibrators"] = [c.name for c in task.postprocessor.calibration.calibrators]
+    # privileged: the true states score the same test windows (nothing is registered).
+    # Every rank computes it (the metric wrappers sync across DDP ranks); rank 0 logs it.
+    oracle = oracle_metrics(dm, int(cli.config.get("seed_everything") or 0), task.threshold)
+    results.update(oracle)
     if tester.is_global_zero:
-        # privileged: the true states score the same test windows (nothing is registered)
-        oracle = oracle_metrics(dm, int(cli.config.get("seed_everything") or 0),
-                                task.threshold)
         log_metrics(tester, oracle)
-        results.update(oracle)
     uda = sections["uda"]
     if uda.enabled and tester.is_global_zero:
         from safepred.uda import shift_evaluation

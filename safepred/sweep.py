@@ -258,8 +258,8 @@ def sweep_table(per_variant: dict[str, list], ranked: list[str],
     """The ranked Markdown table: selection score, the seeds behind it (of ``planned``)
     and their fitting minutes, then per horizon the test metrics as mean ± spread (sd
     over seeds); last, where the children logged it, the state oracle's row (privileged,
-    never a candidate: its AUROC, F1, FPR and Brier on the same test windows, one value
-    per seed's data)."""
+    never a candidate: its AUROC, F1, FPR and Brier on the same test windows, over its
+    distinct results; children on the same data and split share one)."""
     first = next(iter(per_variant.values()))
     ks = _horizons(first)
 
@@ -305,12 +305,13 @@ def sweep_table(per_variant: dict[str, list], ranked: list[str],
 
 
 def _oracle_runs(per_variant: dict[str, list], ks: list[str]) -> list:
-    """One child per distinct oracle result (the oracle depends on the seed's data, not on
-    the variant): the runs whose ``oracle/*`` metrics stand for the oracle's row."""
+    """One child per distinct oracle result (the oracle depends on the data and its split,
+    not on the variant): the runs whose ``oracle/*`` metrics stand for the oracle's row."""
     seen: dict[tuple, Any] = {}
     for runs in per_variant.values():
         for r in runs:
-            key = tuple(r.data.metrics.get(f"oracle/auroc_k{k}") for k in ks)
+            # Brier is always finite (AUROC is NaN, and not logged, on a one-class split)
+            key = tuple(r.data.metrics.get(f"oracle/brier_k{k}") for k in ks)
             if all(v is not None for v in key):
                 seen.setdefault(key, r)
     return list(seen.values())

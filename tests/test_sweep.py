@@ -120,10 +120,11 @@ def test_a_sweep_makes_one_parent_and_a_child_per_variant_and_seed(tmp_path, mon
         {("cnn", "0"), ("cnn", "1"), ("lstm", "0"), ("lstm", "1")}
     assert queried and all(k.startswith("cal/") for k in queried)
     assert "F1 k3" in out["table"] and "±" in out["table"]
-    # the state oracle's row: one per seed's data, beside (not among) the ranked variants
+    # the state oracle's row, beside (not among) the ranked variants: the seeds share the
+    # data and its split, so the four children hold one oracle result
     oracle = [line for line in out["table"].splitlines() if "state oracle" in line]
-    assert len(oracle) == 1 and oracle[0].split(" | ")[4] == "2"
-    assert all(f"oracle/auroc_k{k}" in r.data.metrics for r in children for k in (3, 6))
+    assert len(oracle) == 1 and oracle[0].split(" | ")[4] == "1"
+    assert all(f"oracle/brier_k{k}" in r.data.metrics for r in children for k in (3, 6))
     assert "state oracle" not in out["ranking"]
     arts = [a.path for a in client.list_artifacts(out["parent_run"], "sweep")]
     assert "sweep/table.md" in arts and "sweep/f1_fpr_vs_horizon.png" in arts

@@ -63,7 +63,9 @@ def fpr_at_recall(p_safe: np.ndarray, y_true: np.ndarray, recall: float = 0.9) -
         return float("nan")
     need = max(1, int(np.ceil(recall * y.sum() - 1e-9)))  # safe windows to let through
     threshold = np.sort(p[y])[::-1][need - 1]
-    return false_positive_rate(y, p >= threshold)
+    # plain numpy: a torchmetrics compute would sync across DDP ranks, and a rank whose
+    # split holds one class returns above without one
+    return float(np.mean(p[~y] >= threshold))
 
 
 def log_loss(p_safe: np.ndarray, y_true: np.ndarray, eps: float = 1e-6) -> float:
