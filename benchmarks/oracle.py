@@ -45,18 +45,16 @@ def probe(eps, names: tuple[str, ...], encoder: torch.nn.Module, train, test,
           seed: int) -> list[tuple[str, float, float, float, float]]:
     """Per state variable: R² on the test windows from the last frame's latent, the
     window's latents (ridge, gradient boosting) and the window's grey frames (ridge)."""
-    from safepred.data.datamodule import uint8_to_chw
+    from safepred.staging import encode_fn
 
-    encoder = encoder.eval()
+    encode = encode_fn(encoder)  # what the latent cache stores, batch by batch
     latents, pixels, states = [], [], []
-    with torch.no_grad():
-        for ep in eps:
-            images = np.asarray(ep.images)
-            latents.append(np.concatenate([
-                encoder.encode(uint8_to_chw(images[i:i + 256])).numpy()
-                for i in range(0, len(images), 256)]))
-            pixels.append(grey_half(images))
-            states.append(np.asarray(ep.states, np.float32))
+    for ep in eps:
+        images = np.asarray(ep.images)
+        latents.append(np.concatenate([encode(images[i:i + 256])[0]
+                                       for i in range(0, len(images), 256)]))
+        pixels.append(grey_half(images))
+        states.append(np.asarray(ep.states, np.float32))
     w, wt = train.windows, test.windows
     sel = ((w.episode[train.indices], w.end[train.indices]),
            (wt.episode[test.indices], wt.end[test.indices]))
