@@ -158,9 +158,8 @@ def repeated_draws(s: dict[str, np.ndarray], horizons: list[int], sizes: dict[st
 
 def summarize_audit(audit: dict, horizons: list[int]) -> dict:
     """Per horizon: draws, the bin with the highest miss rate (its misses, draws and
-    Clopper-Pearson interval),
-    the mean bound, its sd/mean and the widest, calibrated ECE; and the draws whose own
-    test split misses two bins or more beyond its noise."""
+    Clopper-Pearson interval), the mean bound, its sd/mean and the widest, calibrated ECE;
+    and the draws whose own test split misses two bins or more beyond its noise."""
     per_k = {}
     for k in horizons:
         rows = [r for r in audit["bins"] if r["k"] == k]
