@@ -98,6 +98,11 @@ class CollectConfig:
     system_kwargs: dict[str, Any] = field(default_factory=dict)
     controllers: list[ControllerConfig] = field(default_factory=lambda: [ControllerConfig()])
     distill: DistillConfig = field(default_factory=DistillConfig)
+    #: share of the training episodes driven under the system's randomized appearance
+    #: (domain randomization: a fresh palette, light and texture per episode, drawn from the
+    #: episode's seed). Evaluation episodes (cal / val / test) keep the system's own look,
+    #: so the calibration and the bounds are those of the camera the robot has.
+    randomized: float = 0.0
     tubs: list[str] = field(default_factory=list)
     label: TubLabelConfig = field(default_factory=TubLabelConfig)
     progress: bool = True
@@ -117,6 +122,12 @@ class CollectConfig:
             raise ConfigError("collect.tubs (recorded Tub v2 folders) is only for system donkey")
         if not self.controllers:
             raise ConfigError("collect.controllers must list at least one controller")
+        if not 0.0 <= self.randomized <= 1.0:
+            raise ConfigError(f"collect.randomized is the share of training episodes under a "
+                              f"randomized appearance, between 0 and 1; got {self.randomized}")
+        if self.randomized and self.tubs:
+            raise ConfigError("collect.randomized is for simulated episodes; recorded tubs "
+                              "(collect.tubs) have the look they were driven in: set it to 0")
         check_root(self.root, "collect.root")
 
     def provenance(self) -> dict[str, Any]:
@@ -124,12 +135,23 @@ class CollectConfig:
         d = dataclasses.asdict(self)
         for k in ("num_envs", "episodes", "eval_episodes", "progress", "root"):
             d.pop(k)
+        if not self.randomized:  # stores collected before the option keep their provenance
+            d.pop("randomized")
         d["episode_seeds"] = "SeedSequence([seed, index])"
         return d
 
     def indices(self) -> list[int]:
         """Episode indices: training episodes 0.., evaluation episodes from ``EVAL_OFFSET``."""
         return list(range(self.episodes)) + [EVAL_OFFSET + j for j in range(self.eval_episodes)]
+
+
+def randomized_episodes(cfg: CollectConfig) -> set[int]:
+    """The training episodes driven under a randomized appearance: ``round(randomized *
+    episodes)`` of them, drawn without replacement by a stream of their own, so the choice
+    does not follow the controllers' interleaved order."""
+    n = round(cfg.randomized * cfg.episodes)
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0x5A77]))
+    return {int(i) for i in rng.choice(cfg.episodes, size=n, replace=False)}
 
 
 def episode_seed(seed: int, index: int) -> int:
@@ -290,7 +312,8 @@ def run_episode(system: System, controller: Controller, seed: int, max_steps: in
 
 
 def write_tub(path: Path, camera: list[np.ndarray], actions: np.ndarray, states: np.ndarray,
-              controller: str, seed: int, end: str = "time_limit", role: str = "train") -> None:
+              controller: str, seed: int, end: str = "time_limit", role: str = "train",
+              randomized: bool = False) -> None:
     """Record a simulated donkey episode as a Tub v2 (the interchange format)."""
     from safepred.systems.donkey.tub import TubWriter
 
@@ -299,6 +322,8 @@ def write_tub(path: Path, camera: list[np.ndarray], actions: np.ndarray, states:
     types = ["image_array", "float", "float", "str", "float", "float", "float", "float"]
     meta = {"simulator": "safepred.donkey", "controller": controller, "seed": seed,
             "end": end, "role": role}
+    if randomized:
+        meta["appearance"] = "randomized"
     with TubWriter(path, inputs, types, meta) as tub:
         for img, a, s in zip(camera, actions, states, strict=True):
             tub.write({"cam/image_array": img, "user/angle": a[0], "user/throttle": a[1],
@@ -312,6 +337,10 @@ def _worker(args: tuple[CollectConfig, list[int]]) -> list[tuple[int, int]]:
 
     torch.set_num_threads(1)
     system = make_system(cfg.system, cfg.image_size, **cfg.system_kwargs)
+    randomized = randomized_episodes(cfg)
+    shifted = make_system(cfg.system, cfg.image_size,
+                          **dict(cfg.system_kwargs, randomize_appearance=True)) \
+        if randomized & set(indices) else None
     plan = assign_controllers(cfg)
     eval_plan = assign_controllers(cfg, cfg.eval_episodes)
     store = EpisodeStore.open(Path(cfg.root) / "episodes_store") if cfg.system != "donkey" \
@@ -323,17 +352,22 @@ def _worker(args: tuple[CollectConfig, list[int]]) -> list[tuple[int, int]]:
         steps = (cfg.eval_max_steps or cfg.max_steps) if role == "eval" else cfg.max_steps
         spec = cfg.controllers[c]
         seed = episode_seed(cfg.seed, i)
-        ctrl = build_controller(spec, cfg, system, seed)
-        images, actions, states, safe, camera, end = run_episode(system, ctrl, seed, steps)
+        env = shifted if i in randomized else system
+        ctrl = build_controller(spec, cfg, env, seed)
+        images, actions, states, safe, camera, end = run_episode(env, ctrl, seed, steps)
         meta = {"controller": ctrl.name, "controller_index": c, "seed": seed,
                 "system": cfg.system, "end": end, "role": role}
+        if i in randomized:
+            meta["appearance"] = "randomized"
         if store is not None:
             store.write_episode(i, Episode(images, actions, states, safe, meta))
         else:
             write_tub(Path(cfg.root) / "tubs" / f"ep_{i:06d}", camera, actions, states,
-                      ctrl.name, seed, end, role)
+                      ctrl.name, seed, end, role, randomized=i in randomized)
         done.append((i, len(safe)))
     system.close()
+    if shifted is not None:
+        shifted.close()
     return done
 
 

@@ -194,3 +194,32 @@ def test_help_prints_usage_and_exits_0(capsys):
     out = capsys.readouterr().out
     assert "usage: python -m safepred.collect [--config CONFIG]" in out
     assert "--collect.eval_episodes" in out and "--print_config" in out
+
+
+def test_randomized_share_of_training_episodes_gets_a_new_look_eval_keeps_its_own(tmp_path):
+    from safepred.collect import randomized_episodes
+
+    plain = collect(tiny_config(tmp_path / "a", episodes=4, eval_episodes=2, eval_max_steps=10))
+    cfg = tiny_config(tmp_path / "b", episodes=4, eval_episodes=2, eval_max_steps=10,
+                      randomized=0.5)
+    chosen = randomized_episodes(cfg)
+    assert len(chosen) == 2 and chosen <= set(range(4))
+    mixed = collect(cfg)
+    for name in mixed.names():
+        m, ep, ref = mixed.load(name).meta, mixed.load(name), plain.load(name)
+        if m["role"] == "train" and int(name.split("_")[1]) in chosen:
+            assert m["appearance"] == "randomized"
+            # a new palette: the frames' mean colour moves well beyond the default look's
+            assert np.abs(ep.images.mean((0, 1, 2)) - ref.images.mean((0, 1, 2))).max() > 5
+        else:
+            assert "appearance" not in m and np.array_equal(ep.images, ref.images)
+    # a store collected before the option existed keeps its provenance
+    assert "randomized" not in tiny_config(tmp_path / "c").provenance()
+    assert cfg.provenance()["randomized"] == 0.5
+
+
+def test_randomized_share_out_of_range_is_refused(tmp_path):
+    from safepred.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="between 0 and 1"):
+        tiny_config(tmp_path, randomized=1.5)
