@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from safepred.calibration.metrics import ece, f1_score, false_positive_rate
+from safepred.calibration.metrics import ece, f1_score, false_positive_rate, score_auroc
 from safepred.calibration.online import OnlineConfig, static_coverage
 from safepred.data.windows import future_labels
 from safepred.errors import ConfigError, DataError, run_main
@@ -310,7 +310,11 @@ def _main(argv: list[str] | None) -> None:
 
 def _shift_auroc(monitor, args) -> dict[str, float]:
     """AUROC of the per-frame shift score, shifted frames against normal ones (fresh
-    episodes of the same seed without the shift)."""
+    episodes of the same seed without the shift), scored by the fitted detector: the
+    deployment's adapted statistics are reset first (they would move the normal frames'
+    scores too)."""
+
+    monitor.reset_deployment()
     normal_args = args.clone()
     normal_args.shift = False
     scores = {True: [], False: []}
@@ -322,13 +326,9 @@ def _shift_auroc(monitor, args) -> dict[str, float]:
     if not scores[True] or not scores[False]:
         return {}
     a, b = np.concatenate(scores[False]), np.concatenate(scores[True])
-    import torch
-    from torchmetrics.functional.classification import binary_auroc
-
-    auroc = binary_auroc(torch.from_numpy(np.concatenate([a, b])),
-                         torch.cat([torch.zeros(len(a), dtype=torch.long),
-                                    torch.ones(len(b), dtype=torch.long)]))
-    return {"shift_auroc": float(auroc),
+    auroc = score_auroc(np.concatenate([a, b]),
+                        np.concatenate([np.zeros(len(a), bool), np.ones(len(b), bool)]))
+    return {"shift_auroc": auroc,
             "shift_false_alarm_normal": float((a > monitor.shift.threshold).mean()),
             "shift_detected_shifted": float((b > monitor.shift.threshold).mean())}
 

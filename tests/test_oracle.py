@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from safepred.calibration.metrics import auroc, fpr_at_recall
+from safepred.calibration.metrics import auroc, fpr_at_recall, score_auroc
 from safepred.data.datamodule import SequenceDataModule
 from safepred.data.store import Episode, EpisodeStore
 from safepred.oracle import oracle_metrics, oracle_scores
@@ -49,3 +49,17 @@ def test_auroc_and_the_fpr_at_a_safe_recall():
     assert fpr_at_recall(p, y, 0.8) == pytest.approx(0.2)
     assert fpr_at_recall(p, y, 1.0) == pytest.approx(1.0)  # down to 0.1: every unsafe passes
     assert np.isnan(auroc(p, np.ones(10))) and np.isnan(fpr_at_recall(p, np.ones(10)))
+
+
+def test_score_auroc_ranks_unbounded_scores_that_a_sigmoid_would_tie():
+    rng = np.random.default_rng(0)
+    normal, shifted = rng.uniform(17, 25, 200), rng.uniform(40, 120, 300)
+    scores = np.concatenate([normal, shifted])
+    positive = np.r_[np.zeros(200, bool), np.ones(300, bool)]
+    assert score_auroc(scores, positive) == 1.0
+    assert score_auroc(-scores, positive) == 0.0
+    # equals the probability AUROC on scores in [0, 1], ties counted half
+    y = np.array([1, 1, 1, 1, 0, 0, 0, 0, 1, 0])
+    p = np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1, 0.6])
+    assert score_auroc(p, y == 1) == pytest.approx(auroc(p, y)) == pytest.approx(19.5 / 25)
+    assert np.isnan(score_auroc(p, np.ones(10, bool)))

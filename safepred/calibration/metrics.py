@@ -55,6 +55,21 @@ def auroc(p_safe: np.ndarray, y_true: np.ndarray) -> float:
                               torch.as_tensor(y)))
 
 
+def score_auroc(scores: np.ndarray, positive: np.ndarray) -> float:
+    """AUROC of an unbounded score (e.g. the shift score) for the ``positive`` class, from
+    ranks (Mann-Whitney, ties counted half): no squashing into [0, 1], so large scores
+    never tie (torchmetrics reads scores outside [0, 1] as logits and applies a sigmoid,
+    which rounds every score above about 17 to 1 in float32)."""
+    from scipy.stats import rankdata
+
+    s, pos = np.asarray(scores, float), np.asarray(positive, bool)
+    n1, n0 = int(pos.sum()), int((~pos).sum())
+    if n1 == 0 or n0 == 0:
+        return float("nan")
+    ranks = rankdata(s)
+    return float((ranks[pos].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
 def fpr_at_recall(p_safe: np.ndarray, y_true: np.ndarray, recall: float = 0.9) -> float:
     """The FPR at the highest threshold on P(safe) whose safe recall reaches ``recall``: the
     unsafe share a rule lets pass when it must wave through that share of safe windows."""
