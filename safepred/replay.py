@@ -64,6 +64,9 @@ def parser():
     p.add_argument("--adapt", type=str | None, default=None,
                    help="override the model's normalisation adaptation: off, always or "
                         "shifted (see monitor.adapt)")
+    p.add_argument("--adapt_momentum", type=float | None, default=None,
+                   help="override the adaptation's momentum per batch of 8 frames (see "
+                        "monitor.adapt_momentum)")
     p.add_argument("--memo", type=str | None, default=None,
                    help="override the model's MEMO of the head in the loop: off, always or "
                         "shifted (see monitor.memo)")
@@ -291,8 +294,10 @@ def _main(argv: list[str] | None) -> None:
     if args.when_shifted is not None:
         alarm = monitor.postprocessor.alarm
         alarm.config = dataclasses.replace(alarm.config, when_shifted=args.when_shifted)
-    if args.adapt is not None:
-        monitor.set_adaptation(args.adapt, monitor.postprocessor.alarm.config.adapt_momentum)
+    if args.adapt is not None or args.adapt_momentum is not None:
+        config = monitor.postprocessor.alarm.config
+        monitor.set_adaptation(config.adapt if args.adapt is None else args.adapt,
+                               args.adapt_momentum or config.adapt_momentum)
     if args.memo is not None:
         config = monitor.postprocessor.alarm.config
         monitor.set_memo(args.memo, config.memo_views, config.memo_lr)
@@ -343,6 +348,7 @@ def _log(system: str, args, out: Path, metrics: dict[str, float]) -> None:
     with mlflow.start_run(tags={"model_uri": args.model_uri, "shift": str(args.shift),
                                 "when_shifted": str(args.when_shifted or "model"),
                                 "adapt": str(args.adapt or "model"),
+                                "adapt_momentum": str(args.adapt_momentum or "model"),
                                 "memo": str(args.memo or "model"),
                                 "degrade": str(args.degrade or "none"),
                                 "online": str(args.online.enabled), "seed": str(args.seed)}):

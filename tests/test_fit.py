@@ -541,12 +541,14 @@ def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(
     # under a camera degradation, adapting, recalibrating and alarming when shifted
     code = replay_main(["--config", str(tiny_conf), "--model_uri", results["model_uri"],
                         "--episodes", "2", "--degrade", "dark-2", "--adapt", "always",
+                        "--adapt_momentum", "0.6",
                         "--when_shifted", "alarm", "--online.enabled", "true",
                         "--online.recalibrate", "true", "--figures", "0",
                         "--out", str(tmp_path / "dark"), "--progress", "false"])
     assert code == 0
     runs = client.search_runs([exp.experiment_id], "tags.degrade = 'dark-2'")
     assert len(runs) == 1 and runs[0].data.tags["adapt"] == "always"
+    assert runs[0].data.tags["adapt_momentum"] == "0.6"
     assert replay_main(["--config", str(tiny_conf), "--model_uri", results["model_uri"],
                         "--degrade", "fog-2", "--log", "false"]) == 2
 
