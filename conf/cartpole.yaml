@@ -45,8 +45,9 @@ trainer:
   max_epochs: 10
   accelerator: cpu
 stage_max_epochs: {encoder: 6}
-# In the robot's loop (step), the encoder's batch-norm statistics follow the stream of
-# frames: on fresh CartPole episodes this undoes a darker camera entirely and costs
-# nothing on clean frames (docs/results.md, "CartPole and CarRacing"). Test metrics are
-# unaffected: predict and testing never adapt.
-monitor: {adapt: always}
+# In the robot's loop (step) the encoder's batch-norm statistics stay the fitted ones:
+# with this default, following the stream of frames (adapt: always, or shifted) costs
+# alarm F1 0.03-0.19 on clean episodes and raises the served chance's ECE from 0.02-0.03
+# to 0.06-0.19 (docs/results.md, "CartPole and CarRacing"). --monitor.adapt=always turns
+# it on.
+monitor: {adapt: "off"}
