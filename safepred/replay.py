@@ -318,7 +318,6 @@ def _shift_auroc(monitor, args) -> dict[str, float]:
     episodes of the same seed without the shift), scored by the fitted detector: the
     deployment's adapted statistics are reset first (they would move the normal frames'
     scores too)."""
-
     monitor.reset_deployment()
     normal_args = args.clone()
     normal_args.shift = False
