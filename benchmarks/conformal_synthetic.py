@@ -6,7 +6,10 @@ coverage of fresh data).
 
 1. Independent windows, p ~ U(0, 1), the predictor off by +0.02, Q = 10 bins of 300 to
    6,000 windows: per-bin coverage of fresh test data of the val split's size, mean valid
-   bound, mean oracle bound, their ratio.
+   bound, mean oracle bound, and the floor of any bound valid over the draw of val (the
+   oracle's bound for a method that knows everything but the bin's bias, which it can
+   only read off its val bin: the test statistic shifted by val's error in the bias), with
+   the valid bound's ratio to each.
 2. Correlated episodes (an episode's chance drifts along it, the predictor has an
    episode-level error), 30 and 300 val episodes, Q chosen on a cal draw (as the fit does
    with ``conformal.q: null``) and Q = 10: mean per-bin coverage of fresh episodes (over
@@ -34,9 +37,10 @@ from safepred.calibration.conformal import concali, empirical_coverage
 ALPHA = 0.05
 
 
-def iid(n: int, rng, bias: float = 0.02):
+def iid(n: int, rng, bias: float = 0.02, chances: bool = False):
     p = rng.uniform(0, 1, n)
-    return np.clip(p + bias, 0, 1), (rng.random(n) < p).astype(float)
+    g, y = np.clip(p + bias, 0, 1), (rng.random(n) < p).astype(float)
+    return (g, y, p) if chances else (g, y)
 
 
 def episodes(n_eps: int, rng, length: int = 150):
@@ -52,25 +56,34 @@ def episodes(n_eps: int, rng, length: int = 150):
 
 
 def oracle_bounds(edges: np.ndarray, bin_size: int, rng, draws: int = 200,
-                  m: int = 200, n: int = 1000) -> np.ndarray:
+                  m: int = 200, n: int = 1000) -> tuple[np.ndarray, np.ndarray]:
     """Per bin of ``edges``: the 1 - alpha quantile of the coverage statistic over fresh
-    test sets (the bound that covers exactly 1 - alpha of them)."""
+    test sets (the oracle: the bound that covers exactly 1 - alpha of them), and the same
+    quantile with each test set's statistic shifted by an independent val bin's error in
+    the bin's bias (the floor of a bound that must hold over the draw of val too)."""
     q = len(edges) - 1
-    out = np.empty(q)
+    oracle, floor = np.empty(q), np.empty(q)
     for j in range(q):
-        deltas = []
+        deltas, shifted = [], []
         for _ in range(draws // 10):
-            g, y = iid(bin_size * q * 3, rng)
-            sel = np.flatnonzero((g >= edges[j]) & (g < edges[j + 1]))[:bin_size]
+            g, y, p = iid(bin_size * q * 3, rng, chances=True)
+            inside = np.flatnonzero((g >= edges[j]) & (g < edges[j + 1]))
+            sel, val = inside[:bin_size], inside[bin_size:2 * bin_size]
+            bias = float(np.mean(g[inside] - p[inside]))  # the bin's expected gap
+            error = g[val].mean() - y[val].mean() - bias
             pick = rng.integers(0, len(sel), (m, n))
-            deltas.append(np.abs(g[sel][pick].mean(1) - y[sel][pick].mean(1)))
-        out[j] = np.quantile(np.concatenate(deltas), 1 - ALPHA)
-    return out
+            gap = g[sel][pick].mean(1) - y[sel][pick].mean(1)
+            deltas.append(np.abs(gap))
+            shifted.append(np.abs(gap + error))
+        oracle[j] = np.quantile(np.concatenate(deltas), 1 - ALPHA)
+        floor[j] = np.quantile(np.concatenate(shifted), 1 - ALPHA)
+    return oracle, floor
 
 
 def part_iid(repeats: int) -> None:
-    print("| bin size | per-bin coverage (mean / lowest bin) | valid mean bound | oracle | ratio |")
-    print("|---|---|---|---|---|")
+    print("| bin size | per-bin coverage (mean / lowest bin) | valid mean bound | oracle | ratio "
+          "| floor (valid over val's draw) | ratio to the floor |")
+    print("|---|---|---|---|---|---|---|")
     for size in (300, 600, 2000, 6000):
         covs, widths = [], []
         edges = None
@@ -83,16 +96,18 @@ def part_iid(repeats: int) -> None:
             widths.append(b.bounds)
             edges = b.edges if edges is None else edges
         per_bin = np.nanmean(np.array(covs), 0)
-        oracle = oracle_bounds(edges, size, np.random.default_rng(size))
+        oracle, floor = oracle_bounds(edges, size, np.random.default_rng(size))
         valid = float(np.mean(widths))
         print(f"| {size} | {per_bin.mean():.3f} / {per_bin.min():.3f} | {valid:.4f} | "
-              f"{oracle.mean():.4f} | {valid / oracle.mean():.2f} |")
+              f"{oracle.mean():.4f} | {valid / oracle.mean():.2f} | {floor.mean():.4f} | "
+              f"{valid / floor.mean():.2f} |")
 
 
 def part_episodes(repeats: int) -> None:
     from safepred.calibration.postprocess import Conformal, ConformalConfig
 
-    print("\n| val episodes | Q | per-bin coverage (mean / lowest bin) | valid mean bound |")
+    print("\n| val episodes | Q | mean per-bin coverage (mean over draws / lowest draw) "
+          "| valid mean bound |")
     print("|---|---|---|---|")
     for n_eps in (30, 300):
         for rule in ("chosen on cal", 10):
