@@ -387,6 +387,12 @@ def _train_inputs(dm: SequenceDataModule, encoder=None):
     augment = getattr(encoder, "augment", 0.0) if encoder is not None else 0.0
     # an encoder trained on perturbed frames has seen the intensities they span
     m = np.append(m, photometric_range((m.min(), m.max()), augment))
+    if getattr(encoder, "frames", "rgb") == "structure":
+        # an encoder of the frames' structures reads no exposure at all: only frames with
+        # almost no light or almost all of it carry none of those structures
+        from safepred.adaptation.domain import ADAPTED_INTENSITY
+
+        m = np.append(m, ADAPTED_INTENSITY)
     if getattr(encoder, "colour", 0.0) > 0:  # and those its colour maps give (sampled)
         import torch
 

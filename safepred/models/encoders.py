@@ -8,7 +8,9 @@ degraded frame in the loop lands where they were trained. With ``colour`` > 0 th
 perturbed half also gets a random affine map of its colours (``recolour``: a channel mix
 around the identity, sometimes permuted, and an offset per channel): what another track
 palette or another camera's colour response looks like, so the latent learns the scene's
-layout rather than its colours.
+layout rather than its colours. With ``frames="structure"`` a VAE sees no colours at all:
+it encodes and reconstructs the frame's thin bright structures (``structure``: lane lines,
+markings), which keep their place whatever the palette, exposure or contrast.
 """
 
 from __future__ import annotations
@@ -39,6 +41,25 @@ def _deconv_stack(channels: tuple[int, ...]) -> nn.Sequential:
                    nn.ReLU()]
     layers += [nn.ConvTranspose2d(rev[-1], 3, 4, stride=2, padding=1), nn.Sigmoid()]
     return nn.Sequential(*layers)
+
+
+#: the frame views an encoder can read: the frame itself, or its thin bright structures
+FRAMES = ("rgb", "structure")
+
+
+def structure(x: torch.Tensor, size: int = 7) -> torch.Tensor:
+    """The thin bright structures of images (B, 3, S, S) in [0, 1], as (B, 3, S, S) in
+    [0, 1): the grey level's white top-hat (the grey level minus its morphological opening
+    by a ``size`` square: what is brighter than its surroundings and narrower than
+    ``size`` pixels, such as lane lines; flat regions and steps between them give 0),
+    divided by its root mean square over the frame and squashed by tanh. Exposure,
+    contrast and the colours of road, grass and sky cancel; where the lines lie stays."""
+    grey = x.mean(1, keepdim=True)
+    pad = size // 2
+    opened = F.max_pool2d(-F.max_pool2d(-grey, size, 1, pad), size, 1, pad)
+    hat = (grey - opened).clamp(min=0)
+    rms = hat.pow(2).mean((2, 3), keepdim=True).sqrt()
+    return torch.tanh(hat / (3 * rms + 0.01)).expand(-1, 3, -1, -1)
 
 
 def photometric(x: torch.Tensor, strength: float, share: float = 0.5) -> torch.Tensor:
@@ -156,13 +177,18 @@ class VAE(nn.Module):
 
     Loss: reconstruction MSE (summed over pixels, the paper's lambda2 = pixel count) +
     ``kl_weight`` * KL (lambda1) [+ ``state_weight`` * state supervision, see
-    ``state_loss``].
+    ``state_loss``]. ``frames``: what it reads and reconstructs (``FRAMES``): the frame,
+    or its thin bright structures (``structure``).
     """
 
     def __init__(self, image_size: int = 64, latent_dim: int = 32,
                  channels: tuple[int, ...] = (32, 64, 128, 256), kl_weight: float = 1.0,
-                 augment: float = 0.0, colour: float = 0.0, state_weight: float = 0.0) -> None:
+                 augment: float = 0.0, colour: float = 0.0, state_weight: float = 0.0,
+                 frames: str = "rgb") -> None:
         super().__init__()
+        if frames not in FRAMES:
+            raise ValueError(f"VAE frames must be one of {list(FRAMES)}, got {frames!r}")
+        self.frames = frames
         self.state_weight = float(state_weight)
         if image_size % 16:
             raise ValueError(f"VAE image_size must be a multiple of 16, got {image_size}")
@@ -177,9 +203,13 @@ class VAE(nn.Module):
         self.fc_dec = nn.Linear(latent_dim, flat)
         self.dec = _deconv_stack(self.channels)
 
+    def view(self, x: torch.Tensor) -> torch.Tensor:
+        """What the encoder reads of images (B, 3, S, S): themselves, or their structures."""
+        return structure(x) if self.frames == "structure" else x
+
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """Deterministic latent (the posterior mean) of images (B, 3, S, S)."""
-        return self.mu(self.enc(x).flatten(1))
+        return self.mu(self.enc(self.view(x)).flatten(1))
 
     def encode_with_codes(self, x: torch.Tensor) -> tuple[torch.Tensor, None]:
         """Latents of images and their discrete codes (a VAE has none): what the latent
@@ -191,7 +221,7 @@ class VAE(nn.Module):
         return self.dec(h)
 
     def forward(self, x: torch.Tensor):
-        h = self.enc(x).flatten(1)
+        h = self.enc(self.view(x)).flatten(1)
         mu, logvar = self.mu(h), self.logvar(h).clamp(-10, 10)
         z = mu + torch.randn_like(mu) * (0.5 * logvar).exp() if self.training else mu
         return self.decode(z), mu, logvar
@@ -200,7 +230,7 @@ class VAE(nn.Module):
              ) -> dict[str, torch.Tensor]:
         inputs = _augmented(self, x)
         recon, mu, logvar = self(inputs)
-        rec = F.mse_loss(recon, x, reduction="sum") / len(x)
+        rec = F.mse_loss(recon, self.view(x), reduction="sum") / len(x)
         kl = -0.5 * torch.sum(1 + logvar - mu.pow(2) - logvar.exp()) / len(x)
         out = {"loss": rec + self.kl_weight * kl, "recon": rec, "kl": kl}
         _add_state_loss(self, out, mu, state)

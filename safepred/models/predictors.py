@@ -30,18 +30,20 @@ from safepred.models.stages import (
 
 
 def make_encoder(kind: str, image_size: int, latent_dim: int, kl_weight: float = 1.0,
-                 augment: float = 0.0, colour: float = 0.0, state_weight: float = 0.0
-                 ) -> VAE | VQVAE:
+                 augment: float = 0.0, colour: float = 0.0, state_weight: float = 0.0,
+                 frames: str = "rgb") -> VAE | VQVAE:
     """A VAE (``vae``) or VQ-VAE (``vqvae``) with a flat latent of ``latent_dim``, trained
     with photometric augmentation of strength ``augment``, colour augmentation of
-    strength ``colour`` and state supervision of weight ``state_weight`` (0: none; see
-    ``encoders``)."""
+    strength ``colour`` and state supervision of weight ``state_weight`` (0: none), reading
+    ``frames`` (a VAE only: ``rgb`` or ``structure``; see ``encoders``)."""
     if augment < 0 or colour < 0 or state_weight < 0:
         raise ValueError(f"augment, colour and state_weight must be >= 0, got {augment}, "
                          f"{colour}, {state_weight}")
     if kind == "vae":
         return VAE(image_size, latent_dim, kl_weight=kl_weight, augment=augment, colour=colour,
-                   state_weight=state_weight)
+                   state_weight=state_weight, frames=frames)
+    if frames != "rgb":
+        raise ValueError(f"frames={frames!r} needs the VAE encoder, not {kind!r}")
     if kind == "vqvae":
         tokens = 4
         return VQVAE(image_size, tokens=tokens, code_dim=latent_dim // tokens, augment=augment,
@@ -104,11 +106,12 @@ class MonolithicSequence(SafetyPredictor):
                  kind: Literal["lstm", "bilstm", "transformer"] = "lstm",
                  encoder: Literal["vae", "vqvae"] = "vae", latent_dim: int = 32,
                  hidden: int = 64, kl_weight: float = 1.0, augment: float = 0.0,
-                 colour: float = 0.0, state_weight: float = 0.0) -> None:
+                 colour: float = 0.0, state_weight: float = 0.0,
+                 frames: Literal["rgb", "structure"] = "rgb") -> None:
         super().__init__(horizons, image_size, action_dim)
         self.kind = kind
         self.encoder = encoder = make_encoder(encoder, image_size, latent_dim, kl_weight,
-                                              augment, colour, state_weight)
+                                              augment, colour, state_weight, frames)
         self.seq = SequenceModel(kind, encoder.latent_dim + action_dim, hidden)
         self.head = nn.Linear(self.seq.out_features, horizons)
 
@@ -131,12 +134,13 @@ class CompositeLatentPredictor(SafetyPredictor):
                  encoder: Literal["vae", "vqvae"] = "vae", latent_dim: int = 32,
                  out_steps: int = 1, hidden: int = 128, evaluator_hidden: int = 32,
                  kl_weight: float = 1.0, augment: float = 0.0, colour: float = 0.0,
-                 state_weight: float = 0.0) -> None:
+                 state_weight: float = 0.0, frames: Literal["rgb", "structure"] = "rgb"
+                 ) -> None:
         super().__init__(horizons, image_size, action_dim)
         if forecaster == "vq_transformer":
             encoder = "vqvae"
         encoder = make_encoder(encoder, image_size, latent_dim, kl_weight, augment, colour,
-                               state_weight)
+                               state_weight, frames)
         self.encoder, self.out_steps, self.kind = encoder, out_steps, forecaster
         d = encoder.latent_dim
         if forecaster == "vq_transformer":

@@ -117,7 +117,8 @@ class Stage:
 
 
 ENCODER = Stage("encoder", "encoder", "images", reconstruction,
-                hparams=("kl_weight", "augment", "colour", "state_weight"), frozen_encoder=False)
+                hparams=("kl_weight", "augment", "colour", "state_weight", "frames"),
+                frozen_encoder=False)
 FORECASTER = Stage("forecaster", "forecaster", "latents", forecast, after=("encoder",),
                    hparams=("out_steps",))
 IMAGE_EVALUATOR = Stage("evaluator", "evaluator", "images", frame_labels, samples="steps",

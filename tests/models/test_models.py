@@ -137,6 +137,54 @@ def test_augmentation_is_part_of_the_encoder_stage_key():
         specs = [SafetyTask(MonolithicSequence(2, 16, 2, **{name: a}), [2, 4]).stage_spec(
             "encoder") for a in (0.0, 0.5)]
         assert specs[0]["hparams"][name] == 0.0 and specs[1]["hparams"][name] == 0.5
+    specs = [SafetyTask(MonolithicSequence(2, 16, 2, frames=f), [2, 4]).stage_spec("encoder")
+             for f in ("rgb", "structure")]
+    assert specs[0]["hparams"]["frames"] == "rgb"
+    assert specs[1]["hparams"]["frames"] == "structure"
+
+
+def _lane_scene(road, grass, line, size=32):
+    """A frame (3, S, S): grass left, road right, a 2-pixel line on their border and a
+    1-pixel dash in the road, in the given colours."""
+    x = torch.empty(3, size, size)
+    x[:] = torch.tensor(grass).view(3, 1, 1)
+    x[:, :, size // 2:] = torch.tensor(road).view(3, 1, 1)
+    x[:, :, size // 2 - 1:size // 2 + 1] = torch.tensor(line).view(3, 1, 1)
+    x[:, 4:12, 3 * size // 4] = torch.tensor(line).view(3, 1)
+    return x
+
+
+def test_structure_keeps_the_lines_and_drops_palette_and_exposure():
+    """The structure view of a frame is its thin bright lines: the same under another
+    palette (road and grass swapped in brightness), exposure or contrast, and zero on the
+    flat regions and the step between them."""
+    from safepred.models.encoders import structure
+
+    a = _lane_scene((0.33, 0.33, 0.35), (0.24, 0.47, 0.2), (0.92, 0.92, 0.92))
+    b = _lane_scene((0.55, 0.2, 0.5), (0.1, 0.15, 0.3), (0.8, 0.95, 0.75))  # new palette
+    dim = (a - 0.5) * 0.5 + 0.3  # darker and lower contrast
+    ya, yb, yd = structure(torch.stack([a, b, dim])).unbind(0)
+    assert ya.shape == (3, 32, 32) and float(ya.min()) >= 0 and float(ya.max()) < 1
+    lines = ya[0] > 0.5
+    assert lines[:, 15:17].all() and lines[4:12, 24].all()  # the border line, the dash
+    assert float(ya[0][~lines].max()) < 1e-6  # flat regions and steps give nothing
+    assert torch.equal(yb[0] > 0.5, lines) and torch.equal(yd[0] > 0.5, lines)
+    assert torch.allclose(ya, yd, atol=0.05)
+
+
+def test_a_structure_encoder_reconstructs_the_structures_and_needs_a_vae():
+    from safepred.models.predictors import make_encoder
+
+    encoder = make_encoder("vae", 16, 8, frames="structure").train()
+    x = torch.rand(4, 3, 16, 16)
+    out = encoder.loss(x)
+    assert torch.isfinite(out["loss"])
+    z = encoder.eval().encode(x)
+    assert torch.allclose(z, encoder.encode(x * 0.5 + 0.2), atol=1e-3)  # exposure-free
+    with pytest.raises(ValueError, match="needs the VAE"):
+        make_encoder("vqvae", 16, 8, frames="structure")
+    with pytest.raises(ValueError, match="frames must be one of"):
+        make_encoder("vae", 16, 8, frames="grey")
 
 
 @pytest.mark.parametrize("kind", ["vae", "vqvae"])
