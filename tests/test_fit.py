@@ -564,3 +564,22 @@ def test_a_fit_gives_the_same_model_whether_or_not_it_collected_its_data(tiny_co
     second = run(["--config", str(tiny_conf), "--register=false"])
     for key in ("test/f1_k3", "test/ece_raw_k6", "conformal/valid/mean_bound_k3"):
         assert first[key] == pytest.approx(second[key], abs=1e-6), key
+
+
+def test_the_domain_of_a_structure_encoder_admits_any_exposure(donkey_store):
+    """An encoder of the frames' structures reads no exposure, so its valid input domain
+    spans every mean intensity but nearly black and nearly white frames; an RGB encoder's
+    is what its training frames showed."""
+    from types import SimpleNamespace
+
+    from safepred.adaptation.domain import ADAPTED_INTENSITY
+    from safepred.fit import _train_inputs
+    from safepred.models.predictors import make_encoder
+
+    _, store = donkey_store  # its episodes as the training split
+    dm = SimpleNamespace(store=store, names=list(range(len(store))),
+                         episode_splits={"train": np.arange(len(store))})
+    actions, rgb = _train_inputs(dm, make_encoder("vae", 32, 8))
+    _, structure = _train_inputs(dm, make_encoder("vae", 32, 8, frames="structure"))
+    assert len(actions) and ADAPTED_INTENSITY[0] < rgb.min() <= rgb.max() < ADAPTED_INTENSITY[1]
+    assert structure.min() == ADAPTED_INTENSITY[0] and structure.max() == ADAPTED_INTENSITY[1]
