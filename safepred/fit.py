@@ -311,7 +311,11 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
     # scored over the cached latents (each frame encoded once)
     task.postprocessor = PostProcessor(sections["calibration"], sections["conformal"],
                                        sections["monitor"], task.threshold)
-    task.postprocessor.fit_domain(*_train_inputs(dm, task.predictor.encoder))
+    encoder = task.predictor.encoder
+    # an encoder of the frames' structures reads no exposure at all: only frames with
+    # almost no light or almost all of it carry none of those structures
+    task.postprocessor.fit_domain(*_train_inputs(dm, encoder),
+                                  exposure_free=getattr(encoder, "frames", "rgb") == "structure")
     callbacks = [PostProcessCallback(dm.cal_dataloader(), dm.bounds_dataloader(),
                                      _cal_latents(dm, latent_dir))]
     dm.use_latents(latent_dir, task.out_steps)
@@ -387,12 +391,6 @@ def _train_inputs(dm: SequenceDataModule, encoder=None):
     augment = getattr(encoder, "augment", 0.0) if encoder is not None else 0.0
     # an encoder trained on perturbed frames has seen the intensities they span
     m = np.append(m, photometric_range((m.min(), m.max()), augment))
-    if getattr(encoder, "frames", "rgb") == "structure":
-        # an encoder of the frames' structures reads no exposure at all: only frames with
-        # almost no light or almost all of it carry none of those structures
-        from safepred.adaptation.domain import ADAPTED_INTENSITY
-
-        m = np.append(m, ADAPTED_INTENSITY)
     if getattr(encoder, "colour", 0.0) > 0:  # and those its colour maps give (sampled)
         import torch
 

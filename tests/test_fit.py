@@ -572,7 +572,7 @@ def test_the_domain_of_a_structure_encoder_admits_any_exposure(donkey_store):
     is what its training frames showed."""
     from types import SimpleNamespace
 
-    from safepred.adaptation.domain import ADAPTED_INTENSITY
+    from safepred.adaptation.domain import ADAPTED_INTENSITY, InputDomain
     from safepred.fit import _train_inputs
     from safepred.models.predictors import make_encoder
 
@@ -580,6 +580,11 @@ def test_the_domain_of_a_structure_encoder_admits_any_exposure(donkey_store):
     dm = SimpleNamespace(store=store, names=list(range(len(store))),
                          episode_splits={"train": np.arange(len(store))})
     actions, rgb = _train_inputs(dm, make_encoder("vae", 32, 8))
-    _, structure = _train_inputs(dm, make_encoder("vae", 32, 8, frames="structure"))
     assert len(actions) and ADAPTED_INTENSITY[0] < rgb.min() <= rgb.max() < ADAPTED_INTENSITY[1]
-    assert structure.min() == ADAPTED_INTENSITY[0] and structure.max() == ADAPTED_INTENSITY[1]
+    fitted = InputDomain().fit(actions, rgb)
+    free = InputDomain().fit(actions, rgb, exposure_free=True)
+    assert np.allclose(free.intensity, ADAPTED_INTENSITY)
+    a = np.repeat(actions[:1], 4, 0)  # an action seen in training
+    frames = np.array([0.01, 0.1, 0.9, 0.99])  # nearly black, dark, bright, nearly white
+    assert free.outside(frames, a).tolist() == [True, False, False, True]
+    assert fitted.outside(frames, a).tolist() == [True, True, True, True]

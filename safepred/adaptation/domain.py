@@ -22,6 +22,12 @@ ADAPTED_INTENSITY = (0.03, 0.97)
 INTENSITY_FLOOR = 0.02
 
 
+def _adapted(lo: float, hi: float) -> tuple[float, float]:
+    """The intensity range a monitor that needs no exposure accepts: ``ADAPTED_INTENSITY``,
+    never narrower than the training range ``lo``-``hi`` (CartPole's frames average 0.98)."""
+    return min(lo, ADAPTED_INTENSITY[0]), max(hi, ADAPTED_INTENSITY[1])
+
+
 class InputDomain:
     """Ranges of actions and of per-frame mean intensity (in [0, 1]) seen in training."""
 
@@ -35,8 +41,11 @@ class InputDomain:
     def fitted(self) -> bool:
         return self.action_low.size > 0
 
-    def fit(self, actions: np.ndarray, intensities: np.ndarray) -> InputDomain:
-        """``actions`` (n, A) and per-frame mean intensities (n,) of the training frames."""
+    def fit(self, actions: np.ndarray, intensities: np.ndarray,
+            exposure_free: bool = False) -> InputDomain:
+        """``actions`` (n, A) and per-frame mean intensities (n,) of the training frames.
+        ``exposure_free``: the encoder reads no exposure (the frames' structures), so the
+        intensity range is the one an adapting monitor accepts (``ADAPTED_INTENSITY``)."""
         a = np.asarray(actions, float)
         lo, hi = a.min(0), a.max(0)
         pad = self.margin * np.maximum(hi - lo, 1e-3)
@@ -44,6 +53,8 @@ class InputDomain:
         m = np.asarray(intensities, float)
         pad = max(self.margin * float(m.max() - m.min()), INTENSITY_FLOOR)
         self.intensity = np.array([m.min() - pad, m.max() + pad])
+        if exposure_free:
+            self.intensity = np.array(_adapted(*self.intensity))
         return self
 
     def outside(self, intensities: np.ndarray, actions: np.ndarray,
@@ -59,9 +70,7 @@ class InputDomain:
             return np.zeros(len(a), bool)
         bad_action = ((a < self.action_low) | (a > self.action_high)).any(1)
         m = np.asarray(intensities, float)
-        lo, hi = self.intensity
-        if adapted:  # never narrower than training itself (CartPole's frames average 0.98)
-            lo, hi = min(lo, ADAPTED_INTENSITY[0]), max(hi, ADAPTED_INTENSITY[1])
+        lo, hi = _adapted(*self.intensity) if adapted else self.intensity
         return bad_action | (m < lo) | (m > hi)
 
     def clip(self, actions: np.ndarray) -> np.ndarray:

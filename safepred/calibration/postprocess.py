@@ -380,10 +380,12 @@ class PostProcessor:
             self.shift = LatentShift(self.alarm.config.shift_quantile).fit(cal_latents)
         return self
 
-    def fit_domain(self, actions: np.ndarray, intensities: np.ndarray) -> PostProcessor:
+    def fit_domain(self, actions: np.ndarray, intensities: np.ndarray,
+                   exposure_free: bool = False) -> PostProcessor:
         """The valid input domain from the training frames' actions (n, A) and mean
-        intensities (n,) (the last step of ``STEPS``: it reads no score)."""
-        self.domain = InputDomain().fit(actions, intensities)
+        intensities (n,) (the last step of ``STEPS``: it reads no score); ``exposure_free``
+        as in ``InputDomain.fit``."""
+        self.domain = InputDomain().fit(actions, intensities, exposure_free)
         return self
 
     def _static(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
