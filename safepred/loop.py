@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from safepred.calibration.online import OnlineBounds, OnlineConfig, OnlineRecalibration
+from safepred.calibration.online import OnlineAlarm, OnlineBounds, OnlineConfig, OnlineRecalibration
 from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
 
@@ -46,6 +46,7 @@ class MonitorLoop:
         self.encoded = encoded
         self.online: OnlineBounds | None = None
         self.recalibration: OnlineRecalibration | None = None
+        self.online_alarm: OnlineAlarm | None = None
         #: normalisation adaptation in ``step`` (``off`` / ``always`` / ``shifted``) and
         #: MEMO (``off`` unless the backend supports it)
         self.adapt, self.memo_mode = "off", "off"
@@ -111,15 +112,20 @@ class MonitorLoop:
         return self.postprocessor.threshold
 
     def enable_online(self, config: OnlineConfig | None = None) -> OnlineBounds:
-        """Adapt the intervals (and with ``recalibrate`` the chance) to drift from the
-        monitor's own delayed outcomes (see ``calibration.online``); returns the online
-        intervals' state (reset, with the recalibration, by ``reset_deployment``)."""
+        """Adapt the intervals (with ``recalibrate`` the chance, with ``alarm`` the alarm
+        thresholds) to drift from the monitor's own delayed outcomes (see
+        ``calibration.online``); returns the online intervals' state (reset, with the
+        rest, by ``reset_deployment``)."""
         if not self.bounds:
             raise DataError("online intervals need the fitted conformal bounds")
         config = config or OnlineConfig(enabled=True)
         self.online = OnlineBounds(self.bounds, config=config)
         self.recalibration = OnlineRecalibration(len(self.horizons), config) \
             if config.recalibrate else None
+        alarm = self.postprocessor.alarm
+        fitted = alarm.thresholds if alarm.fitted else [alarm.default] * len(self.horizons)
+        self.online_alarm = OnlineAlarm(fitted, self.horizons, config) \
+            if config.alarm else None
         return self.online
 
     # ------------------------------------------------------------------ inputs
@@ -204,7 +210,8 @@ class MonitorLoop:
         if not np.isfinite(raw).all():
             raise DataError("the predictor returned NaN or inf for an input inside its "
                             "domain; its weights are corrupt: reload or retrain the model")
-        return self.postprocessor(raw, self.online, latents, outside, self.recalibration)
+        return self.postprocessor(raw, self.online, latents, outside, self.recalibration,
+                                  self.online_alarm)
 
     @staticmethod
     def _adapted(out: dict[str, np.ndarray], memo: np.ndarray) -> dict[str, np.ndarray]:
@@ -285,6 +292,8 @@ class MonitorLoop:
             self.online.reset()
         if self.recalibration is not None:
             self.recalibration.reset()
+        if self.online_alarm is not None:
+            self.online_alarm.reset()
         self._reset_adaptation()
         self._lost = False
 
@@ -293,16 +302,19 @@ class MonitorLoop:
         (a failure is absorbing); after a time limit they are unknown and dropped."""
         if failure:
             for j, pending in enumerate(self._pending):
-                for _, g, p in pending:
-                    self._learn(j, g, p, 0.0)
+                for _, g, p, passed in pending:
+                    self._learn(j, g, p, passed, 0.0)
         self.reset()
 
-    def _learn(self, j: int, g: float, p: float, outcome: float) -> None:
-        """One resolved prediction: served chance ``g``, fitted chance ``p``."""
+    def _learn(self, j: int, g: float, p: float, passed: bool, outcome: float) -> None:
+        """One resolved prediction: served chance ``g``, fitted chance ``p``, whether the
+        tracked alarm threshold let it pass."""
         if self.online is not None:
             self.online.update(j, g, outcome)
         if self.recalibration is not None:
             self.recalibration.update(j, p, outcome)
+        if self.online_alarm is not None and outcome < 0.5:
+            self.online_alarm.update(j, passed)
 
     def _resolve(self, safe: bool) -> None:
         """Record this step's safety and resolve the predictions whose horizon it ends."""
@@ -311,12 +323,12 @@ class MonitorLoop:
         for j, k in enumerate(self.horizons):
             pending = self._pending[j]
             while pending and pending[0][0] + k <= self._t:
-                i, g, p = pending.popleft()
+                i, g, p, passed = pending.popleft()
                 if self.label == "through":
                     outcome = float(self._last_unsafe < i)  # safe over [i, i + k]
                 else:
                     outcome = float(safe)
-                self._learn(j, g, p, outcome)
+                self._learn(j, g, p, passed, outcome)
 
     def step(self, frame: np.ndarray, action: np.ndarray, safe: bool | None = None
              ) -> dict[str, np.ndarray] | None:
@@ -361,6 +373,12 @@ class MonitorLoop:
             moved = memo or (self._adapting and self._adapted_frames() > 0)
             out["adapted"] = out.get("adapted", np.zeros(1, bool)) | moved
         fitted = out.get("p_fitted", out["p_safe"])
+        passed = np.zeros(len(self.horizons), bool)
+        if self.online_alarm is not None:  # the tracked threshold's own verdict, before a
+            # shifted or out-of-domain window's alarm overrides it (module doc of online)
+            on = self.postprocessor.alarm.config.on
+            passed = ~self.online_alarm(out["lower" if on == "lower" else "p_safe"])[0]
         for j, pending in enumerate(self._pending):
-            pending.append((self._t, float(out["p_safe"][0, j]), float(fitted[0, j])))
+            pending.append((self._t, float(out["p_safe"][0, j]), float(fitted[0, j]),
+                            bool(passed[j])))
         return {k: v[0] for k, v in out.items()}

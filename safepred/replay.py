@@ -15,7 +15,9 @@ the true future safety, alarms and shift scores), and logs them with the coverag
 static and online intervals, the ECE of the served chance, the alarm F1 / FPR and the
 shift signal to an MLflow run of its own (experiment ``<system>-monitor``). With
 ``--online.recalibrate true`` the chance itself is recalibrated online from the same
-delayed outcomes (``calibration.online.OnlineRecalibration``).
+delayed outcomes (``calibration.online.OnlineRecalibration``), and with ``--online.alarm
+true`` the alarm thresholds are tracked so that unsafe windows pass at the rate
+``--online.alarm_fpr`` (``calibration.online.OnlineAlarm``).
 """
 
 from __future__ import annotations
@@ -236,6 +238,11 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
             metrics[f"online_coverage_k{k}"] = float(np.nanmean(per_bin))
             metrics[f"online_coverage_min_bin_k{k}"] = float(np.nanmin(per_bin))
             metrics[f"online_mean_bound_k{k}"] = float(np.mean(monitor.online.c[j]))
+        if monitor.online_alarm is not None:
+            tracked = monitor.online_alarm
+            metrics[f"alarm_threshold_k{k}"] = float(tracked.thresholds[j])
+            metrics[f"alarm_pass_rate_k{k}"] = float(tracked.pass_rate()[j])
+            metrics[f"alarm_pass_bound_k{k}"] = float(tracked.pass_bound()[j])
     if shift_scores:
         s = np.concatenate(shift_scores)
         metrics["shift_score_mean"] = float(s.mean())
@@ -354,7 +361,9 @@ def _log(system: str, args, out: Path, metrics: dict[str, float]) -> None:
         mlflow.log_metrics({k: v for k, v in metrics.items() if np.isfinite(v)})
         mlflow.log_params({"episodes": args.episodes, "gamma": args.online.gamma,
                            "recent": args.online.recent,
-                           "recalibrate": args.online.recalibrate})
+                           "recalibrate": args.online.recalibrate,
+                           "alarm": args.online.alarm, "alarm_fpr": args.online.alarm_fpr,
+                           "alarm_gamma": args.online.alarm_gamma})
         mlflow.log_artifacts(str(out), "replay")
 
 

@@ -241,6 +241,31 @@ def test_online_recalibration_learns_from_delayed_outcomes_and_never_leaks_acros
     assert not fresh["adapted"].any() and np.allclose(fresh["p_safe"], fresh["p_fitted"])
 
 
+def test_the_tracked_alarm_learns_from_delayed_outcomes_and_never_leaks_across_deployments():
+    """A robot that is always unsafe while the model lets windows pass: the tracked
+    thresholds rise as outcomes resolve until unsafe windows pass at about ``alarm_fpr``,
+    the output says the threshold in use; a new deployment starts from the fitted ones."""
+    from safepred.calibration.online import OnlineConfig
+
+    mon = _encoder_monitor()
+    mon.enable_online(OnlineConfig(enabled=True, alarm=True, alarm_gamma=0.2))
+    rng = np.random.default_rng(6)
+    frames = rng.integers(0, 255, (400, 16, 16, 3), dtype=np.uint8)
+    first = last = None
+    for t in range(400):
+        r = mon.step(frames[t], [0.0, 0.0], safe=False)
+        if r is not None:
+            first, last = first or r, r
+    assert np.allclose(first["alarm_threshold"], [0.45, 0.55])
+    assert (last["alarm_threshold"] > first["alarm_threshold"]).all()
+    assert mon.online_alarm.unsafe.min() > 350
+    assert (mon.online_alarm.pass_rate() <= mon.online_alarm.pass_bound()).all()
+    mon.reset_deployment()
+    fresh = [mon.step(f, [0.0, 0.0]) for f in frames[:3]][-1]
+    assert np.allclose(fresh["alarm_threshold"], [0.45, 0.55])
+    assert not mon.online_alarm.unsafe.any()
+
+
 def test_inputs_outside_the_training_domain_raise_the_alarm_and_say_why(tmp_path):
     """A finite action far outside training (1e30) or a frame far darker than any seen
     gets an alarm with ``out_of_domain`` set, never a confident "safe" nor an overflow

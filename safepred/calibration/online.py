@@ -19,6 +19,23 @@ p' (binned by p'): the adaptive conformal guarantee holds for any sequence of sc
 it holds for the recalibrated ones too; the fitted static bounds do not (they were fitted
 for p, not p'), and the alarm thresholds, fitted for p, become a rule on p' without the
 ``max_fpr`` guarantee.
+
+``OnlineAlarm`` (``alarm: true``) tracks the alarm thresholds themselves, so that unsafe
+windows pass without an alarm at the rate ``alarm_fpr``, whatever the chances do: per
+horizon the threshold's logit moves by ``alarm_gamma * (passed - alarm_fpr)`` each time a
+window resolves unsafe (up when it passed, down when the alarm caught it), and safe
+outcomes leave it alone. Under a shift that pushes every chance towards "unsafe", the
+fitted threshold alarms on almost every window and lets far fewer unsafe ones pass than
+the budget allows; the tracked one comes down until the budget is spent, and the monitor
+stops crying wolf. The guarantee is that of adaptive conformal inference, for any
+sequence of windows: the logit rises only when a window that passed resolves, a window
+passes only while the logit is below L (the logit of the clipped scores' top), and at
+most k predictions of horizon k wait for their outcome at once, so the logit never
+exceeds L + (k + 1) gamma, and over T resolved unsafe windows the share that passed is at
+most ``alarm_fpr + (L + (k + 1) gamma - theta_0) / (gamma T)`` (``OnlineAlarm.
+pass_bound``). It is a long-run rate over the
+deployment, not a per-window probability, and it counts the threshold's own alarms: the
+alarms a shifted or out-of-domain window gets anyway only lower the served rate.
 """
 
 from __future__ import annotations
@@ -48,6 +65,12 @@ class OnlineConfig:
     #: its pull back to the fitted calibration per step (a share of the distance; it
     #: biases a drifted map by about prior / lr of its distance from the identity)
     prior: float = 0.0001
+    #: track the alarm thresholds online (``OnlineAlarm``)
+    alarm: bool = False
+    #: the share of unsafe windows that may pass without an alarm, in the long run
+    alarm_fpr: float = 0.05
+    #: the threshold's step in logit units per resolved unsafe window
+    alarm_gamma: float = 0.1
 
     def __post_init__(self) -> None:
         from safepred.errors import ConfigError
@@ -57,6 +80,9 @@ class OnlineConfig:
                               "1 <= min_count <= recent")
         if self.lr <= 0 or not 0 <= self.prior < 1:
             raise ConfigError("monitor.online: lr must be > 0 and prior in [0, 1)")
+        if not 0 < self.alarm_fpr < 1 or self.alarm_gamma <= 0:
+            raise ConfigError("monitor.online: alarm_fpr must be in (0, 1) and alarm_gamma "
+                              "> 0")
 
 
 def _logit(p: np.ndarray) -> np.ndarray:
@@ -92,6 +118,68 @@ class OnlineRecalibration:
         self.a[j] -= c.lr * (q - outcome) * x + c.prior * (self.a[j] - 1.0)
         self.b[j] -= c.lr * (q - outcome) + c.prior * self.b[j]
         self.updates[j] += 1
+
+
+#: the clipped scores' logit range: scores are compared as logit(clip(p, 1e-3, 1 - 1e-3))
+LOGIT_END = float(np.log(999.0))
+
+
+class OnlineAlarm:
+    """Per horizon, an alarm threshold tracked on delayed outcomes so that unsafe windows
+    pass at the long-run rate ``alarm_fpr`` (module doc).
+
+    Args:
+        thresholds: the fitted thresholds (K,): an alarm when the score is at or below.
+        horizons: the horizons (K,) in steps: the most predictions waiting at once.
+        config: ``alarm_fpr`` and ``alarm_gamma``.
+    """
+
+    def __init__(self, thresholds, horizons, config: OnlineConfig | None = None) -> None:
+        self.config = config or OnlineConfig(enabled=True, alarm=True)
+        self.fitted = np.asarray(thresholds, float).reshape(-1)
+        self.horizons = np.asarray(horizons, int).reshape(-1)
+        if len(self.horizons) != len(self.fitted):
+            raise ValueError(f"{len(self.fitted)} thresholds for {len(self.horizons)} "
+                             "horizons")
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the fitted thresholds, no outcome seen (a new deployment)."""
+        self.theta = _logit(self.fitted)
+        self.unsafe = np.zeros(len(self.fitted), int)
+        self.passed = np.zeros(len(self.fitted), int)
+
+    @property
+    def thresholds(self) -> np.ndarray:
+        """The current thresholds (K,) in probability."""
+        return 1.0 / (1.0 + np.exp(-self.theta))
+
+    def __call__(self, scores: np.ndarray) -> np.ndarray:
+        """Alarms (n, K) of scores (n, K): the clipped score's logit at or below the
+        tracked one."""
+        return _logit(scores) <= self.theta[None]
+
+    def update(self, j: int, passed: bool) -> None:
+        """One window of horizon column ``j`` resolved unsafe: whether it ``passed``
+        without the threshold's alarm when it was scored."""
+        c = self.config
+        self.theta[j] += c.alarm_gamma * (float(passed) - c.alarm_fpr)
+        self.unsafe[j] += 1
+        self.passed[j] += int(passed)
+
+    def pass_rate(self) -> np.ndarray:
+        """The share (K,) of resolved unsafe windows that passed (nan before any)."""
+        with np.errstate(invalid="ignore"):
+            return self.passed / np.where(self.unsafe > 0, self.unsafe, np.nan)
+
+    def pass_bound(self) -> np.ndarray:
+        """The guarantee (K,) on ``pass_rate`` after the windows seen so far (module doc):
+        ``alarm_fpr`` plus the tracked logit's largest possible rise over gamma T."""
+        c = self.config
+        top = LOGIT_END + (self.horizons + 1) * c.alarm_gamma
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return c.alarm_fpr + (top - _logit(self.fitted)) / (
+                c.alarm_gamma * np.where(self.unsafe > 0, self.unsafe, np.nan))
 
 
 class _Recent:

@@ -404,8 +404,8 @@ class PostProcessor:
         return g
 
     def __call__(self, raw: np.ndarray, online=None, latents: np.ndarray | None = None,
-                 out_of_domain: np.ndarray | None = None, recalibration=None
-                 ) -> dict[str, np.ndarray]:
+                 out_of_domain: np.ndarray | None = None, recalibration=None,
+                 online_alarm=None) -> dict[str, np.ndarray]:
         """Everything the model answers for raw P(safe) (n, K): ``p_safe`` (calibrated),
         ``lower`` / ``upper`` (the fitted bounds, or ``online``'s adapted ones: an
         ``OnlineBounds``), ``safe`` (0/1), ``alarm``, ``raw`` and, given the windows' last
@@ -414,7 +414,9 @@ class PostProcessor:
         Given ``out_of_domain`` (n,) (``InputDomain.outside``), those windows are never
         called safe: ``safe`` 0, ``alarm`` raised, ``out_of_domain`` set. Given
         ``recalibration`` (an ``OnlineRecalibration``), ``p_safe`` is its map of the fitted
-        chance, which is kept as ``p_fitted``, and ``adapted`` says whether it has moved."""
+        chance, which is kept as ``p_fitted``, and ``adapted`` says whether it has moved.
+        Given ``online_alarm`` (an ``OnlineAlarm``), its tracked thresholds replace the
+        fitted ones and are kept as ``alarm_threshold`` (n, K)."""
         raw = np.asarray(raw, float)
         p = self.calibration(raw) if self.fitted else raw.copy()
         fitted = p
@@ -425,9 +427,12 @@ class PostProcessor:
             lower, upper = np.stack([e[0] for e in ends], 1), np.stack([e[1] for e in ends], 1)
         else:
             lower, upper = self._static(p)
+        rule = self.alarm if online_alarm is None else online_alarm
         out = {"p_safe": p, "lower": lower, "upper": upper,
                "safe": (p > self.threshold).astype(np.int64),
-               "alarm": self.alarm(self._alarm_scores(p, lower)), "raw": raw}
+               "alarm": rule(self._alarm_scores(p, lower)), "raw": raw}
+        if online_alarm is not None:
+            out["alarm_threshold"] = np.repeat(online_alarm.thresholds[None], len(p), 0)
         if recalibration is not None:
             out["p_fitted"] = fitted
             out["adapted"] = np.full(len(p), bool(recalibration.updates.any()))

@@ -109,3 +109,65 @@ def test_without_drift_the_recalibration_stays_near_the_fitted_chance_and_resets
     assert rec.updates[0] == 8000 and rec.updates[1] == 0
     rec.reset()
     assert np.allclose(rec(q), np.clip(q, 1e-3, 1 - 1e-3)) and not rec.updates.any()
+
+
+def _shifted_stream(rng, n, drop=3.0):
+    """Outcomes (60 % safe) and chances whose logits, informative as before, all fell by
+    ``drop`` under a shift: a threshold fitted at 0.5 alarms on most safe windows."""
+    y = rng.random(n) < 0.6
+    z = rng.normal(np.where(y, 1.5, -1.5), 1.0) - drop
+    return 1 / (1 + np.exp(-z)), y
+
+
+def test_the_tracked_alarm_spends_its_budget_where_the_fitted_threshold_alarms_everywhere():
+    """Over repeated shifted streams, outcomes resolved k steps late: the fitted threshold
+    lets almost no unsafe window pass but alarms on most safe ones; the tracked one lets
+    unsafe windows pass at ``alarm_fpr`` (within its guarantee and a binomial tolerance)
+    and, once it has moved, alarms on a fraction of the safe windows."""
+    from collections import deque
+
+    from safepred.calibration.online import OnlineAlarm
+
+    config = OnlineConfig(enabled=True, alarm=True, alarm_fpr=0.05, alarm_gamma=0.1)
+    k, n, rates, unsafe_total = 10, 12_000, [], 0
+    fitted_safe, tracked_safe = [], []
+    for r in range(6):
+        rng = np.random.default_rng(30 + r)
+        g, y = _shifted_stream(rng, n)
+        alarm = OnlineAlarm([0.5], [k], config)
+        waiting: deque = deque()
+        raised = np.empty(n, bool)
+        for i in range(n):
+            raised[i] = alarm(g[i:i + 1, None])[0, 0]
+            waiting.append((not raised[i], y[i]))
+            if len(waiting) > k:  # the outcome of step i - k is known now
+                passed, safe = waiting.popleft()
+                if not safe:
+                    alarm.update(0, passed)
+        rate = alarm.pass_rate()[0]
+        assert rate <= alarm.pass_bound()[0]
+        rates.append(rate)
+        unsafe_total += alarm.unsafe[0]
+        late = slice(n // 2, None)
+        fitted_safe.append((g[late][y[late]] <= 0.5).mean())
+        tracked_safe.append(raised[late][y[late]].mean())
+    tol = 2.5 * math.sqrt(0.05 * 0.95 / unsafe_total)
+    assert abs(np.mean(rates) - 0.05) <= tol + 0.01, rates  # 0.01: theta's move / (gamma T)
+    assert np.mean(fitted_safe) > 0.85, fitted_safe
+    assert np.mean(tracked_safe) < 0.5, tracked_safe
+
+
+def test_the_tracked_alarm_starts_at_and_resets_to_the_fitted_thresholds():
+    from safepred.calibration.online import OnlineAlarm
+
+    alarm = OnlineAlarm([0.3, 0.6], [5, 10], OnlineConfig(enabled=True, alarm=True))
+    assert np.allclose(alarm.thresholds, [0.3, 0.6])
+    scores = np.array([[0.29, 0.59], [0.31, 0.61]])
+    assert (alarm(scores) == [[True, True], [False, False]]).all()
+    assert np.isnan(alarm.pass_rate()).all()
+    for _ in range(50):
+        alarm.update(1, True)
+    assert alarm.thresholds[1] > 0.9 and np.isclose(alarm.thresholds[0], 0.3)
+    assert alarm.pass_rate()[1] == 1.0 and alarm.unsafe.tolist() == [0, 50]
+    alarm.reset()
+    assert np.allclose(alarm.thresholds, [0.3, 0.6]) and not alarm.unsafe.any()
