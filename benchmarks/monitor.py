@@ -13,9 +13,9 @@ a little above it).
 
 Then the cost of adapting in the loop: ``step`` with normalisation adaptation
 (``adapt: always``, an extra encoder pass per frame in batches of 8), with online
-intervals and recalibration, with both, with MEMO on the head (``memo: always``, 8
-views, one step) and with MEMO and normalisation adaptation, each against the plain
-step, interleaved in the same run (m = 4). The target is at most 2x.
+intervals, recalibration and alarm thresholds, with both, with MEMO on the head (``memo:
+always``, 8 views, one step) and with MEMO and normalisation adaptation, each against
+the plain step, interleaved in the same run (m = 4). The target is at most 2x.
 
     python benchmarks/monitor.py
 """
@@ -103,7 +103,7 @@ def adaptation_cost(n: int = 400, m: int = 4) -> dict[str, float]:
         mon.set_adaptation(how.get("adapt", "off"))
         mon.set_memo(how.get("memo", "off"))
         if how.get("online"):
-            mon.enable_online(OnlineConfig(enabled=True, recalibrate=True))
+            mon.enable_online(OnlineConfig(enabled=True, recalibrate=True, alarm=True))
         monitors[name] = mon
     times = {name: np.empty(n) for name in setups}
     with torch.no_grad():
@@ -135,7 +135,7 @@ def main() -> None:
               f"{r['encoder_m']:.2f} | {r['limit_ratio']:.1f}x |")
     c = adaptation_cost()
     print(f"\nmean step with adaptation / plain step (plain {c['plain_ms']:.2f} ms, m = 4):")
-    print("| normalisation adaptation | online intervals + recalibration | both | MEMO | "
+    print("| normalisation adaptation | online intervals + recalibration + alarm | both | MEMO | "
           "MEMO + normalisation |")
     print("|---|---|---|---|---|")
     print(f"| {c['adapt']:.2f}x | {c['online+recalibrate']:.2f}x | {c['both']:.2f}x | "

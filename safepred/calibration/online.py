@@ -70,7 +70,7 @@ class OnlineConfig:
     #: the share of unsafe windows that may pass without an alarm, in the long run
     alarm_fpr: float = 0.05
     #: the threshold's step in logit units per resolved unsafe window
-    alarm_gamma: float = 0.1
+    alarm_gamma: float = 0.02
 
     def __post_init__(self) -> None:
         from safepred.errors import ConfigError

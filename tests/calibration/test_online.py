@@ -160,7 +160,8 @@ def test_the_tracked_alarm_spends_its_budget_where_the_fitted_threshold_alarms_e
 def test_the_tracked_alarm_starts_at_and_resets_to_the_fitted_thresholds():
     from safepred.calibration.online import OnlineAlarm
 
-    alarm = OnlineAlarm([0.3, 0.6], [5, 10], OnlineConfig(enabled=True, alarm=True))
+    alarm = OnlineAlarm([0.3, 0.6], [5, 10], OnlineConfig(enabled=True, alarm=True,
+                                                          alarm_gamma=0.1))
     assert np.allclose(alarm.thresholds, [0.3, 0.6])
     scores = np.array([[0.29, 0.59], [0.31, 0.61]])
     assert (alarm(scores) == [[True, True], [False, False]]).all()
