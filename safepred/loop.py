@@ -276,7 +276,12 @@ class MonitorLoop:
     def reset(self) -> None:
         """Start a new episode: clears the rolling window and the predictions still waiting
         for their outcome (their episode ended; use ``end_episode`` to resolve them). The
-        online intervals keep adapting across episodes (``reset_deployment`` resets them)."""
+        online intervals keep adapting across episodes (``reset_deployment`` resets them),
+        and so do the normalisation statistics unless ``monitor.adapt_reset`` is
+        ``episode``."""
+        if self.postprocessor.alarm.config.adapt_reset == "episode":
+            self._reset_adaptation()
+            self._lost = False
         self._frames.clear()
         self._latents.clear()
         self._actions.clear()

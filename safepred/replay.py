@@ -69,6 +69,9 @@ def parser():
     p.add_argument("--adapt_momentum", type=float | None, default=None,
                    help="override the adaptation's momentum per batch of 8 frames (see "
                         "monitor.adapt_momentum)")
+    p.add_argument("--adapt_reset", type=str | None, default=None,
+                   help="override when the adapted statistics go back to the fitted ones: "
+                        "deployment or episode (see monitor.adapt_reset)")
     p.add_argument("--memo", type=str | None, default=None,
                    help="override the model's MEMO of the head in the loop: off, always or "
                         "shifted (see monitor.memo)")
@@ -301,6 +304,9 @@ def _main(argv: list[str] | None) -> None:
     if args.when_shifted is not None:
         alarm = monitor.postprocessor.alarm
         alarm.config = dataclasses.replace(alarm.config, when_shifted=args.when_shifted)
+    if args.adapt_reset is not None:
+        alarm = monitor.postprocessor.alarm
+        alarm.config = dataclasses.replace(alarm.config, adapt_reset=args.adapt_reset)
     if args.adapt is not None or args.adapt_momentum is not None:
         config = monitor.postprocessor.alarm.config
         monitor.set_adaptation(config.adapt if args.adapt is None else args.adapt,

@@ -211,7 +211,9 @@ class MonitorConfig:
     alarm compares the interval's lower end, never the chance itself). ``adapt``: the
     monitor's test-time adaptation of its encoder's normalisation statistics in the loop
     (``adaptation.norm``): ``off``, ``always`` (every frame) or ``shifted`` (the frames the
-    shift score flags, until it no longer does), ``adapt_momentum`` per batch of 8 frames.
+    shift score flags, until it no longer does), ``adapt_momentum`` per batch of 8 frames;
+    ``adapt_reset``: when the adapted statistics go back to the fitted ones, at a new
+    ``deployment`` only or at every new ``episode`` too (each drive adapts afresh).
     ``memo``: MEMO on the head in the loop (``adaptation.memo.WindowMEMO``), with the same
     choices, ``memo_views`` augmented copies of each window and step size ``memo_lr``.
     """
@@ -223,6 +225,7 @@ class MonitorConfig:
     when_shifted: str = "keep"
     adapt: str = "off"
     adapt_momentum: float = 0.1
+    adapt_reset: str = "deployment"
     memo: str = "off"
     memo_views: int = 8
     memo_lr: float = 5e-3
@@ -241,6 +244,9 @@ class MonitorConfig:
             raise ConfigError(f"monitor.adapt must be one of {list(ADAPT)}, got {self.adapt!r}")
         if not 0 < self.adapt_momentum <= 1:
             raise ConfigError("monitor.adapt_momentum must be in (0, 1]")
+        if self.adapt_reset not in ADAPT_RESET:
+            raise ConfigError(f"monitor.adapt_reset must be one of {list(ADAPT_RESET)}, got "
+                              f"{self.adapt_reset!r}")
         if self.memo not in ADAPT:
             raise ConfigError(f"monitor.memo must be one of {list(ADAPT)}, got {self.memo!r}")
         if int(self.memo_views) != self.memo_views or self.memo_views < 2:
@@ -254,6 +260,8 @@ class MonitorConfig:
 WHEN_SHIFTED = ("keep", "alarm", "lower")
 #: when the monitor adapts its encoder's normalisation (``MonitorConfig.adapt``)
 ADAPT = ("off", "always", "shifted")
+#: when the adapted normalisation goes back to the fitted one (``MonitorConfig.adapt_reset``)
+ADAPT_RESET = ("deployment", "episode")
 
 
 class Alarm:
@@ -459,6 +467,7 @@ class PostProcessor:
                 "when_shifted": str(self.alarm.config.when_shifted),
                 "adapt": str(self.alarm.config.adapt),
                 "adapt_momentum": float(self.alarm.config.adapt_momentum),
+                "adapt_reset": str(self.alarm.config.adapt_reset),
                 "memo": str(self.alarm.config.memo),
                 "memo_views": int(self.alarm.config.memo_views),
                 "memo_lr": float(self.alarm.config.memo_lr),
@@ -470,8 +479,9 @@ class PostProcessor:
     def from_state(cls, state: dict) -> PostProcessor:
         """The post-processor that ``state`` describes (fitted as it was saved)."""
         # settings a file from before them lacks keep the config's defaults
-        later = {k: state[k] for k in ("when_shifted", "adapt", "adapt_momentum", "memo",
-                                       "memo_views", "memo_lr") if k in state}
+        later = {k: state[k] for k in ("when_shifted", "adapt", "adapt_momentum",
+                                       "adapt_reset", "memo", "memo_views", "memo_lr")
+                 if k in state}
         post = cls(monitor=MonitorConfig(max_fpr=state.get("max_fpr"), on=state["alarm_on"],
                                          **later),
                    threshold=state["threshold"])
