@@ -86,6 +86,37 @@ def test_the_monitor_adapts_in_step_only_for_its_deployment_and_saves_the_fitted
     assert mon.norm is None
 
 
+@pytest.mark.parametrize("when", ["deployment", "episode"])
+def test_the_adapted_statistics_last_a_deployment_or_an_episode_as_configured(when,
+                                                                              tmp_path):
+    """``monitor.adapt_reset``: a new episode keeps the adapted statistics (deployment)
+    or starts again from the fitted ones (episode); the setting survives saving."""
+    import dataclasses
+
+    from safepred.monitor import SafetyMonitor
+    from tests.test_monitor import _encoder_monitor
+
+    mon = _encoder_monitor()
+    alarm = mon.postprocessor.alarm
+    alarm.config = dataclasses.replace(alarm.config, adapt_reset=when)
+    fitted = _buffers(mon.predictor)
+    mon.set_adaptation("always")
+    frames = np.random.default_rng(2).integers(0, 80, (24, 16, 16, 3), dtype=np.uint8)
+    for f in frames:
+        mon.step(f, [0.0, 0.0])
+    mon.end_episode(failure=False)
+    same = all(torch.equal(fitted[k], v) for k, v in mon.predictor.state_dict().items())
+    assert same == (when == "episode")
+    assert (mon.norm.frames == 0) == (when == "episode")
+    loaded = SafetyMonitor.load(mon.save(tmp_path / "m.pt"))
+    assert loaded.postprocessor.alarm.config.adapt_reset == when
+    from safepred.calibration.postprocess import MonitorConfig
+    from safepred.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="monitor.adapt_reset must be one of"):
+        MonitorConfig(adapt_reset="drive")
+
+
 def test_an_adapting_monitor_accepts_a_darker_camera_in_step_but_never_a_black_frame():
     """The fitted domain flags frames far darker than training; a monitor that adapts its
     normalisation takes them in ``step`` (where it adapts), not in ``predict`` (where it
