@@ -38,6 +38,7 @@ from safepred.data.datamodule import SequenceDataModule
 from safepred.data.store import EpisodeStore
 from safepred.errors import ConfigError, DataError, disk_full, run_main
 from safepred.keys import digest
+from safepred.models.encoders import EXPOSURE_FREE
 from safepred.oracle import oracle_metrics
 from safepred.selection import MAX_FPR
 from safepred.staging import EarlyStoppingConfig, check_stage_epochs, train_stages
@@ -312,10 +313,10 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
     task.postprocessor = PostProcessor(sections["calibration"], sections["conformal"],
                                        sections["monitor"], task.threshold)
     encoder = task.predictor.encoder
-    # an encoder of the frames' structures reads no exposure at all: only frames with
-    # almost no light or almost all of it carry none of those structures
-    task.postprocessor.fit_domain(*_train_inputs(dm, encoder),
-                                  exposure_free=getattr(encoder, "frames", "rgb") == "structure")
+    # an encoder of the frames' structures or stretched levels reads no exposure at all:
+    # only frames with almost no light or almost all of it carry nothing it can read
+    free = getattr(encoder, "frames", "rgb") in EXPOSURE_FREE
+    task.postprocessor.fit_domain(*_train_inputs(dm, encoder), exposure_free=free)
     callbacks = [PostProcessCallback(dm.cal_dataloader(), dm.bounds_dataloader(),
                                      _cal_latents(dm, latent_dir))]
     dm.use_latents(latent_dir, task.out_steps)

@@ -10,7 +10,10 @@ around the identity, sometimes permuted, and an offset per channel): what anothe
 palette or another camera's colour response looks like, so the latent learns the scene's
 layout rather than its colours. With ``frames="structure"`` a VAE sees no colours at all:
 it encodes and reconstructs the frame's thin bright structures (``structure``: lane lines,
-markings), which keep their place whatever the palette, exposure or contrast.
+markings), which keep their place whatever the palette, exposure or contrast; with
+``frames="levels"`` it reads each frame with its channels stretched to span 0..1
+(``levels``), so a darker, hazier, flatter or colour-cast camera gives the frame it was
+trained on.
 """
 
 from __future__ import annotations
@@ -43,8 +46,13 @@ def _deconv_stack(channels: tuple[int, ...]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-#: the frame views an encoder can read: the frame itself, or its thin bright structures
-FRAMES = ("rgb", "structure")
+#: the frame views an encoder can read: the frame itself, its thin bright structures, or
+#: its levels stretched per channel
+FRAMES = ("rgb", "structure", "levels")
+
+#: FRAMES that carry no exposure: the valid input domain admits any mean intensity but
+#: nearly black or white (``InputDomain.fit(exposure_free=True)``)
+EXPOSURE_FREE = ("structure", "levels")
 
 
 def structure(x: torch.Tensor, size: int = 7) -> torch.Tensor:
@@ -60,6 +68,22 @@ def structure(x: torch.Tensor, size: int = 7) -> torch.Tensor:
     hat = (grey - opened).clamp(min=0)
     rms = hat.pow(2).mean((2, 3), keepdim=True).sqrt()
     return torch.tanh(hat / (3 * rms + 0.01)).expand(-1, 3, -1, -1)
+
+
+def levels(x: torch.Tensor, share: float = 0.01) -> torch.Tensor:
+    """Images (B, 3, S, S) in [0, 1] with each channel stretched ("auto levels"): the
+    value below which its darkest ``share`` of pixels lie maps to 0, the one above which
+    its brightest share lie to 1, clipped. Any affine map of each channel (a camera's
+    gain, offset, contrast, haze, colour cast, as long as nothing saturates) cancels;
+    shapes and the order of colours stay. A frame whose extremes already span 0..1 (a
+    white field with a black cart) is left as it is. The quantiles are top-k values, which
+    export to ONNX."""
+    b, c = x.shape[:2]
+    flat = x.reshape(b, c, -1)
+    k = max(1, round(share * flat.shape[-1]))
+    hi = flat.topk(k, -1).values[..., -1:]
+    lo = -(-flat).topk(k, -1).values[..., -1:]
+    return ((flat - lo) / (hi - lo).clamp(min=1e-3)).clamp(0, 1).reshape_as(x)
 
 
 def photometric(x: torch.Tensor, strength: float, share: float = 0.5) -> torch.Tensor:
@@ -178,7 +202,8 @@ class VAE(nn.Module):
     Loss: reconstruction MSE (summed over pixels, the paper's lambda2 = pixel count) +
     ``kl_weight`` * KL (lambda1) [+ ``state_weight`` * state supervision, see
     ``state_loss``]. ``frames``: what it reads and reconstructs (``FRAMES``): the frame,
-    or its thin bright structures (``structure``).
+    its thin bright structures (``structure``) or its levels stretched per channel
+    (``levels``).
     """
 
     def __init__(self, image_size: int = 64, latent_dim: int = 32,
@@ -204,8 +229,11 @@ class VAE(nn.Module):
         self.dec = _deconv_stack(self.channels)
 
     def view(self, x: torch.Tensor) -> torch.Tensor:
-        """What the encoder reads of images (B, 3, S, S): themselves, or their structures."""
-        return structure(x) if self.frames == "structure" else x
+        """What the encoder reads of images (B, 3, S, S): themselves, their structures or
+        their stretched levels."""
+        if self.frames == "structure":
+            return structure(x)
+        return levels(x) if self.frames == "levels" else x
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """Deterministic latent (the posterior mean) of images (B, 3, S, S)."""

@@ -35,7 +35,7 @@ def make_encoder(kind: str, image_size: int, latent_dim: int, kl_weight: float =
     """A VAE (``vae``) or VQ-VAE (``vqvae``) with a flat latent of ``latent_dim``, trained
     with photometric augmentation of strength ``augment``, colour augmentation of
     strength ``colour`` and state supervision of weight ``state_weight`` (0: none), reading
-    ``frames`` (a VAE only: ``rgb`` or ``structure``; see ``encoders``)."""
+    ``frames`` (a VAE only: ``rgb``, ``structure`` or ``levels``; see ``encoders``)."""
     if augment < 0 or colour < 0 or state_weight < 0:
         raise ValueError(f"augment, colour and state_weight must be >= 0, got {augment}, "
                          f"{colour}, {state_weight}")
@@ -107,7 +107,7 @@ class MonolithicSequence(SafetyPredictor):
                  encoder: Literal["vae", "vqvae"] = "vae", latent_dim: int = 32,
                  hidden: int = 64, kl_weight: float = 1.0, augment: float = 0.0,
                  colour: float = 0.0, state_weight: float = 0.0,
-                 frames: Literal["rgb", "structure"] = "rgb") -> None:
+                 frames: Literal["rgb", "structure", "levels"] = "rgb") -> None:
         super().__init__(horizons, image_size, action_dim)
         self.kind = kind
         self.encoder = encoder = make_encoder(encoder, image_size, latent_dim, kl_weight,
@@ -134,8 +134,8 @@ class CompositeLatentPredictor(SafetyPredictor):
                  encoder: Literal["vae", "vqvae"] = "vae", latent_dim: int = 32,
                  out_steps: int = 1, hidden: int = 128, evaluator_hidden: int = 32,
                  kl_weight: float = 1.0, augment: float = 0.0, colour: float = 0.0,
-                 state_weight: float = 0.0, frames: Literal["rgb", "structure"] = "rgb"
-                 ) -> None:
+                 state_weight: float = 0.0,
+                 frames: Literal["rgb", "structure", "levels"] = "rgb") -> None:
         super().__init__(horizons, image_size, action_dim)
         if forecaster == "vq_transformer":
             encoder = "vqvae"

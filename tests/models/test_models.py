@@ -172,6 +172,49 @@ def test_structure_keeps_the_lines_and_drops_palette_and_exposure():
     assert torch.allclose(ya, yd, atol=0.05)
 
 
+def test_levels_undo_a_camera_that_maps_each_channel_affinely():
+    """A white field with a black cart and a brown pole (CartPole's look): its levels are
+    the frame itself, and under the mildest dark, haze, contrast and bright cameras they
+    are the clean frame again (to the 8-bit rounding); a colour cast, whose red channel
+    saturates on the white field, is brought closer; gamma, which keeps black and white,
+    is left as it is."""
+    import numpy as np
+
+    from safepred.adaptation.corruptions import corrupt
+    from safepred.models.encoders import levels
+
+    frame = np.full((1, 64, 64, 3), 255, np.uint8)
+    frame[0, 40:46, 20:32] = 0
+    frame[0, 15:40, 25:27] = (202, 152, 101)
+
+    def view(x):
+        return levels(torch.from_numpy(x).permute(0, 3, 1, 2).float() / 255)
+
+    clean = view(frame)
+    assert torch.allclose(clean, torch.from_numpy(frame).permute(0, 3, 1, 2) / 255, atol=1e-6)
+    for family in ("dark", "haze", "contrast", "bright"):
+        shifted = corrupt(frame, family, 1)
+        raw = (torch.from_numpy(shifted).permute(0, 3, 1, 2) / 255 - clean).abs().max()
+        assert (view(shifted) - clean).abs().max() < 0.02 < raw, family
+    cast = corrupt(frame, "color_cast", 1)
+    raw = (torch.from_numpy(cast).permute(0, 3, 1, 2) / 255 - clean).abs().mean()
+    assert (view(cast) - clean).abs().mean() < 0.5 * raw
+    gamma = corrupt(frame, "gamma", 1)
+    assert torch.allclose(view(gamma), torch.from_numpy(gamma).permute(0, 3, 1, 2) / 255,
+                          atol=1e-6)
+
+
+def test_a_levels_encoder_is_exposure_free_and_reconstructs_its_view():
+    from safepred.models.encoders import EXPOSURE_FREE, levels
+    from safepred.models.predictors import make_encoder
+
+    encoder = make_encoder("vae", 16, 8, frames="levels").train()
+    x = torch.rand(4, 3, 16, 16) * 0.5
+    assert torch.equal(encoder.view(x), levels(x)) and "levels" in EXPOSURE_FREE
+    out = encoder.loss(x)
+    assert torch.isfinite(out["loss"])
+
+
 def test_a_structure_encoder_reconstructs_the_structures_and_needs_a_vae():
     from safepred.models.predictors import make_encoder
 
