@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from safepred.calibration.conformal import concali
 from safepred.calibration.online import OnlineBounds, OnlineConfig, static_coverage
@@ -172,3 +173,11 @@ def test_the_tracked_alarm_starts_at_and_resets_to_the_fitted_thresholds():
     assert alarm.pass_rate()[1] == 1.0 and alarm.unsafe.tolist() == [0, 50]
     alarm.reset()
     assert np.allclose(alarm.thresholds, [0.3, 0.6]) and not alarm.unsafe.any()
+
+
+@pytest.mark.parametrize("bad", [{"alarm_fpr": 0.0}, {"alarm_fpr": 1.5}, {"alarm_gamma": 0.0}])
+def test_a_bad_alarm_setting_gets_a_clear_error(bad):
+    from safepred.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="alarm_fpr must be in"):
+        OnlineConfig(enabled=True, alarm=True, **bad)
