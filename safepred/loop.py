@@ -122,8 +122,7 @@ class MonitorLoop:
         self.online = OnlineBounds(self.bounds, config=config)
         self.recalibration = OnlineRecalibration(len(self.horizons), config) \
             if config.recalibrate else None
-        alarm = self.postprocessor.alarm
-        fitted = alarm.thresholds if alarm.fitted else [alarm.default] * len(self.horizons)
+        fitted = self.postprocessor.alarm.thresholds_for(len(self.horizons))
         self.online_alarm = OnlineAlarm(fitted, self.horizons, config) \
             if config.alarm else None
         return self.online
@@ -381,8 +380,8 @@ class MonitorLoop:
         passed = np.zeros(len(self.horizons), bool)
         if self.online_alarm is not None:  # the tracked threshold's own verdict, before a
             # shifted or out-of-domain window's alarm overrides it (module doc of online)
-            on = self.postprocessor.alarm.config.on
-            passed = ~self.online_alarm(out["lower" if on == "lower" else "p_safe"])[0]
+            scores = self.postprocessor.alarm_scores(out["p_safe"], out["lower"])
+            passed = ~self.online_alarm(scores)[0]
         for j, pending in enumerate(self._pending):
             pending.append((self._t, float(out["p_safe"][0, j]), float(fitted[0, j]),
                             bool(passed[j])))

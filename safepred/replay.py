@@ -301,12 +301,11 @@ def _main(argv: list[str] | None) -> None:
     args = parse(parser(), argv)
     degrade = _degradation(args.degrade)
     monitor = load(args.model_uri)
-    if args.when_shifted is not None:
+    policy = {k: getattr(args, k) for k in ("when_shifted", "adapt_reset")
+              if getattr(args, k) is not None}
+    if policy:
         alarm = monitor.postprocessor.alarm
-        alarm.config = dataclasses.replace(alarm.config, when_shifted=args.when_shifted)
-    if args.adapt_reset is not None:
-        alarm = monitor.postprocessor.alarm
-        alarm.config = dataclasses.replace(alarm.config, adapt_reset=args.adapt_reset)
+        alarm.config = dataclasses.replace(alarm.config, **policy)
     if args.adapt is not None or args.adapt_momentum is not None:
         config = monitor.postprocessor.alarm.config
         monitor.set_adaptation(config.adapt if args.adapt is None else args.adapt,

@@ -215,6 +215,17 @@ def test_delayed_outcomes_are_the_training_labels(label):
         assert [o for _, o in got] == list(y[:, j].astype(float))
 
 
+def _first_and_last(mon, frames, safe: bool):
+    """Step ``mon`` over ``frames`` with the robot's safety ``safe`` at every step; the
+    first and the last result."""
+    first = last = None
+    for f in frames:
+        r = mon.step(f, [0.0, 0.0], safe=safe)
+        if r is not None:
+            first, last = first or r, r
+    return first, last
+
+
 def test_online_recalibration_learns_from_delayed_outcomes_and_never_leaks_across_deployments():
     """A robot that is always safe while the model says otherwise: the served chance rises
     towards 1 as outcomes resolve, ``adapted`` says so and ``p_fitted`` keeps the fitted
@@ -225,13 +236,7 @@ def test_online_recalibration_learns_from_delayed_outcomes_and_never_leaks_acros
     mon.enable_online(OnlineConfig(enabled=True, recalibrate=True, lr=0.05))
     rng = np.random.default_rng(5)
     frames = rng.integers(0, 255, (400, 16, 16, 3), dtype=np.uint8)
-    first = last = None
-    for t in range(400):
-        r = mon.step(frames[t], [0.0, 0.0], safe=True)
-        if r is None:
-            continue
-        first = first or r
-        last = r
+    first, last = _first_and_last(mon, frames, safe=True)
     assert not first["adapted"].any() and last["adapted"].all()
     assert np.allclose(first["p_safe"], first["p_fitted"])
     assert (last["p_safe"] > last["p_fitted"] + 0.2).all()
@@ -251,11 +256,7 @@ def test_the_tracked_alarm_learns_from_delayed_outcomes_and_never_leaks_across_d
     mon.enable_online(OnlineConfig(enabled=True, alarm=True, alarm_gamma=0.2))
     rng = np.random.default_rng(6)
     frames = rng.integers(0, 255, (400, 16, 16, 3), dtype=np.uint8)
-    first = last = None
-    for t in range(400):
-        r = mon.step(frames[t], [0.0, 0.0], safe=False)
-        if r is not None:
-            first, last = first or r, r
+    first, last = _first_and_last(mon, frames, safe=False)
     assert np.allclose(first["alarm_threshold"], [0.45, 0.55])
     assert (last["alarm_threshold"] > first["alarm_threshold"]).all()
     assert mon.online_alarm.unsafe.min() > 350

@@ -32,10 +32,10 @@ sequence of windows: the logit rises only when a window that passed resolves, a 
 passes only while the logit is below L (the logit of the clipped scores' top), and at
 most k predictions of horizon k wait for their outcome at once, so the logit never
 exceeds L + (k + 1) gamma, and over T resolved unsafe windows the share that passed is at
-most ``alarm_fpr + (L + (k + 1) gamma - theta_0) / (gamma T)`` (``OnlineAlarm.
-pass_bound``). It is a long-run rate over the
-deployment, not a per-window probability, and it counts the threshold's own alarms: the
-alarms a shifted or out-of-domain window gets anyway only lower the served rate.
+most ``alarm_fpr + (L + (k + 1) gamma - theta_0) / (gamma T)``
+(``OnlineAlarm.pass_bound``). It is a long-run rate over the deployment, not a per-window
+probability, and it counts the threshold's own alarms: the alarms a shifted or
+out-of-domain window gets anyway only lower the served rate.
 """
 
 from __future__ import annotations

@@ -292,9 +292,13 @@ class Alarm:
             self.thresholds.append(float(unsafe[rank - 1]) if rank <= len(unsafe) else 1.0)
         return self
 
+    def thresholds_for(self, horizons: int) -> list[float]:
+        """The thresholds of ``horizons`` columns: the fitted ones, or the default."""
+        return list(self.thresholds) if self.fitted else [self.default] * horizons
+
     def __call__(self, scores: np.ndarray) -> np.ndarray:
         """Alarms (n, K) of scores (n, K)."""
-        t = np.asarray(self.thresholds if self.fitted else [self.default] * scores.shape[1])
+        t = np.asarray(self.thresholds_for(scores.shape[1]))
         return np.asarray(scores, float) <= t[None]
 
     def when_shifted(self, alarm: np.ndarray, lower: np.ndarray, shifted: np.ndarray,
@@ -382,7 +386,7 @@ class PostProcessor:
         if self.conformal.config.q is None:
             self.conformal.choose_bins(g_cal, cal.labels, cal.groups, cal.known)
         self.conformal.fit(self.calibration(val.probs), val.labels, val.groups, val.known)
-        self.alarm.fit(self._alarm_scores(g_cal, self._static(g_cal)[0]), cal.labels,
+        self.alarm.fit(self.alarm_scores(g_cal, self._static(g_cal)[0]), cal.labels,
                        cal.groups, cal.known)
         if cal_latents is not None:
             self.shift = LatentShift(self.alarm.config.shift_quantile).fit(cal_latents)
@@ -403,7 +407,8 @@ class PostProcessor:
         ends = [b.interval(g[:, j]) for j, b in enumerate(bounds)]
         return np.stack([e[0] for e in ends], 1), np.stack([e[1] for e in ends], 1)
 
-    def _alarm_scores(self, g: np.ndarray, lower: np.ndarray) -> np.ndarray:
+    def alarm_scores(self, g: np.ndarray, lower: np.ndarray) -> np.ndarray:
+        """What the alarm compares (``monitor.on``): the chances ``g`` or the lower ends."""
         if self.alarm.config.on == "lower":
             if not self.bounds:
                 raise ConfigError("alarms on the lower end (monitor.on: lower) need the "
@@ -438,7 +443,7 @@ class PostProcessor:
         rule = self.alarm if online_alarm is None else online_alarm
         out = {"p_safe": p, "lower": lower, "upper": upper,
                "safe": (p > self.threshold).astype(np.int64),
-               "alarm": rule(self._alarm_scores(p, lower)), "raw": raw}
+               "alarm": rule(self.alarm_scores(p, lower)), "raw": raw}
         if online_alarm is not None:
             out["alarm_threshold"] = np.repeat(online_alarm.thresholds[None], len(p), 0)
         if recalibration is not None:
