@@ -11,11 +11,13 @@ collect:
   # shorter evaluation episodes: they cost simulation and inference, not training. 800
   # (200 / 400 / 200): over 40 draws from 1,000 fresh drives, bounds fitted on 400 val
   # episodes are 18 % narrower than on 250 and still miss no bin more often than alpha
-  # allows (docs/results.md, "Repeated-draw audit")
+  # allows (docs/results.md, "Repeated-draw audit"). They are as long as the training
+  # episodes and the drives the monitor runs on: calibrators fitted on their first 150
+  # steps made k = 90 worse than raw on 300-step drives ("Evaluation-episode length")
   episodes: 100
   max_steps: 300
   eval_episodes: 800
-  eval_max_steps: 150
+  eval_max_steps: 300
   image_size: 64
   num_envs: 2
   seed: 0
