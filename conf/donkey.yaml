@@ -8,7 +8,7 @@ collect:
   root: data/donkey
   # training episodes (train / stop); calibrators and conformal bounds rest on whole
   # episodes (windows of one episode are correlated), so cal / val / test get many more,
-  # shorter evaluation episodes: they cost simulation and inference, not training. 800
+  # evaluation episodes: they cost simulation and inference, not training. 800
   # (200 / 400 / 200): over 40 draws from 1,000 fresh drives, bounds fitted on 400 val
   # episodes are 18 % narrower than on 250 and still miss no bin more often than alpha
   # allows (docs/results.md, "Repeated-draw audit"). They are as long as the training
