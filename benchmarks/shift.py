@@ -134,7 +134,7 @@ def main() -> None:
     steps = (base.eval_max_steps if base.eval_episodes else None) or base.max_steps
     fresh = dataclasses.replace(base, root=f"{base.root}-shift-seed{args.seed}",
                                 seed=args.seed, episodes=args.episodes, eval_episodes=0,
-                                max_steps=steps)
+                                eval_max_steps=None, max_steps=steps)
     share_controller(base, fresh)
     clean = collect(fresh)
     look = dataclasses.replace(shifted_config(fresh, args.episodes),

@@ -98,7 +98,7 @@ def _episodes(args):
     base = args.collect
     cfg = dataclasses.replace(base, root=f"{base.root}-replay-seed{args.seed}",
                               seed=args.seed, episodes=args.episodes, eval_episodes=0,
-                              progress=args.progress)
+                              eval_max_steps=None, progress=args.progress)
     if args.shift:
         cfg = dataclasses.replace(shifted_config(cfg, args.episodes),
                                   root=f"{base.root}-replay-seed{args.seed}-shifted")

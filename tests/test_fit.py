@@ -538,6 +538,20 @@ def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(
     assert "shift_auroc" in m and 0 <= m["shift_auroc"] <= 1
     assert "static_coverage_k3" in m and "fpr_alarm_k3" in m and "ece_k3" in m
     assert any(k.startswith("online_coverage") for k in m)
+    # the drives replayed are plain episodes: a config whose evaluation episodes are
+    # longer replays the same drives instead of refusing the collected ones
+    again = tmp_path / "again"
+    assert replay_main(["--config", str(tiny_conf), "--model_uri", results["model_uri"],
+                        "--episodes", "3", "--shift", "true", "--collect.eval_max_steps", "99",
+                        "--figures", "0", "--out", str(again), "--log", "false",
+                        "--progress", "false"]) == 0
+    import csv
+
+    def drive(path, columns=("t", "safe", "p_safe_k3")):
+        rows = list(csv.DictReader(path.open()))
+        return [[row[c] for c in columns] for row in rows]
+
+    assert [drive(p) for p in sorted(again.glob("*.csv"))] == [drive(p) for p in csvs]
     # under a camera degradation, adapting, recalibrating and alarming when shifted
     code = replay_main(["--config", str(tiny_conf), "--model_uri", results["model_uri"],
                         "--episodes", "2", "--degrade", "dark-2", "--adapt", "always",
