@@ -313,10 +313,7 @@ def main() -> None:
     root = Path(args.root or f"{base.root}-audit-seed{args.seed}")
     steps = args.max_steps or (base.eval_max_steps if base.eval_episodes else None) \
         or base.max_steps
-    # a pool of plain episodes: no evaluation episodes, so nothing of theirs (their length)
-    # in its provenance, and a pool collected under one config's serves the next
-    audit = dataclasses.replace(base, root=str(root), seed=args.seed, episodes=args.episodes,
-                                eval_episodes=0, eval_max_steps=None, max_steps=steps)
+    audit = base.plain(root=str(root), seed=args.seed, episodes=args.episodes, max_steps=steps)
     share_controller(base, audit)
     store = collect(audit)
     monitor = safepred.load(args.model)

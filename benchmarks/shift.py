@@ -132,9 +132,8 @@ def main() -> None:
         ap.error(f"unknown families {bad}; choose from {list(SEVERITIES)}")
     base = config_from_args(["--config", args.config])
     steps = (base.eval_max_steps if base.eval_episodes else None) or base.max_steps
-    fresh = dataclasses.replace(base, root=f"{base.root}-shift-seed{args.seed}",
-                                seed=args.seed, episodes=args.episodes, eval_episodes=0,
-                                eval_max_steps=None, max_steps=steps)
+    fresh = base.plain(root=f"{base.root}-shift-seed{args.seed}", seed=args.seed,
+                       episodes=args.episodes, max_steps=steps)
     share_controller(base, fresh)
     clean = collect(fresh)
     look = dataclasses.replace(shifted_config(fresh, args.episodes),

@@ -140,6 +140,14 @@ class CollectConfig:
         d["episode_seeds"] = "SeedSequence([seed, index])"
         return d
 
+    def plain(self, **changes: Any) -> CollectConfig:
+        """This config for plain episodes (``episodes`` of them, no evaluation episodes) with
+        ``changes``: fresh drives of the same system and policy for an audit, a benchmark
+        or a replay. Nothing of the evaluation episodes stays, their length included, so
+        what these collect does not depend on it."""
+        return dataclasses.replace(self, **{"eval_episodes": 0, "eval_max_steps": None,
+                                            **changes})
+
     def indices(self) -> list[int]:
         """Episode indices: training episodes 0.., evaluation episodes from ``EVAL_OFFSET``."""
         return list(range(self.episodes)) + [EVAL_OFFSET + j for j in range(self.eval_episodes)]

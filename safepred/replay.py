@@ -96,9 +96,8 @@ def _episodes(args):
     from safepred.uda import shifted_config
 
     base = args.collect
-    cfg = dataclasses.replace(base, root=f"{base.root}-replay-seed{args.seed}",
-                              seed=args.seed, episodes=args.episodes, eval_episodes=0,
-                              eval_max_steps=None, progress=args.progress)
+    cfg = base.plain(root=f"{base.root}-replay-seed{args.seed}", seed=args.seed,
+                     episodes=args.episodes, progress=args.progress)
     if args.shift:
         cfg = dataclasses.replace(shifted_config(cfg, args.episodes),
                                   root=f"{base.root}-replay-seed{args.seed}-shifted")

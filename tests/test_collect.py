@@ -218,6 +218,16 @@ def test_randomized_share_of_training_episodes_gets_a_new_look_eval_keeps_its_ow
     assert cfg.provenance()["randomized"] == 0.5
 
 
+def test_plain_episodes_carry_nothing_of_the_evaluation_episodes(tmp_path):
+    """``CollectConfig.plain``: an audit's, a benchmark's or a replay's fresh drives are
+    the same whatever evaluation episodes the config they come from has."""
+    short = tiny_config(tmp_path / "a", eval_episodes=2, eval_max_steps=15)
+    long = tiny_config(tmp_path / "a", eval_episodes=3, eval_max_steps=40)
+    a, b = short.plain(seed=5, episodes=2), long.plain(seed=5, episodes=2)
+    assert a.eval_episodes == 0 and a.indices() == [0, 1] and a.seed == 5
+    assert a.provenance() == b.provenance() != short.provenance()
+
+
 def test_randomized_share_out_of_range_is_refused(tmp_path):
     from safepred.errors import ConfigError
 
