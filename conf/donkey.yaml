@@ -52,6 +52,11 @@ trainer:
 # the VAE is the costly stage on a CPU (a VAE step per frame); 7 epochs keep `make run`
 # within 15 minutes, set-up included
 stage_max_epochs: {encoder: 7}
+# The valid bounds take two bins, not a count chosen on cal from 2-20 (2, 3 or 5 between
+# draws): over 40 draws from 1,000 fresh drives the widest bound falls from 0.14 / 0.16 /
+# 0.19 to 0.11 / 0.10 / 0.12 at the same mean bound, no bin missed in more than 2 draws
+# (docs/results.md, "Evaluation-episode length"). The paper's method keeps its 10 bins.
+conformal: {q_candidates: [2]}
 # In the robot's loop (step), the encoder's batch-norm statistics follow the stream of
 # frames: on fresh drives this undoes darker, lower-contrast or colour-cast cameras and
 # costs nothing on clean frames (docs/results.md, "Adapting in the loop"). Test metrics
