@@ -311,8 +311,7 @@ def main() -> None:
     args = ap.parse_args()
     base = config_from_args(["--config", args.config])
     root = Path(args.root or f"{base.root}-audit-seed{args.seed}")
-    steps = args.max_steps or (base.eval_max_steps if base.eval_episodes else None) \
-        or base.max_steps
+    steps = args.max_steps or base.eval_steps
     audit = base.plain(root=str(root), seed=args.seed, episodes=args.episodes, max_steps=steps)
     share_controller(base, audit)
     store = collect(audit)

@@ -131,9 +131,8 @@ def main() -> None:
     if bad:
         ap.error(f"unknown families {bad}; choose from {list(SEVERITIES)}")
     base = config_from_args(["--config", args.config])
-    steps = (base.eval_max_steps if base.eval_episodes else None) or base.max_steps
     fresh = base.plain(root=f"{base.root}-shift-seed{args.seed}", seed=args.seed,
-                       episodes=args.episodes, max_steps=steps)
+                       episodes=args.episodes, max_steps=base.eval_steps)
     share_controller(base, fresh)
     clean = collect(fresh)
     look = dataclasses.replace(shifted_config(fresh, args.episodes),
@@ -158,8 +157,8 @@ def main() -> None:
     Path(args.out).write_text(json.dumps({"model": args.model, "seed": args.seed,
                                           "episodes": args.episodes, "rows": rows}, indent=1))
     print(f"{len(clean)} fresh episodes (seed {args.seed}) and {len(appearance)} under the "
-          f"randomized appearance, up to {steps} steps; model {args.model}; policy served: "
-          f"{monitor.postprocessor.alarm.config.when_shifted}")
+          f"randomized appearance, up to {fresh.max_steps} steps; model {args.model}; "
+          f"policy served: {monitor.postprocessor.alarm.config.when_shifted}")
     print("\n| condition | group | k | AUROC | F1 / FPR | model F1 / FPR | ECE | "
           "alarm F1 keep / alarm / "
           "lower | alarm FPR keep / alarm / lower | shifted | outside domain | "

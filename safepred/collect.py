@@ -148,6 +148,12 @@ class CollectConfig:
         return dataclasses.replace(self, **{"eval_episodes": 0, "eval_max_steps": None,
                                             **changes})
 
+    @property
+    def eval_steps(self) -> int:
+        """How long the episodes that cal, val and test hold run: the evaluation episodes'
+        length where there are evaluation episodes, else the training episodes'."""
+        return (self.eval_max_steps if self.eval_episodes else None) or self.max_steps
+
     def indices(self) -> list[int]:
         """Episode indices: training episodes 0.., evaluation episodes from ``EVAL_OFFSET``."""
         return list(range(self.episodes)) + [EVAL_OFFSET + j for j in range(self.eval_episodes)]
@@ -357,7 +363,7 @@ def _worker(args: tuple[CollectConfig, list[int]]) -> list[tuple[int, int]]:
     for i in indices:
         role = "eval" if i >= EVAL_OFFSET else "train"
         c = eval_plan[i - EVAL_OFFSET] if role == "eval" else plan[i]
-        steps = (cfg.eval_max_steps or cfg.max_steps) if role == "eval" else cfg.max_steps
+        steps = cfg.eval_steps if role == "eval" else cfg.max_steps
         spec = cfg.controllers[c]
         seed = episode_seed(cfg.seed, i)
         env = shifted if i in randomized else system

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import numpy as np
@@ -226,6 +227,15 @@ def test_plain_episodes_carry_nothing_of_the_evaluation_episodes(tmp_path):
     a, b = short.plain(seed=5, episodes=2), long.plain(seed=5, episodes=2)
     assert a.eval_episodes == 0 and a.indices() == [0, 1] and a.seed == 5
     assert a.provenance() == b.provenance() != short.provenance()
+
+
+def test_eval_steps_is_the_length_cal_val_and_test_see(tmp_path):
+    """``CollectConfig.eval_steps``: the evaluation episodes' length where there are any,
+    else (none, or no length of their own) the training episodes'."""
+    cfg = tiny_config(tmp_path, eval_episodes=2, eval_max_steps=15)
+    assert cfg.eval_steps == 15
+    assert dataclasses.replace(cfg, eval_max_steps=None).eval_steps == cfg.max_steps
+    assert cfg.plain().eval_steps == cfg.max_steps
 
 
 def test_randomized_share_out_of_range_is_refused(tmp_path):
