@@ -3,12 +3,14 @@ seed_everything: 0
 collect:
   system: cartpole
   root: data/cartpole
-  # training episodes (train / stop); cal / val / test get many more, shorter evaluation
-  # episodes (calibration and bounds rest on the number of independent episodes)
+  # training episodes (train / stop); cal / val / test get many more evaluation episodes
+  # (calibration and bounds rest on the number of independent episodes), as long as the
+  # training episodes and the drives served: calibrators fitted on the first 150 steps
+  # doubled calibrated ECE on 300-step episodes (docs/results.md, "Evaluation-episode length")
   episodes: 100
   max_steps: 300
   eval_episodes: 400
-  eval_max_steps: 150
+  eval_max_steps: 300
   image_size: 64
   num_envs: 2
   seed: 0
