@@ -276,6 +276,20 @@ def test_the_bin_count_is_the_fewest_within_tolerance_of_the_tightest():
         ConformalConfig(q_tolerance=-0.1)
 
 
+def test_one_candidate_fixes_the_valid_bins_and_leaves_the_papers_ten():
+    """``conformal.q_candidates: [2]`` (conf/donkey.yaml): the valid bounds take two bins;
+    the paper's method keeps its own 10, unlike ``conformal.q`` which fixes both."""
+    from safepred.calibration.postprocess import Conformal, ConformalConfig
+
+    g, y, eps = _drifting_episodes(np.random.default_rng(3), 60)
+    one = Conformal(ConformalConfig(m=100, n=500, q_candidates=[2]))
+    assert one.choose_bins(g[:, None], y[:, None], eps) == [2]
+    one.fit(g[:, None], y[:, None], eps)
+    assert [len(b.bounds) for b in (one.bounds["valid"][0], one.bounds["paper"][0])] == [2, 10]
+    both = Conformal(ConformalConfig(m=100, n=500, q=2)).fit(g[:, None], y[:, None], eps)
+    assert [len(b.bounds) for b in (both.bounds["valid"][0], both.bounds["paper"][0])] == [2, 2]
+
+
 def _alike_episodes(n_episodes: int, per: int, rng, shift: float = 0.0):
     eps = np.repeat(np.arange(n_episodes), per)
     chance = np.repeat(rng.uniform(0, 1, n_episodes), per)  # windows of an episode alike
