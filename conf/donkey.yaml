@@ -8,15 +8,16 @@ collect:
   root: data/donkey
   # training episodes (train / stop); calibrators and conformal bounds rest on whole
   # episodes (windows of one episode are correlated), so cal / val / test get many more,
-  # evaluation episodes: they cost simulation and inference, not training. 800
-  # (200 / 400 / 200): over 40 draws from 1,000 fresh drives, bounds fitted on 400 val
-  # episodes are 18 % narrower than on 250 and still miss no bin more often than alpha
-  # allows (docs/results.md, "Repeated-draw audit"). They are as long as the training
-  # episodes and the drives the monitor runs on: calibrators fitted on their first 150
-  # steps made k = 90 worse than raw on 300-step drives ("Evaluation-episode length")
+  # evaluation episodes: they cost simulation and inference, not training. 900
+  # (201 / 499 / 200): over 40 draws from 1,000 fresh drives, 500 val episodes bring the
+  # bounds' spread over draws from 0.15 / 0.18 / 0.15 of their mean (400) to 0.11 / 0.13
+  # / 0.14, and still miss no bin more often than alpha allows (docs/results.md,
+  # "Five hundred val episodes"). They are as long as the training episodes and the
+  # drives the monitor runs on: calibrators fitted on their first 150 steps made k = 90
+  # worse than raw on 300-step drives ("Evaluation-episode length")
   episodes: 100
   max_steps: 300
-  eval_episodes: 800
+  eval_episodes: 900
   eval_max_steps: 300
   image_size: 64
   num_envs: 2
@@ -35,9 +36,9 @@ data:
   window: 4
   batch_size: 128
   # train / cal / val / test; with evaluation episodes train takes the training episodes
-  # (a fifth of them held out for early stopping) and the eval episodes go 1:2:1 to
-  # cal / val / test: 200 / 400 / 200
-  splits: [0.4, 0.15, 0.3, 0.15]
+  # (a fifth of them held out for early stopping) and the eval episodes go 2:5:2 to
+  # cal / val / test: 201 / 499 / 200 (whole episodes)
+  splits: [0.46, 0.12, 0.3, 0.12]
   stop_fraction: 0.2
 # The variant the sweep chose on the cal split (README, "Choosing the default predictor":
 # `python -m safepred.sweep --config conf/donkey.yaml --variants all`): a Transformer over
