@@ -1,3 +1,4 @@
+import csv
 import json
 import os
 import subprocess
@@ -499,8 +500,6 @@ def test_paper_bounds_only_run_end_to_end_and_register(tiny_conf):
 def test_metrics_reach_any_logger(tiny_conf, tmp_path):
     """Under another Lightning logger (CSV) the test, calibration and coverage metrics are
     there too: they go through trainer.logger, not an MLflow client."""
-    import csv
-
     run(["--config", str(tiny_conf), "--register=false",
          "--trainer.logger=lightning.pytorch.loggers.CSVLogger",
          f"--trainer.logger.init_args.save_dir={tmp_path / 'csv'}"])
@@ -545,11 +544,10 @@ def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(
                         "--episodes", "3", "--shift", "true", "--collect.eval_max_steps", "99",
                         "--figures", "0", "--out", str(again), "--log", "false",
                         "--progress", "false"]) == 0
-    import csv
 
     def drive(path, columns=("t", "safe", "p_safe_k3")):
-        rows = list(csv.DictReader(path.open()))
-        return [[row[c] for c in columns] for row in rows]
+        with path.open() as f:
+            return [[row[c] for c in columns] for row in csv.DictReader(f)]
 
     assert [drive(p) for p in sorted(again.glob("*.csv"))] == [drive(p) for p in csvs]
     # under a camera degradation, adapting, recalibrating and alarming when shifted
