@@ -2,7 +2,7 @@
 the valid bound is against the oracle (the smallest per-bin bound with exactly 1 - alpha
 coverage of fresh data).
 
-``python benchmarks/conformal_synthetic.py [--repeats 40]``
+``python benchmarks/conformal_synthetic.py [--repeats 40] [--rare_repeats 200]``
 
 1. Independent windows, p ~ U(0, 1), the predictor off by +0.02, Q = 10 bins of 300 to
    6,000 windows: per-bin coverage of fresh test data of the val split's size, mean valid
@@ -16,13 +16,17 @@ coverage of fresh data).
    draws, and the lowest draw), mean valid bound.
 
 3. A rare outcome from few episodes: the lowest bin holds near-certain failures whose
-   few safe outcomes come from 4, 2 or 1 % of the episodes (those recover: a third of
+   few safe outcomes come from 4, 2, 1 or 0.5 % of the episodes (those recover: a third of
    their windows there are safe, a rate the predictor gets right on average), 250 val
-   episodes as the Donkey default has, Q = 5, bins as fitted (``conformal.min_episodes``
-   0) and merged until each holds 10 episodes of its rarer outcome: the lowest bin's
-   coverage of fresh val-sized test sets, the mean bound there.
+   episodes as the Donkey default had, Q = 5, bins as fitted (``conformal.min_episodes``
+   0), merged until each holds 3 episodes of its rarer outcome (the default) and 10: the
+   lowest bin's
+   coverage of fresh val-sized test sets (with its standard error over draws), the mean
+   bound there.
 
-Every number is over ``--repeats`` independent draws of val and test.
+Every number is over ``--repeats`` independent draws of val and test (``--rare_repeats``
+in part 3: there one draw's coverage is nearly 0 or 1, so 40 draws leave the mean
+uncertain by 0.02-0.03, as wide as the question).
 """
 
 from __future__ import annotations
@@ -148,10 +152,10 @@ def rare_episodes(n_eps: int, rng, length: int = 60, recover: float = 0.04):
 
 def part_rare(repeats: int) -> None:
     print("\n| episodes showing the safe outcome | min_episodes | bins | lowest bin: "
-          "coverage of fresh val-sized test sets | its mean bound |")
+          "coverage of fresh val-sized test sets (standard error) | its mean bound |")
     print("|---|---|---|---|---|")
-    for recover in (0.04, 0.02, 0.01):
-        for min_episodes in (0, 10):
+    for recover in (0.04, 0.02, 0.01, 0.005):
+        for min_episodes in (0, 3, 10):
             covs, widths, bins = [], [], []
             for r in range(repeats):
                 rng = np.random.default_rng(77_000 + r)
@@ -161,9 +165,9 @@ def part_rare(repeats: int) -> None:
                 covs.append(empirical_coverage(b, gt, yt, r)["per_bin"][0])
                 widths.append(b.bounds[0])
                 bins.append(len(b.bounds))
-            tol = 2 * math.sqrt(ALPHA * (1 - ALPHA) / repeats)
-            print(f"| {recover:.0%} | {min_episodes} | {np.median(bins):.0f} | "
-                  f"{np.nanmean(covs):.3f} over {repeats} draws (tolerance {tol:.3f}) | "
+            se = np.nanstd(covs) / math.sqrt(np.isfinite(covs).sum())
+            print(f"| {recover:.1%} | {min_episodes} | {np.median(bins):.0f} | "
+                  f"{np.nanmean(covs):.3f} ({se:.3f}) over {repeats} draws | "
                   f"{np.mean(widths):.4f} |")
 
 
@@ -171,10 +175,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=40)
+    ap.add_argument("--rare_repeats", type=int, default=200)
+    ap.add_argument("--parts", type=int, nargs="+", default=[1, 2, 3], choices=[1, 2, 3])
     args = ap.parse_args()
-    part_iid(args.repeats)
-    part_episodes(args.repeats)
-    part_rare(args.repeats)
+    if 1 in args.parts:
+        part_iid(args.repeats)
+    if 2 in args.parts:
+        part_episodes(args.repeats)
+    if 3 in args.parts:
+        part_rare(args.rare_repeats)
 
 
 if __name__ == "__main__":

@@ -175,7 +175,7 @@ def check_settings(alpha: float, q: int, m: int, n: int, methods) -> None:
 
 def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m: int = 200,
             n: int = 1000, method: Method = "valid", seed: int = 0,
-            groups: np.ndarray | None = None, min_episodes: int = 0) -> ConformalBounds:
+            groups: np.ndarray | None = None, min_episodes: int = 3) -> ConformalBounds:
     """Fit per-bin bounds on the val split (all bins and resamples vectorised).
 
     Args:
@@ -346,7 +346,7 @@ def empirical_coverage(bounds: ConformalBounds, g: np.ndarray, phi: np.ndarray,
 
 def resplit_coverage(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, alpha: float = 0.05,
                      q: int = 10, m: int = 200, n: int = 1000, method: Method = "valid",
-                     repeats: int = 20, seed: int = 0, min_episodes: int = 0
+                     repeats: int = 20, seed: int = 0, min_episodes: int = 3
                      ) -> dict[str, float]:
     """Coverage over random re-splits of held-out episodes (not one split).
 

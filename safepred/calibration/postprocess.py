@@ -77,8 +77,9 @@ class ConformalConfig:
     #: random halvings of the val + test episodes for the re-split coverage (0: off)
     resplits: int = 20
     #: the valid method merges adjacent bins until each holds this many episodes showing
-    #: its rarer outcome (0: off; ``conformal.merge_rare_bins``)
-    min_episodes: int = 0
+    #: its rarer outcome (0: off; ``conformal.merge_rare_bins``): a rate seen in one or two
+    #: episodes is known only as well as those episodes
+    min_episodes: int = 3
 
     def __post_init__(self) -> None:
         try:

@@ -331,9 +331,14 @@ def test_bins_whose_rare_outcome_few_episodes_show_are_merged_until_enough_do():
     phi = (rng.random(6000) < g).astype(float)
     phi[:3000] = 0
     phi[[5, 25, 45]] = 1  # episodes 0, 1 and 2
-    plain = concali(g, phi, q=8, m=100, n=500, groups=eps)
+    plain = concali(g, phi, q=8, m=100, n=500, groups=eps, min_episodes=0)
     merged = concali(g, phi, q=8, m=100, n=500, groups=eps, min_episodes=10)
     assert len(merged.bounds) < len(plain.bounds)
+    # the default merges only bins whose rarer outcome one or two episodes show
+    default = concali(g, phi, q=8, m=100, n=500, groups=eps)
+    assert len(merged.bounds) <= len(default.bounds) < len(plain.bounds)
+    assert all(rare_episodes(phi, eps, np.flatnonzero(default.bin_of(g) == j)) >= 3
+               for j in range(len(default.bounds)))
     edges, members = adaptive_bins(g, 8)
     edges, members = merge_rare_bins(g, phi, eps, edges, members, 10)
     assert all(rare_episodes(phi, eps, i) >= 10 for i in members)
