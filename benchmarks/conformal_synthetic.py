@@ -20,9 +20,8 @@ coverage of fresh data).
    their windows there are safe, a rate the predictor gets right on average), 250 val
    episodes as the Donkey default had, Q = 5, bins as fitted (``conformal.min_episodes``
    0), merged until each holds 3 episodes of its rarer outcome (the default) and 10: the
-   lowest bin's
-   coverage of fresh val-sized test sets (with its standard error over draws), the mean
-   bound there.
+   lowest bin's coverage of fresh val-sized test sets (with its standard error over
+   draws), the mean bound there.
 
 Every number is over ``--repeats`` independent draws of val and test (``--rare_repeats``
 in part 3: there one draw's coverage is nearly 0 or 1, so 40 draws leave the mean

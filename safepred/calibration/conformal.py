@@ -125,6 +125,12 @@ def rare_episodes(phi: np.ndarray, groups: np.ndarray, idx: np.ndarray) -> int:
     return _episodes_showing(phi, groups, idx, _rare_is_safe(phi, idx))
 
 
+#: the fewest val episodes that must show a bin's rarer outcome before the valid method
+#: keeps the bin (``merge_rare_bins``): a rate seen in one or two episodes is known only as
+#: well as those episodes
+MIN_EPISODES = 3
+
+
 def merge_rare_bins(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, edges: np.ndarray,
                     members: list[np.ndarray], min_episodes: int
                     ) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -175,7 +181,8 @@ def check_settings(alpha: float, q: int, m: int, n: int, methods) -> None:
 
 def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m: int = 200,
             n: int = 1000, method: Method = "valid", seed: int = 0,
-            groups: np.ndarray | None = None, min_episodes: int = 3) -> ConformalBounds:
+            groups: np.ndarray | None = None, min_episodes: int = MIN_EPISODES
+            ) -> ConformalBounds:
     """Fit per-bin bounds on the val split (all bins and resamples vectorised).
 
     Args:
@@ -346,7 +353,8 @@ def empirical_coverage(bounds: ConformalBounds, g: np.ndarray, phi: np.ndarray,
 
 def resplit_coverage(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, alpha: float = 0.05,
                      q: int = 10, m: int = 200, n: int = 1000, method: Method = "valid",
-                     repeats: int = 20, seed: int = 0, min_episodes: int = 3
+                     repeats: int = 20, seed: int = 0,
+                     min_episodes: int = MIN_EPISODES
                      ) -> dict[str, float]:
     """Coverage over random re-splits of held-out episodes (not one split).
 

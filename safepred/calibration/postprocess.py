@@ -26,7 +26,12 @@ from safepred.calibration.calibrators import (
     Selection,
     select_calibrator,
 )
-from safepred.calibration.conformal import ConformalBounds, check_settings, concali
+from safepred.calibration.conformal import (
+    MIN_EPISODES,
+    ConformalBounds,
+    check_settings,
+    concali,
+)
 from safepred.errors import ConfigError
 
 
@@ -77,9 +82,8 @@ class ConformalConfig:
     #: random halvings of the val + test episodes for the re-split coverage (0: off)
     resplits: int = 20
     #: the valid method merges adjacent bins until each holds this many episodes showing
-    #: its rarer outcome (0: off; ``conformal.merge_rare_bins``): a rate seen in one or two
-    #: episodes is known only as well as those episodes
-    min_episodes: int = 3
+    #: its rarer outcome (0: off; ``conformal.MIN_EPISODES``)
+    min_episodes: int = MIN_EPISODES
 
     def __post_init__(self) -> None:
         try:
