@@ -42,6 +42,7 @@ from safepred.models.encoders import EXPOSURE_FREE
 from safepred.oracle import oracle_metrics
 from safepred.selection import MAX_FPR
 from safepred.staging import EarlyStoppingConfig, check_stage_epochs, train_stages
+from safepred.systems.base import System
 from safepred.tasks.base import SafetyTask
 from safepred.uda import UDAConfig
 
@@ -306,8 +307,10 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
         extra = {} if max_epochs is None else {"max_epochs": max_epochs}
         return cli.instantiate_trainer(logger=logger, callbacks=callbacks, **extra)
 
+    render, render_key = _renderer(task, sections["collect"])
     latent_dir = train_stages(task, dm, make_trainer, stage_dir, key,
-                              cli.config.get("stage_max_epochs"), sections["early_stopping"])
+                              cli.config.get("stage_max_epochs"), sections["early_stopping"],
+                              render, render_key)
     # the pipeline's post-processor, fitted when testing starts; cal, val and test are
     # scored over the cached latents (each frame encoded once)
     task.postprocessor = PostProcessor(sections["calibration"], sections["conformal"],
@@ -371,6 +374,23 @@ def _fit_unlogged(cli: SafepredCLI, task: SafetyTask, loaders, ckpt: Path) -> No
 
     fit_stage(task, lambda cbs, n: cli.instantiate_trainer(logger=False, callbacks=cbs),
               loaders, ckpt, None, cli.sections["early_stopping"])
+
+
+def _renderer(task: SafetyTask, collect_cfg):
+    """What draws the training frames under other appearances for the invariance stage
+    (``data.views``), and what decides its drawings: the collecting system's own
+    ``appearance_views``. None where no stage needs it, or the frames were not simulated."""
+    if task.predictor.views <= 0 or collect_cfg is None or collect_cfg.tubs:
+        return None, None
+    from safepred.systems import make_system
+
+    system = make_system(collect_cfg.system, collect_cfg.image_size,
+                         **collect_cfg.system_kwargs)
+    if type(system).appearance_views is System.appearance_views:
+        return None, None
+    return system.appearance_views, {"system": collect_cfg.system,
+                                     "kwargs": collect_cfg.system_kwargs,
+                                     "image_size": collect_cfg.image_size}
 
 
 def _train_inputs(dm: SequenceDataModule, encoder=None):

@@ -26,6 +26,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from safepred.atomic import atomic_path, remove_stale
 from safepred.data.datamodule import SequenceDataModule, uint8_to_chw
 from safepred.data.latents import cache_latents
+from safepred.data.views import Render, ViewDataset, render_views, view_episodes
 from safepred.errors import ConfigError
 from safepred.keys import digest, source_digest
 from safepred.models.stages import Stage
@@ -37,7 +38,7 @@ from safepred.tasks.base import SafetyTask
 TRAINING_CODE = ("safepred.staging", "safepred.models", "safepred.tasks", "safepred.data")
 
 #: every stage name a predictor declares (``models.stages``)
-STAGE_NAMES = ("encoder", "forecaster", "evaluator", "predictor")
+STAGE_NAMES = ("encoder", "invariance", "forecaster", "evaluator", "predictor")
 
 #: builds a trainer: (callbacks, max_epochs or None) -> Trainer
 TrainerFactory = Callable[[list[L.Callback], "int | None"], L.Trainer]
@@ -56,13 +57,18 @@ class EarlyStoppingConfig:
 
 
 def stage_loaders(dm: SequenceDataModule, stage: Stage, latent_dir: Path | None,
-                  out_steps: int):
-    """The train and stop loaders of ``stage``: images or cached latents, windows or
-    labelled steps. Early stopping reads the stop split: val is kept for the bounds."""
+                  out_steps: int, views_dir: Path | None = None):
+    """The train and stop loaders of ``stage``: images or cached latents, windows,
+    labelled steps or appearance views. Early stopping reads the stop split: val is kept
+    for the bounds."""
     latents = latent_dir if stage.reads == "latents" else None
-    if stage.reads == "latents" and latent_dir is None:
+    if (stage.reads == "latents" or stage.samples == "views") and latent_dir is None:
         raise ValueError(f"stage {stage.name!r} reads latents, but no earlier stage trains "
                          "an encoder")
+    if stage.samples == "views":
+        names = view_episodes(dm)
+        ds = {s: ViewDataset(dm.root, names[s], views_dir, latent_dir) for s in names}
+        return dm.loader(ds["train"], True), dm.loader(ds["stop"], False)
     if stage.samples == "steps":
         ds = dm.evaluator_datasets(out_steps if latents else 1, latents)
         return dm.loader(ds["train"], True), dm.loader(ds["stop"], False)
@@ -147,12 +153,32 @@ def _load_stage(task: SafetyTask, stage: str, ckpt: Path) -> bool:
         return False
 
 
+def _views(task: SafetyTask, dm: SequenceDataModule, stage_dir: Path, key: dict[str, Any],
+           render: Render | None, render_key: Any) -> Path:
+    """The invariance stage's appearance views, rendered once per store and setting."""
+    predictor = task.predictor
+    if render is None:
+        raise ConfigError(f"model.predictor.init_args.views is {predictor.views}, but this "
+                          "store's frames cannot be drawn under other appearances (recordings "
+                          "from a car, or a system without appearance_views): set it to 0")
+    names = view_episodes(dm)
+    spec = {"data": key.get("data"), "seed": key.get("seed"), "render": render_key,
+            "views": predictor.views, "per_frame": predictor.views_per_frame,
+            "episodes": names, "code": source_digest("safepred.data.views", "safepred.systems")}
+    return render_views(dm.store, names["train"] + names["stop"], render, predictor.views,
+                        predictor.views_per_frame, stage_dir / f"views-{digest(spec)}",
+                        seed=int(key.get("seed") or 0))
+
+
 def train_stages(task: SafetyTask, dm: SequenceDataModule, make_trainer: TrainerFactory,
                  stage_dir: Path, key: dict[str, Any], epochs: dict[str, int] | None = None,
-                 early: EarlyStoppingConfig | None = None) -> Path | None:
+                 early: EarlyStoppingConfig | None = None, render: Render | None = None,
+                 render_key: Any = None) -> Path | None:
     """Train (or load) every stage of ``task`` in order; returns the latent cache (None when
     the predictor has no encoder). ``key`` holds what decides every stage (data, trainer
-    limits, seed); ``epochs`` per-stage ``max_epochs``."""
+    limits, seed); ``epochs`` per-stage ``max_epochs``; ``render`` draws recorded frames
+    under other appearances for the invariance stage (``System.appearance_views``), and
+    ``render_key`` says what decides its drawings (the system and its settings)."""
     early, epochs = early or EarlyStoppingConfig(), epochs or {}
     check_stage_epochs(epochs)
     encoder = task.predictor.encoder
@@ -172,7 +198,10 @@ def train_stages(task: SafetyTask, dm: SequenceDataModule, make_trainer: Trainer
             **({"early_stopping": vars(early)} if early != EarlyStoppingConfig() else {})})
         ckpt = stage_dir / f"{stage.name}-{k}.pt"
         task.stage = stage
-        loaders = stage_loaders(dm, stage, latent_dir, task.out_steps)
+        views_dir = None
+        if stage.samples == "views":
+            views_dir = _views(task, dm, stage_dir, key, render, render_key)
+        loaders = stage_loaders(dm, stage, latent_dir, task.out_steps, views_dir)
         if ckpt.is_file() and _load_stage(task, stage.name, ckpt):
             print(f"[safepred] stage {stage.name}: reusing {ckpt}")
         else:

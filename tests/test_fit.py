@@ -600,3 +600,63 @@ def test_the_domain_of_a_structure_encoder_admits_any_exposure(donkey_store):
     frames = np.array([0.01, 0.1, 0.9, 0.99])  # nearly black, dark, bright, nearly white
     assert free.outside(frames, a).tolist() == [True, False, False, True]
     assert fitted.outside(frames, a).tolist() == [True, True, True, True]
+
+
+@pytest.mark.slow  # ~40 s on 2 cores: CI runs it (.ci/run), make test does not
+def test_the_invariance_stage_reads_new_palettes_as_the_familiar_look(tiny_conf, capsys):
+    import torch
+
+    import safepred
+    from safepred.data.views import ViewDataset, view_episodes
+    from safepred.models.encoders import VAE
+
+    conf = yaml.safe_load(tiny_conf.read_text())
+    conf["model"]["predictor"]["init_args"].update(views=6, views_per_frame=2)
+    conf["stage_max_epochs"] = {"invariance": 6}
+    tiny_conf.write_text(yaml.safe_dump(conf))
+    run(["--config", str(tiny_conf)])
+    out = capsys.readouterr().out
+    assert "stage invariance: training" in out
+    stages = Path(conf["collect"]["root"]) / "stages"
+    (views,) = stages.glob("views-*")
+    (before,) = stages.glob("encoder-*.pt")
+    (after,) = stages.glob("invariance-*.pt")
+    # the targets: the latents the trained encoder gave the recorded frames
+    (latents,) = [p for p in stages.glob("latents-*") if p.name[8:] == before.stem[8:]]
+
+    def gaps(path):
+        encoder = VAE(32, 16)
+        encoder.load_state_dict(torch.load(path, weights_only=True))
+        encoder.eval()
+        from safepred.data.datamodule import SequenceDataModule
+
+        dm = SequenceDataModule(str(next(Path(conf["collect"]["root"]).glob("store-*"))),
+                                window=2, horizons=[3, 6], splits=[0.4, 0.2, 0.2, 0.2])
+        ds = ViewDataset(dm.root, view_episodes(dm)["train"], views, latents)
+        items = [ds[j] for j in range(0, len(ds), 3)]
+        with torch.no_grad():
+            v = encoder.encode(torch.stack([i["views"] for i in items]))
+            c = encoder.encode(torch.stack([i["images"] for i in items]))
+        t = torch.stack([i["target"] for i in items])
+        return (v - t).pow(2).sum(1).mean().item(), (c - t).pow(2).sum(1).mean().item()
+
+    view0, clean0 = gaps(before)
+    view1, clean1 = gaps(after)
+    assert clean0 < 1e-6 < view0  # the trained encoder reads a new palette elsewhere
+    assert view1 < 0.5 * view0  # after the stage it reads it as the familiar look
+    assert clean1 < 0.1 * view0  # and the familiar look stays where it was
+    # the registered monitor serves the invariant encoder
+    monitor = safepred.load("models:/safepred-donkey@champion")
+    served = torch.load(after, weights_only=True)
+    assert all(torch.equal(monitor.encoder.state_dict()[k], v) for k, v in served.items()
+               if not k.startswith(("dec", "fc_dec")) and "running" not in k)
+    # recorded tubs cannot be drawn again: one clear error
+    conf["collect"]["tubs"] = [str(p) for p in
+                               sorted((Path(conf["collect"]["root"]) / "tubs").iterdir())]
+    conf["collect"]["label"] = {"key": "pos/cte", "threshold": 0.35}
+    tiny_conf.write_text(yaml.safe_dump(conf))
+    from safepred.fit import main
+
+    assert main(["--config", str(tiny_conf), "--register=false"]) == 2
+    err = capsys.readouterr().err
+    assert "init_args.views" in err and "Traceback" not in err

@@ -26,6 +26,7 @@ from safepred.models.stages import (
     LATENT_EVALUATOR,
     LATENT_PREDICTOR,
     Stage,
+    with_invariance,
 )
 
 
@@ -58,12 +59,26 @@ class SafetyPredictor(nn.Module):
 
     stages: tuple[Stage, ...] = (IMAGE_PREDICTOR,)
     out_steps: int = 1
+    #: appearances the invariance stage draws the training frames under (0: no stage)
+    views: int = 0
+    views_per_frame: int = 2
 
     def __init__(self, horizons: int, image_size: int = 64, action_dim: int = 2) -> None:
         super().__init__()
         self.horizons, self.image_size, self.action_dim = horizons, image_size, action_dim
         #: the per-frame encoder (a submodule once a subclass sets one)
         self.encoder: nn.Module | None = None
+
+    def _set_views(self, views: int, views_per_frame: int) -> None:
+        """The invariance stage's setting (``models.stages.INVARIANCE``): draw the training
+        frames under ``views`` appearances, ``views_per_frame`` each (0 views: no stage)."""
+        if views < 0 or not 1 <= views_per_frame or (views and views_per_frame > views):
+            raise ValueError(f"views must be >= 0 and views_per_frame in [1, views], got "
+                             f"{views}, {views_per_frame}")
+        if views and not isinstance(self.encoder, VAE):
+            raise ValueError(f"views (the invariance stage) needs the VAE encoder, not "
+                             f"{type(self.encoder).__name__}")
+        self.views, self.views_per_frame = int(views), int(views_per_frame)
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         """Per-frame latents (B, m, D) of a window of images."""
@@ -100,20 +115,24 @@ class MonolithicCNN(SafetyPredictor):
 class MonolithicSequence(SafetyPredictor):
     """Encoder latents of the window (+ actions) -> LSTM/BiLSTM/Transformer -> logits."""
 
-    stages = (ENCODER, LATENT_PREDICTOR)
-
     def __init__(self, horizons: int, image_size: int = 64, action_dim: int = 2,
                  kind: Literal["lstm", "bilstm", "transformer"] = "lstm",
                  encoder: Literal["vae", "vqvae"] = "vae", latent_dim: int = 32,
                  hidden: int = 64, kl_weight: float = 1.0, augment: float = 0.0,
                  colour: float = 0.0, state_weight: float = 0.0,
-                 frames: Literal["rgb", "structure", "levels"] = "rgb") -> None:
+                 frames: Literal["rgb", "structure", "levels"] = "rgb", views: int = 0,
+                 views_per_frame: int = 2) -> None:
         super().__init__(horizons, image_size, action_dim)
         self.kind = kind
         self.encoder = encoder = make_encoder(encoder, image_size, latent_dim, kl_weight,
                                               augment, colour, state_weight, frames)
+        self._set_views(views, views_per_frame)
         self.seq = SequenceModel(kind, encoder.latent_dim + action_dim, hidden)
         self.head = nn.Linear(self.seq.out_features, horizons)
+
+    @property
+    def stages(self) -> tuple[Stage, ...]:
+        return with_invariance((ENCODER, LATENT_PREDICTOR), self.views)
 
     def forward_latents(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.head(self.seq(torch.cat([latents, actions], -1)))
@@ -127,21 +146,21 @@ class CompositeLatentPredictor(SafetyPredictor):
     predicts the future frames' discrete codes; their codebook vectors go to the evaluator.
     """
 
-    stages = (ENCODER, FORECASTER, LATENT_EVALUATOR)
-
     def __init__(self, horizons: int, image_size: int = 64, action_dim: int = 2,
                  forecaster: Literal["lstm", "bilstm", "transformer", "vq_transformer"] = "lstm",
                  encoder: Literal["vae", "vqvae"] = "vae", latent_dim: int = 32,
                  out_steps: int = 1, hidden: int = 128, evaluator_hidden: int = 32,
                  kl_weight: float = 1.0, augment: float = 0.0, colour: float = 0.0,
                  state_weight: float = 0.0,
-                 frames: Literal["rgb", "structure", "levels"] = "rgb") -> None:
+                 frames: Literal["rgb", "structure", "levels"] = "rgb", views: int = 0,
+                 views_per_frame: int = 2) -> None:
         super().__init__(horizons, image_size, action_dim)
         if forecaster == "vq_transformer":
             encoder = "vqvae"
         encoder = make_encoder(encoder, image_size, latent_dim, kl_weight, augment, colour,
                                state_weight, frames)
         self.encoder, self.out_steps, self.kind = encoder, out_steps, forecaster
+        self._set_views(views, views_per_frame)
         d = encoder.latent_dim
         if forecaster == "vq_transformer":
             self.forecaster = CodeForecaster(d, action_dim, horizons, encoder.tokens,
@@ -150,6 +169,10 @@ class CompositeLatentPredictor(SafetyPredictor):
             self.forecaster = LatentForecaster(forecaster, d, action_dim, horizons, out_steps,
                                                hidden)
         self.evaluator = LatentEvaluator(d, evaluator_hidden)
+
+    @property
+    def stages(self) -> tuple[Stage, ...]:
+        return with_invariance((ENCODER, FORECASTER, LATENT_EVALUATOR), self.views)
 
     def forecast(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Forecast latents (B, K, n, D)."""

@@ -60,6 +60,17 @@ def forecast(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, None]:
     return weighted_mean((out - batch["future"]).pow(2), fm), None
 
 
+def appearance_invariance(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, None]:
+    """The encoder's latent of a recorded moment drawn under another appearance, and of
+    the recorded frame itself, against the recorded frame's latent as the trained encoder
+    gave it (squared error summed over the latent, mean over the batch): a new palette
+    must read as the familiar look does, and the familiar look must not move."""
+    encoder, target = predictor.encoder, batch["target"]
+    views = (encoder.encode(batch["views"]) - target).pow(2).sum(1).mean()
+    frames = (encoder.encode(batch["images"]) - target).pow(2).sum(1).mean()
+    return views + frames, None
+
+
 def frame_labels(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
     """An image evaluator on real labelled frames."""
     logits = predictor.evaluator(batch["images"][:, -1])
@@ -86,8 +97,9 @@ class Stage:
         name: metric prefix and checkpoint name (``encoder/val_loss``).
         module: the predictor's attribute it trains; None: everything but the encoder.
         reads: ``images`` or ``latents`` (the cached latents of the trained encoder).
-        samples: ``windows`` (a window and its labels at every horizon) or ``steps``
-            (the labelled steps one evaluator scores, each with the frames ending there).
+        samples: ``windows`` (a window and its labels at every horizon), ``steps``
+            (the labelled steps one evaluator scores, each with the frames ending there)
+            or ``views`` (recorded frames drawn under other appearances, ``data.views``).
         after: the stages whose trained weights its samples depend on.
         loss: ``(predictor, batch) -> (loss, logits or None)``.
         hparams: task hyperparameters that change how it trains (cache key).
@@ -98,7 +110,7 @@ class Stage:
     module: str | None
     reads: Literal["images", "latents"]
     loss: Loss
-    samples: Literal["windows", "steps"] = "windows"
+    samples: Literal["windows", "steps", "views"] = "windows"
     after: tuple[str, ...] = ()
     hparams: tuple[str, ...] = ()
     frozen_encoder: bool = True
@@ -119,6 +131,22 @@ class Stage:
 ENCODER = Stage("encoder", "encoder", "images", reconstruction,
                 hparams=("kl_weight", "augment", "colour", "state_weight", "frames"),
                 frozen_encoder=False)
+#: after the encoder, before anything reads its latents: the invariance to appearance
+#: (a predictor's ``views`` > 0; the encoder's batch-norm statistics stay those it was
+#: trained with, the ones ``monitor.adapt`` starts from)
+INVARIANCE = Stage("invariance", "encoder", "images", appearance_invariance, samples="views",
+                   after=("encoder",), hparams=("views", "views_per_frame"),
+                   frozen_encoder=True)
+
+
+def with_invariance(stages: tuple[Stage, ...], views: int) -> tuple[Stage, ...]:
+    """``stages`` with the invariance stage right after the encoder's when ``views`` > 0."""
+    if views <= 0:
+        return stages
+    at = [s.name for s in stages].index("encoder") + 1
+    return (*stages[:at], INVARIANCE, *stages[at:])
+
+
 FORECASTER = Stage("forecaster", "forecaster", "latents", forecast, after=("encoder",),
                    hparams=("out_steps",))
 IMAGE_EVALUATOR = Stage("evaluator", "evaluator", "images", frame_labels, samples="steps",

@@ -67,6 +67,20 @@ class System(gym.Env, ABC):
             out.update(extra)
         return out
 
+    def appearance_views(self, frames: np.ndarray, states: np.ndarray,
+                         state_names: list[str], appearance: int,
+                         steps: np.ndarray) -> np.ndarray:
+        """The frames of one recorded episode at ``steps``, as the camera would have seen
+        them under ``appearance`` (an appearance seed, not 0): what the invariance stage
+        trains on (``data.views``). ``frames`` (T, S, S, 3) and ``states`` (T, D) are the
+        whole episode, ``state_names`` the store's names of the state's columns.
+
+        Raises:
+            NotImplementedError: the system cannot draw a recorded moment anew.
+        """
+        raise NotImplementedError(f"{type(self).__name__} cannot re-render recorded frames "
+                                  "under another appearance")
+
     def action_vector(self, action: Any) -> np.ndarray:
         """Actions as stored: a float32 vector of length ``action_dim``."""
         return np.asarray(action, dtype=np.float32).reshape(self.action_dim)

@@ -43,23 +43,39 @@ class CartPole(System):
         self.action_space = gym.spaces.Discrete(2)
         self.crop = crop
 
+    @staticmethod
+    def _appearance(seed: int | None) -> tuple[np.ndarray, bool]:
+        """The lighting (a gain per colour channel) and background inversion of a seed."""
+        rng = np.random.default_rng(seed)
+        gain = (rng.uniform(0.5, 1.0) * rng.uniform(0.6, 1.2, 3)).astype(np.float32)
+        return gain, bool(rng.random() < 0.5)
+
+    @staticmethod
+    def _lit(frames: np.ndarray, gain: np.ndarray, invert: bool) -> np.ndarray:
+        x = frames.astype(np.float32)
+        if invert:
+            x = 255.0 - x
+        return np.clip(x * gain, 0, 255).astype(np.uint8)
+
     def _frame(self) -> np.ndarray:
         frame = resize_frame(self.env.render()[self.crop[0] : self.crop[1]], self.image_size)
         if not self.randomize_appearance:
             return frame
-        x = frame.astype(np.float32)
-        if self._invert:
-            x = 255.0 - x
-        return np.clip(x * self._gain, 0, 255).astype(np.uint8)
+        return self._lit(frame, self._gain, self._invert)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self.env.reset(seed=seed)
         if self.randomize_appearance:
-            rng = np.random.default_rng(seed)
-            self._gain = (rng.uniform(0.5, 1.0) * rng.uniform(0.6, 1.2, 3)).astype(np.float32)
-            self._invert = bool(rng.random() < 0.5)
+            self._gain, self._invert = self._appearance(seed)
         return self._frame(), self.info()
+
+    def appearance_views(self, frames: np.ndarray, states: np.ndarray,
+                         state_names: list[str], appearance: int,
+                         steps: np.ndarray) -> np.ndarray:
+        """The recorded frames at ``steps`` under ``appearance``'s lighting: the
+        randomized appearance is a map of the frame's pixels, so no state is needed."""
+        return self._lit(frames[steps], *self._appearance(int(appearance)))
 
     def step(self, action):
         _, reward, terminated, truncated, _ = self.env.step(int(np.asarray(action).reshape(-1)[0]))

@@ -161,7 +161,7 @@ class SafetyTask(L.LightningModule):
         self._check(batch)
         stage = self.current
         loss, logits = stage.loss(self.predictor, batch)
-        bs = len(batch["labels"])
+        bs = len(next(iter(batch.values())))
         self.log(f"{stage.name}/{split}_loss", loss, prog_bar=True, batch_size=bs,
                  sync_dist=split != "train")
         if logits is not None and split != "train":
@@ -176,6 +176,8 @@ class SafetyTask(L.LightningModule):
         return self._common_step(batch, "val")
 
     def on_validation_epoch_end(self) -> None:
+        if self.current.samples not in self.stop_metrics:
+            return  # a stage of no labels (the invariance stage)
         metrics = self.stop_metrics[self.current.samples]
         if metrics["f1"].update_count:
             names = self.horizons if self.current.samples == "windows" else [0]

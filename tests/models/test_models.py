@@ -254,3 +254,42 @@ def test_state_supervision_pulls_the_latent_to_the_true_state(kind):
     assert "state" not in make_encoder(kind, 16, 8).train().loss(x, state)
     with pytest.raises(ValueError, match="state_weight must be >= 0"):
         make_encoder(kind, 16, 8, state_weight=-1)
+
+
+def test_views_add_the_invariance_stage_after_the_encoder_and_need_a_vae():
+    from safepred.models import CompositeLatentPredictor, MonolithicSequence
+
+    plain = MonolithicSequence(2, 32, latent_dim=8)
+    assert [s.name for s in plain.stages] == ["encoder", "predictor"]
+    viewed = MonolithicSequence(2, 32, latent_dim=8, views=4, views_per_frame=2)
+    assert [s.name for s in viewed.stages] == ["encoder", "invariance", "predictor"]
+    composite = CompositeLatentPredictor(2, 32, latent_dim=8, views=3)
+    assert [s.name for s in composite.stages] == [
+        "encoder", "invariance", "forecaster", "evaluator"]
+    with pytest.raises(ValueError, match="views_per_frame"):
+        MonolithicSequence(2, 32, latent_dim=8, views=2, views_per_frame=3)
+    with pytest.raises(ValueError, match="VAE"):
+        CompositeLatentPredictor(2, 32, latent_dim=8, forecaster="vq_transformer", views=3)
+
+
+def test_the_invariance_loss_pulls_a_view_to_the_recorded_frames_latent():
+    from safepred.models import MonolithicSequence
+    from safepred.models.stages import INVARIANCE
+
+    torch.manual_seed(0)
+    predictor = MonolithicSequence(2, 32, latent_dim=8, views=4)
+    frames = torch.rand(16, 3, 32, 32)
+    views = (frames * torch.rand(16, 3, 1, 1)).clamp(0, 1)  # another light per frame
+    predictor.encoder.eval()  # the stage keeps the fitted batch-norm statistics
+    with torch.no_grad():
+        target = predictor.encoder.encode(frames)
+    batch = {"views": views, "images": frames, "target": target}
+    opt = torch.optim.Adam(INVARIANCE.parameters(predictor), lr=1e-3)
+    first = INVARIANCE.loss(predictor, batch)[0].item()
+    for _ in range(60):
+        loss, logits = INVARIANCE.loss(predictor, batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert logits is None and loss.item() < 0.2 * first
+    assert INVARIANCE.parameters(predictor) == list(predictor.encoder.parameters())

@@ -40,3 +40,16 @@ def test_randomized_appearance_shifts_frames_not_dynamics():
     assert f0.shape == f1.shape and f1.dtype == np.uint8
     assert np.abs(f0.astype(int) - f1.astype(int)).mean() > 10
     np.testing.assert_array_equal(plain.state(), shifted.state())
+
+
+def test_a_recorded_frame_under_another_appearance_is_what_that_appearance_shows():
+    plain, shifted = CartPole(image_size=32), CartPole(image_size=32, randomize_appearance=True)
+    frames, under = [plain.reset(seed=4)[0]], [shifted.reset(seed=4)[0]]
+    for a in (1, 0, 1, 1, 0):
+        frames.append(plain.step(a)[0])
+        under.append(shifted.step(a)[0])
+    frames, under = np.stack(frames), np.stack(under)
+    views = plain.appearance_views(frames, np.zeros((6, 4)), list(CartPole.state_names), 4,
+                                   np.arange(6))
+    np.testing.assert_array_equal(views, under)
+    assert not np.array_equal(views, frames)

@@ -272,6 +272,48 @@ class DonkeySim(System):
         self.last_camera_frame = self.camera_frame()
         return resize_frame(self.last_camera_frame, self.image_size)
 
+    def appearance_views(self, frames: np.ndarray, states: np.ndarray,
+                         state_names: list[str], appearance: int,
+                         steps: np.ndarray) -> np.ndarray:
+        """The camera's frames at ``steps`` of a recorded drive, drawn again under
+        ``appearance``. The pose is the recorded position (``x``/``y``, or a tub's
+        ``pos/pos_x``/``pos/pos_y``) and the heading its direction of travel (a tub
+        records no yaw; the car moves along its heading, so the step to the next position
+        gives it exactly; a standing car keeps the last one)."""
+        names = list(state_names)
+        try:
+            cx, cy = ((names.index("x"), names.index("y")) if "x" in names else
+                      (names.index("pos/pos_x"), names.index("pos/pos_y")))
+        except ValueError:
+            raise ValueError(f"re-rendering a drive needs the car's position among its "
+                             f"states (x, y or pos/pos_x, pos/pos_y), got {names}") from None
+        xy = np.asarray(states, np.float64)[:, [cx, cy]]
+        if "yaw" in names:
+            yaw = np.asarray(states, np.float64)[:, names.index("yaw")]
+        else:
+            yaw = self._headings(xy)
+        self._set_appearance(int(appearance))
+        out = np.empty((len(steps), self.image_size, self.image_size, 3), np.uint8)
+        for j, t in enumerate(steps):
+            self._pose = np.array([xy[t, 0], xy[t, 1], yaw[t], 0.0])
+            out[j] = resize_frame(self.camera_frame(), self.image_size)
+        return out
+
+    def _headings(self, xy: np.ndarray) -> np.ndarray:
+        """The heading at each recorded position: the direction of the next step (the
+        last step's for the last position; the track's where the car never moves)."""
+        d = np.diff(xy, axis=0)
+        moving = np.hypot(d[:, 0], d[:, 1]) > 1e-6
+        if not moving.any():
+            i = int(np.argmin(((self.track.points - xy[0]) ** 2).sum(1)))
+            return np.full(len(xy), math.atan2(self.track.tangents[i, 1],
+                                               self.track.tangents[i, 0]))
+        yaw = np.arctan2(d[:, 1], d[:, 0])
+        # a standing car keeps the heading it had (the first moving one before it starts)
+        last = np.maximum.accumulate(np.where(moving, np.arange(len(d)), -1))
+        yaw = yaw[np.where(last >= 0, last, np.argmax(moving))]
+        return np.append(yaw, yaw[-1])
+
     def expert_action(self) -> np.ndarray:
         """Pure pursuit on the right lane's centreline, slowing in curves."""
         x, y, yaw, v = self._pose

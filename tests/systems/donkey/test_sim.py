@@ -40,3 +40,46 @@ def test_expert_drives_a_lap_segment_in_lane():
     env.reset(seed=3)
     safe = [env.step(env.expert_action())[4]["safe"] for _ in range(300)]
     assert all(safe)
+
+
+def _drive(env, steps=30, seed=2):
+    frame, info = env.reset(seed=seed)
+    frames, states = [], []
+    for _ in range(steps):
+        frames.append(frame)
+        states.append(info["state"])
+        frame, _, _, _, info = env.step(env.expert_action())
+    return np.stack(frames), np.stack(states)
+
+
+def test_a_recorded_moment_is_drawn_again_as_another_appearance_would_show_it():
+    frames, states = _drive(DonkeySim(image_size=32))
+    steps = np.arange(len(frames))
+    env = DonkeySim(image_size=32)
+    # the recorded look, from the recorded pose: the recorded frames, and under another
+    # appearance what a car driven the same way under it saw (but for a few pixels at a
+    # boundary: the state is recorded as float32)
+    same = env.appearance_views(frames, states, list(DonkeySim.state_names), 0, steps)
+    under, _ = _drive(DonkeySim(image_size=32, appearance_seed=5))
+    views = env.appearance_views(frames, states, list(DonkeySim.state_names), 5, steps)
+    for drawn, seen in ((same, frames), (views, under)):
+        assert (drawn != seen).mean() < 1e-3
+    assert np.abs(views.astype(float) - frames).mean() > 10
+
+
+def test_a_tub_without_yaw_is_drawn_again_from_its_direction_of_travel():
+    frames, states = _drive(DonkeySim(image_size=32))
+    # a tub records positions, speed and cte, no heading (pos_z is always 0)
+    tub = np.stack([states[:, 0], states[:, 1], 0 * states[:, 0], states[:, 3],
+                    states[:, 4]], 1)
+    names = ["pos/pos_x", "pos/pos_y", "pos/pos_z", "pos/speed", "pos/cte"]
+    env = DonkeySim(image_size=32)
+    views = env.appearance_views(frames, tub, names, 0, np.arange(len(frames) - 1))
+    # every frame but the last (whose heading is its predecessor's) to within rounding
+    assert np.abs(views.astype(float) - frames[:-1]).mean() < 1.0
+    try:
+        env.appearance_views(frames, tub[:, 2:], names[2:], 3, np.arange(3))
+    except ValueError as exc:
+        assert "position" in str(exc)
+    else:
+        raise AssertionError("a drive without positions was drawn")
