@@ -22,11 +22,18 @@ from typing import Any
 import lightning as L
 import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+from torch.utils.data import DataLoader
 
 from safepred.atomic import atomic_path, remove_stale
 from safepred.data.datamodule import SequenceDataModule, uint8_to_chw
 from safepred.data.latents import cache_latents
-from safepred.data.views import Render, ViewDataset, render_views, view_episodes
+from safepred.data.views import (
+    AppearanceBatches,
+    Render,
+    ViewDataset,
+    render_views,
+    view_episodes,
+)
 from safepred.errors import ConfigError
 from safepred.keys import digest, source_digest
 from safepred.models.stages import Stage
@@ -67,8 +74,14 @@ def stage_loaders(dm: SequenceDataModule, stage: Stage, latent_dir: Path | None,
                          "an encoder")
     if stage.samples == "views":
         names = view_episodes(dm)
-        ds = {s: ViewDataset(dm.root, names[s], views_dir, latent_dir) for s in names}
-        return dm.loader(ds["train"], True), dm.loader(ds["stop"], False)
+        loaders = []
+        for split in ("train", "stop"):
+            ds = ViewDataset(dm.root, names[split], views_dir, latent_dir)
+            batches = AppearanceBatches(ds.appearances, dm.batch_size, split == "train",
+                                        dm.seed)
+            loaders.append(DataLoader(ds, batch_sampler=batches, num_workers=dm.num_workers,
+                                      persistent_workers=dm.num_workers > 0))
+        return tuple(loaders)
     if stage.samples == "steps":
         ds = dm.evaluator_datasets(out_steps if latents else 1, latents)
         return dm.loader(ds["train"], True), dm.loader(ds["stop"], False)

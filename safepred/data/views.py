@@ -11,7 +11,10 @@ an evaluation episode is drawn from that episode's own seed, out of 2^31 - 2, so
 share a palette with probability about ``count`` / 2^31 per episode). The views are
 cached once per store and setting, one ``.npy`` of (T, V, S, S, 3) uint8 per episode
 beside the appearance of each view (T, V), each written under a temporary name.
-``ViewDataset`` serves (view, recorded frame, the recorded frame's latent) triples.
+``ViewDataset`` serves (view, recorded frame, the recorded frame's latent) triples, and
+``AppearanceBatches`` batches them one appearance at a time: the stage standardises each
+batch by its own statistics, as a monitor adapting its normalisation does on a stream
+under one palette.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, Sampler
 from tqdm.auto import tqdm
 
 from safepred.atomic import atomic_path
@@ -94,6 +97,10 @@ class ViewDataset(Dataset):
         shapes = [np.load(v, mmap_mode="r").shape[:2] for v in self._views]
         self._per_frame = [s[1] for s in shapes]
         self._start = np.concatenate([[0], np.cumsum([t * v for t, v in shapes])])
+        #: the appearance of every item's view, in item order
+        self.appearances = np.concatenate(
+            [np.load(views_dir / f"{n}.appearance.npy").ravel() for n in names]) \
+            if names else np.zeros(0, np.int64)
 
     def __len__(self) -> int:
         return int(self._start[-1])
@@ -105,6 +112,34 @@ class ViewDataset(Dataset):
         frame = np.array(np.load(self._frames[e], mmap_mode="r")[t])
         return {"views": uint8_to_chw(view), "images": uint8_to_chw(frame),
                 "target": torch.from_numpy(np.array(self._latents[e][t], np.float32))}
+
+
+class AppearanceBatches(Sampler[list[int]]):
+    """Batches of items that share one appearance (``batch_size`` at most), in a new
+    shuffled order every epoch when ``shuffle`` (seeded), else in a fixed one."""
+
+    def __init__(self, appearances: np.ndarray, batch_size: int, shuffle: bool,
+                 seed: int = 0) -> None:
+        self.batch_size, self.shuffle, self.seed, self.epoch = batch_size, shuffle, seed, 0
+        self.groups = [np.flatnonzero(appearances == a) for a in np.unique(appearances)]
+
+    def _batches(self, rng: np.random.Generator | None) -> list[list[int]]:
+        out = []
+        for idx in self.groups:
+            idx = rng.permutation(idx) if rng is not None else idx
+            out += [idx[i:i + self.batch_size].tolist()
+                    for i in range(0, len(idx), self.batch_size)]
+        if rng is not None:
+            out = [out[i] for i in rng.permutation(len(out))]
+        return out
+
+    def __iter__(self):
+        rng = np.random.default_rng([self.seed, self.epoch]) if self.shuffle else None
+        self.epoch += 1
+        return iter(self._batches(rng))
+
+    def __len__(self) -> int:
+        return sum(-(-len(g) // self.batch_size) for g in self.groups)
 
 
 def view_episodes(dm) -> dict[str, list[str]]:

@@ -8,7 +8,8 @@ its data depend on, its loss, and the task hyperparameters that change how it tr
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Literal
 
@@ -60,14 +61,37 @@ def forecast(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, None]:
     return weighted_mean((out - batch["future"]).pow(2), fm), None
 
 
+@contextmanager
+def batch_statistics(module: nn.Module) -> Iterator[None]:
+    """Within the block every batch norm of ``module`` standardises by the batch's own
+    statistics and leaves its running ones as they are (momentum 0)."""
+    layers = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    saved = [(m.training, m.momentum) for m in layers]
+    for m in layers:
+        m.train()
+        m.momentum = 0.0
+    try:
+        yield
+    finally:
+        for m, (mode, momentum) in zip(layers, saved, strict=True):
+            m.train(mode)
+            m.momentum = momentum
+
+
 def appearance_invariance(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, None]:
     """The encoder's latent of a recorded moment drawn under another appearance, and of
     the recorded frame itself, against the recorded frame's latent as the trained encoder
     gave it (squared error summed over the latent, mean over the batch): a new palette
-    must read as the familiar look does, and the familiar look must not move."""
+    must read as the familiar look does, and the familiar look must not move.
+
+    A batch holds views of one appearance (``data.views.AppearanceBatches``), and the
+    views and the recorded frames are each standardised by their own statistics: what a
+    monitor adapting its normalisation to a stream under one palette does. The running
+    statistics stay those of the training frames."""
     encoder, target = predictor.encoder, batch["target"]
-    views = (encoder.encode(batch["views"]) - target).pow(2).sum(1).mean()
-    frames = (encoder.encode(batch["images"]) - target).pow(2).sum(1).mean()
+    with batch_statistics(encoder):
+        views = (encoder.encode(batch["views"]) - target).pow(2).sum(1).mean()
+        frames = (encoder.encode(batch["images"]) - target).pow(2).sum(1).mean()
     return views + frames, None
 
 
@@ -132,8 +156,8 @@ ENCODER = Stage("encoder", "encoder", "images", reconstruction,
                 hparams=("kl_weight", "augment", "colour", "state_weight", "frames"),
                 frozen_encoder=False)
 #: after the encoder, before anything reads its latents: the invariance to appearance
-#: (a predictor's ``views`` > 0; the encoder's batch-norm statistics stay those it was
-#: trained with, the ones ``monitor.adapt`` starts from)
+#: (a predictor's ``views`` > 0; the encoder's running batch-norm statistics stay those
+#: it was trained with, the ones ``monitor.adapt`` starts from)
 INVARIANCE = Stage("invariance", "encoder", "images", appearance_invariance, samples="views",
                    after=("encoder",), hparams=("views", "views_per_frame"),
                    frozen_encoder=True)

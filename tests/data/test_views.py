@@ -72,3 +72,19 @@ def test_view_items_pair_a_view_with_its_recorded_frame_and_latent(donkey_store,
     np.testing.assert_allclose(item["views"].permute(1, 2, 0).numpy() * 255,
                                np.load(views / f"{names[1]}.npy")[3, 1], atol=1e-3)
     np.testing.assert_allclose(item["target"].numpy(), load_latents(latents, names[1])[0][3])
+
+
+def test_appearance_batches_hold_one_appearance_and_cover_every_item_once():
+    from safepred.data.views import AppearanceBatches
+
+    appearances = np.repeat([7, 3, 9], [10, 25, 4])[np.random.default_rng(0).permutation(39)]
+    sampler = AppearanceBatches(appearances, batch_size=8, shuffle=True, seed=1)
+    first, second = list(sampler), list(sampler)
+    for batches in (first, second):
+        assert len(batches) == len(sampler) == 2 + 4 + 1
+        assert all(len(set(appearances[b].tolist())) == 1 and len(b) <= 8 for b in batches)
+        assert sorted(i for b in batches for i in b) == list(range(39))
+    assert first != second  # a new order every epoch
+    assert list(AppearanceBatches(appearances, 8, True, seed=1)) == first  # seeded
+    fixed = AppearanceBatches(appearances, 8, shuffle=False)
+    assert list(fixed) == list(fixed)

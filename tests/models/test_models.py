@@ -285,6 +285,7 @@ def test_the_invariance_loss_pulls_a_view_to_the_recorded_frames_latent():
         target = predictor.encoder.encode(frames)
     batch = {"views": views, "images": frames, "target": target}
     opt = torch.optim.Adam(INVARIANCE.parameters(predictor), lr=1e-3)
+    running = {k: v.clone() for k, v in predictor.encoder.state_dict().items() if "running" in k}
     first = INVARIANCE.loss(predictor, batch)[0].item()
     for _ in range(60):
         loss, logits = INVARIANCE.loss(predictor, batch)
@@ -293,3 +294,8 @@ def test_the_invariance_loss_pulls_a_view_to_the_recorded_frames_latent():
         opt.step()
     assert logits is None and loss.item() < 0.2 * first
     assert INVARIANCE.parameters(predictor) == list(predictor.encoder.parameters())
+    # batches are standardised by their own statistics; the running ones never move, and
+    # the encoder is handed back in the mode it was in
+    state = predictor.encoder.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in running.items())
+    assert not any(m.training for m in predictor.encoder.modules())
