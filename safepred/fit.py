@@ -41,7 +41,12 @@ from safepred.keys import digest
 from safepred.models.encoders import EXPOSURE_FREE
 from safepred.oracle import oracle_metrics
 from safepred.selection import MAX_FPR
-from safepred.staging import EarlyStoppingConfig, check_stage_epochs, train_stages
+from safepred.staging import (
+    EarlyStoppingConfig,
+    appearance_views,
+    check_stage_epochs,
+    train_stages,
+)
 from safepred.systems.base import System
 from safepred.tasks.base import SafetyTask
 from safepred.uda import UDAConfig
@@ -319,7 +324,9 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
     # an encoder of the frames' structures or stretched levels reads no exposure at all:
     # only frames with almost no light or almost all of it carry nothing it can read
     free = getattr(encoder, "frames", "rgb") in EXPOSURE_FREE
-    task.postprocessor.fit_domain(*_train_inputs(dm, encoder), exposure_free=free)
+    views = appearance_views(task, dm, stage_dir, key, render, render_key) \
+        if task.predictor.views > 0 else None
+    task.postprocessor.fit_domain(*_train_inputs(dm, encoder, views), exposure_free=free)
     callbacks = [PostProcessCallback(dm.cal_dataloader(), dm.bounds_dataloader(),
                                      _cal_latents(dm, latent_dir))]
     dm.use_latents(latent_dir, task.out_steps)
@@ -393,10 +400,11 @@ def _renderer(task: SafetyTask, collect_cfg):
                                      "image_size": collect_cfg.image_size}
 
 
-def _train_inputs(dm: SequenceDataModule, encoder=None):
+def _train_inputs(dm: SequenceDataModule, encoder=None, views: Path | None = None):
     """The training episodes' actions (n, A) and per-frame mean intensities (n,), with
-    those ``encoder``'s photometric augmentation reached: what the model's valid input
-    domain is fitted on."""
+    those ``encoder``'s photometric augmentation reached and those of the appearance
+    ``views`` its invariance stage trained on: what the model's valid input domain is
+    fitted on."""
     import numpy as np
 
     from safepred.models.encoders import photometric_range
@@ -409,6 +417,9 @@ def _train_inputs(dm: SequenceDataModule, encoder=None):
         if n < 10:  # frames for the colour augmentation's sampled intensities
             sample.append(np.asarray(ep.images[::10]))
     m = np.concatenate(intensities)
+    if views is not None:
+        m = np.concatenate([m, *(np.load(p, mmap_mode="r").mean((2, 3, 4)).ravel() / 255.0
+                                 for p in sorted(views.glob("*[0-9].npy")))])
     augment = getattr(encoder, "augment", 0.0) if encoder is not None else 0.0
     # an encoder trained on perturbed frames has seen the intensities they span
     m = np.append(m, photometric_range((m.min(), m.max()), augment))

@@ -166,9 +166,10 @@ def _load_stage(task: SafetyTask, stage: str, ckpt: Path) -> bool:
         return False
 
 
-def _views(task: SafetyTask, dm: SequenceDataModule, stage_dir: Path, key: dict[str, Any],
-           render: Render | None, render_key: Any) -> Path:
-    """The invariance stage's appearance views, rendered once per store and setting."""
+def appearance_views(task: SafetyTask, dm: SequenceDataModule, stage_dir: Path,
+                     key: dict[str, Any], render: Render | None, render_key: Any) -> Path:
+    """The invariance stage's appearance views, rendered once per store and setting (a
+    second call finds them drawn)."""
     predictor = task.predictor
     if render is None:
         raise ConfigError(f"model.predictor.init_args.views is {predictor.views}, but this "
@@ -213,7 +214,7 @@ def train_stages(task: SafetyTask, dm: SequenceDataModule, make_trainer: Trainer
         task.stage = stage
         views_dir = None
         if stage.samples == "views":
-            views_dir = _views(task, dm, stage_dir, key, render, render_key)
+            views_dir = appearance_views(task, dm, stage_dir, key, render, render_key)
         loaders = stage_loaders(dm, stage, latent_dir, task.out_steps, views_dir)
         if ckpt.is_file() and _load_stage(task, stage.name, ckpt):
             print(f"[safepred] stage {stage.name}: reusing {ckpt}")

@@ -607,8 +607,9 @@ def test_the_invariance_stage_reads_new_palettes_as_the_familiar_look(tiny_conf,
     import torch
 
     import safepred
-    from safepred.data.views import ViewDataset, view_episodes
+    from safepred.data.views import AppearanceBatches, ViewDataset, view_episodes
     from safepred.models.encoders import VAE
+    from safepred.models.stages import batch_statistics
 
     conf = yaml.safe_load(tiny_conf.read_text())
     conf["model"]["predictor"]["init_args"].update(views=6, views_per_frame=2)
@@ -633,16 +634,20 @@ def test_the_invariance_stage_reads_new_palettes_as_the_familiar_look(tiny_conf,
         dm = SequenceDataModule(str(next(Path(conf["collect"]["root"]).glob("store-*"))),
                                 window=2, horizons=[3, 6], splits=[0.4, 0.2, 0.2, 0.2])
         ds = ViewDataset(dm.root, view_episodes(dm)["train"], views, latents)
-        items = [ds[j] for j in range(0, len(ds), 3)]
-        with torch.no_grad():
-            v = encoder.encode(torch.stack([i["views"] for i in items]))
-            c = encoder.encode(torch.stack([i["images"] for i in items]))
-        t = torch.stack([i["target"] for i in items])
-        return (v - t).pow(2).sum(1).mean().item(), (c - t).pow(2).sum(1).mean().item()
+        v, c = [], []
+        # as the stage and an adapting monitor read them: one appearance per batch, each
+        # standardised by its own statistics
+        for batch in AppearanceBatches(ds.appearances, 64, shuffle=False):
+            items = [ds[j] for j in batch]
+            t = torch.stack([i["target"] for i in items])
+            with torch.no_grad(), batch_statistics(encoder):
+                v.append(encoder.encode(torch.stack([i["views"] for i in items])) - t)
+                c.append(encoder.encode(torch.stack([i["images"] for i in items])) - t)
+        return [torch.cat(x).pow(2).sum(1).mean().item() for x in (v, c)]
 
     view0, clean0 = gaps(before)
     view1, clean1 = gaps(after)
-    assert clean0 < 1e-6 < view0  # the trained encoder reads a new palette elsewhere
+    assert clean0 < view0  # the trained encoder reads a new palette elsewhere
     assert view1 < 0.5 * view0  # after the stage it reads it as the familiar look
     assert clean1 < 0.1 * view0  # and the familiar look stays where it was
     # the registered monitor serves the invariant encoder
