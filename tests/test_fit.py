@@ -655,6 +655,11 @@ def test_the_invariance_stage_reads_new_palettes_as_the_familiar_look(tiny_conf,
     served = torch.load(after, weights_only=True)
     assert all(torch.equal(monitor.encoder.state_dict()[k], v) for k, v in served.items()
                if not k.startswith(("dec", "fc_dec")) and "running" not in k)
+    # and its valid input domain spans the intensities of the views it was trained on
+    lo, hi = monitor.postprocessor.domain.intensity
+    means = np.concatenate([np.load(p).mean((2, 3, 4)).ravel() / 255
+                            for p in views.glob("*[0-9].npy")])
+    assert lo <= means.min() and means.max() <= hi
     # recorded tubs cannot be drawn again: one clear error
     conf["collect"]["tubs"] = [str(p) for p in
                                sorted((Path(conf["collect"]["root"]) / "tubs").iterdir())]
