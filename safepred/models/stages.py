@@ -128,6 +128,7 @@ class Stage:
         loss: ``(predictor, batch) -> (loss, logits or None)``.
         hparams: task hyperparameters that change how it trains (cache key).
         frozen_encoder: keep the encoder in eval mode while this stage trains.
+        lr_scale: the stage's learning rate as a share of the task's.
     """
 
     name: str
@@ -138,6 +139,7 @@ class Stage:
     after: tuple[str, ...] = ()
     hparams: tuple[str, ...] = ()
     frozen_encoder: bool = True
+    lr_scale: float = 1.0
 
     def trained(self, predictor: nn.Module) -> nn.Module:
         """The part of ``predictor`` this stage trains."""
@@ -155,20 +157,20 @@ class Stage:
 ENCODER = Stage("encoder", "encoder", "images", reconstruction,
                 hparams=("kl_weight", "augment", "colour", "state_weight", "frames"),
                 frozen_encoder=False)
-#: after the encoder, before anything reads its latents: the invariance to appearance
-#: (a predictor's ``views`` > 0; the encoder's running batch-norm statistics stay those
-#: it was trained with, the ones ``monitor.adapt`` starts from)
+#: last, after every stage that reads latents: the invariance to appearance (a
+#: predictor's ``views`` > 0). The encoder moves from its trained weights at 0.3 of the
+#: task's rate; its running batch-norm statistics stay those it was trained with, the
+#: ones ``monitor.adapt`` starts from
 INVARIANCE = Stage("invariance", "encoder", "images", appearance_invariance, samples="views",
                    after=("encoder",), hparams=("views", "views_per_frame"),
-                   frozen_encoder=True)
+                   frozen_encoder=True, lr_scale=0.3)
 
 
 def with_invariance(stages: tuple[Stage, ...], views: int) -> tuple[Stage, ...]:
-    """``stages`` with the invariance stage right after the encoder's when ``views`` > 0."""
-    if views <= 0:
-        return stages
-    at = [s.name for s in stages].index("encoder") + 1
-    return (*stages[:at], INVARIANCE, *stages[at:])
+    """``stages`` with the invariance stage last when ``views`` > 0: the later stages learn
+    from the trained encoder's latents, and the encoder then learns to give every view
+    those very latents, so what they learnt still holds."""
+    return (*stages, INVARIANCE) if views > 0 else stages
 
 
 FORECASTER = Stage("forecaster", "forecaster", "latents", forecast, after=("encoder",),

@@ -141,7 +141,7 @@ class SafetyTask(L.LightningModule):
         return self.current.parameters(self.predictor)
 
     def configure_optimizers(self) -> dict[str, Any]:
-        opt = torch.optim.Adam(self.stage_parameters(), lr=self.lr)
+        opt = torch.optim.Adam(self.stage_parameters(), lr=self.lr * self.current.lr_scale)
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=self.lr_factor,
                                                            patience=self.lr_patience)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "monitor": self.monitor()}}

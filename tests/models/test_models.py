@@ -256,16 +256,16 @@ def test_state_supervision_pulls_the_latent_to_the_true_state(kind):
         make_encoder(kind, 16, 8, state_weight=-1)
 
 
-def test_views_add_the_invariance_stage_after_the_encoder_and_need_a_vae():
+def test_views_add_the_invariance_stage_last_and_need_a_vae():
     from safepred.models import CompositeLatentPredictor, MonolithicSequence
 
     plain = MonolithicSequence(2, 32, latent_dim=8)
     assert [s.name for s in plain.stages] == ["encoder", "predictor"]
     viewed = MonolithicSequence(2, 32, latent_dim=8, views=4, views_per_frame=2)
-    assert [s.name for s in viewed.stages] == ["encoder", "invariance", "predictor"]
+    assert [s.name for s in viewed.stages] == ["encoder", "predictor", "invariance"]
     composite = CompositeLatentPredictor(2, 32, latent_dim=8, views=3)
     assert [s.name for s in composite.stages] == [
-        "encoder", "invariance", "forecaster", "evaluator"]
+        "encoder", "forecaster", "evaluator", "invariance"]
     with pytest.raises(ValueError, match="views_per_frame"):
         MonolithicSequence(2, 32, latent_dim=8, views=2, views_per_frame=3)
     with pytest.raises(ValueError, match="VAE"):
