@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from torch.utils.data import DataLoader
@@ -166,6 +167,33 @@ def _load_stage(task: SafetyTask, stage: str, ckpt: Path) -> bool:
         return False
 
 
+@torch.no_grad()
+def clean_statistics(encoder: torch.nn.Module, store, names: list[str], batch: int = 64
+                     ) -> None:
+    """Estimate the encoder's batch-norm running statistics anew from the recorded frames
+    of episodes ``names`` (a plain average over batches): after the invariance stage its
+    weights have moved, and the statistics it kept were those of its old weights. What
+    ``predict`` scores with and ``monitor.adapt`` starts from."""
+    layers = [m for m in encoder.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    if not layers:
+        return
+    saved = [(m.training, m.momentum) for m in layers]
+    for m in layers:
+        m.reset_running_stats()
+        m.train()
+        m.momentum = None  # a cumulative average
+    try:
+        for n in names:
+            images = store.load(n).images
+            for i in range(0, len(images), batch):
+                if len(images[i:i + batch]) > 1:
+                    encoder.encode(uint8_to_chw(np.asarray(images[i:i + batch])))
+    finally:
+        for m, (mode, momentum) in zip(layers, saved, strict=True):
+            m.train(mode)
+            m.momentum = momentum
+
+
 def appearance_views(task: SafetyTask, dm: SequenceDataModule, stage_dir: Path,
                      key: dict[str, Any], render: Render | None, render_key: Any) -> Path:
     """The invariance stage's appearance views, rendered once per store and setting (a
@@ -221,6 +249,8 @@ def train_stages(task: SafetyTask, dm: SequenceDataModule, make_trainer: Trainer
         else:
             print(f"[safepred] stage {stage.name}: training ({ckpt.name})", flush=True)
             fit_stage(task, make_trainer, loaders, ckpt, epochs.get(stage.name), early)
+        if stage.samples == "views":
+            clean_statistics(task.predictor.encoder, dm.store, view_episodes(dm)["train"])
         if stage.module == "encoder":
             latent_dir = cache_latents(dm.store, encode_fn(task.predictor.encoder),
                                        stage_dir / f"latents-{k}")

@@ -654,7 +654,8 @@ def test_the_invariance_stage_reads_new_palettes_as_the_familiar_look(tiny_conf,
     monitor = safepred.load("models:/safepred-donkey@champion")
     served = torch.load(after, weights_only=True)
     assert all(torch.equal(monitor.encoder.state_dict()[k], v) for k, v in served.items()
-               if not k.startswith(("dec", "fc_dec")) and "running" not in k)
+               if not k.startswith(("dec", "fc_dec")) and not k.endswith(
+               ("running_mean", "running_var", "num_batches_tracked")))
     # and its valid input domain spans the intensities of the views it was trained on
     lo, hi = monitor.postprocessor.domain.intensity
     means = np.concatenate([np.load(p).mean((2, 3, 4)).ravel() / 255

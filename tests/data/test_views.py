@@ -88,3 +88,27 @@ def test_appearance_batches_hold_one_appearance_and_cover_every_item_once():
     assert list(AppearanceBatches(appearances, 8, True, seed=1)) == first  # seeded
     fixed = AppearanceBatches(appearances, 8, shuffle=False)
     assert list(fixed) == list(fixed)
+
+
+def test_statistics_are_estimated_anew_for_the_moved_weights(donkey_store):
+    import torch
+
+    from safepred.data.datamodule import uint8_to_chw
+    from safepred.models.encoders import VAE
+    from safepred.staging import clean_statistics
+
+    _, store = donkey_store
+    torch.manual_seed(0)
+    encoder = VAE(32, 8).eval()
+    frames = np.concatenate([store.load(n).images for n in store.names()])
+    bn = [m for m in encoder.modules() if isinstance(m, torch.nn.BatchNorm2d)][0]
+    clean_statistics(encoder, store, store.names(), batch=len(frames))
+    # every episode one batch (all are as long): the running mean is the features' mean
+    with torch.no_grad():
+        x = uint8_to_chw(frames)
+        feats = []
+        hook = bn.register_forward_hook(lambda m, i, o: feats.append(i[0]))
+        encoder.encode(x)
+        hook.remove()
+    torch.testing.assert_close(bn.running_mean, feats[0].mean((0, 2, 3)), rtol=1e-4, atol=1e-5)
+    assert not encoder.training and bn.momentum == 0.1  # handed back as it was
