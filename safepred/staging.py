@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
-import numpy as np
 import torch
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from torch.utils.data import DataLoader
@@ -37,7 +36,7 @@ from safepred.data.views import (
 )
 from safepred.errors import ConfigError
 from safepred.keys import digest, source_digest
-from safepred.models.stages import Stage
+from safepred.models.stages import Stage, batch_statistics
 from safepred.tasks.base import SafetyTask
 
 #: the code that decides a stage's weights (its source is part of every stage's key: a
@@ -174,24 +173,15 @@ def clean_statistics(encoder: torch.nn.Module, store, names: list[str], batch: i
     of episodes ``names`` (a plain average over batches): after the invariance stage its
     weights have moved, and the statistics it kept were those of its old weights. What
     ``predict`` scores with and ``monitor.adapt`` starts from."""
-    layers = [m for m in encoder.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-    if not layers:
-        return
-    saved = [(m.training, m.momentum) for m in layers]
-    for m in layers:
-        m.reset_running_stats()
-        m.train()
-        m.momentum = None  # a cumulative average
-    try:
+    for m in encoder.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.reset_running_stats()
+    with batch_statistics(encoder, momentum=None):
         for n in names:
             images = store.load(n).images
             for i in range(0, len(images), batch):
-                if len(images[i:i + batch]) > 1:
-                    encoder.encode(uint8_to_chw(np.asarray(images[i:i + batch])))
-    finally:
-        for m, (mode, momentum) in zip(layers, saved, strict=True):
-            m.train(mode)
-            m.momentum = momentum
+                if min(batch, len(images) - i) > 1:  # one frame has no batch statistics
+                    encoder.encode(uint8_to_chw(images[i:i + batch]))
 
 
 def appearance_views(task: SafetyTask, dm: SequenceDataModule, stage_dir: Path,

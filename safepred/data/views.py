@@ -67,10 +67,10 @@ def render_views(store: EpisodeStore, names: list[str], render: Render, count: i
     for a in tqdm(range(count), desc="render views", disable=not progress):
         for n in names:
             steps, slots = np.nonzero(chosen[n] == a)
-            if len(steps):
+            if len(steps):  # the frames stay memory-mapped: a renderer reads few or none
                 ep = store.load(n)
-                views[n][steps, slots] = render(np.asarray(ep.images), np.asarray(ep.states),
-                                                state_names, int(appearances[a]), steps)
+                views[n][steps, slots] = render(ep.images, ep.states, state_names,
+                                                int(appearances[a]), steps)
     for n in names:
         with atomic_path(out / f"{n}.npy") as part, open(part, "wb") as f:
             np.save(f, views[n])

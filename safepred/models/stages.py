@@ -62,14 +62,15 @@ def forecast(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, None]:
 
 
 @contextmanager
-def batch_statistics(module: nn.Module) -> Iterator[None]:
+def batch_statistics(module: nn.Module, momentum: float | None = 0.0) -> Iterator[None]:
     """Within the block every batch norm of ``module`` standardises by the batch's own
-    statistics and leaves its running ones as they are (momentum 0)."""
+    statistics and moves its running ones at ``momentum`` (0: leaves them as they are;
+    None: a cumulative average); after it each layer has its mode and momentum back."""
     layers = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
     saved = [(m.training, m.momentum) for m in layers]
     for m in layers:
         m.train()
-        m.momentum = 0.0
+        m.momentum = momentum
     try:
         yield
     finally:
@@ -87,7 +88,8 @@ def appearance_invariance(predictor: nn.Module, batch: Batch) -> tuple[torch.Ten
     A batch holds views of one appearance (``data.views.AppearanceBatches``), and the
     views and the recorded frames are each standardised by their own statistics: what a
     monitor adapting its normalisation to a stream under one palette does. The running
-    statistics stay those of the training frames."""
+    statistics do not move (``staging.clean_statistics`` estimates them anew after the
+    stage)."""
     encoder, target = predictor.encoder, batch["target"]
     with batch_statistics(encoder):
         views = (encoder.encode(batch["views"]) - target).pow(2).sum(1).mean()
@@ -159,8 +161,9 @@ ENCODER = Stage("encoder", "encoder", "images", reconstruction,
                 frozen_encoder=False)
 #: last, after every stage that reads latents: the invariance to appearance (a
 #: predictor's ``views`` > 0). The encoder moves from its trained weights at 0.3 of the
-#: task's rate; its running batch-norm statistics stay those it was trained with, the
-#: ones ``monitor.adapt`` starts from
+#: task's rate; its running batch-norm statistics (what ``predict`` reads and
+#: ``monitor.adapt`` starts from) are estimated anew from the recorded train frames after
+#: it (``staging.clean_statistics``)
 INVARIANCE = Stage("invariance", "encoder", "images", appearance_invariance, samples="views",
                    after=("encoder",), hparams=("views", "views_per_frame"),
                    frozen_encoder=True, lr_scale=0.3)
