@@ -103,6 +103,13 @@ class CollectConfig:
     #: episode's seed). Evaluation episodes (cal / val / test) keep the system's own look,
     #: so the calibration and the bounds are those of the camera the robot has.
     randomized: float = 0.0
+    #: what a randomized episode records: ``camera``, the frames its camera saw, or
+    #: ``own``, the same drive drawn again from its recorded poses in the system's own
+    #: look (donkey). With ``own`` the monitor learns how the controller drives under new
+    #: palettes from frames of the look it is trained on, and its encoder spends nothing
+    #: on the palettes; the invariance stage (``predictor.views``) then carries a new
+    #: palette to that look
+    randomized_look: str = "camera"
     tubs: list[str] = field(default_factory=list)
     label: TubLabelConfig = field(default_factory=TubLabelConfig)
     progress: bool = True
@@ -128,6 +135,14 @@ class CollectConfig:
         if self.randomized and self.tubs:
             raise ConfigError("collect.randomized is for simulated episodes; recorded tubs "
                               "(collect.tubs) have the look they were driven in: set it to 0")
+        if self.randomized_look not in ("camera", "own"):
+            raise ConfigError(f"collect.randomized_look is camera (the frames the camera saw) "
+                              f"or own (the drive drawn again in the system's own look); got "
+                              f"{self.randomized_look!r}")
+        if self.randomized_look == "own" and (self.system != "donkey" or not self.randomized):
+            raise ConfigError("collect.randomized_look own draws randomized drives again from "
+                              "their recorded poses: it needs system donkey and "
+                              "collect.randomized > 0")
         check_root(self.root, "collect.root")
 
     def provenance(self) -> dict[str, Any]:
@@ -137,6 +152,8 @@ class CollectConfig:
             d.pop(k)
         if not self.randomized:  # stores collected before the option keep their provenance
             d.pop("randomized")
+        if self.randomized_look == "camera":
+            d.pop("randomized_look")
         d["episode_seeds"] = "SeedSequence([seed, index])"
         return d
 
@@ -327,7 +344,7 @@ def run_episode(system: System, controller: Controller, seed: int, max_steps: in
 
 def write_tub(path: Path, camera: list[np.ndarray], actions: np.ndarray, states: np.ndarray,
               controller: str, seed: int, end: str = "time_limit", role: str = "train",
-              randomized: bool = False) -> None:
+              randomized: bool = False, look: str = "camera") -> None:
     """Record a simulated donkey episode as a Tub v2 (the interchange format)."""
     from safepred.systems.donkey.tub import TubWriter
 
@@ -338,6 +355,8 @@ def write_tub(path: Path, camera: list[np.ndarray], actions: np.ndarray, states:
             "end": end, "role": role}
     if randomized:
         meta["appearance"] = "randomized"
+    if look != "camera":
+        meta["look"] = look
     with TubWriter(path, inputs, types, meta) as tub:
         for img, a, s in zip(camera, actions, states, strict=True):
             tub.write({"cam/image_array": img, "user/angle": a[0], "user/throttle": a[1],
@@ -369,6 +388,10 @@ def _worker(args: tuple[CollectConfig, list[int]]) -> list[tuple[int, int]]:
         env = shifted if i in randomized else system
         ctrl = build_controller(spec, cfg, env, seed)
         images, actions, states, safe, camera, end = run_episode(env, ctrl, seed, steps)
+        look = cfg.randomized_look if i in randomized else "camera"
+        if look == "own":  # the drive's camera frames, drawn again in the system's own look
+            camera = list(system.redrawn_camera(states, list(system.state_names),
+                                                system.appearance_seed, np.arange(len(states))))
         meta = {"controller": ctrl.name, "controller_index": c, "seed": seed,
                 "system": cfg.system, "end": end, "role": role}
         if i in randomized:
@@ -377,7 +400,7 @@ def _worker(args: tuple[CollectConfig, list[int]]) -> list[tuple[int, int]]:
             store.write_episode(i, Episode(images, actions, states, safe, meta))
         else:
             write_tub(Path(cfg.root) / "tubs" / f"ep_{i:06d}", camera, actions, states,
-                      ctrl.name, seed, end, role, randomized=i in randomized)
+                      ctrl.name, seed, end, role, randomized=i in randomized, look=look)
         done.append((i, len(safe)))
     system.close()
     if shifted is not None:

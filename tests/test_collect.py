@@ -219,6 +219,49 @@ def test_randomized_share_of_training_episodes_gets_a_new_look_eval_keeps_its_ow
     assert cfg.provenance()["randomized"] == 0.5
 
 
+def test_randomized_drives_in_their_own_look_keep_the_drive_and_lose_the_palette(tmp_path):
+    """``randomized_look: own``: a randomized drive is the same drive (actions, states,
+    labels) as its camera-look twin, its frames the system's own look drawn again from the
+    recorded poses, and the store says so."""
+    from safepred.collect import randomized_episodes
+    from safepred.systems import make_system
+
+    kw = dict(episodes=4, randomized=0.5)
+    camera = collect(tiny_config(tmp_path / "a", **kw))
+    cfg = tiny_config(tmp_path / "b", randomized_look="own", **kw)
+    own = collect(cfg)
+    chosen = randomized_episodes(cfg)
+    sim = make_system("donkey", 32)
+    names = list(own.manifest["state_names"])
+    for name in own.names():
+        a, b = camera.load(name), own.load(name)
+        assert np.array_equal(a.actions, b.actions) and np.array_equal(a.safe, b.safe)
+        assert np.array_equal(a.states, b.states)
+        if int(name.split("_")[1]) in chosen:
+            assert b.meta["appearance"] == "randomized" and b.meta["look"] == "own"
+            assert np.abs(a.images.astype(int) - b.images).mean() > 10  # the palette is gone
+            # ... and what is left is the own look at the recorded poses (a tub records no
+            # yaw, and its frames are JPEG: the re-render is within two levels)
+            again = sim.appearance_views(b.images, b.states, names, 0, np.arange(len(b.safe)))
+            assert np.abs(again.astype(int) - b.images).mean() < 2.0
+        else:
+            assert "look" not in b.meta and np.array_equal(a.images, b.images)
+    assert cfg.provenance()["randomized_look"] == "own"
+    assert "randomized_look" not in tiny_config(tmp_path / "a", **kw).provenance()
+
+
+@pytest.mark.parametrize("overrides, match", [
+    ({"randomized_look": "palette", "randomized": 0.5}, "camera .* or own"),
+    ({"randomized_look": "own"}, "randomized > 0"),
+    ({"randomized_look": "own", "randomized": 0.5, "system": "cartpole"}, "system donkey"),
+])
+def test_randomized_look_needs_a_drive_it_can_draw_again(tmp_path, overrides, match):
+    from safepred.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=match):
+        tiny_config(tmp_path, **overrides)
+
+
 def test_plain_episodes_carry_nothing_of_the_evaluation_episodes(tmp_path):
     """``CollectConfig.plain``: an audit's, a benchmark's or a replay's fresh drives are
     the same whatever evaluation episodes the config they come from has."""

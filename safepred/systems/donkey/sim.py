@@ -276,10 +276,20 @@ class DonkeySim(System):
                          state_names: list[str], appearance: int,
                          steps: np.ndarray) -> np.ndarray:
         """The camera's frames at ``steps`` of a recorded drive, drawn again under
-        ``appearance``. The pose is the recorded position (``x``/``y``, or a tub's
-        ``pos/pos_x``/``pos/pos_y``) and the heading its direction of travel (a tub
-        records no yaw; the car moves along its heading, so the step to the next position
-        gives it exactly; a standing car keeps the last one)."""
+        ``appearance`` at the model's image size (``redrawn_camera``)."""
+        out = np.empty((len(steps), self.image_size, self.image_size, 3), np.uint8)
+        for j, frame in enumerate(self.redrawn_camera(states, state_names, appearance, steps)):
+            out[j] = resize_frame(frame, self.image_size)
+        return out
+
+    def redrawn_camera(self, states: np.ndarray, state_names: list[str], appearance: int,
+                       steps: np.ndarray) -> np.ndarray:
+        """The camera's full frames (len(steps), 120, 160, 3) at ``steps`` of a recorded
+        drive, drawn again under ``appearance``. The pose is the recorded position (``x``/
+        ``y``, or a tub's ``pos/pos_x``/``pos/pos_y``) and the recorded ``yaw`` where there
+        is one, else the direction of travel (a tub records no yaw; the car moves along its
+        heading, so the step to the next position gives it exactly; a standing car keeps
+        the last one)."""
         names = list(state_names)
         try:
             cx, cy = ((names.index("x"), names.index("y")) if "x" in names else
@@ -293,10 +303,10 @@ class DonkeySim(System):
         else:
             yaw = self._headings(xy)
         self._set_appearance(int(appearance))
-        out = np.empty((len(steps), self.image_size, self.image_size, 3), np.uint8)
+        out = np.empty((len(steps), CAMERA_H, CAMERA_W, 3), np.uint8)
         for j, t in enumerate(steps):
             self._pose = np.array([xy[t, 0], xy[t, 1], yaw[t], 0.0])
-            out[j] = resize_frame(self.camera_frame(), self.image_size)
+            out[j] = self.camera_frame()
         return out
 
     def _headings(self, xy: np.ndarray) -> np.ndarray:
