@@ -17,7 +17,10 @@ shift signal to an MLflow run of its own (experiment ``<system>-monitor``). With
 ``--online.recalibrate true`` the chance itself is recalibrated online from the same
 delayed outcomes (``calibration.online.OnlineRecalibration``), and with ``--online.alarm
 true`` the alarm thresholds are tracked so that unsafe windows pass at the rate
-``--online.alarm_fpr`` (``calibration.online.OnlineAlarm``).
+``--online.alarm_fpr`` (``calibration.online.OnlineAlarm``). ``--look own`` shows the
+monitor each simulated Donkey drive drawn again in the system's own look from its recorded
+poses: under ``--shift`` the controller still drives in the new palette, so what is left
+of the loss is the drive's, not the monitor's reading of it.
 """
 
 from __future__ import annotations
@@ -52,6 +55,12 @@ def parser():
     p.add_argument("--episodes", type=int, default=10, help="fresh simulator episodes")
     p.add_argument("--seed", type=int, default=7, help="their seed (nothing was fitted on it)")
     p.add_argument("--shift", type=bool, default=False, help="under the shifted appearance")
+    p.add_argument("--look", type=str, default="camera",
+                   help="what the monitor sees of a simulated drive: camera (the frames its "
+                        "camera saw) or own (donkey: the drive drawn again from its recorded "
+                        "poses in the system's own look; with --shift, what a monitor that "
+                        "read every palette as its own would see while the controller drives "
+                        "under the new one)")
     p.add_argument("--tub", type=str, nargs="+", default=None,
                    help="replay recorded Tub v2 drives instead (needs no --config): "
                         "folder(s) after one --tub, as in predict, with --label.* saying "
@@ -103,10 +112,35 @@ def _episodes(args):
                                   root=f"{base.root}-replay-seed{args.seed}-shifted")
     share_controller(base, cfg)
     store = collect(cfg)
+    redraw = _own_look(base, store) if args.look == "own" else None
     for name in store.names():
         ep = store.load(name)
-        yield (name, np.asarray(ep.images), np.asarray(ep.actions), np.asarray(ep.safe),
+        images = np.asarray(ep.images)
+        if redraw is not None:
+            images = redraw(images, np.asarray(ep.states))
+        yield (name, images, np.asarray(ep.actions), np.asarray(ep.safe),
                ep.meta.get("end") == "failure")
+
+
+def _own_look(base, store):
+    """(frames, states) -> the drive's frames drawn again in the system's own look."""
+    from safepred.systems import make_system
+
+    system = make_system(base.system, base.image_size, **base.system_kwargs)
+    names = list(store.manifest.get("state_names", []))
+    own = int(getattr(system, "appearance_seed", 0))
+    return lambda frames, states: system.appearance_views(frames, states, names, own,
+                                                          np.arange(len(frames)))
+
+
+def _check_look(args) -> None:
+    """``--look`` before any work: camera, or own for simulated donkey drives."""
+    if args.look not in ("camera", "own"):
+        raise ConfigError(f"--look is camera or own, got {args.look!r}")
+    if args.look == "own" and (args.tub or args.collect is None
+                               or args.collect.system != "donkey"):
+        raise ConfigError("--look own draws simulated drives again from their recorded poses: "
+                          "it needs --config conf/donkey.yaml (no --tub)")
 
 
 def _degradation(degrade: str | None) -> tuple[str, int] | None:
@@ -299,6 +333,7 @@ def _main(argv: list[str] | None) -> None:
 
     args = parse(parser(), argv)
     degrade = _degradation(args.degrade)
+    _check_look(args)
     monitor = load(args.model_uri)
     policy = {k: getattr(args, k) for k in ("when_shifted", "adapt_reset")
               if getattr(args, k) is not None}
@@ -317,7 +352,8 @@ def _main(argv: list[str] | None) -> None:
     out = Path(args.out)
     metrics = replay(monitor, _degraded(_episodes(args), degrade, args.seed), out,
                      args.online, args.figures, args.progress)
-    if args.shift and monitor.shift is not None and args.collect is not None:
+    if args.shift and monitor.shift is not None and args.collect is not None \
+            and args.look == "camera":
         metrics.update(_shift_auroc(monitor, args))
     if args.log:
         _log(system, args, out, metrics)
@@ -361,6 +397,7 @@ def _log(system: str, args, out: Path, metrics: dict[str, float]) -> None:
                                 "adapt_momentum": str(args.adapt_momentum or "model"),
                                 "memo": str(args.memo or "model"),
                                 "degrade": str(args.degrade or "none"),
+                                "look": args.look,
                                 "online": str(args.online.enabled), "seed": str(args.seed)}):
         mlflow.log_metrics({k: v for k, v in metrics.items() if np.isfinite(v)})
         mlflow.log_params({"episodes": args.episodes, "gamma": args.online.gamma,

@@ -550,6 +550,23 @@ def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(
             return [[row[c] for c in columns] for row in csv.DictReader(f)]
 
     assert [drive(p) for p in sorted(again.glob("*.csv"))] == [drive(p) for p in csvs]
+    # the same drives drawn again in the own look: the same outcomes, other frames
+    own = tmp_path / "own"
+    assert replay_main(["--config", str(tiny_conf), "--model_uri", results["model_uri"],
+                        "--episodes", "3", "--shift", "true", "--look", "own",
+                        "--figures", "0", "--out", str(own), "--log", "false",
+                        "--progress", "false"]) == 0
+    truth = ("t", "safe", "true_k3", "true_k6")
+    assert [drive(p, truth) for p in sorted(own.glob("*.csv"))] == \
+        [drive(p, truth) for p in csvs]
+    # ... that look familiar: the shift score falls
+    def score(paths):
+        return np.mean([float(r[1]) for p in paths for r in drive(p, ("t", "shift_score"))])
+
+    assert score(sorted(own.glob("*.csv"))) < score(csvs)
+    for bad in (["--look", "palette"], ["--look", "own", "--tub", str(tmp_path)]):
+        assert replay_main(["--config", str(tiny_conf), "--model_uri", results["model_uri"],
+                            *bad, "--log", "false"]) == 2
     # under a camera degradation, adapting, recalibrating and alarming when shifted
     code = replay_main(["--config", str(tiny_conf), "--model_uri", results["model_uri"],
                         "--episodes", "2", "--degrade", "dark-2", "--adapt", "always",
