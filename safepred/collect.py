@@ -79,6 +79,11 @@ class TubLabelConfig:
     csv: str | None = None
 
 
+#: what a randomized Donkey drive records, and what ``replay --look`` shows the monitor:
+#: the frames the camera saw, or the drive drawn again in the system's own look
+LOOKS = ("camera", "own")
+
+
 @dataclass
 class CollectConfig:
     """What to collect and where."""
@@ -135,7 +140,7 @@ class CollectConfig:
         if self.randomized and self.tubs:
             raise ConfigError("collect.randomized is for simulated episodes; recorded tubs "
                               "(collect.tubs) have the look they were driven in: set it to 0")
-        if self.randomized_look not in ("camera", "own"):
+        if self.randomized_look not in LOOKS:
             raise ConfigError(f"collect.randomized_look is camera (the frames the camera saw) "
                               f"or own (the drive drawn again in the system's own look); got "
                               f"{self.randomized_look!r}")
@@ -452,6 +457,7 @@ def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
     else:
         store = EpisodeStore.create(store_path(cfg), manifest)
         todo = [i for i in cfg.indices() if not store.has(i)]
+    _check_randomized_share(cfg, tub_root if cfg.system == "donkey" else store.episodes_dir)
     if todo:
         prepare_controllers(cfg)
         _run_parallel(cfg, todo)
@@ -465,6 +471,41 @@ def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
     store = EpisodeStore.open(store_path(cfg))
     store.seal()  # complete now: what verify checks the store against
     return store
+
+
+def _check_randomized_share(cfg: CollectConfig, folder: Path) -> None:
+    """Refuse to resume a root whose training episodes were randomized for another count.
+
+    ``randomized_episodes`` draws the randomized share from ``collect.episodes``, which is
+    not in the provenance (a root grows by collecting more episodes). Resumed with another
+    count, the episodes already there would keep the old draw and the new ones follow the
+    new: a share of neither. Every training episode on disk must agree with this count's.
+    """
+    if not cfg.randomized:
+        return
+    chosen = randomized_episodes(cfg)
+    wrong = []
+    for i in range(cfg.episodes):
+        ep = folder / f"ep_{i:06d}"
+        if cfg.system == "donkey":
+            if not (ep / "manifest.json").is_file():
+                continue
+            from safepred.systems.donkey.tub import TubReader
+
+            meta = TubReader(ep).metadata
+        elif (ep / "meta.json").is_file():
+            meta = json.loads((ep / "meta.json").read_text())
+        else:
+            continue
+        if (meta.get("appearance") == "randomized") != (i in chosen):
+            wrong.append(i)
+    if wrong:
+        raise ConfigError(
+            f"collect.root {cfg.root} holds training episodes whose appearance disagrees with "
+            f"collect.randomized {cfg.randomized} of collect.episodes {cfg.episodes} (episodes "
+            f"{wrong[:5]}{' ...' if len(wrong) > 5 else ''}): the randomized share is drawn "
+            "from the count, so this root was collected with another collect.episodes. Use "
+            "that count, or collect into a new collect.root")
 
 
 def _die_with_parent(parent: int) -> None:

@@ -135,8 +135,10 @@ def _own_look(base, store):
 
 def _check_look(args) -> None:
     """``--look`` before any work: camera, or own for simulated donkey drives."""
-    if args.look not in ("camera", "own"):
-        raise ConfigError(f"--look is camera or own, got {args.look!r}")
+    from safepred.collect import LOOKS
+
+    if args.look not in LOOKS:
+        raise ConfigError(f"--look is {' or '.join(LOOKS)}, got {args.look!r}")
     if args.look == "own" and (args.tub or args.collect is None
                                or args.collect.system != "donkey"):
         raise ConfigError("--look own draws simulated drives again from their recorded poses: "

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from safepred.collect import assign_controllers, collect, main, summarize
-from safepred.errors import DataError
+from safepred.errors import ConfigError, DataError
 from tests.conftest import tiny_config
 
 
@@ -217,6 +217,26 @@ def test_randomized_share_of_training_episodes_gets_a_new_look_eval_keeps_its_ow
     # a store collected before the option existed keeps its provenance
     assert "randomized" not in tiny_config(tmp_path / "c").provenance()
     assert cfg.provenance()["randomized"] == 0.5
+
+
+@pytest.mark.parametrize("system", ["donkey", "cartpole"])
+def test_a_randomized_root_resumed_with_another_count_is_refused(tmp_path, system):
+    """The randomized share is drawn from ``collect.episodes`` (not in the provenance): a
+    root resumed with another count would mix two draws, so it gets one clear error and
+    nothing is written; the same count resumes."""
+    from safepred.collect import randomized_episodes
+
+    cfg = tiny_config(tmp_path, system=system, episodes=4, max_steps=10, randomized=0.5)
+    collect(cfg)
+    more = tiny_config(tmp_path, system=system, episodes=6, max_steps=10, randomized=0.5)
+    assert randomized_episodes(cfg) != randomized_episodes(more) & set(range(4))
+    folder = tmp_path / system / ("tubs" if system == "donkey" else "episodes_store/episodes")
+    before = sorted(p.name for p in folder.iterdir())
+    with pytest.raises(ConfigError, match=r"another collect.episodes.*\[0, 3\]|\[0, 3\].*"
+                                          r"another collect.episodes"):
+        collect(more)
+    assert sorted(p.name for p in folder.iterdir()) == before
+    assert len(collect(cfg).names()) == 4
 
 
 def test_randomized_drives_in_their_own_look_keep_the_drive_and_lose_the_palette(tmp_path):
