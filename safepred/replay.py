@@ -128,7 +128,7 @@ def _own_look(base, store):
 
     system = make_system(base.system, base.image_size, **base.system_kwargs)
     names = list(store.manifest.get("state_names", []))
-    own = int(getattr(system, "appearance_seed", 0))
+    own = int(system.appearance_seed)
     return lambda frames, states: system.appearance_views(frames, states, names, own,
                                                           np.arange(len(frames)))
 
