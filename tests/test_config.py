@@ -105,3 +105,36 @@ def test_numeric_settings_are_refused_before_any_work(override, message, tmp_pat
     err = capsys.readouterr().err.strip()
     assert message in err and err.count("\n") == 0, err
     assert not (tmp_path / "data").exists()
+
+
+CONF = Path(__file__).parents[1] / "conf"
+def _within(given, read) -> bool:
+    """Every value given is what was read (which adds the defaults)."""
+    if isinstance(given, dict):
+        return all(k in read and _within(v, read[k]) for k, v in given.items())
+    if isinstance(given, list):
+        return len(given) == len(read) and all(map(_within, given, read))
+    return given == read
+
+
+# each system's config, and each overlay (paper scale, shift) after its system's
+SHIPPED = [[str(p)] for p in sorted(CONF.glob("*.yaml"))] + [
+    [str(CONF / f"{p.stem.split('-')[0]}.yaml"), str(p)] for p in sorted(CONF.glob("*/*.yaml"))]
+
+
+@pytest.mark.parametrize("configs", SHIPPED, ids=lambda c: "+".join(Path(p).stem for p in c))
+def test_every_shipped_config_is_read_by_the_fit_and_collect(configs, capsys):
+    """A shipped config (an overlay after its system's) has no key the fit or collect
+    refuses: a typo in one would otherwise surface only when a user runs it."""
+    import yaml
+
+    from safepred.fit import run
+
+    args = [a for c in configs for a in ("--config", c)]
+    with pytest.raises(SystemExit) as exit_:
+        run([*args, "--print_config"])
+    assert exit_.value.code in (0, None)
+    printed = yaml.safe_load(capsys.readouterr().out)
+    overlay = yaml.safe_load(open(configs[-1]))
+    assert _within(overlay.get("collect") or {}, printed["collect"])  # its keys are read
+    assert config_from_args(args).system == yaml.safe_load(open(configs[0]))["collect"]["system"]
