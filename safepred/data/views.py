@@ -10,7 +10,8 @@ frame, so that a new track palette reaches the predictor as the familiar look wo
 an evaluation episode is drawn from that episode's own seed, out of 2^31 - 2, so the two
 share a palette with probability about ``count`` / 2^31 per episode). The views are
 cached once per store and setting, one ``.npy`` of (T, V, S, S, 3) uint8 per episode
-beside the appearance of each view (T, V), each written under a temporary name.
+beside the appearance of each view (T, V), each written to disk as it is drawn, under a
+temporary name.
 ``ViewDataset`` serves (view, recorded frame, the recorded frame's latent) triples, and
 ``AppearanceBatches`` batches them one appearance at a time: the stage standardises each
 batch by its own statistics, as a monitor adapting its normalisation does on a stream
@@ -20,6 +21,7 @@ under one palette.
 from __future__ import annotations
 
 from collections.abc import Callable
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
@@ -61,19 +63,25 @@ def render_views(store: EpisodeStore, names: list[str], render: Render, count: i
     # which appearance each (step, view) of each episode gets: distinct per frame
     chosen = {n: np.stack([rng.choice(count, per_frame, replace=False) for _ in range(t)])
               for n, t in lengths.items()}
-    views = {n: np.empty((t, per_frame, *store.manifest["image_shape"]), np.uint8)
-             for n, t in lengths.items()}
-    # one appearance at a time: a simulator builds its world's texture once per appearance
-    for a in tqdm(range(count), desc="render views", disable=not progress):
-        for n in names:
-            steps, slots = np.nonzero(chosen[n] == a)
-            if len(steps):  # the frames stay memory-mapped: a renderer reads few or none
-                ep = store.load(n)
-                views[n][steps, slots] = render(ep.images, ep.states, state_names,
-                                                int(appearances[a]), steps)
+    with ExitStack() as parts:
+        # written to disk as they are drawn (every view at once would not fit in memory at
+        # paper scale), each episode's under a temporary name until all are drawn
+        views = {n: np.lib.format.open_memmap(parts.enter_context(atomic_path(out / f"{n}.npy")),
+                                              "w+", np.uint8,
+                                              (t, per_frame, *store.manifest["image_shape"]))
+                 for n, t in lengths.items()}
+        # one appearance at a time: a simulator builds its world's texture once per appearance
+        for a in tqdm(range(count), desc="render views", disable=not progress):
+            for n in names:
+                steps, slots = np.nonzero(chosen[n] == a)
+                if len(steps):  # the frames stay memory-mapped: a renderer reads few or none
+                    ep = store.load(n)
+                    views[n][steps, slots] = render(ep.images, ep.states, state_names,
+                                                    int(appearances[a]), steps)
+        for v in views.values():
+            v.flush()
+        del views
     for n in names:
-        with atomic_path(out / f"{n}.npy") as part, open(part, "wb") as f:
-            np.save(f, views[n])
         with atomic_path(out / f"{n}.appearance.npy") as part, open(part, "wb") as f:
             np.save(f, appearances[chosen[n]])
     done.write_text("\n".join(names))

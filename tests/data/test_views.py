@@ -55,6 +55,31 @@ def test_views_are_drawn_once_per_appearance_and_reused(donkey_store, tmp_path):
         render_views(store, names, _render(calls), 2, 3, tmp_path / "other", 1)
 
 
+def test_a_render_that_fails_midway_leaves_nothing_half_written(donkey_store, tmp_path):
+    """Views go to disk as they are drawn, under temporary names: a failure leaves no view
+    file, no temporary and no DONE, and the next call draws them all, as a fresh one does."""
+    _, store = donkey_store
+    names = store.names()[:2]
+    calls = []
+    render = _render(calls)
+
+    def failing(frames, states, state_names, appearance, steps):
+        if len(calls) == 3:
+            raise RuntimeError("simulator crashed")
+        return render(frames, states, state_names, appearance, steps)
+
+    out = tmp_path / "views"
+    with pytest.raises(RuntimeError, match="simulator crashed"):
+        render_views(store, names, failing, 4, 2, out, seed=1, progress=False)
+    assert sorted(p.name for p in out.iterdir()) == []
+    render_views(store, names, _render([]), 4, 2, out, seed=1, progress=False)
+    fresh = render_views(store, names, _render([]), 4, 2, tmp_path / "fresh", seed=1,
+                         progress=False)
+    for n in names:
+        np.testing.assert_array_equal(np.load(out / f"{n}.npy"), np.load(fresh / f"{n}.npy"))
+    assert (out / "DONE").is_file() and not list(out.glob(".tmp-*"))
+
+
 def test_view_items_pair_a_view_with_its_recorded_frame_and_latent(donkey_store, tmp_path):
     _, store = donkey_store
     names = store.names()[:2]
