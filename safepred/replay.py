@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from safepred.calibration.metrics import ece, f1_score, false_positive_rate, score_auroc
+from safepred.calibration.metrics import auroc, ece, f1_score, false_positive_rate, score_auroc
 from safepred.calibration.online import OnlineConfig, static_coverage
 from safepred.data.windows import future_labels
 from safepred.errors import ConfigError, DataError, run_main
@@ -263,6 +263,7 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
         metrics[f"f1_alarm_k{k}"] = f1_score(yt, ~al)
         metrics[f"fpr_alarm_k{k}"] = false_positive_rate(yt, ~al)
         metrics[f"ece_k{k}"] = ece(g, yt)
+        metrics[f"auroc_k{k}"] = auroc(g, yt)  # of the chance as served
         metrics[f"windows_k{k}"] = float(len(yt))
         if monitor.bounds:
             per_bin = static_coverage(monitor.bounds[j], g, yt, online.recent, online.min_count)

@@ -536,6 +536,14 @@ def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(
     m = replayed.data.metrics
     assert "shift_auroc" in m and 0 <= m["shift_auroc"] <= 1
     assert "static_coverage_k3" in m and "fpr_alarm_k3" in m and "ece_k3" in m
+    # the in-loop AUROC is that of the served chance over the windows with a known outcome
+    import pandas as pd
+
+    from safepred.calibration.metrics import auroc
+
+    rows = pd.concat([pd.read_csv(c) for c in csvs]).dropna(subset=["true_k3"])
+    expected = auroc(rows["p_safe_k3"].to_numpy(), rows["true_k3"].to_numpy())
+    assert m["auroc_k3"] == pytest.approx(expected, abs=0.01, nan_ok=True)
     assert any(k.startswith("online_coverage") for k in m)
     # the drives replayed are plain episodes: a config whose evaluation episodes are
     # longer replays the same drives instead of refusing the collected ones
