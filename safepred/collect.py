@@ -14,6 +14,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -454,10 +455,18 @@ def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
         tub_root.mkdir(parents=True, exist_ok=True)
         EpisodeStore.create(root / "tub_provenance", manifest)  # refuses a changed config
         todo = [i for i in cfg.indices() if not (tub_root / f"ep_{i:06d}").is_dir()]
+        from safepred.systems.donkey.tub import TubReader
+
+        def meta_of(i: int) -> dict | None:
+            tub = tub_root / f"ep_{i:06d}"
+            return TubReader(tub).metadata if (tub / "manifest.json").is_file() else None
     else:
         store = EpisodeStore.create(store_path(cfg), manifest)
         todo = [i for i in cfg.indices() if not store.has(i)]
-    _check_randomized_share(cfg, tub_root if cfg.system == "donkey" else store.episodes_dir)
+
+        def meta_of(i: int) -> dict | None:
+            return store.load(i).meta if store.has(i) else None
+    _check_randomized_share(cfg, meta_of)
     if todo:
         prepare_controllers(cfg)
         _run_parallel(cfg, todo)
@@ -473,32 +482,21 @@ def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
     return store
 
 
-def _check_randomized_share(cfg: CollectConfig, folder: Path) -> None:
+def _check_randomized_share(cfg: CollectConfig,
+                            meta_of: Callable[[int], dict | None]) -> None:
     """Refuse to resume a root whose training episodes were randomized for another count.
 
     ``randomized_episodes`` draws the randomized share from ``collect.episodes``, which is
     not in the provenance (a root grows by collecting more episodes). Resumed with another
     count, the episodes already there would keep the old draw and the new ones follow the
-    new: a share of neither. Every training episode on disk must agree with this count's.
+    new: a share of neither. Every training episode on disk (``meta_of(i)``, None where
+    episode ``i`` is not collected yet) must agree with this count's.
     """
     if not cfg.randomized:
         return
     chosen = randomized_episodes(cfg)
-    wrong = []
-    for i in range(cfg.episodes):
-        ep = folder / f"ep_{i:06d}"
-        if cfg.system == "donkey":
-            if not (ep / "manifest.json").is_file():
-                continue
-            from safepred.systems.donkey.tub import TubReader
-
-            meta = TubReader(ep).metadata
-        elif (ep / "meta.json").is_file():
-            meta = json.loads((ep / "meta.json").read_text())
-        else:
-            continue
-        if (meta.get("appearance") == "randomized") != (i in chosen):
-            wrong.append(i)
+    wrong = [i for i in range(cfg.episodes) if (meta := meta_of(i)) is not None
+             and (meta.get("appearance") == "randomized") != (i in chosen)]
     if wrong:
         raise ConfigError(
             f"collect.root {cfg.root} holds training episodes whose appearance disagrees with "

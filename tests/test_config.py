@@ -108,6 +108,8 @@ def test_numeric_settings_are_refused_before_any_work(override, message, tmp_pat
 
 
 CONF = Path(__file__).parents[1] / "conf"
+
+
 def _within(given, read) -> bool:
     """Every value given is what was read (which adds the defaults)."""
     if isinstance(given, dict):
