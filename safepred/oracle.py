@@ -12,6 +12,11 @@ The oracle is a ceiling only where the recorded state is the whole Markov state:
 CartPole (cart position and velocity, pole angle and angular velocity) it is; Donkey's
 recorded numbers (pose, speed, cross-track error, steering) and CarRacing's pose and
 speed say nothing of the road ahead, which the frames show.
+
+``drive_ceiling`` asks the same of a replay's drives (``safepred replay --oracle true``):
+the oracle is fitted and scored on the drives themselves, cross-fitted by drive, so it
+knows how the controller drives there (under a new palette, say) as no monitor trained
+elsewhere can. What it cannot predict from the true state is the drives' own uncertainty.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import numpy as np
 from safepred.calibration.metrics import (
     auroc,
     brier_score,
+    f1_at_fpr,
     f1_score,
     false_positive_rate,
     fpr_at_recall,
@@ -88,3 +94,50 @@ def oracle_metrics(dm, seed: int = 0, threshold: float = 0.5) -> dict[str, float
     scores = oracle_scores(dm, seed)
     return {f"oracle/{name}_k{k}": value for k, (p, y) in (scores or {}).items()
             for name, value in ranking_metrics(p, y, threshold).items()}
+
+
+def drive_ceiling(states: list[np.ndarray], actions: list[np.ndarray], ends: list[np.ndarray],
+                  labels: list[np.ndarray], known: list[np.ndarray], window: int,
+                  horizons: list[int] | tuple[int, ...], max_fpr: list[float],
+                  folds: int = 5, seed: int = 0) -> dict[str, float]:
+    """The state oracle on a replay's own drives, cross-fitted by drive: per horizon its
+    AUROC (``oracle_auroc_k<k>``) and its best F1 letting at most ``max_fpr[j]`` of the
+    unsafe windows pass (``oracle_f1_k<k>``, ``calibration.metrics.f1_at_fpr``), over
+    the windows the monitor answered (``ends``) with a known outcome. Empty when there are
+    fewer than two drives.
+
+    Args:
+        states, actions: per drive, (T, S) true states and (T, A) actions.
+        ends: per drive, the steps its windows end at (from ``window - 1``).
+        labels, known: per drive, (len(ends), K) outcomes and whether each is known.
+        max_fpr: per horizon, the FPR to compare at (the alarm's measured one).
+        folds: drives are dealt to ``folds`` folds (fewer with fewer drives); each fold is
+            scored by a classifier fitted on the others.
+    """
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    n = len(states)
+    folds = min(folds, n)
+    if folds < 2:
+        return {}
+    x = [window_features(states, actions, np.full(len(t), e), np.asarray(t), window)
+         for e, t in enumerate(ends)]
+    fold = np.concatenate([np.full(len(t), e % folds) for e, t in enumerate(ends)])
+    x, y, ok = np.concatenate(x), np.concatenate(labels), np.concatenate(known)
+    out = {}
+    for j, k in enumerate(horizons):
+        p = np.full(len(x), np.nan)
+        for f in range(folds):
+            fit, score = ok[:, j] & (fold != f), ok[:, j] & (fold == f)
+            if not score.any():
+                continue
+            if len(np.unique(y[fit, j])) < 2:  # one outcome only: nothing to rank by
+                p[score] = float(y[fit, j].mean()) if fit.any() else 0.5
+                continue
+            clf = HistGradientBoostingClassifier(class_weight="balanced", random_state=seed)
+            clf.fit(x[fit], y[fit, j])
+            p[score] = clf.predict_proba(x[score])[:, list(clf.classes_).index(1)]
+        m = ok[:, j]
+        out[f"oracle_auroc_k{k}"] = auroc(p[m], y[m, j])
+        out[f"oracle_f1_k{k}"] = f1_at_fpr(p[m], y[m, j], max_fpr[j])
+    return out

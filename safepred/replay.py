@@ -20,7 +20,10 @@ true`` the alarm thresholds are tracked so that unsafe windows pass at the rate
 ``--online.alarm_fpr`` (``calibration.online.OnlineAlarm``). ``--look own`` shows the
 monitor each simulated Donkey drive drawn again in the system's own look from its recorded
 poses: under ``--shift`` the controller still drives in the new palette, so what is left
-of the loss is the drive's, not the monitor's reading of it.
+of the loss is the drive's, not the monitor's reading of it. ``--oracle true`` says how
+much of it any monitor could win back: the state oracle, fitted on these very drives'
+true states (cross-fitted by drive, ``oracle.drive_ceiling``), reports its AUROC and its
+best F1 at the alarm's FPR beside the monitor's.
 """
 
 from __future__ import annotations
@@ -87,6 +90,10 @@ def parser():
     p.add_argument("--when_shifted", type=str | None, default=None,
                    help="override the model's answer to a window the shift score flags: "
                         "keep, alarm or lower (see monitor.when_shifted)")
+    p.add_argument("--oracle", type=bool, default=False,
+                   help="also score the drives by the state oracle fitted on their own true "
+                        "states (cross-fitted by drive; simulated drives only): the ceiling "
+                        "of what their futures allow, beside the monitor's numbers")
     p.add_argument("--figures", type=int, default=5, help="figures of the first N episodes")
     p.add_argument("--out", type=str, default="replay", help="folder for CSVs and figures")
     p.add_argument("--log", type=bool, default=True, help="log the replay to MLflow")
@@ -95,7 +102,8 @@ def parser():
 
 
 def _episodes(args):
-    """(name, images, actions, safe, failure) of every drive to replay."""
+    """(name, images, actions, safe, failure, states) of every drive to replay (states:
+    None for recorded tubs)."""
     if args.tub:
         yield from _tub_drives(args.tub, args.label, args.image_size)
         return
@@ -119,7 +127,7 @@ def _episodes(args):
         if redraw is not None:
             images = redraw(images, np.asarray(ep.states))
         yield (name, images, np.asarray(ep.actions), np.asarray(ep.safe),
-               ep.meta.get("end") == "failure")
+               ep.meta.get("end") == "failure", np.asarray(ep.states, np.float32))
 
 
 def _own_look(base, store):
@@ -165,8 +173,8 @@ def _degraded(drives, degrade: tuple[str, int] | None, seed: int):
         return
     from safepred.adaptation.corruptions import corrupt
 
-    for e, (name, images, actions, safe, failure) in enumerate(drives):
-        yield (name, corrupt(images, *degrade, seed * 100003 + e), actions, safe, failure)
+    for e, (name, images, *rest) in enumerate(drives):
+        yield (name, corrupt(images, *degrade, seed * 100003 + e), *rest)
 
 
 def _tub_drives(tubs: list[str], label, image_size: int):
@@ -187,13 +195,13 @@ def _tub_drives(tubs: list[str], label, image_size: int):
             images, actions = session_arrays(reader, recs, image_size)
             safe = np.array([record_label(r, label, csv_labels, f"tub {path}",
                                           reader.path.name) for r in recs], np.uint8)
-            yield f"{Path(path).name}-{sid or 'session'}", images, actions, safe, failure
+            yield f"{Path(path).name}-{sid or 'session'}", images, actions, safe, failure, None
 
 
 def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
-           progress: bool = True) -> dict[str, float]:
+           progress: bool = True, oracle: bool = False) -> dict[str, float]:
     """Run ``monitor`` over ``drives`` frame by frame; write CSVs / figures under ``out``;
-    return the replay's metrics."""
+    return the replay's metrics (with ``oracle``, the state oracle's beside them)."""
     out.mkdir(parents=True, exist_ok=True)
     if online.enabled:
         monitor.enable_online(online)
@@ -204,9 +212,10 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
     truths = [[] for _ in ks]
     alarms = [[] for _ in ks]
     shift_scores, shifted_flags = [], []
+    answered = []  # (states, actions, ends, labels, known) of the drives with true states
     drives = list(drives)
     short: list[str] = []
-    for e, (name, images, actions, safe, failure) in enumerate(
+    for e, (name, images, actions, safe, failure, states) in enumerate(
             tqdm(drives, desc="replay", unit="drive", disable=not progress)):
         monitor.reset()
         rows = []
@@ -220,6 +229,8 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
             continue
         ends = np.array([t for t, _ in rows])
         y, known = future_labels(safe, ks, monitor.label, ends, failure)
+        if oracle and states is not None:
+            answered.append((states, np.asarray(actions, np.float32), ends, y, known))
         with open(out / f"{name}.csv", "w", newline="") as f:
             w = csv.writer(f)
             head = ["t", "safe"]
@@ -286,7 +297,22 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
         s = np.concatenate(shift_scores)
         metrics["shift_score_mean"] = float(s.mean())
         metrics["shifted_fraction"] = float(np.concatenate(shifted_flags).mean())
+    if oracle:
+        metrics.update(_oracle(answered, monitor, metrics))
     return metrics
+
+
+def _oracle(answered, monitor, metrics: dict[str, float]) -> dict[str, float]:
+    """The state oracle's ceiling on the replayed drives (``oracle.drive_ceiling``), at
+    the alarm's measured FPR per horizon."""
+    from safepred.oracle import drive_ceiling
+
+    if len(answered) < 2:
+        raise DataError(f"--oracle needs the true states of at least two drives, got "
+                        f"{len(answered)}; replay simulated drives (not --tub) or more of them")
+    ks = monitor.horizons
+    return drive_ceiling(*(list(a) for a in zip(*answered, strict=True)), monitor.window,
+                         ks, [metrics.get(f"fpr_alarm_k{k}", float("nan")) for k in ks])
 
 
 def _figure(name, rows, safe, y, known, ks, path: Path) -> None:
@@ -337,6 +363,10 @@ def _main(argv: list[str] | None) -> None:
     args = parse(parser(), argv)
     degrade = _degradation(args.degrade)
     _check_look(args)
+    if args.oracle and args.tub:
+        raise ConfigError("--oracle reads the simulator's true states, which recorded tubs do "
+                          "not have: drop --oracle, or replay simulated drives (--config "
+                          "conf/<system>.yaml)")
     monitor = load(args.model_uri)
     policy = {k: getattr(args, k) for k in ("when_shifted", "adapt_reset")
               if getattr(args, k) is not None}
@@ -354,7 +384,7 @@ def _main(argv: list[str] | None) -> None:
     system = monitor.info.get("system", "custom")
     out = Path(args.out)
     metrics = replay(monitor, _degraded(_episodes(args), degrade, args.seed), out,
-                     args.online, args.figures, args.progress)
+                     args.online, args.figures, args.progress, args.oracle)
     if args.shift and monitor.shift is not None and args.collect is not None \
             and args.look == "camera":
         metrics.update(_shift_auroc(monitor, args))
@@ -373,7 +403,7 @@ def _shift_auroc(monitor, args) -> dict[str, float]:
     normal_args.shift = False
     scores = {True: [], False: []}
     for flag, source in ((False, _episodes(normal_args)), (True, _episodes(args))):
-        for _, images, actions, _, _ in source:
+        for _, images, actions, *_ in source:
             res = monitor.predict_episode(images, actions)
             if "shift_score" in res:
                 scores[flag].append(res["shift_score"])

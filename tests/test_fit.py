@@ -524,7 +524,7 @@ def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(
     code = replay_main(["--config", str(tiny_conf), "--model_uri", results["model_uri"],
                         "--episodes", "3", "--shift", "true", "--online.enabled", "true",
                         "--online.min_count", "5", "--figures", "1", "--out", str(out),
-                        "--progress", "false"])
+                        "--oracle", "true", "--progress", "false"])
     assert code == 0
     csvs = sorted(out.glob("*.csv"))
     assert len(csvs) == 3 and len(list(out.glob("*.png"))) == 1
@@ -545,6 +545,8 @@ def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(
     expected = auroc(rows["p_safe_k3"].to_numpy(), rows["true_k3"].to_numpy())
     assert m["auroc_k3"] == pytest.approx(expected, abs=0.01, nan_ok=True)
     assert any(k.startswith("online_coverage") for k in m)
+    # beside it, the state oracle fitted on these drives' own true states
+    assert {"oracle_auroc_k3", "oracle_f1_k6"} <= set(m)
     # the drives replayed are plain episodes: a config whose evaluation episodes are
     # longer replays the same drives instead of refusing the collected ones
     again = tmp_path / "again"

@@ -1,10 +1,11 @@
 import numpy as np
 import pytest
 
-from safepred.calibration.metrics import auroc, fpr_at_recall, score_auroc
+from safepred.calibration.metrics import auroc, f1_at_fpr, fpr_at_recall, score_auroc
 from safepred.data.datamodule import SequenceDataModule
 from safepred.data.store import Episode, EpisodeStore
-from safepred.oracle import oracle_metrics, oracle_scores
+from safepred.data.windows import future_labels
+from safepred.oracle import drive_ceiling, oracle_metrics, oracle_scores
 from tests.data.test_datamodule import _store
 
 
@@ -63,3 +64,47 @@ def test_score_auroc_ranks_unbounded_scores_that_a_sigmoid_would_tie():
     p = np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1, 0.6])
     assert score_auroc(p, y == 1) == pytest.approx(auroc(p, y)) == pytest.approx(19.5 / 25)
     assert np.isnan(score_auroc(p, np.ones(10, bool)))
+
+
+def test_the_best_f1_at_a_set_fpr():
+    y = np.array([1, 1, 1, 1, 0, 0, 0, 0, 1, 0])
+    p = np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1, 0.65])
+    # no unsafe passes: the top 3 only (0.65 is unsafe), F1 = 6 / (3 + 5)
+    assert f1_at_fpr(p, y, 0.0) == pytest.approx(6 / 8)
+    # one of 5 unsafe may pass: the top 5 (4 safe), F1 = 8 / (5 + 5)
+    assert f1_at_fpr(p, y, 0.2) == pytest.approx(8 / 10)
+    # any FPR: the best cut anywhere is still the top 5 (all: 10 / (10 + 5))
+    assert f1_at_fpr(p, y, 1.0) == pytest.approx(8 / 10)
+    tied = np.array([0.5] * 10)  # one cut only, after the whole tie: FPR 1
+    assert f1_at_fpr(tied, y, 0.5) == 0.0
+    assert np.isnan(f1_at_fpr(p, np.ones(10), 0.1)) and np.isnan(f1_at_fpr(p, y, np.nan))
+
+
+def _drives(n=30, steps=60, seed=0, informative=True):
+    """Drives whose true state (a random walk) decides safety, |x| <= 1, or (not
+    informative) whose recorded state is noise that says nothing of it."""
+    rng = np.random.default_rng(seed)
+    states, actions, ends, labels, known = [], [], [], [], []
+    for _ in range(n):
+        x = np.cumsum(rng.normal(0, 0.25, steps)).astype(np.float32)[:, None]
+        safe = (np.abs(x[:, 0]) <= 1).astype(np.uint8)
+        t = np.arange(2, steps)
+        y, ok = future_labels(safe, [1, 5], "at", t, False)
+        states.append(x if informative else rng.normal(size=x.shape).astype(np.float32))
+        actions.append(rng.normal(size=(steps, 1)).astype(np.float32))
+        ends.append(t), labels.append(y), known.append(ok)
+    return states, actions, ends, labels, known
+
+
+def test_the_drive_ceiling_reads_what_the_true_state_says_of_the_drives_own_future():
+    """Cross-fitted by drive on the drives themselves: the true state ranks the near future
+    almost perfectly and the far one less; a state that says nothing ranks by chance."""
+    out = drive_ceiling(*_drives(), window=3, horizons=[1, 5], max_fpr=[0.1, 0.1], folds=3)
+    assert set(out) == {f"oracle_{m}_k{k}" for m in ("auroc", "f1") for k in (1, 5)}
+    assert out["oracle_auroc_k1"] > 0.95 > out["oracle_auroc_k5"] > 0.7
+    assert out["oracle_f1_k1"] > 0.85
+    noise = drive_ceiling(*_drives(informative=False), window=3, horizons=[1, 5],
+                          max_fpr=[0.1, 0.1], folds=3)
+    assert abs(noise["oracle_auroc_k1"] - 0.5) < 0.1 and noise["oracle_f1_k1"] < 0.5
+    one = [part[:1] for part in _drives()]
+    assert drive_ceiling(*one, window=3, horizons=[1, 5], max_fpr=[0.1, 0.1]) == {}

@@ -98,3 +98,5 @@ def test_the_monitor_replays_recorded_tubs_frame_by_frame(monitor_file, tmp_path
     assert "shorter than the model's window of 3 frames" in capsys.readouterr().out
     assert replay([*args, "--tub", short]) == 2
     assert "no drive is as long as the model's window" in capsys.readouterr().err
+    assert replay([*args, "--tub", *tubs, "--oracle", "true"]) == 2  # tubs: no true state
+    assert "--oracle reads the simulator's true states" in capsys.readouterr().err

@@ -7,9 +7,9 @@ states are sums, so DDP ranks sync exactly); the task logs them as one collectio
 (``safety_metrics``). ``f1_score``, ``false_positive_rate``, ``ece`` and ``brier_score``
 are thin wrappers that run the same metric on one column of numpy arrays, for the places
 that hold no tensor (cal, alarms, replay, uda); ``auroc`` likewise wraps torchmetrics'
-``binary_auroc``, and ``fpr_at_recall`` reads the FPR at a set safe recall. Only the
-equal-count ECE (``adaptive``, what the calibrator selection ranks by) and the log loss
-have no torchmetrics twin.
+``binary_auroc``, ``fpr_at_recall`` reads the FPR at a set safe recall and ``f1_at_fpr``
+the best F1 at a set FPR. Only the equal-count ECE (``adaptive``, what the calibrator
+selection ranks by) and the log loss have no torchmetrics twin.
 """
 
 from __future__ import annotations
@@ -81,6 +81,22 @@ def fpr_at_recall(p_safe: np.ndarray, y_true: np.ndarray, recall: float = 0.9) -
     # plain numpy: a torchmetrics compute would sync across DDP ranks, and a rank whose
     # split holds one class returns above without one
     return float(np.mean(p[~y] >= threshold))
+
+
+def f1_at_fpr(p_safe: np.ndarray, y_true: np.ndarray, max_fpr: float) -> float:
+    """The best F1 of a rule "safe iff P(safe) >= t" over the thresholds t whose FPR is at
+    most ``max_fpr``: what a ranking can give at that rate of unsafe windows passed, with
+    the threshold chosen on these very samples (so a ceiling, not a deployable rule)."""
+    p, y = np.asarray(p_safe, float), np.asarray(y_true) > 0.5
+    if not y.any() or y.all() or not np.isfinite(max_fpr):
+        return float("nan")
+    order = np.argsort(-p, kind="stable")
+    p, y = p[order], y[order]
+    last = np.r_[p[1:] != p[:-1], True]  # cut after each run of tied scores
+    tp, fp = np.cumsum(y)[last], np.cumsum(~y)[last]
+    ok = fp / (~y).sum() <= max_fpr + 1e-12
+    f1 = 2 * tp / (tp + fp + y.sum())
+    return float(f1[ok].max()) if ok.any() else 0.0
 
 
 def log_loss(p_safe: np.ndarray, y_true: np.ndarray, eps: float = 1e-6) -> float:
