@@ -9,14 +9,17 @@ The fit logs its metrics as ``oracle/*`` beside the pixel model's; the sweep tab
 them in a row of their own.
 
 The oracle is a ceiling only where the recorded state is the whole Markov state: on
-CartPole (cart position and velocity, pole angle and angular velocity) it is; Donkey's
+CartPole (cart position and velocity, pole angle and angular velocity) it is. Donkey's
 recorded numbers (pose, speed, cross-track error, steering) and CarRacing's pose and
-speed say nothing of the road ahead, which the frames show.
+speed do not show the road ahead, which the frames do; on one fixed track the classifier
+can only learn it from the poses of the windows it is fitted on.
 
 ``drive_ceiling`` asks the same of a replay's drives (``safepred replay --oracle true``):
 the oracle is fitted and scored on the drives themselves, cross-fitted by drive, so it
-knows how the controller drives there (under a new palette, say) as no monitor trained
-elsewhere can. What it cannot predict from the true state is the drives' own uncertainty.
+has seen how the controller drives there (under a new palette, say), which a monitor
+fitted on other drives has not. It is a reference, not a bound: what gradient boosting
+reads from the window's true states, which the frames can beat where they show more
+(the palette the controller reacts to).
 """
 
 from __future__ import annotations
@@ -104,25 +107,40 @@ def drive_ceiling(states: list[np.ndarray], actions: list[np.ndarray], ends: lis
     AUROC (``oracle_auroc_k<k>``) and its best F1 letting at most ``max_fpr[j]`` of the
     unsafe windows pass (``oracle_f1_k<k>``, ``calibration.metrics.f1_at_fpr``), over
     the windows the monitor answered (``ends``) with a known outcome. Empty when there are
-    fewer than two drives.
+    fewer than two drives; nan for a horizon where a fold's other drives hold one outcome
+    only (nothing to learn the ranking from).
 
     Args:
         states, actions: per drive, (T, S) true states and (T, A) actions.
-        ends: per drive, the steps its windows end at (from ``window - 1``).
+        ends: per drive, the steps its windows end at (each at least ``window - 1``).
         labels, known: per drive, (len(ends), K) outcomes and whether each is known.
+        window: steps of state and action per window (the monitor's window).
+        horizons: the K horizons, in the labels' column order.
         max_fpr: per horizon, the FPR to compare at (the alarm's measured one).
-        folds: drives are dealt to ``folds`` folds (fewer with fewer drives); each fold is
-            scored by a classifier fitted on the others.
+        folds: drives are dealt to ``folds`` folds (fewer with fewer drives), those with
+            an unsafe outcome spread first; each fold is scored by a classifier fitted on
+            the others.
+        seed: the classifier's random state.
     """
     from sklearn.ensemble import HistGradientBoostingClassifier
 
+    if len(max_fpr) != len(horizons):
+        raise ValueError(f"max_fpr needs one rate per horizon ({len(horizons)}), got "
+                         f"{len(max_fpr)}")
+    if any(len(t) and int(np.min(t)) < window - 1 for t in ends):
+        raise ValueError(f"every window ends at step {window - 1} or later (window {window})")
     n = len(states)
     folds = min(folds, n)
     if folds < 2:
         return {}
+    # drives with an unsafe outcome first, dealt in turn: no fold left without any
+    unsafe = [bool(((lab == 0) & ok).any()) for lab, ok in zip(labels, known, strict=True)]
+    order = sorted(range(n), key=lambda e: not unsafe[e])
+    fold_of = np.empty(n, int)
+    fold_of[order] = np.arange(n) % folds
     x = [window_features(states, actions, np.full(len(t), e), np.asarray(t), window)
          for e, t in enumerate(ends)]
-    fold = np.concatenate([np.full(len(t), e % folds) for e, t in enumerate(ends)])
+    fold = np.concatenate([np.full(len(t), fold_of[e]) for e, t in enumerate(ends)])
     x, y, ok = np.concatenate(x), np.concatenate(labels), np.concatenate(known)
     out = {}
     for j, k in enumerate(horizons):
@@ -131,13 +149,15 @@ def drive_ceiling(states: list[np.ndarray], actions: list[np.ndarray], ends: lis
             fit, score = ok[:, j] & (fold != f), ok[:, j] & (fold == f)
             if not score.any():
                 continue
-            if len(np.unique(y[fit, j])) < 2:  # one outcome only: nothing to rank by
-                p[score] = float(y[fit, j].mean()) if fit.any() else 0.5
-                continue
+            if len(np.unique(y[fit, j])) < 2:  # one outcome only: no ranking to learn
+                break
             clf = HistGradientBoostingClassifier(class_weight="balanced", random_state=seed)
             clf.fit(x[fit], y[fit, j])
             p[score] = clf.predict_proba(x[score])[:, list(clf.classes_).index(1)]
         m = ok[:, j]
+        if np.isnan(p[m]).any():
+            out[f"oracle_auroc_k{k}"] = out[f"oracle_f1_k{k}"] = float("nan")
+            continue
         out[f"oracle_auroc_k{k}"] = auroc(p[m], y[m, j])
         out[f"oracle_f1_k{k}"] = f1_at_fpr(p[m], y[m, j], max_fpr[j])
     return out

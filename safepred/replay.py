@@ -201,7 +201,12 @@ def _tub_drives(tubs: list[str], label, image_size: int):
 def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
            progress: bool = True, oracle: bool = False) -> dict[str, float]:
     """Run ``monitor`` over ``drives`` frame by frame; write CSVs / figures under ``out``;
-    return the replay's metrics (with ``oracle``, the state oracle's beside them)."""
+    return the replay's metrics (with ``oracle``, the state oracle's beside them).
+
+    Raises:
+        DataError: no drive as long as the model's window, or (``oracle``) fewer than two
+            with true states.
+    """
     out.mkdir(parents=True, exist_ok=True)
     if online.enabled:
         monitor.enable_online(online)
@@ -308,8 +313,9 @@ def _oracle(answered, monitor, metrics: dict[str, float]) -> dict[str, float]:
     from safepred.oracle import drive_ceiling
 
     if len(answered) < 2:
-        raise DataError(f"--oracle needs the true states of at least two drives, got "
-                        f"{len(answered)}; replay simulated drives (not --tub) or more of them")
+        raise DataError(f"--oracle needs the true states of at least two drives as long as "
+                        f"the model's window, got {len(answered)}; replay more or longer "
+                        f"simulated drives (--episodes 2 or more)")
     ks = monitor.horizons
     return drive_ceiling(*(list(a) for a in zip(*answered, strict=True)), monitor.window,
                          ks, [metrics.get(f"fpr_alarm_k{k}", float("nan")) for k in ks])
@@ -367,6 +373,9 @@ def _main(argv: list[str] | None) -> None:
         raise ConfigError("--oracle reads the simulator's true states, which recorded tubs do "
                           "not have: drop --oracle, or replay simulated drives (--config "
                           "conf/<system>.yaml)")
+    if args.oracle and args.episodes < 2:
+        raise ConfigError(f"--oracle is cross-fitted by drive and needs at least two drives, "
+                          f"got --episodes {args.episodes}; pass --episodes 2 or more")
     monitor = load(args.model_uri)
     policy = {k: getattr(args, k) for k in ("when_shifted", "adapt_reset")
               if getattr(args, k) is not None}

@@ -574,7 +574,8 @@ def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(
         return np.mean([float(r[1]) for p in paths for r in drive(p, ("t", "shift_score"))])
 
     assert score(sorted(own.glob("*.csv"))) < score(csvs)
-    for bad in (["--look", "palette"], ["--look", "own", "--tub", str(tmp_path)]):
+    for bad in (["--look", "palette"], ["--look", "own", "--tub", str(tmp_path)],
+                ["--oracle", "true", "--episodes", "1"]):
         assert replay_main(["--config", str(tiny_conf), "--model_uri", results["model_uri"],
                             *bad, "--log", "false"]) == 2
     # under a camera degradation, adapting, recalibrating and alarming when shifted

@@ -1,7 +1,14 @@
 import numpy as np
 import pytest
 
-from safepred.calibration.metrics import auroc, f1_at_fpr, fpr_at_recall, score_auroc
+from safepred.calibration.metrics import (
+    auroc,
+    f1_at_fpr,
+    f1_score,
+    false_positive_rate,
+    fpr_at_recall,
+    score_auroc,
+)
 from safepred.data.datamodule import SequenceDataModule
 from safepred.data.store import Episode, EpisodeStore
 from safepred.data.windows import future_labels
@@ -78,6 +85,7 @@ def test_the_best_f1_at_a_set_fpr():
     tied = np.array([0.5] * 10)  # one cut only, after the whole tie: FPR 1
     assert f1_at_fpr(tied, y, 0.5) == 0.0
     assert np.isnan(f1_at_fpr(p, np.ones(10), 0.1)) and np.isnan(f1_at_fpr(p, y, np.nan))
+    assert f1_at_fpr(p, y, np.inf) == f1_at_fpr(p, y, 1.0)  # no limit
 
 
 def _drives(n=30, steps=60, seed=0, informative=True):
@@ -108,3 +116,32 @@ def test_the_drive_ceiling_reads_what_the_true_state_says_of_the_drives_own_futu
     assert abs(noise["oracle_auroc_k1"] - 0.5) < 0.1 and noise["oracle_f1_k1"] < 0.5
     one = [part[:1] for part in _drives()]
     assert drive_ceiling(*one, window=3, horizons=[1, 5], max_fpr=[0.1, 0.1]) == {}
+
+
+def test_the_drive_ceiling_is_not_below_a_rule_that_ranks_as_it_does():
+    """At the FPR a rule on the same ranking measured (through the float32 metric), the
+    best F1 is at least that rule's own."""
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        y = rng.random(rng.integers(20, 400)) < rng.uniform(0.2, 0.8)
+        p = np.clip(y * rng.uniform(0, 0.6) + rng.normal(0.3, 0.25, len(y)), 0, 1)
+        rule = p >= rng.uniform(0.2, 0.8)
+        fpr = false_positive_rate(y, rule)
+        if np.isfinite(fpr):
+            assert f1_at_fpr(p, y, fpr) >= f1_score(y, rule) - 1e-6
+
+
+def test_a_fold_with_one_outcome_to_learn_from_gives_no_ceiling():
+    """Unsafe outcomes in too few drives to teach every fold: nan, not a ranking made up
+    from a constant; spread over the folds first, they are enough."""
+    states, actions, ends, labels, known = _drives(n=10)
+    for e in range(10):  # every window safe, but for a few of drives 6 and 8 (k = 1)
+        labels[e][:] = 1  # and of drive 8 alone (k = 5)
+    labels[6][:5, 0] = labels[8][:5, 0] = labels[8][:5, 1] = 0
+    out = drive_ceiling(states, actions, ends, labels, known, window=3, horizons=[1, 5],
+                        max_fpr=[0.1, 0.1], folds=2)
+    assert np.isfinite(out["oracle_auroc_k1"])  # drives 6 and 8 dealt to the two folds
+    assert np.isnan(out["oracle_auroc_k5"]) and np.isnan(out["oracle_f1_k5"])
+    with pytest.raises(ValueError, match="one rate per horizon"):
+        drive_ceiling(states, actions, ends, labels, known, window=3, horizons=[1, 5],
+                      max_fpr=[0.1])

@@ -86,15 +86,20 @@ def fpr_at_recall(p_safe: np.ndarray, y_true: np.ndarray, recall: float = 0.9) -
 def f1_at_fpr(p_safe: np.ndarray, y_true: np.ndarray, max_fpr: float) -> float:
     """The best F1 of a rule "safe iff P(safe) >= t" over the thresholds t whose FPR is at
     most ``max_fpr``: what a ranking can give at that rate of unsafe windows passed, with
-    the threshold chosen on these very samples (so a ceiling, not a deployable rule)."""
-    p, y = np.asarray(p_safe, float), np.asarray(y_true) > 0.5
-    if not y.any() or y.all() or not np.isfinite(max_fpr):
+    the threshold chosen on these very samples (so a ceiling, not a deployable rule).
+
+    A rate is read as a count of unsafe samples (``max_fpr`` from a float32 metric may sit
+    a hair below its own count); ``inf`` means no limit. Returns nan with one class only
+    or a nan ``max_fpr``, and 0.0 when no threshold passes few enough unsafe samples.
+    """
+    p, y = np.asarray(p_safe, float).ravel(), np.asarray(y_true).ravel() > 0.5
+    if not y.any() or y.all() or np.isnan(max_fpr):
         return float("nan")
     order = np.argsort(-p, kind="stable")
     p, y = p[order], y[order]
     last = np.r_[p[1:] != p[:-1], True]  # cut after each run of tied scores
     tp, fp = np.cumsum(y)[last], np.cumsum(~y)[last]
-    ok = fp / (~y).sum() <= max_fpr + 1e-12
+    ok = fp <= np.floor(min(max_fpr, 1.0) * (~y).sum() + 1e-3)
     f1 = 2 * tp / (tp + fp + y.sum())
     return float(f1[ok].max()) if ok.any() else 0.0
 
