@@ -86,7 +86,7 @@ def fpr_at_recall(p_safe: np.ndarray, y_true: np.ndarray, recall: float = 0.9) -
 def f1_at_fpr(p_safe: np.ndarray, y_true: np.ndarray, max_fpr: float) -> float:
     """The best F1 of a rule "safe iff P(safe) >= t" over the thresholds t whose FPR is at
     most ``max_fpr``: what a ranking can give at that rate of unsafe windows passed, with
-    the threshold chosen on these very samples (so a ceiling, not a deployable rule).
+    the threshold chosen on these very samples (so a reference, not a deployable rule).
 
     A rate is read as a count of unsafe samples (``max_fpr`` from a float32 metric may sit
     a hair below its own count); ``inf`` means no limit. Returns nan with one class only
