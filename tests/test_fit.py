@@ -514,7 +514,8 @@ def test_metrics_reach_any_logger(tiny_conf, tmp_path):
 
 
 def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(tiny_conf,
-                                                                               tmp_path):
+                                                                               tmp_path,
+                                                                               capsys):
     """``safepred replay``: fresh simulator episodes frame by frame, a CSV per
     drive, figures, online intervals, the shift signal's AUROC, an MLflow run of its own."""
     from safepred.replay import main as replay_main
@@ -526,6 +527,8 @@ def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(
                         "--online.min_count", "5", "--figures", "1", "--out", str(out),
                         "--oracle", "true", "--progress", "false"])
     assert code == 0
+    printed = capsys.readouterr().out
+    printed = json.loads(printed[printed.rindex("\n{"):])
     csvs = sorted(out.glob("*.csv"))
     assert len(csvs) == 3 and len(list(out.glob("*.png"))) == 1
     head = csvs[0].read_text().splitlines()[0].split(",")
@@ -545,8 +548,11 @@ def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(
     expected = auroc(rows["p_safe_k3"].to_numpy(), rows["true_k3"].to_numpy())
     assert m["auroc_k3"] == pytest.approx(expected, abs=0.01, nan_ok=True)
     assert any(k.startswith("online_coverage") for k in m)
-    # beside it, the state oracle fitted on these drives' own true states
-    assert {"oracle_auroc_k3", "oracle_f1_k6"} <= set(m)
+    # beside it, the state oracle fitted on these drives' own true states (nan, and not
+    # logged, where 3 tiny drives leave a fold one outcome to learn from)
+    assert {"oracle_auroc_k3", "oracle_f1_k6"} <= set(printed)
+    assert {k for k in printed if k.startswith("oracle_")
+            and np.isfinite(printed[k])} <= set(m)
     # the drives replayed are plain episodes: a config whose evaluation episodes are
     # longer replays the same drives instead of refusing the collected ones
     again = tmp_path / "again"
