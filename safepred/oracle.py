@@ -58,8 +58,6 @@ def oracle_scores(dm, seed: int = 0) -> dict[int, tuple[np.ndarray, np.ndarray]]
         dm: a set-up ``SequenceDataModule``.
         seed: the classifier's random state.
     """
-    from sklearn.ensemble import HistGradientBoostingClassifier
-
     dm.setup()
     if dm.state_scale is None:
         return None
@@ -78,10 +76,20 @@ def oracle_scores(dm, seed: int = 0) -> dict[int, tuple[np.ndarray, np.ndarray]]
         y_te = test.windows.labels[test.indices, j][ok_te].astype(float)
         if not ok_te.any() or len(np.unique(y_tr)) < 2:
             continue
-        clf = HistGradientBoostingClassifier(class_weight="balanced", random_state=seed)
-        clf.fit(x[0][ok_tr], y_tr)
-        out[k] = clf.predict_proba(x[1][ok_te])[:, list(clf.classes_).index(1)], y_te
+        out[k] = fit_score(x[0][ok_tr], y_tr, x[1][ok_te], seed), y_te
     return out
+
+
+def fit_score(x_fit: np.ndarray, y_fit: np.ndarray, x_score: np.ndarray, seed: int = 0
+              ) -> np.ndarray:
+    """The oracle's classifier (histogram gradient boosting, classes weighed 1:1, as the
+    pixel predictors are trained) fitted on ``x_fit``, ``y_fit`` (both outcomes present):
+    its P(safe) of each row of ``x_score``."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    clf = HistGradientBoostingClassifier(class_weight="balanced", random_state=seed)
+    clf.fit(x_fit, y_fit)
+    return clf.predict_proba(x_score)[:, list(clf.classes_).index(1)]
 
 
 def ranking_metrics(p_safe: np.ndarray, y: np.ndarray, threshold: float = 0.5
@@ -122,8 +130,6 @@ def drive_ceiling(states: list[np.ndarray], actions: list[np.ndarray], ends: lis
             the others.
         seed: the classifier's random state.
     """
-    from sklearn.ensemble import HistGradientBoostingClassifier
-
     if len(max_fpr) != len(horizons):
         raise ValueError(f"max_fpr needs one rate per horizon ({len(horizons)}), got "
                          f"{len(max_fpr)}")
@@ -151,9 +157,7 @@ def drive_ceiling(states: list[np.ndarray], actions: list[np.ndarray], ends: lis
                 continue
             if len(np.unique(y[fit, j])) < 2:  # one outcome only: no ranking to learn
                 break
-            clf = HistGradientBoostingClassifier(class_weight="balanced", random_state=seed)
-            clf.fit(x[fit], y[fit, j])
-            p[score] = clf.predict_proba(x[score])[:, list(clf.classes_).index(1)]
+            p[score] = fit_score(x[fit], y[fit, j], x[score], seed)
         m = ok[:, j]
         if np.isnan(p[m]).any():
             out[f"oracle_auroc_k{k}"] = out[f"oracle_f1_k{k}"] = float("nan")

@@ -20,10 +20,10 @@ true`` the alarm thresholds are tracked so that unsafe windows pass at the rate
 ``--online.alarm_fpr`` (``calibration.online.OnlineAlarm``). ``--look own`` shows the
 monitor each simulated Donkey drive drawn again in the system's own look from its recorded
 poses: under ``--shift`` the controller still drives in the new palette, so what is left
-of the loss is the drive's, not the monitor's reading of it. ``--oracle true`` says how
-much of it any monitor could win back: the state oracle, fitted on these very drives'
+of the loss is the drive's, not the monitor's reading of it. ``--oracle true`` puts a
+reference beside the monitor's numbers: the state oracle, fitted on these very drives'
 true states (cross-fitted by drive, ``oracle.drive_ceiling``), reports its AUROC and its
-best F1 at the alarm's FPR beside the monitor's.
+best F1 at the alarm's FPR.
 """
 
 from __future__ import annotations
@@ -92,8 +92,9 @@ def parser():
                         "keep, alarm or lower (see monitor.when_shifted)")
     p.add_argument("--oracle", type=bool, default=False,
                    help="also score the drives by the state oracle fitted on their own true "
-                        "states (cross-fitted by drive; simulated drives only): the ceiling "
-                        "of what their futures allow, beside the monitor's numbers")
+                        "states (cross-fitted by drive; simulated drives only): a reference "
+                        "for what the true state predicts of them, beside the monitor's "
+                        "numbers")
     p.add_argument("--figures", type=int, default=5, help="figures of the first N episodes")
     p.add_argument("--out", type=str, default="replay", help="folder for CSVs and figures")
     p.add_argument("--log", type=bool, default=True, help="log the replay to MLflow")
@@ -308,8 +309,8 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
 
 
 def _oracle(answered, monitor, metrics: dict[str, float]) -> dict[str, float]:
-    """The state oracle's ceiling on the replayed drives (``oracle.drive_ceiling``), at
-    the alarm's measured FPR per horizon."""
+    """The state oracle on the replayed drives (``oracle.drive_ceiling``), at the alarm's
+    measured FPR per horizon."""
     from safepred.oracle import drive_ceiling
 
     if len(answered) < 2:
