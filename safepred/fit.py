@@ -326,7 +326,8 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
     free = getattr(encoder, "frames", "rgb") in EXPOSURE_FREE
     views = appearance_views(task, dm, stage_dir, key, render, render_key) \
         if task.predictor.views > 0 else None
-    task.postprocessor.fit_domain(*_train_inputs(dm, encoder, views), exposure_free=free)
+    actions, intensities, sharp = _train_inputs(dm, encoder, views)
+    task.postprocessor.fit_domain(actions, intensities, exposure_free=free, sharpnesses=sharp)
     callbacks = [PostProcessCallback(dm.cal_dataloader(), dm.bounds_dataloader(),
                                      _cal_latents(dm, latent_dir))]
     dm.use_latents(latent_dir, task.out_steps)
@@ -401,25 +402,31 @@ def _renderer(task: SafetyTask, collect_cfg):
 
 
 def _train_inputs(dm: SequenceDataModule, encoder=None, views: Path | None = None):
-    """The training episodes' actions (n, A) and per-frame mean intensities (n,), with
-    those ``encoder``'s photometric augmentation reached and those of the appearance
-    ``views`` its invariance stage trained on: what the model's valid input domain is
-    fitted on."""
+    """The training episodes' actions (n, A), per-frame mean intensities (n,), with those
+    ``encoder``'s photometric augmentation reached and those of the appearance ``views``
+    its invariance stage trained on, and the same frames' ``sharpness``: what the model's
+    valid input domain is fitted on."""
     import numpy as np
 
+    from safepred.adaptation.domain import sharpness
     from safepred.models.encoders import photometric_range
 
-    actions, intensities, sample = [], [], []
+    actions, intensities, sharp, sample = [], [], [], []
     for n, i in enumerate(dm.episode_splits["train"]):
         ep = dm.store.load(dm.names[int(i)])
         actions.append(np.asarray(ep.actions, float))
-        intensities.append(np.asarray(ep.images).reshape(len(ep), -1).mean(1) / 255.0)
+        gray = np.asarray(ep.images).mean(-1)
+        intensities.append(gray.mean((1, 2)) / 255.0)
+        sharp.append(sharpness(gray))
         if n < 10:  # frames for the colour augmentation's sampled intensities
             sample.append(np.asarray(ep.images[::10]))
     m = np.concatenate(intensities)
     if views is not None:
-        m = np.concatenate([m, *(np.load(p, mmap_mode="r").mean((2, 3, 4)).ravel() / 255.0
-                                 for p in sorted(views.glob("*[0-9].npy")))])
+        for p in sorted(views.glob("*[0-9].npy")):
+            v = np.load(p, mmap_mode="r")
+            gray = np.asarray(v).mean(-1).reshape(-1, *v.shape[2:4])  # (T, views, S, S, 3)
+            m = np.append(m, gray.mean((1, 2)) / 255.0)
+            sharp.append(sharpness(gray))
     augment = getattr(encoder, "augment", 0.0) if encoder is not None else 0.0
     # an encoder trained on perturbed frames has seen the intensities they span
     m = np.append(m, photometric_range((m.min(), m.max()), augment))
@@ -433,7 +440,7 @@ def _train_inputs(dm: SequenceDataModule, encoder=None, views: Path | None = Non
         with torch.random.fork_rng():
             torch.manual_seed(0)
             m = np.append(m, augmented_intensities(encoder, x, draws=20).numpy())
-    return np.concatenate(actions), m
+    return np.concatenate(actions), m, np.concatenate(sharp)
 
 
 def _cal_latents(dm: SequenceDataModule, latent_dir: Path | None):

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from safepred.adaptation.domain import sharpness
 from safepred.calibration.online import OnlineAlarm, OnlineBounds, OnlineConfig, OnlineRecalibration
 from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
@@ -180,17 +181,19 @@ class MonitorLoop:
                             "whose actions are unknown")
         return a
 
-    def _in_domain(self, intensities: np.ndarray, actions: np.ndarray,
+    def _in_domain(self, gray: np.ndarray, actions: np.ndarray,
                    adapted: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """Per step (n,), whether its frame (mean intensity) or action lies outside the
-        model's valid input domain, and the actions clipped into it; ``adapted``: the
-        frame is encoded with normalisation adapted to the stream (``step`` only), which
-        accepts a wider range of exposure."""
+        """Per step (n,), whether its frame (grey, (n, H, W) in [0, 1]: its mean intensity
+        and ``sharpness``) or action lies outside the model's valid input domain, and the
+        actions clipped into it; ``adapted``: the frame is encoded with normalisation
+        adapted to the stream (``step`` only), which accepts a wider range of exposure."""
         domain = self.postprocessor.domain
         if domain is None or not domain.fitted:
             return np.zeros(int(np.prod(actions.shape[:-1])), bool), actions
         flat = actions.reshape(-1, actions.shape[-1])
-        outside = domain.outside(np.asarray(intensities).reshape(-1), flat, adapted)
+        g = np.asarray(gray).reshape(-1, *np.shape(gray)[-2:])
+        sharp = sharpness(g) if np.isfinite(domain.sharpness_low) else None
+        outside = domain.outside(g.mean((1, 2)), flat, adapted, sharp)
         clipped = np.asarray(domain.clip(flat), np.float32).reshape(actions.shape)
         return outside, clipped
 
@@ -224,7 +227,7 @@ class MonitorLoop:
         """Per-window results, each (B, K) over ``self.horizons``."""
         x = self._images(images)
         a = self._checked_actions(actions, (x.shape[0], self.window, self.action_dim))
-        outside, a = self._in_domain(x.mean((2, 3, 4)), a)
+        outside, a = self._in_domain(x.mean(2), a)
         outside = outside.reshape(len(x), -1).any(1)
         if not self.encoded:
             return self._finish(self._image_chances(x, a), outside=outside)
@@ -247,8 +250,7 @@ class MonitorLoop:
         if len(frames) < m:
             return {}
         scale = 255.0 if frames.dtype == np.uint8 else 1.0
-        intensity = frames.reshape(len(frames), -1).mean(1) / scale
-        step_outside, a = self._in_domain(intensity, a)
+        step_outside, a = self._in_domain(frames.mean(-1) / scale, a)
         outside = np.lib.stride_tricks.sliding_window_view(step_outside, m).any(1)
         aw = np.moveaxis(np.lib.stride_tricks.sliding_window_view(a, m, axis=0), -1, 1)
         parts = []
@@ -351,7 +353,7 @@ class MonitorLoop:
         self._t += 1
         if safe is not None:
             self._resolve(bool(safe))
-        outside, a = self._in_domain(x.mean((1, 2, 3)), a[None], adapted=self._adapting)
+        outside, a = self._in_domain(x.mean(1), a[None], adapted=self._adapting)
         self._outside.append(bool(outside[0]))
         self._actions.append(a[0])
         z = None

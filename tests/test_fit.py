@@ -625,7 +625,7 @@ def test_the_domain_of_a_structure_encoder_admits_any_exposure(donkey_store):
     _, store = donkey_store  # its episodes as the training split
     dm = SimpleNamespace(store=store, names=list(range(len(store))),
                          episode_splits={"train": np.arange(len(store))})
-    actions, rgb = _train_inputs(dm, make_encoder("vae", 32, 8))
+    actions, rgb, _ = _train_inputs(dm, make_encoder("vae", 32, 8))
     assert len(actions) and ADAPTED_INTENSITY[0] < rgb.min() <= rgb.max() < ADAPTED_INTENSITY[1]
     fitted = InputDomain().fit(actions, rgb)
     free = InputDomain().fit(actions, rgb, exposure_free=True)

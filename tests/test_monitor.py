@@ -295,6 +295,41 @@ def test_inputs_outside_the_training_domain_raise_the_alarm_and_say_why(tmp_path
     assert (loaded.predict_episode(frames, actions)["out_of_domain"] == expect).all()
 
 
+def test_a_blurred_frame_is_outside_the_domain_in_step_predict_and_the_runtime(tmp_path):
+    """Fitted on the sharpness of sharp frames, the monitor flags the windows that hold a
+    blurred frame ``out_of_domain`` (an alarm, never "safe"), the same in step, predict and
+    predict_episode, after a save and load, and in the exported torch-free runtime."""
+    from safepred.adaptation.corruptions import corrupt
+    from safepred.adaptation.domain import sharpness
+
+    mon = _encoder_monitor()
+    rng = np.random.default_rng(5)
+    frames = np.full((10, 16, 16, 3), 230, np.uint8)
+    for t in range(10):  # a dark square that moves: sharp edges
+        frames[t, 4:10, 2 + t % 6:8 + t % 6] = 20
+    gray = frames.mean(-1) / 255
+    mon.postprocessor.fit_domain(rng.uniform(-1, 1, (500, 2)), gray.mean((1, 2)),
+                                 sharpnesses=sharpness(gray))
+    actions = rng.uniform(-0.5, 0.5, (10, 2)).astype(np.float32)
+    frames[5] = corrupt(frames[5:6], "blur", 1)[0]
+    expect = np.array([False, False, False, True, True, True, False, False])  # ends 2..9
+    episode = mon.predict_episode(frames, actions)
+    assert (episode["out_of_domain"] == expect).all()
+    assert episode["alarm"][expect].all() and (episode["safe"][expect] == 0).all()
+    steps = [mon.step(f, a) for f, a in zip(frames, actions, strict=True)][2:]
+    assert [bool(s["out_of_domain"]) for s in steps] == expect.tolist()
+    windows = np.stack([frames[i:i + 3] for i in range(8)])
+    batch = mon.predict(windows, np.stack([actions[i:i + 3] for i in range(8)]))
+    assert (batch["out_of_domain"] == expect).all()
+    loaded = SafetyMonitor.load(mon.save(tmp_path / "m.pt"))
+    assert (loaded.predict_episode(frames, actions)["out_of_domain"] == expect).all()
+    from safepred.export import export
+    from safepred.runtime import OnnxMonitor
+
+    runtime = OnnxMonitor.load(export(mon, tmp_path / "bundle"))
+    assert (runtime.predict_episode(frames, actions)["out_of_domain"] == expect).all()
+
+
 def test_shape_errors_say_what_to_change():
     mon = _monitor()  # windows of 3 frames of 16x16
     frames = np.zeros((2, 3, 16, 16, 3), np.uint8)

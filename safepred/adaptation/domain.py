@@ -4,9 +4,12 @@ Per action dimension the range seen in training, widened by ``margin`` of its wi
 frame the range of mean pixel intensity seen in training, widened likewise but by at least
 ``INTENSITY_FLOOR`` (a simulator whose frames are nearly all background, like CartPole's,
 sees a range of mean intensity 0.006 wide, and a camera noise that leaves the model as good
-as on clean frames would fall outside a range widened by a share of that). A window
-whose actions or frames fall outside is ``out_of_domain``: the monitor raises its alarm
-for it (never a confident "safe") and says why, and its actions are clipped into the
+as on clean frames would fall outside a range widened by a share of that); and per frame
+the least ``sharpness`` seen in training, lowered by ``margin`` of the training range but
+by at least ``SHARPNESS_FLOOR``: a frame blurrier than any the model trained on is outside
+(blur moves neither the mean intensity nor, enough to notice, the latent shift score). A
+window whose actions or frames fall outside is ``out_of_domain``: the monitor raises its
+alarm for it (never a confident "safe") and says why, and its actions are clipped into the
 domain before they reach the network (a finite action of 1e30 would overflow it).
 """
 
@@ -20,6 +23,41 @@ ADAPTED_INTENSITY = (0.03, 0.97)
 #: the least that the training frames' range of mean intensity is widened by, each side
 #: (about 5 of 255 grey levels)
 INTENSITY_FLOOR = 0.02
+#: the width of the box that ``sharpness`` blurs a frame with again (pixels)
+REBLUR = 9
+#: the least that the training frames' lowest sharpness is lowered by: a quarter of what
+#: the narrowest blur (a 3-pixel box, about 2/9) takes from a sharp edge. CartPole's
+#: frames span a sharpness range 0.01 wide; a colour cast, which re-weighs the channels
+#: in the grey frame, moves it by about that much.
+SHARPNESS_FLOOR = 0.05
+
+
+def sharpness(gray: np.ndarray) -> np.ndarray:
+    """How sharp each frame's edges are, in [0, 1] (n,), from grey frames (n, H, W) of any
+    scale: the share of the energy of the frame's gradient (differences of neighbouring
+    pixels, along rows and along columns) that a further box blur of width ``REBLUR``
+    along the same direction takes away. A sharp step keeps 1/9 of it, a step already
+    spread over w pixels about w/9. It is a ratio, so a change of exposure or contrast
+    leaves it as it was; sensor noise, which is sharp, raises it. A frame without any
+    gradient is nan (it has no edge to judge)."""
+    g = np.asarray(gray, np.float64)
+    if g.ndim != 3:
+        raise ValueError(f"grey frames must be (n, H, W), got {g.shape}")
+    r = REBLUR // 2
+    kept = np.zeros(len(g))
+    total = np.zeros(len(g))
+    for axis in (1, 2):
+        d = np.diff(g, axis=axis)
+        pad = [(0, 0)] * 3
+        pad[axis] = (r + 1, r)
+        c = np.cumsum(np.pad(g, pad, mode="edge"), axis=axis)
+        n = g.shape[axis]
+        hi = np.take(c, np.arange(REBLUR, REBLUR + n), axis=axis)
+        lo = np.take(c, np.arange(n), axis=axis)
+        kept += (np.diff((hi - lo) / REBLUR, axis=axis) ** 2).sum((1, 2))
+        total += (d ** 2).sum((1, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(total > 0, 1.0 - kept / np.where(total > 0, total, 1.0), np.nan)
 
 
 def _adapted(lo: float, hi: float) -> tuple[float, float]:
@@ -29,23 +67,28 @@ def _adapted(lo: float, hi: float) -> tuple[float, float]:
 
 
 class InputDomain:
-    """Ranges of actions and of per-frame mean intensity (in [0, 1]) seen in training."""
+    """Ranges of actions and of per-frame mean intensity (in [0, 1]) seen in training, and
+    the least per-frame ``sharpness`` (-inf: not fitted, as in models saved before it)."""
 
     def __init__(self, margin: float = 0.1) -> None:
         self.margin = float(margin)
         self.action_low = np.zeros(0)
         self.action_high = np.zeros(0)
         self.intensity = np.array([0.0, 1.0])
+        self.sharpness_low = -np.inf
 
     @property
     def fitted(self) -> bool:
         return self.action_low.size > 0
 
     def fit(self, actions: np.ndarray, intensities: np.ndarray,
-            exposure_free: bool = False) -> InputDomain:
+            exposure_free: bool = False, sharpnesses: np.ndarray | None = None
+            ) -> InputDomain:
         """``actions`` (n, A) and per-frame mean intensities (n,) of the training frames.
         ``exposure_free``: the encoder reads no exposure (the frames' structures), so the
-        intensity range is the one an adapting monitor accepts (``ADAPTED_INTENSITY``)."""
+        intensity range is the one an adapting monitor accepts (``ADAPTED_INTENSITY``).
+        ``sharpnesses``: the training frames' ``sharpness`` (nan for flat frames); without
+        it no frame is outside for its blur."""
         a = np.asarray(actions, float)
         lo, hi = a.min(0), a.max(0)
         pad = self.margin * np.maximum(hi - lo, 1e-3)
@@ -55,23 +98,32 @@ class InputDomain:
         self.intensity = np.array([m.min() - pad, m.max() + pad])
         if exposure_free:
             self.intensity = np.array(_adapted(*self.intensity))
+        s = np.asarray(sharpnesses if sharpnesses is not None else [], float)
+        s = s[np.isfinite(s)]
+        self.sharpness_low = float(s.min() - max(self.margin * (s.max() - s.min()),
+                                                 SHARPNESS_FLOOR)) if s.size else -np.inf
         return self
 
     def outside(self, intensities: np.ndarray, actions: np.ndarray,
-                adapted: bool = False) -> np.ndarray:
+                adapted: bool = False, sharpnesses: np.ndarray | None = None
+                ) -> np.ndarray:
         """Which steps (n,) have a frame (its mean intensity in [0, 1], ``intensities``
-        (n,)) or an action (``actions`` (n, A)) outside the domain. ``adapted``: the
-        monitor adapts its normalisation to the stream, which undoes a change of exposure
-        or contrast, so only frames with almost no light or almost all of it
-        (``ADAPTED_INTENSITY``, or beyond the training range where that reaches further)
-        are outside for their intensity."""
+        (n,), or its ``sharpness``, ``sharpnesses`` (n,)) or an action (``actions``
+        (n, A)) outside the domain. ``adapted``: the monitor adapts its normalisation to
+        the stream, which undoes a change of exposure or contrast, so only frames with
+        almost no light or almost all of it (``ADAPTED_INTENSITY``, or beyond the
+        training range where that reaches further) are outside for their intensity; it
+        sharpens nothing, so blur is judged as without it."""
         a = np.asarray(actions, float)
         if not self.fitted:
             return np.zeros(len(a), bool)
         bad_action = ((a < self.action_low) | (a > self.action_high)).any(1)
         m = np.asarray(intensities, float)
         lo, hi = _adapted(*self.intensity) if adapted else self.intensity
-        return bad_action | (m < lo) | (m > hi)
+        out = bad_action | (m < lo) | (m > hi)
+        if sharpnesses is not None:  # a flat frame (nan) has no edge to be blurred
+            out |= np.asarray(sharpnesses, float) < self.sharpness_low
+        return out
 
     def clip(self, actions: np.ndarray) -> np.ndarray:
         """Actions clipped into the domain (what the network may safely see)."""
@@ -81,7 +133,10 @@ class InputDomain:
 
     def state(self) -> dict:
         return {"margin": self.margin, "action_low": self.action_low,
-                "action_high": self.action_high, "intensity": self.intensity}
+                "action_high": self.action_high, "intensity": self.intensity,
+                # None (not -inf) keeps an exported monitor.json plain JSON
+                "sharpness_low": float(self.sharpness_low)
+                if np.isfinite(self.sharpness_low) else None}
 
     @classmethod
     def from_state(cls, state: dict) -> InputDomain:
@@ -89,4 +144,6 @@ class InputDomain:
         out.action_low = np.asarray(state["action_low"], float)
         out.action_high = np.asarray(state["action_high"], float)
         out.intensity = np.asarray(state["intensity"], float)
+        low = state.get("sharpness_low")
+        out.sharpness_low = -np.inf if low is None else float(low)
         return out

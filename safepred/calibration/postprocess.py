@@ -398,11 +398,12 @@ class PostProcessor:
         return self
 
     def fit_domain(self, actions: np.ndarray, intensities: np.ndarray,
-                   exposure_free: bool = False) -> PostProcessor:
-        """The valid input domain from the training frames' actions (n, A) and mean
-        intensities (n,) (the last step of ``STEPS``: it reads no score); ``exposure_free``
-        as in ``InputDomain.fit``."""
-        self.domain = InputDomain().fit(actions, intensities, exposure_free)
+                   exposure_free: bool = False, sharpnesses: np.ndarray | None = None
+                   ) -> PostProcessor:
+        """The valid input domain from the training frames' actions (n, A), mean
+        intensities (n,) and ``sharpness`` (n,) (the last step of ``STEPS``: it reads no
+        score); ``exposure_free`` as in ``InputDomain.fit``."""
+        self.domain = InputDomain().fit(actions, intensities, exposure_free, sharpnesses)
         return self
 
     def _static(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,79 @@
+import numpy as np
+import pytest
+
+from safepred.adaptation.corruptions import TUNING, corrupt
+from safepred.adaptation.domain import InputDomain, sharpness
+
+
+@pytest.fixture(scope="module")
+def cartpole_frames():
+    """Frames of a real CartPole episode (64x64, random actions): train frames and, from
+    another seed, fresh ones."""
+    from safepred.systems.cartpole import CartPole
+
+    def episode(seed: int) -> np.ndarray:
+        env, rng = CartPole(image_size=64), np.random.default_rng(seed)
+        frames = [env.reset(seed=seed)[0]]
+        for _ in range(60):
+            frame, _, terminated, truncated, _ = env.step(int(rng.integers(2)))
+            frames.append(frame)
+            if terminated or truncated:
+                break
+        env.close()
+        return np.stack(frames)
+
+    return np.concatenate([episode(0), episode(1)]), episode(2)
+
+
+def _gray(frames: np.ndarray) -> np.ndarray:
+    return frames.mean(-1)
+
+
+def test_sharpness_falls_with_blur_and_ignores_exposure_and_contrast(cartpole_frames):
+    """A box blur of radius r takes sharpness down step by step; an affine change of the
+    frame (darker, brighter, lower contrast, hazier) leaves it, and noise raises it."""
+    _, fresh = cartpole_frames
+    clean = sharpness(_gray(fresh))
+    blurred = [sharpness(_gray(corrupt(fresh, "blur", s))) for s in (1, 2, 3)]
+    assert (clean > blurred[0]).all() and (blurred[0] > blurred[1]).all()
+    assert (blurred[1] > blurred[2]).all()
+    for family in ("dark", "bright", "contrast", "haze"):
+        # rounding to grey levels moves it a little, never as far as the mildest blur
+        assert np.abs(sharpness(_gray(corrupt(fresh, family, 2))) - clean).max() < \
+            0.25 * (clean - blurred[0]).min()
+    assert (sharpness(_gray(corrupt(fresh, "noise", 1, seed=3))) > clean - 0.01).all()
+    assert np.isnan(sharpness(np.zeros((1, 8, 8)))).all()  # a flat frame has no edge
+    with pytest.raises(ValueError, match="grey frames must be"):
+        sharpness(np.zeros((8, 8)))
+
+
+def test_frames_blurrier_than_any_training_frame_are_outside_the_domain(cartpole_frames):
+    """Fitted on real training frames, the domain keeps fresh clean frames and those of
+    every tuning family (exposure, contrast, noise, haze at every severity) and rejects
+    the blurred ones at every radius (CartPole's frames are all equally sharp); a domain
+    fitted without sharpness (a model saved before it) judges no frame by its blur, and
+    the fitted bound survives a state round trip."""
+    train, fresh = cartpole_frames
+    a = np.zeros((len(train), 1))
+    d = InputDomain().fit(a, _gray(train).mean((1, 2)) / 255, sharpnesses=sharpness(_gray(train)))
+    assert np.isfinite(d.sharpness_low)
+
+    def outside(frames: np.ndarray, domain: InputDomain = d) -> np.ndarray:
+        g = _gray(frames) / 255
+        return domain.outside(g.mean((1, 2)), np.zeros((len(g), 1)), adapted=True,
+                              sharpnesses=sharpness(g))
+
+    assert not outside(fresh).any()
+    for family in TUNING:
+        for s in (1, 2, 3):
+            assert not outside(corrupt(fresh, family, s, seed=1)).any(), (family, s)
+    for s in (1, 2, 3):
+        assert outside(corrupt(fresh, "blur", s)).all(), s
+    again = InputDomain.from_state(d.state())
+    assert again.sharpness_low == d.sharpness_low
+    assert outside(corrupt(fresh, "blur", 3), again).all()
+    old = {k: v for k, v in d.state().items() if k != "sharpness_low"}
+    assert not outside(corrupt(fresh, "blur", 3), InputDomain.from_state(old)).any()
+    unfitted = InputDomain().fit(a, _gray(train).mean((1, 2)) / 255)
+    assert unfitted.state()["sharpness_low"] is None
+    assert not outside(corrupt(fresh, "blur", 3), unfitted).any()
