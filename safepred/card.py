@@ -96,9 +96,15 @@ def model_card(monitor, run, name: str, version: str) -> str:
     if domain is not None and domain.fitted:
         acts = ", ".join(f"[{lo:.2f}, {hi:.2f}]" for lo, hi in
                          zip(domain.action_low, domain.action_high, strict=True))
+        sharp = ""
+        if np.isfinite(domain.sharpness_low):
+            n = domain.blur_admitted
+            why = f"blur up to severity {n} admitted: read as well as sharp frames on cal" \
+                if n else "no blur admitted: blurred cal frames are read worse than sharp"
+            sharp = f", frame sharpness at least {domain.sharpness_low:.3f} ({why})"
         lines.append(f"- Actions per dimension in {acts}, mean frame intensity in "
-                     f"[{domain.intensity[0]:.3f}, {domain.intensity[1]:.3f}] (the training "
-                     "data, with a margin): outside, the answer is an alarm with "
+                     f"[{domain.intensity[0]:.3f}, {domain.intensity[1]:.3f}]{sharp} (the "
+                     "training data, with a margin): outside, the answer is an alarm with "
                      "`out_of_domain` set, never a confident safe.")
     if shift is not None and shift.fitted:
         lines.append(f"- Shift score (Mahalanobis distance of a frame's latent from the cal "

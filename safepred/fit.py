@@ -468,11 +468,66 @@ def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, con
                             dm.action_dim, task.postprocessor,
                             {"system": system, "label": dm.label,
                              "model": type(task.predictor).__name__})
+    _admit_blur(monitor, dm)
     ep = dm.store.load(dm.names[int(dm.episode_splits["test"][0])])
     example = {"images": np.ascontiguousarray(ep.images[: dm.window])[None],
                "actions": np.ascontiguousarray(ep.actions[: dm.window])[None]}
     return log_monitor(monitor, logger.run_id, system, config["alias"], example,
                        config["champion"], config.get("max_fpr"))
+
+
+def _admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
+    """Admit into the valid input domain the strongest blur (``corruptions``, severity 1,
+    2, 3 in turn) under which the fitted monitor reads the first ``episodes`` cal
+    episodes as well as their sharp frames (``domain.tolerates``); cal is what the
+    post-processor is fitted on, and nothing reported is measured on it."""
+    import numpy as np
+    from tqdm.auto import tqdm
+
+    from safepred.adaptation.corruptions import corrupt
+    from safepred.adaptation.domain import sharpness, tolerates
+    from safepred.calibration.metrics import auroc, ece, false_positive_rate
+    from safepred.predict import score_store
+
+    domain = monitor.postprocessor.domain
+    if domain is None or not domain.fitted or not np.isfinite(domain.sharpness_low):
+        return
+    names = [dm.names[int(i)] for i in dm.episode_splits["cal"][:episodes]]
+    bound, domain.sharpness_low = domain.sharpness_low, -np.inf  # score every frame
+    sharp: list[np.ndarray] = []
+
+    def blurred(severity: int):
+        def images(frames: np.ndarray, e: int) -> np.ndarray:
+            out = corrupt(frames, "blur", severity)
+            sharp.append(sharpness(out.mean(-1)))
+            return out
+        return images if severity else None
+
+    def metrics(severity: int) -> list[dict[str, float]]:
+        s = score_store(monitor, dm.store, blurred(severity), names=names)
+        rows = []
+        for j in range(len(monitor.horizons)):
+            ok = s["known"][:, j]
+            p, y = s["p_safe"][ok, j], s["y"][ok, j]
+            rows.append({"auroc": auroc(p, y), "ece": ece(p, y),
+                         "fpr": false_positive_rate(y, ~s["alarm"][ok, j])})
+        return rows
+
+    admitted = None
+    try:
+        with tqdm(total=4, desc="blur tolerance (cal)") as bar:
+            clean = metrics(0)
+            bar.update()
+            for severity in (1, 2, 3):
+                sharp.clear()
+                if not tolerates(clean, metrics(severity)):
+                    break
+                admitted = severity, np.concatenate(sharp)
+                bar.update()
+    finally:
+        domain.sharpness_low = bound
+    if admitted is not None:
+        domain.admit_blur(*admitted)
 
 
 def make_logger_for(cli: SafepredCLI, system: str, tags: dict[str, str]):

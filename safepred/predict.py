@@ -43,15 +43,16 @@ def predict_session(monitor: SafetyMonitor, images: np.ndarray, actions: np.ndar
     return monitor.predict_episode(images, actions, batch)
 
 
-def score_store(monitor: SafetyMonitor, store, images=None, progress: bool = False
-                ) -> dict[str, np.ndarray]:
-    """Every window of every episode of an episode store, scored and labelled: each output
-    of ``predict_episode`` concatenated over episodes ((N, K) per horizon, (N,) per window),
-    with ``y`` and ``known`` (N, K), the failure-aware labels, and ``episode`` (N,), the
-    episode's index in ``store.names()`` (the independent unit). ``images(frames, e)``
-    transforms an episode's frames before scoring (a camera degradation)."""
+def score_store(monitor: SafetyMonitor, store, images=None, progress: bool = False,
+                names: list[str] | None = None) -> dict[str, np.ndarray]:
+    """Every window of every episode of an episode store (or of its episodes ``names``),
+    scored and labelled: each output of ``predict_episode`` concatenated over episodes
+    ((N, K) per horizon, (N,) per window), with ``y`` and ``known`` (N, K), the
+    failure-aware labels, and ``episode`` (N,), the episode's index in ``store.names()``
+    (or ``names``; the independent unit). ``images(frames, e)`` transforms an episode's
+    frames before scoring (a camera degradation)."""
     parts: dict[str, list[np.ndarray]] = {}
-    names = store.names()
+    names = store.names() if names is None else list(names)
     for e, name in enumerate(tqdm(names, desc="scoring", disable=not progress)):
         ep = store.load(name)
         frames = np.asarray(ep.images)

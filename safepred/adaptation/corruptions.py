@@ -1,12 +1,13 @@
 """Camera degradations of recorded frames: what a real camera does that a simulator's
 frames never show (too little or too much light, low contrast, sensor noise, blur, a
-colour cast, haze, a bad gamma curve).
+colour cast, haze, a bad gamma curve, motion blur).
 
 Each family maps uint8 frames (T, H, W, 3) to uint8 frames of the same shape at a severity
 1 (mild) .. 3 (severe); ``corrupt`` applies one. ``TUNING`` are the kinds the encoder's
-photometric augmentation imitates, and a choice may be made on them (augmentation
-strength, adaptation switches); ``HELD_OUT`` are unlike anything it does, are never used
-to choose anything and are reported apart, so that robustness to them is measured, not
+photometric augmentation imitates and the blur a fit tries on cal (the blur its valid
+input domain admits), and a choice may be made on them (augmentation strength,
+adaptation switches); ``HELD_OUT`` are unlike anything either does, are never used to
+choose anything and are reported apart, so that robustness to them is measured, not
 fitted.
 Noise is drawn from ``seed`` only, so a benchmark's frames are the same on every run.
 """
@@ -27,12 +28,14 @@ SEVERITIES: dict[str, tuple[float, float, float]] = {
     "color_cast": (0.15, 0.3, 0.45),  # red up, blue down by this share
     "haze": (0.25, 0.45, 0.65),      # blend towards a light grey
     "gamma": (1.6, 2.2, 3.0),        # x ** gamma: dark mid-tones, highlights kept
+    "motion": (1.0, 2.0, 3.0),       # horizontal motion blur over 2r + 1 pixels
 }
 #: the photometric families the encoder augmentation imitates (affine in intensity, or
-#: noise): a setting may be chosen on them
-TUNING = ("dark", "bright", "contrast", "noise", "haze")
-#: the families unlike anything the augmentation does; nothing is chosen on them
-HELD_OUT = ("blur", "color_cast", "gamma")
+#: noise) and the blur a fit tries on cal: a setting may be chosen on them
+TUNING = ("dark", "bright", "contrast", "noise", "haze", "blur")
+#: the families unlike anything the augmentation or the fit does; nothing is chosen on
+#: them
+HELD_OUT = ("color_cast", "gamma", "motion")
 
 
 def _dark(x: np.ndarray, s: float, rng) -> np.ndarray:
@@ -63,6 +66,14 @@ def _blur(x: np.ndarray, s: float, rng) -> np.ndarray:
     return box / (w * w)
 
 
+def _motion(x: np.ndarray, s: float, rng) -> np.ndarray:
+    r = int(s)
+    pad = np.pad(x, ((0, 0), (0, 0), (r + 1, r), (0, 0)), mode="edge")
+    c = np.cumsum(pad, 2)
+    w, v = 2 * r + 1, x.shape[2]
+    return (c[:, :, w:w + v] - c[:, :, :v]) / w
+
+
 def _color_cast(x: np.ndarray, s: float, rng) -> np.ndarray:
     return x * np.array([1.0 + s, 1.0, 1.0 - s])
 
@@ -77,7 +88,8 @@ def _gamma(x: np.ndarray, s: float, rng) -> np.ndarray:
 
 FAMILIES: dict[str, Callable[[np.ndarray, float, np.random.Generator], np.ndarray]] = {
     "dark": _dark, "bright": _bright, "contrast": _contrast, "noise": _noise,
-    "blur": _blur, "color_cast": _color_cast, "haze": _haze, "gamma": _gamma}
+    "blur": _blur, "color_cast": _color_cast, "haze": _haze, "gamma": _gamma,
+    "motion": _motion}
 
 
 def corrupt(frames: np.ndarray, family: str, severity: int, seed: int = 0) -> np.ndarray:

@@ -7,7 +7,9 @@ sees a range of mean intensity 0.006 wide, and a camera noise that leaves the mo
 as on clean frames would fall outside a range widened by a share of that); and per frame
 the least ``sharpness`` seen in training, lowered by ``margin`` of the training range but
 by at least ``SHARPNESS_FLOOR``: a frame blurrier than any the model trained on is outside
-(blur moves neither the mean intensity nor, enough to notice, the latent shift score). A
+(blur moves neither the mean intensity nor, enough to notice, the latent shift score),
+unless the fitted model was found to read such blur as well as sharp frames on cal
+(``tolerates``: ``admit_blur`` then lowers the bound to the blurred cal frames'). A
 window whose actions or frames fall outside is ``out_of_domain``: the monitor raises its
 alarm for it (never a confident "safe") and says why, and its actions are clipped into the
 domain before they reach the network (a finite action of 1e30 would overflow it).
@@ -30,6 +32,25 @@ REBLUR = 9
 #: frames span a sharpness range 0.01 wide; a colour cast, which re-weighs the channels
 #: in the grey frame, moves it by about that much.
 SHARPNESS_FLOOR = 0.05
+#: what a blur must leave of the fitted model on cal, at every horizon, for the domain to
+#: admit it: AUROC within 0.03 of the sharp frames', calibrated ECE at most 0.05 and the
+#: alarm's FPR at most 0.05 above the sharp frames' (the targets a mild camera
+#: degradation is held to)
+BLUR_TOLERANCE = {"auroc": 0.03, "ece": 0.05, "fpr": 0.05}
+
+
+def tolerates(sharp: list[dict[str, float]], blurred: list[dict[str, float]]) -> bool:
+    """Whether the model reads blurred frames as well as sharp ones: per horizon, the
+    ``auroc``, ``ece`` and alarm ``fpr`` of both (lists of dicts, one per horizon) within
+    ``BLUR_TOLERANCE``. A horizon whose AUROC is undefined (one class) decides nothing."""
+    t = BLUR_TOLERANCE
+    for a, b in zip(sharp, blurred, strict=True):
+        if np.isfinite(a["auroc"]) and np.isfinite(b["auroc"]) and \
+                b["auroc"] < a["auroc"] - t["auroc"]:
+            return False
+        if b["ece"] > t["ece"] or b["fpr"] > a["fpr"] + t["fpr"]:
+            return False
+    return True
 
 
 def sharpness(gray: np.ndarray) -> np.ndarray:
@@ -76,6 +97,8 @@ class InputDomain:
         self.action_high = np.zeros(0)
         self.intensity = np.array([0.0, 1.0])
         self.sharpness_low = -np.inf
+        #: the strongest blur severity (``corruptions.SEVERITIES``) admitted (0: none)
+        self.blur_admitted = 0
 
     @property
     def fitted(self) -> bool:
@@ -98,10 +121,24 @@ class InputDomain:
         self.intensity = np.array([m.min() - pad, m.max() + pad])
         if exposure_free:
             self.intensity = np.array(_adapted(*self.intensity))
+        self.sharpness_low = self._below(sharpnesses)
+        self.blur_admitted = 0
+        return self
+
+    def _below(self, sharpnesses: np.ndarray | None) -> float:
+        """The least of ``sharpnesses`` less the margin (-inf for none)."""
         s = np.asarray(sharpnesses if sharpnesses is not None else [], float)
         s = s[np.isfinite(s)]
-        self.sharpness_low = float(s.min() - max(self.margin * (s.max() - s.min()),
-                                                 SHARPNESS_FLOOR)) if s.size else -np.inf
+        return float(s.min() - max(self.margin * (s.max() - s.min()), SHARPNESS_FLOOR)) \
+            if s.size else -np.inf
+
+    def admit_blur(self, severity: int, sharpnesses: np.ndarray) -> InputDomain:
+        """Admit frames as blurred as cal frames at blur ``severity`` (their
+        ``sharpness``, ``sharpnesses``), which the model was found to read as well as
+        sharp ones (``tolerates``): the bound falls to their least, less the margin."""
+        if np.isfinite(self.sharpness_low):
+            self.sharpness_low = min(self.sharpness_low, self._below(sharpnesses))
+            self.blur_admitted = int(severity)
         return self
 
     def outside(self, intensities: np.ndarray, actions: np.ndarray,
@@ -136,7 +173,8 @@ class InputDomain:
                 "action_high": self.action_high, "intensity": self.intensity,
                 # None (not -inf) keeps an exported monitor.json plain JSON
                 "sharpness_low": float(self.sharpness_low)
-                if np.isfinite(self.sharpness_low) else None}
+                if np.isfinite(self.sharpness_low) else None,
+                "blur_admitted": int(self.blur_admitted)}
 
     @classmethod
     def from_state(cls, state: dict) -> InputDomain:
@@ -146,4 +184,5 @@ class InputDomain:
         out.intensity = np.asarray(state["intensity"], float)
         low = state.get("sharpness_low")
         out.sharpness_low = -np.inf if low is None else float(low)
+        out.blur_admitted = int(state.get("blur_admitted", 0))
         return out

@@ -3,7 +3,8 @@ calibrated chances with a bound, an alarm and a shift flag.
 
 ``PostProcessor`` is the one object that does it. It is owned by the task, fitted once
 (``fit``, in the order ``STEPS`` declares: calibration, bin count and alarms on cal,
-bounds on val, the shift score on cal frames) and applied by one call (``__call__``) in
+bounds on val, the shift score on cal frames, the valid input domain on train frames and
+the blur it admits on blurred cal frames) and applied by one call (``__call__``) in
 ``SafetyTask.test_step``, in ``SafetyMonitor`` and so in the pyfunc model; it is saved
 with the registered model (``state`` / ``from_state``: plain arrays). Its parts each have
 ``fit(scores, labels, groups, known)``: scores and labels are (n, K) arrays (one column
@@ -345,7 +346,8 @@ class PostProcessor:
     #: what ``fit`` fits, in order, and on which split: the bounds are of calibrated
     #: scores, alarms on the lower end need the bounds; val is read by the bounds only
     STEPS = (("calibration", "cal"), ("bins", "cal"), ("bounds", "val"), ("alarm", "cal"),
-             ("shift", "cal frames"), ("domain", "train frames and actions"))
+             ("shift", "cal frames"), ("domain", "train frames and actions"),
+             ("blur", "cal, blurred"))
 
     def __init__(self, calibration: CalibrationConfig | None = None,
                  conformal: ConformalConfig | None = None, monitor: MonitorConfig | None = None,
@@ -401,7 +403,7 @@ class PostProcessor:
                    exposure_free: bool = False, sharpnesses: np.ndarray | None = None
                    ) -> PostProcessor:
         """The valid input domain from the training frames' actions (n, A), mean
-        intensities (n,) and ``sharpness`` (n,) (the last step of ``STEPS``: it reads no
+        intensities (n,) and ``sharpness`` (n,) (a step of ``STEPS`` that reads no
         score); ``exposure_free`` as in ``InputDomain.fit``."""
         self.domain = InputDomain().fit(actions, intensities, exposure_free, sharpnesses)
         return self

@@ -49,7 +49,7 @@ def test_sharpness_falls_with_blur_and_ignores_exposure_and_contrast(cartpole_fr
 
 def test_frames_blurrier_than_any_training_frame_are_outside_the_domain(cartpole_frames):
     """Fitted on real training frames, the domain keeps fresh clean frames and those of
-    every tuning family (exposure, contrast, noise, haze at every severity) and rejects
+    every photometric family (exposure, contrast, noise, haze at every severity) and rejects
     the blurred ones at every radius (CartPole's frames are all equally sharp); a domain
     fitted without sharpness (a model saved before it) judges no frame by its blur, and
     the fitted bound survives a state round trip."""
@@ -64,7 +64,7 @@ def test_frames_blurrier_than_any_training_frame_are_outside_the_domain(cartpole
                               sharpnesses=sharpness(g))
 
     assert not outside(fresh).any()
-    for family in TUNING:
+    for family in (f for f in TUNING if f != "blur"):
         for s in (1, 2, 3):
             assert not outside(corrupt(fresh, family, s, seed=1)).any(), (family, s)
     for s in (1, 2, 3):
@@ -77,3 +77,33 @@ def test_frames_blurrier_than_any_training_frame_are_outside_the_domain(cartpole
     unfitted = InputDomain().fit(a, _gray(train).mean((1, 2)) / 255)
     assert unfitted.state()["sharpness_low"] is None
     assert not outside(corrupt(fresh, "blur", 3), unfitted).any()
+
+
+def test_a_blur_is_tolerated_only_within_every_horizons_tolerance():
+    """``tolerates`` admits a blur when, at every horizon, AUROC falls by at most 0.03,
+    ECE stays at most 0.05 and the alarm's FPR rises by at most 0.05; an undefined AUROC
+    (one class) decides nothing."""
+    from safepred.adaptation.domain import tolerates
+
+    sharp = [{"auroc": 0.90, "ece": 0.02, "fpr": 0.10}] * 2
+    ok = {"auroc": 0.88, "ece": 0.05, "fpr": 0.15}
+    assert tolerates(sharp, [ok, ok])
+    for worse in ({"auroc": 0.86}, {"ece": 0.06}, {"fpr": 0.16}):
+        assert not tolerates(sharp, [ok, {**ok, **worse}]), worse
+    assert tolerates(sharp, [ok, {**ok, "auroc": float("nan")}])
+
+
+def test_admitting_a_blur_lowers_the_bound_to_the_blurred_frames(cartpole_frames):
+    """Admitting blur-1 keeps those frames inside and blur-3 still outside; the admitted
+    severity survives the state; a domain without a sharpness bound admits nothing."""
+    train, fresh = cartpole_frames
+    g = _gray(train) / 255
+    d = InputDomain().fit(np.zeros((len(g), 1)), g.mean((1, 2)), sharpnesses=sharpness(g))
+    d.admit_blur(1, sharpness(_gray(corrupt(train, "blur", 1))))
+    for s, out in ((1, False), (3, True)):
+        f = _gray(corrupt(fresh, "blur", s)) / 255
+        assert (d.outside(f.mean((1, 2)), np.zeros((len(f), 1)), sharpnesses=sharpness(f))
+                == out).all(), s
+    assert InputDomain.from_state(d.state()).blur_admitted == 1
+    none = InputDomain().fit(np.zeros((len(g), 1)), g.mean((1, 2)))
+    assert none.admit_blur(1, sharpness(g)).blur_admitted == 0
