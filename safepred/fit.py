@@ -524,6 +524,7 @@ def _admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
                     break
                 admitted = severity, np.concatenate(sharp)
                 bar.update()
+            bar.set_postfix(admitted=f"blur-{admitted[0]}" if admitted else "none")
     finally:
         domain.sharpness_low = bound
     if admitted is not None:
