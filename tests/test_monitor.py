@@ -282,8 +282,16 @@ def test_inputs_outside_the_training_domain_raise_the_alarm_and_say_why(tmp_path
     # windows of 3 frames end at steps 2..9: the black frame (step 2) lies in those ending
     # at 2, 3, 4, the huge action (step 6) in those ending at 6, 7, 8
     expect = np.array([True, True, True, False, True, True, True, False])
-    assert (episode["out_of_domain"] == expect).all()
     assert np.isfinite(episode["p_safe"]).all()
+    _outside_everywhere(mon, frames, actions, expect, tmp_path)
+
+
+def _outside_everywhere(mon, frames, actions, expect, tmp_path) -> None:
+    """``expect`` (the windows of 3 frames ending at steps 2..9 outside the domain) holds
+    in predict_episode (with an alarm and never "safe"), step, predict and after a save
+    and load."""
+    episode = mon.predict_episode(frames, actions)
+    assert (episode["out_of_domain"] == expect).all()
     assert episode["alarm"][expect].all() and (episode["safe"][expect] == 0).all()
     steps = [mon.step(f, a) for f, a in zip(frames, actions, strict=True)][2:]
     assert [bool(s["out_of_domain"]) for s in steps] == expect.tolist()
@@ -313,16 +321,7 @@ def test_a_blurred_frame_is_outside_the_domain_in_step_predict_and_the_runtime(t
     actions = rng.uniform(-0.5, 0.5, (10, 2)).astype(np.float32)
     frames[5] = corrupt(frames[5:6], "blur", 1)[0]
     expect = np.array([False, False, False, True, True, True, False, False])  # ends 2..9
-    episode = mon.predict_episode(frames, actions)
-    assert (episode["out_of_domain"] == expect).all()
-    assert episode["alarm"][expect].all() and (episode["safe"][expect] == 0).all()
-    steps = [mon.step(f, a) for f, a in zip(frames, actions, strict=True)][2:]
-    assert [bool(s["out_of_domain"]) for s in steps] == expect.tolist()
-    windows = np.stack([frames[i:i + 3] for i in range(8)])
-    batch = mon.predict(windows, np.stack([actions[i:i + 3] for i in range(8)]))
-    assert (batch["out_of_domain"] == expect).all()
-    loaded = SafetyMonitor.load(mon.save(tmp_path / "m.pt"))
-    assert (loaded.predict_episode(frames, actions)["out_of_domain"] == expect).all()
+    _outside_everywhere(mon, frames, actions, expect, tmp_path)
     from safepred.export import export
     from safepred.runtime import OnnxMonitor
 
