@@ -18,10 +18,12 @@ import numpy as np
 
 
 def _one_column(metric_cls, probs, labels, *args) -> float:
-    """``metric_cls`` (one horizon) over numpy ``probs`` and ``labels``, as a float."""
+    """``metric_cls`` (one horizon) over numpy ``probs`` and ``labels``, as a float. The
+    arrays are this process's own, so it never syncs across DDP ranks (one rank alone may
+    call it, as registration does)."""
     import torch
 
-    metric = metric_cls(1, *args)
+    metric = metric_cls(1, *args, sync_on_compute=False)
     p = torch.as_tensor(np.asarray(probs, np.float64).reshape(-1, 1))
     y = torch.as_tensor(np.asarray(labels, np.float64).reshape(-1, 1))
     metric.update(p, y)
@@ -203,10 +205,10 @@ class _Confusion(_metric_base()):
 
     full_state_update = False
 
-    def __init__(self, horizons: int, threshold: float = 0.5) -> None:
+    def __init__(self, horizons: int, threshold: float = 0.5, **kwargs) -> None:
         import torch
 
-        super().__init__()
+        super().__init__(**kwargs)
         self.threshold = threshold
         for name in ("tp", "fp", "fn", "tn"):
             self.add_state(name, torch.zeros(horizons, dtype=torch.long), dist_reduce_fx="sum")
@@ -248,10 +250,10 @@ class ECE(_metric_base()):
 
     full_state_update = False
 
-    def __init__(self, horizons: int, bins: int = 10) -> None:
+    def __init__(self, horizons: int, bins: int = 10, **kwargs) -> None:
         import torch
 
-        super().__init__()
+        super().__init__(**kwargs)
         self.bins = bins
         for name in ("count", "sum_p", "sum_y"):
             self.add_state(name, torch.zeros(horizons, bins, dtype=torch.double),
@@ -286,10 +288,10 @@ class Brier(_metric_base()):
 
     full_state_update = False
 
-    def __init__(self, horizons: int) -> None:
+    def __init__(self, horizons: int, **kwargs) -> None:
         import torch
 
-        super().__init__()
+        super().__init__(**kwargs)
         self.add_state("sq", torch.zeros(horizons, dtype=torch.double), dist_reduce_fx="sum")
         self.add_state("n", torch.zeros(horizons, dtype=torch.double), dist_reduce_fx="sum")
 
