@@ -101,6 +101,10 @@ def model_card(monitor, run, name: str, version: str) -> str:
             n = domain.blur_admitted
             why = f"blur up to severity {n} admitted: read as well as sharp frames on cal" \
                 if n else "no blur admitted: blurred cal frames are read worse than sharp"
+            if domain.blur_admitted_adapted != n:
+                why += f"; adapting its normalisation, up to severity " \
+                    f"{domain.blur_admitted_adapted} (at least " \
+                    f"{domain.sharpness_low_adapted:.3f})"
             sharp = f", frame sharpness at least {domain.sharpness_low:.3f} ({why})"
         lines.append(f"- Actions per dimension in {acts}, mean frame intensity in "
                      f"[{domain.intensity[0]:.3f}, {domain.intensity[1]:.3f}]{sharp} (the "

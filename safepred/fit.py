@@ -479,21 +479,30 @@ def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, con
 def _admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
     """Admit into the valid input domain the strongest blur (``corruptions``, severity 1,
     2, 3 in turn) under which the fitted monitor reads the first ``episodes`` cal
-    episodes as well as their sharp frames (``domain.tolerates``); cal is what the
+    episodes as well as their sharp frames (``domain.tolerates``). A monitor that adapts
+    its normalisation in the loop (``monitor.adapt``) is tried a second time with its
+    encoder's batch-norm statistics re-estimated on the blurred frames (what adapting to
+    a blurred stream settles on), for the bound it uses while adapting. Cal is what the
     post-processor is fitted on, and nothing reported is measured on it."""
+    import copy
+
     import numpy as np
+    import torch
     from tqdm.auto import tqdm
 
     from safepred.adaptation.corruptions import corrupt
     from safepred.adaptation.domain import sharpness, tolerates
     from safepred.calibration.metrics import auroc, ece, false_positive_rate
+    from safepred.data.datamodule import uint8_to_chw
+    from safepred.models.stages import batch_statistics
     from safepred.predict import score_store
 
     domain = monitor.postprocessor.domain
     if domain is None or not domain.fitted or not np.isfinite(domain.sharpness_low):
         return
     names = [dm.names[int(i)] for i in dm.episode_splits["cal"][:episodes]]
-    bound, domain.sharpness_low = domain.sharpness_low, -np.inf  # score every frame
+    encoder = getattr(monitor, "encoder", None)
+    modes = [False] + ([True] if getattr(monitor, "norm", None) is not None else [])
     sharp: list[np.ndarray] = []
 
     def blurred(severity: int):
@@ -503,8 +512,26 @@ def _admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
             return out
         return images if severity else None
 
-    def metrics(severity: int) -> list[dict[str, float]]:
-        s = score_store(monitor, dm.store, blurred(severity), names=names)
+    @torch.no_grad()
+    def adapt_to(severity: int) -> None:  # the statistics of the blurred cal frames
+        for m in encoder.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                m.reset_running_stats()
+        with batch_statistics(encoder, momentum=None):
+            for n in names:
+                frames = corrupt(np.asarray(dm.store.load(n).images), "blur", severity)
+                for i in range(0, len(frames) - 1, 64):
+                    encoder.encode(uint8_to_chw(frames[i:i + 64]))
+
+    def metrics(severity: int, adapted: bool) -> list[dict[str, float]]:
+        fitted = copy.deepcopy(encoder.state_dict()) if adapted else None
+        try:
+            if adapted:
+                adapt_to(severity)
+            s = score_store(monitor, dm.store, blurred(severity), names=names)
+        finally:
+            if fitted is not None:
+                encoder.load_state_dict(fitted)
         rows = []
         for j in range(len(monitor.horizons)):
             ok = s["known"][:, j]
@@ -513,22 +540,28 @@ def _admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
                          "fpr": false_positive_rate(y, ~s["alarm"][ok, j])})
         return rows
 
-    admitted = None
+    bound, domain.sharpness_low = domain.sharpness_low, -np.inf  # score every frame
+    admitted = []
     try:
-        with tqdm(total=4, desc="blur tolerance (cal)") as bar:
-            clean = metrics(0)
+        with tqdm(total=1 + 3 * len(modes), desc="blur tolerance (cal)") as bar:
+            clean = metrics(0, False)
             bar.update()
-            for severity in (1, 2, 3):
-                sharp.clear()
-                if not tolerates(clean, metrics(severity)):
-                    break
-                admitted = severity, np.concatenate(sharp)
-                bar.update()
-            bar.set_postfix(admitted=f"blur-{admitted[0]}" if admitted else "none")
+            for adapted in modes:
+                found = None
+                for severity in (1, 2, 3):
+                    sharp.clear()
+                    bar.update()
+                    if not tolerates(clean, metrics(severity, adapted)):
+                        break
+                    found = severity, np.concatenate(sharp)
+                if found is not None:
+                    admitted.append((*found, adapted))
+            bar.set_postfix(admitted=", ".join(
+                f"blur-{n}{' adapted' if a else ''}" for n, _, a in admitted) or "none")
     finally:
         domain.sharpness_low = bound
-    if admitted is not None:
-        domain.admit_blur(*admitted)
+    for severity, values, adapted in admitted:
+        domain.admit_blur(severity, values, adapted)
 
 
 def make_logger_for(cli: SafepredCLI, system: str, tags: dict[str, str]):

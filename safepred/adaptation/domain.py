@@ -99,6 +99,10 @@ class InputDomain:
         self.sharpness_low = -np.inf
         #: the strongest blur severity (``corruptions.SEVERITIES``) admitted (0: none)
         self.blur_admitted = 0
+        #: the same for a monitor that adapts its normalisation to the stream, which can
+        #: read blur that the fitted statistics cannot
+        self.sharpness_low_adapted = -np.inf
+        self.blur_admitted_adapted = 0
 
     @property
     def fitted(self) -> bool:
@@ -121,8 +125,8 @@ class InputDomain:
         self.intensity = np.array([m.min() - pad, m.max() + pad])
         if exposure_free:
             self.intensity = np.array(_adapted(*self.intensity))
-        self.sharpness_low = self._below(sharpnesses)
-        self.blur_admitted = 0
+        self.sharpness_low = self.sharpness_low_adapted = self._below(sharpnesses)
+        self.blur_admitted = self.blur_admitted_adapted = 0
         return self
 
     def _below(self, sharpnesses: np.ndarray | None) -> float:
@@ -132,12 +136,21 @@ class InputDomain:
         return float(s.min() - max(self.margin * (s.max() - s.min()), SHARPNESS_FLOOR)) \
             if s.size else -np.inf
 
-    def admit_blur(self, severity: int, sharpnesses: np.ndarray) -> InputDomain:
+    def admit_blur(self, severity: int, sharpnesses: np.ndarray, adapted: bool = False
+                   ) -> InputDomain:
         """Admit frames as blurred as cal frames at blur ``severity`` (their
         ``sharpness``, ``sharpnesses``), which the model was found to read as well as
-        sharp ones (``tolerates``): the bound falls to their least, less the margin."""
-        if np.isfinite(self.sharpness_low):
-            self.sharpness_low = min(self.sharpness_low, self._below(sharpnesses))
+        sharp ones (``tolerates``): the bound falls to their least, less the margin.
+        ``adapted``: the bound of a monitor that adapts its normalisation, found to read
+        them with statistics adapted to the blurred frames."""
+        if not np.isfinite(self.sharpness_low):
+            return self
+        low = self._below(sharpnesses)
+        if adapted:
+            self.sharpness_low_adapted = min(self.sharpness_low_adapted, low)
+            self.blur_admitted_adapted = int(severity)
+        else:
+            self.sharpness_low = min(self.sharpness_low, low)
             self.blur_admitted = int(severity)
         return self
 
@@ -150,7 +163,7 @@ class InputDomain:
         the stream, which undoes a change of exposure or contrast, so only frames with
         almost no light or almost all of it (``ADAPTED_INTENSITY``, or beyond the
         training range where that reaches further) are outside for their intensity; it
-        sharpens nothing, so blur is judged as without it."""
+        judges blur by the bound fitted with adapted statistics (``admit_blur``)."""
         a = np.asarray(actions, float)
         if not self.fitted:
             return np.zeros(len(a), bool)
@@ -159,7 +172,8 @@ class InputDomain:
         lo, hi = _adapted(*self.intensity) if adapted else self.intensity
         out = bad_action | (m < lo) | (m > hi)
         if sharpnesses is not None:  # a flat frame (nan) has no edge to be blurred
-            out |= np.asarray(sharpnesses, float) < self.sharpness_low
+            low = self.sharpness_low_adapted if adapted else self.sharpness_low
+            out |= np.asarray(sharpnesses, float) < low
         return out
 
     def clip(self, actions: np.ndarray) -> np.ndarray:
@@ -174,7 +188,10 @@ class InputDomain:
                 # None (not -inf) keeps an exported monitor.json plain JSON
                 "sharpness_low": float(self.sharpness_low)
                 if np.isfinite(self.sharpness_low) else None,
-                "blur_admitted": int(self.blur_admitted)}
+                "blur_admitted": int(self.blur_admitted),
+                "sharpness_low_adapted": float(self.sharpness_low_adapted)
+                if np.isfinite(self.sharpness_low_adapted) else None,
+                "blur_admitted_adapted": int(self.blur_admitted_adapted)}
 
     @classmethod
     def from_state(cls, state: dict) -> InputDomain:
@@ -185,4 +202,7 @@ class InputDomain:
         low = state.get("sharpness_low")
         out.sharpness_low = -np.inf if low is None else float(low)
         out.blur_admitted = int(state.get("blur_admitted", 0))
+        low = state.get("sharpness_low_adapted", state.get("sharpness_low"))
+        out.sharpness_low_adapted = -np.inf if low is None else float(low)
+        out.blur_admitted_adapted = int(state.get("blur_admitted_adapted", 0))
         return out

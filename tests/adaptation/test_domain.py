@@ -72,7 +72,8 @@ def test_frames_blurrier_than_any_training_frame_are_outside_the_domain(cartpole
     again = InputDomain.from_state(d.state())
     assert again.sharpness_low == d.sharpness_low
     assert outside(corrupt(fresh, "blur", 3), again).all()
-    old = {k: v for k, v in d.state().items() if k != "sharpness_low"}
+    old = {k: v for k, v in d.state().items()  # a model saved before sharpness
+           if k in ("margin", "action_low", "action_high", "intensity")}
     assert not outside(corrupt(fresh, "blur", 3), InputDomain.from_state(old)).any()
     unfitted = InputDomain().fit(a, _gray(train).mean((1, 2)) / 255)
     assert unfitted.state()["sharpness_low"] is None
@@ -95,7 +96,8 @@ def test_a_blur_is_tolerated_only_within_every_horizons_tolerance():
 
 def test_admitting_a_blur_lowers_the_bound_to_the_blurred_frames(cartpole_frames):
     """Admitting blur-1 keeps those frames inside and blur-3 still outside; the admitted
-    severity survives the state; a domain without a sharpness bound admits nothing."""
+    severity survives the state; an adapting monitor's bound is admitted apart; a domain
+    without a sharpness bound admits nothing."""
     train, fresh = cartpole_frames
     g = _gray(train) / 255
     d = InputDomain().fit(np.zeros((len(g), 1)), g.mean((1, 2)), sharpnesses=sharpness(g))
@@ -105,5 +107,14 @@ def test_admitting_a_blur_lowers_the_bound_to_the_blurred_frames(cartpole_frames
         assert (d.outside(f.mean((1, 2)), np.zeros((len(f), 1)), sharpnesses=sharpness(f))
                 == out).all(), s
     assert InputDomain.from_state(d.state()).blur_admitted == 1
+    # a monitor adapting its normalisation has its own bound, admitted on its own
+    f = _gray(corrupt(fresh, "blur", 3)) / 255
+    args = f.mean((1, 2)), np.zeros((len(f), 1))
+    assert d.outside(*args, adapted=True, sharpnesses=sharpness(f)).all()
+    d.admit_blur(3, sharpness(_gray(corrupt(train, "blur", 3))), adapted=True)
+    again = InputDomain.from_state(d.state())
+    assert not again.outside(*args, adapted=True, sharpnesses=sharpness(f)).any()
+    assert again.outside(*args, sharpnesses=sharpness(f)).all()
+    assert (again.blur_admitted, again.blur_admitted_adapted) == (1, 3)
     none = InputDomain().fit(np.zeros((len(g), 1)), g.mean((1, 2)))
     assert none.admit_blur(1, sharpness(g)).blur_admitted == 0
