@@ -556,6 +556,7 @@ def _admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
                     found = severity, np.concatenate(sharp)
                 if found is not None:
                     admitted.append((*found, adapted))
+            bar.total = bar.n  # the severities a miss cut short were never tried
             bar.set_postfix(admitted=", ".join(
                 f"blur-{n}{' adapted' if a else ''}" for n, _, a in admitted) or "none")
     finally:
