@@ -14,7 +14,8 @@ a little above it).
 Then the cost of adapting in the loop: ``step`` with normalisation adaptation
 (``adapt: always``, an extra encoder pass per frame in batches of 8), with online
 intervals, recalibration and alarm thresholds, with both, with MEMO on the head (``memo:
-always``, 8 views, one step) and with MEMO and normalisation adaptation, each against
+always``, 8 views, one step), with MEMO and normalisation adaptation, and with the valid
+input domain fitted (each frame's mean intensity and ``sharpness`` checked), each against
 the plain step, interleaved in the same run (m = 4). The target is at most 2x.
 
     python benchmarks/monitor.py
@@ -27,6 +28,7 @@ import time
 import numpy as np
 import torch
 
+from safepred.adaptation.domain import sharpness
 from safepred.adaptation.shift import LatentShift
 from safepred.calibration.calibrators import select_calibrator
 from safepred.calibration.conformal import concali
@@ -96,7 +98,8 @@ def adaptation_cost(n: int = 400, m: int = 4) -> dict[str, float]:
     setups = {"plain": {}, "adapt": {"adapt": "always"},
               "online+recalibrate": {"online": True}, "both": {"adapt": "always",
                                                                "online": True},
-              "memo": {"memo": "always"}, "memo+adapt": {"memo": "always", "adapt": "always"}}
+              "memo": {"memo": "always"}, "memo+adapt": {"memo": "always", "adapt": "always"},
+              "domain": {"domain": True}}
     monitors = {}
     for name, how in setups.items():
         mon, frames, actions = _monitor(m)
@@ -104,6 +107,10 @@ def adaptation_cost(n: int = 400, m: int = 4) -> dict[str, float]:
         mon.set_memo(how.get("memo", "off"))
         if how.get("online"):
             mon.enable_online(OnlineConfig(enabled=True, recalibrate=True, alarm=True))
+        if how.get("domain"):  # fitted on the frames themselves: every step is inside
+            gray = frames.mean(-1) / 255
+            mon.postprocessor.fit_domain(actions, gray.mean((1, 2)),
+                                         sharpnesses=sharpness(gray))
         monitors[name] = mon
     times = {name: np.empty(n) for name in setups}
     with torch.no_grad():
@@ -136,10 +143,10 @@ def main() -> None:
     c = adaptation_cost()
     print(f"\nmean step with adaptation / plain step (plain {c['plain_ms']:.2f} ms, m = 4):")
     print("| normalisation adaptation | online intervals + recalibration + alarm | both | MEMO | "
-          "MEMO + normalisation |")
-    print("|---|---|---|---|---|")
+          "MEMO + normalisation | valid input domain (intensity, sharpness) |")
+    print("|---|---|---|---|---|---|")
     print(f"| {c['adapt']:.2f}x | {c['online+recalibrate']:.2f}x | {c['both']:.2f}x | "
-          f"{c['memo']:.2f}x | {c['memo+adapt']:.2f}x |")
+          f"{c['memo']:.2f}x | {c['memo+adapt']:.2f}x | {c['domain']:.2f}x |")
 
 
 if __name__ == "__main__":
