@@ -66,12 +66,17 @@ def _blur(x: np.ndarray, s: float, rng) -> np.ndarray:
     return box / (w * w)
 
 
+def box_mean(x: np.ndarray, r: int, axis: int) -> np.ndarray:
+    """The mean of ``x`` over a box of 2r + 1 values along ``axis`` (edges repeated)."""
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (r + 1, r)
+    c = np.cumsum(np.pad(x, pad, mode="edge"), axis=axis)
+    n, w = x.shape[axis], 2 * r + 1
+    return (np.take(c, np.arange(w, w + n), axis=axis) - np.take(c, np.arange(n), axis=axis)) / w
+
+
 def _motion(x: np.ndarray, s: float, rng) -> np.ndarray:
-    r = int(s)
-    pad = np.pad(x, ((0, 0), (0, 0), (r + 1, r), (0, 0)), mode="edge")
-    c = np.cumsum(pad, 2)
-    w, v = 2 * r + 1, x.shape[2]
-    return (c[:, :, w:w + v] - c[:, :, :v]) / w
+    return box_mean(x, int(s), 2)
 
 
 def _color_cast(x: np.ndarray, s: float, rng) -> np.ndarray:

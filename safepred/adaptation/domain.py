@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from safepred.adaptation.corruptions import box_mean
+
 #: the mean intensities a monitor that adapts its normalisation accepts: a frame darker
 #: or brighter than this carries almost no contrast left to adapt to
 ADAPTED_INTENSITY = (0.03, 0.97)
@@ -64,19 +66,11 @@ def sharpness(gray: np.ndarray) -> np.ndarray:
     g = np.asarray(gray, np.float64)
     if g.ndim != 3:
         raise ValueError(f"grey frames must be (n, H, W), got {g.shape}")
-    r = REBLUR // 2
     kept = np.zeros(len(g))
     total = np.zeros(len(g))
     for axis in (1, 2):
-        d = np.diff(g, axis=axis)
-        pad = [(0, 0)] * 3
-        pad[axis] = (r + 1, r)
-        c = np.cumsum(np.pad(g, pad, mode="edge"), axis=axis)
-        n = g.shape[axis]
-        hi = np.take(c, np.arange(REBLUR, REBLUR + n), axis=axis)
-        lo = np.take(c, np.arange(n), axis=axis)
-        kept += (np.diff((hi - lo) / REBLUR, axis=axis) ** 2).sum((1, 2))
-        total += (d ** 2).sum((1, 2))
+        kept += (np.diff(box_mean(g, REBLUR // 2, axis), axis=axis) ** 2).sum((1, 2))
+        total += (np.diff(g, axis=axis) ** 2).sum((1, 2))
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(total > 0, 1.0 - kept / np.where(total > 0, total, 1.0), np.nan)
 
