@@ -1,12 +1,13 @@
 """Camera degradations of recorded frames: what a real camera does that a simulator's
 frames never show (too little or too much light, low contrast, sensor noise, blur, a
-colour cast, haze, a bad gamma curve, motion blur).
+colour cast, haze, a bad gamma curve, motion blur, a coarse sensor, a lens's vignette).
 
 Each family maps uint8 frames (T, H, W, 3) to uint8 frames of the same shape at a severity
 1 (mild) .. 3 (severe); ``corrupt`` applies one. ``TUNING`` are the kinds the encoder's
-photometric augmentation imitates and the blur a fit tries on cal (the blur its valid
-input domain admits), and a choice may be made on them (augmentation strength,
-adaptation switches); ``HELD_OUT`` are unlike anything either does, are never used to
+photometric augmentation imitates, the blur a fit tries on cal (the blur its valid
+input domain admits) and the motion blur the domain's sharpness measure was made to see,
+and a choice may be made on them (augmentation strength, adaptation switches, how the
+domain measures blur); ``HELD_OUT`` are unlike anything either does, are never used to
 choose anything and are reported apart, so that robustness to them is measured, not
 fitted.
 Noise is drawn from ``seed`` only, so a benchmark's frames are the same on every run.
@@ -29,13 +30,16 @@ SEVERITIES: dict[str, tuple[float, float, float]] = {
     "haze": (0.25, 0.45, 0.65),      # blend towards a light grey
     "gamma": (1.6, 2.2, 3.0),        # x ** gamma: dark mid-tones, highlights kept
     "motion": (1.0, 2.0, 3.0),       # horizontal motion blur over 2r + 1 pixels
+    "pixelate": (2.0, 3.0, 4.0),     # a sensor of 1/b the resolution: b x b blocks
+    "vignette": (0.3, 0.5, 0.7),     # share of the light lost in the corners
 }
 #: the photometric families the encoder augmentation imitates (affine in intensity, or
-#: noise) and the blur a fit tries on cal: a setting may be chosen on them
-TUNING = ("dark", "bright", "contrast", "noise", "haze", "blur")
+#: noise), the blur a fit tries on cal and the motion blur that chose how the domain
+#: measures sharpness (it was held out until then): a setting may be chosen on them
+TUNING = ("dark", "bright", "contrast", "noise", "haze", "blur", "motion")
 #: the families unlike anything the augmentation or the fit does; nothing is chosen on
 #: them
-HELD_OUT = ("color_cast", "gamma", "motion")
+HELD_OUT = ("color_cast", "gamma", "pixelate", "vignette")
 
 
 def _dark(x: np.ndarray, s: float, rng) -> np.ndarray:
@@ -79,6 +83,21 @@ def _motion(x: np.ndarray, s: float, rng) -> np.ndarray:
     return box_mean(x, int(s), 2)
 
 
+def _pixelate(x: np.ndarray, s: float, rng) -> np.ndarray:
+    b = int(s)
+    h, w = x.shape[1], x.shape[2]
+    hb, wb = -(-h // b), -(-w // b)
+    pad = np.pad(x, ((0, 0), (0, hb * b - h), (0, wb * b - w), (0, 0)), mode="edge")
+    blocks = pad.reshape(len(x), hb, b, wb, b, x.shape[3]).mean((2, 4))
+    return np.repeat(np.repeat(blocks, b, 1), b, 2)[:, :h, :w]
+
+
+def _vignette(x: np.ndarray, s: float, rng) -> np.ndarray:
+    h, w = x.shape[1], x.shape[2]
+    r2 = (np.linspace(-1, 1, h)[:, None] ** 2 + np.linspace(-1, 1, w)[None] ** 2) / 2
+    return x * (1.0 - s * r2)[None, :, :, None]
+
+
 def _color_cast(x: np.ndarray, s: float, rng) -> np.ndarray:
     return x * np.array([1.0 + s, 1.0, 1.0 - s])
 
@@ -94,7 +113,7 @@ def _gamma(x: np.ndarray, s: float, rng) -> np.ndarray:
 FAMILIES: dict[str, Callable[[np.ndarray, float, np.random.Generator], np.ndarray]] = {
     "dark": _dark, "bright": _bright, "contrast": _contrast, "noise": _noise,
     "blur": _blur, "color_cast": _color_cast, "haze": _haze, "gamma": _gamma,
-    "motion": _motion}
+    "motion": _motion, "pixelate": _pixelate, "vignette": _vignette}
 
 
 def corrupt(frames: np.ndarray, family: str, severity: int, seed: int = 0) -> np.ndarray:

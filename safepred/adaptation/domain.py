@@ -55,24 +55,31 @@ def tolerates(sharp: list[dict[str, float]], blurred: list[dict[str, float]]) ->
     return True
 
 
-def sharpness(gray: np.ndarray) -> np.ndarray:
+def sharpness(gray: np.ndarray, per_direction: bool = True) -> np.ndarray:
     """How sharp each frame's edges are, in [0, 1] (n,), from grey frames (n, H, W) of any
     scale: the share of the energy of the frame's gradient (differences of neighbouring
-    pixels, along rows and along columns) that a further box blur of width ``REBLUR``
-    along the same direction takes away. A sharp step keeps 1/9 of it, a step already
-    spread over w pixels about w/9. It is a ratio, so a change of exposure or contrast
-    leaves it as it was; sensor noise, which is sharp, raises it. A frame without any
-    gradient is nan (it has no edge to judge)."""
+    pixels) that a further box blur of width ``REBLUR`` along the same direction takes
+    away, along rows and along columns, and the lesser of the two: a blur along one
+    direction only (a camera moving sideways) lowers it as much as one along both. A sharp
+    step keeps 1/9 of it, a step already spread over w pixels about w/9. It is a ratio, so
+    a change of exposure or contrast leaves it as it was; sensor noise, which is sharp,
+    raises it. A frame without any gradient is nan (it has no edge to judge).
+    ``per_direction`` False pools both directions' energy (the measure of models saved
+    before the direction was judged, which a sideways blur hardly moves)."""
     g = np.asarray(gray, np.float64)
     if g.ndim != 3:
         raise ValueError(f"grey frames must be (n, H, W), got {g.shape}")
-    kept = np.zeros(len(g))
-    total = np.zeros(len(g))
-    for axis in (1, 2):
-        kept += (np.diff(box_mean(g, REBLUR // 2, axis), axis=axis) ** 2).sum((1, 2))
-        total += (np.diff(g, axis=axis) ** 2).sum((1, 2))
+    kept = np.zeros((2, len(g)))
+    total = np.zeros((2, len(g)))
+    for i, axis in enumerate((1, 2)):
+        kept[i] = (np.diff(box_mean(g, REBLUR // 2, axis), axis=axis) ** 2).sum((1, 2))
+        total[i] = (np.diff(g, axis=axis) ** 2).sum((1, 2))
+    if not per_direction:
+        kept, total = kept.sum(0, keepdims=True), total.sum(0, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(total > 0, 1.0 - kept / np.where(total > 0, total, 1.0), np.nan)
+        share = np.where(total > 0, 1.0 - kept / np.where(total > 0, total, 1.0), np.nan)
+    # a direction without any gradient has no edge to judge; the other one decides
+    return np.fmin(share[0], share[-1])
 
 
 def _adapted(lo: float, hi: float) -> tuple[float, float]:
@@ -97,6 +104,9 @@ class InputDomain:
         #: read blur that the fitted statistics cannot
         self.sharpness_low_adapted = -np.inf
         self.blur_admitted_adapted = 0
+        #: whether the bound is on the sharper-or-blurrier direction's ``sharpness``
+        #: (False in models saved before it: both directions pooled)
+        self.per_direction = True
 
     @property
     def fitted(self) -> bool:
@@ -148,6 +158,10 @@ class InputDomain:
             self.blur_admitted = int(severity)
         return self
 
+    def frame_sharpness(self, gray: np.ndarray) -> np.ndarray:
+        """``sharpness`` of grey frames (n, H, W) as this domain's bound measures it."""
+        return sharpness(gray, self.per_direction)
+
     def outside(self, intensities: np.ndarray, actions: np.ndarray,
                 adapted: bool = False, sharpnesses: np.ndarray | None = None
                 ) -> np.ndarray:
@@ -185,7 +199,8 @@ class InputDomain:
                 "blur_admitted": int(self.blur_admitted),
                 "sharpness_low_adapted": float(self.sharpness_low_adapted)
                 if np.isfinite(self.sharpness_low_adapted) else None,
-                "blur_admitted_adapted": int(self.blur_admitted_adapted)}
+                "blur_admitted_adapted": int(self.blur_admitted_adapted),
+                "sharpness_per_direction": bool(self.per_direction)}
 
     @classmethod
     def from_state(cls, state: dict) -> InputDomain:
@@ -199,4 +214,5 @@ class InputDomain:
         low = state.get("sharpness_low_adapted", state.get("sharpness_low"))
         out.sharpness_low_adapted = -np.inf if low is None else float(low)
         out.blur_admitted_adapted = int(state.get("blur_admitted_adapted", 0))
+        out.per_direction = bool(state.get("sharpness_per_direction", False))
         return out

@@ -42,6 +42,14 @@ def test_sharpness_falls_with_blur_and_ignores_exposure_and_contrast(cartpole_fr
         assert np.abs(sharpness(_gray(corrupt(fresh, family, 2))) - clean).max() < \
             0.25 * (clean - blurred[0]).min()
     assert (sharpness(_gray(corrupt(fresh, "noise", 1, seed=3))) > clean - 0.01).all()
+    # a blur along the rows only is judged by that direction, not pooled away
+    motion = sharpness(_gray(corrupt(fresh, "motion", 1)))
+    assert (motion < clean - 0.05).all()
+    assert (sharpness(_gray(corrupt(fresh, "motion", 1)), per_direction=False) >
+            sharpness(_gray(fresh), per_direction=False) - 0.05).all()
+    # a frame with edges along one direction only is judged by that one
+    stripes = np.tile(np.arange(16.0) % 2, (1, 16, 1))
+    assert sharpness(stripes)[0] == pytest.approx(sharpness(stripes, per_direction=False)[0])
     assert np.isnan(sharpness(np.zeros((1, 8, 8)))).all()  # a flat frame has no edge
     with pytest.raises(ValueError, match="grey frames must be"):
         sharpness(np.zeros((8, 8)))
@@ -50,9 +58,10 @@ def test_sharpness_falls_with_blur_and_ignores_exposure_and_contrast(cartpole_fr
 def test_frames_blurrier_than_any_training_frame_are_outside_the_domain(cartpole_frames):
     """Fitted on real training frames, the domain keeps fresh clean frames and those of
     every photometric family (exposure, contrast, noise, haze at every severity) and rejects
-    the blurred ones at every radius (CartPole's frames are all equally sharp); a domain
-    fitted without sharpness (a model saved before it) judges no frame by its blur, and
-    the fitted bound survives a state round trip."""
+    the blurred ones, along both directions or sideways only, at every radius (CartPole's
+    frames are all equally sharp); a domain fitted without sharpness (a model saved before
+    it) judges no frame by its blur, one saved before the direction counted pools both
+    directions, and the fitted bound survives a state round trip."""
     train, fresh = cartpole_frames
     a = np.zeros((len(train), 1))
     d = InputDomain().fit(a, _gray(train).mean((1, 2)) / 255, sharpnesses=sharpness(_gray(train)))
@@ -61,17 +70,24 @@ def test_frames_blurrier_than_any_training_frame_are_outside_the_domain(cartpole
     def outside(frames: np.ndarray, domain: InputDomain = d) -> np.ndarray:
         g = _gray(frames) / 255
         return domain.outside(g.mean((1, 2)), np.zeros((len(g), 1)), adapted=True,
-                              sharpnesses=sharpness(g))
+                              sharpnesses=domain.frame_sharpness(g))
 
     assert not outside(fresh).any()
-    for family in (f for f in TUNING if f != "blur"):
+    for family in (f for f in TUNING if f not in ("blur", "motion")):
         for s in (1, 2, 3):
             assert not outside(corrupt(fresh, family, s, seed=1)).any(), (family, s)
     for s in (1, 2, 3):
         assert outside(corrupt(fresh, "blur", s)).all(), s
+        assert outside(corrupt(fresh, "motion", s)).all(), s
     again = InputDomain.from_state(d.state())
-    assert again.sharpness_low == d.sharpness_low
+    assert again.sharpness_low == d.sharpness_low and again.per_direction
     assert outside(corrupt(fresh, "blur", 3), again).all()
+    pooled = InputDomain().fit(a, _gray(train).mean((1, 2)) / 255,
+                               sharpnesses=sharpness(_gray(train), per_direction=False))
+    state = {k: v for k, v in pooled.state().items() if k != "sharpness_per_direction"}
+    pooled = InputDomain.from_state(state)  # a model saved before the direction counted
+    assert not pooled.per_direction and not outside(fresh, pooled).any()
+    assert outside(corrupt(fresh, "blur", 1), pooled).all()
     old = {k: v for k, v in d.state().items()  # a model saved before sharpness
            if k in ("margin", "action_low", "action_high", "intensity")}
     assert not outside(corrupt(fresh, "blur", 3), InputDomain.from_state(old)).any()
