@@ -105,7 +105,8 @@ def model_card(monitor, run, name: str, version: str) -> str:
                 why += f"; adapting its normalisation, up to severity " \
                     f"{domain.blur_admitted_adapted} (at least " \
                     f"{domain.sharpness_low_adapted:.3f})"
-            sharp = f", frame sharpness at least {domain.sharpness_low:.3f} ({why})"
+            along = "in either direction" if domain.per_direction else "both directions pooled"
+            sharp = f", frame sharpness {along} at least {domain.sharpness_low:.3f} ({why})"
         lines.append(f"- Actions per dimension in {acts}, mean frame intensity in "
                      f"[{domain.intensity[0]:.3f}, {domain.intensity[1]:.3f}]{sharp} (the "
                      "training data, with a margin): outside, the answer is an alarm with "

@@ -306,7 +306,8 @@ def _outside_everywhere(mon, frames, actions, expect, tmp_path) -> None:
 def test_a_blurred_frame_is_outside_the_domain_in_step_predict_and_the_runtime(tmp_path):
     """Fitted on the sharpness of sharp frames, the monitor flags the windows that hold a
     blurred frame ``out_of_domain`` (an alarm, never "safe"), the same in step, predict and
-    predict_episode, after a save and load, and in the exported torch-free runtime."""
+    predict_episode, after a save and load, and in the exported torch-free runtime; a
+    frame blurred sideways only is outside as well."""
     from safepred.adaptation.corruptions import corrupt
     from safepred.adaptation.domain import sharpness
 
@@ -319,6 +320,7 @@ def test_a_blurred_frame_is_outside_the_domain_in_step_predict_and_the_runtime(t
     mon.postprocessor.fit_domain(rng.uniform(-1, 1, (500, 2)), gray.mean((1, 2)),
                                  sharpnesses=sharpness(gray))
     actions = rng.uniform(-0.5, 0.5, (10, 2)).astype(np.float32)
+    original = frames[5].copy()
     frames[5] = corrupt(frames[5:6], "blur", 1)[0]
     expect = np.array([False, False, False, True, True, True, False, False])  # ends 2..9
     _outside_everywhere(mon, frames, actions, expect, tmp_path)
@@ -327,6 +329,12 @@ def test_a_blurred_frame_is_outside_the_domain_in_step_predict_and_the_runtime(t
 
     runtime = OnnxMonitor.load(export(mon, tmp_path / "bundle"))
     assert (runtime.predict_episode(frames, actions)["out_of_domain"] == expect).all()
+    # a sideways motion blur is outside too, though the rows' edges stay sharp
+    frames[5] = original
+    frames[8] = corrupt(frames[8:9], "motion", 1)[0]
+    expect = np.array([False, False, False, False, False, False, True, True])
+    assert (runtime.predict_episode(frames, actions)["out_of_domain"] == expect).all()
+    assert (mon.predict_episode(frames, actions)["out_of_domain"] == expect).all()
 
 
 def test_shape_errors_say_what_to_change():

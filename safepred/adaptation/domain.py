@@ -5,8 +5,9 @@ frame the range of mean pixel intensity seen in training, widened likewise but b
 ``INTENSITY_FLOOR`` (a simulator whose frames are nearly all background, like CartPole's,
 sees a range of mean intensity 0.006 wide, and a camera noise that leaves the model as good
 as on clean frames would fall outside a range widened by a share of that); and per frame
-the least ``sharpness`` seen in training, lowered by ``margin`` of the training range but
-by at least ``SHARPNESS_FLOOR``: a frame blurrier than any the model trained on is outside
+the least ``sharpness`` seen in training (in the blurrier of the two directions), lowered
+by ``margin`` of the training range but by at least ``SHARPNESS_FLOOR``: a frame blurrier,
+along rows or along columns, than any the model trained on is outside
 (blur moves neither the mean intensity nor, enough to notice, the latent shift score),
 unless the fitted model was found to read such blur as well as sharp frames on cal
 (``tolerates``: ``admit_blur`` then lowers the bound to the blurred cal frames'). A
