@@ -18,6 +18,13 @@ def _num(metrics: dict, key: str, fmt: str = ".3f") -> str:
     return "–" if value is None or not np.isfinite(value) else format(value, fmt)
 
 
+def _sharpness(low: np.ndarray) -> str:
+    """A domain's sharpness bound in words: per direction, or both pooled."""
+    if low.size == 1:
+        return f"{low[0]:.3f} (both directions pooled)"
+    return f"{low[0]:.3f} down the frame and {low[1]:.3f} across it"
+
+
 def model_card(monitor, run, name: str, version: str) -> str:
     """The card (Markdown) of ``monitor`` registered as ``name`` v``version`` from ``run``
     (an MLflow ``Run``: its tags and metrics)."""
@@ -97,16 +104,15 @@ def model_card(monitor, run, name: str, version: str) -> str:
         acts = ", ".join(f"[{lo:.2f}, {hi:.2f}]" for lo, hi in
                          zip(domain.action_low, domain.action_high, strict=True))
         sharp = ""
-        if np.isfinite(domain.sharpness_low):
+        if domain.judges_blur:
             n = domain.blur_admitted
             why = f"blur up to severity {n} admitted: read as well as sharp frames on cal" \
                 if n else "no blur admitted: blurred cal frames are read worse than sharp"
             if domain.blur_admitted_adapted != n:
                 why += f"; adapting its normalisation, up to severity " \
                     f"{domain.blur_admitted_adapted} (at least " \
-                    f"{domain.sharpness_low_adapted:.3f})"
-            along = "in either direction" if domain.per_direction else "both directions pooled"
-            sharp = f", frame sharpness {along} at least {domain.sharpness_low:.3f} ({why})"
+                    f"{_sharpness(domain.sharpness_low_adapted)})"
+            sharp = f", frame sharpness at least {_sharpness(domain.sharpness_low)} ({why})"
         lines.append(f"- Actions per dimension in {acts}, mean frame intensity in "
                      f"[{domain.intensity[0]:.3f}, {domain.intensity[1]:.3f}]{sharp} (the "
                      "training data, with a margin): outside, the answer is an alarm with "

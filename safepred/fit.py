@@ -498,7 +498,7 @@ def _admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
     from safepred.predict import score_store
 
     domain = monitor.postprocessor.domain
-    if domain is None or not domain.fitted or not np.isfinite(domain.sharpness_low):
+    if domain is None or not domain.fitted or not domain.judges_blur:
         return
     names = [dm.names[int(i)] for i in dm.episode_splits["cal"][:episodes]]
     encoder = getattr(monitor, "encoder", None)
@@ -540,7 +540,7 @@ def _admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
                          "fpr": false_positive_rate(y, ~s["alarm"][ok, j])})
         return rows
 
-    bound, domain.sharpness_low = domain.sharpness_low, -np.inf  # score every frame
+    bound, domain.sharpness_low = domain.sharpness_low, np.zeros(0)  # score every frame
     admitted = []
     try:
         with tqdm(total=1 + 3 * len(modes), desc="blur tolerance (cal)") as bar:

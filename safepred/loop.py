@@ -191,7 +191,7 @@ class MonitorLoop:
             return np.zeros(int(np.prod(actions.shape[:-1])), bool), actions
         flat = actions.reshape(-1, actions.shape[-1])
         g = np.asarray(gray).reshape(-1, *np.shape(gray)[-2:])
-        sharp = domain.frame_sharpness(g) if np.isfinite(domain.sharpness_low) else None
+        sharp = domain.frame_sharpness(g) if domain.judges_blur else None
         outside = domain.outside(g.mean((1, 2)), flat, adapted, sharp)
         clipped = np.asarray(domain.clip(flat), np.float32).reshape(actions.shape)
         return outside, clipped

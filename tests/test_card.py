@@ -26,7 +26,8 @@ def test_every_registered_version_carries_its_card(fitted_model, monkeypatch, tm
         assert f"{mon.postprocessor.alarm.thresholds[j]:.3f}" in rule
     assert f"above {mon.shift.threshold:.2f}" in card
     domain = mon.postprocessor.domain
-    assert f"sharpness in either direction at least {domain.sharpness_low:.3f}" in card
+    low = domain.sharpness_low
+    assert f"sharpness at least {low[0]:.3f} down the frame and {low[1]:.3f} across" in card
     assert (f"blur up to severity {domain.blur_admitted} admitted" if domain.blur_admitted
             else "no blur admitted") in card
     assert "`out_of_domain`" in card and "normalisation adaptation `always`" in card

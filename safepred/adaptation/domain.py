@@ -5,9 +5,9 @@ frame the range of mean pixel intensity seen in training, widened likewise but b
 ``INTENSITY_FLOOR`` (a simulator whose frames are nearly all background, like CartPole's,
 sees a range of mean intensity 0.006 wide, and a camera noise that leaves the model as good
 as on clean frames would fall outside a range widened by a share of that); and per frame
-the least ``sharpness`` seen in training (in the blurrier of the two directions), lowered
-by ``margin`` of the training range but by at least ``SHARPNESS_FLOOR``: a frame blurrier,
-along rows or along columns, than any the model trained on is outside
+the least ``sharpness`` seen in training down the frame and across it, each lowered by
+``margin`` of its training range but by at least ``SHARPNESS_FLOOR``: a frame blurrier,
+in either direction, than any the model trained on is outside
 (blur moves neither the mean intensity nor, enough to notice, the latent shift score),
 unless the fitted model was found to read such blur as well as sharp frames on cal
 (``tolerates``: ``admit_blur`` then lowers the bound to the blurred cal frames'). A
@@ -57,30 +57,28 @@ def tolerates(sharp: list[dict[str, float]], blurred: list[dict[str, float]]) ->
 
 
 def sharpness(gray: np.ndarray, per_direction: bool = True) -> np.ndarray:
-    """How sharp each frame's edges are, in [0, 1] (n,), from grey frames (n, H, W) of any
+    """How sharp each frame's edges are, in [0, 1], from grey frames (n, H, W) of any
     scale: the share of the energy of the frame's gradient (differences of neighbouring
     pixels) that a further box blur of width ``REBLUR`` along the same direction takes
-    away, along rows and along columns, and the lesser of the two: a blur along one
-    direction only (a camera moving sideways) lowers it as much as one along both. A sharp
-    step keeps 1/9 of it, a step already spread over w pixels about w/9. It is a ratio, so
-    a change of exposure or contrast leaves it as it was; sensor noise, which is sharp,
-    raises it. A frame without any gradient is nan (it has no edge to judge).
-    ``per_direction`` False pools both directions' energy (the measure of models saved
-    before the direction was judged, which a sideways blur hardly moves)."""
+    away, down the frame and across it (n, 2): a blur along one direction only (a camera
+    moving sideways) lowers that direction's. A sharp step keeps 1/9 of it, a step
+    already spread over w pixels about w/9. It is a ratio, so a change of exposure or
+    contrast leaves it as it was; sensor noise, which is sharp, raises it. A direction
+    without any gradient is nan (it has no edge to judge). ``per_direction`` False pools
+    both directions' energy (n, 1): the measure of models saved before the directions
+    were judged apart, which a sideways blur hardly moves."""
     g = np.asarray(gray, np.float64)
     if g.ndim != 3:
         raise ValueError(f"grey frames must be (n, H, W), got {g.shape}")
-    kept = np.zeros((2, len(g)))
-    total = np.zeros((2, len(g)))
+    kept = np.zeros((len(g), 2))
+    total = np.zeros((len(g), 2))
     for i, axis in enumerate((1, 2)):
-        kept[i] = (np.diff(box_mean(g, REBLUR // 2, axis), axis=axis) ** 2).sum((1, 2))
-        total[i] = (np.diff(g, axis=axis) ** 2).sum((1, 2))
+        kept[:, i] = (np.diff(box_mean(g, REBLUR // 2, axis), axis=axis) ** 2).sum((1, 2))
+        total[:, i] = (np.diff(g, axis=axis) ** 2).sum((1, 2))
     if not per_direction:
-        kept, total = kept.sum(0, keepdims=True), total.sum(0, keepdims=True)
+        kept, total = kept.sum(1, keepdims=True), total.sum(1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
-        share = np.where(total > 0, 1.0 - kept / np.where(total > 0, total, 1.0), np.nan)
-    # a direction without any gradient has no edge to judge; the other one decides
-    return np.fmin(share[0], share[-1])
+        return np.where(total > 0, 1.0 - kept / np.where(total > 0, total, 1.0), np.nan)
 
 
 def _adapted(lo: float, hi: float) -> tuple[float, float]:
@@ -91,27 +89,37 @@ def _adapted(lo: float, hi: float) -> tuple[float, float]:
 
 class InputDomain:
     """Ranges of actions and of per-frame mean intensity (in [0, 1]) seen in training, and
-    the least per-frame ``sharpness`` (-inf: not fitted, as in models saved before it)."""
+    the least per-frame ``sharpness`` per direction (none: not fitted, as in models saved
+    before it; one, both directions pooled, in models saved before the directions were
+    judged apart)."""
 
     def __init__(self, margin: float = 0.1) -> None:
         self.margin = float(margin)
         self.action_low = np.zeros(0)
         self.action_high = np.zeros(0)
         self.intensity = np.array([0.0, 1.0])
-        self.sharpness_low = -np.inf
+        #: the least sharpness down and across the frame (2,), both pooled (1,) or none (0,)
+        self.sharpness_low = np.zeros(0)
         #: the strongest blur severity (``corruptions.SEVERITIES``) admitted (0: none)
         self.blur_admitted = 0
         #: the same for a monitor that adapts its normalisation to the stream, which can
         #: read blur that the fitted statistics cannot
-        self.sharpness_low_adapted = -np.inf
+        self.sharpness_low_adapted = np.zeros(0)
         self.blur_admitted_adapted = 0
-        #: whether the bound is on the sharper-or-blurrier direction's ``sharpness``
-        #: (False in models saved before it: both directions pooled)
-        self.per_direction = True
 
     @property
     def fitted(self) -> bool:
         return self.action_low.size > 0
+
+    @property
+    def judges_blur(self) -> bool:
+        """Whether frames are judged by their sharpness at all."""
+        return self.sharpness_low.size > 0
+
+    @property
+    def per_direction(self) -> bool:
+        """Whether each direction's sharpness has its own bound (False: pooled, or none)."""
+        return self.sharpness_low.size == 2
 
     def fit(self, actions: np.ndarray, intensities: np.ndarray,
             exposure_free: bool = False, sharpnesses: np.ndarray | None = None
@@ -119,8 +127,8 @@ class InputDomain:
         """``actions`` (n, A) and per-frame mean intensities (n,) of the training frames.
         ``exposure_free``: the encoder reads no exposure (the frames' structures), so the
         intensity range is the one an adapting monitor accepts (``ADAPTED_INTENSITY``).
-        ``sharpnesses``: the training frames' ``sharpness`` (nan for flat frames); without
-        it no frame is outside for its blur."""
+        ``sharpnesses``: the training frames' ``sharpness`` (n, 2) (nan for a direction
+        without edges); without it no frame is outside for its blur."""
         a = np.asarray(actions, float)
         lo, hi = a.min(0), a.max(0)
         pad = self.margin * np.maximum(hi - lo, 1e-3)
@@ -130,49 +138,59 @@ class InputDomain:
         self.intensity = np.array([m.min() - pad, m.max() + pad])
         if exposure_free:
             self.intensity = np.array(_adapted(*self.intensity))
-        self.sharpness_low = self.sharpness_low_adapted = self._below(sharpnesses)
+        self.sharpness_low = self._below(sharpnesses)
+        self.sharpness_low_adapted = self.sharpness_low.copy()
         self.blur_admitted = self.blur_admitted_adapted = 0
         return self
 
-    def _below(self, sharpnesses: np.ndarray | None) -> float:
-        """The least of ``sharpnesses`` less the margin (-inf for none)."""
-        s = np.asarray(sharpnesses if sharpnesses is not None else [], float)
-        s = s[np.isfinite(s)]
-        return float(s.min() - max(self.margin * (s.max() - s.min()), SHARPNESS_FLOOR)) \
-            if s.size else -np.inf
+    def _below(self, sharpnesses: np.ndarray | None) -> np.ndarray:
+        """Per direction, the least of ``sharpnesses`` (n, d) less the margin (none for
+        no sharpness; a direction without any edge in any frame is never judged)."""
+        if sharpnesses is None:
+            return np.zeros(0)
+        s = np.asarray(sharpnesses, float)
+        s = s.reshape(len(s), -1)
+        out = np.full(s.shape[1], -np.inf)
+        for j in range(s.shape[1]):
+            v = s[np.isfinite(s[:, j]), j]
+            if v.size:
+                out[j] = v.min() - max(self.margin * (v.max() - v.min()), SHARPNESS_FLOOR)
+        return out if np.isfinite(out).any() else np.zeros(0)
 
     def admit_blur(self, severity: int, sharpnesses: np.ndarray, adapted: bool = False
                    ) -> InputDomain:
         """Admit frames as blurred as cal frames at blur ``severity`` (their
-        ``sharpness``, ``sharpnesses``), which the model was found to read as well as
-        sharp ones (``tolerates``): the bound falls to their least, less the margin.
-        ``adapted``: the bound of a monitor that adapts its normalisation, found to read
-        them with statistics adapted to the blurred frames."""
-        if not np.isfinite(self.sharpness_low):
-            return self
+        ``sharpness``, ``sharpnesses`` (n, d)), which the model was found to read as well
+        as sharp ones (``tolerates``): each direction's bound falls to their least, less
+        the margin. ``adapted``: the bound of a monitor that adapts its normalisation,
+        found to read them with statistics adapted to the blurred frames."""
         low = self._below(sharpnesses)
+        if not self.judges_blur or low.shape != self.sharpness_low.shape:
+            return self
         if adapted:
-            self.sharpness_low_adapted = min(self.sharpness_low_adapted, low)
+            self.sharpness_low_adapted = np.minimum(self.sharpness_low_adapted, low)
             self.blur_admitted_adapted = int(severity)
         else:
-            self.sharpness_low = min(self.sharpness_low, low)
+            self.sharpness_low = np.minimum(self.sharpness_low, low)
             self.blur_admitted = int(severity)
         return self
 
     def frame_sharpness(self, gray: np.ndarray) -> np.ndarray:
-        """``sharpness`` of grey frames (n, H, W) as this domain's bound measures it."""
-        return sharpness(gray, self.per_direction)
+        """``sharpness`` of grey frames (n, H, W) as this domain's bound measures it
+        (per direction, or pooled)."""
+        return sharpness(gray, self.sharpness_low.size != 1)
 
     def outside(self, intensities: np.ndarray, actions: np.ndarray,
                 adapted: bool = False, sharpnesses: np.ndarray | None = None
                 ) -> np.ndarray:
         """Which steps (n,) have a frame (its mean intensity in [0, 1], ``intensities``
-        (n,), or its ``sharpness``, ``sharpnesses`` (n,)) or an action (``actions``
-        (n, A)) outside the domain. ``adapted``: the monitor adapts its normalisation to
-        the stream, which undoes a change of exposure or contrast, so only frames with
-        almost no light or almost all of it (``ADAPTED_INTENSITY``, or beyond the
-        training range where that reaches further) are outside for their intensity; it
-        judges blur by the bound fitted with adapted statistics (``admit_blur``)."""
+        (n,), or its ``frame_sharpness``, ``sharpnesses`` (n, d)) or an action
+        (``actions`` (n, A)) outside the domain. ``adapted``: the monitor adapts its
+        normalisation to the stream, which undoes a change of exposure or contrast, so
+        only frames with almost no light or almost all of it (``ADAPTED_INTENSITY``, or
+        beyond the training range where that reaches further) are outside for their
+        intensity; it judges blur by the bound fitted with adapted statistics
+        (``admit_blur``)."""
         a = np.asarray(actions, float)
         if not self.fitted:
             return np.zeros(len(a), bool)
@@ -180,9 +198,10 @@ class InputDomain:
         m = np.asarray(intensities, float)
         lo, hi = _adapted(*self.intensity) if adapted else self.intensity
         out = bad_action | (m < lo) | (m > hi)
-        if sharpnesses is not None:  # a flat frame (nan) has no edge to be blurred
+        if sharpnesses is not None and self.judges_blur:
             low = self.sharpness_low_adapted if adapted else self.sharpness_low
-            out |= np.asarray(sharpnesses, float) < low
+            s = np.asarray(sharpnesses, float).reshape(len(m), -1)
+            out |= (s < low).any(1)  # a direction without edges (nan) is never below
         return out
 
     def clip(self, actions: np.ndarray) -> np.ndarray:
@@ -192,28 +211,35 @@ class InputDomain:
         return np.clip(actions, self.action_low, self.action_high).astype(actions.dtype)
 
     def state(self) -> dict:
+        def bound(low: np.ndarray) -> float | list[float] | None:
+            # None (not -inf) keeps an exported monitor.json plain JSON; one pooled bound
+            # is a number, as models saved before the directions were judged apart hold
+            if not low.size:
+                return None
+            values = [float(v) if np.isfinite(v) else None for v in low]
+            return values[0] if len(values) == 1 else values
+
         return {"margin": self.margin, "action_low": self.action_low,
                 "action_high": self.action_high, "intensity": self.intensity,
-                # None (not -inf) keeps an exported monitor.json plain JSON
-                "sharpness_low": float(self.sharpness_low)
-                if np.isfinite(self.sharpness_low) else None,
+                "sharpness_low": bound(self.sharpness_low),
                 "blur_admitted": int(self.blur_admitted),
-                "sharpness_low_adapted": float(self.sharpness_low_adapted)
-                if np.isfinite(self.sharpness_low_adapted) else None,
-                "blur_admitted_adapted": int(self.blur_admitted_adapted),
-                "sharpness_per_direction": bool(self.per_direction)}
+                "sharpness_low_adapted": bound(self.sharpness_low_adapted),
+                "blur_admitted_adapted": int(self.blur_admitted_adapted)}
 
     @classmethod
     def from_state(cls, state: dict) -> InputDomain:
+        def bound(low) -> np.ndarray:
+            if low is None:
+                return np.zeros(0)
+            return np.array([-np.inf if v is None else float(v) for v in np.ravel([low])])
+
         out = cls(float(state["margin"]))
         out.action_low = np.asarray(state["action_low"], float)
         out.action_high = np.asarray(state["action_high"], float)
         out.intensity = np.asarray(state["intensity"], float)
-        low = state.get("sharpness_low")
-        out.sharpness_low = -np.inf if low is None else float(low)
+        out.sharpness_low = bound(state.get("sharpness_low"))
         out.blur_admitted = int(state.get("blur_admitted", 0))
-        low = state.get("sharpness_low_adapted", state.get("sharpness_low"))
-        out.sharpness_low_adapted = -np.inf if low is None else float(low)
+        out.sharpness_low_adapted = bound(state.get("sharpness_low_adapted",
+                                                    state.get("sharpness_low")))
         out.blur_admitted_adapted = int(state.get("blur_admitted_adapted", 0))
-        out.per_direction = bool(state.get("sharpness_per_direction", False))
         return out

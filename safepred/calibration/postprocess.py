@@ -403,7 +403,7 @@ class PostProcessor:
                    exposure_free: bool = False, sharpnesses: np.ndarray | None = None
                    ) -> PostProcessor:
         """The valid input domain from the training frames' actions (n, A), mean
-        intensities (n,) and ``sharpness`` (n,) (a step of ``STEPS`` that reads no
+        intensities (n,) and ``sharpness`` (n, 2) (a step of ``STEPS`` that reads no
         score); ``exposure_free`` as in ``InputDomain.fit``."""
         self.domain = InputDomain().fit(actions, intensities, exposure_free, sharpnesses)
         return self

@@ -42,14 +42,18 @@ def test_sharpness_falls_with_blur_and_ignores_exposure_and_contrast(cartpole_fr
         assert np.abs(sharpness(_gray(corrupt(fresh, family, 2))) - clean).max() < \
             0.25 * (clean - blurred[0]).min()
     assert (sharpness(_gray(corrupt(fresh, "noise", 1, seed=3))) > clean - 0.01).all()
-    # a blur along the rows only is judged by that direction, not pooled away
+    # a blur across the frame only (a camera moving sideways) lowers that direction's
+    # and leaves the other; pooled over both directions it hardly shows
     motion = sharpness(_gray(corrupt(fresh, "motion", 1)))
-    assert (motion < clean - 0.05).all()
+    assert (motion[:, 1] < clean[:, 1] - 0.05).all()
+    assert np.abs(motion[:, 0] - clean[:, 0]).max() < 0.02
     assert (sharpness(_gray(corrupt(fresh, "motion", 1)), per_direction=False) >
             sharpness(_gray(fresh), per_direction=False) - 0.05).all()
-    # a frame with edges along one direction only is judged by that one
+    # a frame with edges across it only has no sharpness down it
     stripes = np.tile(np.arange(16.0) % 2, (1, 16, 1))
-    assert sharpness(stripes)[0] == pytest.approx(sharpness(stripes, per_direction=False)[0])
+    s = sharpness(stripes)
+    assert s.shape == (1, 2) and np.isnan(s[0, 0])
+    assert s[0, 1] == pytest.approx(sharpness(stripes, per_direction=False)[0, 0])
     assert np.isnan(sharpness(np.zeros((1, 8, 8)))).all()  # a flat frame has no edge
     with pytest.raises(ValueError, match="grey frames must be"):
         sharpness(np.zeros((8, 8)))
@@ -65,7 +69,7 @@ def test_frames_blurrier_than_any_training_frame_are_outside_the_domain(cartpole
     train, fresh = cartpole_frames
     a = np.zeros((len(train), 1))
     d = InputDomain().fit(a, _gray(train).mean((1, 2)) / 255, sharpnesses=sharpness(_gray(train)))
-    assert np.isfinite(d.sharpness_low)
+    assert np.isfinite(d.sharpness_low).all() and d.per_direction
 
     def outside(frames: np.ndarray, domain: InputDomain = d) -> np.ndarray:
         g = _gray(frames) / 255
@@ -80,14 +84,16 @@ def test_frames_blurrier_than_any_training_frame_are_outside_the_domain(cartpole
         assert outside(corrupt(fresh, "blur", s)).all(), s
         assert outside(corrupt(fresh, "motion", s)).all(), s
     again = InputDomain.from_state(d.state())
-    assert again.sharpness_low == d.sharpness_low and again.per_direction
+    assert np.array_equal(again.sharpness_low, d.sharpness_low) and again.per_direction
     assert outside(corrupt(fresh, "blur", 3), again).all()
     pooled = InputDomain().fit(a, _gray(train).mean((1, 2)) / 255,
                                sharpnesses=sharpness(_gray(train), per_direction=False))
-    state = {k: v for k, v in pooled.state().items() if k != "sharpness_per_direction"}
-    pooled = InputDomain.from_state(state)  # a model saved before the direction counted
+    state = pooled.state()  # as a model saved before the directions were judged apart
+    assert isinstance(state["sharpness_low"], float)
+    pooled = InputDomain.from_state(state)
     assert not pooled.per_direction and not outside(fresh, pooled).any()
     assert outside(corrupt(fresh, "blur", 1), pooled).all()
+    assert not outside(corrupt(fresh, "motion", 1), pooled).any()  # what it missed
     old = {k: v for k, v in d.state().items()  # a model saved before sharpness
            if k in ("margin", "action_low", "action_high", "intensity")}
     assert not outside(corrupt(fresh, "blur", 3), InputDomain.from_state(old)).any()
@@ -123,6 +129,11 @@ def test_admitting_a_blur_lowers_the_bound_to_the_blurred_frames(cartpole_frames
         assert (d.outside(f.mean((1, 2)), np.zeros((len(f), 1)), sharpnesses=sharpness(f))
                 == out).all(), s
     assert InputDomain.from_state(d.state()).blur_admitted == 1
+    # a sideways blur of the admitted radius is admitted with it, a wider one is not
+    for s, out in ((1, False), (3, True)):
+        f = _gray(corrupt(fresh, "motion", s)) / 255
+        assert (d.outside(f.mean((1, 2)), np.zeros((len(f), 1)), sharpnesses=sharpness(f))
+                == out).all(), s
     # a monitor adapting its normalisation has its own bound, admitted on its own
     f = _gray(corrupt(fresh, "blur", 3)) / 255
     args = f.mean((1, 2)), np.zeros((len(f), 1))
