@@ -218,6 +218,7 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
     truths = [[] for _ in ks]
     alarms = [[] for _ in ks]
     shift_scores, shifted_flags = [], []
+    why: dict[str, list[np.ndarray]] = {"out_of_domain": [], "adapted": []}
     answered = []  # (states, actions, ends, labels, known) of the drives with true states
     drives = list(drives)
     short: list[str] = []
@@ -243,7 +244,7 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
             for k in ks:
                 head += [f"p_safe_k{k}", f"lower_k{k}", f"upper_k{k}", f"alarm_k{k}",
                          f"true_k{k}"]
-            w.writerow(head + ["shift_score", "shifted"])
+            w.writerow(head + ["shift_score", "shifted", "out_of_domain", "adapted"])
             for r, (t, res) in enumerate(rows):
                 cells = [t, int(safe[t])]
                 for j in range(len(ks)):
@@ -251,7 +252,8 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
                               f"{res['upper'][j]:.4f}", int(res["alarm"][j]),
                               int(y[r, j]) if known[r, j] else ""]
                 cells += [f"{float(res.get('shift_score', np.nan)):.3f}",
-                          int(res.get("shifted", False))]
+                          int(res.get("shifted", False)), _flag(res, "out_of_domain"),
+                          _flag(res, "adapted")]
                 w.writerow(cells)
         for j in range(len(ks)):
             ok = known[:, j]
@@ -259,6 +261,8 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
             lowers[j].append(np.array([res["lower"][j] for _, res in rows])[ok])
             alarms[j].append(np.array([res["alarm"][j] for _, res in rows])[ok])
             truths[j].append(y[ok, j])
+        for key, flags in why.items():  # why the answer is what it is, per step
+            flags.append(np.array([_flag(res, key) for _, res in rows], bool))
         if "shift_score" in rows[0][1]:
             shift_scores.append(np.array([float(res["shift_score"]) for _, res in rows]))
             shifted_flags.append(np.array([bool(res["shifted"]) for _, res in rows]))
@@ -299,6 +303,8 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
             metrics[f"alarm_threshold_k{k}"] = float(tracked.thresholds[j])
             metrics[f"alarm_pass_rate_k{k}"] = float(tracked.pass_rate()[j])
             metrics[f"alarm_pass_bound_k{k}"] = float(tracked.pass_bound()[j])
+    for key, flags in why.items():
+        metrics[f"{key}_fraction"] = float(np.concatenate(flags).mean())
     if shift_scores:
         s = np.concatenate(shift_scores)
         metrics["shift_score_mean"] = float(s.mean())
@@ -320,6 +326,11 @@ def _oracle(answered, monitor, metrics: dict[str, float]) -> dict[str, float]:
     ks = monitor.horizons
     return drive_ceiling(*(list(a) for a in zip(*answered, strict=True)), monitor.window,
                          ks, [metrics.get(f"fpr_alarm_k{k}", float("nan")) for k in ks])
+
+
+def _flag(res: dict, key: str) -> int:
+    """Whether a step's answer carries ``key`` (``out_of_domain``, ``adapted``): 0 or 1."""
+    return int(np.any(res.get(key, False)))
 
 
 def _figure(name, rows, safe, y, known, ks, path: Path) -> None:

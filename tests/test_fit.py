@@ -532,7 +532,10 @@ def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(
     csvs = sorted(out.glob("*.csv"))
     assert len(csvs) == 3 and len(list(out.glob("*.png"))) == 1
     head = csvs[0].read_text().splitlines()[0].split(",")
-    assert {"p_safe_k3", "lower_k6", "alarm_k3", "true_k6", "shift_score"} <= set(head)
+    assert {"p_safe_k3", "lower_k6", "alarm_k3", "true_k6", "shift_score", "out_of_domain",
+            "adapted"} <= set(head)
+    # the summary says how often the answer was outside the domain or adapted
+    assert 0 <= printed["out_of_domain_fraction"] <= 1 and 0 <= printed["adapted_fraction"] <= 1
     client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
     exp = client.get_experiment_by_name("donkey-monitor")
     (replayed,) = client.search_runs([exp.experiment_id])
@@ -595,6 +598,7 @@ def test_the_monitor_replays_a_registered_model_over_fresh_and_shifted_episodes(
     runs = client.search_runs([exp.experiment_id], "tags.degrade = 'dark-2'")
     assert len(runs) == 1 and runs[0].data.tags["adapt"] == "always"
     assert runs[0].data.tags["adapt_momentum"] == "0.6"
+    assert runs[0].data.metrics["adapted_fraction"] > 0  # adapting is said, step by step
     assert replay_main(["--config", str(tiny_conf), "--model_uri", results["model_uri"],
                         "--degrade", "fog-2", "--log", "false"]) == 2
 
