@@ -59,17 +59,6 @@ def _noise(x: np.ndarray, s: float, rng) -> np.ndarray:
     return x + rng.normal(0.0, s, x.shape)
 
 
-def _blur(x: np.ndarray, s: float, rng) -> np.ndarray:
-    r = int(s)
-    pad = np.pad(x, ((0, 0), (r, r), (r, r), (0, 0)), mode="edge")
-    c = np.cumsum(np.cumsum(pad, 1), 2)
-    c = np.pad(c, ((0, 0), (1, 0), (1, 0), (0, 0)))
-    w = 2 * r + 1
-    h, v = x.shape[1], x.shape[2]
-    box = c[:, w:w + h, w:w + v] - c[:, :h, w:w + v] - c[:, w:w + h, :v] + c[:, :h, :v]
-    return box / (w * w)
-
-
 def box_mean(x: np.ndarray, r: int, axis: int) -> np.ndarray:
     """The mean of ``x`` over a box of 2r + 1 values along ``axis`` (edges repeated)."""
     pad = [(0, 0)] * x.ndim
@@ -77,6 +66,11 @@ def box_mean(x: np.ndarray, r: int, axis: int) -> np.ndarray:
     c = np.cumsum(np.pad(x, pad, mode="edge"), axis=axis)
     n, w = x.shape[axis], 2 * r + 1
     return (np.take(c, np.arange(w, w + n), axis=axis) - np.take(c, np.arange(n), axis=axis)) / w
+
+
+def _blur(x: np.ndarray, s: float, rng) -> np.ndarray:
+    r = int(s)  # a box is a mean along the rows of a mean along the columns
+    return box_mean(box_mean(x, r, 1), r, 2)
 
 
 def _motion(x: np.ndarray, s: float, rng) -> np.ndarray:

@@ -177,8 +177,8 @@ class InputDomain:
 
     def frame_sharpness(self, gray: np.ndarray) -> np.ndarray:
         """``sharpness`` of grey frames (n, H, W) as this domain's bound measures it
-        (per direction, or pooled)."""
-        return sharpness(gray, self.sharpness_low.size != 1)
+        (per direction, or pooled; only read where it ``judges_blur``)."""
+        return sharpness(gray, self.per_direction)
 
     def outside(self, intensities: np.ndarray, actions: np.ndarray,
                 adapted: bool = False, sharpnesses: np.ndarray | None = None
