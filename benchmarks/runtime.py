@@ -46,15 +46,15 @@ def step_times(torch_monitor, onnx_monitor, episodes, n: int) -> dict[str, float
     a, b = [], []
     worst, alarms_differ, alarmed = 0.0, 0, 0
     for frames, actions in episodes:
-        torch_monitor.reset()
-        onnx_monitor.reset()
+        torch_monitor.new_episode()
+        onnx_monitor.new_episode()
         for frame, action in zip(frames, actions, strict=True):
             start = time.perf_counter()
             x = torch_monitor.step(frame, action)
             middle = time.perf_counter()
             y = onnx_monitor.step(frame, action)
             end = time.perf_counter()
-            if x is None:
+            if x["status"] != "scored":
                 continue
             a.append(middle - start)
             b.append(end - middle)

@@ -16,7 +16,10 @@ The bundle is a folder: the networks as ONNX graphs and everything else as plain
 - ``monitor.json``: horizons, window, image size, what the model is, the post-processor
   (calibrators as lookup tables on a fine logit grid, conformal bounds, alarm thresholds, the shift
   score, the valid input domain: the arrays the torch monitor saves), the fitted batch-norm
-  statistics, and the SHA-256 of every graph (checked on load).
+  statistics, and the SHA-256 of every graph.
+- ``SHA256SUMS``: the SHA-256 of every other file, ``monitor.json`` included, in
+  ``sha256sum`` format (``sha256sum -c SHA256SUMS`` checks it too); the runtime checks it
+  on load and refuses a bundle whose files differ.
 
 ``safepred.runtime.OnnxMonitor.load(out)`` runs it with numpy and onnxruntime. MEMO
 (``monitor.memo``) needs gradients, so the runtime scores without it; export says so.
@@ -39,10 +42,10 @@ from torch import nn
 
 import safepred
 from safepred.errors import ConfigError, DataError, run_main
-from safepred.runtime import encode_arrays, sha256
+from safepred.runtime import SUMS, encode_arrays, sha256
 
 #: the bundle's format (``monitor.json`` says which it is)
-BUNDLE = "safepred-bundle/1"
+BUNDLE = "safepred-bundle/2"
 OPSET = 17
 
 
@@ -216,6 +219,8 @@ def export(monitor, out: str | Path) -> Path:
                 "sha256": {g: sha256(tmp / f) for g, f in graphs.items()},
                 "memo_dropped": memo != "off"}
         (tmp / "monitor.json").write_text(json.dumps(meta))
+        files = sorted([*graphs.values(), "monitor.json"])
+        (tmp / SUMS).write_text("".join(f"{sha256(tmp / f)}  {f}\n" for f in files))
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)

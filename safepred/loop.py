@@ -9,6 +9,16 @@ networks: ``SafetyMonitor`` (torch, with MEMO and saving) and ``safepred.runtime
 OnnxMonitor`` (onnxruntime, for the car). A backend implements ``_encode`` (frames to
 latents), ``_chances`` (windows of latents to raw P(safe)), ``_image_chances`` (for a
 predictor without an encoder) and, to adapt normalisation in ``step``, ``_observe``.
+
+The loop fails closed. ``step`` answers on every frame: until the window is full
+(``status`` ``warming_up``) and after any internal error (``error``; the window then
+starts again) the answer is an alarm at every horizon with P(safe) unknown (nan), the
+vacuous interval [0, 1] and a ``reason``; malformed input (a wrong shape, NaN) is refused
+with one ``DataError`` line, which a front end in the robot's loop (the donkeycar part)
+turns into such an alarm. Only frames inside the valid input domain move the adapted
+normalisation statistics. ``new_episode`` starts an episode and keeps what the deployment
+learnt (the adapted statistics unless ``monitor.adapt_reset`` is ``episode``, the online
+intervals); ``reset`` returns everything to the fitted model.
 """
 
 from __future__ import annotations
@@ -18,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from safepred.adaptation.domain import contrast, still_runs
 from safepred.calibration.online import OnlineAlarm, OnlineBounds, OnlineConfig, OnlineRecalibration
 from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
@@ -55,6 +66,8 @@ class MonitorLoop:
         self._latents: deque = deque(maxlen=self.window)
         self._actions: deque = deque(maxlen=self.window)
         self._outside: deque = deque(maxlen=self.window)
+        self._previous: np.ndarray | None = None  # the last frame, and how many in a row
+        self._still = 0
         self._t = 0
         self._last_unsafe = -1
         self._pending: list[deque] = [deque() for _ in self.horizons]
@@ -115,7 +128,7 @@ class MonitorLoop:
         """Adapt the intervals (with ``recalibrate`` the chance, with ``alarm`` the alarm
         thresholds) to drift from the monitor's own delayed outcomes (see
         ``calibration.online``); returns the online intervals' state (reset, with the
-        rest, by ``reset_deployment``)."""
+        rest, by ``reset``)."""
         if not self.bounds:
             raise DataError("online intervals need the fitted conformal bounds")
         config = config or OnlineConfig(enabled=True)
@@ -180,21 +193,42 @@ class MonitorLoop:
                             "whose actions are unknown")
         return a
 
-    def _in_domain(self, gray: np.ndarray, actions: np.ndarray,
-                   adapted: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """Per step (n,), whether its frame (grey, (n, H, W) in [0, 1]: its mean intensity
-        and ``sharpness``) or action lies outside the model's valid input domain, and the
+    def _in_domain(self, gray: np.ndarray, actions: np.ndarray, adapted: bool = False,
+                   still: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Per step (n,), why its frame (grey, (n, H, W) in [0, 1]: its mean intensity,
+        ``sharpness`` and contrast; ``still``: how many identical frames in a row end at
+        it) or action lies outside the model's valid input domain ("" inside), and the
         actions clipped into it; ``adapted``: the frame is encoded with normalisation
         adapted to the stream (``step`` only), which accepts a wider range of exposure."""
         domain = self.postprocessor.domain
+        n = int(np.prod(actions.shape[:-1]))
         if domain is None or not domain.fitted:
-            return np.zeros(int(np.prod(actions.shape[:-1])), bool), actions
+            return np.full(n, "", dtype=object), actions
         flat = actions.reshape(-1, actions.shape[-1])
         g = np.asarray(gray).reshape(-1, *np.shape(gray)[-2:])
-        sharp = domain.frame_sharpness(g) if domain.judges_blur else None
-        outside = domain.outside(g.mean((1, 2)), flat, adapted, sharp)
+        judged = domain.judges_blur or domain.judges_features
+        sharp = domain.frame_sharpness(g) if judged else None
+        why = domain.reasons(g.mean((1, 2)), flat, adapted, sharp,
+                             contrast(g) if domain.judges_features else None)
+        if still is not None and domain.still_max > 0:
+            frozen = (np.asarray(still).reshape(-1) > domain.still_max) & (why == "")
+            why[frozen] = f"camera frozen (more than {domain.still_max} identical frames)"
         clipped = np.asarray(domain.clip(flat), np.float32).reshape(actions.shape)
-        return outside, clipped
+        return why, clipped
+
+    @staticmethod
+    def _window_reasons(why: np.ndarray, m: int) -> np.ndarray:
+        """Per window of ``m`` steps of ``why`` (n,), the reason of its last step outside
+        the domain ("" where every step is inside)."""
+        out = np.full(len(why) - m + 1, "", dtype=object)
+        last = ""
+        seen = -1
+        for t, w in enumerate(why):
+            if w:
+                last, seen = w, t
+            if t >= m - 1 and seen > t - m:
+                out[t - m + 1] = last
+        return out
 
     def _memo_windows(self, last: np.ndarray) -> np.ndarray:
         """Which windows (B,) MEMO adapts, given their last frames' latents (B, D)."""
@@ -206,13 +240,30 @@ class MonitorLoop:
         return memo
 
     def _finish(self, raw: np.ndarray, latents: np.ndarray | None = None,
-                outside: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                why: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The post-processor's answer, with ``reason`` per window: why its alarm was
+        forced (the domain's ``why`` per window), or "" where the model answered."""
         raw = np.asarray(raw, np.float64)
         if not np.isfinite(raw).all():
             raise DataError("the predictor returned NaN or inf for an input inside its "
                             "domain; its weights are corrupt: reload or retrain the model")
-        return self.postprocessor(raw, self.online, latents, outside, self.recalibration,
-                                  self.online_alarm)
+        outside = None if why is None else np.asarray(why, object) != ""
+        out = self.postprocessor(raw, self.online, latents, outside, self.recalibration,
+                                 self.online_alarm)
+        out["reason"] = np.full(len(raw), "", dtype=object) if why is None else \
+            np.asarray(why, object)
+        return out
+
+    def closed(self, reason: str, status: str = "error") -> dict[str, np.ndarray]:
+        """The answer when the model cannot vouch for the robot (``status``: ``error``,
+        ``warming_up``, or a front end's own): an alarm at every horizon, P(safe) unknown
+        (nan), the vacuous interval [0, 1], never safe, and the ``reason``."""
+        k = len(self.horizons)
+        return {"p_safe": np.full(k, np.nan), "lower": np.zeros(k), "upper": np.ones(k),
+                "safe": np.zeros(k, np.int64), "alarm": np.ones(k, bool),
+                "raw": np.full(k, np.nan), "shifted": False,
+                "out_of_domain": False, "adapted": False,
+                "status": status, "reason": reason}
 
     @staticmethod
     def _adapted(out: dict[str, np.ndarray], memo: np.ndarray) -> dict[str, np.ndarray]:
@@ -226,14 +277,21 @@ class MonitorLoop:
         """Per-window results, each (B, K) over ``self.horizons``."""
         x = self._images(images)
         a = self._checked_actions(actions, (x.shape[0], self.window, self.action_dim))
-        outside, a = self._in_domain(x.mean(2), a)
-        outside = outside.reshape(len(x), -1).any(1)
+        why, a = self._in_domain(x.mean(2), a, still=self._window_stills(images))
+        why = why.reshape(len(x), -1)
+        outside = np.array([next((w for w in row[::-1] if w), "") for row in why], object)
         if not self.encoded:
-            return self._finish(self._image_chances(x, a), outside=outside)
+            return self._finish(self._image_chances(x, a), why=outside)
         z = self._encode(x.reshape(-1, *x.shape[2:])).reshape(len(x), self.window, -1)
         memo = self._memo_windows(z[:, -1])
         out = self._finish(self._chances(z, a, memo), z[:, -1], outside)
         return self._adapted(out, memo)
+
+    @staticmethod
+    def _window_stills(images: np.ndarray) -> np.ndarray:
+        """How many identical frames in a row end at each frame of each window (B, m)."""
+        x = np.asarray(images)
+        return np.stack([still_runs(w) for w in x]) if len(x) else np.zeros((0, 0))
 
     def predict_episode(self, images: np.ndarray, actions: np.ndarray, batch: int = 512
                         ) -> dict[str, np.ndarray]:
@@ -249,8 +307,8 @@ class MonitorLoop:
         if len(frames) < m:
             return {}
         scale = 255.0 if frames.dtype == np.uint8 else 1.0
-        step_outside, a = self._in_domain(frames.mean(-1) / scale, a)
-        outside = np.lib.stride_tricks.sliding_window_view(step_outside, m).any(1)
+        step_why, a = self._in_domain(frames.mean(-1) / scale, a, still=still_runs(frames))
+        outside = self._window_reasons(step_why, m)
         aw = np.moveaxis(np.lib.stride_tricks.sliding_window_view(a, m, axis=0), -1, 1)
         parts = []
         if not self.encoded:
@@ -258,7 +316,7 @@ class MonitorLoop:
             for i in range(0, len(win), batch):
                 parts.append(self._image_chances(self._images(win[i:i + batch]),
                                                  np.ascontiguousarray(aw[i:i + batch])))
-            return self._finish(np.concatenate(parts), outside=outside)
+            return self._finish(np.concatenate(parts), why=outside)
         z = np.concatenate([self._encode(self._scaled(frames[i:i + batch]).transpose(0, 3, 1, 2))
                             for i in range(0, len(frames), batch)])
         zw = np.moveaxis(np.lib.stride_tricks.sliding_window_view(z, m, axis=0), -1, 1)
@@ -273,26 +331,32 @@ class MonitorLoop:
 
     # ------------------------------------------------------------------ the loop
 
-    def reset(self) -> None:
-        """Start a new episode: clears the rolling window and the predictions still waiting
-        for their outcome (their episode ended; use ``end_episode`` to resolve them). The
-        online intervals keep adapting across episodes (``reset_deployment`` resets them),
-        and so do the normalisation statistics unless ``monitor.adapt_reset`` is
-        ``episode``."""
+    def new_episode(self) -> None:
+        """Start a new episode of the same deployment: clears the rolling window and the
+        predictions still waiting for their outcome (their episode ended; use
+        ``end_episode`` to resolve them). What the deployment learnt stays: the online
+        intervals, and the adapted normalisation statistics unless ``monitor.adapt_reset``
+        is ``episode`` (then they return to the fitted ones). ``reset`` restores all."""
         if self.postprocessor.alarm.config.adapt_reset == "episode":
             self._reset_adaptation()
             self._lost = False
-        self._frames.clear()
-        self._latents.clear()
-        self._actions.clear()
-        self._outside.clear()
+        self._clear_window()
         for pending in self._pending:
             pending.clear()
         self._last_unsafe = self._t - 1
 
-    def reset_deployment(self) -> None:
-        """A new deployment: a new episode, and the online intervals back to the fitted ones."""
-        self.reset()
+    def _clear_window(self) -> None:
+        self._frames.clear()
+        self._latents.clear()
+        self._actions.clear()
+        self._outside.clear()
+        self._previous, self._still = None, 0
+
+    def reset(self) -> None:
+        """Back to the fitted model: a new episode, the fitted normalisation statistics
+        (every adaptation undone) and the online intervals, recalibration and alarm
+        thresholds as fitted."""
+        self.new_episode()
         if self.online is not None:
             self.online.reset()
         if self.recalibration is not None:
@@ -302,6 +366,9 @@ class MonitorLoop:
         self._reset_adaptation()
         self._lost = False
 
+    #: the former name of ``reset`` (a new deployment)
+    reset_deployment = reset
+
     def end_episode(self, failure: bool) -> None:
         """The episode ended: after a failure every waiting prediction's outcome is unsafe
         (a failure is absorbing); after a time limit they are unknown and dropped."""
@@ -309,7 +376,7 @@ class MonitorLoop:
             for j, pending in enumerate(self._pending):
                 for _, g, p, passed in pending:
                     self._learn(j, g, p, passed, 0.0)
-        self.reset()
+        self.new_episode()
 
     def _learn(self, j: int, g: float, p: float, passed: bool, outcome: float) -> None:
         """One resolved prediction: served chance ``g``, fitted chance ``p``, whether the
@@ -336,11 +403,16 @@ class MonitorLoop:
                 self._learn(j, g, p, passed, outcome)
 
     def step(self, frame: np.ndarray, action: np.ndarray, safe: bool | None = None
-             ) -> dict[str, np.ndarray] | None:
-        """Push one frame and action; returns results (K,) once the window is full.
+             ) -> dict[str, np.ndarray]:
+        """Push one frame and action; returns results (K,) with ``status`` ``scored``
+        once the window is full, and before that (``warming_up``) or after an internal
+        error (``error``) an alarm with its ``reason`` (``closed``).
 
         ``safe``: whether the robot is safe at this step, when it knows; the predictions
         made k steps ago are then resolved (what the online intervals learn from).
+
+        Raises:
+            DataError: a frame or action that is not one (shape, dtype, NaN): refused.
         """
         f = np.asarray(frame)
         want = (self.image_size, self.image_size, 3)
@@ -352,19 +424,33 @@ class MonitorLoop:
         self._t += 1
         if safe is not None:
             self._resolve(bool(safe))
-        outside, a = self._in_domain(x.mean(1), a[None], adapted=self._adapting)
-        self._outside.append(bool(outside[0]))
+        try:
+            return self._step(f, x, a)
+        except Exception as exc:  # fail closed: the window starts again from clean frames
+            self._clear_window()
+            line = str(exc).splitlines()[0][:200] if str(exc) else ""
+            return self.closed(f"error: {type(exc).__name__}: {line}")
+
+    def _step(self, f: np.ndarray, x: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
+        self._still = int(still_runs(f[None], self._still, self._previous)[0])
+        self._previous = f.copy()
+        why, a = self._in_domain(x.mean(1), a[None], adapted=self._adapting,
+                                 still=np.array([self._still]))
+        self._outside.append(str(why[0]))
         self._actions.append(a[0])
         z = None
         if self.encoded:
-            if self._adapting and (self.adapt == "always" or self._lost):
+            # only a frame inside the domain may move the statistics (a black frame, a
+            # covered lens must not teach the encoder what the road looks like)
+            if self._adapting and (self.adapt == "always" or self._lost) and not why[0]:
                 self._observe(x[0])
             z = self._encode(x)
             self._latents.append(z[0])
         else:
             self._frames.append(x[0])
         if len(self._actions) < self.window:
-            return None
+            return self.closed(f"warming up: {len(self._actions)} of {self.window} frames",
+                               "warming_up")
         a = np.stack(tuple(self._actions))[None]
         memo = False
         if self.encoded:  # as in predict: MEMO where the window's own last frame says so
@@ -372,7 +458,8 @@ class MonitorLoop:
             raw = self._chances(np.stack(tuple(self._latents))[None], a, np.array([memo]))
         else:
             raw = self._image_chances(np.stack(tuple(self._frames))[None], a)
-        out = self._finish(raw, z, np.array([any(self._outside)]))
+        reason = next((w for w in reversed(self._outside) if w), "")
+        out = self._finish(raw, z, np.array([reason], object))
         if self._adapting or self.memo_mode != "off":
             self._lost = bool(out.get("shifted", np.zeros(1, bool))[0])
             moved = memo or (self._adapting and self._adapted_frames() > 0)
@@ -386,4 +473,6 @@ class MonitorLoop:
         for j, pending in enumerate(self._pending):
             pending.append((self._t, float(out["p_safe"][0, j]), float(fitted[0, j]),
                             bool(passed[j])))
-        return {k: v[0] for k, v in out.items()}
+        answer = {k: v[0] for k, v in out.items()}
+        answer["status"] = "scored"
+        return answer

@@ -16,7 +16,7 @@ the frames it sees (``adaptation.norm``); ``predict`` and ``predict_episode`` sc
 statistics as they stand. With ``monitor.memo`` (or ``set_memo``) every scoring path adapts
 the head to each window by MEMO before scoring it (``adaptation.memo.WindowMEMO``, the
 weights restored after every window, so it stays stateless); ``adapted`` says where.
-``reset_deployment`` undoes every adaptation.
+``reset`` undoes every adaptation (``new_episode`` keeps it for the deployment).
 """
 
 from __future__ import annotations
@@ -141,7 +141,7 @@ class SafetyMonitor(MonitorLoop):
         from safepred.models.spec import spec_of
 
         path = Path(path)
-        state = {
+        state: dict[str, Any] = {
             "format": FORMAT,
             "predictor": json.dumps(spec_of(self.predictor)),
             "weights": self.predictor.state_dict(),
@@ -152,15 +152,19 @@ class SafetyMonitor(MonitorLoop):
         }
         with atomic_path(path) as tmp, (self.norm.fitted() if self.norm else nullcontext()):
             state["weights"] = self.predictor.state_dict()  # never the adapted statistics
+            state["digest"] = digest(state)
             torch.save(state, tmp)
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> SafetyMonitor:
-        """Read a file written by ``save``; nothing in it is unpickled as code.
+    def load(cls, path: str | Path, verify: bool = True) -> SafetyMonitor:
+        """Read a file written by ``save``; nothing in it is unpickled as code, and its
+        contents (weights, settings, post-processor) must match the digest saved with
+        them (``verify`` False admits a file saved before digests, and only that).
 
         Raises:
-            DataError: not a monitor file (or one written by an older version).
+            DataError: not a monitor file (or one written by an older version), or one
+                whose contents differ from its digest.
         """
         from safepred.models.spec import build
 
@@ -174,6 +178,17 @@ class SafetyMonitor(MonitorLoop):
             found = state.get("format") if isinstance(state, dict) else None
             raise DataError(f"{path} is not a {FORMAT} file (found {found}); refit the model "
                             "with this version of safepred")
+        if "digest" not in state:
+            if verify:
+                raise DataError(f"{path} carries no digest of its contents (saved before "
+                                "safepred checked them), so a damaged or edited file cannot "
+                                "be told from a sound one; refit, or load it with "
+                                "SafetyMonitor.load(..., verify=False) and save it again "
+                                "once you trust where it came from")
+        elif state["digest"] != digest(state):
+            raise DataError(f"{path} is damaged or was edited: its contents differ from the "
+                            "digest it was saved with; load the model from its source again "
+                            "(the registry, or refit)")
         predictor = build(json.loads(state["predictor"]))
         predictor.load_state_dict(state["weights"])
         return cls(predictor, state["horizons"], state["window"], state["image_size"],
@@ -184,6 +199,41 @@ class SafetyMonitor(MonitorLoop):
 #: the monitor file format (spec + weights + the post-processor's arrays; version 2 kept
 #: its calibrators, bounds and alarms as separate entries, version 1 pickled objects)
 FORMAT = "safepred-monitor/3"
+
+
+def digest(state: dict) -> str:
+    """The SHA-256 of a monitor file's contents (every entry but ``digest`` itself, tensors
+    by dtype, shape and bytes), so that a flipped bit or an edited setting shows."""
+    import hashlib
+
+    h = hashlib.sha256()
+
+    def feed(value) -> None:
+        if isinstance(value, torch.Tensor):
+            t = value.detach().cpu().contiguous()
+            h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        elif isinstance(value, dict):
+            keys = sorted((k for k in value if k != "digest"), key=str)
+            h.update(f"D{len(keys)}".encode())
+            for k in keys:
+                h.update(f"K{k!r}".encode())
+                feed(value[k])
+        elif isinstance(value, (list, tuple)):
+            h.update(f"L{len(value)}".encode())
+            for v in value:
+                feed(v)
+        elif isinstance(value, (bool, np.bool_)):  # numbers by value, whatever their type
+            h.update(f"B{bool(value)}".encode())
+        elif isinstance(value, (int, np.integer)):
+            h.update(f"I{int(value)}".encode())
+        elif isinstance(value, (float, np.floating)):
+            h.update(f"F{float(value)!r}".encode())
+        else:
+            h.update(f"V{value!r}".encode())
+
+    feed(state)
+    return h.hexdigest()
 
 
 def _tensors(value):

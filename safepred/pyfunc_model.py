@@ -6,7 +6,9 @@ model never unpickles code. ``predict({"images": ..., "actions": ...})`` returns
 per (window, horizon) with p_safe, lower, upper, label, alarm, out_of_domain (the
 window lies outside the model's valid input domain: never labelled safe) and shifted (its
 last frame is flagged by the shift score; the alarm then follows ``monitor.when_shifted``)
-and adapted (MEMO adapted the head to the window: ``monitor.memo``).
+and adapted (MEMO adapted the head to the window: ``monitor.memo``) and reason (why the
+alarm was forced: the valid input domain's rule, or "" where the model answered).
+MLflow's loader runs this file; ``safepred.load`` reads the same model as data instead.
 """
 
 from __future__ import annotations
@@ -63,11 +65,13 @@ class SafepredModel(PythonModel):
     def predict(self, context, model_input, params=None):
         try:
             return self._predict(model_input)
-        except DataError as exc:
+        except Exception as exc:
             if os.environ.get("_MLFLOW_IS_IN_SERVING_ENVIRONMENT") == "true":
                 # served: a 400 whose message is this one line, not a 500-style report
                 # with a traceback and the server's file paths
-                raise _served_error(str(exc)) from None
+                line = str(exc) if isinstance(exc, DataError) else \
+                    f"internal error ({type(exc).__name__}); no answer: treat as unsafe"
+                raise _served_error(line) from None
             raise
 
     def _predict(self, model_input):
@@ -80,9 +84,17 @@ class SafepredModel(PythonModel):
         if missing:
             raise DataError(f"the input has no {' and no '.join(map(repr, missing))}; pass a "
                             "dict {'images': (B, m, H, W, 3) array, 'actions': (B, m, A) array}")
-        if len(model_input["images"]) == 0:
+        try:
+            images = _pixels(model_input["images"])
+        except (TypeError, ValueError):
+            images = None
+        if images is None or images.ndim == 0 or images.dtype == object:
+            raise DataError("images must be an array of windows (B, m, H, W, 3), got "
+                            f"{type(model_input['images']).__name__}"
+                            f"{'' if images is None else ' of shape ' + str(images.shape)}")
+        if len(images) == 0:
             raise DataError("the input holds no window (a batch of 0); pass at least one")
-        out = self.monitor.predict(_pixels(model_input["images"]), model_input["actions"])
+        out = self.monitor.predict(images, model_input["actions"])
         rows = []
         for i in range(out["p_safe"].shape[0]):
             for j, k in enumerate(self.monitor.horizons):
@@ -93,7 +105,8 @@ class SafepredModel(PythonModel):
                              "out_of_domain": bool(out["out_of_domain"][i])
                              if "out_of_domain" in out else False,
                              "shifted": bool(out["shifted"][i]) if "shifted" in out else False,
-                             "adapted": bool(out["adapted"][i]) if "adapted" in out else False})
+                             "adapted": bool(out["adapted"][i]) if "adapted" in out else False,
+                             "reason": str(out["reason"][i])})
         return pd.DataFrame(rows)
 
 

@@ -198,8 +198,11 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
     if wheel is None:
         print("[safepred] could not build a wheel of safepred's source: the model's "
               f"requirements name safepred=={__version__} instead", flush=True)
+    from safepred.runtime import sha256
+
     with tempfile.TemporaryDirectory() as tmp:
         path = monitor.save(Path(tmp) / "monitor.pt")
+        checksum = sha256(path)
         model = SafepredModel()
         model.monitor = monitor
         output = model.predict(None, example) if example is not None else None
@@ -211,7 +214,8 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
                     name="model", python_model=pyfunc_model.__file__,
                     artifacts={"monitor": str(path), **({"code": str(wheel)} if wheel else {})},
                     signature=signature, input_example=example,
-                    pip_requirements=pip_requirements(wheel), registered_model_name=name)
+                    pip_requirements=pip_requirements(wheel), registered_model_name=name,
+                    metadata={"safepred": {"monitor_sha256": checksum}})
         except BaseException:
             _discard_partial(before)
             raise
@@ -222,6 +226,8 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
     card = model_card(monitor, client.get_run(run_id), name, version)
     client.log_text(run_id, card, "model_card.md")
     client.update_model_version(name, version, description=card)
+    # the checksum kept in the registry's own store, apart from the files it vouches for
+    client.set_model_version_tag(name, version, "monitor_sha256", checksum)
     client.set_registered_model_alias(name, alias, version)
     promoted, why = promote(client, name, version, run_id, champion, max_fpr)
     print(f"[safepred] {name} v{version} registered as {alias}; champion: "
@@ -229,17 +235,70 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
     return f"models:/{name}@{alias}"
 
 
-def load(uri: str):
+def _version(client, uri: str):
+    """The registered version a ``models:/name@alias`` or ``models:/name/version`` URI
+    names (None for other URIs).
+
+    Raises:
+        DataError: no such model, alias or version (one line, naming what there is).
+    """
+    from safepred.errors import DataError
+
+    if not uri.startswith("models:/"):
+        return None
+    rest = uri[len("models:/"):].strip("/")
+    name, alias, number = rest, None, None
+    if "@" in rest:
+        name, alias = rest.split("@", 1)
+    elif "/" in rest:
+        name, number = rest.split("/", 1)
+    else:
+        return None  # a logged model's id (models:/m-...)
+    try:
+        versions = client.search_model_versions(f"name = '{name}'")
+    except Exception:
+        versions = []
+    if not versions:
+        raise DataError(f"no registered model named {name!r} in {tracking_uri()}; fit one "
+                        "(python -m safepred.fit) or set MLFLOW_TRACKING_URI to the store "
+                        "that holds it")
+    try:
+        if alias is not None:
+            return client.get_model_version_by_alias(name, alias)
+        return client.get_model_version(name, number)
+    except Exception:
+        aliases = sorted(f"@{a} (v{v.version})" for v in versions for a in v.aliases)
+        what = f"alias {alias!r}" if alias is not None else f"version {number!r}"
+        raise DataError(f"{name} has no {what}; it has versions "
+                        f"{', '.join(sorted((v.version for v in versions), key=int))}"
+                        f"{' and aliases ' + ', '.join(aliases) if aliases else ''}") from None
+
+
+def load(uri: str, verify: bool = True):
     """A registered or logged model (``models:/safepred-donkey@champion``, ``runs:/...``) or
-    a saved monitor file, as a ``SafetyMonitor``."""
+    a saved monitor file, as a ``SafetyMonitor``. The registered files are read as data:
+    the model's ``MLmodel`` (YAML) names the monitor file, whose SHA-256 must match the
+    one recorded at registration (in the registry and in ``MLmodel``), and whose contents
+    must match their own digest; no code stored with the model runs (MLflow's
+    ``mlflow.pyfunc.load_model`` and serving run the stored ``pyfunc_model.py``).
+
+    Raises:
+        DataError: no such model, alias or version, no store, or a file that differs from
+            its checksum.
+    """
+    import tempfile
+
+    import yaml
+
     from safepred.errors import DataError
     from safepred.monitor import SafetyMonitor
+    from safepred.runtime import sha256
 
     if Path(uri).is_file():
-        return SafetyMonitor.load(uri)
+        return SafetyMonitor.load(uri, verify)
     if not uri.startswith(("models:/", "runs:/", "mlflow-artifacts:/")):
         raise DataError(f"{uri} is neither a monitor file nor a models:/ or runs:/ URI")
-    import mlflow.pyfunc
+    import mlflow
 
     uri_store = os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_URI)
     if uri_store.startswith("sqlite:///") and not Path(uri_store[10:]).is_file():
@@ -247,4 +306,27 @@ def load(uri: str):
         raise DataError(f"no MLflow store at {uri_store[10:]} to load {uri} from; run from "
                         "the folder of your fits or set MLFLOW_TRACKING_URI")
     mlflow.set_tracking_uri(tracking_uri())
-    return mlflow.pyfunc.load_model(uri).unwrap_python_model().monitor
+    version = _version(mlflow.MlflowClient(tracking_uri()), uri)
+    source = uri if version is None else f"models:/{version.name}/{version.version}"
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            local = Path(mlflow.artifacts.download_artifacts(artifact_uri=source, dst_path=tmp))
+        except Exception as exc:
+            raise DataError(f"could not read the model {uri}: {str(exc).splitlines()[0][:200]}"
+                            ) from None
+        try:
+            spec = yaml.safe_load((local / "MLmodel").read_text())
+            file = local / spec["flavors"]["python_function"]["artifacts"]["monitor"]["path"]
+        except (OSError, KeyError, TypeError, yaml.YAMLError):
+            raise DataError(f"{uri} is not a safepred model (its MLmodel names no monitor "
+                            "file); load it with mlflow.pyfunc.load_model") from None
+        actual = sha256(file)
+        recorded = {"the registry": version.tags.get("monitor_sha256") if version else None,
+                    "its MLmodel": ((spec.get("metadata") or {}).get("safepred") or {})
+                    .get("monitor_sha256")}
+        for where, want in recorded.items():
+            if want is not None and want != actual:
+                raise DataError(f"{uri}: artifacts/{file.name} differs from the SHA-256 that "
+                                f"{where} recorded at registration (damaged or edited); "
+                                "refit, or register the model again")
+        return SafetyMonitor.load(file, verify)

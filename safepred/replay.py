@@ -211,7 +211,7 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
     out.mkdir(parents=True, exist_ok=True)
     if online.enabled:
         monitor.enable_online(online)
-    monitor.reset_deployment()
+    monitor.reset()
     ks = monitor.horizons
     scores = [[] for _ in ks]
     lowers = [[] for _ in ks]
@@ -224,11 +224,13 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
     short: list[str] = []
     for e, (name, images, actions, safe, failure, states) in enumerate(
             tqdm(drives, desc="replay", unit="drive", disable=not progress)):
-        monitor.reset()
+        monitor.new_episode()
         rows = []
         for t in range(len(safe)):
             res = monitor.step(images[t], actions[t], safe=bool(safe[t]))
-            if res is not None:
+            if res["status"] == "error":
+                raise DataError(f"{name}, step {t}: the monitor failed ({res['reason']})")
+            if res["status"] == "scored":
                 rows.append((t, res))
         monitor.end_episode(failure)
         if not rows:
@@ -419,7 +421,7 @@ def _shift_auroc(monitor, args) -> dict[str, float]:
     episodes of the same seed without the shift), scored by the fitted detector: the
     deployment's adapted statistics are reset first (they would move the normal frames'
     scores too)."""
-    monitor.reset_deployment()
+    monitor.reset()
     normal_args = args.clone()
     normal_args.shift = False
     scores = {True: [], False: []}

@@ -26,7 +26,9 @@ from safepred.errors import DataError
 from safepred.loop import MonitorLoop
 
 #: the bundle formats this runtime reads (``safepred.export.BUNDLE``)
-FORMATS = ("safepred-bundle/1",)
+FORMATS = ("safepred-bundle/2",)
+#: the bundle's checksum file: the SHA-256 of every file it holds
+SUMS = "SHA256SUMS"
 
 
 def encode_arrays(value):
@@ -61,6 +63,34 @@ def sha256(path: Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
+def _checksums(path: Path) -> dict[str, str]:
+    """The bundle's ``SHA256SUMS`` as {file: sha256}."""
+    file = path / SUMS
+    fix = "export the model again with this version (python -m safepred.export)"
+    if not file.is_file():
+        raise DataError(f"{path} has no {SUMS}, so its files cannot be checked; {fix}")
+    sums = {}
+    for line in file.read_text().splitlines():
+        digest, _, name = line.partition("  ")
+        if len(digest) != 64 or not name:
+            raise DataError(f"{file} is damaged (line {line[:80]!r}); {fix}")
+        sums[name] = digest
+    return sums
+
+
+def _verify(path: Path, name: str, sums: dict[str, str]) -> None:
+    """Refuse a bundle file that is missing, unlisted or differs from its checksum."""
+    fix = "export the model again"
+    file = path / name
+    if name not in sums:
+        raise DataError(f"{file} is not listed in {path / SUMS}; {fix}")
+    if not file.is_file():
+        raise DataError(f"{file} is missing from the bundle; {fix}")
+    if sha256(file) != sums[name]:
+        raise DataError(f"{file} is damaged or was edited (its SHA-256 differs from the one "
+                        f"in {SUMS}); {fix}")
+
+
 def _session(path: Path, threads: int):
     import onnxruntime as ort
 
@@ -91,14 +121,16 @@ class OnnxMonitor(MonitorLoop):
 
     @classmethod
     def load(cls, path: str | Path, threads: int = 1) -> OnnxMonitor:
-        """Read a bundle folder; every graph is checked against its SHA-256.
+        """Read a bundle folder; every file it reads (the graphs and ``monitor.json``) is
+        checked against ``SHA256SUMS`` first.
 
         Args:
             path: the folder ``python -m safepred.export`` wrote.
             threads: onnxruntime's threads per graph (1: the car's loop owns the rest).
 
         Raises:
-            DataError: not a bundle, one of another format, or a damaged graph.
+            DataError: not a bundle, one of another format, or a file that differs
+                from its checksum.
         """
         path = Path(path)
         meta_path = path / "monitor.json"
@@ -106,6 +138,8 @@ class OnnxMonitor(MonitorLoop):
             raise DataError(f"{path} is not a safepred bundle (no monitor.json); write one "
                             "with python -m safepred.export --model_uri ... --out "
                             f"{path}")
+        sums = _checksums(path)
+        _verify(path, "monitor.json", sums)
         try:
             meta = json.loads(meta_path.read_text())
         except (OSError, ValueError) as exc:
@@ -115,14 +149,12 @@ class OnnxMonitor(MonitorLoop):
             raise DataError(f"{path} is a bundle of format {meta.get('format')!r}; this "
                             f"runtime reads {list(FORMATS)}: export it again with this version")
         sessions = {}
-        for name, file in meta["graphs"].items():
-            graph = path / file
-            if not graph.is_file():
-                raise DataError(f"{graph} is missing from the bundle; export the model again")
-            if sha256(graph) != meta["sha256"][name]:
-                raise DataError(f"{graph} is damaged (its SHA-256 differs from the one the "
-                                "export recorded); export the model again")
-            sessions[name] = _session(graph, threads)
+        graphs = meta.get("graphs")
+        if not isinstance(graphs, dict) or not graphs:
+            raise DataError(f"{meta_path} names no graphs; export the model again")
+        for name, file in graphs.items():
+            _verify(path, file, sums)
+            sessions[name] = _session(path / file, threads)
         return cls(sessions, meta, threads)
 
     def set_adaptation(self, mode: str, momentum: float | None = None) -> None:

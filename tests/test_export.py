@@ -15,7 +15,7 @@ from safepred.errors import DataError
 from safepred.export import export, main
 from safepred.models import CompositeLatentPredictor, MonolithicCNN, MonolithicSequence
 from safepred.monitor import SafetyMonitor
-from safepred.runtime import OnnxMonitor
+from safepred.runtime import OnnxMonitor, sha256
 
 KEYS = ("p_safe", "lower", "upper", "raw")
 
@@ -40,12 +40,12 @@ def test_the_runtime_gives_the_torch_monitors_answers_on_fresh_drives(fitted_mod
         images, actions = np.asarray(ep.images), np.asarray(ep.actions)
         worst = max(worst, _same(mon.predict_episode(images, actions),
                                  rt.predict_episode(images, actions)))
-        mon.reset_deployment()
-        rt.reset_deployment()
+        mon.reset()
+        rt.reset()
         for frame, action, safe in zip(images, actions, np.asarray(ep.safe), strict=True):
             a, b = mon.step(frame, action, safe=bool(safe)), rt.step(frame, action, bool(safe))
-            assert (a is None) == (b is None)
-            if a is not None:
+            assert a["status"] == b["status"] and a["reason"] == b["reason"]
+            if a["status"] == "scored":
                 worst = max(worst, _same(a, b))
                 steps += 1
                 alarms += int(a["alarm"].sum())
@@ -54,7 +54,7 @@ def test_the_runtime_gives_the_torch_monitors_answers_on_fresh_drives(fitted_mod
     again = OnnxMonitor.load(export(mon, tmp_path / "again"))
     x = np.asarray(fitted_model.fresh.load(0).images)[None, :mon.window]
     a = np.asarray(fitted_model.fresh.load(0).actions)[None, :mon.window]
-    mon.reset_deployment()
+    mon.reset()
     assert _same(mon.predict(x, a), again.predict(x, a)) <= 1e-4
     assert steps > 50 and worst <= 1e-4, (steps, worst)
 
@@ -78,7 +78,8 @@ def test_every_predictor_kind_exports_and_adapts_like_torch(predictor, tmp_path)
     for frame, action in zip(rng.integers(0, 256, (30, s, s, 3), dtype=np.uint8),
                              rng.normal(size=(30, 2)), strict=True):
         out, got = mon.step(frame, action), rt.step(frame, action)
-        if out is not None:
+        assert out["status"] == got["status"]
+        if out["status"] == "scored":
             assert _same(out, got) <= 1e-5
     assert rt._adapted_frames() == mon._adapted_frames()
 
@@ -93,7 +94,7 @@ def test_importing_and_running_the_runtime_imports_neither_torch_nor_mlflow(fitt
         "r = None\n"
         "for i in range(m.window):\n"
         "    r = m.step(np.zeros((m.image_size, m.image_size, 3), np.uint8), [0.0, 0.3])\n"
-        "assert r is not None and 0 <= r['p_safe'].min() <= 1\n"
+        "assert r['status'] == 'scored' and 0 <= r['p_safe'].min() <= 1\n"
         "heavy = [k for k in ('torch', 'mlflow', 'lightning', 'netcal', 'pandas') "
         "if k in sys.modules]\n"
         "assert not heavy, heavy\n"
@@ -113,8 +114,13 @@ def test_a_damaged_or_foreign_bundle_names_itself(fitted_model, tmp_path):
     head.write_bytes(bytes(data))
     with pytest.raises(DataError, match=r"head\.onnx is damaged.*export the model again"):
         OnnxMonitor.load(bundle)
+    bundle = export(fitted_model.monitor, tmp_path / "bundle")
     meta = json.loads((bundle / "monitor.json").read_text())
     (bundle / "monitor.json").write_text(json.dumps(dict(meta, format="safepred-bundle/0")))
+    sums = (bundle / "SHA256SUMS").read_text().splitlines()
+    (bundle / "SHA256SUMS").write_text("".join(  # a foreign bundle whose sums agree
+        f"{sha256(bundle / 'monitor.json')}  monitor.json\n" if line.endswith("monitor.json")
+        else line + "\n" for line in sums))
     with pytest.raises(DataError, match="format 'safepred-bundle/0'"):
         OnnxMonitor.load(bundle)
     (tmp_path / "mine").mkdir()
@@ -131,7 +137,7 @@ def test_the_export_command_writes_a_bundle_from_a_registered_model(fitted_model
                  "--out", str(tmp_path / "bundle")]) == 0
     assert "exported models:/safepred-donkey@champion" in capsys.readouterr().out
     out = tmp_path / "bundle"
-    assert sorted(p.name for p in out.iterdir()) == ["encoder.onnx", "head.onnx",
+    assert sorted(p.name for p in out.iterdir()) == ["SHA256SUMS", "encoder.onnx", "head.onnx",
                                                      "monitor.json", "observe.onnx"]
     assert not list(tmp_path.glob(".bundle.tmp-*"))
     rt = OnnxMonitor.load(out)

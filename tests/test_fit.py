@@ -163,11 +163,11 @@ def test_registered_model_loads_in_a_fresh_process_and_predicts(tiny_conf, tmp_p
         " 'actions': np.zeros((2, 2, 2), np.float32)}\n"
         "df = m.predict(x)\n"
         "assert list(df.columns) == ['window', 'horizon', 'p_safe', 'lower', 'upper', 'label',"
-        " 'alarm', 'out_of_domain', 'shifted', 'adapted']\n"
+        " 'alarm', 'out_of_domain', 'shifted', 'adapted', 'reason']\n"
         "assert len(df) == 4 and (df.lower <= df.p_safe).all() and (df.p_safe <= df.upper).all()\n"
         "mon = safepred.load('models:/safepred-donkey@champion')\n"
         "out = mon.predict(x['images'], x['actions'])\n"
-        "mon.reset(); r = None\n"
+        "mon.new_episode(); r = None\n"
         "for i in range(2): r = mon.step(x['images'][0, i], x['actions'][0, i])\n"
         "assert np.allclose(r['p_safe'], out['p_safe'][0], atol=1e-5)\n"
         "try:\n"
@@ -629,7 +629,7 @@ def test_the_domain_of_a_structure_encoder_admits_any_exposure(donkey_store):
     _, store = donkey_store  # its episodes as the training split
     dm = SimpleNamespace(store=store, names=list(range(len(store))),
                          episode_splits={"train": np.arange(len(store))})
-    actions, rgb, _ = _train_inputs(dm, make_encoder("vae", 32, 8))
+    actions, rgb, *_ = _train_inputs(dm, make_encoder("vae", 32, 8))
     assert len(actions) and ADAPTED_INTENSITY[0] < rgb.min() <= rgb.max() < ADAPTED_INTENSITY[1]
     fitted = InputDomain().fit(actions, rgb)
     free = InputDomain().fit(actions, rgb, exposure_free=True)

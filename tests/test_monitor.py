@@ -30,8 +30,13 @@ def test_predict_returns_intervals_per_horizon(tmp_path):
 def test_online_steps_fill_the_window_then_predict():
     mon = _monitor()
     frames = np.random.default_rng(1).integers(0, 255, (3, 16, 16, 3), dtype=np.uint8)
-    assert mon.step(frames[0], [0, 0]) is None and mon.step(frames[1], [0, 0]) is None
+    for t in range(2):  # until the window is full: an alarm, never a default "safe"
+        warm = mon.step(frames[t], [0, 0])
+        assert warm["status"] == "warming_up" and warm["alarm"].all()
+        assert not warm["safe"].any() and np.isnan(warm["p_safe"]).all()
+        assert warm["reason"] == f"warming up: {t + 1} of 3 frames"
     r = mon.step(frames[2], [0, 0])
+    assert r["status"] == "scored" and r["reason"] == ""
     batch = mon.predict(frames[None], np.zeros((1, 3, 2)))
     assert np.allclose(r["p_safe"], batch["p_safe"][0], atol=1e-6)
 
@@ -56,7 +61,7 @@ def test_non_finite_actions_never_come_out_safe():
         actions[0, 1, 0] = bad
         with pytest.raises(DataError, match="actions contain NaN or inf"):
             mon.predict(frames, actions)
-        mon.reset()
+        mon.new_episode()
         with pytest.raises(DataError, match="actions contain NaN or inf"):
             mon.step(frames[0, 0], [bad, 0.0])
 
@@ -204,7 +209,7 @@ def test_delayed_outcomes_are_the_training_labels(label):
     preds = []
     for t in range(15):
         r = mon.step(frames[t], [0.0, 0.0], safe=bool(safe[t]))
-        if r is not None:
+        if r["status"] == "scored":
             preds.append(r["p_safe"])
     mon.end_episode(failure=True)
     y, known = future_labels(safe, [2, 4], label, np.arange(2, 15), failure=True)
@@ -221,7 +226,7 @@ def _first_and_last(mon, frames, safe: bool):
     first = last = None
     for f in frames:
         r = mon.step(f, [0.0, 0.0], safe=safe)
-        if r is not None:
+        if r["status"] == "scored":
             first, last = first or r, r
     return first, last
 
@@ -241,7 +246,7 @@ def test_online_recalibration_learns_from_delayed_outcomes_and_never_leaks_acros
     assert np.allclose(first["p_safe"], first["p_fitted"])
     assert (last["p_safe"] > last["p_fitted"] + 0.2).all()
     assert mon.recalibration.updates.min() > 300
-    mon.reset_deployment()
+    mon.reset()
     fresh = [mon.step(f, [0.0, 0.0]) for f in frames[:3]][-1]
     assert not fresh["adapted"].any() and np.allclose(fresh["p_safe"], fresh["p_fitted"])
 
@@ -261,7 +266,7 @@ def test_the_tracked_alarm_learns_from_delayed_outcomes_and_never_leaks_across_d
     assert (last["alarm_threshold"] > first["alarm_threshold"]).all()
     assert mon.online_alarm.unsafe.min() > 350
     assert (mon.online_alarm.pass_rate() <= mon.online_alarm.pass_bound()).all()
-    mon.reset_deployment()
+    mon.reset()
     fresh = [mon.step(f, [0.0, 0.0]) for f in frames[:3]][-1]
     assert np.allclose(fresh["alarm_threshold"], [0.45, 0.55])
     assert not mon.online_alarm.unsafe.any()

@@ -14,6 +14,15 @@ unless the fitted model was found to read such blur as well as sharp frames on c
 window whose actions or frames fall outside is ``out_of_domain``: the monitor raises its
 alarm for it (never a confident "safe") and says why, and its actions are clipped into the
 domain before they reach the network (a finite action of 1e30 would overflow it).
+
+A frame the model cannot judge is outside too (``featureless``): one with almost no
+contrast (a grey std under ``CONTRAST_SHARE`` of the least a training frame had: a covered
+or failed camera, a uniform colour), one without any gradient along a direction in which
+every training frame had edges, and one sharper than any training frame in a direction
+(by more than the margin: pixel noise, a torn readout). In the loop a camera that sends
+the same frame over and over (``frozen``: more identical frames in a row than any
+training episode held, and at least ``STILL_FLOOR``) is outside as well. Each rule says
+why (``reasons``); models saved before these rules were fitted judge none of them.
 """
 
 from __future__ import annotations
@@ -40,6 +49,13 @@ SHARPNESS_FLOOR = 0.05
 #: alarm's FPR at most 0.05 above the sharp frames' (the targets a mild camera
 #: degradation is held to)
 BLUR_TOLERANCE = {"auroc": 0.03, "ece": 0.05, "fpr": 0.05}
+#: the least grey std (contrast) a frame may have, as a share of the least a training
+#: frame had: the strongest contrast loss the monitor adapts to (``contrast`` severity 3)
+#: leaves 0.2 of it, a frame under a tenth has nothing left to read
+CONTRAST_SHARE = 0.1
+#: the fewest identical frames in a row that make a camera ``frozen`` (a camera slower
+#: than the loop repeats its last frame a few times; half a second at 20 Hz does not)
+STILL_FLOOR = 10
 
 
 def tolerates(sharp: list[dict[str, float]], blurred: list[dict[str, float]]) -> bool:
@@ -106,6 +122,14 @@ class InputDomain:
         #: read blur that the fitted statistics cannot
         self.sharpness_low_adapted = np.zeros(0)
         self.blur_admitted_adapted = 0
+        #: the most sharpness seen per direction, plus the margin (none: not judged)
+        self.sharpness_high = np.zeros(0)
+        #: per direction, whether every training frame had a gradient along it
+        self.edges_always = np.zeros(0, bool)
+        #: the least grey std a frame may have (nan: not judged)
+        self.contrast_low = float("nan")
+        #: the most identical frames in a row a stream may send (0: not judged)
+        self.still_max = 0
 
     @property
     def fitted(self) -> bool:
@@ -117,18 +141,27 @@ class InputDomain:
         return self.sharpness_low.size > 0
 
     @property
+    def judges_features(self) -> bool:
+        """Whether featureless frames (``contrast_low``, edges, noise) are judged."""
+        return bool(np.isfinite(self.contrast_low))
+
+    @property
     def per_direction(self) -> bool:
         """Whether each direction's sharpness has its own bound (False: pooled, or none)."""
         return self.sharpness_low.size == 2
 
     def fit(self, actions: np.ndarray, intensities: np.ndarray,
-            exposure_free: bool = False, sharpnesses: np.ndarray | None = None
+            exposure_free: bool = False, sharpnesses: np.ndarray | None = None,
+            contrasts: np.ndarray | None = None, still: int | None = None
             ) -> InputDomain:
         """``actions`` (n, A) and per-frame mean intensities (n,) of the training frames.
         ``exposure_free``: the encoder reads no exposure (the frames' structures), so the
         intensity range is the one an adapting monitor accepts (``ADAPTED_INTENSITY``).
         ``sharpnesses``: the training frames' ``sharpness`` (n, 2) (nan for a direction
-        without edges); without it no frame is outside for its blur."""
+        without edges); without it no frame is outside for its blur. ``contrasts``: their
+        grey std (n,) in [0, 1] and ``still``: the longest run of identical frames in a
+        training episode (``still_runs``); without them no frame is judged featureless
+        or frozen."""
         a = np.asarray(actions, float)
         lo, hi = a.min(0), a.max(0)
         pad = self.margin * np.maximum(hi - lo, 1e-3)
@@ -141,6 +174,23 @@ class InputDomain:
         self.sharpness_low = self._below(sharpnesses)
         self.sharpness_low_adapted = self.sharpness_low.copy()
         self.blur_admitted = self.blur_admitted_adapted = 0
+        self.sharpness_high, self.edges_always = np.zeros(0), np.zeros(0, bool)
+        self.contrast_low, self.still_max = float("nan"), 0
+        if contrasts is not None and sharpnesses is not None:
+            c = np.asarray(contrasts, float)
+            self.contrast_low = CONTRAST_SHARE * float(c.min())
+            s = np.asarray(sharpnesses, float)
+            s = s.reshape(len(s), -1)
+            self.edges_always = np.isfinite(s).all(0)
+            high = np.full(s.shape[1], np.inf)
+            for j in range(s.shape[1]):
+                v = s[np.isfinite(s[:, j]), j]
+                if v.size:
+                    high[j] = v.max() + max(self.margin * (v.max() - v.min()),
+                                            SHARPNESS_FLOOR)
+            self.sharpness_high = high
+        if still is not None:
+            self.still_max = max(int(still), STILL_FLOOR)
         return self
 
     def _below(self, sharpnesses: np.ndarray | None) -> np.ndarray:
@@ -181,28 +231,49 @@ class InputDomain:
         return sharpness(gray, self.per_direction)
 
     def outside(self, intensities: np.ndarray, actions: np.ndarray,
-                adapted: bool = False, sharpnesses: np.ndarray | None = None
-                ) -> np.ndarray:
-        """Which steps (n,) have a frame (its mean intensity in [0, 1], ``intensities``
-        (n,), or its ``frame_sharpness``, ``sharpnesses`` (n, d)) or an action
-        (``actions`` (n, A)) outside the domain. ``adapted``: the monitor adapts its
-        normalisation to the stream, which undoes a change of exposure or contrast, so
-        only frames with almost no light or almost all of it (``ADAPTED_INTENSITY``, or
-        beyond the training range where that reaches further) are outside for their
-        intensity; it judges blur by the bound fitted with adapted statistics
-        (``admit_blur``)."""
+                adapted: bool = False, sharpnesses: np.ndarray | None = None,
+                contrasts: np.ndarray | None = None) -> np.ndarray:
+        """Which steps (n,) are outside the domain (``reasons`` says why)."""
+        return self.reasons(intensities, actions, adapted, sharpnesses, contrasts) != ""
+
+    def reasons(self, intensities: np.ndarray, actions: np.ndarray,
+                adapted: bool = False, sharpnesses: np.ndarray | None = None,
+                contrasts: np.ndarray | None = None) -> np.ndarray:
+        """Per step (n,), why its frame (its mean intensity in [0, 1], ``intensities``
+        (n,), its ``frame_sharpness``, ``sharpnesses`` (n, d), its grey std,
+        ``contrasts`` (n,)) or its action (``actions`` (n, A)) is outside the domain, or
+        "" inside it. ``adapted``: the monitor adapts its normalisation to the stream,
+        which undoes a change of exposure or contrast, so only frames with almost no
+        light or almost all of it (``ADAPTED_INTENSITY``, or beyond the training range
+        where that reaches further) are outside for their intensity; it judges blur by
+        the bound fitted with adapted statistics (``admit_blur``)."""
         a = np.asarray(actions, float)
+        why = np.full(len(a), "", dtype=object)
         if not self.fitted:
-            return np.zeros(len(a), bool)
-        bad_action = ((a < self.action_low) | (a > self.action_high)).any(1)
+            return why
         m = np.asarray(intensities, float)
         lo, hi = _adapted(*self.intensity) if adapted else self.intensity
-        out = bad_action | (m < lo) | (m > hi)
+        rules = [((a < self.action_low) | (a > self.action_high)).any(1),
+                 m < lo, m > hi]
+        names = ["an action outside the range trained on", "frame too dark",
+                 "frame too bright"]
         if sharpnesses is not None and self.judges_blur:
             low = self.sharpness_low_adapted if adapted else self.sharpness_low
             s = np.asarray(sharpnesses, float).reshape(len(m), -1)
-            out |= (s < low).any(1)  # a direction without edges (nan) is never below
-        return out
+            rules.append((s < low).any(1))  # nan (no edges) is the featureless rule's
+            names.append("frame blurrier than any trained on")
+        if self.judges_features and sharpnesses is not None and contrasts is not None:
+            s = np.asarray(sharpnesses, float).reshape(len(m), -1)
+            c = np.asarray(contrasts, float).reshape(len(m))
+            if s.shape[1] == self.sharpness_high.size:
+                flat = (np.isnan(s) & self.edges_always).any(1)
+                rules.append(flat | ~(c >= self.contrast_low))
+                names.append("featureless frame (almost no contrast or no edges)")
+                rules.append((s > self.sharpness_high).any(1))
+                names.append("frame sharper than any trained on (noise)")
+        for rule, name in zip(rules[::-1], names[::-1], strict=True):  # the first says
+            why[rule] = name
+        return why
 
     def clip(self, actions: np.ndarray) -> np.ndarray:
         """Actions clipped into the domain (what the network may safely see)."""
@@ -224,7 +295,13 @@ class InputDomain:
                 "sharpness_low": bound(self.sharpness_low),
                 "blur_admitted": int(self.blur_admitted),
                 "sharpness_low_adapted": bound(self.sharpness_low_adapted),
-                "blur_admitted_adapted": int(self.blur_admitted_adapted)}
+                "blur_admitted_adapted": int(self.blur_admitted_adapted),
+                "sharpness_high": [float(v) if np.isfinite(v) else None
+                                   for v in self.sharpness_high],
+                "edges_always": [bool(v) for v in self.edges_always],
+                "contrast_low": float(self.contrast_low)
+                if np.isfinite(self.contrast_low) else None,
+                "still_max": int(self.still_max)}
 
     @classmethod
     def from_state(cls, state: dict) -> InputDomain:
@@ -242,4 +319,31 @@ class InputDomain:
         out.sharpness_low_adapted = bound(state.get("sharpness_low_adapted",
                                                     state.get("sharpness_low")))
         out.blur_admitted_adapted = int(state.get("blur_admitted_adapted", 0))
+        out.sharpness_high = np.array([np.inf if v is None else float(v)
+                                       for v in state.get("sharpness_high") or []])
+        out.edges_always = np.array(state.get("edges_always") or [], bool)
+        low = state.get("contrast_low")
+        out.contrast_low = float("nan") if low is None else float(low)
+        out.still_max = int(state.get("still_max", 0))
         return out
+
+
+def contrast(gray: np.ndarray) -> np.ndarray:
+    """Each grey frame's (n, H, W) std, on the frames' own scale: what is left to read."""
+    g = np.asarray(gray, np.float64)
+    return g.reshape(len(g), -1).std(1)
+
+
+def still_runs(frames: np.ndarray, run: int = 0, previous: np.ndarray | None = None
+               ) -> np.ndarray:
+    """For each of ``frames`` (n, ...) in order, how many identical frames in a row
+    end at it (1: it differs from the one before); ``previous`` and ``run``: the
+    frame before them and its run, for a stream."""
+    x = np.asarray(frames)
+    out = np.zeros(len(x), np.int64)
+    for i in range(len(x)):
+        before = x[i - 1] if i else previous
+        same = before is not None and np.array_equal(x[i], before)
+        run = run + 1 if same else 1
+        out[i] = run
+    return out

@@ -400,12 +400,14 @@ class PostProcessor:
         return self
 
     def fit_domain(self, actions: np.ndarray, intensities: np.ndarray,
-                   exposure_free: bool = False, sharpnesses: np.ndarray | None = None
+                   exposure_free: bool = False, sharpnesses: np.ndarray | None = None,
+                   contrasts: np.ndarray | None = None, still: int | None = None
                    ) -> PostProcessor:
         """The valid input domain from the training frames' actions (n, A), mean
-        intensities (n,) and ``sharpness`` (n, 2) (a step of ``STEPS`` that reads no
-        score); ``exposure_free`` as in ``InputDomain.fit``."""
-        self.domain = InputDomain().fit(actions, intensities, exposure_free, sharpnesses)
+        intensities (n,), ``sharpness`` (n, 2), contrast (n,) and longest run of identical
+        frames (a step of ``STEPS`` that reads no score); as in ``InputDomain.fit``."""
+        self.domain = InputDomain().fit(actions, intensities, exposure_free, sharpnesses,
+                                        contrasts, still)
         return self
 
     def _static(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

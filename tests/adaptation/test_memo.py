@@ -99,7 +99,7 @@ def test_the_monitor_runs_memo_in_step_only_and_says_so(tmp_path):
     mon = _encoder_monitor()
     frames = np.random.default_rng(0).integers(0, 255, (8, 16, 16, 3), dtype=np.uint8)
     plain = [mon.step(f, [0.0, 0.0]) for f in frames][-1]
-    mon.reset_deployment()
+    mon.reset()
     mon.set_memo("always", views=4, lr=0.5)
     memo = [mon.step(f, [0.0, 0.0]) for f in frames][-1]
     assert memo["adapted"].all() and not np.allclose(memo["p_safe"], plain["p_safe"])
@@ -124,13 +124,13 @@ def test_the_monitor_runs_memo_in_step_only_and_says_so(tmp_path):
                                                   strict=True))
     # "shifted": a window is adapted when the shift score flags its own last frame, in step
     # as in predict (the same windows, the same answers)
-    mon.reset_deployment()
+    mon.reset()
     mon.set_memo("shifted")
     with torch.no_grad():
         latents = mon.predictor.encoder.encode(
             torch.from_numpy(frames[mon.window - 1:]).float().div(255).permute(0, 3, 1, 2))
     mon.postprocessor.shift.threshold = float(np.median(mon.shift.score(latents.numpy())))
-    outs = [o for o in (mon.step(f, [0.0, 0.0]) for f in frames) if o is not None]
+    outs = [o for o in (mon.step(f, [0.0, 0.0]) for f in frames) if o["status"] == "scored"]
     flags = [bool(o["shifted"].any()) for o in outs]
     assert [bool(o["adapted"].any()) for o in outs] == flags and 0 < sum(flags) < len(flags)
     batch = mon.predict(windows, zeros)

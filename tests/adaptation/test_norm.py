@@ -78,7 +78,7 @@ def test_the_monitor_adapts_in_step_only_for_its_deployment_and_saves_the_fitted
 
     loaded = SafetyMonitor.load(saved)
     assert all(torch.equal(fitted[k], v) for k, v in loaded.predictor.state_dict().items())
-    mon.reset_deployment()
+    mon.reset()
     assert all(torch.equal(fitted[k], v) for k, v in mon.predictor.state_dict().items())
     first = [mon.step(f, [0.0, 0.0]) for f in frames[:3]][-1]
     assert not first["adapted"].any()

@@ -85,12 +85,14 @@ def test_the_part_answers_every_loop_and_brakes_on_alarm(car, fitted_model, sour
     assert loops == n and len(rec.rows) == n and part.loops == n
     m = part.monitor.window
     alarms = 0
-    for i, (given, p, lo, hi, alarm, throttle, shifted, ood) in enumerate(rec.rows):
-        if i < m - 1:  # the window is not full yet
-            assert p is None and alarm is False and throttle == given
+    for i, (given, p, lo, hi, alarm, throttle, shifted, ood, why) in enumerate(rec.rows):
+        if i < m - 1:  # the window is not full yet: no chance, an alarm, the brake on
+            assert p is None and (lo, hi) == (0.0, 1.0) and alarm is True and throttle == 0.0
+            assert why == f"warming up: {i + 1} of {m} frames"
             continue
         assert 0 <= lo <= p <= hi <= 1 and isinstance(alarm, bool)
         assert isinstance(shifted, bool) and (alarm or not ood)  # outside: always an alarm
+        assert bool(why) == ood  # an alarm forced by the domain says which rule
         assert throttle == (0.0 if alarm else given)
         alarms += alarm
     assert 0 < alarms < n  # the brake was exercised both ways on these drives
@@ -108,6 +110,7 @@ def test_threaded_mode_answers_with_the_latest_result_and_stops(car):
     V.start(rate_hz=50, max_loop_count=40)
     answered = [r for r in rec.rows if r[0] is not None]
     assert len(rec.rows) == 40 and answered, "the threaded part never answered"
+    assert all(r[3] is True for r in rec.rows if r[0] is None)  # no answer: an alarm
     assert all(len(r[0]) == 2 and all(0 <= p <= 1 for p in r[0]) for r in answered)
     assert not part.on and V.parts[1]["thread"].join(1) is None
     assert not V.parts[1]["thread"].is_alive()
@@ -118,12 +121,20 @@ def test_bad_settings_and_frames_get_one_clear_error(car):
     with pytest.raises(DataError, match=r"horizon 7 is not one the model predicts; choose "
                                         r"from \[3, 6\]"):
         SafetyPart(str(bundle), horizon=7)
-    part = SafetyPart(str(bundle))
-    with pytest.raises(DataError, match="image_array must be an"):
-        part.run(np.zeros((120, 160, 4), np.uint8), 0.0, 0.3)
-    assert part.run(None, 0.0, 0.3) == (None, None, None, False, 0.3)  # no frame yet
+    for limit in ({"max_age": 0}, {"max_lag": -1}):
+        with pytest.raises(DataError, match="must be positive"):
+            SafetyPart(str(bundle), **limit)
+    part = SafetyPart(str(bundle), flags=True)
+    # in the car's loop a refused frame is an alarm that says why, never an exception
+    p, lo, hi, alarm, throttle, _, _, why = part.run(np.zeros((120, 160, 4), np.uint8), 0.0,
+                                                     0.3)
+    assert (p, lo, hi, alarm, throttle) == (None, 0.0, 1.0, True, 0.3)
+    assert why.startswith("image_array must be an")
+    assert part.run(None, 0.0, 0.3)[3:] == (True, 0.3, False, False, "no camera frame")
+    assert part.run(np.zeros((120, 160, 3), np.uint8), None, 0.3)[-1].startswith(
+        "no pilot action")
     grey = part.run(np.zeros((120, 160), np.uint8), 0.0, 0.3)  # grey: repeated to RGB
-    assert grey[-1] == 0.3
+    assert grey[4] == 0.3 and grey[-1] == f"warming up: 1 of {part.monitor.window} frames"
 
 
 def test_the_numpy_resize_matches_opencvs_area_resize():
