@@ -326,9 +326,9 @@ def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system
     free = getattr(encoder, "frames", "rgb") in EXPOSURE_FREE
     views = appearance_views(task, dm, stage_dir, key, render, render_key) \
         if task.predictor.views > 0 else None
-    actions, intensities, sharp, contrasts, still = _train_inputs(dm, encoder, views)
+    actions, intensities, sharp, spreads, still = _train_inputs(dm, encoder, views)
     task.postprocessor.fit_domain(actions, intensities, exposure_free=free, sharpnesses=sharp,
-                                  contrasts=contrasts, still=still)
+                                  spreads=spreads, still=still)
     callbacks = [PostProcessCallback(dm.cal_dataloader(), dm.bounds_dataloader(),
                                      _cal_latents(dm, latent_dir))]
     dm.use_latents(latent_dir, task.out_steps)
@@ -405,22 +405,22 @@ def _renderer(task: SafetyTask, collect_cfg):
 def _train_inputs(dm: SequenceDataModule, encoder=None, views: Path | None = None):
     """The training episodes' actions (n, A), per-frame mean intensities (n,), with those
     ``encoder``'s photometric augmentation reached and those of the appearance ``views``
-    its invariance stage trained on, the same frames' ``sharpness`` and contrast, and the
+    its invariance stage trained on, the same frames' ``sharpness`` and ``spread``, and the
     longest run of identical frames in an episode: what the model's valid input domain is
     fitted on."""
     import numpy as np
 
-    from safepred.adaptation.domain import contrast, sharpness, still_runs
+    from safepred.adaptation.domain import sharpness, spread, still_runs
     from safepred.models.encoders import photometric_range
 
-    actions, intensities, sharp, sample, contrasts, still = [], [], [], [], [], 0
+    actions, intensities, sharp, sample, spreads, still = [], [], [], [], [], 0
     for n, i in enumerate(dm.episode_splits["train"]):
         ep = dm.store.load(dm.names[int(i)])
         actions.append(np.asarray(ep.actions, float))
         gray = np.asarray(ep.images).mean(-1)
         intensities.append(gray.mean((1, 2)) / 255.0)
         sharp.append(sharpness(gray))
-        contrasts.append(contrast(gray) / 255.0)
+        spreads.append(spread(gray) / [255.0, 1.0])
         still = max(still, int(still_runs(np.asarray(ep.images)).max(initial=0)))
         if n < 10:  # frames for the colour augmentation's sampled intensities
             sample.append(np.asarray(ep.images[::10]))
@@ -431,7 +431,7 @@ def _train_inputs(dm: SequenceDataModule, encoder=None, views: Path | None = Non
             gray = np.asarray(v).mean(-1).reshape(-1, *v.shape[2:4])  # (T, views, S, S, 3)
             m = np.append(m, gray.mean((1, 2)) / 255.0)
             sharp.append(sharpness(gray))
-            contrasts.append(contrast(gray) / 255.0)
+            spreads.append(spread(gray) / [255.0, 1.0])
     augment = getattr(encoder, "augment", 0.0) if encoder is not None else 0.0
     # an encoder trained on perturbed frames has seen the intensities they span
     m = np.append(m, photometric_range((m.min(), m.max()), augment))
@@ -445,7 +445,7 @@ def _train_inputs(dm: SequenceDataModule, encoder=None, views: Path | None = Non
         with torch.random.fork_rng():
             torch.manual_seed(0)
             m = np.append(m, augmented_intensities(encoder, x, draws=20).numpy())
-    return np.concatenate(actions), m, np.concatenate(sharp), np.concatenate(contrasts), still
+    return np.concatenate(actions), m, np.concatenate(sharp), np.concatenate(spreads), still
 
 
 def _cal_latents(dm: SequenceDataModule, latent_dir: Path | None):

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from safepred.adaptation.domain import contrast, still_runs
+from safepred.adaptation.domain import spread, still_runs
 from safepred.calibration.online import OnlineAlarm, OnlineBounds, OnlineConfig, OnlineRecalibration
 from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
@@ -197,7 +197,8 @@ class MonitorLoop:
                    still: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Per step (n,), why its frame (grey, (n, H, W) in [0, 1]: its mean intensity,
         ``sharpness`` and contrast; ``still``: how many identical frames in a row end at
-        it) or action lies outside the model's valid input domain ("" inside), and the
+        it) or action lies outside the model's valid input domain ("" inside; its mean
+        intensity, ``sharpness`` and ``spread`` are judged), and the
         actions clipped into it; ``adapted``: the frame is encoded with normalisation
         adapted to the stream (``step`` only), which accepts a wider range of exposure."""
         domain = self.postprocessor.domain
@@ -209,7 +210,7 @@ class MonitorLoop:
         judged = domain.judges_blur or domain.judges_features
         sharp = domain.frame_sharpness(g) if judged else None
         why = domain.reasons(g.mean((1, 2)), flat, adapted, sharp,
-                             contrast(g) if domain.judges_features else None)
+                             spread(g) if domain.judges_features else None)
         if still is not None and domain.still_max > 0:
             frozen = (np.asarray(still).reshape(-1) > domain.still_max) & (why == "")
             why[frozen] = f"camera frozen (more than {domain.still_max} identical frames)"

@@ -376,3 +376,160 @@ def test_an_adapting_monitor_never_rejects_frames_as_bright_as_its_training_fram
     assert d.outside(np.array([0.98, 0.5, 0.995]), a, adapted=True).tolist() == \
         [False, False, False]
     assert d.outside(np.array([0.01]), a[:1], adapted=True).all()
+
+
+# ---------------------------------------------------------------- fail closed (issue 47)
+
+
+def _clean_drive(fitted_model):
+    ep = fitted_model.fresh.load(0)
+    return np.asarray(ep.images), np.asarray(ep.actions)
+
+
+def test_an_internal_error_in_step_is_an_alarm_with_its_reason_and_the_window_restarts(
+        fitted_model, monkeypatch):
+    mon = SafetyMonitor.load(fitted_model.monitor_file)
+    frames, actions = _clean_drive(fitted_model)
+    for f, a in zip(frames[:mon.window], actions, strict=False):
+        mon.step(f, a)
+
+    def broken(latents, actions, memo):
+        raise RuntimeError("the head fell over")
+
+    monkeypatch.setattr(mon, "_chances", broken)
+    out = mon.step(frames[mon.window], actions[mon.window])
+    assert out["status"] == "error" and out["alarm"].all() and not out["safe"].any()
+    assert out["reason"] == "error: RuntimeError: the head fell over"
+    assert np.isnan(out["p_safe"]).all() and (out["lower"] == 0).all() and (out["upper"] == 1).all()
+    monkeypatch.undo()
+    # the window starts again: no answer is stitched from frames before and after the error
+    again = [mon.step(f, a)["status"] for f, a in zip(frames[:mon.window], actions,
+                                                     strict=False)]
+    assert again == ["warming_up"] * (mon.window - 1) + ["scored"]
+
+
+def test_a_corrupt_network_output_is_an_alarm_not_a_safe(fitted_model, monkeypatch):
+    mon = SafetyMonitor.load(fitted_model.monitor_file)
+    frames, actions = _clean_drive(fitted_model)
+    monkeypatch.setattr(mon, "_chances", lambda z, a, memo: np.full((1, len(mon.horizons)),
+                                                                    np.nan))
+    outs = [mon.step(f, a) for f, a in zip(frames[:mon.window], actions, strict=False)]
+    assert outs[-1]["status"] == "error" and "weights are corrupt" in outs[-1]["reason"]
+    assert all(o["alarm"].all() for o in outs)
+
+
+@pytest.mark.parametrize("kind", ["grey", "mean colour", "noise", "black"])
+def test_a_frame_the_model_cannot_judge_is_outside_on_every_path(fitted_model, kind):
+    """A covered, failed or noisy camera: no edges, no contrast, or all noise."""
+    mon = SafetyMonitor.load(fitted_model.monitor_file)
+    frames, actions = _clean_drive(fitted_model)
+    s = mon.image_size
+    rng = np.random.default_rng(0)
+    bad = {"grey": np.full((s, s, 3), 128, np.uint8),
+           "mean colour": np.broadcast_to(frames.mean((0, 1, 2)).astype(np.uint8),
+                                          (s, s, 3)).copy(),
+           "noise": rng.integers(0, 256, (s, s, 3), dtype=np.uint8),
+           "black": np.zeros((s, s, 3), np.uint8)}[kind]
+    window = np.stack([bad] * mon.window)[None]
+    out = mon.predict(window, actions[None, :mon.window])
+    assert out["out_of_domain"].all() and out["alarm"].all() and not out["safe"].any()
+    assert out["reason"][0]
+    for f, a in zip(frames[:mon.window - 1], actions, strict=False):
+        mon.step(f, a)
+    step = mon.step(bad, actions[mon.window - 1])
+    assert step["out_of_domain"] and step["alarm"].all() and step["reason"] == out["reason"][0]
+    # the clean frames of a fresh drive stay inside
+    clean = mon.predict_episode(frames, actions)
+    assert not clean["out_of_domain"].any() and not any(clean["reason"])
+
+
+def test_a_frozen_camera_is_outside_once_it_repeats_longer_than_any_training_drive(
+        fitted_model):
+    mon = SafetyMonitor.load(fitted_model.monitor_file)
+    frames, actions = _clean_drive(fitted_model)
+    limit = mon.postprocessor.domain.still_max
+    assert limit >= 10
+    outs = [mon.step(frames[5], actions[5]) for _ in range(limit + 2)]
+    assert not any(o["out_of_domain"] for o in outs[:limit])
+    assert outs[-1]["out_of_domain"] and outs[-1]["alarm"].all()
+    assert outs[-1]["reason"] == f"camera frozen (more than {limit} identical frames)"
+    stuck = np.repeat(frames[5:6], limit + 2, 0)
+    episode = mon.predict_episode(stuck, np.repeat(actions[5:6], limit + 2, 0))
+    assert episode["out_of_domain"][-1] and not episode["out_of_domain"][0]
+
+
+def test_adaptation_learns_only_from_frames_inside_the_domain(fitted_model):
+    """300 black frames, then a new episode: the clean frames get the answers of a monitor
+    that never saw the black ones (the tiny fit's P(safe) fell from 0.875 to 0 before)."""
+    mon = SafetyMonitor.load(fitted_model.monitor_file)
+    assert mon.norm is not None and mon.adapt == "always"
+    frames, actions = _clean_drive(fitted_model)
+    black = np.zeros_like(frames[0])
+    for _ in range(300):
+        out = mon.step(black, actions[0])
+    assert out["out_of_domain"] and mon._adapted_frames() == 0
+    mon.new_episode()
+    fresh = SafetyMonitor.load(fitted_model.monitor_file)
+    for f, a in zip(frames, actions, strict=True):
+        x, y = mon.step(f, a), fresh.step(f, a)
+        assert x["status"] == y["status"]
+        if x["status"] == "scored":
+            assert np.array_equal(x["p_safe"], y["p_safe"])
+            assert np.array_equal(x["alarm"], y["alarm"])
+
+
+def test_reset_restores_the_fitted_statistics_and_new_episode_keeps_the_deployments(
+        fitted_model):
+    mon = SafetyMonitor.load(fitted_model.monitor_file)
+    frames, actions = _clean_drive(fitted_model)
+    windows = np.stack([frames[i:i + mon.window] for i in range(5)])
+    acts = np.stack([actions[i:i + mon.window] for i in range(5)])
+    fitted = mon.predict(windows, acts)["p_safe"]
+    for f, a in zip(frames, actions, strict=True):
+        mon.step(f, a)
+    moved = mon._adapted_frames()
+    assert moved > 0
+    mon.new_episode()  # the same deployment: what it adapted to stays
+    assert mon._adapted_frames() == moved
+    assert not np.array_equal(mon.predict(windows, acts)["p_safe"], fitted)
+    mon.reset()  # the fitted model again, to the last digit
+    assert mon._adapted_frames() == 0
+    assert np.array_equal(mon.predict(windows, acts)["p_safe"], fitted)
+
+
+def test_a_flipped_bit_or_an_edited_setting_never_loads(fitted_model, tmp_path):
+    """40 random bit flips in the monitor file: each is refused in one line, or (where the
+    flip hit bytes that hold no content) loads to the same answers."""
+    import torch
+
+    data = fitted_model.monitor_file.read_bytes()
+    frames, actions = _clean_drive(fitted_model)
+    window, acts = frames[None, :2], actions[None, :2]
+    want = SafetyMonitor.load(fitted_model.monitor_file).predict(window, acts)["p_safe"]
+    rng = np.random.default_rng(0)
+    refused = 0
+    for n in range(40):
+        flipped = bytearray(data)
+        at = int(rng.integers(len(data)))
+        flipped[at] ^= 1 << int(rng.integers(8))
+        path = tmp_path / f"flip{n}.pt"
+        path.write_bytes(bytes(flipped))
+        try:
+            got = SafetyMonitor.load(path).predict(window, acts)["p_safe"]
+        except DataError as exc:
+            assert "\n" not in str(exc) and str(path) in str(exc)
+            refused += 1
+        else:
+            assert np.array_equal(got, want), f"flip at byte {at} changed the answer"
+    assert refused > 30
+    # an edited setting (the domain dropped) with the file otherwise whole
+    state = torch.load(fitted_model.monitor_file, weights_only=True)
+    state["postprocessor"]["domain"] = None
+    torch.save(state, tmp_path / "edited.pt")
+    with pytest.raises(DataError, match="damaged or was edited"):
+        SafetyMonitor.load(tmp_path / "edited.pt")
+    del state["digest"]  # saved before digests: refused unless asked for
+    torch.save(state, tmp_path / "old.pt")
+    with pytest.raises(DataError, match="carries no digest"):
+        SafetyMonitor.load(tmp_path / "old.pt")
+    assert SafetyMonitor.load(tmp_path / "old.pt", verify=False).postprocessor.domain is None

@@ -24,6 +24,9 @@ GOOD = {"images": np.zeros((2, 3, 16, 16, 3), np.uint8), "actions": np.zeros((2,
     (GOOD["images"], "pass a dict"),
     ({"images": GOOD["images"][:0], "actions": GOOD["actions"][:0]}, "batch of 0"),
     ({"images": GOOD["images"], "actions": np.zeros((3, 3, 2))}, "actions must have shape"),
+    ({"images": 5, "actions": GOOD["actions"]}, r"images must be an array of windows"),
+    ({"images": None, "actions": GOOD["actions"]}, r"images must be an array of windows"),
+    ({"images": {}, "actions": GOOD["actions"]}, r"images must be an array of windows"),
 ])
 def test_a_bad_request_is_one_line_naming_the_problem(bad, says, monkeypatch):
     model = _model()
@@ -40,3 +43,19 @@ def test_a_bad_request_is_one_line_naming_the_problem(bad, says, monkeypatch):
     assert served.value.get_http_status_code() == 400
     body = served.value.serialize_as_json()
     assert "stack_trace" not in body and "Traceback" not in body
+
+
+def test_an_internal_error_is_served_as_one_line_that_says_unsafe(monkeypatch):
+    """Not the request's fault: the served answer still carries no traceback or path."""
+    from mlflow.exceptions import MlflowException
+
+    model = _model()
+
+    def broken(images, actions):
+        raise RuntimeError("/srv/secret/path.py line 3")
+
+    monkeypatch.setattr(model.monitor, "predict", broken)
+    monkeypatch.setenv("_MLFLOW_IS_IN_SERVING_ENVIRONMENT", "true")
+    with pytest.raises(MlflowException, match="internal error.*treat as unsafe") as served:
+        model.predict(None, GOOD)
+    assert "/srv/secret" not in served.value.serialize_as_json()

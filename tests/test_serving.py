@@ -52,6 +52,9 @@ def test_the_served_model_answers_a_window_and_refuses_bad_ones_in_one_line(fitt
                         "actions": window["actions"]},
         "missing key": {"images": window["images"]},
         "empty batch": {"images": [], "actions": []},
+        "a number": {"images": 5, "actions": window["actions"]},
+        "null": {"images": None, "actions": window["actions"]},
+        "an object": {"images": {}, "actions": window["actions"]},
     }
     before = mlflow.get_tracking_uri()
     mlflow.set_tracking_uri(fitted_model.store)  # MLflow keeps the last store set process-wide

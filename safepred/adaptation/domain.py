@@ -18,8 +18,9 @@ domain before they reach the network (a finite action of 1e30 would overflow it)
 A frame the model cannot judge is outside too (``featureless``): one with almost no
 contrast (a grey std under ``CONTRAST_SHARE`` of the least a training frame had: a covered
 or failed camera, a uniform colour), one without any gradient along a direction in which
-every training frame had edges, and one sharper than any training frame in a direction
-(by more than the margin: pixel noise, a torn readout). In the loop a camera that sends
+every training frame had edges, and one without structure (``spread``: less than
+``STRUCTURE_SHARE`` of the least share of its contrast that a training frame held at the
+scale of an eighth of the frame: pixel noise, a torn readout). In the loop a camera that sends
 the same frame over and over (``frozen``: more identical frames in a row than any
 training episode held, and at least ``STILL_FLOOR``) is outside as well. Each rule says
 why (``reasons``); models saved before these rules were fitted judge none of them.
@@ -53,6 +54,11 @@ BLUR_TOLERANCE = {"auroc": 0.03, "ece": 0.05, "fpr": 0.05}
 #: frame had: the strongest contrast loss the monitor adapts to (``contrast`` severity 3)
 #: leaves 0.2 of it, a frame under a tenth has nothing left to read
 CONTRAST_SHARE = 0.1
+#: the least share of a frame's contrast left at a coarse scale (8 x 8 blocks), as a
+#: share of the least a training frame had. Frames of pure pixel noise keep 0.13; the
+#: least a clean frame kept is 0.47 (CartPole) to 0.84 (Donkey), and no camera
+#: degradation (severity 3 noise included) takes it lower than 0.43 (CartPole)
+STRUCTURE_SHARE = 0.5
 #: the fewest identical frames in a row that make a camera ``frozen`` (a camera slower
 #: than the loop repeats its last frame a few times; half a second at 20 Hz does not)
 STILL_FLOOR = 10
@@ -122,12 +128,12 @@ class InputDomain:
         #: read blur that the fitted statistics cannot
         self.sharpness_low_adapted = np.zeros(0)
         self.blur_admitted_adapted = 0
-        #: the most sharpness seen per direction, plus the margin (none: not judged)
-        self.sharpness_high = np.zeros(0)
         #: per direction, whether every training frame had a gradient along it
         self.edges_always = np.zeros(0, bool)
-        #: the least grey std a frame may have (nan: not judged)
+        #: the least grey std a frame may have, and the least share of it at a coarse
+        #: scale (``spread``; nan: not judged)
         self.contrast_low = float("nan")
+        self.structure_low = float("nan")
         #: the most identical frames in a row a stream may send (0: not judged)
         self.still_max = 0
 
@@ -142,7 +148,7 @@ class InputDomain:
 
     @property
     def judges_features(self) -> bool:
-        """Whether featureless frames (``contrast_low``, edges, noise) are judged."""
+        """Whether featureless frames (``contrast_low``, edges, structure) are judged."""
         return bool(np.isfinite(self.contrast_low))
 
     @property
@@ -152,16 +158,16 @@ class InputDomain:
 
     def fit(self, actions: np.ndarray, intensities: np.ndarray,
             exposure_free: bool = False, sharpnesses: np.ndarray | None = None,
-            contrasts: np.ndarray | None = None, still: int | None = None
+            spreads: np.ndarray | None = None, still: int | None = None
             ) -> InputDomain:
         """``actions`` (n, A) and per-frame mean intensities (n,) of the training frames.
         ``exposure_free``: the encoder reads no exposure (the frames' structures), so the
         intensity range is the one an adapting monitor accepts (``ADAPTED_INTENSITY``).
         ``sharpnesses``: the training frames' ``sharpness`` (n, 2) (nan for a direction
-        without edges); without it no frame is outside for its blur. ``contrasts``: their
-        grey std (n,) in [0, 1] and ``still``: the longest run of identical frames in a
-        training episode (``still_runs``); without them no frame is judged featureless
-        or frozen."""
+        without edges); without it no frame is outside for its blur. ``spreads``: their
+        ``spread`` (n, 2) on the [0, 1] scale, and ``still``: the longest run of
+        identical frames in a training episode (``still_runs``); without them no frame is
+        judged featureless or frozen."""
         a = np.asarray(actions, float)
         lo, hi = a.min(0), a.max(0)
         pad = self.margin * np.maximum(hi - lo, 1e-3)
@@ -174,21 +180,15 @@ class InputDomain:
         self.sharpness_low = self._below(sharpnesses)
         self.sharpness_low_adapted = self.sharpness_low.copy()
         self.blur_admitted = self.blur_admitted_adapted = 0
-        self.sharpness_high, self.edges_always = np.zeros(0), np.zeros(0, bool)
-        self.contrast_low, self.still_max = float("nan"), 0
-        if contrasts is not None and sharpnesses is not None:
-            c = np.asarray(contrasts, float)
-            self.contrast_low = CONTRAST_SHARE * float(c.min())
+        self.edges_always = np.zeros(0, bool)
+        self.contrast_low = self.structure_low = float("nan")
+        self.still_max = 0
+        if spreads is not None and sharpnesses is not None:
+            c = np.asarray(spreads, float).reshape(-1, 2)
+            self.contrast_low = CONTRAST_SHARE * float(c[:, 0].min())
+            self.structure_low = STRUCTURE_SHARE * float(np.nanmin(c[:, 1], initial=1.0))
             s = np.asarray(sharpnesses, float)
-            s = s.reshape(len(s), -1)
-            self.edges_always = np.isfinite(s).all(0)
-            high = np.full(s.shape[1], np.inf)
-            for j in range(s.shape[1]):
-                v = s[np.isfinite(s[:, j]), j]
-                if v.size:
-                    high[j] = v.max() + max(self.margin * (v.max() - v.min()),
-                                            SHARPNESS_FLOOR)
-            self.sharpness_high = high
+            self.edges_always = np.isfinite(s.reshape(len(s), -1)).all(0)
         if still is not None:
             self.still_max = max(int(still), STILL_FLOOR)
         return self
@@ -232,16 +232,16 @@ class InputDomain:
 
     def outside(self, intensities: np.ndarray, actions: np.ndarray,
                 adapted: bool = False, sharpnesses: np.ndarray | None = None,
-                contrasts: np.ndarray | None = None) -> np.ndarray:
+                spreads: np.ndarray | None = None) -> np.ndarray:
         """Which steps (n,) are outside the domain (``reasons`` says why)."""
-        return self.reasons(intensities, actions, adapted, sharpnesses, contrasts) != ""
+        return self.reasons(intensities, actions, adapted, sharpnesses, spreads) != ""
 
     def reasons(self, intensities: np.ndarray, actions: np.ndarray,
                 adapted: bool = False, sharpnesses: np.ndarray | None = None,
-                contrasts: np.ndarray | None = None) -> np.ndarray:
+                spreads: np.ndarray | None = None) -> np.ndarray:
         """Per step (n,), why its frame (its mean intensity in [0, 1], ``intensities``
-        (n,), its ``frame_sharpness``, ``sharpnesses`` (n, d), its grey std,
-        ``contrasts`` (n,)) or its action (``actions`` (n, A)) is outside the domain, or
+        (n,), its ``frame_sharpness``, ``sharpnesses`` (n, d), its ``spread``,
+        ``spreads`` (n, 2)) or its action (``actions`` (n, A)) is outside the domain, or
         "" inside it. ``adapted``: the monitor adapts its normalisation to the stream,
         which undoes a change of exposure or contrast, so only frames with almost no
         light or almost all of it (``ADAPTED_INTENSITY``, or beyond the training range
@@ -262,15 +262,16 @@ class InputDomain:
             s = np.asarray(sharpnesses, float).reshape(len(m), -1)
             rules.append((s < low).any(1))  # nan (no edges) is the featureless rule's
             names.append("frame blurrier than any trained on")
-        if self.judges_features and sharpnesses is not None and contrasts is not None:
+        if self.judges_features and sharpnesses is not None and spreads is not None:
             s = np.asarray(sharpnesses, float).reshape(len(m), -1)
-            c = np.asarray(contrasts, float).reshape(len(m))
-            if s.shape[1] == self.sharpness_high.size:
-                flat = (np.isnan(s) & self.edges_always).any(1)
-                rules.append(flat | ~(c >= self.contrast_low))
-                names.append("featureless frame (almost no contrast or no edges)")
-                rules.append((s > self.sharpness_high).any(1))
-                names.append("frame sharper than any trained on (noise)")
+            c = np.asarray(spreads, float).reshape(len(m), 2)
+            flat = ~(c[:, 0] >= self.contrast_low)  # nan: no contrast at all
+            if s.shape[1] == self.edges_always.size:
+                flat |= (np.isnan(s) & self.edges_always).any(1)
+            rules.append(flat)
+            names.append("featureless frame (almost no contrast or no edges)")
+            rules.append(~flat & (c[:, 1] < self.structure_low))
+            names.append("frame without structure (noise)")
         for rule, name in zip(rules[::-1], names[::-1], strict=True):  # the first says
             why[rule] = name
         return why
@@ -296,11 +297,11 @@ class InputDomain:
                 "blur_admitted": int(self.blur_admitted),
                 "sharpness_low_adapted": bound(self.sharpness_low_adapted),
                 "blur_admitted_adapted": int(self.blur_admitted_adapted),
-                "sharpness_high": [float(v) if np.isfinite(v) else None
-                                   for v in self.sharpness_high],
                 "edges_always": [bool(v) for v in self.edges_always],
                 "contrast_low": float(self.contrast_low)
                 if np.isfinite(self.contrast_low) else None,
+                "structure_low": float(self.structure_low)
+                if np.isfinite(self.structure_low) else None,
                 "still_max": int(self.still_max)}
 
     @classmethod
@@ -319,19 +320,29 @@ class InputDomain:
         out.sharpness_low_adapted = bound(state.get("sharpness_low_adapted",
                                                     state.get("sharpness_low")))
         out.blur_admitted_adapted = int(state.get("blur_admitted_adapted", 0))
-        out.sharpness_high = np.array([np.inf if v is None else float(v)
-                                       for v in state.get("sharpness_high") or []])
         out.edges_always = np.array(state.get("edges_always") or [], bool)
-        low = state.get("contrast_low")
-        out.contrast_low = float("nan") if low is None else float(low)
+        for name in ("contrast_low", "structure_low"):
+            low = state.get(name)
+            setattr(out, name, float("nan") if low is None else float(low))
         out.still_max = int(state.get("still_max", 0))
         return out
 
 
-def contrast(gray: np.ndarray) -> np.ndarray:
-    """Each grey frame's (n, H, W) std, on the frames' own scale: what is left to read."""
+def spread(gray: np.ndarray) -> np.ndarray:
+    """Per grey frame (n, H, W), what there is to read (n, 2): its std (contrast, on the
+    frames' own scale) and the share of that std left at a coarse scale, the std of its
+    means over blocks an eighth of the frame wide (nan without contrast). A scene keeps
+    most of its contrast at that scale; pixel noise keeps about 1/8 of it."""
     g = np.asarray(gray, np.float64)
-    return g.reshape(len(g), -1).std(1)
+    n, h, w = g.shape
+    b = max(2, min(h, w) // 8)
+    hb, wb = max(h // b, 1), max(w // b, 1)
+    blocks = g[:, :hb * b, :wb * b].reshape(n, hb, min(b, h), wb, min(b, w)).mean((2, 4))
+    std = g.reshape(n, -1).std(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        coarse = np.where(std > 0, blocks.reshape(n, -1).std(1) / np.where(std > 0, std, 1),
+                          np.nan)
+    return np.stack([std, coarse], 1)
 
 
 def still_runs(frames: np.ndarray, run: int = 0, previous: np.ndarray | None = None

@@ -401,13 +401,13 @@ class PostProcessor:
 
     def fit_domain(self, actions: np.ndarray, intensities: np.ndarray,
                    exposure_free: bool = False, sharpnesses: np.ndarray | None = None,
-                   contrasts: np.ndarray | None = None, still: int | None = None
+                   spreads: np.ndarray | None = None, still: int | None = None
                    ) -> PostProcessor:
         """The valid input domain from the training frames' actions (n, A), mean
-        intensities (n,), ``sharpness`` (n, 2), contrast (n,) and longest run of identical
+        intensities (n,), ``sharpness`` (n, 2), ``spread`` (n, 2) and longest run of identical
         frames (a step of ``STEPS`` that reads no score); as in ``InputDomain.fit``."""
         self.domain = InputDomain().fit(actions, intensities, exposure_free, sharpnesses,
-                                        contrasts, still)
+                                        spreads, still)
         return self
 
     def _static(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

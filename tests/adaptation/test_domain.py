@@ -145,3 +145,50 @@ def test_admitting_a_blur_lowers_the_bound_to_the_blurred_frames(cartpole_frames
     assert (again.blur_admitted, again.blur_admitted_adapted) == (1, 3)
     none = InputDomain().fit(np.zeros((len(g), 1)), g.mean((1, 2)))
     assert none.admit_blur(1, sharpness(g)).blur_admitted == 0
+
+
+def test_frames_without_anything_to_read_are_outside_and_clean_or_degraded_ones_are_not(
+        cartpole_frames):
+    """Fitted on real CartPole frames with their contrast: a uniform grey, a uniform colour,
+    stripes along one direction only and pixel noise are outside and say why; fresh clean
+    frames and every tuning family at every severity but blur stay inside the featureless
+    and noise rules (only the blur bound takes the blurred ones); the rules survive a state
+    round trip, and a model saved before them judges none of them."""
+    from safepred.adaptation.domain import spread
+
+    train, fresh = cartpole_frames
+    g = _gray(train) / 255
+    a = np.zeros((len(train), 1))
+    d = InputDomain().fit(a, g.mean((1, 2)), sharpnesses=sharpness(g), spreads=spread(g),
+                          still=1)
+    assert d.judges_features and d.edges_always.all() and d.still_max == 10
+
+    def why(frames: np.ndarray, domain: InputDomain = d) -> np.ndarray:
+        x = _gray(frames) / 255
+        return domain.reasons(x.mean((1, 2)), np.zeros((len(x), 1)), adapted=True,
+                              sharpnesses=domain.frame_sharpness(x), spreads=spread(x))
+
+    assert not why(train).any() and not why(fresh).any()
+    for family in (f for f in TUNING if f not in ("blur", "motion")):
+        for s in (1, 2, 3):
+            assert not why(corrupt(fresh, family, s, seed=1)).any(), (family, s)
+    for s in (1, 2, 3):  # blurred: the blur bound's, not the featureless rule's
+        assert set(why(corrupt(fresh, "blur", s))) == {"frame blurrier than any trained on"}
+    s = fresh.shape[1]
+    rng = np.random.default_rng(0)
+    grey = np.full((1, s, s, 3), 200, np.uint8)
+    colour = np.broadcast_to(np.array([90, 160, 40], np.uint8), (1, s, s, 3))
+    stripes = np.broadcast_to((np.arange(s) % 2 * 255).astype(np.uint8)[None, :, None, None],
+                              (1, s, s, 3))  # edges down the frame, none across it
+    noise = rng.integers(0, 256, (1, s, s, 3), dtype=np.uint8)
+    featureless = "featureless frame (almost no contrast or no edges)"
+    assert why(grey)[0] == why(colour)[0] == why(stripes)[0] == featureless
+    assert why(noise)[0] == "frame without structure (noise)"
+    again = InputDomain.from_state(d.state())
+    assert why(grey, again)[0] == featureless and again.still_max == 10
+    assert why(noise, again)[0] == why(noise)[0]
+    old = {k: v for k, v in d.state().items()  # a model saved before these rules
+           if k not in ("edges_always", "contrast_low", "structure_low", "still_max")}
+    before = InputDomain.from_state(old)
+    assert not before.judges_features and before.still_max == 0
+    assert not why(noise, before).any()
