@@ -139,6 +139,7 @@ class SafepredCLI(LightningCLI):
         check_stage_epochs(cfg.get("stage_max_epochs"))
         given = data["root"]
         if self.sections["collect"] is not None:
+            _enough_episodes(self.sections["collect"], data.get("block_length"))
             store = collect(self.sections["collect"])
             if given is None:
                 data["root"] = str(store.root)
@@ -232,6 +233,24 @@ def keys() -> list[str]:
     """The top-level keys of a fit config (``trainer``, ``model``, ``collect``, ...)."""
     return sorted({a.dest.split(".")[0] for a in parser()._actions
                    if a.dest not in ("help", "config", "print_config")})
+
+
+def _enough_episodes(collect_cfg, block_length: int | None) -> None:
+    """Refuse, before any controller is distilled or episode collected, simulated
+    episodes that cannot fill the splits: with ``MIN_UNITS`` episodes or more, and no
+    ``data.block_length``, whole episodes are the units, and training needs two (train
+    and early stopping), cal / val / test three evaluation episodes (``assign_splits``;
+    fewer episodes are cut into blocks, judged once their lengths are known)."""
+    from safepred.data.splits import MIN_UNITS
+
+    train, evaluation = collect_cfg.episodes, collect_cfg.eval_episodes
+    if collect_cfg.tubs or block_length is not None or train + evaluation < MIN_UNITS:
+        return
+    if evaluation > 0 and (train < 2 or evaluation < 3):
+        raise ConfigError(f"collect.episodes {train} and collect.eval_episodes {evaluation} "
+                          "cannot fill the splits: training needs at least 2 episodes (train "
+                          "and early stopping) and cal / val / test at least 3 evaluation "
+                          "episodes; raise them")
 
 
 def make_cli(argv: list[str] | Any | None = None) -> SafepredCLI:

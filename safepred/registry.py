@@ -270,7 +270,7 @@ def _version(client, uri: str):
         aliases = sorted(f"@{a} (v{v.version})" for v in versions for a in v.aliases)
         what = f"alias {alias!r}" if alias is not None else f"version {number!r}"
         raise DataError(f"{name} has no {what}; it has versions "
-                        f"{', '.join(sorted((v.version for v in versions), key=int))}"
+                        f"{', '.join(sorted((str(v.version) for v in versions), key=int))}"
                         f"{' and aliases ' + ', '.join(aliases) if aliases else ''}") from None
 
 

@@ -74,6 +74,17 @@ def test_cli_bad_key_gives_one_clear_error(tmp_path, capsys):
                                             "tubs": [str(tmp_path / "no_tub")]}}))
     assert main(["--config", str(conf)]) == 2
     assert "tub folder" in capsys.readouterr().err
+    from safepred.systems.donkey.tub import TubWriter
+
+    with TubWriter(tmp_path / "empty", ["cam/image_array", "user/angle", "user/throttle"],
+                   ["image_array", "float", "float"]):
+        pass  # a tub that was opened and closed without a record
+    conf.write_text(json.dumps({"collect": {"system": "donkey", "root": str(tmp_path / "d"),
+                                            "tubs": [str(tmp_path / "empty")],
+                                            "label": {"key": "user/angle"}}}))
+    assert main(["--config", str(conf)]) == 2
+    err = capsys.readouterr().err
+    assert "holds no records" in err and "Traceback" not in err and err.count("\n") == 1
 
 
 def _episode_bytes(store) -> dict[str, bytes]:

@@ -116,6 +116,16 @@ def test_a_damaged_or_foreign_bundle_names_itself(fitted_model, tmp_path):
         OnnxMonitor.load(bundle)
     bundle = export(fitted_model.monitor, tmp_path / "bundle")
     meta = json.loads((bundle / "monitor.json").read_text())
+    # an edited setting: without its domain, black frames would come out "safe"
+    (bundle / "monitor.json").write_text(json.dumps(
+        dict(meta, postprocessor=dict(meta["postprocessor"], domain=None))))
+    with pytest.raises(DataError, match=r"monitor\.json is damaged or was edited"):
+        OnnxMonitor.load(bundle)
+    sums = (bundle / "SHA256SUMS").read_text()
+    (bundle / "SHA256SUMS").unlink()
+    with pytest.raises(DataError, match="has no SHA256SUMS, so its files cannot be checked"):
+        OnnxMonitor.load(bundle)
+    (bundle / "SHA256SUMS").write_text(sums)
     (bundle / "monitor.json").write_text(json.dumps(dict(meta, format="safepred-bundle/0")))
     sums = (bundle / "SHA256SUMS").read_text().splitlines()
     (bundle / "SHA256SUMS").write_text("".join(  # a foreign bundle whose sums agree

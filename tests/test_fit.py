@@ -363,6 +363,19 @@ def test_bad_conformal_or_calibration_settings_fail_before_any_work(tiny_conf, b
     assert not root.exists()  # refused before collecting anything
 
 
+def test_too_few_episodes_are_refused_before_any_controller_is_distilled(tmp_path, capsys):
+    """The default config with one training episode among its evaluation episodes (the
+    splits need two): one line, before distillation or collection starts."""
+    from safepred.fit import main
+
+    root = tmp_path / "data"
+    assert main(["--config", "conf/donkey.yaml", f"--collect.root={root}",
+                 "--collect.episodes=1"]) == 2
+    err = capsys.readouterr().err
+    assert "collect.episodes 1" in err and "at least 2" in err and err.count("\n") == 1
+    assert not root.exists()
+
+
 @pytest.mark.slow  # 20-35 s: with the slow tests, to keep the default run under 5 min
 def test_the_run_status_tells_how_the_fit_ended(tiny_conf, monkeypatch, tmp_path):
     """One run per fit, closed once: FAILED when it raises after its stages, KILLED when

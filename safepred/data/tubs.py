@@ -93,6 +93,10 @@ def decode_tubs(tubs: list[str], root: str | Path, image_size: int, label,
                 progress: bool = True) -> EpisodeStore:
     """Decode ``tubs`` into an episode store under ``root`` (reused if already decoded)."""
     readers = [TubReader(t) for t in tubs]
+    for rd in readers:
+        if len(rd) == 0:
+            raise DataError(f"tub {rd.path} holds no records (none written, or all deleted); "
+                            "record a drive into it or leave it out of collect.tubs")
     csv_labels = read_label_csv(label.csv) if label.csv else None
     if csv_labels is not None:
         _check_csv(csv_labels, readers, label.csv)
