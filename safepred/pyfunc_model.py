@@ -84,14 +84,17 @@ class SafepredModel(PythonModel):
         if missing:
             raise DataError(f"the input has no {' and no '.join(map(repr, missing))}; pass a "
                             "dict {'images': (B, m, H, W, 3) array, 'actions': (B, m, A) array}")
+        import numpy as np
+
         try:
-            images = _pixels(model_input["images"])
-        except (TypeError, ValueError):
+            images = np.asarray(model_input["images"])
+        except (TypeError, ValueError):  # ragged nested lists
             images = None
         if images is None or images.ndim == 0 or images.dtype == object:
             raise DataError("images must be an array of windows (B, m, H, W, 3), got "
                             f"{type(model_input['images']).__name__}"
                             f"{'' if images is None else ' of shape ' + str(images.shape)}")
+        images = _pixels(images)
         if len(images) == 0:
             raise DataError("the input holds no window (a batch of 0); pass at least one")
         out = self.monitor.predict(images, model_input["actions"])
