@@ -117,6 +117,13 @@ def model_card(monitor, run, name: str, version: str) -> str:
                      f"[{domain.intensity[0]:.3f}, {domain.intensity[1]:.3f}]{sharp} (the "
                      "training data, with a margin): outside, the answer is an alarm with "
                      "`out_of_domain` set, never a confident safe.")
+        if domain.judges_features:
+            lines.append(f"- A frame it cannot judge is outside: grey std below "
+                         f"{domain.contrast_low:.4f} or no edges along a direction every "
+                         f"training frame had them in (featureless), less than "
+                         f"{domain.structure_low:.3f} of its contrast left in 8 x 8 blocks "
+                         f"(noise), or more than {domain.still_max} identical frames in a row "
+                         "(a frozen camera).")
     if shift is not None and shift.fitted:
         lines.append(f"- Shift score (Mahalanobis distance of a frame's latent from the cal "
                      f"frames'): above {shift.threshold:.2f}, the cal frames' "

@@ -31,3 +31,5 @@ def test_every_registered_version_carries_its_card(fitted_model, monkeypatch, tm
     assert (f"blur up to severity {domain.blur_admitted} admitted" if domain.blur_admitted
             else "no blur admitted") in card
     assert "`out_of_domain`" in card and "normalisation adaptation `always`" in card
+    assert f"grey std below {domain.contrast_low:.4f}" in card
+    assert f"more than {domain.still_max} identical frames in a row" in card

@@ -168,9 +168,8 @@ class SafetyPart:
         if frame.ndim != 3 or frame.shape[2] != 3:
             raise DataError(f"image_array must be an (H, W, 3) RGB or (H, W) grey frame, got "
                             f"shape {frame.shape}")
-        self.monitor._scaled(frame[None, :1, :1])  # dtype, as the monitor checks it
-        if frame.dtype != np.uint8:
-            self.monitor._scaled(frame[None])  # and every value of a float frame
+        if frame.dtype != np.uint8:  # its dtype and values, as the monitor checks them
+            self.monitor._scaled(frame[None])
         return area_resize(frame, self.monitor.image_size)
 
     def _step(self, image_array, angle, throttle) -> dict:

@@ -148,3 +148,98 @@ def test_the_numpy_resize_matches_opencvs_area_resize():
     theirs = cv2.resize(frame, (32, 32), interpolation=cv2.INTER_AREA)
     assert np.abs(ours.astype(int) - theirs).max() <= 1
     assert np.array_equal(area_resize(frame, 32), theirs)
+
+
+def _threaded(part):
+    import threading
+
+    thread = threading.Thread(target=part.update, daemon=True)
+    thread.start()
+    return thread
+
+
+def _wait_for(part, inputs, until, tries=400):
+    """Call run_threaded with ``inputs`` until ``until(answer)`` holds (the thread's
+    answers come one loop late)."""
+    import time
+
+    for _ in range(tries):
+        answer = part.run_threaded(*inputs)
+        if until(answer):
+            return answer
+        time.sleep(0.01)
+    raise AssertionError(f"never reached: last answer {answer}")
+
+
+def test_a_threaded_part_fails_closed_after_a_bad_input_a_dead_thread_or_a_stale_answer(
+        car, fitted_model):
+    """The probe of issue 47: a NaN angle used to end the scoring thread, after which a
+    black camera came out alarm False with the throttle passed through."""
+    _, bundle, _ = car
+    part = SafetyPart(str(bundle), brake_on_alarm=True, flags=True)
+    thread = _threaded(part)
+    frames = np.asarray(fitted_model.fresh.load(0).images)
+    try:
+        bad = _wait_for(part, (frames[0], float("nan"), 0.3),
+                        lambda a: a[-1].startswith("actions contain NaN"))
+        assert bad[3] is True and bad[4] == 0.0  # an alarm, the brake on
+        black = np.zeros((120, 160, 3), np.uint8)
+        out = _wait_for(part, (black, 0.1, 0.3), lambda a: a[-1] and "NaN" not in a[-1])
+        assert out[3] is True and out[4] == 0.0 and thread.is_alive()
+        # a dead scoring thread: every later loop says so and keeps the brake on
+        part._step = lambda *a: (_ for _ in ()).throw(SystemExit("worker killed"))
+        dead = _wait_for(part, (frames[1], 0.1, 0.3), lambda a: "died" in a[-1])
+        thread.join(2)
+        assert not thread.is_alive()
+        for _ in range(3):
+            again = part.run_threaded(frames[2], 0.1, 0.3)
+            assert again[3] is True and again[4] == 0.0 and "worker killed" in again[-1]
+        assert "SystemExit: worker killed" in dead[-1]
+    finally:
+        part.shutdown()
+
+
+def test_a_slow_scoring_thread_gives_stale_answers_as_alarms(car, fitted_model):
+    import time
+
+    _, bundle, _ = car
+    part = SafetyPart(str(bundle), brake_on_alarm=True, flags=True, max_age=0.05)
+    step = part.monitor.step
+
+    def slow(*args, **kwargs):
+        time.sleep(0.2)
+        return step(*args, **kwargs)
+
+    part.monitor.step = slow
+    thread = _threaded(part)
+    frames = np.asarray(fitted_model.fresh.load(0).images)
+    try:
+        first = part.run_threaded(frames[0], 0.1, 0.3)
+        assert first[3] is True and first[-1] == "no answer from the scoring thread yet"
+        stale = _wait_for(part, (frames[1], 0.1, 0.3), lambda a: a[-1].startswith("stale"))
+        assert stale[3] is True and stale[4] == 0.0 and stale[0] is None
+    finally:
+        part.shutdown()
+        thread.join(2)
+
+
+def test_the_part_takes_and_refuses_exactly_the_frames_the_monitor_does(car, fitted_model):
+    """Float frames in [0, 1] are scored as the same uint8 frames are (they were clipped
+    to black before); other floats and NaN are refused with the monitor's own message."""
+    from safepred.monitor import SafetyMonitor
+
+    _, bundle, _ = car
+    frames = np.asarray(fitted_model.fresh.load(0).images)
+    as_uint8 = SafetyPart(str(bundle), flags=True)
+    as_float = SafetyPart(str(bundle), flags=True)
+    for f in frames[:6]:
+        a, b = as_uint8.run(f, 0.1, 0.3), as_float.run(f / 255.0, 0.1, 0.3)
+        assert a[-1] == b[-1]
+        if a[0] is not None:
+            assert abs(a[0] - b[0]) < 1e-5
+    mon = SafetyMonitor.load(fitted_model.monitor_file)
+    for bad in (frames[0] * 1.0, np.full(frames[0].shape, np.nan), frames[0].astype(np.int32)):
+        with pytest.raises(DataError) as err:
+            mon.step(bad, [0.1, 0.3])
+        answer = as_float.run(bad, 0.1, 0.3)
+        assert answer[3] is True and answer[-1] == str(err.value)
