@@ -15,7 +15,8 @@ Then the cost of adapting in the loop: ``step`` with normalisation adaptation
 (``adapt: always``, an extra encoder pass per frame in batches of 8), with online
 intervals, recalibration and alarm thresholds, with both, with MEMO on the head (``memo:
 always``, 8 views, one step), with MEMO and normalisation adaptation, and with the valid
-input domain fitted (each frame's mean intensity and ``sharpness`` checked), each against
+input domain fitted (each frame's mean intensity, ``sharpness``, ``spread`` and the run
+of identical frames checked), each against
 the plain step, interleaved in the same run (m = 4). The target is at most 2x.
 
     python benchmarks/monitor.py
@@ -28,7 +29,7 @@ import time
 import numpy as np
 import torch
 
-from safepred.adaptation.domain import sharpness
+from safepred.adaptation.domain import sharpness, spread, still_runs
 from safepred.adaptation.shift import LatentShift
 from safepred.calibration.calibrators import select_calibrator
 from safepred.calibration.conformal import concali
@@ -110,7 +111,8 @@ def adaptation_cost(n: int = 400, m: int = 4) -> dict[str, float]:
         if how.get("domain"):  # fitted on the frames themselves: every step is inside
             gray = frames.mean(-1) / 255
             mon.postprocessor.fit_domain(actions, gray.mean((1, 2)),
-                                         sharpnesses=sharpness(gray))
+                                         sharpnesses=sharpness(gray), spreads=spread(gray),
+                                         still=int(still_runs(frames).max()))
         monitors[name] = mon
     times = {name: np.empty(n) for name in setups}
     with torch.no_grad():

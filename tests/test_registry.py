@@ -93,6 +93,7 @@ def test_a_missing_model_alias_or_version_is_one_line_in_every_command(fitted_mo
     from safepred.errors import DataError
     from safepred.export import main as export_main
     from safepred.predict import main as predict_main
+    from safepred.replay import main as replay_main
 
     monkeypatch.setenv("MLFLOW_TRACKING_URI", fitted_model.store)
     with pytest.raises(DataError, match=says):
@@ -102,5 +103,7 @@ def test_a_missing_model_alias_or_version_is_one_line_in_every_command(fitted_mo
     tub.mkdir()
     assert predict_main(["--model", uri, "--tub", str(tub), "--out",
                          str(tmp_path / "p.csv")]) == 2
+    assert replay_main(["--config", "conf/donkey.yaml", "--model_uri", uri, "--out",
+                        str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
-    assert err.count(says) == 2 and "Traceback" not in err
+    assert err.count(says) == 3 and "Traceback" not in err

@@ -1,0 +1,98 @@
+"""The valid input domain's rules on clean frames: the share of a fitted model's clean
+frames that each rule puts outside, on the training episodes it was fitted on and on the
+evaluation episodes (cal / val / test) it never saw, and the share of frames outside for
+any reason, with the rules of issue 47 (featureless, no structure, frozen) and without.
+
+Each rule is counted on its own (a frame can break several). Episodes are the
+independent draws: their number is printed beside each share.
+
+    python benchmarks/domain_rules.py --model_uri models:/safepred-donkey@champion \
+        --store data/donkey/store-*
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import glob
+
+import numpy as np
+from tqdm.auto import tqdm
+
+import safepred
+from safepred.adaptation.domain import sharpness, spread, still_runs
+from safepred.data.store import EpisodeStore
+
+
+def rules(domain, frames: np.ndarray, actions: np.ndarray, adapted: bool) -> dict:
+    """Per frame (T,), whether each rule puts it outside."""
+    gray = np.asarray(frames).mean(-1) / 255.0
+    sharp = sharpness(gray, domain.per_direction) if domain.judges_blur else None
+    sp = spread(gray)
+    m = gray.mean((1, 2))
+    lo, hi = (min(domain.intensity[0], 0.03), max(domain.intensity[1], 0.97)) if adapted \
+        else domain.intensity
+    out = {"action": ((actions < domain.action_low) | (actions > domain.action_high)).any(1),
+           "intensity": (m < lo) | (m > hi)}
+    if sharp is not None:
+        low = domain.sharpness_low_adapted if adapted else domain.sharpness_low
+        out["blur"] = (sharp < low).any(1)
+    if domain.judges_features:
+        edges = sharpness(gray)
+        flat = ~(sp[:, 0] >= domain.contrast_low)
+        if edges.shape[1] == domain.edges_always.size:
+            flat |= (np.isnan(edges) & domain.edges_always).any(1)
+        out["featureless"] = flat
+        out["no structure"] = ~flat & (sp[:, 1] < domain.structure_low)
+        out["frozen"] = still_runs(frames) > domain.still_max
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model_uri", required=True)
+    p.add_argument("--store", required=True, help="the episode store the model was fitted on")
+    args = p.parse_args()
+    monitor = safepred.load(args.model_uri)
+    domain = monitor.postprocessor.domain
+    if domain is None or not domain.judges_features:
+        raise SystemExit("the model's domain judges no featureless frames (fitted before)")
+    store = EpisodeStore.open(glob.glob(args.store)[0])
+    adapted = monitor.adapt != "off"
+    counts: dict[str, dict[str, int]] = {}
+    frames_in: dict[str, int] = {}
+    episodes: dict[str, int] = {}
+    before = copy.deepcopy(monitor)  # the same model without the new rules
+    before.postprocessor.domain.contrast_low = float("nan")
+    before.postprocessor.domain.still_max = 0
+    any_now: dict[str, int] = {}
+    any_before: dict[str, int] = {}
+    for name in tqdm(store.names(), desc="frames"):
+        ep = store.load(name)
+        group = "training" if ep.meta.get("role") != "eval" else "evaluation"
+        frames, actions = np.asarray(ep.images), np.asarray(ep.actions, float)
+        fired = rules(domain, frames, actions, adapted)
+        for rule, hit in fired.items():
+            counts.setdefault(group, {}).setdefault(rule, 0)
+            counts[group][rule] += int(hit.sum())
+        frames_in[group] = frames_in.get(group, 0) + len(frames)
+        episodes[group] = episodes.get(group, 0) + 1
+        gray = frames.mean(-1) / 255.0
+        for mon, tally in ((monitor, any_now), (before, any_before)):
+            why, _ = mon._in_domain(gray, actions.astype(np.float32), adapted,
+                                    still=still_runs(frames))
+            tally[group] = tally.get(group, 0) + int((why != "").sum())
+    print(f"model {args.model_uri} (adapting: {adapted}); store {store.root}")
+    print("| frames | episodes | frames | " + " | ".join(counts["training"]) +
+          " | outside, any rule | outside, without the new rules |")
+    print("|---" * (len(counts["training"]) + 5) + "|")
+    for group in ("training", "evaluation"):
+        n = frames_in[group]
+        cells = [f"{counts[group][r] / n:.5f} ({counts[group][r]})" for r in counts[group]]
+        print(f"| {group} | {episodes[group]} | {n} | " + " | ".join(cells) +
+              f" | {any_now[group] / n:.5f} ({any_now[group]}) | "
+              f"{any_before[group] / n:.5f} ({any_before[group]}) |")
+
+
+if __name__ == "__main__":
+    main()
