@@ -423,9 +423,9 @@ class MonitorLoop:
         x = self._scaled(f[None]).transpose(0, 3, 1, 2)
         a = self._checked_actions(np.reshape(action, -1), (self.action_dim,))
         self._t += 1
-        if safe is not None:
-            self._resolve(bool(safe))
         try:
+            if safe is not None:
+                self._resolve(bool(safe))
             return self._step(f, x, a)
         except Exception as exc:  # fail closed: the window starts again from clean frames
             self._clear_window()

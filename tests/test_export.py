@@ -84,6 +84,23 @@ def test_every_predictor_kind_exports_and_adapts_like_torch(predictor, tmp_path)
     assert rt._adapted_frames() == mon._adapted_frames()
 
 
+def test_the_runtime_fails_closed_when_a_graph_fails(fitted_model, tmp_path):
+    rt = OnnxMonitor.load(export(fitted_model.monitor, tmp_path / "b"))
+    ep = fitted_model.fresh.load(0)
+    frames, actions = np.asarray(ep.images), np.asarray(ep.actions)
+    outs = [rt.step(f, a) for f, a in zip(frames[:rt.window], actions, strict=False)]
+    assert outs[-1]["status"] == "scored"
+
+    class Broken:
+        def run(self, *args):
+            raise RuntimeError("onnxruntime: bad allocation")
+
+    rt.sessions["head"] = Broken()
+    out = rt.step(frames[rt.window], actions[rt.window])
+    assert out["status"] == "error" and out["alarm"].all() and not out["safe"].any()
+    assert out["reason"] == "error: RuntimeError: onnxruntime: bad allocation"
+
+
 def test_importing_and_running_the_runtime_imports_neither_torch_nor_mlflow(fitted_model,
                                                                               tmp_path):
     bundle = export(fitted_model.monitor, tmp_path / "bundle")
