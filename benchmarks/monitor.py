@@ -145,7 +145,7 @@ def main() -> None:
     c = adaptation_cost()
     print(f"\nmean step with adaptation / plain step (plain {c['plain_ms']:.2f} ms, m = 4):")
     print("| normalisation adaptation | online intervals + recalibration + alarm | both | MEMO | "
-          "MEMO + normalisation | valid input domain (intensity, sharpness) |")
+          "MEMO + normalisation | valid input domain (intensity, sharpness, spread, frozen) |")
     print("|---|---|---|---|---|---|")
     print(f"| {c['adapt']:.2f}x | {c['online+recalibrate']:.2f}x | {c['both']:.2f}x | "
           f"{c['memo']:.2f}x | {c['memo+adapt']:.2f}x | {c['domain']:.2f}x |")
