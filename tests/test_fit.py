@@ -364,6 +364,28 @@ def test_bad_conformal_or_calibration_settings_fail_before_any_work(tiny_conf, b
     assert not root.exists()  # refused before collecting anything
 
 
+def test_a_users_calibrator_named_by_class_path_is_fitted_and_chosen_like_a_built_in(
+        tiny_conf, tmp_path):
+    """``calibration.names`` with a class that lives in tests/, not in the package."""
+    import mlflow
+
+    from safepred.tracking import tracking_uri
+
+    conf = yaml.safe_load(tiny_conf.read_text())
+    conf["calibration"] = {"names": ["logistic", {
+        "class_path": "tests.calibration.test_calibrators.Cube", "init_args": {"powers": 9}}]}
+    tiny_conf.write_text(yaml.safe_dump(conf))
+    results = run(["--config", str(tiny_conf)])
+    assert 0 <= results["test/ece_calibrated_k3"] <= 1
+    client = mlflow.MlflowClient(tracking_uri())
+    run_ = client.search_runs([client.get_experiment_by_name("donkey").experiment_id])[0]
+    candidates = json.loads(Path(client.download_artifacts(
+        run_.info.run_id, "calibration/candidates_k3.json", str(tmp_path))).read_text())
+    assert "ece" in candidates["tests.calibration.test_calibrators.Cube"]
+    assert set(run_.data.tags["calibrator"].split(",")) <= {
+        "none", "logistic", "tests.calibration.test_calibrators.Cube"}
+
+
 def test_too_few_episodes_are_refused_before_any_controller_is_distilled(tmp_path, capsys):
     """The default config with one training episode among its evaluation episodes (the
     splits need two): one line, before distillation or collection starts."""

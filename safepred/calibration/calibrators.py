@@ -6,6 +6,11 @@ N^2: 46 s on 20,000 samples here), and ``netcal.presentation`` may not import wi
 matplotlib (nothing here imports it). So each candidate is fitted inside a guard: one
 that fails or returns its input unchanged is recorded and skipped, never fatal; ENIR is
 fitted on a random subsample of at most ``enir_max`` samples (recorded in the result).
+
+A user's own calibrator competes beside them, named by its class path
+(``mypkg.calib.Shrink``, or ``{"class_path": ..., "init_args": {...}}`` as LightningCLI
+names classes): any class with netcal's ``fit(scores, labels)`` and ``transform(scores)``.
+It is fitted, guarded, scored and chosen exactly as the built-ins are.
 """
 
 from __future__ import annotations
@@ -23,13 +28,50 @@ EPS = 1e-6
 TABLE_POINTS = 4097
 
 
-def _make(name: str):
-    from netcal.binning import BBQ, ENIR, HistogramBinning, IsotonicRegression
-    from netcal.scaling import BetaCalibration, LogisticCalibration, TemperatureScaling
+def calibrator_name(spec) -> str:
+    """The name a calibrator is reported by: a built-in's, or its class path."""
+    return spec["class_path"] if isinstance(spec, dict) else str(spec)
 
-    return {"temperature": TemperatureScaling, "logistic": LogisticCalibration,
-            "beta": BetaCalibration, "histogram": HistogramBinning,
-            "isotonic": IsotonicRegression, "enir": ENIR, "bbq": BBQ}[name]()
+
+def calibrator_class(spec) -> tuple[type, dict]:
+    """The class and init args of a calibrator named by ``spec`` (a built-in's name, a
+    dotted class path, or ``{"class_path": ..., "init_args": {...}}``).
+
+    Raises:
+        ValueError: an unknown name, a path that does not import, or a class without
+            ``fit`` and ``transform``.
+    """
+    import importlib
+
+    if isinstance(spec, dict):
+        path, kwargs = spec.get("class_path"), dict(spec.get("init_args") or {})
+    else:
+        path, kwargs = spec, {}
+    if path in CALIBRATORS:
+        from netcal.binning import BBQ, ENIR, HistogramBinning, IsotonicRegression
+        from netcal.scaling import BetaCalibration, LogisticCalibration, TemperatureScaling
+
+        return {"temperature": TemperatureScaling, "logistic": LogisticCalibration,
+                "beta": BetaCalibration, "histogram": HistogramBinning,
+                "isotonic": IsotonicRegression, "enir": ENIR, "bbq": BBQ}[path], kwargs
+    if not isinstance(path, str) or "." not in path:
+        raise ValueError(f"calibrator {path!r} is neither one of {list(CALIBRATORS)} nor a "
+                         "class path (package.module.Class)")
+    module, _, name = path.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"calibrator {path!r} does not import ({exc}); is its package on "
+                         "the Python path?") from None
+    if not (callable(getattr(cls, "fit", None)) and callable(getattr(cls, "transform", None))):
+        raise ValueError(f"calibrator {path!r} has no fit(scores, labels) and "
+                         "transform(scores) (netcal's interface)")
+    return cls, kwargs
+
+
+def _make(spec):
+    cls, kwargs = calibrator_class(spec)
+    return cls(**kwargs)
 
 
 @dataclass
@@ -98,16 +140,16 @@ class Selection:
     candidates: dict[str, dict[str, float | str]] = field(default_factory=dict)
 
 
-def _fit(name: str, p: np.ndarray, y: np.ndarray, enir_max: int, rng) -> Calibrator:
-    if name == "enir" and len(p) > enir_max:
+def _fit(spec, p: np.ndarray, y: np.ndarray, enir_max: int, rng) -> Calibrator:
+    if spec == "enir" and len(p) > enir_max:
         keep = rng.choice(len(p), enir_max, replace=False)
         p, y = p[keep], y[keep]
-    model = _make(name)
+    model = _make(spec)
     with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()), \
             contextlib.redirect_stdout(io.StringIO()):
         warnings.simplefilter("ignore")
         model.fit(np.clip(p, EPS, 1 - EPS), y.astype(int))
-    return Calibrator(name, model)
+    return Calibrator(calibrator_name(spec), model)
 
 
 CRITERIA = ("ece", "brier", "logloss")
@@ -208,11 +250,12 @@ def select_calibrator(p_cal: np.ndarray, y_cal: np.ndarray, names=CALIBRATORS,
 
     outputs = {"none": raw}
     results: dict[str, dict[str, float | str]] = {"none": scores(raw)}
-    for name in names:
+    specs = {calibrator_name(spec): spec for spec in names}
+    for name, spec in specs.items():
         try:
             pooled = []
             for held in splits:
-                cal = _fit(name, p_cal[~held], y_cal[~held], enir_max, rng)
+                cal = _fit(spec, p_cal[~held], y_cal[~held], enir_max, rng)
                 pooled.append(cal(np.clip(p_cal[held], EPS, 1 - EPS)))
             out = np.concatenate(pooled)
             if not np.isfinite(out).all():
@@ -231,5 +274,6 @@ def select_calibrator(p_cal: np.ndarray, y_cal: np.ndarray, names=CALIBRATORS,
     else:
         best = min((k for k, v in results.items() if "ece" in v),
                    key=lambda k: results[k][criterion])
-    chosen = Calibrator("none") if best == "none" else _fit(best, p_cal, y_cal, enir_max, rng)
+    chosen = Calibrator("none") if best == "none" else \
+        _fit(specs[best], p_cal, y_cal, enir_max, rng)
     return Selection(chosen, results)

@@ -15,6 +15,7 @@ which labels a censored end left known.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -25,6 +26,7 @@ from safepred.calibration.calibrators import (
     CRITERIA,
     Calibrator,
     Selection,
+    calibrator_class,
     select_calibrator,
 )
 from safepred.calibration.conformal import (
@@ -40,7 +42,9 @@ from safepred.errors import ConfigError
 class CalibrationConfig:
     """Calibrator selection settings (``--calibration.*``)."""
 
-    names: list[str] = field(default_factory=lambda: list(CALIBRATORS))
+    #: candidates: built-in names, class paths of your own (netcal's fit / transform) or
+    #: {class_path, init_args}
+    names: list[str | dict[str, Any]] = field(default_factory=lambda: list(CALIBRATORS))
     holdout: float = 0.3
     bins: int = 10
     enir_max: int = 4000
@@ -53,10 +57,13 @@ class CalibrationConfig:
         if self.criterion not in CRITERIA:
             raise ConfigError(f"calibration.criterion must be one of {list(CRITERIA)}, got "
                               f"{self.criterion!r}")
-        bad = [n for n in self.names if n not in CALIBRATORS]
-        if bad:
-            raise ConfigError(f"calibration.names {bad} unknown; choose from {list(CALIBRATORS)} "
-                              "(the raw scores, 'none', always compete)")
+        for spec in self.names:
+            try:
+                calibrator_class(spec)
+            except ValueError as exc:
+                raise ConfigError(f"calibration.names: {exc}; choose from "
+                                  f"{list(CALIBRATORS)} or name a class of your own (the "
+                                  "raw scores, 'none', always compete)") from None
         if not 0 < self.holdout < 1 or self.bins < 1 or self.folds < 2 or self.enir_max < 10:
             raise ConfigError("calibration: holdout must be in (0, 1), bins >= 1, folds >= 2, "
                               "enir_max >= 10")

@@ -122,3 +122,58 @@ def test_the_saved_lookup_table_is_the_calibrator_within_its_bound(name):
     else:
         assert err[~near].max() < 1e-4 if (~near).any() else True
         assert err.max() <= np.abs(np.diff(values)).max() + 1e-9
+
+
+class Cube:
+    """A user's calibrator, outside the package: P(safe) -> P(safe) ** (1 / power), with the
+    power fitted by least squares on a grid (netcal's fit / transform)."""
+
+    def __init__(self, powers: int = 41) -> None:
+        self.grid = np.linspace(0.2, 5.0, powers)
+        self.power = 1.0
+
+    def fit(self, scores, labels):
+        s, y = np.asarray(scores, float), np.asarray(labels, float)
+        self.power = min(self.grid, key=lambda a: float(np.mean((s ** (1 / a) - y) ** 2)))
+        return self
+
+    def transform(self, scores):
+        return np.asarray(scores, float) ** (1 / self.power)
+
+
+class Broken:
+    def fit(self, scores, labels):
+        raise RuntimeError("my calibrator fell over")
+
+    def transform(self, scores):
+        return scores
+
+
+CUBE = f"{__name__}.Cube"
+
+
+def test_a_users_calibrator_by_class_path_competes_like_the_built_ins():
+    """The over-pessimistic scores are P ** 3: the user's power map is the right family,
+    so it wins on cal and lowers ECE on fresh data; one that fails is skipped and logged,
+    never fatal; its init args come as LightningCLI gives them."""
+    raw, y = _miscalibrated(3000, 4)
+    sel = select_calibrator(raw, y, names=("temperature", CUBE, f"{__name__}.Broken"))
+    assert "ece" in sel.candidates[CUBE] and sel.chosen.name == CUBE
+    assert sel.candidates[f"{__name__}.Broken"]["skipped"].startswith("RuntimeError: my ca")
+    fresh, y_fresh = _miscalibrated(4000, 5)
+    assert ece(sel.chosen(fresh), y_fresh) < 0.5 * ece(fresh, y_fresh)
+    assert sel.chosen.model.power == pytest.approx(3.0, abs=0.25)
+    spec = {"class_path": CUBE, "init_args": {"powers": 3}}
+    sel = select_calibrator(raw, y, names=(spec,))
+    assert CUBE in sel.candidates and len(_fit(spec, raw, y, 10, None).model.grid) == 3
+
+
+@pytest.mark.parametrize("bad, says", [
+    ("nosuch", "neither one of"), ("no.such.Module", "does not import"),
+    (f"{__name__}.np", r"has no fit\(scores, labels\)")])
+def test_a_calibrator_that_cannot_be_used_is_refused_before_any_work(bad, says):
+    from safepred.calibration.postprocess import CalibrationConfig
+    from safepred.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=f"calibration.names: .*{says}"):
+        CalibrationConfig(names=["logistic", bad])
