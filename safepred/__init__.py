@@ -13,9 +13,11 @@ except PackageNotFoundError:  # a source tree that was never installed
     __version__ = "0+unknown"
 
 
-def load(uri: str):
+def load(uri: str, verify: bool = True):
     """Load a registered model (``models:/safepred-donkey@champion``), a run's model or a
-    saved monitor file as a ``SafetyMonitor`` (``safepred.registry.load``)."""
+    saved monitor file as a ``SafetyMonitor``, its files read as data and checked against
+    their checksums (``safepred.registry.load``; ``verify`` False admits a model saved
+    before checksums)."""
     from safepred.registry import load as _load
 
-    return _load(uri)
+    return _load(uri, verify)

@@ -2,8 +2,9 @@
 
 Reads the ``collect`` section of the config (see ``CollectConfig``), trains or loads the
 configured image controllers, runs episodes (in ``num_envs`` processes) and writes them
-to the episode store. Donkey episodes are recorded as Tub v2 first and then decoded into
-the store. Reruns resume: finished episodes are kept, missing ones are collected.
+to the episode store. A system that ``records_tubs`` (Donkey) records its episodes as Tub
+v2 first, and they are then decoded into the store. Reruns resume: finished episodes are
+kept, missing ones are collected.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from safepred.controllers.base import Controller, NoisyController, RandomControl
 from safepred.data.store import Episode, EpisodeStore
 from safepred.errors import ConfigError, run_main
 from safepred.keys import digest
-from safepred.systems import SYSTEMS, make_system
+from safepred.systems import make_system, system_class
 from safepred.systems.base import System
 
 
@@ -89,6 +90,8 @@ LOOKS = ("camera", "own")
 class CollectConfig:
     """What to collect and where."""
 
+    #: a built-in system's name (``donkey``, ``cartpole``, ``carracing``) or the class path
+    #: of a ``System`` subclass of your own
     system: str
     root: str
     episodes: int = 20
@@ -121,8 +124,7 @@ class CollectConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if self.system not in SYSTEMS:
-            raise ConfigError(f"unknown system {self.system!r}; choose one of {list(SYSTEMS)}")
+        cls = system_class(self.system)
         if self.episodes < 1 or self.max_steps < 1 or self.num_envs < 1:
             raise ConfigError("collect.episodes, max_steps and num_envs must be >= 1")
         if self.image_size < 16 or self.image_size % 16:
@@ -131,8 +133,9 @@ class CollectConfig:
         if self.eval_episodes < 0 or (self.eval_max_steps is not None
                                       and self.eval_max_steps < 1):
             raise ConfigError("collect.eval_episodes must be >= 0 and eval_max_steps >= 1")
-        if self.tubs and self.system != "donkey":
-            raise ConfigError("collect.tubs (recorded Tub v2 folders) is only for system donkey")
+        if self.tubs and not cls.records_tubs:
+            raise ConfigError(f"collect.tubs (recorded Tub v2 folders) is for a system that "
+                              f"records tubs (donkey); {self.system} does not")
         if not self.controllers:
             raise ConfigError("collect.controllers must list at least one controller")
         if not 0.0 <= self.randomized <= 1.0:
@@ -145,9 +148,9 @@ class CollectConfig:
             raise ConfigError(f"collect.randomized_look is camera (the frames the camera saw) "
                               f"or own (the drive drawn again in the system's own look); got "
                               f"{self.randomized_look!r}")
-        if self.randomized_look == "own" and (self.system != "donkey" or not self.randomized):
+        if self.randomized_look == "own" and (not cls.redraws or not self.randomized):
             raise ConfigError("collect.randomized_look own draws randomized drives again from "
-                              "their recorded poses: it needs system donkey and "
+                              "their recorded poses: it needs a system that can (donkey) and "
                               "collect.randomized > 0")
         check_root(self.root, "collect.root")
 
@@ -348,26 +351,15 @@ def run_episode(system: System, controller: Controller, seed: int, max_steps: in
             np.asarray(safe, np.uint8), camera, end)
 
 
-def write_tub(path: Path, camera: list[np.ndarray], actions: np.ndarray, states: np.ndarray,
-              controller: str, seed: int, end: str = "time_limit", role: str = "train",
-              randomized: bool = False, look: str = "camera") -> None:
-    """Record a simulated donkey episode as a Tub v2 (the interchange format)."""
-    from safepred.systems.donkey.tub import TubWriter
-
-    inputs = ["cam/image_array", "user/angle", "user/throttle", "user/mode", "pos/cte",
-              "pos/pos_x", "pos/pos_y", "pos/speed"]
-    types = ["image_array", "float", "float", "str", "float", "float", "float", "float"]
-    meta = {"simulator": "safepred.donkey", "controller": controller, "seed": seed,
-            "end": end, "role": role}
+def tub_meta(controller: str, seed: int, end: str = "time_limit", role: str = "train",
+             randomized: bool = False, look: str = "camera") -> dict[str, Any]:
+    """The metadata a recorded episode's tub carries."""
+    meta: dict[str, Any] = {"controller": controller, "seed": seed, "end": end, "role": role}
     if randomized:
         meta["appearance"] = "randomized"
     if look != "camera":
         meta["look"] = look
-    with TubWriter(path, inputs, types, meta) as tub:
-        for img, a, s in zip(camera, actions, states, strict=True):
-            tub.write({"cam/image_array": img, "user/angle": a[0], "user/throttle": a[1],
-                       "user/mode": "local", "pos/cte": s[4], "pos/pos_x": s[0],
-                       "pos/pos_y": s[1], "pos/speed": s[3]})
+    return meta
 
 
 def _worker(args: tuple[CollectConfig, list[int]]) -> list[tuple[int, int]]:
@@ -382,8 +374,7 @@ def _worker(args: tuple[CollectConfig, list[int]]) -> list[tuple[int, int]]:
         if randomized & set(indices) else None
     plan = assign_controllers(cfg)
     eval_plan = assign_controllers(cfg, cfg.eval_episodes)
-    store = EpisodeStore.open(Path(cfg.root) / "episodes_store") if cfg.system != "donkey" \
-        else None
+    store = None if system.records_tubs else EpisodeStore.open(store_path(cfg))
     done = []
     for i in indices:
         role = "eval" if i >= EVAL_OFFSET else "train"
@@ -405,8 +396,8 @@ def _worker(args: tuple[CollectConfig, list[int]]) -> list[tuple[int, int]]:
         if store is not None:
             store.write_episode(i, Episode(images, actions, states, safe, meta))
         else:
-            write_tub(Path(cfg.root) / "tubs" / f"ep_{i:06d}", camera, actions, states,
-                      ctrl.name, seed, end, role, randomized=i in randomized, look=look)
+            system.write_tub(Path(cfg.root) / "tubs" / f"ep_{i:06d}", camera, actions, states,
+                             tub_meta(ctrl.name, seed, end, role, i in randomized, look))
         done.append((i, len(safe)))
     system.close()
     if shifted is not None:
@@ -415,7 +406,7 @@ def _worker(args: tuple[CollectConfig, list[int]]) -> list[tuple[int, int]]:
 
 
 def store_path(cfg: CollectConfig) -> Path:
-    """The episode store of a simulated (non-donkey) collection."""
+    """The episode store of a collection that records no tubs."""
     return Path(cfg.root) / "episodes_store"
 
 
@@ -440,7 +431,8 @@ def collect(cfg: CollectConfig) -> EpisodeStore:
 
 
 def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
-    if cfg.system == "donkey" and cfg.tubs:
+    cls = system_class(cfg.system)
+    if cls.records_tubs and cfg.tubs:
         from safepred.data.tubs import decode_tubs
 
         return decode_tubs(cfg.tubs, root, cfg.image_size, cfg.label, cfg.progress)
@@ -451,11 +443,11 @@ def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
                 "label_source": "true state (simulator)", "config": cfg.provenance()}
     system.close()
     tub_root = root / "tubs"
-    if cfg.system == "donkey":
+    if cls.records_tubs:
         tub_root.mkdir(parents=True, exist_ok=True)
         EpisodeStore.create(root / "tub_provenance", manifest)  # refuses a changed config
         todo = [i for i in cfg.indices() if not (tub_root / f"ep_{i:06d}").is_dir()]
-        from safepred.systems.donkey.tub import TubReader
+        from safepred.data.tubs import TubReader
 
         def meta_of(i: int) -> dict | None:
             tub = tub_root / f"ep_{i:06d}"
@@ -470,12 +462,12 @@ def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
     if todo:
         prepare_controllers(cfg)
         _run_parallel(cfg, todo)
-    if cfg.system == "donkey":
+    if cls.records_tubs:
         from safepred.data.tubs import decode_tubs
 
         tubs = [str(tub_root / f"ep_{i:06d}") for i in cfg.indices()]
-        threshold = float(cfg.system_kwargs.get("lane_width", 0.7)) / 2
-        label = TubLabelConfig(key="pos/cte", threshold=threshold)
+        key, threshold = cls.tub_label(cfg.system_kwargs)
+        label = TubLabelConfig(key=key, threshold=threshold)
         return decode_tubs(tubs, root, cfg.image_size, label, cfg.progress)
     store = EpisodeStore.open(store_path(cfg))
     store.seal()  # complete now: what verify checks the store against

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from safepred.adaptation.domain import spread, still_runs
+from safepred.adaptation.domain import featureless, frozen_after, spread, still_runs
 from safepred.calibration.online import OnlineAlarm, OnlineBounds, OnlineConfig, OnlineRecalibration
 from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
@@ -203,18 +203,20 @@ class MonitorLoop:
         adapted to the stream (``step`` only), which accepts a wider range of exposure."""
         domain = self.postprocessor.domain
         n = int(np.prod(actions.shape[:-1]))
-        if domain is None or not domain.fitted:
-            return np.full(n, "", dtype=object), actions
-        flat = actions.reshape(-1, actions.shape[-1])
         g = np.asarray(gray).reshape(-1, *np.shape(gray)[-2:])
-        judged = domain.judges_blur or domain.judges_features
-        sharp = domain.frame_sharpness(g) if judged else None
-        why = domain.reasons(g.mean((1, 2)), flat, adapted, sharp,
-                             spread(g) if domain.judges_features else None)
-        if still is not None and domain.still_max > 0:
-            frozen = (np.asarray(still).reshape(-1) > domain.still_max) & (why == "")
-            why[frozen] = f"camera frozen (more than {domain.still_max} identical frames)"
-        clipped = np.asarray(domain.clip(flat), np.float32).reshape(actions.shape)
+        spreads = spread(g)
+        if domain is None or not domain.fitted:  # still: a uniform frame, a frozen camera
+            why, clipped = featureless(np.full(n, "", dtype=object), spreads), actions
+        else:
+            flat = actions.reshape(-1, actions.shape[-1])
+            judged = domain.judges_blur or domain.judges_features
+            sharp = domain.frame_sharpness(g) if judged else None
+            why = domain.reasons(g.mean((1, 2)), flat, adapted, sharp, spreads)
+            clipped = np.asarray(domain.clip(flat), np.float32).reshape(actions.shape)
+        if still is not None:
+            limit = frozen_after(domain)
+            frozen = (np.asarray(still).reshape(-1) > limit) & (why == "")
+            why[frozen] = f"camera frozen (more than {limit} identical frames)"
         return why, clipped
 
     @staticmethod
@@ -246,14 +248,20 @@ class MonitorLoop:
         forced (the domain's ``why`` per window), or "" where the model answered."""
         raw = np.asarray(raw, np.float64)
         if not np.isfinite(raw).all():
-            raise DataError("the predictor returned NaN or inf for an input inside its "
-                            "domain; its weights are corrupt: reload or retrain the model")
+            raise DataError("the predictor returned NaN or inf; its weights are corrupt: "
+                            "reload or retrain the model")
         outside = None if why is None else np.asarray(why, object) != ""
         out = self.postprocessor(raw, self.online, latents, outside, self.recalibration,
                                  self.online_alarm)
         out["reason"] = np.full(len(raw), "", dtype=object) if why is None else \
             np.asarray(why, object)
         return out
+
+    def skip(self, reason: str, status: str = "missing") -> dict[str, np.ndarray]:
+        """No frame to score this loop (a front end's missing or refused input): the
+        window starts again, so no later answer spans the gap; an alarm (``closed``)."""
+        self._clear_window()
+        return self.closed(reason, status)
 
     def closed(self, reason: str, status: str = "error") -> dict[str, np.ndarray]:
         """The answer when the model cannot vouch for the robot (``status``: ``error``,
@@ -415,13 +423,21 @@ class MonitorLoop:
         Raises:
             DataError: a frame or action that is not one (shape, dtype, NaN): refused.
         """
-        f = np.asarray(frame)
-        want = (self.image_size, self.image_size, 3)
-        if f.shape != want:
-            raise DataError(f"frame must have shape {want}, got {f.shape}; resize frames to "
-                            f"{self.image_size}x{self.image_size}")
-        x = self._scaled(f[None]).transpose(0, 3, 1, 2)
-        a = self._checked_actions(np.reshape(action, -1), (self.action_dim,))
+        try:
+            f = np.asarray(frame)
+            want = (self.image_size, self.image_size, 3)
+            if f.shape != want:
+                raise DataError(f"frame must have shape {want}, got {f.shape}; resize frames "
+                                f"to {self.image_size}x{self.image_size}")
+            x = self._scaled(f[None]).transpose(0, 3, 1, 2)
+            a = self._checked_actions(np.reshape(action, -1), (self.action_dim,))
+        except (DataError, TypeError, ValueError) as exc:
+            # refused: the window starts again, so no later answer spans the gap
+            self._clear_window()
+            if isinstance(exc, DataError):
+                raise
+            raise DataError(f"frame or action is not an array of numbers: "
+                            f"{str(exc).splitlines()[0][:160]}") from None
         self._t += 1
         try:
             if safe is not None:
@@ -443,7 +459,9 @@ class MonitorLoop:
         if self.encoded:
             # only a frame inside the domain may move the statistics (a black frame, a
             # covered lens must not teach the encoder what the road looks like)
-            if self._adapting and (self.adapt == "always" or self._lost) and not why[0]:
+            # nor a frame repeated (a camera freezing teaches nothing new)
+            if self._adapting and (self.adapt == "always" or self._lost) and not why[0] \
+                    and self._still == 1:
                 self._observe(x[0])
             z = self._encode(x)
             self._latents.append(z[0])

@@ -208,13 +208,13 @@ def digest(state: dict) -> str:
 
     h = hashlib.sha256()
 
-    def feed(value) -> None:
+    def feed(value, top: bool = False) -> None:
         if isinstance(value, torch.Tensor):
             t = value.detach().cpu().contiguous()
             h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
             h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
         elif isinstance(value, dict):
-            keys = sorted((k for k in value if k != "digest"), key=str)
+            keys = sorted((k for k in value if not (top and k == "digest")), key=str)
             h.update(f"D{len(keys)}".encode())
             for k in keys:
                 h.update(f"K{k!r}".encode())
@@ -232,7 +232,7 @@ def digest(state: dict) -> str:
         else:
             h.update(f"V{value!r}".encode())
 
-    feed(state)
+    feed(state, top=True)
     return h.hexdigest()
 
 

@@ -36,11 +36,11 @@ def _pixels(images):
     return x
 
 
-def _served_error(line: str):
+def _served_error(line: str, internal: bool = False):
     """A 400 whose message stays ``line``: MLflow's scoring server rewrites the message of
     any error from ``predict`` to "Failed to predict data '<the whole input>'. Error: ...",
     which echoes the request back (megabytes of pixels) around the one line that matters."""
-    from mlflow.exceptions import INVALID_PARAMETER_VALUE, MlflowException
+    from mlflow.exceptions import INTERNAL_ERROR, INVALID_PARAMETER_VALUE, MlflowException
 
     class ServedError(MlflowException):
         @property
@@ -51,7 +51,7 @@ def _served_error(line: str):
         def message(self, value: str) -> None:  # the server's rewrite is dropped
             pass
 
-    return ServedError(line, error_code=INVALID_PARAMETER_VALUE)
+    return ServedError(line, error_code=INTERNAL_ERROR if internal else INVALID_PARAMETER_VALUE)
 
 
 class SafepredModel(PythonModel):
@@ -69,9 +69,10 @@ class SafepredModel(PythonModel):
             if os.environ.get("_MLFLOW_IS_IN_SERVING_ENVIRONMENT") == "true":
                 # served: a 400 whose message is this one line, not a 500-style report
                 # with a traceback and the server's file paths
-                line = str(exc) if isinstance(exc, DataError) else \
-                    f"internal error ({type(exc).__name__}); no answer: treat as unsafe"
-                raise _served_error(line) from None
+                if isinstance(exc, DataError):
+                    raise _served_error(str(exc)) from None
+                raise _served_error(f"internal error ({type(exc).__name__}); no answer: treat "
+                                    "as unsafe", internal=True) from None
             raise
 
     def _predict(self, model_input):

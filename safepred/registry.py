@@ -236,8 +236,8 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
 
 
 def _version(client, uri: str):
-    """The registered version a ``models:/name@alias`` or ``models:/name/version`` URI
-    names (None for other URIs).
+    """The registered version a ``models:/name@alias``, ``models:/name/version`` or
+    ``models:/name/latest`` URI names (None for other URIs, a stage's among them).
 
     Raises:
         DataError: no such model, alias or version (one line, naming what there is).
@@ -256,12 +256,17 @@ def _version(client, uri: str):
         return None  # a logged model's id (models:/m-...)
     try:
         versions = client.search_model_versions(f"name = '{name}'")
-    except Exception:
-        versions = []
+    except Exception as exc:  # the store itself: unreachable, refused, damaged
+        raise DataError(f"could not ask {tracking_uri()} for {name}'s versions: "
+                        f"{str(exc).splitlines()[0][:200]}") from None
     if not versions:
         raise DataError(f"no registered model named {name!r} in {tracking_uri()}; fit one "
                         "(python -m safepred.fit) or set MLFLOW_TRACKING_URI to the store "
                         "that holds it")
+    if number == "latest":
+        return max(versions, key=lambda v: int(v.version))
+    if number is not None and not number.isdigit():
+        return None  # a stage (models:/name/Production): MLflow resolves it
     try:
         if alias is not None:
             return client.get_model_version_by_alias(name, alias)
@@ -329,4 +334,8 @@ def load(uri: str, verify: bool = True):
                 raise DataError(f"{uri}: artifacts/{file.name} differs from the SHA-256 that "
                                 f"{where} recorded at registration (damaged or edited); "
                                 "refit, or register the model again")
+        if verify and recorded["its MLmodel"] is None and recorded["the registry"] is None:
+            raise DataError(f"{uri} carries no SHA-256 of its monitor file (registered before "
+                            "safepred recorded one); refit, or load it with verify=False "
+                            "once you trust where it came from")
         return SafetyMonitor.load(file, verify)

@@ -148,10 +148,13 @@ def _check_look(args) -> None:
 
     if args.look not in LOOKS:
         raise ConfigError(f"--look is {' or '.join(LOOKS)}, got {args.look!r}")
+    from safepred.systems import system_class
+
     if args.look == "own" and (args.tub or args.collect is None
-                               or args.collect.system != "donkey"):
+                               or not system_class(args.collect.system).redraws):
         raise ConfigError("--look own draws simulated drives again from their recorded poses: "
-                          "it needs --config conf/donkey.yaml (no --tub)")
+                          "it needs the config of a system that can (conf/donkey.yaml; no "
+                          "--tub)")
 
 
 def _degradation(degrade: str | None) -> tuple[str, int] | None:

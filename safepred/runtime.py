@@ -199,11 +199,11 @@ class OnnxMonitor(MonitorLoop):
         self._buffer.append(frame)
         if len(self._buffer) < self._batch:
             return
-        batch = self.sessions["observe"].run(None, {"frames": np.stack(self._buffer)})
+        frames, self._buffer = np.stack(self._buffer), []  # spent, whatever the graph does
+        batch = self.sessions["observe"].run(None, {"frames": frames})
         m = np.float32(self._momentum)
         self._stats = [(1 - m) * s + m * b for s, b in zip(self._stats, batch, strict=True)]
-        self._frames_seen += len(self._buffer)
-        self._buffer.clear()
+        self._frames_seen += len(frames)
 
     def _adapted_frames(self) -> int:
         return self._frames_seen

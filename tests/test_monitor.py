@@ -279,7 +279,8 @@ def test_inputs_outside_the_training_domain_raise_the_alarm_and_say_why(tmp_path
     mon = _encoder_monitor()
     rng = np.random.default_rng(4)
     mon.postprocessor.fit_domain(rng.uniform(-1, 1, (500, 2)), rng.uniform(0.4, 0.6, 500))
-    frames = np.full((10, 16, 16, 3), 128, np.uint8)
+    # frames with texture (a uniform frame is featureless for every model)
+    frames = rng.integers(100, 157, (10, 16, 16, 3), dtype=np.uint8)
     actions = rng.uniform(-0.5, 0.5, (10, 2)).astype(np.float32)
     actions[6] = 1e30
     frames[2] = 0  # a black frame
@@ -533,3 +534,45 @@ def test_a_flipped_bit_or_an_edited_setting_never_loads(fitted_model, tmp_path):
     with pytest.raises(DataError, match="carries no digest"):
         SafetyMonitor.load(tmp_path / "old.pt")
     assert SafetyMonitor.load(tmp_path / "old.pt", verify=False).postprocessor.domain is None
+
+
+def test_no_answer_spans_a_refused_frame(tmp_path):
+    """A frame or action refused mid-drive: the window starts again, so the next answers
+    warm up instead of stitching frames from before and after the gap."""
+    mon = _monitor()
+    frames = np.random.default_rng(1).integers(0, 255, (4, 16, 16, 3), dtype=np.uint8)
+    for f in frames[:2]:
+        mon.step(f, [0.0, 0.0])
+    bad = frames[2].astype(np.float32)
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(DataError, match="NaN"):
+        mon.step(bad, [0.0, 0.0])
+    assert mon.step(frames[3], [0.0, 0.0])["status"] == "warming_up"
+
+
+def test_a_monitor_without_a_fitted_domain_still_refuses_a_uniform_or_frozen_camera():
+    """Every model, whatever it was fitted with: a uniform frame is featureless and a
+    camera frozen for STILL_CAP frames is outside; the interval of a window outside the
+    domain is [0, 1] (the bounds vouch for nothing there)."""
+    from safepred.adaptation.domain import STILL_CAP
+
+    mon = _monitor()
+    out = mon.predict(np.zeros((1, 3, 16, 16, 3), np.uint8), np.zeros((1, 3, 2)))
+    assert out["out_of_domain"].all() and out["alarm"].all()
+    assert out["reason"][0].startswith("featureless")
+    assert (out["lower"] == 0).all() and (out["upper"] == 1).all()
+    frame = np.random.default_rng(0).integers(0, 255, (16, 16, 3), dtype=np.uint8)
+    outs = [mon.step(frame, [0.0, 0.0]) for _ in range(STILL_CAP + 1)]
+    assert not any(o["out_of_domain"] for o in outs[:STILL_CAP])
+    assert outs[-1]["reason"] == f"camera frozen (more than {STILL_CAP} identical frames)"
+
+
+def test_a_repeated_frame_moves_the_adapted_statistics_once(fitted_model, monkeypatch):
+    mon = SafetyMonitor.load(fitted_model.monitor_file)
+    frames, actions = _clean_drive(fitted_model)
+    seen = []
+    monkeypatch.setattr(mon, "_observe", lambda x: seen.append(x))
+    for _ in range(12):
+        mon.step(frames[3], actions[3])
+    mon.step(frames[4], actions[4])
+    assert len(seen) == 2

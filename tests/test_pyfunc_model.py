@@ -58,4 +58,5 @@ def test_an_internal_error_is_served_as_one_line_that_says_unsafe(monkeypatch):
     monkeypatch.setenv("_MLFLOW_IS_IN_SERVING_ENVIRONMENT", "true")
     with pytest.raises(MlflowException, match="internal error.*treat as unsafe") as served:
         model.predict(None, GOOD)
+    assert served.value.get_http_status_code() == 500  # not the request's fault
     assert "/srv/secret" not in served.value.serialize_as_json()

@@ -81,6 +81,21 @@ def test_an_edited_registered_monitor_file_is_refused_in_one_line(fitted_model, 
         for f, data in saved.items():
             f.write_bytes(data)
     assert safepred.load("models:/safepred-donkey@champion").horizons
+    # no checksum recorded anywhere (as a model registered before them): refused
+    mlmodels = [d / "MLmodel" for d in _stored_model_dirs(fitted_model)]
+    texts = {f: f.read_text() for f in mlmodels}
+    try:
+        client.delete_model_version_tag("safepred-donkey", version.version, "monitor_sha256")
+        for f, text in texts.items():
+            f.write_text(text.replace("monitor_sha256", "other_key"))
+        with pytest.raises(DataError, match="carries no SHA-256 of its monitor file"):
+            safepred.load("models:/safepred-donkey@champion")
+        assert safepred.load("models:/safepred-donkey@champion", verify=False).horizons
+    finally:
+        client.set_model_version_tag("safepred-donkey", version.version, "monitor_sha256",
+                                     version.tags["monitor_sha256"])
+        for f, text in texts.items():
+            f.write_text(text)
 
 
 @pytest.mark.parametrize("uri, says", [

@@ -16,14 +16,18 @@ alarm for it (never a confident "safe") and says why, and its actions are clippe
 domain before they reach the network (a finite action of 1e30 would overflow it).
 
 A frame the model cannot judge is outside too (``featureless``): one with almost no
-contrast (a grey std under ``CONTRAST_SHARE`` of the least a training frame had: a covered
-or failed camera, a uniform colour), one without any gradient along a direction in which
-every training frame had edges, and one without structure (``spread``: less than
-``STRUCTURE_SHARE`` of the least share of its contrast that a training frame held at the
-scale of an eighth of the frame: pixel noise, a torn readout). In the loop a camera that sends
-the same frame over and over (``frozen``: more identical frames in a row than any
-training episode held, and at least ``STILL_FLOOR``) is outside as well. Each rule says
-why (``reasons``); models saved before these rules were fitted judge none of them.
+contrast (a grey std under ``CONTRAST_SHARE`` of what all but ``RARE`` of the training
+frames had, and never less than ``CONTRAST_FLOOR``: a covered or failed camera, a
+uniform colour), one without any gradient along a direction in which all but ``RARE`` of
+the training frames had edges, and one without structure (``spread``: less than
+``STRUCTURE_SHARE`` of the share of its contrast that all but ``RARE`` of the training
+frames held at the scale of an eighth of the frame: pixel noise, a torn readout). In the
+loop a camera that sends the same frame over and over (``frozen``: more identical frames
+in a row than the training episodes held, between ``STILL_FLOOR`` and ``STILL_CAP``) is
+outside as well. The training frames' rare quantiles, not their extremes, set the rules,
+so a few blank frames at the start of a recording cannot switch them off. Each rule says
+why (``reasons``). A uniform frame (``CONTRAST_FLOOR``) and a camera frozen for
+``STILL_CAP`` frames are outside for every model, whatever it was fitted with.
 """
 
 from __future__ import annotations
@@ -54,6 +58,11 @@ BLUR_TOLERANCE = {"auroc": 0.03, "ece": 0.05, "fpr": 0.05}
 #: frame had: the strongest contrast loss the monitor adapts to (``contrast`` severity 3)
 #: leaves 0.2 of it, a frame under a tenth has nothing left to read
 CONTRAST_SHARE = 0.1
+#: a grey std below half a grey level is a uniform frame: outside for every model
+CONTRAST_FLOOR = 0.5 / 255
+#: the share of training frames allowed below a rule's quantile (blank warm-up frames,
+#: a dropped frame): the rules start from the training frames' 0.1 % quantiles
+RARE = 0.001
 #: the least share of a frame's contrast left at a coarse scale (8 x 8 blocks), as a
 #: share of the least a training frame had. Frames of pure pixel noise keep 0.13; the
 #: least a clean frame kept is 0.47 (CartPole) to 0.84 (Donkey), and no camera
@@ -62,6 +71,8 @@ STRUCTURE_SHARE = 0.5
 #: the fewest identical frames in a row that make a camera ``frozen`` (a camera slower
 #: than the loop repeats its last frame a few times; half a second at 20 Hz does not)
 STILL_FLOOR = 10
+#: the most identical frames in a row any model admits (5 s at 20 Hz)
+STILL_CAP = 100
 
 
 def tolerates(sharp: list[dict[str, float]], blurred: list[dict[str, float]]) -> bool:
@@ -185,12 +196,18 @@ class InputDomain:
         self.still_max = 0
         if spreads is not None and sharpnesses is not None:
             c = np.asarray(spreads, float).reshape(-1, 2)
-            self.contrast_low = CONTRAST_SHARE * float(c[:, 0].min())
-            self.structure_low = STRUCTURE_SHARE * float(np.nanmin(c[:, 1], initial=1.0))
+            self.contrast_low = max(CONTRAST_SHARE * float(np.quantile(c[:, 0], RARE)),
+                                    CONTRAST_FLOOR)
+            lit = c[c[:, 0] > CONTRAST_FLOOR]  # a blank frame has no structure to count
+            coarse = lit[np.isfinite(lit[:, 1]), 1]
+            self.structure_low = STRUCTURE_SHARE * float(np.quantile(coarse, RARE)) \
+                if coarse.size else 0.0
             s = np.asarray(sharpnesses, float)
-            self.edges_always = np.isfinite(s.reshape(len(s), -1)).all(0)
+            s = s.reshape(len(s), -1)[c[:, 0] > CONTRAST_FLOOR]
+            self.edges_always = np.isfinite(s).mean(0) >= 1 - RARE if len(s) else \
+                np.zeros(s.shape[1], bool)
         if still is not None:
-            self.still_max = max(int(still), STILL_FLOOR)
+            self.still_max = int(np.clip(still, STILL_FLOOR, STILL_CAP))
         return self
 
     def _below(self, sharpnesses: np.ndarray | None) -> np.ndarray:
@@ -250,7 +267,7 @@ class InputDomain:
         a = np.asarray(actions, float)
         why = np.full(len(a), "", dtype=object)
         if not self.fitted:
-            return why
+            return featureless(why, spreads)
         m = np.asarray(intensities, float)
         lo, hi = _adapted(*self.intensity) if adapted else self.intensity
         rules = [((a < self.action_low) | (a > self.action_high)).any(1),
@@ -262,16 +279,19 @@ class InputDomain:
             s = np.asarray(sharpnesses, float).reshape(len(m), -1)
             rules.append((s < low).any(1))  # nan (no edges) is the featureless rule's
             names.append("frame blurrier than any trained on")
-        if self.judges_features and sharpnesses is not None and spreads is not None:
-            s = np.asarray(sharpnesses, float).reshape(len(m), -1)
+        if spreads is not None:
             c = np.asarray(spreads, float).reshape(len(m), 2)
-            flat = ~(c[:, 0] >= self.contrast_low)  # nan: no contrast at all
-            if s.shape[1] == self.edges_always.size:
-                flat |= (np.isnan(s) & self.edges_always).any(1)
+            flat = ~(c[:, 0] >= (self.contrast_low if self.judges_features
+                                 else CONTRAST_FLOOR))  # nan: no contrast at all
+            if self.judges_features and sharpnesses is not None:
+                s = np.asarray(sharpnesses, float).reshape(len(m), -1)
+                if s.shape[1] == self.edges_always.size:
+                    flat |= (np.isnan(s) & self.edges_always).any(1)
             rules.append(flat)
             names.append("featureless frame (almost no contrast or no edges)")
-            rules.append(~flat & (c[:, 1] < self.structure_low))
-            names.append("frame without structure (noise)")
+            if self.judges_features:
+                rules.append(~flat & (c[:, 1] < self.structure_low))
+                names.append("frame without structure (noise)")
         for rule, name in zip(rules[::-1], names[::-1], strict=True):  # the first says
             why[rule] = name
         return why
@@ -326,6 +346,22 @@ class InputDomain:
             setattr(out, name, float("nan") if low is None else float(low))
         out.still_max = int(state.get("still_max", 0))
         return out
+
+
+def featureless(why: np.ndarray, spreads: np.ndarray | None) -> np.ndarray:
+    """``why`` with the frames that are uniform (``spreads`` (n, 2): std under
+    ``CONTRAST_FLOOR``) marked featureless: the rule of every model, fitted or not."""
+    if spreads is not None:
+        c = np.asarray(spreads, float).reshape(len(why), 2)
+        why[~(c[:, 0] >= CONTRAST_FLOOR) & (why == "")] = \
+            "featureless frame (almost no contrast or no edges)"
+    return why
+
+
+def frozen_after(domain: InputDomain | None) -> int:
+    """How many identical frames in a row a model admits: its fitted ``still_max``, or
+    ``STILL_CAP`` for a model fitted without it."""
+    return domain.still_max if domain is not None and domain.still_max > 0 else STILL_CAP
 
 
 def spread(gray: np.ndarray) -> np.ndarray:

@@ -41,8 +41,8 @@ class NormAdaptation:
         """Collect one frame (3, S, S); a full batch of them moves the statistics."""
         self._buffer.append(frame)
         if len(self._buffer) >= self.batch:
-            self.observe(torch.stack(self._buffer))
-            self._buffer.clear()
+            frames, self._buffer = torch.stack(self._buffer), []  # spent, even on an error
+            self.observe(frames)
 
     @torch.no_grad()
     def observe(self, images: torch.Tensor) -> None:

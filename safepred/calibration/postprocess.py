@@ -58,6 +58,8 @@ class CalibrationConfig:
             raise ConfigError(f"calibration.criterion must be one of {list(CRITERIA)}, got "
                               f"{self.criterion!r}")
         for spec in self.names:
+            if isinstance(spec, str) and spec in CALIBRATORS:
+                continue  # netcal's own: not imported until fitted (the car has no netcal)
             try:
                 calibrator_class(spec)
             except ValueError as exc:
@@ -470,10 +472,11 @@ class PostProcessor:
             score = self.shift.score(latents)
             out["shift_score"], out["shifted"] = score, score > self.shift.threshold
             out["alarm"] = self.alarm.when_shifted(out["alarm"], lower, out["shifted"])
-        if out_of_domain is not None:
+        if out_of_domain is not None:  # the model's chance stays, vouched for by nothing
             ood = np.asarray(out_of_domain, bool)
             out["safe"][ood] = 0
             out["alarm"][ood] = True
+            out["lower"][ood], out["upper"][ood] = 0.0, 1.0
             out["out_of_domain"] = ood
         return out
 

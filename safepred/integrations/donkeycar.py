@@ -146,8 +146,8 @@ class SafetyPart:
             k = len(self.monitor.horizons) if self.all_horizons else 1
             p, lo, hi, alarm = None, (0.0,) * k, (1.0,) * k, True
         if self.all_horizons:
-            head = (None if p is None else tuple(map(float, p)), tuple(map(float, lo)),
-                    tuple(map(float, hi)), alarm)
+            head = ((None,) * len(lo) if p is None else tuple(map(float, p)),
+                    tuple(map(float, lo)), tuple(map(float, hi)), alarm)
         else:
             head = (None if p is None else float(p), float(np.ravel(lo)[0]),
                     float(np.ravel(hi)[0]), alarm)
@@ -177,18 +177,18 @@ class SafetyPart:
         none; never raises."""
         try:
             if image_array is None:
-                return self.monitor.closed("no camera frame", "missing")
+                return self.monitor.skip("no camera frame")
             if angle is None or throttle is None:
-                return self.monitor.closed("no pilot action (angle or throttle is None)",
-                                           "missing")
+                return self.monitor.skip("no pilot action (angle or throttle is None)")
             frame = self._frame(image_array)
             self.loops += 1
             return self.monitor.step(frame, [float(angle), float(throttle)])
-        except Exception as exc:  # refused input or an internal error: fail closed
+        except Exception as exc:  # refused input or an internal error: fail closed, and
+            # the window starts again so that no later answer spans the gap
             line = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
             if not isinstance(exc, DataError):
-                line = f"error: {type(exc).__name__}: {line}"
-            return self.monitor.closed(line)
+                return self.monitor.skip(f"error: {type(exc).__name__}: {line}", "error")
+            return self.monitor.skip(line, "refused")
 
     def run(self, image_array, angle, throttle) -> tuple:
         """One loop: score the frame and the pilot's action (module doc)."""

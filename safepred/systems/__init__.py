@@ -1,25 +1,52 @@
-"""The benchmark systems: image observations, true state, safety predicate, expert."""
+"""The benchmark systems: image observations, true state, safety predicate, expert.
+
+A system is named in ``collect.system`` by a short name (the built-ins below) or by the
+class path of any ``System`` subclass (``mypkg.robot.MyRobot``), so a system of one's
+own touches no file of the package.
+"""
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
 
 from safepred.errors import ConfigError
 from safepred.systems.base import System
 
-SYSTEMS = ("cartpole", "carracing", "donkey")
+#: the built-in systems' short names and their classes
+BUILTIN = {"cartpole": "safepred.systems.cartpole.CartPole",
+           "carracing": "safepred.systems.carracing.CarRacing",
+           "donkey": "safepred.systems.donkey.sim.DonkeySim"}
+SYSTEMS = tuple(BUILTIN)
+
+
+def system_class(spec: str) -> type[System]:
+    """The ``System`` subclass a short name or a class path names.
+
+    Raises:
+        ConfigError: an unknown name, a path that does not import, or a class that is no
+            ``System``.
+    """
+    path = BUILTIN.get(spec, spec)
+    if not isinstance(path, str) or "." not in path:
+        raise ConfigError(f"unknown system {spec!r}; choose one of {list(SYSTEMS)} or give the "
+                          "class path of a safepred.systems.base.System subclass "
+                          "(package.module.Class)")
+    module, _, name = path.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"system {spec!r} does not import ({exc}); is its package on the "
+                          "Python path?") from None
+    if not (isinstance(cls, type) and issubclass(cls, System)):
+        raise ConfigError(f"system {spec!r} is not a subclass of "
+                          "safepred.systems.base.System")
+    return cls
 
 
 def make_system(name: str, image_size: int = 64, **kwargs: Any) -> System:
-    """Build a system by name (``cartpole``, ``carracing``, ``donkey``)."""
-    if name == "cartpole":
-        from safepred.systems.cartpole import CartPole as cls
-    elif name == "carracing":
-        from safepred.systems.carracing import CarRacing as cls
-    elif name == "donkey":
-        from safepred.systems.donkey.sim import DonkeySim as cls
-    else:
-        raise ConfigError(f"unknown system {name!r}; choose one of {list(SYSTEMS)}")
+    """Build a system by short name or class path (``system_class``)."""
+    cls = system_class(name)
     try:
         return cls(image_size=image_size, **kwargs)
     except TypeError as exc:

@@ -35,6 +35,13 @@ class System(gym.Env, ABC):
     #: Whether ``terminated`` always means the property was violated (an absorbing
     #: failure); where it does not, an end counts as a failure only if its state is unsafe.
     termination_implies_failure: bool = True
+    #: Whether a collection records its episodes as donkeycar Tub v2 folders (``write_tub``,
+    #: then decoded into the store) and whether recorded tubs (``collect.tubs``) are this
+    #: system's; False: episodes go to the store directly
+    records_tubs: bool = False
+    #: Whether a recorded drive can be drawn again from its states in the system's own
+    #: look (``redrawn_camera``; ``collect.randomized_look: own``, ``replay --look own``)
+    redraws: bool = False
 
     def end_kind(self, terminated: bool, truncated: bool, info: dict[str, Any]) -> str:
         """How an episode ended (see ``safepred.data.windows.ENDS``)."""
@@ -80,6 +87,24 @@ class System(gym.Env, ABC):
         """
         raise NotImplementedError(f"{type(self).__name__} cannot re-render recorded frames "
                                   "under another appearance")
+
+    def write_tub(self, path, camera: list[np.ndarray], actions: np.ndarray,
+                  states: np.ndarray, meta: dict[str, Any]) -> None:
+        """Record one episode (its camera frames, actions and true states) as a Tub v2
+        at ``path`` with the tub metadata ``meta`` (systems that ``records_tubs``)."""
+        raise NotImplementedError(f"{type(self).__name__} does not record tubs")
+
+    @classmethod
+    def tub_label(cls, system_kwargs: dict[str, Any]) -> tuple[str, float | None]:
+        """The record key and threshold that say whether a recorded tub's step was safe
+        (systems that ``records_tubs``): safe iff |record[key]| <= threshold."""
+        raise NotImplementedError(f"{cls.__name__} does not record tubs")
+
+    def redrawn_camera(self, states: np.ndarray, state_names: list[str], appearance: int,
+                       steps: np.ndarray):
+        """The camera frames of a recorded drive at ``steps``, drawn again from its
+        ``states`` under ``appearance`` (systems that ``redraw``)."""
+        raise NotImplementedError(f"{type(self).__name__} cannot draw a drive again")
 
     def action_vector(self, action: Any) -> np.ndarray:
         """Actions as stored: a float32 vector of length ``action_dim``."""

@@ -192,3 +192,22 @@ def test_frames_without_anything_to_read_are_outside_and_clean_or_degraded_ones_
     before = InputDomain.from_state(old)
     assert not before.judges_features and before.still_max == 0
     assert not why(noise, before).any()
+
+
+def test_a_few_blank_training_frames_do_not_switch_the_rules_off(cartpole_frames):
+    """A camera's warm-up frames in a recording: the rules start from the training frames'
+    rare quantiles, not their extremes."""
+    from safepred.adaptation.domain import CONTRAST_FLOOR, STILL_CAP, spread
+
+    train, _ = cartpole_frames
+    blank = np.full((1, *train.shape[1:]), 200, np.uint8)
+    noisy = np.random.default_rng(0).integers(0, 256, (1, *train.shape[1:]), dtype=np.uint8)
+    frames = np.concatenate([blank, noisy, np.repeat(train, 10, 0)])  # 2 in 1,222
+    g = _gray(frames) / 255
+    d = InputDomain().fit(np.zeros((len(g), 1)), g.mean((1, 2)), sharpnesses=sharpness(g),
+                          spreads=spread(g), still=10_000)
+    assert d.contrast_low > CONTRAST_FLOOR and d.edges_always.all()
+    assert d.structure_low > 0.2 and d.still_max == STILL_CAP
+    x = _gray(np.concatenate([blank, noisy])) / 255
+    why = d.reasons(x.mean((1, 2)), np.zeros((2, 1)), True, d.frame_sharpness(x), spread(x))
+    assert why[0].startswith("featureless") and why[1] == "frame without structure (noise)"

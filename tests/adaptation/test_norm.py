@@ -126,7 +126,7 @@ def test_an_adapting_monitor_accepts_a_darker_camera_in_step_but_never_a_black_f
     mon = _encoder_monitor()
     rng = np.random.default_rng(1)
     mon.postprocessor.fit_domain(rng.uniform(-1, 1, (500, 2)), rng.uniform(0.4, 0.6, 500))
-    dark = np.full((6, 16, 16, 3), 40, np.uint8)
+    dark = rng.integers(30, 51, (6, 16, 16, 3), dtype=np.uint8)  # dark, with texture
     plain = [mon.step(f, [0.0, 0.0]) for f in dark][-1]
     assert plain["out_of_domain"]
     mon.set_adaptation("always")

@@ -108,9 +108,10 @@ def test_threaded_mode_answers_with_the_latest_result_and_stops(car):
     rec = Recorder()
     V.add(rec, inputs=part.outputs("throttle"))
     V.start(rate_hz=50, max_loop_count=40)
-    answered = [r for r in rec.rows if r[0] is not None]
+    answered = [r for r in rec.rows if r[0][0] is not None]
     assert len(rec.rows) == 40 and answered, "the threaded part never answered"
-    assert all(r[3] is True for r in rec.rows if r[0] is None)  # no answer: an alarm
+    assert all(r[3] is True and r[0] == (None, None) for r in rec.rows
+               if r[0][0] is None)  # no answer: an alarm
     assert all(len(r[0]) == 2 and all(0 <= p <= 1 for p in r[0]) for r in answered)
     assert not part.on and V.parts[1]["thread"].join(1) is None
     assert not V.parts[1]["thread"].is_alive()
@@ -243,3 +244,17 @@ def test_the_part_takes_and_refuses_exactly_the_frames_the_monitor_does(car, fit
             mon.step(bad, [0.1, 0.3])
         answer = as_float.run(bad, 0.1, 0.3)
         assert answer[3] is True and answer[-1] == str(err.value)
+
+
+def test_no_answer_of_the_part_spans_a_gap_in_the_camera(car, fitted_model):
+    """Two frames, then 50 loops without one: the next frame starts a new window (it used
+    to be scored with frames 50 loops old)."""
+    _, bundle, _ = car
+    part = SafetyPart(str(bundle), flags=True)
+    frames = np.asarray(fitted_model.fresh.load(0).images)
+    for f in frames[:part.monitor.window - 1]:
+        part.run(f, 0.1, 0.3)
+    for _ in range(50):
+        assert part.run(None, 0.1, 0.3)[3] is True
+    after = part.run(frames[5], 0.1, 0.3)
+    assert after[0] is None and after[3] is True and after[-1].startswith("warming up: 1 of")

@@ -149,6 +149,30 @@ class DonkeySim(System):
     action_dim = 2
     # leaving the road (beyond the left lane too) ends the episode: always a failure
     termination_implies_failure = True
+    # collected as donkeycar Tub v2 (the interchange format), then decoded; real tubs too
+    records_tubs = True
+    redraws = True
+
+    def write_tub(self, path, camera: list[np.ndarray], actions: np.ndarray,
+                  states: np.ndarray, meta: dict) -> None:
+        """Record a simulated drive as a Tub v2: the camera frames, the actions as
+        ``user/angle`` and ``user/throttle``, and the pose (``pos/cte``, ``pos/pos_x``,
+        ``pos/pos_y``, ``pos/speed``) as donkeycar's simulator records it."""
+        from safepred.systems.donkey.tub import TubWriter
+
+        inputs = ["cam/image_array", "user/angle", "user/throttle", "user/mode", "pos/cte",
+                  "pos/pos_x", "pos/pos_y", "pos/speed"]
+        types = ["image_array", "float", "float", "str", "float", "float", "float", "float"]
+        with TubWriter(path, inputs, types, {"simulator": "safepred.donkey", **meta}) as tub:
+            for img, a, s in zip(camera, actions, states, strict=True):
+                tub.write({"cam/image_array": img, "user/angle": a[0], "user/throttle": a[1],
+                           "user/mode": "local", "pos/cte": s[4], "pos/pos_x": s[0],
+                           "pos/pos_y": s[1], "pos/speed": s[3]})
+
+    @classmethod
+    def tub_label(cls, system_kwargs: dict) -> tuple[str, float | None]:
+        """Safe iff the cross-track error lies within half the lane (``lane_width``)."""
+        return "pos/cte", float(system_kwargs.get("lane_width", 0.7)) / 2
 
     def __init__(
         self,
