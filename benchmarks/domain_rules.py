@@ -13,7 +13,6 @@ independent draws: their number is printed beside each share.
 from __future__ import annotations
 
 import argparse
-import copy
 import glob
 
 import numpy as np
@@ -62,9 +61,6 @@ def main() -> None:
     counts: dict[str, dict[str, int]] = {}
     frames_in: dict[str, int] = {}
     episodes: dict[str, int] = {}
-    before = copy.deepcopy(monitor)  # the same model without the new rules
-    before.postprocessor.domain.contrast_low = float("nan")
-    before.postprocessor.domain.still_max = 0
     any_now: dict[str, int] = {}
     any_before: dict[str, int] = {}
     for name in tqdm(store.names(), desc="frames"):
@@ -78,10 +74,12 @@ def main() -> None:
         frames_in[group] = frames_in.get(group, 0) + len(frames)
         episodes[group] = episodes.get(group, 0) + 1
         gray = frames.mean(-1) / 255.0
-        for mon, tally in ((monitor, any_now), (before, any_before)):
-            why, _ = mon._in_domain(gray, actions.astype(np.float32), adapted,
+        why, _ = monitor._in_domain(gray, actions.astype(np.float32), adapted,
                                     still=still_runs(frames))
-            tally[group] = tally.get(group, 0) + int((why != "").sum())
+        any_now[group] = any_now.get(group, 0) + int((why != "").sum())
+        sharp = sharpness(gray, domain.per_direction) if domain.judges_blur else None
+        old = domain.reasons(gray.mean((1, 2)), actions, adapted, sharp)  # no spread, no run
+        any_before[group] = any_before.get(group, 0) + int((old != "").sum())
     print(f"model {args.model_uri} (adapting: {adapted}); store {store.root}")
     print("| frames | episodes | frames | " + " | ".join(counts["training"]) +
           " | outside, any rule | outside, without the new rules |")
