@@ -19,7 +19,7 @@ from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from filelock import FileLock, Timeout
@@ -38,10 +38,14 @@ class ControllerConfig:
     """One controller of the mix, with its perturbations.
 
     ``kind``: ``distilled`` (a CNN taught by the expert, the default), ``sb3`` (a saved
-    stable-baselines3 policy at ``path``) or ``random``. ``weight``: share of episodes.
+    stable-baselines3 policy at ``path``), ``random``, or the dotted path of a controller
+    of your own: a ``safepred.controllers.base.Controller`` subclass (built with
+    ``options``, and ``system`` and ``seed`` where its constructor takes them) or a
+    function ``frame -> action``. ``weight``: share of episodes. The perturbations apply
+    to every kind.
     """
 
-    kind: Literal["distilled", "sb3", "random"] = "distilled"
+    kind: str = "distilled"
     weight: float = 1.0
     noise: float = 0.0
     epsilon: float = 0.0
@@ -51,6 +55,18 @@ class ControllerConfig:
     path: str | None = None
     algo: str = "dqn"
     frames: int = 2
+    #: a controller class's keyword arguments (``kind``: a dotted path)
+    options: dict[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in BUILTIN_CONTROLLERS and "." not in self.kind:
+            raise ConfigError(f"controller kind {self.kind!r} is neither one of "
+                              f"{list(BUILTIN_CONTROLLERS)} nor the dotted path of a controller "
+                              "class or function of your own")
+
+
+#: the controller kinds safepred has
+BUILTIN_CONTROLLERS = ("distilled", "sb3", "random")
 
 
 @dataclass
@@ -159,6 +175,9 @@ class CollectConfig:
         d = dataclasses.asdict(self)
         for k in ("num_envs", "episodes", "eval_episodes", "progress", "root"):
             d.pop(k)
+        for c in d["controllers"]:  # stores collected before the option keep theirs
+            if c.get("options") is None:
+                c.pop("options", None)
         if not self.randomized:  # stores collected before the option keep their provenance
             d.pop("randomized")
         if self.randomized_look == "camera":
@@ -299,8 +318,10 @@ def build_controller(spec: ControllerConfig, cfg: CollectConfig, system: System,
         if not spec.path:
             raise ConfigError("a controller of kind sb3 needs `path` to a saved SB3 zip")
         base = SB3Controller(spec.path, spec.algo, cfg.image_size, spec.frames)
-    else:
+    elif spec.kind == "random":
         base = RandomController(system.action_dim, discrete, low, high, seed)
+    else:
+        base = custom_controller(spec, system, seed)
     if spec.noise or spec.epsilon or spec.steer_bias or spec.action_bias:
         if spec.action_bias is not None and len(spec.action_bias) != system.action_dim:
             raise ConfigError(f"action_bias needs {system.action_dim} values for {cfg.system}")
@@ -308,6 +329,37 @@ def build_controller(spec: ControllerConfig, cfg: CollectConfig, system: System,
                                low=low, high=high, discrete_actions=discrete, seed=seed,
                                action_bias=spec.action_bias)
     return base
+
+
+def custom_controller(spec: ControllerConfig, system: System, seed: int) -> Controller:
+    """A controller of the user's, named by the dotted path ``spec.kind``."""
+    import importlib
+    import inspect
+
+    from safepred.controllers.base import FunctionController
+
+    module, _, name = spec.kind.rpartition(".")
+    try:
+        obj = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"controller {spec.kind!r} does not import ({exc}); is its package "
+                          "on the Python path?") from None
+    kwargs = dict(spec.options or {})
+    if isinstance(obj, type) and issubclass(obj, Controller):
+        params = inspect.signature(obj).parameters
+        for key, value in (("system", system), ("seed", seed)):
+            if key in params and key not in kwargs:
+                kwargs[key] = value
+        try:
+            return obj(**kwargs)
+        except TypeError as exc:
+            raise ConfigError(f"controller {spec.kind}: {exc}") from None
+    if callable(obj) and not isinstance(obj, type):
+        if kwargs:
+            raise ConfigError(f"controller {spec.kind} is a function: it takes no options")
+        return FunctionController(obj, name)
+    raise ConfigError(f"controller {spec.kind!r} is neither a safepred Controller subclass "
+                      "nor a function frame -> action")
 
 
 def assign_controllers(cfg: CollectConfig, n: int | None = None) -> list[int]:

@@ -114,3 +114,14 @@ class NoisyController(Controller):
         if self.low is not None:
             a = np.clip(a, self.low, self.high)
         return a.astype(np.float32)
+
+
+class FunctionController(Controller):
+    """A user's function ``frame -> action`` as a controller (``collect.controllers``'s
+    ``kind``: its dotted path)."""
+
+    def __init__(self, fn, name: str = "function") -> None:
+        self.fn, self.name = fn, name
+
+    def act(self, frame: np.ndarray) -> np.ndarray:
+        return np.asarray(self.fn(frame), np.float32).reshape(-1)

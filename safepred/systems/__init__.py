@@ -12,11 +12,15 @@ from typing import Any
 
 from safepred.errors import ConfigError
 from safepred.systems.base import System
+from safepred.systems.gym_env import GymnasiumSystem
+
+__all__ = ["BUILTIN", "SYSTEMS", "GymnasiumSystem", "System", "make_system", "system_class"]
 
 #: the built-in systems' short names and their classes
 BUILTIN = {"cartpole": "safepred.systems.cartpole.CartPole",
            "carracing": "safepred.systems.carracing.CarRacing",
-           "donkey": "safepred.systems.donkey.sim.DonkeySim"}
+           "donkey": "safepred.systems.donkey.sim.DonkeySim",
+           "gymnasium": "safepred.systems.gym_env.GymnasiumSystem"}
 SYSTEMS = tuple(BUILTIN)
 
 

@@ -1,0 +1,1 @@
+"""gymnasium's Pendulum, kept upright: the user-side callables of conf/examples/pendulum.yaml."""

@@ -1,0 +1,164 @@
+"""``GymnasiumSystem``: any registered gymnasium env as a system, named in one config.
+
+    collect:
+      system: gymnasium                      # or safepred.systems.GymnasiumSystem
+      system_kwargs:
+        env_id: Pendulum-v1
+        safe: mypkg.robot.upright            # (env, obs, info) -> bool: the property phi
+        state: mypkg.robot.state             # optional (env, obs, info) -> 1-D floats
+        expert: mypkg.robot.expert           # optional (env, obs, info) -> action
+        termination: failure                 # or: unsafe (a termination fails only if unsafe)
+
+Frames come from the env's ``render()`` in ``render_mode="rgb_array"``, cropped (``crop``:
+rows and columns kept) and area-resized to ``image_size``. The true state is ``state``'s
+vector, or the observation itself when it is a flat vector. Everything is checked when
+the system is built, before any episode is written: the env renders RGB frames, the
+predicate returns a bool, the action space is ``Discrete`` or a 1-D ``Box``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from safepred.errors import ConfigError
+from safepred.systems.base import System, resize_frame
+
+#: what a termination means: always a failure (absorbing), or one only if its state is unsafe
+TERMINATIONS = ("failure", "unsafe")
+
+
+def dotted(path: str, what: str) -> Any:
+    """The object a dotted path ``package.module.name`` names."""
+    module, _, name = str(path).rpartition(".")
+    if not module:
+        raise ConfigError(f"{what} must be a dotted path (package.module.name), got {path!r}")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"{what} {path!r} does not import ({exc}); is its package on the "
+                          "Python path?") from None
+
+
+class GymnasiumSystem(System):
+    """A registered gymnasium env, its safety predicate and (optionally) its true state and
+    a privileged expert, each a dotted path to a callable ``(env, obs, info)`` (module doc).
+
+    Args:
+        image_size: side of the square frames.
+        env_id: the registered env (``gymnasium.make``'s id).
+        safe: the predicate phi: ``(env, obs, info) -> bool``.
+        state: ``(env, obs, info) -> 1-D float array``, the true state (state oracle,
+            state supervision); None: the observation when it is a flat vector.
+        expert: ``(env, obs, info) -> action`` for distilled controllers; None: none.
+        termination: ``failure`` (a termination is absorbing) or ``unsafe``.
+        env_kwargs: ``gymnasium.make``'s keyword arguments.
+        wrappers: gymnasium wrappers applied in order, each a dotted path or
+            ``{"class_path": ..., "init_args": {...}}``.
+        crop: [top, bottom, left, right] of the render kept (None: all of it).
+        state_names: names of the state's entries (None: s0, s1, ...).
+    """
+
+    def __init__(self, image_size: int = 64, env_id: str = "", safe: str = "",
+                 state: str | None = None, expert: str | None = None,
+                 termination: str = "failure", env_kwargs: dict[str, Any] | None = None,
+                 wrappers: list[Any] | None = None, crop: list[int] | None = None,
+                 state_names: list[str] | None = None) -> None:
+        super().__init__(image_size)
+        if not env_id:
+            raise ConfigError("the gymnasium system needs system_kwargs.env_id (a registered "
+                              "env, e.g. Pendulum-v1)")
+        if not safe:
+            raise ConfigError("the gymnasium system needs system_kwargs.safe: a dotted path to "
+                              "the predicate (env, obs, info) -> bool")
+        if termination not in TERMINATIONS:
+            raise ConfigError(f"system_kwargs.termination must be one of {list(TERMINATIONS)}, "
+                              f"got {termination!r}")
+        self.name = env_id
+        self.termination_implies_failure = termination == "failure"
+        self._safe: Callable = dotted(safe, "system_kwargs.safe")
+        self._state: Callable | None = dotted(state, "system_kwargs.state") if state else None
+        self._expert: Callable | None = dotted(expert, "system_kwargs.expert") if expert \
+            else None
+        self.crop = list(crop) if crop else None
+        try:
+            env = gym.make(env_id, render_mode="rgb_array", **(env_kwargs or {}))
+        except Exception as exc:  # gymnasium's own errors, and its env checker's asserts
+            line = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
+            raise ConfigError(f"gymnasium cannot make {env_id!r}: {line}") from None
+        for spec in wrappers or []:
+            path, kwargs = (spec.get("class_path"), spec.get("init_args") or {}) \
+                if isinstance(spec, dict) else (spec, {})
+            env = dotted(path, "system_kwargs.wrappers")(env, **kwargs)
+        self.env = env
+        self.action_space = env.action_space
+        if isinstance(env.action_space, gym.spaces.Discrete):
+            self.action_dim, self.discrete_actions = 1, int(env.action_space.n)
+        elif isinstance(env.action_space, gym.spaces.Box) and len(env.action_space.shape) == 1:
+            self.action_dim, self.discrete_actions = int(env.action_space.shape[0]), 0
+        else:
+            raise ConfigError(f"{env_id}'s action space {env.action_space} is not supported: "
+                              "a Discrete one or a 1-D Box")
+        self._obs, self._info = None, {}
+        frame, info = self.reset(seed=0)  # every check before any episode is written
+        n = len(info["state"])
+        self.state_names = tuple(state_names) if state_names else \
+            tuple(f"s{i}" for i in range(n))
+        if len(self.state_names) != n:
+            raise ConfigError(f"system_kwargs.state_names names {len(self.state_names)} "
+                              f"entries; the state has {n}")
+
+    def _frame(self) -> np.ndarray:
+        frame = self.env.render()
+        if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] not in (3, 4):
+            raise ConfigError(f"{self.name} does not render RGB frames in render_mode "
+                              f"'rgb_array' (got {type(frame).__name__} "
+                              f"{getattr(frame, 'shape', '')}); a system needs its camera")
+        frame = np.ascontiguousarray(frame[..., :3], dtype=np.uint8)
+        if self.crop:
+            top, bottom, left, right = self.crop
+            frame = np.ascontiguousarray(frame[top:bottom, left:right])
+        return resize_frame(frame, self.image_size)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._obs, self._info = self.env.reset(seed=seed, options=options)
+        return self._frame(), self.info()
+
+    def step(self, action):
+        a = np.asarray(action).reshape(-1)
+        act = int(a[0]) if self.discrete_actions else a.astype(self.action_space.dtype)
+        self._obs, reward, terminated, truncated, self._info = self.env.step(act)
+        return self._frame(), reward, terminated, truncated, self.info()
+
+    def state(self) -> np.ndarray:
+        if self._state is not None:
+            s = np.asarray(self._state(self.env, self._obs, self._info), np.float32)
+        else:
+            s = np.asarray(self._obs, np.float32) if np.ndim(self._obs) == 1 else \
+                np.zeros(0, np.float32)
+        if s.ndim != 1 or not np.isfinite(s).all():
+            raise ConfigError(f"the state of {self.name} must be a 1-D vector of finite "
+                              f"numbers, got {s.shape}")
+        return s
+
+    def is_safe(self, state: np.ndarray) -> bool:
+        safe = self._safe(self.env, self._obs, self._info)
+        if not isinstance(safe, (bool, np.bool_)):
+            raise ConfigError(f"the safety predicate of {self.name} must return a bool, got "
+                              f"{type(safe).__name__} {safe!r:.40}")
+        return bool(safe)
+
+    def expert_action(self) -> np.ndarray:
+        if self._expert is None:
+            raise ConfigError(f"{self.name} has no expert (system_kwargs.expert) to distil a "
+                              "controller from; use controllers of kind random, sb3 or your "
+                              "own class")
+        return self.action_vector(self._expert(self.env, self._obs, self._info))
+
+    def close(self) -> None:
+        self.env.close()
