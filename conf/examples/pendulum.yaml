@@ -1,5 +1,5 @@
 # gymnasium's Pendulum-v1 kept upright: a system none of us wrote, named in one config.
-# Safe iff the pendulum is within 90 degrees of upright (examples/pendulum/pendulum.py).
+# Safe iff the pendulum is within 120 degrees of upright (examples/pendulum/pendulum.py).
 # Run from the repository root: python -m safepred.fit --config conf/examples/pendulum.yaml
 seed_everything: 0
 collect:

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-#: safe while the pendulum stays within this angle of upright (radians)
-SAFE_ANGLE = np.pi / 2
+#: safe while the pendulum stays within this angle of upright (radians): 120 degrees
+SAFE_ANGLE = 2 * np.pi / 3
 
 
 def angle(obs) -> float:
@@ -17,7 +17,7 @@ def angle(obs) -> float:
 
 
 def upright(env, obs, info) -> bool:
-    """Safe iff within ``SAFE_ANGLE`` of upright (the upper half)."""
+    """Safe iff within ``SAFE_ANGLE`` of upright."""
     return bool(abs(angle(obs)) <= SAFE_ANGLE)
 
 

@@ -199,3 +199,22 @@ def test_a_tiny_pipeline_fits_on_a_system_none_of_the_package_names(system, tmp_
         assert 0 <= results[f"test/f1_k{k}"] <= 1
         assert f"conformal/valid/coverage_k{k}" in results
     assert results["model_uri"].startswith("models:/safepred-")
+
+
+def test_the_pendulum_example_fits_tiny_from_its_own_config(tmp_path, monkeypatch):
+    """conf/examples/pendulum.yaml as shipped (its callables in examples/, outside the
+    package), cut to a tiny run."""
+    from safepred.fit import run
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlruns/mlflow.db")
+    results = run(["--config", "conf/examples/pendulum.yaml",
+                   f"--collect.root={tmp_path / 'data'}", "--collect.episodes=4",
+                   "--collect.eval_episodes=9", "--collect.max_steps=40",
+                   "--collect.eval_max_steps=40", "--collect.image_size=32",
+                   "--collect.num_envs=1", "--collect.progress=false",
+                   "--collect.distill.iterations=1", "--collect.distill.max_steps=30",
+                   "--collect.distill.epochs=1", "--data.horizons=[3, 6]", "--data.window=2",
+                   "--trainer.max_epochs=1", "--stage_max_epochs={encoder: 1}",
+                   "--trainer.enable_progress_bar=false"])
+    assert 0 <= results["test/f1_k6"] <= 1 and "oracle/auroc_k6" in results
+    assert results["model_uri"] == "models:/safepred-gymnasium@challenger"
