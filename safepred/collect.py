@@ -333,17 +333,12 @@ def build_controller(spec: ControllerConfig, cfg: CollectConfig, system: System,
 
 def custom_controller(spec: ControllerConfig, system: System, seed: int) -> Controller:
     """A controller of the user's, named by the dotted path ``spec.kind``."""
-    import importlib
     import inspect
 
     from safepred.controllers.base import FunctionController
+    from safepred.imports import dotted
 
-    module, _, name = spec.kind.rpartition(".")
-    try:
-        obj = getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError) as exc:
-        raise ConfigError(f"controller {spec.kind!r} does not import ({exc}); is its package "
-                          "on the Python path?") from None
+    obj, name = dotted(spec.kind, "controller"), spec.kind.rpartition(".")[2]
     kwargs = dict(spec.options or {})
     if isinstance(obj, type) and issubclass(obj, Controller):
         params = inspect.signature(obj).parameters

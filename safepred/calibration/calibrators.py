@@ -41,7 +41,7 @@ def calibrator_class(spec) -> tuple[type, dict]:
         ValueError: an unknown name, a path that does not import, or a class without
             ``fit`` and ``transform``.
     """
-    import importlib
+    from safepred.imports import dotted
 
     if isinstance(spec, dict):
         path, kwargs = spec.get("class_path"), dict(spec.get("init_args") or {})
@@ -57,12 +57,7 @@ def calibrator_class(spec) -> tuple[type, dict]:
     if not isinstance(path, str) or "." not in path:
         raise ValueError(f"calibrator {path!r} is neither one of {list(CALIBRATORS)} nor a "
                          "class path (package.module.Class)")
-    module, _, name = path.rpartition(".")
-    try:
-        cls = getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError) as exc:
-        raise ValueError(f"calibrator {path!r} does not import ({exc}); is its package on "
-                         "the Python path?") from None
+    cls = dotted(path, "calibrator")  # its ConfigError is a ValueError
     if not (callable(getattr(cls, "fit", None)) and callable(getattr(cls, "transform", None))):
         raise ValueError(f"calibrator {path!r} has no fit(scores, labels) and "
                          "transform(scores) (netcal's interface)")

@@ -7,10 +7,10 @@ own touches no file of the package.
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
 from safepred.errors import ConfigError
+from safepred.imports import dotted
 from safepred.systems.base import System
 from safepred.systems.gym_env import GymnasiumSystem
 
@@ -36,12 +36,7 @@ def system_class(spec: str) -> type[System]:
         raise ConfigError(f"unknown system {spec!r}; choose one of {list(SYSTEMS)} or give the "
                           "class path of a safepred.systems.base.System subclass "
                           "(package.module.Class)")
-    module, _, name = path.rpartition(".")
-    try:
-        cls = getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError) as exc:
-        raise ConfigError(f"system {spec!r} does not import ({exc}); is its package on the "
-                          "Python path?") from None
+    cls = dotted(path, "system")
     if not (isinstance(cls, type) and issubclass(cls, System)):
         raise ConfigError(f"system {spec!r} is not a subclass of "
                           "safepred.systems.base.System")

@@ -18,7 +18,6 @@ predicate returns a bool, the action space is ``Discrete`` or a 1-D ``Box``.
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from typing import Any
 
@@ -26,22 +25,11 @@ import gymnasium as gym
 import numpy as np
 
 from safepred.errors import ConfigError
+from safepred.imports import dotted
 from safepred.systems.base import System, resize_frame
 
 #: what a termination means: always a failure (absorbing), or one only if its state is unsafe
 TERMINATIONS = ("failure", "unsafe")
-
-
-def dotted(path: str, what: str) -> Any:
-    """The object a dotted path ``package.module.name`` names."""
-    module, _, name = str(path).rpartition(".")
-    if not module:
-        raise ConfigError(f"{what} must be a dotted path (package.module.name), got {path!r}")
-    try:
-        return getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError) as exc:
-        raise ConfigError(f"{what} {path!r} does not import ({exc}); is its package on the "
-                          "Python path?") from None
 
 
 class GymnasiumSystem(System):
