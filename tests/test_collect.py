@@ -284,7 +284,8 @@ def test_randomized_drives_in_their_own_look_keep_the_drive_and_lose_the_palette
 @pytest.mark.parametrize("overrides, match", [
     ({"randomized_look": "palette", "randomized": 0.5}, "camera .* or own"),
     ({"randomized_look": "own"}, "randomized > 0"),
-    ({"randomized_look": "own", "randomized": 0.5, "system": "cartpole"}, r"a system that can \(donkey\)"),
+    ({"randomized_look": "own", "randomized": 0.5, "system": "cartpole"},
+     r"a system that can \(donkey\)"),
 ])
 def test_randomized_look_needs_a_drive_it_can_draw_again(tmp_path, overrides, match):
     from safepred.errors import ConfigError
