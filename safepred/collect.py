@@ -29,7 +29,7 @@ from safepred.controllers.base import Controller, NoisyController, RandomControl
 from safepred.data.store import Episode, EpisodeStore
 from safepred.errors import ConfigError, run_main
 from safepred.keys import digest
-from safepred.systems import make_system, system_class
+from safepred.systems import canonical, make_system, system_class, system_name
 from safepred.systems.base import System
 
 
@@ -59,10 +59,21 @@ class ControllerConfig:
     options: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
-        if self.kind not in BUILTIN_CONTROLLERS and "." not in self.kind:
+        if self.kind in BUILTIN_CONTROLLERS:
+            if self.options is not None:
+                raise ConfigError(f"controller options are for a controller of your own; "
+                                  f"kind {self.kind} takes its settings as keys of its own")
+            return
+        if "." not in self.kind:
             raise ConfigError(f"controller kind {self.kind!r} is neither one of "
                               f"{list(BUILTIN_CONTROLLERS)} nor the dotted path of a controller "
                               "class or function of your own")
+        from safepred.imports import dotted
+
+        obj = dotted(self.kind, "controller")  # before any episode is collected
+        if not callable(obj):
+            raise ConfigError(f"controller {self.kind!r} is neither a safepred Controller "
+                              "subclass nor a function frame -> action")
 
 
 #: the controller kinds safepred has
@@ -140,7 +151,11 @@ class CollectConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        self.system = canonical(self.system)
         cls = system_class(self.system)
+        if self.randomized and not cls.randomizes:
+            raise ConfigError(f"collect.randomized needs a system with a randomized appearance "
+                              f"(randomize_appearance); {self.system} has none: set it to 0")
         if self.episodes < 1 or self.max_steps < 1 or self.num_envs < 1:
             raise ConfigError("collect.episodes, max_steps and num_envs must be >= 1")
         if self.image_size < 16 or self.image_size % 16:
@@ -488,6 +503,9 @@ def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
                 "action_dim": system.action_dim,
                 "image_shape": [cfg.image_size, cfg.image_size, 3],
                 "label_source": "true state (simulator)", "config": cfg.provenance()}
+    name = system_name(cfg.system, cfg.system_kwargs)
+    if name != cfg.system:  # what runs are named after (the built-ins' manifests unchanged)
+        manifest["name"] = name
     system.close()
     tub_root = root / "tubs"
     if cls.records_tubs:

@@ -140,6 +140,7 @@ class SafepredCLI(LightningCLI):
         given = data["root"]
         if self.sections["collect"] is not None:
             _enough_episodes(self.sections["collect"], data.get("block_length"))
+            _shift_possible(self.sections["collect"], self.sections["uda"])
             store = collect(self.sections["collect"])
             if given is None:
                 data["root"] = str(store.root)
@@ -235,6 +236,18 @@ def keys() -> list[str]:
                    if a.dest not in ("help", "config", "print_config")})
 
 
+def _shift_possible(collect_cfg, uda) -> None:
+    """The shift evaluation draws fresh episodes under a randomized appearance: refuse,
+    before any work, a simulated system that has none."""
+    from safepred.systems import system_class
+
+    if uda is not None and uda.enabled and not collect_cfg.tubs and \
+            not system_class(collect_cfg.system).randomizes:
+        raise ConfigError(f"uda.enabled draws episodes under a randomized appearance, which "
+                          f"{collect_cfg.system} does not have (randomize_appearance): set "
+                          "uda.enabled false")
+
+
 def _enough_episodes(collect_cfg, block_length: int | None) -> None:
     """Refuse, before any controller is distilled or episode collected, simulated
     episodes that cannot fill the splits: with ``MIN_UNITS`` episodes or more, and no
@@ -278,7 +291,7 @@ def run(argv: list[str] | Any | None = None) -> dict[str, float]:
                        "more (collect.eval_episodes)")
     print("[safepred] units per split: " + ", ".join(
         f"{s} {dm.units_in(s)}" for s in ("train", "stop", "cal", "val", "test")))
-    system = dm.store.manifest.get("system", "custom")
+    system = dm.store.manifest.get("name") or dm.store.manifest.get("system", "custom")
     logger = make_logger_for(cli, system, _run_tags(cli, task, dm, system))
     try:
         results = _pipeline(cli, task, dm, system, logger)

@@ -4,6 +4,8 @@ predicate) is imported here, with one clear error when it does not import."""
 from __future__ import annotations
 
 import importlib
+import importlib.util
+from pathlib import Path
 from typing import Any
 
 from safepred.errors import ConfigError
@@ -21,5 +23,12 @@ def dotted(path: str, what: str) -> Any:
     try:
         return getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError) as exc:
-        raise ConfigError(f"{what} {path!r} does not import ({exc}); is its package on the "
-                          "Python path?") from None
+        head = module.split(".")[0]
+        top = importlib.util.find_spec(head) if head != module else None
+        found = Path(top.origin).resolve() if top is not None and top.origin else None
+        installed = found is not None and head != "safepred" and \
+            any(p.name in ("site-packages", "dist-packages") for p in found.parents)
+        where = f" ({head} is {found}, an installed package of that name: run from the " \
+            "folder that holds yours, with python -m)" if installed else ""
+        raise ConfigError(f"{what} {path!r} does not import ({exc}){where}; is its package on "
+                          "the Python path?") from None

@@ -155,6 +155,10 @@ def _check_look(args) -> None:
         raise ConfigError("--look own draws simulated drives again from their recorded poses: "
                           "it needs the config of a system that can (conf/donkey.yaml; no "
                           "--tub)")
+    if args.shift and args.collect is not None and not args.tub and \
+            not system_class(args.collect.system).randomizes:
+        raise ConfigError(f"--shift drives under a randomized appearance, which "
+                          f"{args.collect.system} does not have (randomize_appearance)")
 
 
 def _degradation(degrade: str | None) -> tuple[str, int] | None:

@@ -381,9 +381,9 @@ def test_a_users_calibrator_named_by_class_path_is_fitted_and_chosen_like_a_buil
     run_ = client.search_runs([client.get_experiment_by_name("donkey").experiment_id])[0]
     candidates = json.loads(Path(client.download_artifacts(
         run_.info.run_id, "calibration/candidates_k3.json", str(tmp_path))).read_text())
-    assert "ece" in candidates["tests.calibration.test_calibrators.Cube"]
+    assert "ece" in candidates["tests.calibration.test_calibrators.Cube(powers=9)"]
     assert set(run_.data.tags["calibrator"].split(",")) <= {
-        "none", "logistic", "tests.calibration.test_calibrators.Cube"}
+        "none", "logistic", "tests.calibration.test_calibrators.Cube(powers=9)"}
 
 
 def test_too_few_episodes_are_refused_before_any_controller_is_distilled(tmp_path, capsys):

@@ -29,8 +29,13 @@ TABLE_POINTS = 4097
 
 
 def calibrator_name(spec) -> str:
-    """The name a calibrator is reported by: a built-in's, or its class path."""
-    return spec["class_path"] if isinstance(spec, dict) else str(spec)
+    """The name a calibrator is reported by: a built-in's, or its class path (with its
+    init args, where it has any, so that two settings of one class stay apart)."""
+    if not isinstance(spec, dict):
+        return str(spec)
+    args = spec.get("init_args") or {}
+    inside = ",".join(f"{k}={v}" for k, v in sorted(args.items()))
+    return f"{spec['class_path']}({inside})" if args else str(spec["class_path"])
 
 
 def calibrator_class(spec) -> tuple[type, dict]:

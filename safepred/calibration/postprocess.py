@@ -61,8 +61,9 @@ class CalibrationConfig:
             if isinstance(spec, str) and spec in CALIBRATORS:
                 continue  # netcal's own: not imported until fitted (the car has no netcal)
             try:
-                calibrator_class(spec)
-            except ValueError as exc:
+                cls, kwargs = calibrator_class(spec)
+                cls(**kwargs)  # its init args, before any work
+            except (ValueError, TypeError) as exc:
                 raise ConfigError(f"calibration.names: {exc}; choose from "
                                   f"{list(CALIBRATORS)} or name a class of your own (the "
                                   "raw scores, 'none', always compete)") from None

@@ -43,10 +43,29 @@ def system_class(spec: str) -> type[System]:
     return cls
 
 
+def canonical(spec: str) -> str:
+    """A built-in's short name for its class path too (one spelling, one provenance)."""
+    return next((k for k, v in BUILTIN.items() if v == spec), spec)
+
+
+def system_name(spec: str, kwargs: dict[str, Any] | None = None) -> str:
+    """What a system's runs, experiment and registered model are named after: a
+    built-in's short name, ``gymnasium-<env id>`` for a gymnasium env, else the class
+    path."""
+    spec = canonical(spec)
+    if spec == "gymnasium":
+        env = str((kwargs or {}).get("env_id", "")).replace("/", "-").replace(":", "-")
+        return f"gymnasium-{env}" if env else spec
+    return spec
+
+
 def make_system(name: str, image_size: int = 64, **kwargs: Any) -> System:
     """Build a system by short name or class path (``system_class``)."""
+    import inspect
+
     cls = system_class(name)
     try:
-        return cls(image_size=image_size, **kwargs)
+        inspect.signature(cls).bind(image_size=image_size, **kwargs)
     except TypeError as exc:
-        raise ConfigError(f"bad system_kwargs for {name}: {exc}") from exc
+        raise ConfigError(f"bad system_kwargs for {name}: {exc}") from None
+    return cls(image_size=image_size, **kwargs)

@@ -42,6 +42,9 @@ class System(gym.Env, ABC):
     #: Whether a recorded drive can be drawn again from its states in the system's own
     #: look (``redrawn_camera``; ``collect.randomized_look: own``, ``replay --look own``)
     redraws: bool = False
+    #: Whether it takes ``randomize_appearance=True`` (a fresh look per episode:
+    #: ``collect.randomized``, ``replay --shift``, ``uda``)
+    randomizes: bool = False
 
     def end_kind(self, terminated: bool, truncated: bool, info: dict[str, Any]) -> str:
         """How an episode ended (see ``safepred.data.windows.ENDS``)."""

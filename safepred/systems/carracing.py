@@ -33,6 +33,7 @@ class CarRacing(System):
     """
 
     name = "carracing"
+    randomizes = True
     state_names = ("x", "y", "angle", "vx", "vy", "omega")
     action_dim = 3
     # a finished lap also terminates: only an end off the road (out of the playfield) fails

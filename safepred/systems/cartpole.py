@@ -25,6 +25,7 @@ class CartPole(System):
     """
 
     name = "cartpole"
+    randomizes = True
     state_names = ("x", "x_dot", "theta", "theta_dot")
     action_dim = 1
     discrete_actions = 2

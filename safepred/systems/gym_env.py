@@ -72,6 +72,9 @@ class GymnasiumSystem(System):
         self._state: Callable | None = dotted(state, "system_kwargs.state") if state else None
         self._expert: Callable | None = dotted(expert, "system_kwargs.expert") if expert \
             else None
+        if crop is not None and (len(crop) != 4 or crop[0] >= crop[1] or crop[2] >= crop[3]):
+            raise ConfigError(f"system_kwargs.crop is [top, bottom, left, right] of the render "
+                              f"with top < bottom and left < right, got {crop}")
         self.crop = list(crop) if crop else None
         try:
             env = gym.make(env_id, render_mode="rgb_array", **(env_kwargs or {}))
@@ -84,13 +87,17 @@ class GymnasiumSystem(System):
             env = dotted(path, "system_kwargs.wrappers")(env, **kwargs)
         self.env = env
         self.action_space = env.action_space
-        if isinstance(env.action_space, gym.spaces.Discrete):
-            self.action_dim, self.discrete_actions = 1, int(env.action_space.n)
-        elif isinstance(env.action_space, gym.spaces.Box) and len(env.action_space.shape) == 1:
-            self.action_dim, self.discrete_actions = int(env.action_space.shape[0]), 0
+        space = env.action_space
+        self._start = 0
+        if isinstance(space, gym.spaces.Discrete):
+            self.action_dim, self.discrete_actions = 1, int(space.n)
+            self._start = int(space.start)  # actions are stored 0..n-1
+        elif isinstance(space, gym.spaces.Box) and len(space.shape) == 1 and \
+                np.isfinite(space.low).all() and np.isfinite(space.high).all():
+            self.action_dim, self.discrete_actions = int(space.shape[0]), 0
         else:
-            raise ConfigError(f"{env_id}'s action space {env.action_space} is not supported: "
-                              "a Discrete one or a 1-D Box")
+            raise ConfigError(f"{env_id}'s action space {space} is not supported: a Discrete "
+                              "one or a bounded 1-D Box")
         self._obs, self._info = None, {}
         frame, info = self.reset(seed=0)  # every check before any episode is written
         n = len(info["state"])
@@ -102,11 +109,13 @@ class GymnasiumSystem(System):
 
     def _frame(self) -> np.ndarray:
         frame = self.env.render()
-        if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] not in (3, 4):
+        if not isinstance(frame, np.ndarray) or frame.ndim != 3 or frame.shape[2] not in (3, 4) \
+                or frame.dtype != np.uint8:
             raise ConfigError(f"{self.name} does not render RGB frames in render_mode "
                               f"'rgb_array' (got {type(frame).__name__} "
-                              f"{getattr(frame, 'shape', '')}); a system needs its camera")
-        frame = np.ascontiguousarray(frame[..., :3], dtype=np.uint8)
+                              f"{getattr(frame, 'shape', '')} {getattr(frame, 'dtype', '')}); "
+                              "a system needs uint8 (H, W, 3) camera frames")
+        frame = np.ascontiguousarray(frame[..., :3])
         if self.crop:
             top, bottom, left, right = self.crop
             frame = np.ascontiguousarray(frame[top:bottom, left:right])
@@ -119,22 +128,28 @@ class GymnasiumSystem(System):
 
     def step(self, action):
         a = np.asarray(action).reshape(-1)
-        act = int(a[0]) if self.discrete_actions else a.astype(self.action_space.dtype)
+        act = int(a[0]) + self._start if self.discrete_actions else \
+            a.astype(self.action_space.dtype)
         self._obs, reward, terminated, truncated, self._info = self.env.step(act)
         return self._frame(), reward, terminated, truncated, self.info()
 
     def state(self) -> np.ndarray:
         if self._state is not None:
             s = np.asarray(self._state(self.env, self._obs, self._info), np.float32)
+        elif isinstance(self._obs, np.ndarray) and self._obs.ndim == 1:
+            s = self._obs.astype(np.float32)
         else:
-            s = np.asarray(self._obs, np.float32) if np.ndim(self._obs) == 1 else \
-                np.zeros(0, np.float32)
+            raise ConfigError(f"{self.name}'s observation is not a flat vector, so it cannot "
+                              "be the true state: give system_kwargs.state, a dotted path to "
+                              "(env, obs, info) -> 1-D floats")
         if s.ndim != 1 or not np.isfinite(s).all():
             raise ConfigError(f"the state of {self.name} must be a 1-D vector of finite "
                               f"numbers, got {s.shape}")
         return s
 
     def is_safe(self, state: np.ndarray) -> bool:
+        """The user's predicate on the env as it stands (it reads ``env``, ``obs`` and
+        ``info``, not ``state``)."""
         safe = self._safe(self.env, self._obs, self._info)
         if not isinstance(safe, (bool, np.bool_)):
             raise ConfigError(f"the safety predicate of {self.name} must return a bool, got "
@@ -146,7 +161,8 @@ class GymnasiumSystem(System):
             raise ConfigError(f"{self.name} has no expert (system_kwargs.expert) to distil a "
                               "controller from; use controllers of kind random, sb3 or your "
                               "own class")
-        return self.action_vector(self._expert(self.env, self._obs, self._info))
+        action = self.action_vector(self._expert(self.env, self._obs, self._info))
+        return action - self._start if self.discrete_actions else action  # stored 0..n-1
 
     def close(self) -> None:
         self.env.close()

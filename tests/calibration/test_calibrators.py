@@ -164,13 +164,15 @@ def test_a_users_calibrator_by_class_path_competes_like_the_built_ins():
     assert ece(sel.chosen(fresh), y_fresh) < 0.5 * ece(fresh, y_fresh)
     assert sel.chosen.model.power == pytest.approx(3.0, abs=0.25)
     spec = {"class_path": CUBE, "init_args": {"powers": 3}}
-    sel = select_calibrator(raw, y, names=(spec,))
-    assert CUBE in sel.candidates and len(_fit(spec, raw, y, 10, None).model.grid) == 3
+    sel = select_calibrator(raw, y, names=(spec, {"class_path": CUBE, "init_args": {"powers": 9}}))
+    assert {f"{CUBE}(powers=3)", f"{CUBE}(powers=9)"} <= set(sel.candidates)  # kept apart
+    assert len(_fit(spec, raw, y, 10, None).model.grid) == 3
 
 
 @pytest.mark.parametrize("bad, says", [
     ("nosuch", "neither one of"), ("no.such.Module", "does not import"),
-    (f"{__name__}.np", r"has no fit\(scores, labels\)")])
+    (f"{__name__}.np", r"has no fit\(scores, labels\)"),
+    ({"class_path": CUBE, "init_args": {"bogus": 1}}, "unexpected keyword argument 'bogus'")])
 def test_a_calibrator_that_cannot_be_used_is_refused_before_any_work(bad, says):
     from safepred.calibration.postprocess import CalibrationConfig
     from safepred.errors import ConfigError

@@ -112,7 +112,35 @@ class Juggle(Hold):
         return np.zeros((8, 8, 3), np.uint8)
 
 
+class Offset(Hold):
+    """Actions -1, 0, 1 (``Discrete(3, start=-1)``) and an observation that is a dict."""
+
+    action_space = gym.spaces.Discrete(3, start=-1)
+    observation_space = gym.spaces.Dict({"x": gym.spaces.Box(-1, 1, (1,), np.float32)})
+
+    def reset(self, *, seed=None, options=None):
+        self.seen = []
+        return {"x": np.zeros(1, np.float32)}, {}
+
+    def step(self, action):
+        assert action in (-1, 0, 1), action
+        self.seen.append(action)
+        return {"x": np.zeros(1, np.float32)}, 0.0, False, False, {}
+
+    def render(self):
+        return np.full((8, 8, 3), 90, np.uint8)
+
+
+def obs_x(env, obs, info):
+    return np.asarray(obs["x"], np.float32)
+
+
+def always(env, obs, info) -> bool:
+    return True
+
+
 gym.register("safepred-test/Hold-v0", entry_point=f"{HERE}:Hold")
+gym.register("safepred-test/Offset-v0", entry_point=f"{HERE}:Offset")
 gym.register("safepred-test/Juggle-v0", entry_point=f"{HERE}:Juggle")
 
 PENDULUM = {"env_id": "Pendulum-v1", "safe": f"{HERE}.upright", "state": f"{HERE}.angle_state",
@@ -140,7 +168,10 @@ def test_a_registered_env_becomes_a_system_with_its_predicate_state_and_expert()
     ({"env_id": "safepred-test/Hold-v0", "safe": f"{HERE}.upright"},
      "does not render RGB frames"),
     ({"env_id": "safepred-test/Juggle-v0", "safe": f"{HERE}.upright"},
-     "is not supported: a Discrete one or a 1-D Box"),
+     "is not supported: a Discrete one or a bounded 1-D Box"),
+    (dict(PENDULUM, crop=[0, 10]), r"crop is \[top, bottom, left, right\]"),
+    ({"env_id": "safepred-test/Offset-v0", "safe": f"{HERE}.upright"},
+     "not a flat vector, so it cannot be the true state"),
     (dict(PENDULUM, safe=f"{HERE}.not_a_bool"), "must return a bool, got float"),
     (dict(PENDULUM, safe=f"{HERE}.nowhere"), "does not import"),
     ({"env_id": "NoSuchEnv-v9", "safe": f"{HERE}.upright"}, "gymnasium cannot make"),
@@ -154,6 +185,24 @@ def test_a_system_that_cannot_serve_is_refused_before_any_episode_is_written(kwa
     with pytest.raises(ConfigError, match=says):
         collect(build(CollectConfig, raw, "collect"))
     assert not list(tmp_path.rglob("*.npy"))
+
+
+def test_a_discrete_space_that_does_not_start_at_zero_gets_its_own_actions():
+    system = make_system("gymnasium", 16, env_id="safepred-test/Offset-v0",
+                         safe=f"{HERE}.always", state=f"{HERE}.obs_x")
+    assert system.discrete_actions == 3
+    for a in (0, 1, 2):  # stored 0..n-1, sent as -1, 0, 1
+        system.step(np.array([a], np.float32))
+    assert system.env.unwrapped.seen == [-1, 0, 1]
+
+
+def test_runs_of_each_gymnasium_env_are_named_after_it(tmp_path):
+    raw = {"system": "gymnasium", "system_kwargs": PENDULUM, "root": str(tmp_path / "p"),
+           "episodes": 1, "max_steps": 3, "image_size": 32, "progress": False,
+           "controllers": [{"kind": "random"}]}
+    store = collect(build(CollectConfig, raw, "collect"))
+    assert store.manifest["name"] == "gymnasium-Pendulum-v1"
+    assert store.manifest["system"] == "gymnasium"
 
 
 def test_systems_and_controllers_of_ones_own_by_class_path(tmp_path):
@@ -171,6 +220,22 @@ def test_systems_and_controllers_of_ones_own_by_class_path(tmp_path):
     assert store.manifest["system"] == f"{HERE}.Hover"
     with pytest.raises(ConfigError, match="neither one of .* nor the dotted path"):
         build(CollectConfig, dict(raw, controllers=[{"kind": "bogus"}]), "collect")
+    # refused in the config, before any episode: a path that does not import, options
+    # for a built-in, a randomized look the system does not have, a bad keyword
+    with pytest.raises(ConfigError, match="controller .*nowhere.* does not import"):
+        build(CollectConfig, dict(raw, controllers=[{"kind": f"{HERE}.nowhere"}]), "collect")
+    with pytest.raises(ConfigError, match="options are for a controller of your own"):
+        build(CollectConfig, dict(raw, controllers=[{"kind": "random", "options": {"a": 1}}]),
+              "collect")
+    with pytest.raises(ConfigError, match="collect.randomized needs a system with"):
+        build(CollectConfig, dict(raw, randomized=0.5), "collect")
+    with pytest.raises(ConfigError, match="bad system_kwargs for .*Hover.*wind"):
+        collect(build(CollectConfig, dict(raw, root=str(tmp_path / "x"),
+                                          system_kwargs={"wind": 2}), "collect"))
+    assert not (tmp_path / "x").exists() or not list((tmp_path / "x").rglob("*.npy"))
+    spelled = build(CollectConfig, dict(raw, system="safepred.systems.cartpole.CartPole"),
+                    "collect")
+    assert spelled.system == "cartpole"  # one spelling, one provenance
     with pytest.raises(ConfigError, match="does not import"):
         build(CollectConfig, dict(raw, system=f"{HERE}.Nowhere"), "collect")
     with pytest.raises(ConfigError, match="is not a subclass of"):
@@ -217,4 +282,4 @@ def test_the_pendulum_example_fits_tiny_from_its_own_config(tmp_path, monkeypatc
                    "--trainer.max_epochs=1", "--stage_max_epochs={encoder: 1}",
                    "--trainer.enable_progress_bar=false"])
     assert 0 <= results["test/f1_k6"] <= 1 and "oracle/auroc_k6" in results
-    assert results["model_uri"] == "models:/safepred-gymnasium@challenger"
+    assert results["model_uri"] == "models:/safepred-gymnasium-Pendulum-v1@challenger"

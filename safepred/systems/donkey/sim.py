@@ -152,6 +152,7 @@ class DonkeySim(System):
     # collected as donkeycar Tub v2 (the interchange format), then decoded; real tubs too
     records_tubs = True
     redraws = True
+    randomizes = True
 
     def write_tub(self, path, camera: list[np.ndarray], actions: np.ndarray,
                   states: np.ndarray, meta: dict) -> None:
