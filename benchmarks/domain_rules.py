@@ -4,10 +4,15 @@ evaluation episodes (cal / val / test) it never saw, and the share of frames out
 any reason, with the rules of issue 47 (featureless, no structure, frozen) and without.
 
 Each rule is counted on its own (a frame can break several). Episodes are the
-independent draws: their number is printed beside each share.
+independent draws: their number is printed beside each share. Without ``--model_uri``
+the domain is fitted here on the store's training episodes, as a fit fits it for a
+predictor without photometric augmentation or appearance views (the rules of issue 47
+read the frames alone; only the intensity range would differ), and judged as a monitor
+that does not adapt.
 
     python benchmarks/domain_rules.py --model_uri models:/safepred-donkey@champion \
         --store data/donkey/store-*
+    python benchmarks/domain_rules.py --store "data/cartpole/episodes_store"
 """
 
 from __future__ import annotations
@@ -47,16 +52,43 @@ def rules(domain, frames: np.ndarray, actions: np.ndarray, adapted: bool) -> dic
     return out
 
 
+def _fitted_here(store):
+    """A monitor loop holding only a domain fitted on the store's training episodes."""
+    from safepred.calibration.postprocess import PostProcessor
+    from safepred.loop import MonitorLoop
+
+    actions, intensities, sharp, spreads, still = [], [], [], [], 0
+    for name in store.names():
+        ep = store.load(name)
+        if ep.meta.get("role") == "eval":
+            continue
+        gray = np.asarray(ep.images).mean(-1)
+        actions.append(np.asarray(ep.actions, float))
+        intensities.append(gray.mean((1, 2)) / 255.0)
+        sharp.append(sharpness(gray))
+        spreads.append(spread(gray) / [255.0, 1.0])
+        still = max(still, int(still_runs(np.asarray(ep.images)).max(initial=0)))
+    post = PostProcessor().fit_domain(np.concatenate(actions), np.concatenate(intensities),
+                                      sharpnesses=np.concatenate(sharp),
+                                      spreads=np.concatenate(spreads), still=still)
+    shape = store.manifest["image_shape"]
+    return MonitorLoop([1], 1, shape[0], store.manifest["action_dim"], post)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model_uri", required=True)
+    p.add_argument("--model_uri", default=None, help="a fitted model (default: fit the "
+                   "domain on the store's training episodes)")
     p.add_argument("--store", required=True, help="the episode store the model was fitted on")
     args = p.parse_args()
-    monitor = safepred.load(args.model_uri)
+    store = EpisodeStore.open(glob.glob(args.store)[0])
+    if args.model_uri is not None:
+        monitor = safepred.load(args.model_uri)
+    else:
+        monitor = _fitted_here(store)
     domain = monitor.postprocessor.domain
     if domain is None or not domain.judges_features:
         raise SystemExit("the model's domain judges no featureless frames (fitted before)")
-    store = EpisodeStore.open(glob.glob(args.store)[0])
     adapted = monitor.adapt != "off"
     counts: dict[str, dict[str, int]] = {}
     frames_in: dict[str, int] = {}
@@ -80,7 +112,8 @@ def main() -> None:
         sharp = sharpness(gray, domain.per_direction) if domain.judges_blur else None
         old = domain.reasons(gray.mean((1, 2)), actions, adapted, sharp)  # no spread, no run
         any_before[group] = any_before.get(group, 0) + int((old != "").sum())
-    print(f"model {args.model_uri} (adapting: {adapted}); store {store.root}")
+    print(f"model {args.model_uri or 'none: domain fitted here'} (adapting: {adapted}); "
+          f"store {store.root}")
     print("| frames | episodes | frames | " + " | ".join(counts["training"]) +
           " | outside, any rule | outside, without the new rules |")
     print("|---" * (len(counts["training"]) + 5) + "|")
