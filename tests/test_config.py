@@ -121,7 +121,9 @@ def _within(given, read) -> bool:
 
 # each system's config, and each overlay (paper scale, shift) after its system's
 SHIPPED = [[str(p)] for p in sorted(CONF.glob("*.yaml"))] + [
-    [str(CONF / f"{p.stem.split('-')[0]}.yaml"), str(p)] for p in sorted(CONF.glob("*/*.yaml"))]
+    [str(CONF / f"{p.stem.split('-')[0]}.yaml"), str(p)] for p in sorted(CONF.glob("*/*.yaml"))
+    if p.parent.name != "examples"] + [  # an example's config stands alone
+    [str(p)] for p in sorted(CONF.glob("examples/*.yaml"))]
 
 
 @pytest.mark.parametrize("configs", SHIPPED, ids=lambda c: "+".join(Path(p).stem for p in c))
