@@ -13,6 +13,7 @@ fits bounds, test only reports.
 from __future__ import annotations
 
 import json
+import re
 
 import lightning as L
 import numpy as np
@@ -159,9 +160,10 @@ class PostProcessCallback(L.Callback):
         for k, sel in zip(pl_module.horizons, post.calibration.selections, strict=True):
             tags[f"calibrator_k{k}"] = sel.chosen.name
             for name, res in sel.candidates.items():
+                key = re.sub(r"[^\w./ ]", "_", name)  # a class path's init args: MLflow-safe
                 for metric in ("ece", "brier", "logloss"):
                     if metric in res:
-                        metrics[f"calibration/{name}_{metric}_k{k}"] = float(res[metric])
+                        metrics[f"calibration/{key}_{metric}_k{k}"] = float(res[metric])
             log_file(trainer, f"calibration/candidates_k{k}.json",
                      json.dumps(sel.candidates, indent=2))
         tags["calibrator"] = ",".join(c.name for c in post.calibration.calibrators)
