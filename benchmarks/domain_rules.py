@@ -29,26 +29,17 @@ from safepred.data.store import EpisodeStore
 
 
 def rules(domain, frames: np.ndarray, actions: np.ndarray, adapted: bool) -> dict:
-    """Per frame (T,), whether each rule puts it outside."""
+    """Per frame (T,), whether each rule of the domain (``InputDomain.breaks``) and the
+    frozen-camera rule of the loop puts it outside, each on its own."""
     gray = np.asarray(frames).mean(-1) / 255.0
-    sharp = sharpness(gray, domain.per_direction) if domain.judges_blur else None
-    sp = spread(gray)
-    m = gray.mean((1, 2))
-    lo, hi = (min(domain.intensity[0], 0.03), max(domain.intensity[1], 0.97)) if adapted \
-        else domain.intensity
-    out = {"action": ((actions < domain.action_low) | (actions > domain.action_high)).any(1),
-           "intensity": (m < lo) | (m > hi)}
-    if sharp is not None:
-        low = domain.sharpness_low_adapted if adapted else domain.sharpness_low
-        out["blur"] = (sharp < low).any(1)
-    if domain.judges_features:
-        edges = sharpness(gray)
-        flat = ~(sp[:, 0] >= domain.contrast_low)
-        if edges.shape[1] == domain.edges_always.size:
-            flat |= (np.isnan(edges) & domain.edges_always).any(1)
-        out["featureless"] = flat
-        out["no structure"] = ~flat & (sp[:, 1] < domain.structure_low)
-        out["frozen"] = still_runs(frames) > domain.still_max
+    judged = domain.judges_blur or domain.judges_features
+    broken = domain.breaks(gray.mean((1, 2)), actions, adapted,
+                           domain.frame_sharpness(gray) if judged else None, spread(gray))
+    out = {"action": broken["action"], "intensity": broken["dark"] | broken["bright"]}
+    if "blur" in broken:
+        out["blur"] = broken["blur"]
+    out["featureless"], out["no structure"] = broken["featureless"], broken["structure"]
+    out["frozen"] = still_runs(frames) > domain.frozen_after
     return out
 
 
@@ -109,7 +100,7 @@ def main() -> None:
         why, _ = monitor._in_domain(gray, actions.astype(np.float32), adapted,
                                     still=still_runs(frames))
         any_now[group] = any_now.get(group, 0) + int((why != "").sum())
-        sharp = sharpness(gray, domain.per_direction) if domain.judges_blur else None
+        sharp = domain.frame_sharpness(gray) if domain.judges_blur else None
         old = domain.reasons(gray.mean((1, 2)), actions, adapted, sharp)  # no spread, no run
         any_before[group] = any_before.get(group, 0) + int((old != "").sum())
     print(f"model {args.model_uri or 'none: domain fitted here'} (adapting: {adapted}); "

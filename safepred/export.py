@@ -15,8 +15,8 @@ The bundle is a folder: the networks as ONNX graphs and everything else as plain
   and actions -> raw P(safe).
 - ``monitor.json``: horizons, window, image size, what the model is, the post-processor
   (calibrators as lookup tables on a fine logit grid, conformal bounds, alarm thresholds, the shift
-  score, the valid input domain: the arrays the torch monitor saves), the fitted batch-norm
-  statistics, and the SHA-256 of every graph.
+  score, the valid input domain: the arrays the torch monitor saves) and the fitted
+  batch-norm statistics.
 - ``SHA256SUMS``: the SHA-256 of every other file, ``monitor.json`` included, in
   ``sha256sum`` format (``sha256sum -c SHA256SUMS`` checks it too); the runtime checks it
   on load and refuses a bundle whose files differ.
@@ -216,7 +216,6 @@ def export(monitor, out: str | Path) -> Path:
                 "info": json.loads(json.dumps(monitor.info, default=str)),
                 "postprocessor": encode_arrays(post), "norm": encode_arrays(norm_state),
                 "graphs": graphs,
-                "sha256": {g: sha256(tmp / f) for g, f in graphs.items()},
                 "memo_dropped": memo != "off"}
         (tmp / "monitor.json").write_text(json.dumps(meta))
         files = sorted([*graphs.values(), "monitor.json"])

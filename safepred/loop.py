@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from safepred.adaptation.domain import featureless, frozen_after, spread, still_runs
+from safepred.adaptation.domain import InputDomain, spread, still_runs
 from safepred.calibration.online import OnlineAlarm, OnlineBounds, OnlineConfig, OnlineRecalibration
 from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
@@ -201,20 +201,16 @@ class MonitorLoop:
         intensity, ``sharpness`` and ``spread`` are judged), and the
         actions clipped into it; ``adapted``: the frame is encoded with normalisation
         adapted to the stream (``step`` only), which accepts a wider range of exposure."""
-        domain = self.postprocessor.domain
-        n = int(np.prod(actions.shape[:-1]))
+        # a model without a fitted domain still refuses a uniform frame, a frozen camera
+        domain = self.postprocessor.domain or InputDomain()
         g = np.asarray(gray).reshape(-1, *np.shape(gray)[-2:])
-        spreads = spread(g)
-        if domain is None or not domain.fitted:  # still: a uniform frame, a frozen camera
-            why, clipped = featureless(np.full(n, "", dtype=object), spreads), actions
-        else:
-            flat = actions.reshape(-1, actions.shape[-1])
-            judged = domain.judges_blur or domain.judges_features
-            sharp = domain.frame_sharpness(g) if judged else None
-            why = domain.reasons(g.mean((1, 2)), flat, adapted, sharp, spreads)
-            clipped = np.asarray(domain.clip(flat), np.float32).reshape(actions.shape)
+        flat = actions.reshape(-1, actions.shape[-1])
+        judged = domain.judges_blur or domain.judges_features
+        sharp = domain.frame_sharpness(g) if judged else None
+        why = domain.reasons(g.mean((1, 2)), flat, adapted, sharp, spread(g))
+        clipped = np.asarray(domain.clip(flat), np.float32).reshape(actions.shape)
         if still is not None:
-            limit = frozen_after(domain)
+            limit = domain.frozen_after
             frozen = (np.asarray(still).reshape(-1) > limit) & (why == "")
             why[frozen] = f"camera frozen (more than {limit} identical frames)"
         return why, clipped

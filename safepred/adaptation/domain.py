@@ -73,6 +73,12 @@ STRUCTURE_SHARE = 0.5
 STILL_FLOOR = 10
 #: the most identical frames in a row any model admits (5 s at 20 Hz)
 STILL_CAP = 100
+#: each rule of the domain (``InputDomain.breaks``) and the reason an answer gives for it
+REASONS = {"action": "an action outside the range trained on",
+           "dark": "frame too dark", "bright": "frame too bright",
+           "blur": "frame blurrier than any trained on",
+           "featureless": "featureless frame (almost no contrast or no edges)",
+           "structure": "frame without structure (noise)"}
 
 
 def tolerates(sharp: list[dict[str, float]], blurred: list[dict[str, float]]) -> bool:
@@ -161,6 +167,12 @@ class InputDomain:
     def judges_features(self) -> bool:
         """Whether featureless frames (``contrast_low``, edges, structure) are judged."""
         return bool(np.isfinite(self.contrast_low))
+
+    @property
+    def frozen_after(self) -> int:
+        """How many identical frames in a row it admits: the fitted ``still_max``, or
+        ``STILL_CAP`` for a domain fitted without it."""
+        return self.still_max if self.still_max > 0 else STILL_CAP
 
     @property
     def per_direction(self) -> bool:
@@ -256,45 +268,49 @@ class InputDomain:
     def reasons(self, intensities: np.ndarray, actions: np.ndarray,
                 adapted: bool = False, sharpnesses: np.ndarray | None = None,
                 spreads: np.ndarray | None = None) -> np.ndarray:
-        """Per step (n,), why its frame (its mean intensity in [0, 1], ``intensities``
-        (n,), its ``frame_sharpness``, ``sharpnesses`` (n, d), its ``spread``,
-        ``spreads`` (n, 2)) or its action (``actions`` (n, A)) is outside the domain, or
-        "" inside it. ``adapted``: the monitor adapts its normalisation to the stream,
-        which undoes a change of exposure or contrast, so only frames with almost no
-        light or almost all of it (``ADAPTED_INTENSITY``, or beyond the training range
+        """Per step (n,), why it is outside the domain (the first rule of ``breaks`` that
+        it breaks, in ``REASONS``' words), or "" inside it."""
+        why = np.full(len(np.asarray(actions)), "", dtype=object)
+        rules = self.breaks(intensities, actions, adapted, sharpnesses, spreads)
+        for rule, broken in reversed(rules.items()):  # the first rule says
+            why[broken] = REASONS[rule]
+        return why
+
+    def breaks(self, intensities: np.ndarray, actions: np.ndarray,
+               adapted: bool = False, sharpnesses: np.ndarray | None = None,
+               spreads: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Per rule (``REASONS``' keys, in order), which steps (n,) break it: their frame
+        (its mean intensity in [0, 1], ``intensities`` (n,), its ``frame_sharpness``,
+        ``sharpnesses`` (n, d), its ``spread``, ``spreads`` (n, 2)) or their action
+        (``actions`` (n, A)). ``adapted``: the monitor adapts its normalisation to the
+        stream, which undoes a change of exposure or contrast, so only frames with almost
+        no light or almost all of it (``ADAPTED_INTENSITY``, or beyond the training range
         where that reaches further) are outside for their intensity; it judges blur by
-        the bound fitted with adapted statistics (``admit_blur``)."""
+        the bound fitted with adapted statistics (``admit_blur``). A domain not fitted
+        judges only uniform frames (``CONTRAST_FLOOR``)."""
         a = np.asarray(actions, float)
-        why = np.full(len(a), "", dtype=object)
-        if not self.fitted:
-            return featureless(why, spreads)
-        m = np.asarray(intensities, float)
-        lo, hi = _adapted(*self.intensity) if adapted else self.intensity
-        rules = [((a < self.action_low) | (a > self.action_high)).any(1),
-                 m < lo, m > hi]
-        names = ["an action outside the range trained on", "frame too dark",
-                 "frame too bright"]
-        if sharpnesses is not None and self.judges_blur:
-            low = self.sharpness_low_adapted if adapted else self.sharpness_low
-            s = np.asarray(sharpnesses, float).reshape(len(m), -1)
-            rules.append((s < low).any(1))  # nan (no edges) is the featureless rule's
-            names.append("frame blurrier than any trained on")
+        rules: dict[str, np.ndarray] = {}
+        if self.fitted:
+            m = np.asarray(intensities, float)
+            lo, hi = _adapted(*self.intensity) if adapted else self.intensity
+            rules["action"] = ((a < self.action_low) | (a > self.action_high)).any(1)
+            rules["dark"], rules["bright"] = m < lo, m > hi
+            if sharpnesses is not None and self.judges_blur:
+                low = self.sharpness_low_adapted if adapted else self.sharpness_low
+                s = np.asarray(sharpnesses, float).reshape(len(a), -1)
+                rules["blur"] = (s < low).any(1)  # nan (no edges) is the featureless rule's
         if spreads is not None:
-            c = np.asarray(spreads, float).reshape(len(m), 2)
-            flat = ~(c[:, 0] >= (self.contrast_low if self.judges_features
-                                 else CONTRAST_FLOOR))  # nan: no contrast at all
-            if self.judges_features and sharpnesses is not None:
-                s = np.asarray(sharpnesses, float).reshape(len(m), -1)
+            c = np.asarray(spreads, float).reshape(len(a), 2)
+            judged = self.fitted and self.judges_features
+            flat = ~(c[:, 0] >= (self.contrast_low if judged else CONTRAST_FLOOR))  # nan too
+            if judged and sharpnesses is not None:
+                s = np.asarray(sharpnesses, float).reshape(len(a), -1)
                 if s.shape[1] == self.edges_always.size:
                     flat |= (np.isnan(s) & self.edges_always).any(1)
-            rules.append(flat)
-            names.append("featureless frame (almost no contrast or no edges)")
-            if self.judges_features:
-                rules.append(~flat & (c[:, 1] < self.structure_low))
-                names.append("frame without structure (noise)")
-        for rule, name in zip(rules[::-1], names[::-1], strict=True):  # the first says
-            why[rule] = name
-        return why
+            rules["featureless"] = flat
+            if judged:
+                rules["structure"] = ~flat & (c[:, 1] < self.structure_low)
+        return rules
 
     def clip(self, actions: np.ndarray) -> np.ndarray:
         """Actions clipped into the domain (what the network may safely see)."""
@@ -346,22 +362,6 @@ class InputDomain:
             setattr(out, name, float("nan") if low is None else float(low))
         out.still_max = int(state.get("still_max", 0))
         return out
-
-
-def featureless(why: np.ndarray, spreads: np.ndarray | None) -> np.ndarray:
-    """``why`` with the frames that are uniform (``spreads`` (n, 2): std under
-    ``CONTRAST_FLOOR``) marked featureless: the rule of every model, fitted or not."""
-    if spreads is not None:
-        c = np.asarray(spreads, float).reshape(len(why), 2)
-        why[~(c[:, 0] >= CONTRAST_FLOOR) & (why == "")] = \
-            "featureless frame (almost no contrast or no edges)"
-    return why
-
-
-def frozen_after(domain: InputDomain | None) -> int:
-    """How many identical frames in a row a model admits: its fitted ``still_max``, or
-    ``STILL_CAP`` for a model fitted without it."""
-    return domain.still_max if domain is not None and domain.still_max > 0 else STILL_CAP
 
 
 def spread(gray: np.ndarray) -> np.ndarray:
