@@ -55,7 +55,7 @@ from safepred.calibration.postprocess import (
     Scored,
 )
 from safepred.collect import collect, config_from_args, share_controller
-from safepred.predict import score_store
+from safepred.evaluation import score_store
 
 
 def _others(monitor) -> dict:

@@ -43,7 +43,7 @@ from safepred.calibration.conformal import empirical_coverage
 from safepred.calibration.metrics import ece, f1_score, false_positive_rate
 from safepred.calibration.postprocess import WHEN_SHIFTED
 from safepred.collect import collect, config_from_args, share_controller
-from safepred.predict import score_store
+from safepred.evaluation import score_store
 from safepred.uda import shifted_config
 
 

@@ -23,7 +23,7 @@ COMMANDS = {
     "report": ("safepred.report", "compare runs and sweeps from the MLflow store"),
     "export": ("safepred.export", "write a registered model as a torch-free ONNX bundle"),
     "sweep": ("safepred.sweep", "fit predictor variants over seeds and choose one"),
-    "train-policy": ("safepred.controllers.sb3", "train a stable-baselines3 controller"),
+    "train-policy": ("safepred.train_policy", "train a stable-baselines3 controller"),
 }
 
 

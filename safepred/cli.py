@@ -38,13 +38,19 @@ def make_parser(prog: str, description: str | None) -> ArgumentParser:
     return parser
 
 
+#: the top-level sections of a fit config, as ``safepred.fit.parser()`` defines them (a test
+#: holds the two equal): the commands that read the same config files read past them
+FIT_SECTIONS = ("alias", "calibration", "champion", "collect", "conformal", "data",
+                "early_stopping", "experiment", "lr_scheduler", "max_fpr", "model", "monitor",
+                "optimizer", "register", "seed_everything", "stage_max_epochs", "tags",
+                "trainer", "uda")
+
+
 def accept_fit_keys(parser: ArgumentParser) -> ArgumentParser:
     """Accept (and ignore) the fit config's top-level keys that ``parser`` has no argument
     for: they are read by ``safepred fit`` (kept out of ``--help``)."""
-    from safepred.fit import keys
-
     own = {a.dest.split(".")[0] for a in parser._actions}
-    for key in keys():
+    for key in FIT_SECTIONS:
         if key not in own:
             parser.add_argument(f"--{key}", type=Any, default=None, help=SUPPRESS)
     return parser

@@ -27,6 +27,7 @@ from tqdm.auto import tqdm
 
 from safepred.controllers.base import Controller, NoisyController, RandomController
 from safepred.data.store import Episode, EpisodeStore
+from safepred.data.tubs import TubLabelConfig, TubReader, decode_tubs
 from safepred.errors import ConfigError, run_main
 from safepred.keys import digest
 from safepred.systems import canonical, make_system, system_class, system_name
@@ -38,8 +39,9 @@ class ControllerConfig:
     """One controller of the mix, with its perturbations.
 
     ``kind``: ``distilled`` (a CNN taught by the expert, the default), ``sb3`` (a saved
-    stable-baselines3 policy at ``path``), ``random``, or the dotted path of a controller
-    of your own: a ``safepred.controllers.base.Controller`` subclass (built with
+    stable-baselines3 policy at ``path``, of algorithm ``algo``, reading the ``frames`` or
+    the env's own observations, ``observation: env``), ``random``, or the dotted path of a
+    controller of your own: a ``safepred.controllers.base.Controller`` subclass (built with
     ``options``, and ``system`` and ``seed`` where its constructor takes them) or a
     function ``frame -> action``. ``weight``: share of episodes. The perturbations apply
     to every kind.
@@ -55,10 +57,15 @@ class ControllerConfig:
     path: str | None = None
     algo: str = "dqn"
     frames: int = 2
+    #: what an sb3 policy reads: ``frames`` (the camera) or ``env`` (the env's observations)
+    observation: str = "frames"
     #: a controller class's keyword arguments (``kind``: a dotted path)
     options: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
+        if self.observation != "frames" and self.kind != "sb3":
+            raise ConfigError(f"controller observation={self.observation!r} is for kind sb3; "
+                              f"a {self.kind} controller reads the frames")
         if self.kind in BUILTIN_CONTROLLERS:
             if self.options is not None:
                 raise ConfigError(f"controller options are for a controller of your own; "
@@ -93,19 +100,6 @@ class DistillConfig:
     beta: float = 0.5
     expert_noise: float = 0.1
     seed: int = 12345
-
-
-@dataclass
-class TubLabelConfig:
-    """Where a real tub's safety label comes from.
-
-    ``key`` with ``threshold``: safe iff |record[key]| <= threshold (e.g. ``pos/cte``).
-    ``key`` with ``threshold: null``: the key holds 0/1. ``csv``: a ``Filename,Label`` file.
-    """
-
-    key: str = "pos/cte"
-    threshold: float | None = 0.35
-    csv: str | None = None
 
 
 #: what a randomized Donkey drive records, and what ``replay --look`` shows the monitor:
@@ -190,9 +184,11 @@ class CollectConfig:
         d = dataclasses.asdict(self)
         for k in ("num_envs", "episodes", "eval_episodes", "progress", "root"):
             d.pop(k)
-        for c in d["controllers"]:  # stores collected before the option keep theirs
+        for c in d["controllers"]:  # stores collected before these options keep theirs
             if c.get("options") is None:
                 c.pop("options", None)
+            if c.get("observation") == "frames":
+                c.pop("observation", None)
         if not self.randomized:  # stores collected before the option keep their provenance
             d.pop("randomized")
         if self.randomized_look == "camera":
@@ -332,7 +328,8 @@ def build_controller(spec: ControllerConfig, cfg: CollectConfig, system: System,
 
         if not spec.path:
             raise ConfigError("a controller of kind sb3 needs `path` to a saved SB3 zip")
-        base = SB3Controller(spec.path, spec.algo, cfg.image_size, spec.frames)
+        base = SB3Controller(spec.path, spec.algo, cfg.image_size, spec.frames,
+                             observation=spec.observation, system=system)
     elif spec.kind == "random":
         base = RandomController(system.action_dim, discrete, low, high, seed)
     else:
@@ -495,8 +492,6 @@ def collect(cfg: CollectConfig) -> EpisodeStore:
 def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
     cls = system_class(cfg.system)
     if cls.records_tubs and cfg.tubs:
-        from safepred.data.tubs import decode_tubs
-
         return decode_tubs(cfg.tubs, root, cfg.image_size, cfg.label, cfg.progress)
     system = make_system(cfg.system, cfg.image_size, **cfg.system_kwargs)
     manifest = {"system": cfg.system, "state_names": list(system.state_names),
@@ -512,7 +507,6 @@ def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
         tub_root.mkdir(parents=True, exist_ok=True)
         EpisodeStore.create(root / "tub_provenance", manifest)  # refuses a changed config
         todo = [i for i in cfg.indices() if not (tub_root / f"ep_{i:06d}").is_dir()]
-        from safepred.data.tubs import TubReader
 
         def meta_of(i: int) -> dict | None:
             tub = tub_root / f"ep_{i:06d}"
@@ -528,8 +522,6 @@ def _collect(cfg: CollectConfig, root: Path) -> EpisodeStore:
         prepare_controllers(cfg)
         _run_parallel(cfg, todo)
     if cls.records_tubs:
-        from safepred.data.tubs import decode_tubs
-
         tubs = [str(tub_root / f"ep_{i:06d}") for i in cfg.indices()]
         key, threshold = cls.tub_label(cfg.system_kwargs)
         label = TubLabelConfig(key=key, threshold=threshold)

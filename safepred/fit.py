@@ -230,12 +230,6 @@ def parser() -> LightningArgumentParser:
     raise RuntimeError("SafepredCLI parsed without asking parse_arguments")
 
 
-def keys() -> list[str]:
-    """The top-level keys of a fit config (``trainer``, ``model``, ``collect``, ...)."""
-    return sorted({a.dest.split(".")[0] for a in parser()._actions
-                   if a.dest not in ("help", "config", "print_config")})
-
-
 def _shift_possible(collect_cfg, uda) -> None:
     """The shift evaluation draws fresh episodes under a randomized appearance: refuse,
     before any work, a simulated system that has none."""
@@ -531,8 +525,8 @@ def _admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
     from safepred.adaptation.domain import sharpness, tolerates
     from safepred.calibration.metrics import auroc, ece, false_positive_rate
     from safepred.data.datamodule import uint8_to_chw
+    from safepred.evaluation import score_store
     from safepred.models.stages import batch_statistics
-    from safepred.predict import score_store
 
     domain = monitor.postprocessor.domain
     if domain is None or not domain.fitted or not domain.judges_blur:

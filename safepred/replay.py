@@ -48,7 +48,8 @@ def parser():
     from safepred.cli import accept_fit_keys, make_parser
 
     p = make_parser("python -m safepred.replay", __doc__)
-    from safepred.collect import CollectConfig, TubLabelConfig
+    from safepred.collect import CollectConfig
+    from safepred.data.tubs import TubLabelConfig
 
     p.add_argument("--model_uri", type=str, required=True,
                    help="models:/safepred-<system>@champion, runs:/<id>/model or a monitor file "

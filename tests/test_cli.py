@@ -9,7 +9,7 @@ import pytest
 COMMANDS = {"safepred.collect": ["--collect.episodes", "--collect.tubs"],
             "safepred.predict": ["--model", "--tub", "--label.key", "--label.csv"],
             "safepred.report": ["--experiment", "--metric", "--sort", "--all"],
-            "safepred.controllers.sb3": ["--system", "--steps", "--out"]}
+            "safepred.train_policy": ["--system", "--algo", "--observation", "--steps", "--out"]}
 
 
 @pytest.mark.parametrize("module", COMMANDS)
@@ -87,7 +87,7 @@ GUIDE_COMMANDS = [(page, c) for page, text in GUIDE.items() for c in _readme_com
 def test_the_guide_gives_commands_of_every_kind():
     modules = {c.split()[2] for _, c in GUIDE_COMMANDS}
     assert {"safepred.fit", "safepred.sweep", "safepred.report", "safepred.predict",
-            "safepred.replay", "safepred.collect", "safepred.controllers.sb3"} <= modules
+            "safepred.replay", "safepred.collect", "safepred.train_policy"} <= modules
     assert not any("safepred.monitor" in c for _, c in GUIDE_COMMANDS)  # no entry point
 
 
@@ -154,3 +154,13 @@ def test_python_dash_m_runs_every_command():
                               text=True, timeout=120)
         assert proc.returncode == 0, (name, proc.stderr[-500:])
         assert f"usage: python -m {module}" in proc.stdout, name
+
+
+def test_the_sections_other_commands_read_past_are_the_fits():
+    """``cli`` imports no command: its list of the fit config's sections is the fit's own."""
+    from safepred.cli import FIT_SECTIONS
+    from safepred.fit import parser
+
+    sections = {a.dest.split(".")[0] for a in parser()._actions
+                if a.dest not in ("help", "config", "print_config")}
+    assert set(FIT_SECTIONS) == sections

@@ -1,13 +1,18 @@
-"""stable-baselines3 policies as image controllers, and a DQN-from-pixels trainer.
+"""stable-baselines3 policies as controllers, and their trainer (``safepred.train_policy``
+is its command).
 
-Run ``python -m safepred.controllers.sb3 --system cartpole --steps 100000 --out dqn.zip``
-to train the paper's DQN controller (slow on a CPU: CarRacing steps at ~50-80/s).
+An SB3 policy of any algorithm reads either the camera frames (resized and stacked, as
+``PixelEnv`` gives them: what a pixels-only robot has) or the simulator's own
+observations (``System.observation()``: a gymnasium env's observation vector, dict or
+image).
 """
 
 from __future__ import annotations
 
+import inspect
 from collections import deque
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -17,10 +22,19 @@ from safepred.errors import ConfigError
 from safepred.systems import make_system
 from safepred.systems.base import System, resize_frame
 
+#: what an SB3 policy reads: the camera frames, or the simulator's own observations
+OBSERVATIONS = ("frames", "env")
+
+
+def _discrete(system: System, env: gym.Env) -> None:
+    """Give ``env`` the system's stored actions (0..n-1) as its action space."""
+    if system.discrete_actions:
+        env.action_space = gym.spaces.Discrete(system.discrete_actions)
+
 
 class PixelEnv(gym.Wrapper):
-    """The observation preprocessing a safepred SB3 controller is trained and run with:
-    frames resized to ``size`` and the last ``frames`` stacked on the channel axis
+    """The observation preprocessing a safepred SB3 controller on frames is trained and run
+    with: frames resized to ``size`` and the last ``frames`` stacked on the channel axis
     (channel-last uint8, which SB3's CnnPolicy transposes itself)."""
 
     def __init__(self, system: System, size: int = 64, frames: int = 2) -> None:
@@ -28,8 +42,7 @@ class PixelEnv(gym.Wrapper):
         self.size, self.frames = size, frames
         self.history: deque[np.ndarray] = deque(maxlen=frames)
         self.observation_space = gym.spaces.Box(0, 255, (size, size, 3 * frames), np.uint8)
-        if system.discrete_actions:
-            self.action_space = gym.spaces.Discrete(system.discrete_actions)
+        _discrete(system, self)
 
     def observe(self, frame: np.ndarray) -> np.ndarray:
         self.history.append(resize_frame(frame, self.size))
@@ -47,102 +60,145 @@ class PixelEnv(gym.Wrapper):
         return self.observe(frame), reward, term, trunc, info
 
 
+class ObservationEnv(gym.Wrapper):
+    """A system seen through its own observations (``System.observation()``), the env an
+    SB3 controller with ``observation: env`` is trained in; actions as the system stores
+    them."""
+
+    def __init__(self, system: System) -> None:
+        super().__init__(system)
+        self.system = system
+        self.observation_space = system.own_observation_space
+        _discrete(system, self)
+
+    def reset(self, **kwargs):
+        _, info = self.env.reset(**kwargs)
+        return self.system.observation(), info
+
+    def step(self, action):
+        _, reward, term, trunc, info = self.env.step(action)
+        return self.system.observation(), reward, term, trunc, info
+
+
+def _algorithm(algo: str) -> type:
+    """The SB3 algorithm class named ``algo`` (case-insensitive)."""
+    import stable_baselines3
+
+    classes = {n.lower(): getattr(stable_baselines3, n) for n in stable_baselines3.__all__
+               if isinstance(getattr(stable_baselines3, n), type)}
+    if algo.lower() not in classes:
+        raise ConfigError(f"unknown SB3 algorithm {algo!r}; choose one of {sorted(classes)}")
+    return classes[algo.lower()]
+
+
+def _same_space(a: gym.Space, b: gym.Space) -> bool:
+    """Whether a policy trained on ``a`` reads observations of ``b`` (shapes for boxes)."""
+    if isinstance(a, gym.spaces.Box) and isinstance(b, gym.spaces.Box):
+        return tuple(a.shape) == tuple(b.shape)
+    return a == b
+
+
 class SB3Controller(Controller):
-    """A saved SB3 policy (DQN, PPO, ...) acting on frames through ``PixelEnv``'s preprocessing.
+    """A saved SB3 policy (DQN, PPO, SAC, ...) acting on frames or on the system's own
+    observations.
 
     Args:
         path: the ``.zip`` saved by SB3.
         algo: ``dqn``, ``ppo``, ``a2c``, ``sac`` ... (the SB3 class name, lower case).
-        size, frames: the preprocessing it was trained with (stored beside the zip by
-            ``train_dqn``; given here they must match the policy's observation space).
+        size, frames: with ``observation="frames"``, the preprocessing it was trained with
+            (they must match the policy's observation space).
+        observation: ``frames`` (the camera) or ``env`` (``system.observation()``).
+        system: the system it drives; needed with ``observation="env"``.
     """
 
     def __init__(self, path: str | Path, algo: str = "dqn", size: int = 64, frames: int = 2,
-                 deterministic: bool = True) -> None:
-        import stable_baselines3
-
-        classes = {n.lower(): getattr(stable_baselines3, n) for n in stable_baselines3.__all__
-                   if isinstance(getattr(stable_baselines3, n), type)}
-        if algo.lower() not in classes:
-            raise ConfigError(f"unknown SB3 algorithm {algo!r}; choose one of {sorted(classes)}")
+                 deterministic: bool = True, observation: str = "frames",
+                 system: System | None = None) -> None:
+        if observation not in OBSERVATIONS:
+            raise ConfigError(f"an SB3 controller reads one of {list(OBSERVATIONS)}, "
+                              f"got observation={observation!r}")
+        cls = _algorithm(algo)
         if not Path(path).is_file():
             raise ConfigError(f"SB3 policy {path} does not exist")
-        self.model = classes[algo.lower()].load(str(path), device="cpu")
-        expected = (size, size, 3 * frames)
-        shape = tuple(self.model.observation_space.shape)
-        # SB3 stores image spaces channel-first after its VecTransposeImage wrapper
-        if shape not in (expected, (3 * frames, size, size)):
-            raise ConfigError(
-                f"SB3 policy {path} expects observations {shape}, "
-                f"but size={size}, frames={frames} give {expected}"
-            )
+        self.model = cls.load(str(path), device="cpu")
+        if observation == "env":
+            if system is None:
+                raise ConfigError("an SB3 controller reading the env's observations needs the "
+                                  "system it drives")
+            space = system.own_observation_space
+            if not _same_space(self.model.observation_space, space):
+                raise ConfigError(f"SB3 policy {path} expects observations "
+                                  f"{self.model.observation_space}, but {system.name} gives "
+                                  f"{space}; train it with --observation env on this system")
+        else:
+            expected = (size, size, 3 * frames)
+            shape = tuple(self.model.observation_space.shape or ())
+            # SB3 stores image spaces channel-first after its VecTransposeImage wrapper
+            if shape not in (expected, (3 * frames, size, size)):
+                raise ConfigError(
+                    f"SB3 policy {path} expects observations {shape}, "
+                    f"but size={size}, frames={frames} give {expected}"
+                )
         self.size, self.frames, self.deterministic = size, frames, deterministic
+        self.observation, self.system = observation, system
         self.history: deque[np.ndarray] = deque(maxlen=frames)
-        self.name = f"sb3-{algo}"
+        self.name = f"sb3-{algo.lower()}" + ("-env" if observation == "env" else "")
 
     def reset(self, seed: int | None = None) -> None:
         self.history.clear()
 
     def act(self, frame: np.ndarray) -> np.ndarray:
-        self.history.append(resize_frame(frame, self.size))
-        while len(self.history) < self.frames:
-            self.history.appendleft(self.history[0])
-        obs = np.concatenate(list(self.history), axis=-1)
+        if self.observation == "env":
+            obs = self.system.observation()
+        else:
+            self.history.append(resize_frame(frame, self.size))
+            while len(self.history) < self.frames:
+                self.history.appendleft(self.history[0])
+            obs = np.concatenate(list(self.history), axis=-1)
         action, _ = self.model.predict(obs, deterministic=self.deterministic)
         return np.asarray(action, dtype=np.float32).reshape(-1)
 
 
-def train_dqn(system: str, steps: int, out: str | Path, size: int = 64, frames: int = 2,
-              seed: int = 0, buffer_size: int = 50_000, max_steps: int = 500) -> Path:
-    """Train an SB3 DQN with CnnPolicy from pixels (CarRacing uses its 5 discrete actions)."""
-    from stable_baselines3 import DQN
+def train_policy(system: str, steps: int, out: str | Path, algo: str = "dqn",
+                 observation: str = "frames", size: int = 64, frames: int = 2, seed: int = 0,
+                 system_kwargs: dict[str, Any] | None = None, buffer_size: int = 50_000,
+                 max_steps: int = 500) -> Path:
+    """Train an SB3 policy of ``algo`` on ``system`` (a name or class path) from its frames
+    (CnnPolicy) or its own observations (MlpPolicy, MultiInputPolicy for dict spaces), and
+    save it at ``out``. CarRacing's DQN uses its 5 discrete actions."""
     from stable_baselines3.common.logger import Logger
 
-    kwargs = {"continuous": False} if system == "carracing" else {}
-    env = make_system(system, image_size=size, **kwargs)
-    wrapped = gym.wrappers.TimeLimit(PixelEnv(env, size, frames), max_episode_steps=max_steps)
-    model = DQN("CnnPolicy", wrapped, buffer_size=buffer_size, learning_starts=min(1000, steps),
-                seed=seed, verbose=0, device="cpu")
+    if observation not in OBSERVATIONS:
+        raise ConfigError(f"--observation is one of {list(OBSERVATIONS)}, got {observation!r}")
+    cls = _algorithm(algo)
+    kwargs = dict(system_kwargs or {})
+    if system == "carracing" and algo.lower() == "dqn":
+        kwargs.setdefault("continuous", False)
+    env = make_system(system, size, **kwargs)
+    if observation == "frames":
+        wrapped: gym.Env = PixelEnv(env, size, frames)
+        policy = "CnnPolicy"
+    else:
+        wrapped = ObservationEnv(env)
+        policy = "MultiInputPolicy" if isinstance(wrapped.observation_space, gym.spaces.Dict) \
+            else "MlpPolicy"
+    wrapped = gym.wrappers.TimeLimit(wrapped, max_episode_steps=max_steps)
+    params = inspect.signature(cls).parameters
+    extra = {k: v for k, v in (("buffer_size", buffer_size),
+                               ("learning_starts", min(1000, steps))) if k in params}
+    try:
+        model = cls(policy, wrapped, seed=seed, verbose=0, device="cpu", **extra)
+    except (AssertionError, ValueError) as exc:  # SB3's own checks, e.g. DQN on a Box
+        line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ConfigError(f"SB3 {cls.__name__} cannot train on {env.name}'s "
+                          f"{wrapped.action_space} actions and {observation}: {line}") from None
     # a logger that writes nothing: SB3's default makes a /tmp/SB3-<time> folder per run
     model.set_logger(Logger(folder=None, output_formats=[]))
     model.learn(total_timesteps=steps, progress_bar=False)
+    env.close()
+    from safepred.atomic import atomic_path
+
     out = Path(out)
-    model.save(str(out))
+    with atomic_path(out) as tmp, open(tmp, "wb") as f:  # a file: SB3 adds no suffix
+        model.save(f)
     return out
-
-
-def parser():
-    """``python -m safepred.controllers.sb3``'s parser."""
-    from typing import Literal
-
-    from safepred.cli import make_parser
-
-    p = make_parser("python -m safepred.controllers.sb3", __doc__)
-    p.add_argument("--system", type=Literal["cartpole", "carracing"], required=True,
-                   help="a system with discrete actions (DQN)")
-    p.add_argument("--steps", type=int, default=100_000, help="training steps")
-    p.add_argument("--out", type=str, required=True, help="where to save the SB3 zip")
-    p.add_argument("--size", type=int, default=64, help="image size")
-    p.add_argument("--frames", type=int, default=2, help="stacked frames")
-    p.add_argument("--seed", type=int, default=0)
-    return p
-
-
-def _main(argv: list[str] | None) -> None:
-    from safepred.cli import parse
-
-    args = parse(parser(), argv)
-    path = train_dqn(args.system, args.steps, args.out, args.size, args.frames, args.seed)
-    print(f"saved {path}")
-
-
-def main(argv: list[str] | None = None) -> int:
-    import sys
-
-    from safepred.errors import run_main
-
-    return run_main(_main, sys.argv[1:] if argv is None else argv)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -8,6 +8,7 @@ never is. Each tub (each session within a tub) becomes one episode.
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,20 @@ from safepred.systems.donkey.tub import TubReader, label_of, read_label_csv
 STATE_KEYS = ("pos/pos_x", "pos/pos_y", "pos/pos_z", "pos/speed", "pos/cte")
 
 
-def record_label(record: dict[str, Any], label, csv_labels: dict[str, int] | None,
+@dataclass
+class TubLabelConfig:
+    """Where a real tub's safety label comes from.
+
+    ``key`` with ``threshold``: safe iff |record[key]| <= threshold (e.g. ``pos/cte``).
+    ``key`` with ``threshold: null``: the key holds 0/1. ``csv``: a ``Filename,Label`` file.
+    """
+
+    key: str = "pos/cte"
+    threshold: float | None = 0.35
+    csv: str | None = None
+
+
+def record_label(record: dict[str, Any], label: TubLabelConfig, csv_labels: dict[str, int] | None,
                  where: str, tub: str = "") -> int:
     """The 0/1 safety label of one tub record (from a key, or a Filename,Label CSV; ``tub``
     is the tub folder's name, which a CSV row may give)."""

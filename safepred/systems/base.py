@@ -69,6 +69,17 @@ class System(gym.Env, ABC):
     def expert_action(self) -> np.ndarray:
         """A privileged action computed from the true state."""
 
+    @property
+    def own_observation_space(self) -> gym.Space:
+        """The space of ``observation()`` (the true state's, unless a system says else)."""
+        n = len(self.state_names) or len(self.state())
+        return gym.spaces.Box(-np.inf, np.inf, (n,), np.float32)
+
+    def observation(self) -> Any:
+        """The simulator's own observation, for a controller that reads it instead of the
+        frames (an SB3 policy trained on it): the true state unless a system says else."""
+        return self.state()
+
     def info(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
         """The info dict: true state and its safety."""
         s = self.state()

@@ -133,6 +133,15 @@ class GymnasiumSystem(System):
         self._obs, reward, terminated, truncated, self._info = self.env.step(act)
         return self._frame(), reward, terminated, truncated, self.info()
 
+    @property
+    def own_observation_space(self) -> gym.Space:
+        """The env's observation space (after the configured wrappers)."""
+        return self.env.observation_space
+
+    def observation(self) -> Any:
+        """The env's own observation of the current step, as ``env.step`` returned it."""
+        return self._obs
+
     def state(self) -> np.ndarray:
         if self._state is not None:
             s = np.asarray(self._state(self.env, self._obs, self._info), np.float32)

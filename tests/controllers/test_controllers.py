@@ -55,10 +55,10 @@ def test_sb3_policy_loads_as_image_controller(tmp_path, monkeypatch):
     pytest.importorskip("stable_baselines3")
     import tempfile
 
-    from safepred.controllers.sb3 import SB3Controller, train_dqn
+    from safepred.controllers.sb3 import SB3Controller, train_policy
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where SB3 would log
-    train_dqn("cartpole", 80, tmp_path / "dqn.zip", size=36, buffer_size=500)
+    train_policy("cartpole", 80, tmp_path / "dqn.zip", size=36, buffer_size=500)
     assert not list(tmp_path.glob("SB3-*"))
     ctrl = SB3Controller(tmp_path / "dqn.zip", "dqn", size=36, frames=2)
     frame, _ = CartPole(image_size=64).reset(seed=0)
@@ -71,7 +71,8 @@ def test_sb3_policy_loads_as_image_controller(tmp_path, monkeypatch):
 
 
 def test_train_dqn_command_saves_a_loadable_controller(tmp_path):
-    from safepred.controllers.sb3 import SB3Controller, main
+    from safepred.controllers.sb3 import SB3Controller
+    from safepred.train_policy import main
 
     out = tmp_path / "dqn.zip"
     # SB3 NatureCNN needs frames of at least 36 px
@@ -79,3 +80,50 @@ def test_train_dqn_command_saves_a_loadable_controller(tmp_path):
     ctrl = SB3Controller(out, "dqn", size=36, frames=2)
     ctrl.reset()
     assert ctrl.act(np.zeros((64, 64, 3), np.uint8))[0] in (0.0, 1.0)
+
+
+def test_an_sb3_policy_of_any_algorithm_reads_the_envs_own_observations(tmp_path,
+                                                                          capsys):
+    """train-policy on a config's gymnasium env and its observation vectors (A2C), then
+    the same policy collects episodes as ``kind: sb3, observation: env``; a policy for
+    another observation space and an algorithm the actions do not fit are one error."""
+    pytest.importorskip("stable_baselines3")
+    from safepred.cli import build
+    from safepred.collect import CollectConfig, collect
+    from safepred.controllers.sb3 import SB3Controller
+    from safepred.systems import make_system
+    from safepred.train_policy import main
+
+    out = tmp_path / "policies" / "a2c"
+    assert main(["--config", "conf/examples/pendulum.yaml", "--algo", "a2c",
+                 "--observation", "env", "--steps", "40", "--size", "16",
+                 "--out", str(out)]) == 0
+    assert out.is_file() and not list(out.parent.glob(".tmp-*"))
+    kwargs = {"env_id": "Pendulum-v1", "safe": "examples.pendulum.pendulum.upright",
+              "state": "examples.pendulum.pendulum.state"}
+    pendulum = make_system("gymnasium", 16, **kwargs)
+    ctrl = SB3Controller(out, "a2c", observation="env", system=pendulum)
+    pendulum.reset(seed=1)
+    action = ctrl.act(np.zeros((16, 16, 3), np.uint8))  # the frame is not what it reads
+    assert action.shape == (1,) and pendulum.action_space.contains(action)
+    assert ctrl.name == "sb3-a2c-env"
+    with pytest.raises(ConfigError, match="expects observations .* gives"):
+        SB3Controller(out, "a2c", observation="env", system=CartPole(image_size=16))
+    with pytest.raises(ConfigError, match="needs the system it drives"):
+        SB3Controller(out, "a2c", observation="env")
+    capsys.readouterr()
+    assert main(["--config", "conf/examples/pendulum.yaml", "--algo", "dqn",
+                 "--observation", "env", "--steps", "10", "--out", str(tmp_path / "d")]) != 0
+    said = capsys.readouterr().err.strip().splitlines()
+    assert len(said) == 1 and "SB3 DQN cannot train on Pendulum-v1's Box" in said[0]
+    assert not (tmp_path / "d").exists()
+    raw = {"system": "gymnasium", "system_kwargs": kwargs, "root": str(tmp_path / "data"),
+           "episodes": 2, "max_steps": 10, "image_size": 16, "progress": False,
+           "controllers": [{"kind": "sb3", "algo": "a2c", "observation": "env",
+                            "path": str(out), "noise": 0.2}]}
+    store = collect(build(CollectConfig, raw, "collect"))
+    metas = [store.load(n).meta for n in store.names()]
+    assert {m["controller"].split("+")[0] for m in metas} == {"sb3-a2c-env"}
+    with pytest.raises(ConfigError, match="observation='env' is for kind sb3"):
+        build(CollectConfig, dict(raw, controllers=[{"kind": "random", "observation": "env"}]),
+              "collect")

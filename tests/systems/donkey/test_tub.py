@@ -3,8 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from safepred.collect import TubLabelConfig
-from safepred.data.tubs import decode_tubs
+from safepred.data.tubs import TubLabelConfig, decode_tubs
 from safepred.errors import DataError
 from safepred.systems.donkey.tub import TubReader, TubWriter, image_file_name
 
