@@ -1,20 +1,37 @@
 """``python -m safepred.report``: one table of the runs of an experiment, to compare them.
 
     python -m safepred.report --experiment donkey [--metric f1 --metric fpr] [--sort f1]
+    python -m safepred.report --defaults [--write]
 
 One row per finished run (newest first, or sorted by a test metric at the longest
 horizon): the model and its parts, and per horizon the chosen test metrics, then the
 calibrated ECE and the valid conformal coverage. Printed as a Markdown table; the MLflow
 UI shows the same runs.
+
+``--defaults`` gives the README's results table instead: for each default config, the
+runs whose resolved config is that file's (up to the seed), of the newest commit that
+has a seed-0 run; the seed-0 run's test metrics, and the spread of F1 and FPR over that
+commit's seeds. ``--write`` saves it to ``docs/results/defaults.json`` and replaces the
+README's table with it (a test holds the two equal).
 """
 
 from __future__ import annotations
 
+import datetime
+import os
+import statistics
 import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import mlflow
+import yaml
 
+from safepred.atomic import atomic_path, write_json_atomic
 from safepred.errors import ConfigError, run_main
+from safepred.systems import system_name
 from safepred.tracking import tracking_uri
 
 SORTS = ("f1", "fpr", "ece_raw", "ece_calibrated", "brier_raw", "brier_calibrated")
@@ -59,12 +76,216 @@ def runs_table(experiment: str, metrics: list[str], sort: str | None = None,
     return "\n".join(lines)
 
 
+@dataclass(frozen=True)
+class Default:
+    """A default config and how the README's results table names its row."""
+
+    system: str
+    config: str
+    predictor: str
+
+
+#: the rows of the README's results table
+DEFAULTS = (
+    Default("Donkey", "conf/donkey.yaml", "Transformer on VAE latents"),
+    Default("CartPole", "conf/cartpole.yaml", "Transformer on state-supervised VAE latents"),
+    Default("CarRacing", "conf/racing.yaml", "BiLSTM on VAE latents"),
+    Default("Pendulum, an env none of us wrote", "conf/examples/pendulum.yaml",
+            "Transformer on VAE latents"),
+)
+#: where ``--defaults --write`` keeps the table's numbers, and the README it renders into
+DEFAULTS_JSON = Path("docs/results/defaults.json")
+README = Path("README.md")
+BEGIN = "<!-- defaults table: python -m safepred.report --defaults --write; do not edit -->"
+END = "<!-- end of the defaults table -->"
+#: settings that say how a run went, not what it trained or measured
+RUN_ONLY = ("seed_everything", "tags", "experiment", "register", "alias", "champion",
+            "data.root", "collect.progress", "collect.num_envs", "trainer.enable_progress_bar",
+            "trainer.enable_model_summary")
+
+
+def flat_settings(config: dict[str, Any]) -> dict[str, Any]:
+    """A resolved fit config as dotted keys, without its ``RUN_ONLY`` settings."""
+    flat: dict[str, Any] = {}
+
+    def walk(d: dict[str, Any], pre: str) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict) and v:
+                walk(v, f"{pre}{k}.")
+            else:
+                flat[f"{pre}{k}"] = v
+
+    walk(config, "")
+    return {k: v for k, v in flat.items()
+            if not any(k == r or k.startswith(f"{r}.") for r in RUN_ONLY)}
+
+
+def _resolved(parser, path: str | Path) -> dict[str, Any]:
+    """A config file as ``parser`` (the fit's) resolves it, in dotted settings."""
+    return flat_settings(yaml.safe_load(parser.dump(parser.parse_args(["--config",
+                                                                        str(path)]))))
+
+
+@dataclass
+class Setup:
+    """What a default config trains and measures, to recognise its runs by their logged
+    ``config.yaml``: ``settings`` as this code's fit parser resolves the file, and the
+    ``system`` name its runs are tagged with."""
+
+    parser: Any
+    settings: dict[str, Any]
+    system: str
+
+    def ran(self, config_text: str) -> bool:
+        """Whether a run of this config (any seed) logged ``config_text``: resolved by the
+        same parser (a setting added since gets its default; one removed since, or a
+        value it refuses, is no match), its settings are this config's."""
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "config.yaml"
+            path.write_text(config_text)
+            try:
+                return _resolved(self.parser, path) == self.settings
+            except Exception:  # noqa: BLE001 - jsonargparse refuses in several ways
+                return False
+
+
+def setup_of(path: str | Path) -> Setup:
+    """The ``Setup`` of a config file as ``safepred fit`` resolves it."""
+    from safepred.fit import parser as fit_parser
+
+    if not Path(path).is_file():
+        raise ConfigError(f"default config {path} does not exist; run from the repository root")
+    p = fit_parser()
+    collect = yaml.safe_load(p.dump(p.parse_args(["--config", str(path)])))["collect"]
+    return Setup(p, _resolved(p, path),
+                 system_name(collect["system"], collect.get("system_kwargs")))
+
+
+def _run_config(client: mlflow.MlflowClient, run_id: str) -> str | None:
+    """A run's logged ``config.yaml`` (None: it has none)."""
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            return Path(client.download_artifacts(run_id, "config.yaml", tmp)).read_text()
+        except Exception:  # noqa: BLE001 - MLflow raises several kinds for a missing file
+            return None
+
+
+def _spread(values: list[float]) -> dict[str, float]:
+    """Mean and sample standard deviation (0 for one value) over seeds."""
+    return {"mean": statistics.fmean(values),
+            "sd": statistics.stdev(values) if len(values) > 1 else 0.0, "n": len(values)}
+
+
+def default_record(default: Default, client: mlflow.MlflowClient) -> dict[str, Any]:
+    """The row of ``default``: its newest commit with a seed-0 run, that run's test
+    metrics per horizon and the spread of F1 and FPR over the commit's seeds."""
+    setup = setup_of(default.config)
+    runs = []
+    for exp in client.search_experiments():
+        for r in client.search_runs([exp.experiment_id], f"attributes.status = 'FINISHED' "
+                                    f"and tags.system = '{setup.system}'",
+                                    order_by=["start_time DESC"]):
+            if "test/f1_k" + r.data.tags.get("horizons", "?").split(",")[0] not in \
+                    r.data.metrics:
+                continue
+            text = _run_config(client, r.info.run_id)
+            if text is not None and setup.ran(text):
+                runs.append((r, (yaml.safe_load(text) or {}).get("seed_everything")))
+    seed0 = [r for r, seed in runs if seed == 0]
+    if not seed0:
+        return {"system": default.system, "config": default.config,
+                "predictor": default.predictor, "measured": False}
+    first = seed0[0]  # the newest
+    commit = first.data.tags.get("mlflow.source.git.commit", "not recorded")
+    per_seed: dict[Any, Any] = {}
+    for r, seed in runs:  # newest first: the newest run of each seed at this commit
+        if r.data.tags.get("mlflow.source.git.commit", "not recorded") == commit:
+            per_seed.setdefault(seed, r)
+    m = first.data.metrics
+    horizons = [int(k) for k in first.data.tags["horizons"].split(",")]
+    rows = []
+    for k in horizons:
+        get = m.get
+        rows.append({
+            "k": k, "f1": get(f"test/f1_k{k}"), "fpr": get(f"test/fpr_k{k}"),
+            "ece": get(f"test/ece_calibrated_k{k}"),
+            "coverage": get(f"conformal/valid/coverage_k{k}"),
+            "bound": get(f"conformal/valid/mean_bound_k{k}"),
+            "auroc": get(f"test/auroc_k{k}"), "oracle_auroc": get(f"oracle/auroc_k{k}"),
+            "f1_seeds": _spread([r.data.metrics[f"test/f1_k{k}"] for r in per_seed.values()]),
+            "fpr_seeds": _spread([r.data.metrics[f"test/fpr_k{k}"]
+                                  for r in per_seed.values()])})
+    return {"system": default.system, "config": default.config,
+            "predictor": default.predictor, "measured": True, "commit": commit,
+            "host": first.data.tags.get("safepred.host", "not recorded"),
+            "date": first.info.start_time, "seeds": sorted(per_seed), "run": first.info.run_id,
+            "horizons": rows}
+
+
+def defaults_record(defaults: tuple[Default, ...] = DEFAULTS) -> dict[str, Any]:
+    """Every default's row, from the MLflow store in force."""
+    client = mlflow.MlflowClient(tracking_uri())
+    return {"defaults": [default_record(d, client) for d in defaults]}
+
+
+def _cell(x: float | None) -> str:
+    return "" if x is None else f"{x:.3f}"
+
+
+def defaults_table(record: dict[str, Any]) -> str:
+    """The README's results table (Markdown) of a ``defaults_record``."""
+    head = ["system (config), predictor", "k", "test F1", "test FPR", "test ECE",
+            "valid coverage (bound)", "F1 over seeds", "FPR over seeds",
+            "test AUROC (state oracle)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    notes = []
+    for d in record["defaults"]:
+        name = f"{d['system']} (`{d['config']}`), {d['predictor']}"
+        if not d["measured"]:
+            lines.append(f"| {name} | | not measured: no seed-0 run of this config in the "
+                         "store | | | | | | |")
+            continue
+        for i, h in enumerate(d["horizons"]):
+            spread = [f"{h[c]['mean']:.3f} ± {h[c]['sd']:.3f}" if h[c]["n"] > 1 else
+                      "one seed" for c in ("f1_seeds", "fpr_seeds")]
+            oracle = f" ({_cell(h['oracle_auroc'])})" if h["oracle_auroc"] is not None else ""
+            lines.append("| " + " | ".join([
+                name if i == 0 else "", str(h["k"]), _cell(h["f1"]), _cell(h["fpr"]),
+                _cell(h["ece"]), f"{_cell(h['coverage'])} ({_cell(h['bound'])})", *spread,
+                _cell(h["auroc"]) + oracle]) + " |")
+        day = datetime.datetime.fromtimestamp(d["date"] / 1000, datetime.UTC).date()
+        notes.append(f"{d['system']}: commit {d['commit'][:7]}, host {d['host']}, {day}, "
+                     f"seeds {', '.join(map(str, d['seeds']))}")
+    return "\n".join(lines) + "\n\n" + "; ".join(notes) + "."
+
+
+def readme_block(table: str) -> str:
+    """The README's generated block around ``table``."""
+    return f"{BEGIN}\n{table}\n{END}"
+
+
+def write_defaults(record: dict[str, Any], readme: Path = README,
+                   out: Path = DEFAULTS_JSON) -> None:
+    """Save ``record`` and put its table into ``readme`` between the markers."""
+    text = readme.read_text()
+    if BEGIN not in text or END not in text:
+        raise ConfigError(f"{readme} has no generated table to replace: put the lines "
+                          f"{BEGIN!r} and {END!r} where it goes")
+    write_json_atomic(out, record)
+    before, rest = text.split(BEGIN, 1)
+    after = rest.split(END, 1)[1]
+    with atomic_path(readme) as tmp:
+        tmp.write_text(before + readme_block(defaults_table(record)) + after)
+
+
 def parser():
     """``python -m safepred.report``'s parser."""
     from safepred.cli import make_parser
 
     p = make_parser("python -m safepred.report", __doc__)
-    p.add_argument("--experiment", type=str, required=True, help="e.g. donkey (one per system)")
+    p.add_argument("--experiment", type=str | None, default=None,
+                   help="e.g. donkey (one per system)")
     p.add_argument("--metric", type=list[str], default=["f1", "fpr"],
                    help="test metrics per horizon, e.g. [f1,fpr,ece_raw,brier_calibrated]")
     p.add_argument("--sort", type=str | None, default=None,
@@ -77,6 +298,10 @@ def parser():
     p.add_argument("--code", type=str | None, default=None,
                    help="with --sweep: the children of this training code (a child's "
                         "'code' tag) instead of this code's")
+    p.add_argument("--defaults", type=bool, default=False, nargs="?", const=True,
+                   help="the README's results table of the default configs instead")
+    p.add_argument("--write", type=bool, default=False, nargs="?", const=True,
+                   help=f"with --defaults: save it to {DEFAULTS_JSON} and the README")
     return p
 
 
@@ -144,6 +369,14 @@ def _main(argv: list[str]) -> None:
     from safepred.cli import parse
 
     args = parse(parser(), argv)
+    if args.defaults:
+        record = defaults_record()
+        if args.write:
+            write_defaults(record)
+        print(defaults_table(record))
+        return
+    if not args.experiment:
+        raise ConfigError("report needs --experiment (e.g. donkey), or --defaults")
     if args.sweep:
         print(sweep_table(args.experiment, args.sweep, args.code))
         return
