@@ -24,7 +24,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import safepred
-from safepred.adaptation.domain import sharpness, spread, still_runs
+from safepred.adaptation.domain import spread, still_runs
 from safepred.data.store import EpisodeStore
 
 
@@ -44,24 +44,20 @@ def rules(domain, frames: np.ndarray, actions: np.ndarray, adapted: bool) -> dic
 
 
 def _fitted_here(store):
-    """A monitor loop holding only a domain fitted on the store's training episodes."""
+    """A monitor loop holding only a domain fitted on the store's training episodes (the
+    fit's own ``engine.train_inputs``, over every episode that is not an evaluation one)."""
+    from types import SimpleNamespace
+
     from safepred.calibration.postprocess import PostProcessor
+    from safepred.engine import train_inputs
     from safepred.loop import MonitorLoop
 
-    actions, intensities, sharp, spreads, still = [], [], [], [], 0
-    for name in store.names():
-        ep = store.load(name)
-        if ep.meta.get("role") == "eval":
-            continue
-        gray = np.asarray(ep.images).mean(-1)
-        actions.append(np.asarray(ep.actions, float))
-        intensities.append(gray.mean((1, 2)) / 255.0)
-        sharp.append(sharpness(gray))
-        spreads.append(spread(gray) / [255.0, 1.0])
-        still = max(still, int(still_runs(np.asarray(ep.images)).max(initial=0)))
-    post = PostProcessor().fit_domain(np.concatenate(actions), np.concatenate(intensities),
-                                      sharpnesses=np.concatenate(sharp),
-                                      spreads=np.concatenate(spreads), still=still)
+    names = store.names()
+    train = [i for i, n in enumerate(names) if store.load(n).meta.get("role") != "eval"]
+    dm = SimpleNamespace(store=store, names=names, episode_splits={"train": np.array(train)})
+    actions, intensities, sharp, spreads, still = train_inputs(dm)
+    post = PostProcessor().fit_domain(actions, intensities, sharpnesses=sharp,
+                                      spreads=spreads, still=still)
     shape = store.manifest["image_shape"]
     return MonitorLoop([1], 1, shape[0], store.manifest["action_dim"], post)
 

@@ -6,7 +6,7 @@ collect:
   # training episodes (train / stop); cal / val / test get many more evaluation episodes
   # (calibration and bounds rest on the number of independent episodes), as long as the
   # training episodes and the drives served: calibrators fitted on the first 150 steps
-  # doubled calibrated ECE on 300-step episodes (docs/results.md, "Evaluation-episode length")
+  # doubled calibrated ECE on 300-step episodes (docs/results/coverage-audits-full-length.md)
   episodes: 100
   max_steps: 300
   eval_episodes: 400
@@ -37,7 +37,7 @@ data:
 # run time it reads frames alone). Over 3 seeds it has the lowest mean cal FPR, 0.246,
 # against 0.249 without state supervision (within the seeds' spread) and 0.259 for the
 # former VQ-VAE + Transformer (seed 0), and on test it reaches the state oracle's AUROC
-# (docs/results.md, "State-oracle ceiling"). Variants stacked on this config inherit
+# (docs/results/state-oracle.md). Variants stacked on this config inherit
 # state_weight; --model.predictor.init_args.state_weight=0 turns it off.
 model:
   predictor:
@@ -50,6 +50,6 @@ stage_max_epochs: {encoder: 6}
 # In the robot's loop (step) the encoder's batch-norm statistics stay the fitted ones:
 # with this default, following the stream of frames (adapt: always, or shifted) costs
 # alarm F1 0.03-0.19 on clean episodes and raises the served chance's ECE from 0.02-0.03
-# to 0.06-0.19 (docs/results.md, "CartPole and CarRacing"). --monitor.adapt=always turns
+# to 0.06-0.19 (docs/results/shift-in-the-loop.md). --monitor.adapt=always turns
 # it on.
 monitor: {adapt: "off"}

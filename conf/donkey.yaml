@@ -11,7 +11,7 @@ collect:
   # evaluation episodes: they cost simulation and inference, not training. 900
   # (201 / 499 / 200): over 40 draws from 1,000 fresh drives, 500 val episodes bring the
   # bounds' spread over draws from 0.15 / 0.18 / 0.15 of their mean (400) to 0.11 / 0.13
-  # / 0.14, and still miss no bin more often than alpha allows (docs/results.md,
+  # / 0.14, and still miss no bin more often than alpha allows (docs/results/coverage-audits-full-length.md,
   # "Five hundred val episodes"). They are as long as the training episodes and the
   # drives the monitor runs on: calibrators fitted on their first 150 steps made k = 90
   # worse than raw on 300-step drives ("Evaluation-episode length")
@@ -56,10 +56,10 @@ stage_max_epochs: {encoder: 7}
 # The valid bounds take two bins, not a count chosen on cal from 2-20 (2, 3 or 5 between
 # draws): over 40 draws from 1,000 fresh drives the widest bound falls from 0.14 / 0.16 /
 # 0.19 to 0.11 / 0.10 / 0.12 at the same mean bound, no bin missed in more than 2 draws
-# (docs/results.md, "Evaluation-episode length"). The paper's method keeps its 10 bins.
+# (docs/results/coverage-audits-full-length.md). The paper's method keeps its 10 bins.
 conformal: {q_candidates: [2]}
 # In the robot's loop (step), the encoder's batch-norm statistics follow the stream of
 # frames: on fresh drives this undoes darker, lower-contrast or colour-cast cameras and
-# costs nothing on clean frames (docs/results.md, "Adapting in the loop"). Test metrics
+# costs nothing on clean frames (docs/results/shift-in-the-loop.md). Test metrics
 # are unaffected: predict and testing never adapt.
 monitor: {adapt: always}

@@ -15,8 +15,6 @@ logged to one MLflow run.
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Any, Literal
 
 from jsonargparse import ArgumentError
@@ -28,26 +26,20 @@ from safepred.calibration.postprocess import (
     CalibrationConfig,
     ConformalConfig,
     MonitorConfig,
-    PostProcessor,
 )
-from safepred.callbacks import PostProcessCallback, log_metrics
 from safepred.cli import build, explain_parse_error
 from safepred.collect import CollectConfig, collect
 from safepred.console import quiet
 from safepred.data.datamodule import SequenceDataModule
 from safepred.data.store import EpisodeStore
+from safepred.engine import FitSettings, fit_pipeline
 from safepred.errors import ConfigError, DataError, disk_full, run_main
 from safepred.keys import digest
-from safepred.models.encoders import EXPOSURE_FREE
-from safepred.oracle import oracle_metrics
 from safepred.selection import MAX_FPR
 from safepred.staging import (
     EarlyStoppingConfig,
-    appearance_views,
     check_stage_epochs,
-    train_stages,
 )
-from safepred.systems.base import System
 from safepred.tasks.base import SafetyTask
 from safepred.uda import UDAConfig
 
@@ -288,7 +280,8 @@ def run(argv: list[str] | Any | None = None) -> dict[str, float]:
     system = dm.store.manifest.get("name") or dm.store.manifest.get("system", "custom")
     logger = make_logger_for(cli, system, _run_tags(cli, task, dm, system))
     try:
-        results = _pipeline(cli, task, dm, system, logger)
+        results = fit_pipeline(task, dm, system, logger, FitSettings(
+            cli.sections, cli.config, cli.instantiate_trainer))
     except (KeyboardInterrupt, SystemExit):
         # Ctrl-C or SIGTERM (see main); Lightning turns the interrupt into SystemExit
         _close(logger, "KILLED")
@@ -320,280 +313,6 @@ def _close(logger, status: str) -> bool:
         except Exception:
             return False
     return True
-
-
-def _pipeline(cli: SafepredCLI, task: SafetyTask, dm: SequenceDataModule, system: str,
-              logger) -> dict[str, Any]:
-    """Train every stage, calibrate, bound, test, register: the fit inside its run."""
-    sections = cli.sections
-    key = {"data": dm.cache_key(),
-           "trainer": {k: v for k, v in dict(cli.config["trainer"]).items()
-                       if k in ("max_epochs", "max_steps", "limit_train_batches",
-                                "fast_dev_run")},
-           "seed": cli.config.get("seed_everything")}
-    stage_dir = Path(dm.root).parent / "stages" if sections["collect"] else \
-        Path(dm.root) / "stages"
-
-    def make_trainer(callbacks, max_epochs):
-        extra = {} if max_epochs is None else {"max_epochs": max_epochs}
-        return cli.instantiate_trainer(logger=logger, callbacks=callbacks, **extra)
-
-    render, render_key = _renderer(task, sections["collect"])
-    latent_dir = train_stages(task, dm, make_trainer, stage_dir, key,
-                              cli.config.get("stage_max_epochs"), sections["early_stopping"],
-                              render, render_key)
-    # the pipeline's post-processor, fitted when testing starts; cal, val and test are
-    # scored over the cached latents (each frame encoded once)
-    task.postprocessor = PostProcessor(sections["calibration"], sections["conformal"],
-                                       sections["monitor"], task.threshold)
-    encoder = task.predictor.encoder
-    # an encoder of the frames' structures or stretched levels reads no exposure at all:
-    # only frames with almost no light or almost all of it carry nothing it can read
-    free = getattr(encoder, "frames", "rgb") in EXPOSURE_FREE
-    views = appearance_views(task, dm, stage_dir, key, render, render_key) \
-        if task.predictor.views > 0 else None
-    actions, intensities, sharp, spreads, still = _train_inputs(dm, encoder, views)
-    task.postprocessor.fit_domain(actions, intensities, exposure_free=free, sharpnesses=sharp,
-                                  spreads=spreads, still=still)
-    callbacks = [PostProcessCallback(dm.cal_dataloader(), dm.bounds_dataloader(),
-                                     _cal_latents(dm, latent_dir))]
-    dm.use_latents(latent_dir, task.out_steps)
-    tester = cli.instantiate_trainer(logger=logger, callbacks=callbacks)
-    tester.test(task, dataloaders=dm.test_dataloader(), verbose=False)
-    dm.use_latents(None)
-    summary = dm.summary()
-    results: dict[str, Any] = dict(summary)
-    results.update({k: float(v) for k, v in tester.callback_metrics.items()})
-    results["calibrators"] = [c.name for c in task.postprocessor.calibration.calibrators]
-    # privileged: the true states score the same test windows (nothing is registered).
-    # Every rank computes it (the metric wrappers sync across DDP ranks); rank 0 logs it.
-    oracle = oracle_metrics(dm, int(cli.config.get("seed_everything") or 0), task.threshold)
-    results.update(oracle)
-    if tester.is_global_zero:
-        log_metrics(tester, oracle)
-    uda = sections["uda"]
-    if uda.enabled and tester.is_global_zero:
-        from safepred.uda import shift_evaluation
-
-        out = shift_evaluation(task, dm, latent_dir, _shifted_store(sections["collect"], uda),
-                               uda, lambda lat, loaders, ckpt: _fit_unlogged(cli, lat, loaders,
-                                                                             ckpt))
-        log_metrics(tester, out)
-        results.update(out)
-    if tester.is_global_zero:
-        if isinstance(logger, MLFlowLogger):
-            logger.experiment.set_tag(logger.run_id, "uda", "memo" if uda.enabled else "none")
-        log_metrics(tester, summary)
-        if cli.config.get("register") and isinstance(logger, MLFlowLogger):
-            results["model_uri"] = _register(task, dm, system, logger, cli.config)
-        print(json.dumps(results, indent=2))
-    return results
-
-
-def _shifted_store(cfg: CollectConfig | None, uda: UDAConfig) -> EpisodeStore | None:
-    """Fresh episodes under a shifted appearance, driven by the controller whose safety is
-    predicted (its distilled policy is copied, not distilled anew under the shift)."""
-    from safepred.collect import share_controller
-    from safepred.uda import shifted_config
-
-    shifted = shifted_config(cfg, uda.ood_episodes) if cfg is not None else None
-    if shifted is None:
-        return None
-    share_controller(cfg, shifted)
-    return collect(shifted)
-
-
-def _fit_unlogged(cli: SafepredCLI, task: SafetyTask, loaders, ckpt: Path) -> None:
-    """Train a helper model's stage without logging (its hyperparameters would clash)."""
-    from safepred.staging import fit_stage
-
-    fit_stage(task, lambda cbs, n: cli.instantiate_trainer(logger=False, callbacks=cbs),
-              loaders, ckpt, None, cli.sections["early_stopping"])
-
-
-def _renderer(task: SafetyTask, collect_cfg):
-    """What draws the training frames under other appearances for the invariance stage
-    (``data.views``), and what decides its drawings: the collecting system's own
-    ``appearance_views``. None where no stage needs it, or the frames were not simulated."""
-    if task.predictor.views <= 0 or collect_cfg is None or collect_cfg.tubs:
-        return None, None
-    from safepred.systems import make_system
-
-    system = make_system(collect_cfg.system, collect_cfg.image_size,
-                         **collect_cfg.system_kwargs)
-    if type(system).appearance_views is System.appearance_views:
-        return None, None
-    return system.appearance_views, {"system": collect_cfg.system,
-                                     "kwargs": collect_cfg.system_kwargs,
-                                     "image_size": collect_cfg.image_size}
-
-
-def _train_inputs(dm: SequenceDataModule, encoder=None, views: Path | None = None):
-    """The training episodes' actions (n, A), per-frame mean intensities (n,), with those
-    ``encoder``'s photometric augmentation reached and those of the appearance ``views``
-    its invariance stage trained on, the same frames' ``sharpness`` and ``spread``, and the
-    longest run of identical frames in an episode: what the model's valid input domain is
-    fitted on."""
-    import numpy as np
-
-    from safepred.adaptation.domain import sharpness, spread, still_runs
-    from safepred.models.encoders import photometric_range
-
-    actions, intensities, sharp, sample, spreads, still = [], [], [], [], [], 0
-    for n, i in enumerate(dm.episode_splits["train"]):
-        ep = dm.store.load(dm.names[int(i)])
-        actions.append(np.asarray(ep.actions, float))
-        gray = np.asarray(ep.images).mean(-1)
-        intensities.append(gray.mean((1, 2)) / 255.0)
-        sharp.append(sharpness(gray))
-        spreads.append(spread(gray) / [255.0, 1.0])
-        still = max(still, int(still_runs(np.asarray(ep.images)).max(initial=0)))
-        if n < 10:  # frames for the colour augmentation's sampled intensities
-            sample.append(np.asarray(ep.images[::10]))
-    m = np.concatenate(intensities)
-    if views is not None:
-        for p in sorted(views.glob("*[0-9].npy")):
-            v = np.load(p, mmap_mode="r")
-            gray = np.asarray(v).mean(-1).reshape(-1, *v.shape[2:4])  # (T, views, S, S, 3)
-            m = np.append(m, gray.mean((1, 2)) / 255.0)
-            sharp.append(sharpness(gray))
-            spreads.append(spread(gray) / [255.0, 1.0])
-    augment = getattr(encoder, "augment", 0.0) if encoder is not None else 0.0
-    # an encoder trained on perturbed frames has seen the intensities they span
-    m = np.append(m, photometric_range((m.min(), m.max()), augment))
-    if getattr(encoder, "colour", 0.0) > 0:  # and those its colour maps give (sampled)
-        import torch
-
-        from safepred.models.encoders import augmented_intensities
-
-        frames = np.concatenate(sample)[:400]
-        x = torch.from_numpy(np.ascontiguousarray(frames)).float().div(255).permute(0, 3, 1, 2)
-        with torch.random.fork_rng():
-            torch.manual_seed(0)
-            m = np.append(m, augmented_intensities(encoder, x, draws=20).numpy())
-    return np.concatenate(actions), m, np.concatenate(sharp), np.concatenate(spreads), still
-
-
-def _cal_latents(dm: SequenceDataModule, latent_dir: Path | None):
-    """The cal episodes' frame latents, what the shift score is fitted on (None without an
-    encoder)."""
-    if latent_dir is None:
-        return None
-    import numpy as np
-
-    from safepred.data.latents import load_latents
-
-    names = [dm.names[i] for i in dm.episode_splits["cal"]]
-    return np.concatenate([load_latents(latent_dir, n)[0] for n in names])
-
-
-def _register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, config) -> str:
-    """Package the predictor and its fitted post-processor as one pyfunc model and
-    register it."""
-    import numpy as np
-
-    from safepred.monitor import SafetyMonitor
-    from safepred.registry import log_monitor
-
-    monitor = SafetyMonitor(task.predictor, dm.horizons, dm.window, dm.image_size,
-                            dm.action_dim, task.postprocessor,
-                            {"system": system, "label": dm.label,
-                             "model": type(task.predictor).__name__})
-    _admit_blur(monitor, dm)
-    ep = dm.store.load(dm.names[int(dm.episode_splits["test"][0])])
-    example = {"images": np.ascontiguousarray(ep.images[: dm.window])[None],
-               "actions": np.ascontiguousarray(ep.actions[: dm.window])[None]}
-    return log_monitor(monitor, logger.run_id, system, config["alias"], example,
-                       config["champion"], config.get("max_fpr"))
-
-
-def _admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
-    """Admit into the valid input domain the strongest blur (``corruptions``, severity 1,
-    2, 3 in turn) under which the fitted monitor reads the first ``episodes`` cal
-    episodes as well as their sharp frames (``domain.tolerates``). A monitor that adapts
-    its normalisation in the loop (``monitor.adapt``) is tried a second time with its
-    encoder's batch-norm statistics re-estimated on the blurred frames (what adapting to
-    a blurred stream settles on), for the bound it uses while adapting. Cal is what the
-    post-processor is fitted on, and nothing reported is measured on it."""
-    import copy
-
-    import numpy as np
-    import torch
-    from tqdm.auto import tqdm
-
-    from safepred.adaptation.corruptions import corrupt
-    from safepred.adaptation.domain import sharpness, tolerates
-    from safepred.calibration.metrics import auroc, ece, false_positive_rate
-    from safepred.data.datamodule import uint8_to_chw
-    from safepred.evaluation import score_store
-    from safepred.models.stages import batch_statistics
-
-    domain = monitor.postprocessor.domain
-    if domain is None or not domain.fitted or not domain.judges_blur:
-        return
-    names = [dm.names[int(i)] for i in dm.episode_splits["cal"][:episodes]]
-    encoder = getattr(monitor, "encoder", None)
-    modes = [False] + ([True] if getattr(monitor, "norm", None) is not None else [])
-    sharp: list[np.ndarray] = []
-
-    def blurred(severity: int):
-        def images(frames: np.ndarray, e: int) -> np.ndarray:
-            out = corrupt(frames, "blur", severity)
-            sharp.append(sharpness(out.mean(-1)))
-            return out
-        return images if severity else None
-
-    @torch.no_grad()
-    def adapt_to(severity: int) -> None:  # the statistics of the blurred cal frames
-        for m in encoder.modules():
-            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-                m.reset_running_stats()
-        with batch_statistics(encoder, momentum=None):
-            for n in names:
-                frames = corrupt(np.asarray(dm.store.load(n).images), "blur", severity)
-                for i in range(0, len(frames) - 1, 64):
-                    encoder.encode(uint8_to_chw(frames[i:i + 64]))
-
-    def metrics(severity: int, adapted: bool) -> list[dict[str, float]]:
-        fitted = copy.deepcopy(encoder.state_dict()) if adapted else None
-        try:
-            if adapted:
-                adapt_to(severity)
-            s = score_store(monitor, dm.store, blurred(severity), names=names)
-        finally:
-            if fitted is not None:
-                encoder.load_state_dict(fitted)
-        rows = []
-        for j in range(len(monitor.horizons)):
-            ok = s["known"][:, j]
-            p, y = s["p_safe"][ok, j], s["y"][ok, j]
-            rows.append({"auroc": auroc(p, y), "ece": ece(p, y),
-                         "fpr": false_positive_rate(y, ~s["alarm"][ok, j])})
-        return rows
-
-    bound, domain.sharpness_low = domain.sharpness_low, np.zeros(0)  # score every frame
-    admitted = []
-    try:
-        with tqdm(total=1 + 3 * len(modes), desc="blur tolerance (cal)") as bar:
-            clean = metrics(0, False)
-            bar.update()
-            for adapted in modes:
-                found = None
-                for severity in (1, 2, 3):
-                    sharp.clear()
-                    bar.update()
-                    if not tolerates(clean, metrics(severity, adapted)):
-                        break
-                    found = severity, np.concatenate(sharp)
-                if found is not None:
-                    admitted.append((*found, adapted))
-            bar.total = bar.n  # the severities a miss cut short were never tried
-            bar.set_postfix(admitted=", ".join(
-                f"blur-{n}{' adapted' if a else ''}" for n, _, a in admitted) or "none")
-    finally:
-        domain.sharpness_low = bound
-    for severity, values, adapted in admitted:
-        domain.admit_blur(severity, values, adapted)
 
 
 def make_logger_for(cli: SafepredCLI, system: str, tags: dict[str, str]):

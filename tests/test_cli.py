@@ -35,7 +35,8 @@ def test_print_config_and_a_typo(capsys):
 ROOT = Path(__file__).parents[1]
 #: the user's guide: the README and every page under docs/
 GUIDE = {p.relative_to(ROOT).as_posix(): p.read_text()
-         for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]}
+         for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")),
+                   *sorted((ROOT / "docs" / "results").glob("*.md"))]}
 OWN_DATA = "### Bring your own data (donkeycar Tub v2)"
 
 
@@ -95,9 +96,34 @@ def test_the_readme_is_a_guide_not_a_notebook():
     readme = GUIDE["README.md"]
     assert len(readme.splitlines()) <= 220
     assert "make run" in readme and "make test" in readme
-    for page in ("docs/user-guide.md", "docs/method.md", "docs/results.md",
+    for page in ("docs/user-guide.md", "docs/method.md", "docs/results/README.md",
                  "docs/development.md"):
         assert page in GUIDE and f"({page})" in readme, page
+
+
+def test_results_are_short_files_whose_links_resolve():
+    """docs/results/ holds one short file per experiment; every relative link from a
+    page of the guide to a file (and a heading in it) resolves."""
+    import re
+
+    results = [p for p in GUIDE if p.startswith("docs/results/")]
+    assert len(results) > 5
+    for page in results:
+        assert len(GUIDE[page].splitlines()) <= 400, page
+
+    def anchors(text: str) -> set[str]:
+        heads = re.findall(r"^#+ (.+)$", text, flags=re.M)
+        return {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-") for h in heads}
+
+    for page, text in GUIDE.items():
+        for target in re.findall(r"\]\(([^)\s]+)\)", text):
+            if re.match(r"[a-z]+:", target) or target.startswith("#"):
+                continue
+            path, _, anchor = target.partition("#")
+            file = (ROOT / page).parent / path
+            assert file.exists(), f"{page} links {target}"
+            if anchor and file.suffix == ".md":
+                assert anchor in anchors(file.read_text()), f"{page} links {target}"
 
 
 @pytest.mark.parametrize("page, command", GUIDE_COMMANDS)

@@ -60,18 +60,20 @@ def test_a_fit_config_serves_collect_and_typos_are_one_line(tmp_path):
 
 def test_the_fit_keys_other_commands_read_past_are_the_fits_own(capsys, tmp_path):
     """collect reads a fit config past its other sections: the keys it ignores are the
-    top-level keys of the fit's own parser (read from it, not kept by hand), and a key
+    top-level keys of the fit's own parser (``cli.FIT_SECTIONS``, held equal to the
+    parser's in test_cli), and a key
     that is not one of them is refused."""
     import yaml
 
+    from safepred.cli import FIT_SECTIONS
     from safepred.collect import config_from_args
-    from safepred.fit import keys, run
+    from safepred.fit import run
 
     with pytest.raises(SystemExit):
         run(["--config", "conf/donkey.yaml", "--print_config"])
     printed = set(yaml.safe_load(capsys.readouterr().out))
-    assert printed - {"config"} <= set(keys())
-    assert set(keys()) - printed <= {"optimizer", "lr_scheduler"}  # Lightning adds these
+    assert printed - {"config"} <= set(FIT_SECTIONS)
+    assert set(FIT_SECTIONS) - printed <= {"optimizer", "lr_scheduler"}  # Lightning adds these
     assert config_from_args(["--config", "conf/donkey.yaml"]).system == "donkey"
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump({**yaml.safe_load(open("conf/donkey.yaml")),

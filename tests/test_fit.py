@@ -659,13 +659,13 @@ def test_the_domain_of_a_structure_encoder_admits_any_exposure(donkey_store):
     from types import SimpleNamespace
 
     from safepred.adaptation.domain import ADAPTED_INTENSITY, InputDomain
-    from safepred.fit import _train_inputs
+    from safepred.engine import train_inputs
     from safepred.models.predictors import make_encoder
 
     _, store = donkey_store  # its episodes as the training split
     dm = SimpleNamespace(store=store, names=list(range(len(store))),
                          episode_splits={"train": np.arange(len(store))})
-    actions, rgb, *_ = _train_inputs(dm, make_encoder("vae", 32, 8))
+    actions, rgb, *_ = train_inputs(dm, make_encoder("vae", 32, 8))
     assert len(actions) and ADAPTED_INTENSITY[0] < rgb.min() <= rgb.max() < ADAPTED_INTENSITY[1]
     fitted = InputDomain().fit(actions, rgb)
     free = InputDomain().fit(actions, rgb, exposure_free=True)

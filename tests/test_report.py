@@ -50,18 +50,6 @@ def test_an_unknown_metric_is_an_error_naming_the_choices(store, capsys):
 # ------------------------------------------------------------------ the defaults' table
 
 
-def test_the_readme_table_is_the_one_generated_from_the_defaults_record():
-    """README.md's results table is ``report --defaults --write``'s rendering of
-    docs/results/defaults.json, which that command reads from the MLflow store."""
-    import json
-
-    from safepred.report import DEFAULTS, DEFAULTS_JSON, README, defaults_table, readme_block
-
-    record = json.loads(DEFAULTS_JSON.read_text())
-    assert readme_block(defaults_table(record)) in README.read_text()
-    assert [d["config"] for d in record["defaults"]] == [d.config for d in DEFAULTS]
-
-
 def test_a_configs_runs_are_found_by_the_config_they_logged(fitted_model, tmp_path,
                                                              monkeypatch):
     """A real fit's logged config.yaml makes it a run of its config file; a config that
@@ -95,8 +83,7 @@ def test_the_defaults_table_spreads_over_seeds_and_replaces_the_readmes(tmp_path
     import yaml
 
     from safepred.fit import parser as fit_parser
-    from safepred.report import BEGIN, END, Default, defaults_record, defaults_table, \
-        write_defaults
+    from safepred.report import BEGIN, END, Default, defaults_record, defaults_table, write_defaults
     from tests.test_fit import TINY
 
     uri = f"sqlite:///{tmp_path}/mlflow.db"

@@ -1,4 +1,4 @@
-# Donkey for tracks in colours it never saw, from drives under new palettes (docs/results.md,
+# Donkey for tracks in colours it never saw, from drives under new palettes (docs/results/shift-appearance-invariance.md,
 # "Drives under new palettes, in the own look"):
 #   python -m safepred.fit --config conf/donkey.yaml --config conf/shift/donkey-own.yaml
 # 60 of 160 training episodes (a seeded draw) are driven under a new palette and recorded

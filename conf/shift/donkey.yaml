@@ -1,4 +1,4 @@
-# Donkey for tracks in colours it never saw (docs/results.md, "Appearance invariance"):
+# Donkey for tracks in colours it never saw (docs/results/shift-appearance-invariance.md):
 #   python -m safepred.fit --config conf/donkey.yaml --config conf/shift/donkey.yaml
 # The simulator draws every training frame again under 2 of 48 palettes, lights and
 # textures, and an invariance stage trains the encoder to read each drawing as the
