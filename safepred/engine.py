@@ -33,6 +33,7 @@ from safepred.data.datamodule import SequenceDataModule, uint8_to_chw
 from safepred.data.latents import load_latents
 from safepred.data.store import EpisodeStore
 from safepred.evaluation import score_store
+from safepred.keys import digest
 from safepred.models.encoders import EXPOSURE_FREE, augmented_intensities, photometric_range
 from safepred.models.stages import batch_statistics
 from safepred.monitor import SafetyMonitor
@@ -55,6 +56,29 @@ class FitSettings:
     sections: dict[str, Any]
     config: Any
     trainer: Callable[..., Any]
+
+
+def run_tags(task: SafetyTask, dm: SequenceDataModule, system: str, seed: Any,
+             extra: dict[str, str] | None = None) -> dict[str, str]:
+    """The run's tags: the system, the data's labels and what the predictor is made of
+    (and ``extra``, a sweep's parent run and variant)."""
+    parts = {s.module: type(s.trained(task.predictor)).__name__ for s in task.stages
+             if s.module}
+    args = getattr(task.predictor, "_init_arguments", {})
+    return {"system": system, "pipeline": "composite" if "forecaster" in parts else "monolithic",
+            "model": type(task.predictor).__name__,
+            "horizons": ",".join(map(str, dm.horizons)), "label": dm.label,
+            "episode_ends": "failure absorbing, time limit / end of recording masked",
+            "balance": {"weights": "class weights per horizon",
+                        "resample": "balanced resampling (raked over horizons)"}.get(
+                dm.balance, "none"),
+            "seed": str(seed),
+            # what the selection split is made of: models with equal keys are comparable
+            "data_key": digest({"data": dm.cache_key(), "split": "cal"}),
+            **(extra or {}),
+            "encoder": parts.get("encoder", "none"),
+            "forecaster": str(args.get("forecaster", "none")),
+            "evaluator": parts.get("evaluator", f"{args.get('kind', 'cnn')} (monolithic)")}
 
 
 def fit_pipeline(task: SafetyTask, dm: SequenceDataModule, system: str, logger,

@@ -451,11 +451,12 @@ def _shift_auroc(monitor, args) -> dict[str, float]:
 def _log(system: str, args, out: Path, metrics: dict[str, float]) -> None:
     import mlflow
 
-    from safepred.tracking import tracking_uri
+    from safepred.tracking import experiment_id, tracking_uri
 
     mlflow.set_tracking_uri(tracking_uri())
-    mlflow.set_experiment(f"{system}-monitor")
-    with mlflow.start_run(tags={"model_uri": args.model_uri, "shift": str(args.shift),
+    # the experiment by id, not set_experiment: no process-wide active experiment is left
+    # behind for a later fit's run in another one
+    with mlflow.start_run(experiment_id=experiment_id(f"{system}-monitor"), tags={"model_uri": args.model_uri, "shift": str(args.shift),
                                 "when_shifted": str(args.when_shifted or "model"),
                                 "adapt": str(args.adapt or "model"),
                                 "adapt_momentum": str(args.adapt_momentum or "model"),

@@ -1,0 +1,123 @@
+"""The fit's settings: its sections beside LightningCLI's, and every check made before any
+data is collected or trained on (so a bad setting costs nothing)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from lightning.pytorch.cli import LightningArgumentParser
+
+from safepred.calibration.postprocess import CalibrationConfig, ConformalConfig, MonitorConfig
+from safepred.collect import CollectConfig, check_root
+from safepred.data.splits import MIN_UNITS
+from safepred.errors import ConfigError
+from safepred.selection import MAX_FPR
+from safepred.staging import EarlyStoppingConfig
+from safepred.systems import system_class
+from safepred.uda import UDAConfig
+
+#: the fit's own sections beside LightningCLI's, built once before any work
+SECTIONS = {"collect": CollectConfig, "calibration": CalibrationConfig,
+            "conformal": ConformalConfig, "uda": UDAConfig, "early_stopping": EarlyStoppingConfig,
+            "monitor": MonitorConfig}
+
+
+
+def add_fit_arguments(parser: LightningArgumentParser) -> None:
+    """The fit's own sections and settings, and the links that size the predictor from
+    the data."""
+    parser.add_argument("--collect", type=CollectConfig | None, default=None,
+                        help="collection settings (see safepred.collect.CollectConfig)")
+    parser.add_argument("--experiment", type=str | None, default=None,
+                        help="MLflow experiment (default: the system's name)")
+    parser.add_argument("--calibration", type=CalibrationConfig,
+                        default=CalibrationConfig(), help="calibrator selection")
+    parser.add_argument("--conformal", type=ConformalConfig, default=ConformalConfig(),
+                        help="conformal bounds (alpha, Q, M, N, methods)")
+    parser.add_argument("--uda", type=UDAConfig, default=UDAConfig(),
+                        help="shift evaluation of the evaluators (composite image model)")
+    parser.add_argument("--early_stopping", type=EarlyStoppingConfig,
+                        default=EarlyStoppingConfig(),
+                        help="early stopping of every stage on the stop split")
+    parser.add_argument("--monitor", type=MonitorConfig, default=MonitorConfig(),
+                        help="the registered monitor's alarms (max_fpr) and shift signal")
+    parser.add_argument("--register", type=bool, default=True,
+                        help="log the pipeline as a pyfunc model and register it")
+    parser.add_argument("--alias", type=str, default="challenger",
+                        help="registry alias given to the new model version")
+    parser.add_argument("--champion", type=Literal["compare", "force", "never"],
+                        default="compare",
+                        help="move the 'champion' alias to the new version only if it "
+                             "beats the champion on the cal split of the same data "
+                             "(compare), always (force) or never")
+    parser.add_argument("--max_fpr", type=float | None, default=MAX_FPR,
+                        help="the selection rule's bound on the mean cal FPR (champion "
+                             "and sweep; null: F1 alone)")
+    parser.add_argument("--tags", type=dict[str, str] | None, default=None,
+                        help="extra run tags (a sweep sets its parent run and variant)")
+    parser.add_argument("--stage_max_epochs", type=dict[str, int] | None, default=None,
+                        help="per-stage max_epochs, e.g. {encoder: 500} (the paper's VAE)")
+    # the predictor's sizes come from the data: horizons (how many), frames, actions
+    parser.link_arguments("data.horizons", "model.horizons")
+    parser.link_arguments("data.horizons", "model.predictor.init_args.horizons",
+                          compute_fn=len)
+    parser.link_arguments("data", "model.predictor.init_args.action_dim",
+                          compute_fn=lambda dm: dm.action_dim, apply_on="instantiate")
+    parser.link_arguments("data", "model.predictor.init_args.image_size",
+                          compute_fn=lambda dm: dm.image_size, apply_on="instantiate")
+
+
+def check_settings(cfg) -> None:
+    """The fit's numeric settings, checked before any data is collected or trained on."""
+    data, trainer = cfg["data"], cfg["trainer"]
+    if data["window"] < 1:
+        raise ConfigError(f"data.window must be >= 1, got {data['window']}")
+    if data["batch_size"] < 1:
+        raise ConfigError(f"data.batch_size must be >= 1, got {data['batch_size']}")
+    if data["num_workers"] < 0:
+        raise ConfigError(f"data.num_workers must be >= 0, got {data['num_workers']}")
+    splits = list(data["splits"])
+    if len(splits) != 4 or min(splits) < 0 or abs(sum(splits) - 1) > 1e-6:
+        raise ConfigError(f"data.splits must be 4 fractions >= 0 (train, cal, val, test) that "
+                          f"sum to 1, got {splits}; e.g. [0.4, 0.15, 0.3, 0.15]")
+    if not 0 <= data["stop_fraction"] < 1:
+        raise ConfigError(f"data.stop_fraction must be in [0, 1), got {data['stop_fraction']}")
+    if data["block_length"] is not None and data["block_length"] < 1:
+        raise ConfigError(f"data.block_length must be >= 1 or null, got {data['block_length']}")
+    epochs = trainer.get("max_epochs")
+    if epochs is not None and epochs != -1 and epochs < 1:
+        raise ConfigError(f"trainer.max_epochs must be >= 1 (or -1: no limit), got {epochs}")
+    steps = trainer.get("max_steps")
+    if steps is not None and steps != -1 and steps < 1:
+        raise ConfigError(f"trainer.max_steps must be >= 1 (or -1: no limit), got {steps}")
+    if data["root"] is not None:
+        check_root(data["root"], "data.root")
+
+
+
+def enough_episodes(collect_cfg, block_length: int | None) -> None:
+    """Refuse, before any controller is distilled or episode collected, simulated
+    episodes that cannot fill the splits: with ``MIN_UNITS`` episodes or more, and no
+    ``data.block_length``, whole episodes are the units, and training needs two (train
+    and early stopping), cal / val / test three evaluation episodes (``assign_splits``;
+    fewer episodes are cut into blocks, judged once their lengths are known)."""
+    train, evaluation = collect_cfg.episodes, collect_cfg.eval_episodes
+    if collect_cfg.tubs or block_length is not None or train + evaluation < MIN_UNITS:
+        return
+    if evaluation > 0 and (train < 2 or evaluation < 3):
+        raise ConfigError(f"collect.episodes {train} and collect.eval_episodes {evaluation} "
+                          "cannot fill the splits: training needs at least 2 episodes (train "
+                          "and early stopping) and cal / val / test at least 3 evaluation "
+                          "episodes; raise them")
+
+
+
+def shift_possible(collect_cfg, uda) -> None:
+    """The shift evaluation draws fresh episodes under a randomized appearance: refuse,
+    before any work, a simulated system that has none."""
+    if uda is not None and uda.enabled and not collect_cfg.tubs and \
+            not system_class(collect_cfg.system).randomizes:
+        raise ConfigError(f"uda.enabled draws episodes under a randomized appearance, which "
+                          f"{collect_cfg.system} does not have (randomize_appearance): set "
+                          "uda.enabled false")
+
