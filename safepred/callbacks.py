@@ -34,6 +34,7 @@ from safepred.calibration.metrics import (
     fpr_at_recall,
 )
 from safepred.calibration.postprocess import PostProcessor, Scored
+from safepred.evaluation import episode_metrics, windows_to_drives
 
 
 @torch.no_grad()
@@ -132,10 +133,17 @@ class PostProcessCallback(L.Callback):
     Args:
         cal_loader, val_loader: unshuffled window loaders of the cal and val splits.
         cal_latents: frame latents of the cal episodes (n, D) for the shift score, or None.
+        test_truths: each test episode's (index: unsafe steps (T,), ended in a failure),
+            for the per-drive report (``evaluation.episode_metrics``); None: none.
+        fps: the system's steps per second (the report's seconds), or None.
     """
 
-    def __init__(self, cal_loader, val_loader, cal_latents: np.ndarray | None = None) -> None:
+    def __init__(self, cal_loader, val_loader, cal_latents: np.ndarray | None = None,
+                 test_truths: dict[int, tuple[np.ndarray, bool]] | None = None,
+                 fps: float | None = None) -> None:
         self.cal_loader, self.val_loader, self.cal_latents = cal_loader, val_loader, cal_latents
+        #: each test episode's unsafe steps and failure end, for the episode-level report
+        self.test_truths, self.fps = test_truths, fps
         self._test: list[dict[str, torch.Tensor]] = []
         self._val: Scored | None = None
 
@@ -189,8 +197,23 @@ class PostProcessCallback(L.Callback):
         out, self._test = gathered(self._test), []
         results = {**self._calibration_report(trainer, pl_module, out),
                    **self._coverage_report(trainer, pl_module, out),
-                   **self._alarm_report(pl_module, out)}
+                   **self._alarm_report(pl_module, out),
+                   **self._episode_report(trainer, pl_module, out)}
         pl_module.log_dict({k: float(v) for k, v in results.items()})
+
+    def _episode_report(self, trainer, pl_module, out) -> dict[str, float]:
+        """The served alarm per drive of the test split (``test/episodes/*``): incidents
+        warned and how early, nuisance alarms, good runs interrupted, toggles."""
+        loaders = trainer.test_dataloaders
+        if isinstance(loaders, (list, tuple)):
+            loaders = loaders[0] if len(loaders) == 1 else None
+        ds = getattr(loaders, "dataset", None)
+        windows = getattr(ds, "windows", None)
+        if self.test_truths is None or windows is None or len(ds.indices) != len(out["alarm"]):
+            return {}
+        drives = windows_to_drives(out["alarm"].astype(bool), windows.episode[ds.indices],
+                                   windows.end[ds.indices], self.test_truths)
+        return episode_metrics(drives, list(pl_module.horizons), self.fps, "test/episodes/")
 
     def _calibration_report(self, trainer, pl_module, out) -> dict[str, float]:
         """How calibration changed test ECE, with episode-bootstrap standard errors: a

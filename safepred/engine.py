@@ -40,7 +40,7 @@ from safepred.monitor import SafetyMonitor
 from safepred.oracle import oracle_metrics
 from safepred.registry import log_monitor
 from safepred.staging import appearance_views, fit_stage, train_stages
-from safepred.systems import make_system
+from safepred.systems import frame_rate, make_system
 from safepred.systems.base import System
 from safepred.tasks.base import SafetyTask
 from safepred.uda import UDAConfig, shift_evaluation, shifted_config
@@ -114,8 +114,10 @@ def fit_pipeline(task: SafetyTask, dm: SequenceDataModule, system: str, logger,
     actions, intensities, sharp, spreads, still = train_inputs(dm, encoder, views)
     task.postprocessor.fit_domain(actions, intensities, exposure_free=free, sharpnesses=sharp,
                                   spreads=spreads, still=still)
+    c = sections["collect"]  # recorded drives: their frame rate is not known
+    fps = None if c is None or c.tubs else frame_rate(c.system, c.image_size, c.system_kwargs)
     callbacks = [PostProcessCallback(dm.cal_dataloader(), dm.bounds_dataloader(),
-                                     _cal_latents(dm, latent_dir))]
+                                     _cal_latents(dm, latent_dir), test_truths(dm), fps)]
     dm.use_latents(latent_dir, task.out_steps)
     tester = run.trainer(logger=logger, callbacks=callbacks)
     tester.test(task, dataloaders=dm.test_dataloader(), verbose=False)
@@ -146,6 +148,13 @@ def fit_pipeline(task: SafetyTask, dm: SequenceDataModule, system: str, logger,
             results["model_uri"] = register(task, dm, system, logger, run.config)
         print(json.dumps(results, indent=2))
     return results
+
+
+def test_truths(dm: SequenceDataModule) -> dict[int, tuple[np.ndarray, bool]]:
+    """Each episode's unsafe steps and whether a failure ended it, by its index (what the
+    test split's drives are judged against)."""
+    return {i: (~np.asarray(safe, bool), end == "failure")
+            for i, (safe, end) in enumerate(zip(dm.safe, dm.ends, strict=True))}
 
 
 def _shifted_store(cfg: CollectConfig | None, uda: UDAConfig) -> EpisodeStore | None:

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
 from tqdm.auto import tqdm
 
 from safepred.data.windows import future_labels
-from safepred.monitor import SafetyMonitor
+
+if TYPE_CHECKING:  # the monitor is what is evaluated, not what evaluation is built on
+    from safepred.monitor import SafetyMonitor
 
 
 def score_store(monitor: SafetyMonitor, store, images=None, progress: bool = False,
@@ -34,3 +39,140 @@ def score_store(monitor: SafetyMonitor, store, images=None, progress: bool = Fal
         for key, value in out.items():
             parts.setdefault(key, []).append(np.asarray(value))
     return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+# ----------------------------------------------------------------- per drive, not per window
+#
+# A person on the car asks per drive: was each incident warned of, how early, how many good
+# runs did the alarm stop, how often did it ring for nothing, how often did it flicker. Each
+# of these is defined once, here, for the test step, replay and the audits alike.
+
+
+@dataclass
+class Drive:
+    """One episode as the monitor answered it, step by step.
+
+    Attributes:
+        alarm: (T, K) bool, the alarm per horizon at each step (ignored where not answered).
+        answered: (T,) bool, the steps the model scored (not warming up, not refused).
+        unsafe: (T,) bool, the true unsafe steps.
+        failure_end: the episode ended in a failure (absorbing: every step after its end
+            counts as unsafe); otherwise it was censored (a time limit, the recording's end).
+    """
+
+    alarm: np.ndarray
+    answered: np.ndarray
+    unsafe: np.ndarray
+    failure_end: bool
+
+
+def incidents(unsafe: np.ndarray, failure_end: bool) -> np.ndarray:
+    """The steps at which an episode enters unsafe: each unsafe step that follows a safe one
+    (or opens the episode), and the step after the last where a failure ended it while the
+    last step was still safe."""
+    u = np.asarray(unsafe, bool)
+    steps = np.flatnonzero(u & ~np.concatenate([[False], u[:-1]]))
+    if failure_end and (len(u) == 0 or not u[-1]):
+        steps = np.append(steps, len(u))
+    return steps
+
+
+def drive_counts(alarm: np.ndarray, answered: np.ndarray, unsafe: np.ndarray,
+                 failure_end: bool, k: int) -> dict[str, Any]:
+    """One drive's episode-level counts for an alarm stream (T,) read at horizon ``k``.
+
+    * an incident (``incidents``) counts where the monitor answered before it; it is
+      warned when an answered step in the ``k`` steps before it raised the alarm, and
+      its lead is the distance from the earliest such alarm to the incident (1..k);
+    * a nuisance alarm is an answered alarm step with no unsafe step from it through k
+      steps on (steps past a failure end are unsafe; past a censored end unknown, so
+      such an alarm is not counted either way);
+    * a good run is a drive with no unsafe step and no failure end; it is interrupted
+      when any answered step raised the alarm;
+    * a toggle is an alarm change between two consecutive answered steps.
+    """
+    a = np.asarray(alarm, bool) & np.asarray(answered, bool)
+    ok = np.asarray(answered, bool)
+    u = np.asarray(unsafe, bool)
+    n = len(u)
+    steps = np.flatnonzero(ok)
+    leads: list[int] = []
+    considered = 0
+    if len(steps):
+        for t in incidents(u, failure_end):
+            if t <= steps[0] or t > steps[-1] + 1:  # not answered before it, or past them
+                continue
+            considered += 1
+            lo = max(t - k, 0)
+            hits = np.flatnonzero(a[lo:t])
+            if len(hits):
+                leads.append(int(t - (lo + hits[0])))
+    # the unsafe steps and known steps through k past the end (absorbing or censored)
+    ext = np.concatenate([u, np.full(k, failure_end)])
+    known = np.concatenate([np.ones(n, bool), np.full(k, failure_end)])
+    c_unsafe = np.concatenate([[0], np.cumsum(ext)])
+    c_known = np.concatenate([[0], np.cumsum(known)])
+    i = np.flatnonzero(a)
+    ahead = c_unsafe[i + k + 1] - c_unsafe[i]  # unsafe steps in [i, i + k]
+    full = (c_known[i + k + 1] - c_known[i]) == k + 1
+    nuisance = int(((ahead == 0) & full).sum())
+    good = not u.any() and not failure_end
+    both = ok[1:] & ok[:-1]
+    toggles = int((a[1:] != a[:-1])[both].sum())
+    return {"incidents": considered, "leads": leads, "nuisance": nuisance,
+            "good": good, "interrupted": good and bool(a.any()), "steps": int(ok.sum()),
+            "toggles": toggles}
+
+
+def episode_metrics(drives: list[Drive], horizons: list[int], fps: float | None = None,
+                    prefix: str = "episodes/") -> dict[str, float]:
+    """The episode-level view of ``drives``, per horizon (``_k30``) and for the alarm as
+    served (``_any``: any horizon's alarm, read at the longest horizon): incidents warned
+    and the warned share, the lead (median and p10, in steps, and in seconds at ``fps``),
+    nuisance alarms per 1,000 answered steps (and per minute), the share of good runs
+    interrupted, and alarm toggles per 1,000 answered steps (``drive_counts``). A share
+    with nothing to count is nan."""
+    out: dict[str, float] = {f"{prefix}drives": float(len(drives))}
+    if not drives:
+        return out
+    names = [(f"k{k}", j, k) for j, k in enumerate(horizons)] + [("any", None, max(horizons))]
+    for suffix, j, k in names:
+        rows = [drive_counts(d.alarm.any(1) if j is None else d.alarm[:, j], d.answered,
+                             d.unsafe, d.failure_end, k) for d in drives]
+        leads = np.array([x for r in rows for x in r["leads"]], float)
+        incidents_ = sum(r["incidents"] for r in rows)
+        steps = sum(r["steps"] for r in rows)
+        good = sum(r["good"] for r in rows)
+        m = {"incidents": float(incidents_),
+             "warned": len(leads) / incidents_ if incidents_ else np.nan,
+             "lead_median": float(np.median(leads)) if len(leads) else np.nan,
+             "lead_p10": float(np.percentile(leads, 10)) if len(leads) else np.nan,
+             "nuisance_per_1000": 1000 * sum(r["nuisance"] for r in rows) / steps
+             if steps else np.nan,
+             "good_runs": float(good),
+             "interrupted": sum(r["interrupted"] for r in rows) / good if good else np.nan,
+             "toggles_per_1000": 1000 * sum(r["toggles"] for r in rows) / steps
+             if steps else np.nan}
+        if fps:
+            m["lead_median_seconds"] = m["lead_median"] / fps
+            m["lead_p10_seconds"] = m["lead_p10"] / fps
+            m["nuisance_per_minute"] = m["nuisance_per_1000"] * fps * 60 / 1000
+        out.update({f"{prefix}{key}_{suffix}": float(v) for key, v in m.items()})
+    return out
+
+
+def windows_to_drives(alarm: np.ndarray, episode: np.ndarray, end: np.ndarray,
+                      truths: dict[int, tuple[np.ndarray, bool]]) -> list[Drive]:
+    """Drives from per-window alarms (n, K): ``episode`` and ``end`` say which drive and
+    step each window answered; ``truths`` gives each drive's unsafe steps and whether a
+    failure ended it."""
+    drives = []
+    for e in np.unique(episode):
+        unsafe, failure = truths[int(e)]
+        rows = episode == e
+        a = np.zeros((len(unsafe), alarm.shape[1]), bool)
+        answered = np.zeros(len(unsafe), bool)
+        a[end[rows]] = alarm[rows]
+        answered[end[rows]] = True
+        drives.append(Drive(a, answered, np.asarray(unsafe, bool), bool(failure)))
+    return drives

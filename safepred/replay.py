@@ -41,6 +41,8 @@ from safepred.calibration.metrics import auroc, ece, f1_score, false_positive_ra
 from safepred.calibration.online import OnlineConfig, static_coverage
 from safepred.data.windows import future_labels
 from safepred.errors import ConfigError, DataError, run_main
+from safepred.evaluation import Drive, episode_metrics
+from safepred.systems import frame_rate
 
 
 def parser():
@@ -208,9 +210,12 @@ def _tub_drives(tubs: list[str], label, image_size: int):
 
 
 def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
-           progress: bool = True, oracle: bool = False) -> dict[str, float]:
+           progress: bool = True, oracle: bool = False, fps: float | None = None
+           ) -> dict[str, float]:
     """Run ``monitor`` over ``drives`` frame by frame; write CSVs / figures under ``out``;
-    return the replay's metrics (with ``oracle``, the state oracle's beside them).
+    return the replay's metrics: per window, and per drive (``episodes/*``, the alarm as
+    served over the steps the model scored; seconds at ``fps``), with ``oracle`` the state
+    oracle's beside them.
 
     Raises:
         DataError: no drive as long as the model's window, or (``oracle``) fewer than two
@@ -228,6 +233,7 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
     shift_scores, shifted_flags = [], []
     why: dict[str, list[np.ndarray]] = {"out_of_domain": [], "adapted": []}
     answered = []  # (states, actions, ends, labels, known) of the drives with true states
+    per_drive: list[Drive] = []  # the alarm as served, step by step
     drives = list(drives)
     short: list[str] = []
     for e, (name, images, actions, safe, failure, states) in enumerate(
@@ -246,6 +252,10 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
             continue
         ends = np.array([t for t, _ in rows])
         y, known = future_labels(safe, ks, monitor.label, ends, failure)
+        served = np.zeros((len(safe), len(ks)), bool)
+        served[ends] = [np.asarray(res["alarm"], bool) for _, res in rows]
+        per_drive.append(Drive(served, np.isin(np.arange(len(safe)), ends),
+                               ~np.asarray(safe, bool), bool(failure)))
         if oracle and states is not None:
             answered.append((states, np.asarray(actions, np.float32), ends, y, known))
         with open(out / f"{name}.csv", "w", newline="") as f:
@@ -313,6 +323,7 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
             metrics[f"alarm_threshold_k{k}"] = float(tracked.thresholds[j])
             metrics[f"alarm_pass_rate_k{k}"] = float(tracked.pass_rate()[j])
             metrics[f"alarm_pass_bound_k{k}"] = float(tracked.pass_bound()[j])
+    metrics.update(episode_metrics(per_drive, list(ks), fps))
     for key, flags in why.items():
         metrics[f"{key}_fraction"] = float(np.concatenate(flags).mean())
     if shift_scores:
@@ -414,8 +425,10 @@ def _main(argv: list[str] | None) -> None:
     args.image_size = monitor.image_size
     system = monitor.info.get("system", "custom")
     out = Path(args.out)
+    fps = None if args.tub or args.collect is None else \
+        frame_rate(args.collect.system, args.collect.image_size, args.collect.system_kwargs)
     metrics = replay(monitor, _degraded(_episodes(args), degrade, args.seed), out,
-                     args.online, args.figures, args.progress, args.oracle)
+                     args.online, args.figures, args.progress, args.oracle, fps)
     if args.shift and monitor.shift is not None and args.collect is not None \
             and args.look == "camera":
         metrics.update(_shift_auroc(monitor, args))
@@ -456,14 +469,13 @@ def _log(system: str, args, out: Path, metrics: dict[str, float]) -> None:
     mlflow.set_tracking_uri(tracking_uri())
     # the experiment by id, not set_experiment: no process-wide active experiment is left
     # behind for a later fit's run in another one
-    with mlflow.start_run(experiment_id=experiment_id(f"{system}-monitor"), tags={"model_uri": args.model_uri, "shift": str(args.shift),
-                                "when_shifted": str(args.when_shifted or "model"),
-                                "adapt": str(args.adapt or "model"),
-                                "adapt_momentum": str(args.adapt_momentum or "model"),
-                                "memo": str(args.memo or "model"),
-                                "degrade": str(args.degrade or "none"),
-                                "look": args.look,
-                                "online": str(args.online.enabled), "seed": str(args.seed)}):
+    tags = {"model_uri": args.model_uri, "shift": str(args.shift),
+            "when_shifted": str(args.when_shifted or "model"),
+            "adapt": str(args.adapt or "model"),
+            "adapt_momentum": str(args.adapt_momentum or "model"),
+            "memo": str(args.memo or "model"), "degrade": str(args.degrade or "none"),
+            "look": args.look, "online": str(args.online.enabled), "seed": str(args.seed)}
+    with mlflow.start_run(experiment_id=experiment_id(f"{system}-monitor"), tags=tags):
         mlflow.log_metrics({k: v for k, v in metrics.items() if np.isfinite(v)})
         mlflow.log_params({"episodes": args.episodes, "gamma": args.online.gamma,
                            "recent": args.online.recent,

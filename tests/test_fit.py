@@ -58,6 +58,11 @@ def test_fit_trains_stages_tests_logs_and_reuses(tiny_conf, tmp_path, capsys):
                 "conformal/valid/bins_missed_beyond_noise"):
         assert key in metrics, key
     assert "calibrator_k3" in run_info.data.tags
+    # the served alarm per drive of the test split, in steps and (20 Hz) in minutes
+    assert metrics["test/episodes/drives"] >= 1
+    for key in ("warned_k3", "interrupted_any", "nuisance_per_1000_k6", "toggles_per_1000_any",
+                "good_runs_k3", "incidents_any", "nuisance_per_minute_k3"):
+        assert f"test/episodes/{key}" in results, key
     # the per-bin test report: every bin of every horizon has a verdict, and the tag says
     # how the served bounds fared on test
     report = json.loads(Path(mlflow.artifacts.download_artifacts(

@@ -1,4 +1,5 @@
 import csv
+import json
 
 import numpy as np
 import pytest
@@ -82,6 +83,12 @@ def test_the_monitor_replays_recorded_tubs_frame_by_frame(monitor_file, tmp_path
                    "--label.threshold", "0.55", "--out", str(out), "--figures", "1",
                    "--log", "false", "--progress", "false"])
     assert code == 0, capsys.readouterr().err
+    printed = capsys.readouterr().out
+    metrics = json.loads(printed[printed.index("{"):])
+    assert metrics["episodes/drives"] == 2  # and the served alarm per drive beside windows
+    assert {"episodes/warned_any", "episodes/interrupted_k4",
+            "episodes/nuisance_per_1000_k2"} <= set(metrics)
+    assert "episodes/lead_median_seconds_k2" not in metrics  # a tub's frame rate: unknown
     csvs = sorted(out.glob("*.csv"))
     assert [c.name.split("-")[0] for c in csvs] == ["tub_a", "tub_b"]
     rows = list(csv.DictReader(csvs[0].open()))

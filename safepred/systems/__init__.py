@@ -14,7 +14,8 @@ from safepred.imports import dotted
 from safepred.systems.base import System
 from safepred.systems.gym_env import GymnasiumSystem
 
-__all__ = ["BUILTIN", "SYSTEMS", "GymnasiumSystem", "System", "make_system", "system_class"]
+__all__ = ["BUILTIN", "SYSTEMS", "GymnasiumSystem", "System", "frame_rate", "make_system",
+           "system_class"]
 
 #: the built-in systems' short names and their classes
 BUILTIN = {"cartpole": "safepred.systems.cartpole.CartPole",
@@ -69,3 +70,13 @@ def make_system(name: str, image_size: int = 64, **kwargs: Any) -> System:
     except TypeError as exc:
         raise ConfigError(f"bad system_kwargs for {name}: {exc}") from None
     return cls(image_size=image_size, **kwargs)
+
+
+def frame_rate(spec: str, image_size: int = 64, kwargs: dict[str, Any] | None = None
+               ) -> float | None:
+    """Steps per second of the system ``spec`` with ``kwargs`` (``System.fps``)."""
+    system = make_system(spec, image_size, **(kwargs or {}))
+    try:
+        return system.fps
+    finally:
+        system.close()

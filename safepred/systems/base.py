@@ -70,6 +70,12 @@ class System(gym.Env, ABC):
         """A privileged action computed from the true state."""
 
     @property
+    def fps(self) -> float | None:
+        """Steps per second of the simulated robot (None: not known), which turns the
+        episode-level metrics' steps into seconds."""
+        return self.metadata.get("render_fps")
+
+    @property
     def own_observation_space(self) -> gym.Space:
         """The space of ``observation()`` (the true state's, unless a system says else)."""
         n = len(self.state_names) or len(self.state())

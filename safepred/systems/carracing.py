@@ -39,6 +39,9 @@ class CarRacing(System):
     # a finished lap also terminates: only an end off the road (out of the playfield) fails
     termination_implies_failure = False
 
+    #: gymnasium's frame rate for the env: one step per frame
+    metadata = {"render_fps": 50}
+
     def __init__(self, image_size: int = 64, target_speed: float = 45.0, lookahead: int = 4,
                  continuous: bool = True, randomize_appearance: bool = False):
         super().__init__(image_size)

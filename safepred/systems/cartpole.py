@@ -33,6 +33,9 @@ class CartPole(System):
     # and fails only if the pole is past 6 degrees then
     termination_implies_failure = False
 
+    #: gymnasium's frame rate for the env: one step per frame
+    metadata = {"render_fps": 50}
+
     def __init__(self, image_size: int = 64, crop: tuple[int, int] = (120, 330),
                  randomize_appearance: bool = False) -> None:
         super().__init__(image_size)

@@ -134,6 +134,11 @@ class GymnasiumSystem(System):
         return self._frame(), reward, terminated, truncated, self.info()
 
     @property
+    def fps(self) -> float | None:
+        """The env's own ``render_fps`` (None where its metadata gives none)."""
+        return self.env.metadata.get("render_fps")
+
+    @property
     def own_observation_space(self) -> gym.Space:
         """The env's observation space (after the configured wrappers)."""
         return self.env.observation_space

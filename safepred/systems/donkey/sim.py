@@ -175,6 +175,11 @@ class DonkeySim(System):
         """Safe iff the cross-track error lies within half the lane (``lane_width``)."""
         return "pos/cte", float(system_kwargs.get("lane_width", 0.7)) / 2
 
+    @property
+    def fps(self) -> float:
+        """One step per control period."""
+        return 1.0 / self.dt
+
     def __init__(
         self,
         image_size: int = 64,

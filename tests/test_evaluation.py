@@ -1,0 +1,82 @@
+"""The episode-level metrics on hand-made streams whose answers are counted by hand."""
+
+import numpy as np
+import pytest
+
+from safepred.evaluation import Drive, drive_counts, episode_metrics, incidents, windows_to_drives
+
+
+def stream(n: int, ones=()) -> np.ndarray:
+    x = np.zeros(n, bool)
+    x[list(ones)] = True
+    return x
+
+
+def test_an_incident_is_an_entry_into_unsafe_or_a_failure_end_while_safe():
+    assert incidents(stream(10, [3, 4, 8]), False).tolist() == [3, 8]
+    assert incidents(stream(10, [0, 1]), False).tolist() == [0]
+    assert incidents(stream(5), True).tolist() == [5]  # failed on the step after the last
+    assert incidents(stream(5, [4]), True).tolist() == [4]  # the same incident, entered at 4
+    assert incidents(stream(5), False).tolist() == []
+
+
+def test_warned_lead_nuisance_and_toggles_of_one_drive():
+    """20 steps, answered from 2; unsafe from 12 to 14, safe after. k = 5: the alarm at
+    9, 10 (warning of 12: earliest within 7..11 is 9, lead 3), and one at 3 with nothing
+    unsafe in 3..8 (a nuisance); the alarm at 16 sees nothing unsafe in 16..20 but the
+    episode was censored at 19, so it is not counted."""
+    answered = stream(20, range(2, 20))
+    unsafe = stream(20, [12, 13, 14])
+    alarm = stream(20, [3, 9, 10, 16])
+    r = drive_counts(alarm, answered, unsafe, False, 5)
+    assert r["incidents"] == 1 and r["leads"] == [3]
+    assert r["nuisance"] == 1
+    assert r["toggles"] == 6  # on at 3, off 4, on 9, off 11, on 16, off 17
+    assert r["steps"] == 18 and not r["good"] and not r["interrupted"]
+    # an alarm while warming up (not answered) neither warns nor annoys
+    r = drive_counts(stream(20, [0, 1]), answered, unsafe, False, 5)
+    assert r["leads"] == [] and r["nuisance"] == 0 and r["incidents"] == 1
+
+
+def test_a_failure_end_is_absorbing_and_an_incident_before_any_answer_is_left_out():
+    # failed after step 9: the alarm at 7 looks at 7..10 (10 is past the end: unsafe)
+    r = drive_counts(stream(10, [7]), stream(10, range(3, 10)), stream(10), True, 3)
+    assert r["incidents"] == 1 and r["leads"] == [3] and r["nuisance"] == 0
+    # unsafe from step 1, before the first answer at 3: nothing the monitor could warn of
+    r = drive_counts(stream(10), stream(10, range(3, 10)), stream(10, [1, 2]), False, 3)
+    assert r["incidents"] == 0
+
+
+def test_good_runs_interrupted_over_drives_and_the_alarm_as_served():
+    """Three drives, horizons 2 and 4: two good runs (one alarmed at k = 4 only), one
+    with a failure end warned 3 steps ahead at k = 4, 1 ahead at k = 2."""
+    t = 10
+    ans = stream(t, range(t))
+    good_quiet = Drive(np.zeros((t, 2), bool), ans, stream(t), False)
+    alarmed = np.zeros((t, 2), bool)
+    alarmed[2, 1] = True
+    good_alarmed = Drive(alarmed, ans, stream(t), False)
+    failing = np.zeros((t, 2), bool)
+    failing[9, 0] = True
+    failing[7:, 1] = True
+    crash = Drive(failing, ans, stream(t), True)
+    m = episode_metrics([good_quiet, good_alarmed, crash], [2, 4], fps=10.0)
+    assert m["episodes/drives"] == 3
+    assert m["episodes/good_runs_k2"] == 2 and m["episodes/interrupted_k2"] == 0
+    assert m["episodes/interrupted_k4"] == 0.5 and m["episodes/interrupted_any"] == 0.5
+    assert m["episodes/warned_k2"] == 1 and m["episodes/lead_median_k2"] == 1
+    assert m["episodes/lead_median_k4"] == 3 and m["episodes/lead_median_seconds_k4"] == 0.3
+    assert m["episodes/lead_median_any"] == 3  # the served alarm: any horizon, read at k = 4
+    # the alarm at step 2 of the good run at k = 4 rang for nothing: 1 of 30 steps
+    assert m["episodes/nuisance_per_1000_k4"] == pytest.approx(1000 / 30)
+    assert m["episodes/nuisance_per_minute_k4"] == pytest.approx(1000 / 30 * 10 * 60 / 1000)
+    assert np.isnan(episode_metrics([good_quiet], [2])["episodes/warned_k2"])
+
+
+def test_windows_become_drives_at_the_steps_they_answered():
+    alarm = np.array([[True], [False], [True]])
+    drives = windows_to_drives(alarm, np.array([4, 4, 7]), np.array([1, 2, 1]),
+                               {4: (stream(3, [2]), False), 7: (stream(2), True)})
+    assert [d.answered.tolist() for d in drives] == [[False, True, True], [False, True]]
+    assert drives[0].alarm[:, 0].tolist() == [False, True, False]
+    assert drives[1].failure_end and drives[0].unsafe.tolist() == [False, False, True]
