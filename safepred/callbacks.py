@@ -34,7 +34,7 @@ from safepred.calibration.metrics import (
     fpr_at_recall,
 )
 from safepred.calibration.postprocess import PostProcessor, Scored
-from safepred.evaluation import episode_metrics, windows_to_drives
+from safepred.evaluation import drive_counts, episode_metrics, windows_to_drives
 
 
 @torch.no_grad()
@@ -213,7 +213,10 @@ class PostProcessCallback(L.Callback):
             return {}
         drives = windows_to_drives(out["alarm"].astype(bool), windows.episode[ds.indices],
                                    windows.end[ds.indices], self.test_truths)
-        return episode_metrics(drives, list(pl_module.horizons), self.fps, "test/episodes/")
+        horizons = list(pl_module.horizons)
+        if trainer.is_global_zero and drives:
+            log_file(trainer, "figures/episodes_lead.png", lead_figure(drives, horizons))
+        return episode_metrics(drives, horizons, self.fps, "test/episodes/")
 
     def _calibration_report(self, trainer, pl_module, out) -> dict[str, float]:
         """How calibration changed test ECE, with episode-bootstrap standard errors: a
@@ -377,5 +380,25 @@ def reliability_figure(raw, cal, y, bounds, j, k, bins, per_bin):
                     label="1 - alpha")
     axes[2].set(title="per-bin test coverage", ylim=(0, 1.02))
     axes[2].legend(loc="lower left", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def lead_figure(drives, horizons: list[int]):
+    """How early the served alarm warned of each incident (``evaluation.drive_counts``), a
+    histogram of the lead per horizon, the unwarned incidents at lead 0."""
+    from matplotlib.figure import Figure  # no pyplot: the caller's backend stays as it is
+
+    fig = Figure(figsize=(4 * len(horizons), 3.2))
+    axes = np.atleast_1d(fig.subplots(1, len(horizons)))
+    for j, (ax, k) in enumerate(zip(axes, horizons, strict=True)):
+        rows = [drive_counts(d.alarm[:, j], d.answered, d.unsafe, d.failure_end, k)
+                for d in drives]
+        leads = [x for r in rows for x in r["leads"]]
+        missed = sum(r["incidents"] for r in rows) - len(leads)
+        ax.hist([0] * missed + leads, bins=np.arange(0, k + 2) - 0.5 if k <= 40 else 20,
+                color="tab:blue", edgecolor="k")
+        ax.set(title=f"k={k}: {len(leads)} warned, {missed} not", xlabel="lead (steps)",
+               ylabel="incidents", xlim=(-1, k + 1))
     fig.tight_layout()
     return fig

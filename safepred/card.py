@@ -75,6 +75,24 @@ def model_card(monitor, run, name: str, version: str) -> str:
             f"{_num(m, f'test/ece_raw_k{k}')} | {_num(m, f'test/ece_calibrated_k{k}')} | "
             f"{_num(m, f'conformal/valid/mean_bound_k{k}')} | "
             f"{_num(m, f'conformal/valid/coverage_k{k}')} | {bins} |")
+    if "test/episodes/drives" in m:
+        lines += [
+            "",
+            f"Per drive, the alarm as served on the {_num(m, 'test/episodes/drives', '.0f')} "
+            "test drives (`test/episodes/*`; the first frames, warming up, are not counted):",
+            "",
+            "| horizon | incidents | warned | lead median (p10), steps | good runs interrupted "
+            "| nuisance alarms / 1,000 steps | toggles / 1,000 steps |",
+            "|---|---|---|---|---|---|---|",
+            *(f"| {s} | {_num(m, f'test/episodes/incidents_{s}', '.0f')} | "
+              f"{_num(m, f'test/episodes/warned_{s}')} | "
+              f"{_num(m, f'test/episodes/lead_median_{s}', '.0f')} "
+              f"({_num(m, f'test/episodes/lead_p10_{s}', '.0f')}) | "
+              f"{_num(m, f'test/episodes/interrupted_{s}')} of "
+              f"{_num(m, f'test/episodes/good_runs_{s}', '.0f')} | "
+              f"{_num(m, f'test/episodes/nuisance_per_1000_{s}', '.1f')} | "
+              f"{_num(m, f'test/episodes/toggles_per_1000_{s}', '.1f')} |"
+              for s in [*(f"k{k}" for k in ks), "any"])]
     calibrators = [c.name for c in post.calibration.calibrators] or ["none"] * len(ks)
     bins = post.conformal.chosen_q or [post.conformal.config.q] * len(ks)
     thresholds = post.alarm.thresholds or [post.threshold] * len(ks)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import json
+import random
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -114,8 +115,7 @@ def fit_pipeline(task: SafetyTask, dm: SequenceDataModule, system: str, logger,
     actions, intensities, sharp, spreads, still = train_inputs(dm, encoder, views)
     task.postprocessor.fit_domain(actions, intensities, exposure_free=free, sharpnesses=sharp,
                                   spreads=spreads, still=still)
-    c = sections["collect"]  # recorded drives: their frame rate is not known
-    fps = None if c is None or c.tubs else frame_rate(c.system, c.image_size, c.system_kwargs)
+    fps = _frame_rate(sections["collect"])
     callbacks = [PostProcessCallback(dm.cal_dataloader(), dm.bounds_dataloader(),
                                      _cal_latents(dm, latent_dir), test_truths(dm), fps)]
     dm.use_latents(latent_dir, task.out_steps)
@@ -155,6 +155,22 @@ def test_truths(dm: SequenceDataModule) -> dict[int, tuple[np.ndarray, bool]]:
     test split's drives are judged against)."""
     return {i: (~np.asarray(safe, bool), end == "failure")
             for i, (safe, end) in enumerate(zip(dm.safe, dm.ends, strict=True))}
+
+
+def _frame_rate(collect_cfg: CollectConfig | None) -> float | None:
+    """The collecting system's steps per second (None for recorded drives: not known),
+    read from a system built for it, with every random generator as it was before (so the
+    fit's numbers do not depend on whether it was read)."""
+    if collect_cfg is None or collect_cfg.tubs:
+        return None
+    state, py_state = np.random.get_state(), random.getstate()
+    with torch.random.fork_rng():
+        try:
+            return frame_rate(collect_cfg.system, collect_cfg.image_size,
+                              collect_cfg.system_kwargs)
+        finally:
+            np.random.set_state(state)
+            random.setstate(py_state)
 
 
 def _shifted_store(cfg: CollectConfig | None, uda: UDAConfig) -> EpisodeStore | None:

@@ -25,6 +25,8 @@ def test_every_registered_version_carries_its_card(fitted_model, monkeypatch, tm
                     if r.startswith(f"| {k} | {mon.calibrators[j].name} |"))
         assert f"{mon.postprocessor.alarm.thresholds[j]:.3f}" in rule
     assert f"above {mon.shift.threshold:.2f}" in card
+    drives = f"{m['test/episodes/drives']:.0f} test drives"  # and the served alarm per drive
+    assert drives in card and next(r for r in card.splitlines() if r.startswith("| any | "))
     domain = mon.postprocessor.domain
     low = domain.sharpness_low
     assert f"sharpness at least {low[0]:.3f} down the frame and {low[1]:.3f} across" in card
