@@ -18,6 +18,7 @@ import re
 import lightning as L
 import numpy as np
 import torch
+from lightning.pytorch.utilities import rank_zero_warn
 
 from safepred.calibration.conformal import (
     VERDICTS,
@@ -209,10 +210,15 @@ class PostProcessCallback(L.Callback):
             loaders = loaders[0] if len(loaders) == 1 else None
         ds = getattr(loaders, "dataset", None)
         windows = getattr(ds, "windows", None)
-        if self.test_truths is None or windows is None or len(ds.indices) != len(out["alarm"]):
+        if self.test_truths is None or windows is None:
+            return {}
+        if len(ds.indices) != len(out["alarm"]):  # a rank's share of the windows (DDP)
+            rank_zero_warn("the per-drive report (test/episodes/*) needs every test window "
+                           "on one process; it is left out of this run")
             return {}
         drives = windows_to_drives(out["alarm"].astype(bool), windows.episode[ds.indices],
-                                   windows.end[ds.indices], self.test_truths)
+                                   windows.end[ds.indices], self.test_truths,
+                                   np.asarray(ds.groups))
         horizons = list(pl_module.horizons)
         if trainer.is_global_zero and drives:
             log_file(trainer, "figures/episodes_lead.png", lead_figure(drives, horizons))

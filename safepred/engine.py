@@ -117,7 +117,7 @@ def fit_pipeline(task: SafetyTask, dm: SequenceDataModule, system: str, logger,
                                   spreads=spreads, still=still)
     fps = _frame_rate(sections["collect"])
     callbacks = [PostProcessCallback(dm.cal_dataloader(), dm.bounds_dataloader(),
-                                     _cal_latents(dm, latent_dir), test_truths(dm), fps)]
+                                     _cal_latents(dm, latent_dir), drive_truths(dm), fps)]
     dm.use_latents(latent_dir, task.out_steps)
     tester = run.trainer(logger=logger, callbacks=callbacks)
     tester.test(task, dataloaders=dm.test_dataloader(), verbose=False)
@@ -150,7 +150,7 @@ def fit_pipeline(task: SafetyTask, dm: SequenceDataModule, system: str, logger,
     return results
 
 
-def test_truths(dm: SequenceDataModule) -> dict[int, tuple[np.ndarray, bool]]:
+def drive_truths(dm: SequenceDataModule) -> dict[int, tuple[np.ndarray, bool]]:
     """Each episode's unsafe steps and whether a failure ended it, by its index (what the
     test split's drives are judged against)."""
     return {i: (~np.asarray(safe, bool), end == "failure")

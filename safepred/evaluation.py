@@ -81,32 +81,35 @@ def drive_counts(alarm: np.ndarray, answered: np.ndarray, unsafe: np.ndarray,
                  failure_end: bool, k: int) -> dict[str, Any]:
     """One drive's episode-level counts for an alarm stream (T,) read at horizon ``k``.
 
-    * an incident (``incidents``) counts where the monitor answered before it; it is
-      warned when an answered step in the ``k`` steps before it raised the alarm, and
-      its lead is the distance from the earliest such alarm to the incident (1..k);
+    * an incident (``incidents``) counts where the monitor answered the step before it;
+      it is warned when an answered step in the ``k`` steps before it raised the alarm,
+      and its lead is the distance from the earliest such alarm to the incident (1..k);
     * a nuisance alarm is an answered alarm step with no unsafe step from it through k
       steps on (steps past a failure end are unsafe; past a censored end unknown, so
       such an alarm is not counted either way);
-    * a good run is a drive with no unsafe step and no failure end; it is interrupted
+    * a good run is a drive with no unsafe step over the steps the monitor answered (from
+      its first answer to its last) and no failure end after its last; it is interrupted
       when any answered step raised the alarm;
     * a toggle is an alarm change between two consecutive answered steps.
+
+    A drive may be part of an episode (a block of the test split): the truth is the whole
+    episode's, the answered steps the drive's.
     """
-    a = np.asarray(alarm, bool) & np.asarray(answered, bool)
     ok = np.asarray(answered, bool)
+    a = np.asarray(alarm, bool) & ok
     u = np.asarray(unsafe, bool)
     n = len(u)
     steps = np.flatnonzero(ok)
     leads: list[int] = []
     considered = 0
-    if len(steps):
-        for t in incidents(u, failure_end):
-            if t <= steps[0] or t > steps[-1] + 1:  # not answered before it, or past them
-                continue
-            considered += 1
-            lo = max(t - k, 0)
-            hits = np.flatnonzero(a[lo:t])
-            if len(hits):
-                leads.append(int(t - (lo + hits[0])))
+    for t in incidents(u, failure_end):
+        if t < 1 or not ok[t - 1]:  # the monitor was not answering just before it
+            continue
+        considered += 1
+        lo = max(t - k, 0)
+        hits = np.flatnonzero(a[lo:t])
+        if len(hits):
+            leads.append(int(t - (lo + hits[0])))
     # the unsafe steps and known steps through k past the end (absorbing or censored)
     ext = np.concatenate([u, np.full(k, failure_end)])
     known = np.concatenate([np.ones(n, bool), np.full(k, failure_end)])
@@ -116,7 +119,8 @@ def drive_counts(alarm: np.ndarray, answered: np.ndarray, unsafe: np.ndarray,
     ahead = c_unsafe[i + k + 1] - c_unsafe[i]  # unsafe steps in [i, i + k]
     full = (c_known[i + k + 1] - c_known[i]) == k + 1
     nuisance = int(((ahead == 0) & full).sum())
-    good = not u.any() and not failure_end
+    good = bool(len(steps)) and not u[steps[0]:steps[-1] + 1].any() and \
+        not (failure_end and steps[-1] == n - 1)
     both = ok[1:] & ok[:-1]
     toggles = int((a[1:] != a[:-1])[both].sum())
     return {"incidents": considered, "leads": leads, "nuisance": nuisance,
@@ -162,14 +166,18 @@ def episode_metrics(drives: list[Drive], horizons: list[int], fps: float | None 
 
 
 def windows_to_drives(alarm: np.ndarray, episode: np.ndarray, end: np.ndarray,
-                      truths: dict[int, tuple[np.ndarray, bool]]) -> list[Drive]:
-    """Drives from per-window alarms (n, K): ``episode`` and ``end`` say which drive and
-    step each window answered; ``truths`` gives each drive's unsafe steps and whether a
-    failure ended it."""
+                      truths: dict[int, tuple[np.ndarray, bool]],
+                      unit: np.ndarray | None = None) -> list[Drive]:
+    """Drives from per-window alarms (n, K): ``episode`` and ``end`` say which episode and
+    step each window answered; ``truths`` gives each episode's unsafe steps and whether a
+    failure ended it. With ``unit`` (the independent unit of each window: an episode, or
+    a block of one), each unit is a drive of its own, judged against its episode's truth."""
     drives = []
-    for e in np.unique(episode):
-        unsafe, failure = truths[int(e)]
-        rows = episode == e
+    groups = episode if unit is None else unit
+    for g in np.unique(groups):
+        rows = groups == g
+        e = int(episode[rows][0])
+        unsafe, failure = truths[e]
         a = np.zeros((len(unsafe), alarm.shape[1]), bool)
         answered = np.zeros(len(unsafe), bool)
         a[end[rows]] = alarm[rows]

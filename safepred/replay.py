@@ -425,7 +425,7 @@ def _main(argv: list[str] | None) -> None:
     args.image_size = monitor.image_size
     system = monitor.info.get("system", "custom")
     out = Path(args.out)
-    fps = None if args.tub or args.collect is None else \
+    fps = None if args.tub or args.collect is None or args.collect.tubs else \
         frame_rate(args.collect.system, args.collect.image_size, args.collect.system_kwargs)
     metrics = replay(monitor, _degraded(_episodes(args), degrade, args.seed), out,
                      args.online, args.figures, args.progress, args.oracle, fps)

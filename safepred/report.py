@@ -145,7 +145,7 @@ class Setup:
             path.write_text(config_text)
             try:
                 return _resolved(self.parser, path) == self.settings
-            except Exception:  # noqa: BLE001 - jsonargparse refuses in several ways
+            except (Exception, SystemExit):  # noqa: BLE001 - jsonargparse refuses in many ways
                 return False
 
 
@@ -156,6 +156,7 @@ def setup_of(path: str | Path) -> Setup:
     if not Path(path).is_file():
         raise ConfigError(f"default config {path} does not exist; run from the repository root")
     p = fit_parser()
+    p.exit_on_error = False  # a run's config this code refuses is no match, not an exit
     collect = yaml.safe_load(p.dump(p.parse_args(["--config", str(path)])))["collect"]
     return Setup(p, _resolved(p, path),
                  system_name(collect["system"], collect.get("system_kwargs")))
@@ -182,16 +183,25 @@ def default_record(default: Default, client: mlflow.MlflowClient) -> dict[str, A
     metrics per horizon and the spread of F1 and FPR over the commit's seeds."""
     setup = setup_of(default.config)
     runs = []
+    found = []
     for exp in client.search_experiments():
-        for r in client.search_runs([exp.experiment_id], f"attributes.status = 'FINISHED' "
-                                    f"and tags.system = '{setup.system}'",
-                                    order_by=["start_time DESC"]):
-            if "test/f1_k" + r.data.tags.get("horizons", "?").split(",")[0] not in \
-                    r.data.metrics:
-                continue
-            text = _run_config(client, r.info.run_id)
-            if text is not None and setup.ran(text):
-                runs.append((r, (yaml.safe_load(text) or {}).get("seed_everything")))
+        token = None
+        while True:
+            page = client.search_runs([exp.experiment_id], f"attributes.status = 'FINISHED' "
+                                      f"and tags.system = '{setup.system}'",
+                                      max_results=1000, page_token=token)
+            found += page
+            token = page.token
+            if not token:
+                break
+    found.sort(key=lambda r: r.info.start_time, reverse=True)  # newest first, over all
+    for r in found:
+        if "test/f1_k" + r.data.tags.get("horizons", "?").split(",")[0] not in r.data.metrics:
+            continue
+        text = _run_config(client, r.info.run_id)
+        seed = (yaml.safe_load(text) or {}).get("seed_everything") if text else None
+        if text is not None and type(seed) is int and setup.ran(text):  # a seed, not a bool
+            runs.append((r, seed))
     seed0 = [r for r, seed in runs if seed == 0]
     if not seed0:
         return {"system": default.system, "config": default.config,

@@ -80,3 +80,23 @@ def test_windows_become_drives_at_the_steps_they_answered():
     assert [d.answered.tolist() for d in drives] == [[False, True, True], [False, True]]
     assert drives[0].alarm[:, 0].tolist() == [False, True, False]
     assert drives[1].failure_end and drives[0].unsafe.tolist() == [False, False, True]
+
+
+def test_a_block_of_an_episode_is_a_drive_of_its_own():
+    """Two test blocks of one episode (steps 10-19 and 80-99): the unsafe stretch at 50-54
+    lies between them, where nothing was answered, so neither block counts it; the first
+    block is a good run (nothing unsafe over 10-19), the second is not (unsafe at 90)."""
+    n = 100
+    unsafe = stream(n, [50, 51, 52, 53, 54, 90])
+    alarm = np.zeros((n, 1), bool)
+    alarm[85, 0] = True  # warns of 90, 5 ahead
+    ends = np.array([*range(10, 20), *range(80, 100)])
+    unit = np.array([0] * 10 + [1] * 20)
+    drives = windows_to_drives(alarm[ends], np.zeros(len(ends), int), ends,
+                               {0: (unsafe, False)}, unit)
+    assert len(drives) == 2
+    first, second = (drive_counts(d.alarm[:, 0], d.answered, d.unsafe, d.failure_end, 5)
+                     for d in drives)
+    assert first["incidents"] == 0 and first["good"] and not first["interrupted"]
+    assert second["incidents"] == 1 and second["leads"] == [5] and not second["good"]
+    assert episode_metrics(drives, [5])["episodes/warned_k5"] == 1.0

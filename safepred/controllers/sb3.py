@@ -19,7 +19,7 @@ import numpy as np
 
 from safepred.controllers.base import Controller
 from safepred.errors import ConfigError
-from safepred.systems import make_system
+from safepred.systems import canonical, make_system
 from safepred.systems.base import System, resize_frame
 
 #: what an SB3 policy reads: the camera frames, or the simulator's own observations
@@ -92,10 +92,23 @@ def _algorithm(algo: str) -> type:
 
 
 def _same_space(a: gym.Space, b: gym.Space) -> bool:
-    """Whether a policy trained on ``a`` reads observations of ``b`` (shapes for boxes)."""
+    """Whether a policy trained on ``a`` reads observations of ``b``: boxes by shape, an
+    image box also channel-first (SB3 stores image spaces transposed), dicts key by key."""
     if isinstance(a, gym.spaces.Box) and isinstance(b, gym.spaces.Box):
-        return tuple(a.shape) == tuple(b.shape)
+        shape = tuple(b.shape)
+        return tuple(a.shape) in (shape, (shape[-1], *shape[:-1]) if len(shape) == 3 else shape)
+    if isinstance(a, gym.spaces.Dict) and isinstance(b, gym.spaces.Dict):
+        return set(a.spaces) == set(b.spaces) and \
+            all(_same_space(a.spaces[k], b.spaces[k]) for k in a.spaces)
     return a == b
+
+
+def _acts_in(space: gym.Space, system: System) -> bool:
+    """Whether a policy's action ``space`` is the one ``system`` takes (its stored actions:
+    ``Discrete(n)`` from 0, or a box of ``action_dim``)."""
+    if system.discrete_actions:
+        return isinstance(space, gym.spaces.Discrete) and int(space.n) == system.discrete_actions
+    return isinstance(space, gym.spaces.Box) and tuple(space.shape) == (system.action_dim,)
 
 
 class SB3Controller(Controller):
@@ -139,6 +152,11 @@ class SB3Controller(Controller):
                     f"SB3 policy {path} expects observations {shape}, "
                     f"but size={size}, frames={frames} give {expected}"
                 )
+        if system is not None and not _acts_in(self.model.action_space, system):
+            raise ConfigError(f"SB3 policy {path} acts in {self.model.action_space}, but "
+                              f"{system.name} takes {system.action_space}; train it on this "
+                              "system (e.g. CarRacing's discrete actions need "
+                              "system_kwargs.continuous false)")
         self.size, self.frames, self.deterministic = size, frames, deterministic
         self.observation, self.system = observation, system
         self.history: deque[np.ndarray] = deque(maxlen=frames)
@@ -172,7 +190,7 @@ def train_policy(system: str, steps: int, out: str | Path, algo: str = "dqn",
         raise ConfigError(f"--observation is one of {list(OBSERVATIONS)}, got {observation!r}")
     cls = _algorithm(algo)
     kwargs = dict(system_kwargs or {})
-    if system == "carracing" and algo.lower() == "dqn":
+    if canonical(system) == "carracing" and algo.lower() == "dqn":
         kwargs.setdefault("continuous", False)
     env = make_system(system, size, **kwargs)
     if observation == "frames":
@@ -187,15 +205,18 @@ def train_policy(system: str, steps: int, out: str | Path, algo: str = "dqn",
     extra = {k: v for k, v in (("buffer_size", buffer_size),
                                ("learning_starts", min(1000, steps))) if k in params}
     try:
-        model = cls(policy, wrapped, seed=seed, verbose=0, device="cpu", **extra)
-    except (AssertionError, ValueError) as exc:  # SB3's own checks, e.g. DQN on a Box
-        line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ConfigError(f"SB3 {cls.__name__} cannot train on {env.name}'s "
-                          f"{wrapped.action_space} actions and {observation}: {line}") from None
-    # a logger that writes nothing: SB3's default makes a /tmp/SB3-<time> folder per run
-    model.set_logger(Logger(folder=None, output_formats=[]))
-    model.learn(total_timesteps=steps, progress_bar=False)
-    env.close()
+        try:
+            model = cls(policy, wrapped, seed=seed, verbose=0, device="cpu", **extra)
+        except (AssertionError, ValueError) as exc:  # SB3's own checks, e.g. DQN on a Box
+            line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise ConfigError(f"SB3 {cls.__name__} cannot train on {env.name}'s "
+                              f"{wrapped.action_space} actions and {observation}: "
+                              f"{line}") from None
+        # a logger that writes nothing: SB3's default makes a /tmp/SB3-<time> folder per run
+        model.set_logger(Logger(folder=None, output_formats=[]))
+        model.learn(total_timesteps=steps, progress_bar=False)
+    finally:
+        env.close()
     from safepred.atomic import atomic_path
 
     out = Path(out)

@@ -135,7 +135,12 @@ class GymnasiumSystem(System):
 
     @property
     def fps(self) -> float | None:
-        """The env's own ``render_fps`` (None where its metadata gives none)."""
+        """Steps per second: one over the env's time step ``dt`` where it has one
+        (Pendulum, Acrobot, MuJoCo), else its ``render_fps`` (None where it gives neither;
+        a frame-skipping wrapper is not seen)."""
+        dt = getattr(self.env.unwrapped, "dt", None)
+        if isinstance(dt, (int, float)) and dt > 0:
+            return 1.0 / dt
         return self.env.metadata.get("render_fps")
 
     @property

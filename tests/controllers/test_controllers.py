@@ -68,6 +68,14 @@ def test_sb3_policy_loads_as_image_controller(tmp_path, monkeypatch):
         SB3Controller(tmp_path / "dqn.zip", "dqn", size=64, frames=2)
     with pytest.raises(ConfigError, match="unknown SB3 algorithm"):
         SB3Controller(tmp_path / "dqn.zip", "nope")
+    from safepred.systems import make_system
+
+    pendulum = make_system("gymnasium", 36, env_id="Pendulum-v1",
+                           safe="examples.pendulum.pendulum.upright")
+    with pytest.raises(ConfigError, match=r"acts in Discrete\(2\), but Pendulum-v1 takes Box"):
+        SB3Controller(tmp_path / "dqn.zip", "dqn", size=36, frames=2, system=pendulum)
+    assert SB3Controller(tmp_path / "dqn.zip", "dqn", size=36, frames=2,
+                         system=CartPole(image_size=36)).name == "sb3-dqn"
 
 
 def test_train_dqn_command_saves_a_loadable_controller(tmp_path):
