@@ -60,6 +60,8 @@ def test_fit_trains_stages_tests_logs_and_reuses(tiny_conf, tmp_path, capsys):
     assert "calibrator_k3" in run_info.data.tags
     # the served alarm per drive of the test split, in steps and (20 Hz) in minutes
     assert metrics["test/episodes/drives"] >= 1
+    per_1000 = results["test/episodes/nuisance_per_1000_k3"]
+    assert results["test/episodes/nuisance_per_minute_k3"] == pytest.approx(per_1000 * 1.2)
     figures = [a.path for a in client.list_artifacts(run_info.info.run_id, "figures")]
     assert "figures/episodes_lead.png" in figures
     for key in ("warned_k3", "interrupted_any", "nuisance_per_1000_k6", "toggles_per_1000_any",
