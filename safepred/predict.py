@@ -31,6 +31,7 @@ from safepred.calibration.metrics import brier_score, ece, f1_score, false_posit
 from safepred.data.tubs import TubLabelConfig, record_label, session_arrays, tub_sessions
 from safepred.data.windows import future_labels
 from safepred.errors import DataError, run_main
+from safepred.evaluation import Drive, episode_metrics
 from safepred.monitor import SafetyMonitor
 from safepred.registry import load
 from safepred.systems.donkey.tub import TubReader, read_label_csv
@@ -56,6 +57,7 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
             header.append(f"true_k{k}")
     scores: list[list[np.ndarray]] = [[] for _ in ks]
     truths: list[list[np.ndarray]] = [[] for _ in ks]
+    drives: list[Drive] = []  # the served alarm per drive, where the truth is known
     rows = 0
     # temps of the older ``.<name>.tmp-<pid>`` naming, left by a run that died
     remove_stale(out.parent, f".{out.name}.tmp-")
@@ -92,6 +94,10 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
                         writer.writerow(row)
                         rows += 1
                     if truth is not None:
+                        served = np.zeros((len(recs), len(ks)), bool)
+                        served[ends] = np.asarray(res["alarm"], bool)
+                        drives.append(Drive(served, np.isin(np.arange(len(recs)), ends),
+                                            ~np.asarray(safe, bool), failure))
                         for j in range(len(ks)):
                             scores[j].append(res["p_safe"][known[:, j], j])
                             truths[j].append(truth[known[:, j], j])
@@ -117,6 +123,7 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
                             f"safe_at_p95_k{k}": float(y[confident].mean())
                             if confident.any() else float("nan"),
                             f"reliability_k{k}": reliability_table(g, y)})
+        metrics.update(episode_metrics(drives, list(ks)))  # a tub's frame rate: not known
     return metrics
 
 

@@ -46,7 +46,11 @@ def test_predict_writes_one_row_per_full_window_and_scores_labels(monitor_file, 
     assert float(first["lower_k2"]) <= float(first["p_safe_k2"]) <= float(first["upper_k2"])
     # frame t = 2: cte at t+4 = 0.6 > 0.55 is unsafe, at t+2 = 0.4 safe; no label past the end
     assert first["true_k2"] == "1" and first["true_k4"] == "0" and last["true_k4"] == ""
-    assert '"f1_k2"' in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert '"f1_k2"' in printed
+    metrics = json.loads(printed[printed.index("{"):])
+    assert metrics["episodes/drives"] == 1  # the tub, judged per drive as replay judges it
+    assert metrics["episodes/incidents_k4"] == 1  # its cte passes 0.55 once and stays
     assert not list(tmp_path.glob(".*.tmp"))
 
 
