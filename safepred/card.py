@@ -112,6 +112,10 @@ def model_card(monitor, run, name: str, version: str) -> str:
         "--draws 40` audits the guarantee over repeated draws.",
         (f"- Alarm: thresholds chosen on cal for a false-positive rate at most "
          f"{config.max_fpr}" if config.max_fpr is not None else
+         f"- Alarm: one threshold for every horizon, chosen on cal's incident-free "
+         f"episodes so that at most {config.interrupted_runs} of incident-free drives like "
+         "them see an alarm (split conformal over episodes; it assumes exchangeable "
+         "drives)" if config.interrupted_runs is not None else
          f"- Alarm: at the label threshold {post.threshold} (no `monitor.max_fpr` was set)")
         + f"; when the frames look shifted: `{config.when_shifted}`.",
         f"- In the loop: normalisation adaptation `{config.adapt}`, MEMO `{config.memo}`.",

@@ -219,9 +219,15 @@ class MonitorConfig:
 
     ``max_fpr``: the share of unsafe windows that may pass without an alarm; the threshold
     is chosen on cal so that fresh unsafe windows pass at most that often (a conformal
-    quantile of the unsafe cal windows' scores). None: alarm iff P(safe) <= the task's
-    threshold (0.5). ``on``: the score compared, calibrated ``p_safe`` or the interval's
-    ``lower`` end (more alarms for the same target when the bound is wide).
+    quantile of the unsafe cal windows' scores). ``interrupted_runs`` instead: the share of
+    incident-free drives that may see any alarm; one threshold for every horizon, chosen
+    on cal's incident-free episodes (those with no unsafe label) by split conformal over
+    episodes: with n of them, their lowest scores' floor(a (n + 1))-th smallest bounds the
+    alarm from below, so a fresh incident-free drive exchangeable with them sees an alarm
+    with probability at most a (marginally over the draw of cal). Neither: alarm iff
+    P(safe) <= the task's threshold (0.5). ``on``: the score compared, calibrated
+    ``p_safe`` or the interval's ``lower`` end (more alarms for the same target when the
+    bound is wide).
     ``when_shifted``: what a window whose last frame the shift score flags gets: ``keep``
     (the usual alarm), ``alarm`` (always an alarm: the model is lost) or ``lower`` (the
     alarm compares the interval's lower end, never the chance itself). ``adapt``: the
@@ -235,6 +241,7 @@ class MonitorConfig:
     """
 
     max_fpr: float | None = None
+    interrupted_runs: float | None = None
     on: str = "p_safe"
     #: the shift score's threshold: this quantile of the cal frames' scores
     shift_quantile: float = 0.99
@@ -249,6 +256,12 @@ class MonitorConfig:
     def __post_init__(self) -> None:
         if self.max_fpr is not None and not 0 < self.max_fpr < 1:
             raise ConfigError(f"monitor.max_fpr must be in (0, 1) or null, got {self.max_fpr}")
+        if self.interrupted_runs is not None and not 0 < self.interrupted_runs < 1:
+            raise ConfigError(f"monitor.interrupted_runs must be in (0, 1) or null, got "
+                              f"{self.interrupted_runs}")
+        if self.interrupted_runs is not None and self.max_fpr is not None:
+            raise ConfigError("monitor.max_fpr and monitor.interrupted_runs each choose the "
+                              "alarm's thresholds: set one of them (the other null)")
         if self.on not in ("p_safe", "lower"):
             raise ConfigError(f"monitor.on must be p_safe or lower, got {self.on!r}")
         if not 0 < self.shift_quantile < 1:
@@ -297,6 +310,8 @@ class Alarm:
         lower ends) of a held-out split (the fit uses cal; val stays with the bounds):
         with n unsafe windows the threshold is their ceil((n+1)(1-max_fpr))-th smallest
         score, so a fresh unsafe window scores above it with probability <= max_fpr."""
+        if self.config.interrupted_runs is not None:
+            return self._fit_runs(scores, labels, groups, known)
         beta = self.config.max_fpr
         self.thresholds = []
         for _, g, y, _ in _columns(scores, labels, groups, known):
@@ -306,6 +321,41 @@ class Alarm:
                 continue
             rank = int(np.ceil((len(unsafe) + 1) * (1 - beta)))
             self.thresholds.append(float(unsafe[rank - 1]) if rank <= len(unsafe) else 1.0)
+        return self
+
+    def _fit_runs(self, scores, labels, groups, known) -> Alarm:
+        """One threshold for every horizon from cal's incident-free episodes (``groups``,
+        the independent units, none of whose known labels is unsafe): each scores its
+        lowest score over windows and horizons, and the alarm rings below the
+        floor(a (n + 1))-th smallest of those n (``MonitorConfig.interrupted_runs`` = a).
+        Too few such episodes for a: the default threshold, with a warning (more alarms,
+        never fewer)."""
+        import warnings
+
+        a = self.config.interrupted_runs
+        scores, labels = np.asarray(scores, float), np.asarray(labels, float)
+        known = np.ones(scores.shape, bool) if known is None else np.asarray(known, bool)
+        if groups is None:
+            raise ConfigError("monitor.interrupted_runs needs the cal windows' episodes")
+        groups = np.asarray(groups)
+        lowest = []
+        for e in np.unique(groups):
+            rows = groups == e
+            if (labels[rows] < 0.5)[known[rows]].any():
+                continue  # an incident (or its approach) in this episode
+            lowest.append(float(scores[rows].min()))
+        j = int(np.floor(a * (len(lowest) + 1)))
+        k = scores.shape[1]
+        if j < 1:
+            need = int(np.ceil(1 / a)) - 1
+            warnings.warn(f"monitor.interrupted_runs {a} needs at least {need}"
+                          f" incident-free cal episodes, found {len(lowest)}: the alarm keeps "
+                          f"the default threshold {self.default}; collect more evaluation "
+                          "episodes", stacklevel=2)
+            self.thresholds = [self.default] * k
+            return self
+        # an alarm iff a score is at or below the threshold: strictly below the j-th lowest
+        self.thresholds = [float(np.nextafter(np.sort(lowest)[j - 1], -np.inf))] * k
         return self
 
     def thresholds_for(self, horizons: int) -> list[float]:
@@ -490,6 +540,7 @@ class PostProcessor:
                 "alarm": [float(t) for t in self.alarm.thresholds],
                 "alarm_on": str(self.alarm.config.on),
                 "max_fpr": self.alarm.config.max_fpr,
+                "interrupted_runs": self.alarm.config.interrupted_runs,
                 "when_shifted": str(self.alarm.config.when_shifted),
                 "adapt": str(self.alarm.config.adapt),
                 "adapt_momentum": float(self.alarm.config.adapt_momentum),
@@ -506,7 +557,8 @@ class PostProcessor:
         """The post-processor that ``state`` describes (fitted as it was saved)."""
         # settings a file from before them lacks keep the config's defaults
         later = {k: state[k] for k in ("when_shifted", "adapt", "adapt_momentum",
-                                       "adapt_reset", "memo", "memo_views", "memo_lr")
+                                       "adapt_reset", "memo", "memo_views", "memo_lr",
+                                       "interrupted_runs")
                  if k in state}
         post = cls(monitor=MonitorConfig(max_fpr=state.get("max_fpr"), on=state["alarm_on"],
                                          **later),
