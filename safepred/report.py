@@ -98,6 +98,9 @@ DEFAULTS_JSON = Path("docs/results/defaults.json")
 README = Path("README.md")
 BEGIN = "<!-- defaults table: python -m safepred.report --defaults --write; do not edit -->"
 END = "<!-- end of the defaults table -->"
+#: the per-drive metrics of the served alarm the table gives (``test/episodes/<key>_any``)
+EPISODE_KEYS = ("warned", "incidents", "lead_median", "lead_p10", "interrupted", "good_runs",
+                "nuisance_per_1000")
 #: settings that say how a run went, not what it trained or measured
 RUN_ONLY = ("seed_everything", "tags", "experiment", "register", "alias", "champion",
             "data.root", "collect.progress", "collect.num_envs", "trainer.enable_progress_bar",
@@ -230,7 +233,10 @@ def default_record(default: Default, client: mlflow.MlflowClient) -> dict[str, A
             "predictor": default.predictor, "measured": True, "commit": commit,
             "host": first.data.tags.get("safepred.host", "not recorded"),
             "date": first.info.start_time, "seeds": sorted(per_seed), "run": first.info.run_id,
-            "horizons": rows}
+            "horizons": rows,
+            # the alarm a car acts on (any horizon's), per test drive, where the run has it
+            "episodes": {key: m.get(f"test/episodes/{key}_any") for key in EPISODE_KEYS}
+            if "test/episodes/warned_any" in m else None}
 
 
 def defaults_record(defaults: tuple[Default, ...] = DEFAULTS) -> dict[str, Any]:
@@ -239,8 +245,8 @@ def defaults_record(defaults: tuple[Default, ...] = DEFAULTS) -> dict[str, Any]:
     return {"defaults": [default_record(d, client) for d in defaults]}
 
 
-def _cell(x: float | None) -> str:
-    return "" if x is None else f"{x:.3f}"
+def _cell(x: float | None, fmt: str = ".3f") -> str:
+    return "" if x is None else "–" if x != x else format(x, fmt)
 
 
 def defaults_table(record: dict[str, Any]) -> str:
@@ -267,7 +273,21 @@ def defaults_table(record: dict[str, Any]) -> str:
         day = datetime.datetime.fromtimestamp(d["date"] / 1000, datetime.UTC).date()
         notes.append(f"{d['system']}: commit {d['commit'][:7]}, host {d['host']}, {day}, "
                      f"seeds {', '.join(map(str, d['seeds']))}")
-    return "\n".join(lines) + "\n\n" + "; ".join(notes) + "."
+    table = "\n".join(lines)
+    drives = [d for d in record["defaults"] if d["measured"] and d.get("episodes")]
+    if drives:
+        table += ("\n\nPer test drive, the alarm as served (any horizon's, judged at the "
+                  "longest; seed 0):\n\n| system | incidents warned | lead median (p10), "
+                  "steps | good runs interrupted | nuisance alarms / 1,000 steps |\n"
+                  "|---|---|---|---|---|")
+        for d in drives:
+            e = d["episodes"]
+            table += (f"\n| {d['system']} | {_cell(e['warned'])} of "
+                      f"{_cell(e['incidents'], '.0f')} | {_cell(e['lead_median'], '.0f')} "
+                      f"({_cell(e['lead_p10'], '.0f')}) | {_cell(e['interrupted'])} of "
+                      f"{_cell(e['good_runs'], '.0f')} | "
+                      f"{_cell(e['nuisance_per_1000'], '.1f')} |")
+    return table + "\n\n" + "; ".join(notes) + "."
 
 
 def readme_block(table: str) -> str:

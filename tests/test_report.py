@@ -106,6 +106,11 @@ def test_the_defaults_table_spreads_over_seeds_and_replaces_the_readmes(tmp_path
                 client.log_metric(run.info.run_id, f"test/f1_k{k}",
                                   f1[seed] if commit == "new" else 0.1)
                 client.log_metric(run.info.run_id, f"test/fpr_k{k}", 0.1 * (seed + 1))
+            if commit == "new" and seed == 0:  # the served alarm per drive
+                for key, value in (("warned", 0.95), ("incidents", 40), ("lead_median", 12),
+                                   ("lead_p10", 4), ("interrupted", 0.25), ("good_runs", 8),
+                                   ("nuisance_per_1000", 3.25)):
+                    client.log_metric(run.info.run_id, f"test/episodes/{key}_any", value)
             client.set_terminated(run.info.run_id)
     record = defaults_record((Default("Tiny", str(conf), "tiny"),))
     (row,) = record["defaults"]
@@ -116,6 +121,7 @@ def test_the_defaults_table_spreads_over_seeds_and_replaces_the_readmes(tmp_path
     assert k3["f1_seeds"]["sd"] == pytest.approx(statistics.stdev([0.9, 0.8, 0.85]))
     table = defaults_table(record)
     assert "| Tiny (`" in table and "0.850 ± 0.050" in table and "commit new" in table
+    assert "| Tiny | 0.950 of 40 | 12 (4) | 0.250 of 8 | 3.2 |" in table
     readme = tmp_path / "README.md"
     readme.write_text(f"# x\n\n{BEGIN}\nold table\n{END}\n\nafter\n")
     write_defaults(record, readme, tmp_path / "results" / "defaults.json")
