@@ -250,18 +250,26 @@ def _cell(x: float | None, fmt: str = ".3f") -> str:
 
 
 def defaults_table(record: dict[str, Any]) -> str:
-    """The README's results table (Markdown) of a ``defaults_record``."""
+    """The README's results table (Markdown) of a ``defaults_record``: per horizon the
+    window metrics, and in a system's first row the served alarm per test drive (any
+    horizon's alarm, seed 0), where its run has it."""
     head = ["system (config), predictor", "k", "test F1", "test FPR", "test ECE",
             "valid coverage (bound)", "F1 over seeds", "FPR over seeds",
-            "test AUROC (state oracle)"]
+            "test AUROC (state oracle)", "drives: incidents warned, lead median",
+            "good drives stopped"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     notes = []
     for d in record["defaults"]:
         name = f"{d['system']} (`{d['config']}`), {d['predictor']}"
         if not d["measured"]:
             lines.append(f"| {name} | | not measured: no seed-0 run of this config in the "
-                         "store | | | | | | |")
+                         "store |" + " |" * (len(head) - 3))
             continue
+        e = d.get("episodes")
+        per_drive = ["", ""] if not e else [
+            f"{_cell(e['warned'], '.2f')} of {_cell(e['incidents'], '.0f')}, "
+            f"{_cell(e['lead_median'], '.0f')} steps",
+            f"{_cell(e['interrupted'], '.2f')} of {_cell(e['good_runs'], '.0f')}"]
         for i, h in enumerate(d["horizons"]):
             spread = [f"{h[c]['mean']:.3f} ± {h[c]['sd']:.3f}" if h[c]["n"] > 1 else
                       "one seed" for c in ("f1_seeds", "fpr_seeds")]
@@ -269,25 +277,11 @@ def defaults_table(record: dict[str, Any]) -> str:
             lines.append("| " + " | ".join([
                 name if i == 0 else "", str(h["k"]), _cell(h["f1"]), _cell(h["fpr"]),
                 _cell(h["ece"]), f"{_cell(h['coverage'])} ({_cell(h['bound'])})", *spread,
-                _cell(h["auroc"]) + oracle]) + " |")
+                _cell(h["auroc"]) + oracle, *(per_drive if i == 0 else ["", ""])]) + " |")
         day = datetime.datetime.fromtimestamp(d["date"] / 1000, datetime.UTC).date()
         notes.append(f"{d['system']}: commit {d['commit'][:7]}, host {d['host']}, {day}, "
                      f"seeds {', '.join(map(str, d['seeds']))}")
-    table = "\n".join(lines)
-    drives = [d for d in record["defaults"] if d["measured"] and d.get("episodes")]
-    if drives:
-        table += ("\n\nPer test drive, the alarm as served (any horizon's, judged at the "
-                  "longest; seed 0):\n\n| system | incidents warned | lead median (p10), "
-                  "steps | good runs interrupted | nuisance alarms / 1,000 steps |\n"
-                  "|---|---|---|---|---|")
-        for d in drives:
-            e = d["episodes"]
-            table += (f"\n| {d['system']} | {_cell(e['warned'])} of "
-                      f"{_cell(e['incidents'], '.0f')} | {_cell(e['lead_median'], '.0f')} "
-                      f"({_cell(e['lead_p10'], '.0f')}) | {_cell(e['interrupted'])} of "
-                      f"{_cell(e['good_runs'], '.0f')} | "
-                      f"{_cell(e['nuisance_per_1000'], '.1f')} |")
-    return table + "\n\n" + "; ".join(notes) + "."
+    return "\n".join(lines) + "\n\n" + "; ".join(notes) + "."
 
 
 def readme_block(table: str) -> str:

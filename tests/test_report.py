@@ -50,6 +50,18 @@ def test_an_unknown_metric_is_an_error_naming_the_choices(store, capsys):
 # ------------------------------------------------------------------ the defaults' table
 
 
+def test_the_readme_table_is_the_one_generated_from_the_defaults_record():
+    """README.md's results table is ``report --defaults --write``'s rendering of
+    docs/results/defaults.json, which that command reads from the MLflow store."""
+    import json
+
+    from safepred.report import DEFAULTS, DEFAULTS_JSON, README, defaults_table, readme_block
+
+    record = json.loads(DEFAULTS_JSON.read_text())
+    assert readme_block(defaults_table(record)) in README.read_text()
+    assert [d["config"] for d in record["defaults"]] == [d.config for d in DEFAULTS]
+
+
 def test_a_configs_runs_are_found_by_the_config_they_logged(fitted_model, tmp_path,
                                                              monkeypatch):
     """A real fit's logged config.yaml makes it a run of its config file; a config that
@@ -121,7 +133,7 @@ def test_the_defaults_table_spreads_over_seeds_and_replaces_the_readmes(tmp_path
     assert k3["f1_seeds"]["sd"] == pytest.approx(statistics.stdev([0.9, 0.8, 0.85]))
     table = defaults_table(record)
     assert "| Tiny (`" in table and "0.850 ± 0.050" in table and "commit new" in table
-    assert "| Tiny | 0.950 of 40 | 12 (4) | 0.250 of 8 | 3.2 |" in table
+    assert "| 0.95 of 40, 12 steps | 0.25 of 8 |" in table.splitlines()[2]
     readme = tmp_path / "README.md"
     readme.write_text(f"# x\n\n{BEGIN}\nold table\n{END}\n\nafter\n")
     write_defaults(record, readme, tmp_path / "results" / "defaults.json")
