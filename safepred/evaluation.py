@@ -184,3 +184,27 @@ def windows_to_drives(alarm: np.ndarray, episode: np.ndarray, end: np.ndarray,
         answered[end[rows]] = True
         drives.append(Drive(a, answered, np.asarray(unsafe, bool), bool(failure)))
     return drives
+
+
+def episode_table(metrics: dict[str, float], horizons: list[int],
+                  prefix: str = "episodes/") -> str:
+    """``episode_metrics``' numbers as a Markdown table, one row per horizon and the
+    served alarm (``any``); empty where there are none."""
+    if f"{prefix}warned_any" not in metrics:
+        return ""
+
+    def cell(key: str, fmt: str) -> str:
+        x = metrics.get(f"{prefix}{key}")
+        return "–" if x is None or x != x else format(x, fmt)
+
+    lines = [f"{cell('drives', '.0f')} drives, the alarm as served per drive:", "",
+             "| alarm | incidents | warned | lead median (p10), steps | good runs "
+             "interrupted | nuisance / 1,000 steps | toggles / 1,000 steps |",
+             "|---|---|---|---|---|---|---|"]
+    for s in [*(f"k{k}" for k in horizons), "any"]:
+        lines.append(f"| {s} | {cell(f'incidents_{s}', '.0f')} | {cell(f'warned_{s}', '.3f')} "
+                     f"| {cell(f'lead_median_{s}', '.0f')} ({cell(f'lead_p10_{s}', '.0f')}) | "
+                     f"{cell(f'interrupted_{s}', '.3f')} of {cell(f'good_runs_{s}', '.0f')} | "
+                     f"{cell(f'nuisance_per_1000_{s}', '.1f')} | "
+                     f"{cell(f'toggles_per_1000_{s}', '.1f')} |")
+    return "\n".join(lines)

@@ -31,7 +31,7 @@ from safepred.calibration.metrics import brier_score, ece, f1_score, false_posit
 from safepred.data.tubs import TubLabelConfig, record_label, session_arrays, tub_sessions
 from safepred.data.windows import future_labels
 from safepred.errors import DataError, run_main
-from safepred.evaluation import Drive, episode_metrics
+from safepred.evaluation import Drive, episode_metrics, episode_table
 from safepred.monitor import SafetyMonitor
 from safepred.registry import load
 from safepred.systems.donkey.tub import TubReader, read_label_csv
@@ -164,8 +164,11 @@ def _main(argv: list[str]) -> None:
     for tub in args.tub:
         if not Path(tub).is_dir():
             raise DataError(f"tub folder {tub} does not exist; pass a Tub v2 folder to --tub")
-    metrics = predict_tubs(load(args.model), args.tub, args.out, args.label,
-                           progress=args.progress)
+    monitor = load(args.model)
+    metrics = predict_tubs(monitor, args.tub, args.out, args.label, progress=args.progress)
+    table = episode_table(metrics, list(monitor.horizons))
+    if table:
+        print(table + "\n")
     print(json.dumps({"out": str(args.out), **metrics}, indent=2))
 
 

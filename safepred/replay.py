@@ -41,7 +41,7 @@ from safepred.calibration.metrics import auroc, ece, f1_score, false_positive_ra
 from safepred.calibration.online import OnlineConfig, static_coverage
 from safepred.data.windows import future_labels
 from safepred.errors import ConfigError, DataError, run_main
-from safepred.evaluation import Drive, episode_metrics
+from safepred.evaluation import Drive, episode_metrics, episode_table
 from safepred.systems import frame_rate
 
 
@@ -434,6 +434,9 @@ def _main(argv: list[str] | None) -> None:
         metrics.update(_shift_auroc(monitor, args))
     if args.log:
         _log(system, args, out, metrics)
+    table = episode_table(metrics, list(monitor.horizons))
+    if table:
+        print(table + "\n")
     print(json.dumps(metrics, indent=2))
 
 

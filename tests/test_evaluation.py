@@ -3,7 +3,14 @@
 import numpy as np
 import pytest
 
-from safepred.evaluation import Drive, drive_counts, episode_metrics, incidents, windows_to_drives
+from safepred.evaluation import (
+    Drive,
+    drive_counts,
+    episode_metrics,
+    episode_table,
+    incidents,
+    windows_to_drives,
+)
 
 
 def stream(n: int, ones=()) -> np.ndarray:
@@ -100,3 +107,13 @@ def test_a_block_of_an_episode_is_a_drive_of_its_own():
     assert first["incidents"] == 0 and first["good"] and not first["interrupted"]
     assert second["incidents"] == 1 and second["leads"] == [5] and not second["good"]
     assert episode_metrics(drives, [5])["episodes/warned_k5"] == 1.0
+
+
+def test_the_episode_table_prints_what_the_metrics_say():
+    t = 10
+    crash = np.zeros((t, 1), bool)
+    crash[8, 0] = True
+    m = episode_metrics([Drive(crash, stream(t, range(t)), stream(t), True)], [3])
+    table = episode_table(m, [3])
+    assert table.startswith("1 drives") and "| k3 | 1 | 1.000 | 2 (2) | – of 0 |" in table
+    assert episode_table({}, [3]) == ""

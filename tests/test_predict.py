@@ -50,6 +50,7 @@ def test_predict_writes_one_row_per_full_window_and_scores_labels(monitor_file, 
     assert '"f1_k2"' in printed
     metrics = json.loads(printed[printed.index("{"):])
     assert metrics["episodes/drives"] == 1  # the tub, judged per drive as replay judges it
+    assert printed.startswith("1 drives, the alarm as served per drive:")
     assert metrics["episodes/incidents_k4"] == 1  # its cte passes 0.55 once and stays
     assert not list(tmp_path.glob(".*.tmp"))
 
@@ -90,6 +91,7 @@ def test_the_monitor_replays_recorded_tubs_frame_by_frame(monitor_file, tmp_path
     printed = capsys.readouterr().out
     metrics = json.loads(printed[printed.index("{"):])
     assert metrics["episodes/drives"] == 2  # and the served alarm per drive beside windows
+    assert "| any | " in printed[:printed.index("{")]  # printed as a table first
     assert {"episodes/warned_any", "episodes/interrupted_k4",
             "episodes/nuisance_per_1000_k2"} <= set(metrics)
     assert "episodes/lead_median_seconds_k2" not in metrics  # a tub's frame rate: unknown
