@@ -35,7 +35,7 @@ from safepred.calibration.metrics import (
     fpr_at_recall,
 )
 from safepred.calibration.postprocess import PostProcessor, Scored
-from safepred.evaluation import drive_counts, episode_metrics, windows_to_drives
+from safepred.evaluation import counts, episode_metrics, windows_to_drives
 
 
 @torch.no_grad()
@@ -391,15 +391,14 @@ def reliability_figure(raw, cal, y, bounds, j, k, bins, per_bin):
 
 
 def lead_figure(drives, horizons: list[int]):
-    """How early the served alarm warned of each incident (``evaluation.drive_counts``), a
+    """How early the served alarm warned of each incident (``evaluation.counts``), a
     histogram of the lead per horizon, the unwarned incidents at lead 0."""
     from matplotlib.figure import Figure  # no pyplot: the caller's backend stays as it is
 
     fig = Figure(figsize=(4 * len(horizons), 3.2))
     axes = np.atleast_1d(fig.subplots(1, len(horizons)))
     for j, (ax, k) in enumerate(zip(axes, horizons, strict=True)):
-        rows = [drive_counts(d.alarm[:, j], d.answered, d.unsafe, d.failure_end, k)
-                for d in drives]
+        rows = counts(drives, j, k)
         leads = [x for r in rows for x in r["leads"]]
         missed = sum(r["incidents"] for r in rows) - len(leads)
         ax.hist([0] * missed + leads, bins=np.arange(0, k + 2) - 0.5 if k <= 40 else 20,

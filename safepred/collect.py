@@ -30,7 +30,7 @@ from safepred.data.store import Episode, EpisodeStore
 from safepred.data.tubs import TubLabelConfig, TubReader, decode_tubs
 from safepred.errors import ConfigError, run_main
 from safepred.keys import digest
-from safepred.systems import canonical, make_system, system_class, system_name
+from safepred.systems import canonical, frame_rate, make_system, system_class, system_name
 from safepred.systems.base import System
 
 
@@ -178,6 +178,11 @@ class CollectConfig:
                               "their recorded poses: it needs a system that can (donkey) and "
                               "collect.randomized > 0")
         check_root(self.root, "collect.root")
+
+    def frame_rate(self) -> float | None:
+        """The collecting system's steps per second (None for recorded drives: not known)."""
+        return None if self.tubs else frame_rate(self.system, self.image_size,
+                                                 self.system_kwargs)
 
     def provenance(self) -> dict[str, Any]:
         """The settings that determine the data (not how fast it is collected)."""

@@ -41,7 +41,7 @@ from safepred.monitor import SafetyMonitor
 from safepred.oracle import oracle_metrics
 from safepred.registry import log_monitor
 from safepred.staging import appearance_views, fit_stage, train_stages
-from safepred.systems import frame_rate, make_system
+from safepred.systems import make_system
 from safepred.systems.base import System
 from safepred.tasks.base import SafetyTask
 from safepred.uda import UDAConfig, shift_evaluation, shifted_config
@@ -161,13 +161,12 @@ def _frame_rate(collect_cfg: CollectConfig | None) -> float | None:
     """The collecting system's steps per second (None for recorded drives: not known),
     read from a system built for it, with every random generator as it was before (so the
     fit's numbers do not depend on whether it was read)."""
-    if collect_cfg is None or collect_cfg.tubs:
+    if collect_cfg is None:
         return None
     state, py_state = np.random.get_state(), random.getstate()
     with torch.random.fork_rng():
         try:
-            return frame_rate(collect_cfg.system, collect_cfg.image_size,
-                              collect_cfg.system_kwargs)
+            return collect_cfg.frame_rate()
         finally:
             np.random.set_state(state)
             random.setstate(py_state)

@@ -65,6 +65,17 @@ class Drive:
     unsafe: np.ndarray
     failure_end: bool
 
+    @classmethod
+    def answering(cls, alarm: np.ndarray, ends: np.ndarray, unsafe: np.ndarray,
+                  failure_end: bool) -> Drive:
+        """The drive whose answers ``alarm`` (n, K) came at the steps ``ends`` (n,) of an
+        episode with the true ``unsafe`` steps (T,)."""
+        unsafe = np.asarray(unsafe, bool)
+        a = np.zeros((len(unsafe), np.shape(alarm)[1]), bool)
+        answered = np.zeros(len(unsafe), bool)
+        a[ends], answered[ends] = np.asarray(alarm, bool), True
+        return cls(a, answered, unsafe, bool(failure_end))
+
 
 def incidents(unsafe: np.ndarray, failure_end: bool) -> np.ndarray:
     """The steps at which an episode enters unsafe: each unsafe step that follows a safe one
@@ -128,6 +139,13 @@ def drive_counts(alarm: np.ndarray, answered: np.ndarray, unsafe: np.ndarray,
             "toggles": toggles}
 
 
+def counts(drives: list[Drive], j: int | None, k: int) -> list[dict[str, Any]]:
+    """``drive_counts`` of every drive for the alarm of horizon column ``j`` (None: any
+    horizon's) read at horizon ``k``."""
+    return [drive_counts(d.alarm.any(1) if j is None else d.alarm[:, j], d.answered,
+                         d.unsafe, d.failure_end, k) for d in drives]
+
+
 def episode_metrics(drives: list[Drive], horizons: list[int], fps: float | None = None,
                     prefix: str = "episodes/") -> dict[str, float]:
     """The episode-level view of ``drives``, per horizon (``_k30``) and for the alarm as
@@ -141,8 +159,7 @@ def episode_metrics(drives: list[Drive], horizons: list[int], fps: float | None 
         return out
     names = [(f"k{k}", j, k) for j, k in enumerate(horizons)] + [("any", None, max(horizons))]
     for suffix, j, k in names:
-        rows = [drive_counts(d.alarm.any(1) if j is None else d.alarm[:, j], d.answered,
-                             d.unsafe, d.failure_end, k) for d in drives]
+        rows = counts(drives, j, k)
         leads = np.array([x for r in rows for x in r["leads"]], float)
         incidents_ = sum(r["incidents"] for r in rows)
         steps = sum(r["steps"] for r in rows)
@@ -172,18 +189,9 @@ def windows_to_drives(alarm: np.ndarray, episode: np.ndarray, end: np.ndarray,
     step each window answered; ``truths`` gives each episode's unsafe steps and whether a
     failure ended it. With ``unit`` (the independent unit of each window: an episode, or
     a block of one), each unit is a drive of its own, judged against its episode's truth."""
-    drives = []
     groups = episode if unit is None else unit
-    for g in np.unique(groups):
-        rows = groups == g
-        e = int(episode[rows][0])
-        unsafe, failure = truths[e]
-        a = np.zeros((len(unsafe), alarm.shape[1]), bool)
-        answered = np.zeros(len(unsafe), bool)
-        a[end[rows]] = alarm[rows]
-        answered[end[rows]] = True
-        drives.append(Drive(a, answered, np.asarray(unsafe, bool), bool(failure)))
-    return drives
+    rows = [groups == g for g in np.unique(groups)]
+    return [Drive.answering(alarm[r], end[r], *truths[int(episode[r][0])]) for r in rows]
 
 
 def episode_table(metrics: dict[str, float], horizons: list[int],

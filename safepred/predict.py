@@ -94,10 +94,8 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
                         writer.writerow(row)
                         rows += 1
                     if truth is not None:
-                        served = np.zeros((len(recs), len(ks)), bool)
-                        served[ends] = np.asarray(res["alarm"], bool)
-                        drives.append(Drive(served, np.isin(np.arange(len(recs)), ends),
-                                            ~np.asarray(safe, bool), failure))
+                        drives.append(Drive.answering(res["alarm"], ends,
+                                                      ~np.asarray(safe, bool), failure))
                         for j in range(len(ks)):
                             scores[j].append(res["p_safe"][known[:, j], j])
                             truths[j].append(truth[known[:, j], j])

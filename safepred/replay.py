@@ -42,7 +42,6 @@ from safepred.calibration.online import OnlineConfig, static_coverage
 from safepred.data.windows import future_labels
 from safepred.errors import ConfigError, DataError, run_main
 from safepred.evaluation import Drive, episode_metrics, episode_table
-from safepred.systems import frame_rate
 
 
 def parser():
@@ -252,10 +251,8 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
             continue
         ends = np.array([t for t, _ in rows])
         y, known = future_labels(safe, ks, monitor.label, ends, failure)
-        served = np.zeros((len(safe), len(ks)), bool)
-        served[ends] = [np.asarray(res["alarm"], bool) for _, res in rows]
-        per_drive.append(Drive(served, np.isin(np.arange(len(safe)), ends),
-                               ~np.asarray(safe, bool), bool(failure)))
+        per_drive.append(Drive.answering([res["alarm"] for _, res in rows], ends,
+                                         ~np.asarray(safe, bool), failure))
         if oracle and states is not None:
             answered.append((states, np.asarray(actions, np.float32), ends, y, known))
         with open(out / f"{name}.csv", "w", newline="") as f:
@@ -425,8 +422,7 @@ def _main(argv: list[str] | None) -> None:
     args.image_size = monitor.image_size
     system = monitor.info.get("system", "custom")
     out = Path(args.out)
-    fps = None if args.tub or args.collect is None or args.collect.tubs else \
-        frame_rate(args.collect.system, args.collect.image_size, args.collect.system_kwargs)
+    fps = None if args.tub or args.collect is None else args.collect.frame_rate()
     metrics = replay(monitor, _degraded(_episodes(args), degrade, args.seed), out,
                      args.online, args.figures, args.progress, args.oracle, fps)
     if args.shift and monitor.shift is not None and args.collect is not None \

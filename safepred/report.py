@@ -124,9 +124,8 @@ def flat_settings(config: dict[str, Any]) -> dict[str, Any]:
 
 
 def _resolved(parser, path: str | Path) -> dict[str, Any]:
-    """A config file as ``parser`` (the fit's) resolves it, in dotted settings."""
-    return flat_settings(yaml.safe_load(parser.dump(parser.parse_args(["--config",
-                                                                        str(path)]))))
+    """A config file as ``parser`` (the fit's) resolves it."""
+    return yaml.safe_load(parser.dump(parser.parse_args(["--config", str(path)])))
 
 
 @dataclass
@@ -147,7 +146,7 @@ class Setup:
             path = Path(tmp) / "config.yaml"
             path.write_text(config_text)
             try:
-                return _resolved(self.parser, path) == self.settings
+                return flat_settings(_resolved(self.parser, path)) == self.settings
             except (Exception, SystemExit):  # noqa: BLE001 - jsonargparse refuses in many ways
                 return False
 
@@ -160,9 +159,9 @@ def setup_of(path: str | Path) -> Setup:
         raise ConfigError(f"default config {path} does not exist; run from the repository root")
     p = fit_parser()
     p.exit_on_error = False  # a run's config this code refuses is no match, not an exit
-    collect = yaml.safe_load(p.dump(p.parse_args(["--config", str(path)])))["collect"]
-    return Setup(p, _resolved(p, path),
-                 system_name(collect["system"], collect.get("system_kwargs")))
+    config = _resolved(p, path)
+    return Setup(p, flat_settings(config), system_name(config["collect"]["system"],
+                                                       config["collect"].get("system_kwargs")))
 
 
 def _run_config(client: mlflow.MlflowClient, run_id: str) -> str | None:
@@ -185,7 +184,6 @@ def default_record(default: Default, client: mlflow.MlflowClient) -> dict[str, A
     """The row of ``default``: its newest commit with a seed-0 run, that run's test
     metrics per horizon and the spread of F1 and FPR over the commit's seeds."""
     setup = setup_of(default.config)
-    runs = []
     found = []
     for exp in client.search_experiments():
         token = None
@@ -198,6 +196,7 @@ def default_record(default: Default, client: mlflow.MlflowClient) -> dict[str, A
             if not token:
                 break
     found.sort(key=lambda r: r.info.start_time, reverse=True)  # newest first, over all
+    runs = []
     for r in found:
         if "test/f1_k" + r.data.tags.get("horizons", "?").split(",")[0] not in r.data.metrics:
             continue
@@ -218,8 +217,8 @@ def default_record(default: Default, client: mlflow.MlflowClient) -> dict[str, A
     m = first.data.metrics
     horizons = [int(k) for k in first.data.tags["horizons"].split(",")]
     rows = []
+    get = m.get
     for k in horizons:
-        get = m.get
         rows.append({
             "k": k, "f1": get(f"test/f1_k{k}"), "fpr": get(f"test/fpr_k{k}"),
             "ece": get(f"test/ece_calibrated_k{k}"),

@@ -32,26 +32,38 @@ def _discrete(system: System, env: gym.Env) -> None:
         env.action_space = gym.spaces.Discrete(system.discrete_actions)
 
 
-class PixelEnv(gym.Wrapper):
-    """The observation preprocessing a safepred SB3 controller on frames is trained and run
+class FrameStack:
+    """The observation preprocessing a safepred SB3 policy on frames is trained and run
     with: frames resized to ``size`` and the last ``frames`` stacked on the channel axis
-    (channel-last uint8, which SB3's CnnPolicy transposes itself)."""
+    (channel-last uint8, which SB3's CnnPolicy transposes itself); the first frame of an
+    episode stands in for the ones before it."""
 
-    def __init__(self, system: System, size: int = 64, frames: int = 2) -> None:
-        super().__init__(system)
+    def __init__(self, size: int = 64, frames: int = 2) -> None:
         self.size, self.frames = size, frames
         self.history: deque[np.ndarray] = deque(maxlen=frames)
-        self.observation_space = gym.spaces.Box(0, 255, (size, size, 3 * frames), np.uint8)
-        _discrete(system, self)
+        self.space = gym.spaces.Box(0, 255, (size, size, 3 * frames), np.uint8)
 
-    def observe(self, frame: np.ndarray) -> np.ndarray:
+    def reset(self) -> None:
+        self.history.clear()
+
+    def __call__(self, frame: np.ndarray) -> np.ndarray:
         self.history.append(resize_frame(frame, self.size))
         while len(self.history) < self.frames:
             self.history.appendleft(self.history[0])
         return np.concatenate(list(self.history), axis=-1)
 
+
+class PixelEnv(gym.Wrapper):
+    """A system seen through ``FrameStack``, the env an SB3 policy on frames is trained in."""
+
+    def __init__(self, system: System, size: int = 64, frames: int = 2) -> None:
+        super().__init__(system)
+        self.observe = FrameStack(size, frames)
+        self.observation_space = self.observe.space
+        _discrete(system, self)
+
     def reset(self, **kwargs):
-        self.history.clear()
+        self.observe.reset()
         frame, info = self.env.reset(**kwargs)
         return self.observe(frame), info
 
@@ -134,45 +146,30 @@ class SB3Controller(Controller):
         if not Path(path).is_file():
             raise ConfigError(f"SB3 policy {path} does not exist")
         self.model = cls.load(str(path), device="cpu")
-        if observation == "env":
-            if system is None:
-                raise ConfigError("an SB3 controller reading the env's observations needs the "
-                                  "system it drives")
-            space = system.own_observation_space
-            if not _same_space(self.model.observation_space, space):
-                raise ConfigError(f"SB3 policy {path} expects observations "
-                                  f"{self.model.observation_space}, but {system.name} gives "
-                                  f"{space}; train it with --observation env on this system")
-        else:
-            expected = (size, size, 3 * frames)
-            shape = tuple(self.model.observation_space.shape or ())
-            # SB3 stores image spaces channel-first after its VecTransposeImage wrapper
-            if shape not in (expected, (3 * frames, size, size)):
-                raise ConfigError(
-                    f"SB3 policy {path} expects observations {shape}, "
-                    f"but size={size}, frames={frames} give {expected}"
-                )
+        if observation == "env" and system is None:
+            raise ConfigError("an SB3 controller reading the env's observations needs the "
+                              "system it drives")
+        self.stack = FrameStack(size, frames)
+        space, source = (system.own_observation_space, system.name) if observation == "env" \
+            else (self.stack.space, f"size={size}, frames={frames}")
+        if not _same_space(self.model.observation_space, space):
+            raise ConfigError(f"SB3 policy {path} expects observations "
+                              f"{self.model.observation_space}, but {source} gives {space}; "
+                              f"train it with --observation {observation} on this system")
         if system is not None and not _acts_in(self.model.action_space, system):
             raise ConfigError(f"SB3 policy {path} acts in {self.model.action_space}, but "
                               f"{system.name} takes {system.action_space}; train it on this "
                               "system (e.g. CarRacing's discrete actions need "
                               "system_kwargs.continuous false)")
-        self.size, self.frames, self.deterministic = size, frames, deterministic
+        self.deterministic = deterministic
         self.observation, self.system = observation, system
-        self.history: deque[np.ndarray] = deque(maxlen=frames)
         self.name = f"sb3-{algo.lower()}" + ("-env" if observation == "env" else "")
 
     def reset(self, seed: int | None = None) -> None:
-        self.history.clear()
+        self.stack.reset()
 
     def act(self, frame: np.ndarray) -> np.ndarray:
-        if self.observation == "env":
-            obs = self.system.observation()
-        else:
-            self.history.append(resize_frame(frame, self.size))
-            while len(self.history) < self.frames:
-                self.history.appendleft(self.history[0])
-            obs = np.concatenate(list(self.history), axis=-1)
+        obs = self.system.observation() if self.observation == "env" else self.stack(frame)
         action, _ = self.model.predict(obs, deterministic=self.deterministic)
         return np.asarray(action, dtype=np.float32).reshape(-1)
 
