@@ -21,10 +21,7 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 from safepred.cli import build  # noqa: E402
-from safepred.collect import (
-    CollectConfig,  # noqa: E402
-    collect,  # noqa: E402
-)
+from safepred.collection import CollectConfig, collect  # noqa: E402
 from safepred.systems.base import resize_frame  # noqa: E402
 from safepred.systems.carracing import ZOOM_FRAMES  # noqa: E402
 from safepred.systems.donkey.sim import DonkeySim  # noqa: E402

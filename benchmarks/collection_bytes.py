@@ -59,7 +59,7 @@ def fingerprint(store) -> str:
 
 def main() -> None:
     from safepred.cli import build
-    from safepred.collect import CollectConfig, collect
+    from safepred.collection import CollectConfig, collect
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--root", required=True, help="an empty folder to collect into")

@@ -54,7 +54,8 @@ from safepred.calibration.postprocess import (
     PostProcessor,
     Scored,
 )
-from safepred.collect import collect, config_from_args, share_controller
+from safepred.collect import config_from_args
+from safepred.collection import collect, share_controller
 from safepred.evaluation import score_store
 
 

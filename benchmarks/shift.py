@@ -39,10 +39,11 @@ from tqdm.auto import tqdm
 
 import safepred
 from safepred.adaptation.corruptions import HELD_OUT, SEVERITIES, TUNING, corrupt
+from safepred.calibration.alarm import WHEN_SHIFTED
 from safepred.calibration.conformal import empirical_coverage
 from safepred.calibration.metrics import ece, f1_score, false_positive_rate
-from safepred.calibration.postprocess import WHEN_SHIFTED
-from safepred.collect import collect, config_from_args, share_controller
+from safepred.collect import config_from_args
+from safepred.collection import collect, share_controller
 from safepred.evaluation import score_store
 from safepred.uda import shifted_config
 
@@ -108,7 +109,7 @@ def metrics(monitor, j: int, c: dict[str, np.ndarray]) -> dict[str, float]:
 def _column_alarm(alarm, j: int):
     """The alarm of horizon column ``j`` alone (its threshold), to apply a policy to one
     column."""
-    from safepred.calibration.postprocess import Alarm
+    from safepred.calibration.alarm import Alarm
 
     one = Alarm(alarm.config, alarm.default)
     one.thresholds = [alarm.thresholds[j]] if alarm.fitted else []

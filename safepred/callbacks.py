@@ -14,10 +14,13 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import lightning as L
 import numpy as np
 import torch
+from lightning.pytorch.cli import SaveConfigCallback
+from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_warn
 
 from safepred.calibration.conformal import (
@@ -36,6 +39,21 @@ from safepred.calibration.metrics import (
 )
 from safepred.calibration.postprocess import PostProcessor, Scored
 from safepred.evaluation import counts, episode_metrics, windows_to_drives
+
+
+class SaveConfigToMLflow(SaveConfigCallback):
+    """Save the resolved config as ``config.yaml`` of the MLflow run (LightningCLI's own
+    callback asserts a log_dir, which MLFlowLogger on sqlite has not)."""
+
+    _saved: set[str] = set()
+
+    def save_config(self, trainer, pl_module, stage: str) -> None:
+        logger = trainer.logger
+        if not isinstance(logger, MLFlowLogger) or logger.run_id in self._saved:
+            return
+        text = self.parser.dump(self.config, skip_none=False)
+        logger.experiment.log_text(logger.run_id, text, "config.yaml")
+        self._saved.add(logger.run_id)
 
 
 @torch.no_grad()
@@ -73,8 +91,6 @@ def log_tags(trainer: L.Trainer, tags: dict[str, str]) -> None:
     logger = trainer.logger
     if logger is None or not trainer.is_global_zero or not tags:
         return
-    from lightning.pytorch.loggers import MLFlowLogger
-
     if isinstance(logger, MLFlowLogger):
         for k, v in tags.items():
             logger.experiment.set_tag(logger.run_id, k, v)
@@ -88,10 +104,6 @@ def log_file(trainer: L.Trainer, name: str, content) -> None:
     logger = trainer.logger
     if logger is None or not trainer.is_global_zero:
         return
-    from pathlib import Path
-
-    from lightning.pytorch.loggers import MLFlowLogger
-
     if isinstance(logger, MLFlowLogger):
         (logger.experiment.log_text if isinstance(content, str) else
          logger.experiment.log_figure)(logger.run_id, content, name)

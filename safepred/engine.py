@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 from lightning.pytorch.loggers import MLFlowLogger
+from lightning.pytorch.utilities import rank_zero_warn
 from tqdm.auto import tqdm
 
 from safepred.adaptation.corruptions import corrupt
@@ -29,7 +30,7 @@ from safepred.adaptation.domain import sharpness, spread, still_runs, tolerates
 from safepred.calibration.metrics import auroc, ece, false_positive_rate
 from safepred.calibration.postprocess import PostProcessor
 from safepred.callbacks import PostProcessCallback, log_metrics
-from safepred.collect import CollectConfig, collect, share_controller
+from safepred.collection import CollectConfig, collect, share_controller
 from safepred.data.datamodule import SequenceDataModule, uint8_to_chw
 from safepred.data.latents import load_latents
 from safepred.data.store import EpisodeStore
@@ -80,6 +81,18 @@ def run_tags(task: SafetyTask, dm: SequenceDataModule, system: str, seed: Any,
             "encoder": parts.get("encoder", "none"),
             "forecaster": str(args.get("forecaster", "none")),
             "evaluator": parts.get("evaluator", f"{args.get('kind', 'cnn')} (monolithic)")}
+
+
+def report_units(dm: SequenceDataModule) -> None:
+    """Print the independent units per split, warning when cal or val holds fewer than 8
+    (their calibrator choice and bounds rest on few independent episodes)."""
+    few = {s: dm.units_in(s) for s in ("cal", "val") if dm.units_in(s) < 8}
+    if few:
+        rank_zero_warn(f"only {few} episodes (or blocks) in the cal/val splits: calibrator "
+                       "choice and conformal bounds rest on few independent episodes; collect "
+                       "more (collect.eval_episodes)")
+    print("[safepred] units per split: " + ", ".join(
+        f"{s} {dm.units_in(s)}" for s in ("train", "stop", "cal", "val", "test")))
 
 
 def fit_pipeline(task: SafetyTask, dm: SequenceDataModule, system: str, logger,

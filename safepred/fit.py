@@ -1,20 +1,14 @@
 """Train, test and log a safety predictor: ``python -m safepred.fit --config conf/donkey.yaml``.
 
 LightningCLI conventions: several ``--config`` files, dotted overrides
-(``--trainer.max_epochs=1``, ``--model.init_args.hidden=128``), ``--print_config``,
-the predictor as a nested ``class_path``/``init_args`` under ``model.predictor``
-(``--model.predictor=safepred.models.CompositeLatentPredictor``,
-``--model.predictor.init_args.latent_dim=16``), ``seed_everything``. The ``collect`` section
-is run first (it resumes, so existing data is reused), then every stage the predictor
-declares is trained in order (``safepred.staging``; a stage already trained with the same
-config and data is loaded from ``<data root>/stages``). The pipeline's calibration and
-conformal bounds, alarms and shift score (the task's ``PostProcessor``) are fitted by one
-callback when testing starts, the pipeline is tested on the test split, and everything is
-logged to one MLflow run.
-
-This module is the command: the parser (its sections in ``safepred.settings``), the run's
-lifecycle (opened, closed once with its outcome, SIGTERM as KILLED) and the call into
-``safepred.engine.fit_pipeline``, which does the work.
+(``--trainer.max_epochs=1``, ``--model.predictor.init_args.latent_dim=16``), the predictor
+as a nested ``class_path`` under ``model.predictor``, ``--print_config``,
+``seed_everything``. The ``collect`` section runs first (it resumes), every stage the
+predictor declares is trained in order (a stage already trained with the same config and
+data is loaded from ``<data root>/stages``), the post-processor is fitted when testing
+starts, and everything is logged to one MLflow run. This module is the command: the parser
+(its sections in ``safepred.settings``), the run's lifecycle (closed once with its outcome,
+SIGTERM as KILLED) and the call into ``safepred.engine.fit_pipeline``.
 """
 
 from __future__ import annotations
@@ -24,41 +18,22 @@ import warnings
 from typing import Any
 
 from jsonargparse import ArgumentError
-from lightning.pytorch import seed_everything
-from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
-from lightning.pytorch.loggers import MLFlowLogger
-from lightning.pytorch.utilities import rank_zero_warn
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from safepred import settings
-from safepred.cli import build, explain_parse_error
-from safepred.collect import collect
+from safepred.callbacks import SaveConfigToMLflow
+from safepred.cli import explain_parse_error
 from safepred.console import quiet
 from safepred.data.datamodule import SequenceDataModule
-from safepred.data.store import EpisodeStore
-from safepred.engine import FitSettings, fit_pipeline, run_tags
+from safepred.engine import FitSettings, fit_pipeline, report_units, run_tags
 from safepred.errors import ConfigError, DataError, disk_full, run_main
-from safepred.staging import check_stage_epochs
 from safepred.tasks.base import SafetyTask
-from safepred.tracking import make_logger, tracking_uri
-
-
-class SaveConfigToMLflow(SaveConfigCallback):
-    """Save the resolved config as ``config.yaml`` of the MLflow run (LightningCLI's own
-    callback asserts a log_dir, which MLFlowLogger on sqlite has not)."""
-
-    _saved: set[str] = set()
-
-    def save_config(self, trainer, pl_module, stage: str) -> None:
-        logger = trainer.logger
-        if not isinstance(logger, MLFlowLogger) or logger.run_id in self._saved:
-            return
-        text = self.parser.dump(self.config, skip_none=False)
-        logger.experiment.log_text(logger.run_id, text, "config.yaml")
-        self._saved.add(logger.run_id)
+from safepred.tracking import close_run, fit_logger, tracking_uri
 
 
 class SafepredCLI(LightningCLI):
-    """LightningCLI with a ``collect`` section whose store feeds ``data.root``."""
+    """LightningCLI with the fit's own sections, built and checked (and the ``collect``
+    section run, feeding ``data.root``) before any class is instantiated."""
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
         settings.add_fit_arguments(parser)
@@ -73,31 +48,7 @@ class SafepredCLI(LightningCLI):
             raise ConfigError(explain_parse_error(str(exc), parser)) from None
 
     def before_instantiate_classes(self) -> None:
-        cfg = self.config
-        # the fit's own sections are built (and so checked) before any data is collected
-        self.sections = {key: build(cls, cfg[key], key) if cfg.get(key) else None
-                         for key, cls in settings.SECTIONS.items()}
-        data = cfg["data"]
-        horizons = list(data["horizons"] or [])
-        if not horizons or any(int(k) != k or k < 1 for k in horizons):
-            raise ConfigError(f"data.horizons must be a non-empty list of integers >= 1, got "
-                              f"{horizons}; e.g. [30, 60, 90]")
-        settings.check_settings(cfg)
-        check_stage_epochs(cfg.get("stage_max_epochs"))
-        given = data["root"]
-        if self.sections["collect"] is not None:
-            settings.enough_episodes(self.sections["collect"], data.get("block_length"))
-            settings.shift_possible(self.sections["collect"], self.sections["uda"])
-            store = collect(self.sections["collect"])
-            if given is None:
-                data["root"] = str(store.root)
-            # collecting (distilling a policy) draws from torch's generator: seed again, so
-            # the model starts the same whether or not its data had to be collected first
-            seed = cfg.get("seed_everything")
-            if isinstance(seed, int) and not isinstance(seed, bool):
-                seed_everything(seed, workers=True, verbose=False)
-        if given is not None:
-            EpisodeStore.open(given)  # a missing store: one clear error, now
+        self.sections = settings.prepare(self.config)
 
 
 _CLI_KWARGS = {"save_config_callback": SaveConfigToMLflow,
@@ -140,25 +91,20 @@ def run(argv: list[str] | Any | None = None) -> dict[str, float]:
     task: SafetyTask = cli.model
     dm: SequenceDataModule = cli.datamodule
     dm.setup()
-    few = {s: dm.units_in(s) for s in ("cal", "val") if dm.units_in(s) < 8}
-    if few:
-        rank_zero_warn(f"only {few} episodes (or blocks) in the cal/val splits: calibrator "
-                       "choice and conformal bounds rest on few independent episodes; collect "
-                       "more (collect.eval_episodes)")
-    print("[safepred] units per split: " + ", ".join(
-        f"{s} {dm.units_in(s)}" for s in ("train", "stop", "cal", "val", "test")))
+    report_units(dm)
     system = dm.store.manifest.get("name") or dm.store.manifest.get("system", "custom")
-    logger = make_logger_for(cli, system, run_tags(task, dm, system, cli.config.get(
-        "seed_everything"), cli.config.get("tags")))
+    tags = run_tags(task, dm, system, cli.config.get("seed_everything"), cli.config.get("tags"))
+    logger = fit_logger(cli.config_init["trainer"].get("logger"),
+                        cli.config.get("experiment") or system, tags)
     try:
         results = fit_pipeline(task, dm, system, logger, FitSettings(
             cli.sections, cli.config, cli.instantiate_trainer))
     except (KeyboardInterrupt, SystemExit):
         # Ctrl-C or SIGTERM (see main); Lightning turns the interrupt into SystemExit
-        _close(logger, "KILLED")
+        close_run(logger, "KILLED")
         raise
     except BaseException as exc:
-        closed = _close(logger, "FAILED")
+        closed = close_run(logger, "FAILED")
         where = disk_full(exc)
         if where is None:
             raise
@@ -167,32 +113,10 @@ def run(argv: list[str] | Any | None = None) -> dict[str, float]:
             f"({tracking_uri()}) and the data ({dm.root}) live, and rerun"
             + ("" if closed else "; this run could not be marked FAILED, so the next fit "
                "marks it KILLED")) from None
-    if not _close(logger, "FINISHED"):
+    if not close_run(logger, "FINISHED"):
         raise DataError("the fit finished but its MLflow run could not be closed (is the "
                         "store's disk full?); the next fit marks it KILLED")
     return results
-
-
-def _close(logger, status: str) -> bool:
-    """End the fit's MLflow run once, with its outcome (other loggers end on their own);
-    False when the store refused (a failure to record the end never hides its cause)."""
-    if isinstance(logger, MLFlowLogger) and hasattr(logger, "close"):
-        try:
-            logger.close(status)
-        except Exception:
-            return False
-    return True
-
-
-def make_logger_for(cli: SafepredCLI, system: str, tags: dict[str, str]):
-    """The run's MLflow logger unless the config sets its own ``trainer.logger``."""
-    given = cli.config_init["trainer"].get("logger")
-    if given not in (None, True):
-        return given
-    name = f"{system}-{tags.get('model', 'model')}-seed{tags.get('seed')}"
-    if tags.get("variant"):
-        name = f"{system}-{tags['variant']}-seed{tags.get('seed')}"
-    return make_logger(cli.config.get("experiment") or system, tags, run_name=name)
 
 
 def main(argv: list[str] | None = None) -> int:

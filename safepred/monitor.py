@@ -66,7 +66,7 @@ class SafetyMonitor(MonitorLoop):
         """Adapt the encoder's normalisation statistics in ``step``: ``off``, ``always`` or
         ``shifted`` (while the shift score flags the frames; ``monitor.adapt``). A
         predictor without an encoder, or one without batch norm, has nothing to adapt."""
-        from safepred.calibration.postprocess import ADAPT
+        from safepred.calibration.alarm import ADAPT
 
         if mode not in ADAPT:
             raise DataError(f"adaptation must be one of {list(ADAPT)}, got {mode!r}")
@@ -84,7 +84,7 @@ class SafetyMonitor(MonitorLoop):
         ``predict_episode``): ``off``, ``always`` or ``shifted`` (``monitor.memo``). A
         predictor without an encoder has no latent window to augment (MEMO of an image
         evaluator is ``safepred.uda``'s offline report)."""
-        from safepred.calibration.postprocess import ADAPT
+        from safepred.calibration.alarm import ADAPT
 
         if mode not in ADAPT:
             raise DataError(f"MEMO must be one of {list(ADAPT)}, got {mode!r}")

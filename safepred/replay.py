@@ -49,7 +49,7 @@ def parser():
     from safepred.cli import accept_fit_keys, make_parser
 
     p = make_parser("python -m safepred.replay", __doc__)
-    from safepred.collect import CollectConfig
+    from safepred.collection import CollectConfig
     from safepred.data.tubs import TubLabelConfig
 
     p.add_argument("--model_uri", type=str, required=True,
@@ -112,7 +112,7 @@ def _episodes(args):
         return
     if args.collect is None:
         raise ConfigError("pass --config conf/<system>.yaml (the collection settings) or --tub")
-    from safepred.collect import collect, share_controller
+    from safepred.collection import collect, share_controller
     from safepred.uda import shifted_config
 
     base = args.collect
@@ -146,7 +146,7 @@ def _own_look(base, store):
 
 def _check_look(args) -> None:
     """``--look`` before any work: camera, or own for simulated donkey drives."""
-    from safepred.collect import LOOKS
+    from safepred.collection import LOOKS
 
     if args.look not in LOOKS:
         raise ConfigError(f"--look is {' or '.join(LOOKS)}, got {args.look!r}")

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from safepred.calibration.postprocess import ADAPT, PostProcessor
+from safepred.calibration.alarm import ADAPT
+from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
 from safepred.loop import MonitorLoop
 

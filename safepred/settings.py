@@ -5,14 +5,18 @@ from __future__ import annotations
 
 from typing import Literal
 
+from lightning.pytorch import seed_everything
 from lightning.pytorch.cli import LightningArgumentParser
 
-from safepred.calibration.postprocess import CalibrationConfig, ConformalConfig, MonitorConfig
-from safepred.collect import CollectConfig, check_root
+from safepred.calibration.alarm import MonitorConfig
+from safepred.calibration.postprocess import CalibrationConfig, ConformalConfig
+from safepred.cli import build
+from safepred.collection import CollectConfig, check_root, collect
 from safepred.data.splits import MIN_UNITS
+from safepred.data.store import EpisodeStore
 from safepred.errors import ConfigError
 from safepred.selection import MAX_FPR
-from safepred.staging import EarlyStoppingConfig
+from safepred.staging import EarlyStoppingConfig, check_stage_epochs
 from safepred.systems import system_class
 from safepred.uda import UDAConfig
 
@@ -27,7 +31,7 @@ def add_fit_arguments(parser: LightningArgumentParser) -> None:
     """The fit's own sections and settings, and the links that size the predictor from
     the data."""
     parser.add_argument("--collect", type=CollectConfig | None, default=None,
-                        help="collection settings (see safepred.collect.CollectConfig)")
+                        help="collection settings (see safepred.collection.CollectConfig)")
     parser.add_argument("--experiment", type=str | None, default=None,
                         help="MLflow experiment (default: the system's name)")
     parser.add_argument("--calibration", type=CalibrationConfig,
@@ -121,3 +125,32 @@ def shift_possible(collect_cfg, uda) -> None:
                           f"{collect_cfg.system} does not have (randomize_appearance): set "
                           "uda.enabled false")
 
+
+def prepare(cfg) -> dict:
+    """Build (and so check) the fit's own sections, check every setting, then collect the
+    ``collect`` section's data (it resumes) and point ``data.root`` at it: all before any
+    model is built. Returns the sections by name."""
+    sections = {key: build(cls, cfg[key], key) if cfg.get(key) else None
+                for key, cls in SECTIONS.items()}
+    data = cfg["data"]
+    horizons = list(data["horizons"] or [])
+    if not horizons or any(int(k) != k or k < 1 for k in horizons):
+        raise ConfigError(f"data.horizons must be a non-empty list of integers >= 1, got "
+                          f"{horizons}; e.g. [30, 60, 90]")
+    check_settings(cfg)
+    check_stage_epochs(cfg.get("stage_max_epochs"))
+    given = data["root"]
+    if sections["collect"] is not None:
+        enough_episodes(sections["collect"], data.get("block_length"))
+        shift_possible(sections["collect"], sections["uda"])
+        store = collect(sections["collect"])
+        if given is None:
+            data["root"] = str(store.root)
+        # collecting (distilling a policy) draws from torch's generator: seed again, so
+        # the model starts the same whether or not its data had to be collected first
+        seed = cfg.get("seed_everything")
+        if isinstance(seed, int) and not isinstance(seed, bool):
+            seed_everything(seed, workers=True, verbose=False)
+    if given is not None:
+        EpisodeStore.open(given)  # a missing store: one clear error, now
+    return sections

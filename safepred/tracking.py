@@ -121,3 +121,28 @@ def _run_logger_class():
                 self.experiment.set_terminated(self.run_id, status)
 
     return RunLogger
+
+
+def fit_logger(given, experiment: str, tags: dict[str, str]):
+    """The fit's logger: ``given`` (the config's own ``trainer.logger``) when it sets one,
+    else a run on the project store named after the system, model or variant and seed."""
+    if given not in (None, True):
+        return given
+    what = tags.get("variant") or tags.get("model", "model")
+    return make_logger(experiment, tags, run_name=f"{tags.get('system', experiment)}-{what}"
+                                                  f"-seed{tags.get('seed')}")
+
+
+def close_run(logger, status: str) -> bool:
+    """End the fit's MLflow run once, with its outcome (other loggers end on their own);
+    False when the store refused (a failure to record the end never hides its cause)."""
+    # Lightning is imported here only: a served model reads this module through the registry
+    from lightning.pytorch.loggers import MLFlowLogger
+
+    if isinstance(logger, MLFlowLogger) and hasattr(logger, "close"):
+        try:
+            logger.close(status)
+        except Exception:
+            return False
+    return True
+

@@ -7,7 +7,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 import pytest  # noqa: E402
 
 from safepred.cli import build  # noqa: E402
-from safepred.collect import CollectConfig, collect  # noqa: E402
+from safepred.collection import CollectConfig, collect  # noqa: E402
 
 
 def tiny_config(tmp_path, system="donkey", **overrides) -> CollectConfig:
@@ -44,7 +44,7 @@ def fitted_model(tmp_path_factory):
     import yaml
 
     import safepred
-    from safepred.collect import share_controller
+    from safepred.collection import share_controller
     from safepred.fit import run
     from tests.test_fit import TINY
 

@@ -4,7 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from safepred.collect import assign_controllers, collect, main, summarize
+from safepred.collect import main
+from safepred.collection import assign_controllers, collect, summarize
 from safepred.errors import ConfigError, DataError
 from tests.conftest import tiny_config
 
@@ -209,7 +210,7 @@ def test_help_prints_usage_and_exits_0(capsys):
 
 
 def test_randomized_share_of_training_episodes_gets_a_new_look_eval_keeps_its_own(tmp_path):
-    from safepred.collect import randomized_episodes
+    from safepred.collection import randomized_episodes
 
     plain = collect(tiny_config(tmp_path / "a", episodes=4, eval_episodes=2, eval_max_steps=10))
     cfg = tiny_config(tmp_path / "b", episodes=4, eval_episodes=2, eval_max_steps=10,
@@ -235,7 +236,7 @@ def test_a_randomized_root_resumed_with_another_count_is_refused(tmp_path, syste
     """The randomized share is drawn from ``collect.episodes`` (not in the provenance): a
     root resumed with another count would mix two draws, so it gets one clear error and
     nothing is written; the same count resumes."""
-    from safepred.collect import randomized_episodes
+    from safepred.collection import randomized_episodes
 
     cfg = tiny_config(tmp_path, system=system, episodes=4, max_steps=10, randomized=0.5)
     collect(cfg)
@@ -254,7 +255,7 @@ def test_randomized_drives_in_their_own_look_keep_the_drive_and_lose_the_palette
     """``randomized_look: own``: a randomized drive is the same drive (actions, states,
     labels) as its camera-look twin, its frames the system's own look drawn again from the
     recorded poses, and the store says so."""
-    from safepred.collect import randomized_episodes
+    from safepred.collection import randomized_episodes
     from safepred.systems import make_system
 
     kw = dict(episodes=4, randomized=0.5)

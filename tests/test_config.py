@@ -6,7 +6,8 @@ from pathlib import Path
 import pytest
 
 from safepred.cli import build
-from safepred.collect import CollectConfig, config_from_args
+from safepred.collect import config_from_args
+from safepred.collection import CollectConfig
 from safepred.errors import ConfigError
 
 

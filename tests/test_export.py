@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from safepred.calibration.postprocess import MonitorConfig, PostProcessor
+from safepred.calibration.alarm import MonitorConfig
+from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
 from safepred.export import export, main
 from safepred.models import CompositeLatentPredictor, MonolithicCNN, MonolithicSequence

@@ -259,7 +259,8 @@ def test_each_step_reads_only_its_own_split(tiny_conf, monkeypatch):
     from lightning.pytorch import Trainer
 
     import safepred.staging as staging
-    from safepred.calibration.postprocess import Alarm, Calibration, Conformal
+    from safepred.calibration.alarm import Alarm
+    from safepred.calibration.postprocess import Calibration, Conformal
     from safepred.callbacks import PostProcessCallback
     from safepred.data.datamodule import WindowDataset
 

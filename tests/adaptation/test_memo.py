@@ -137,7 +137,7 @@ def test_the_monitor_runs_memo_in_step_only_and_says_so(tmp_path):
     assert np.array_equal(batch["adapted"], np.array(flags))
     assert np.allclose(batch["p_safe"], np.stack([o["p_safe"] for o in outs]), atol=1e-5)
     # the config travels with the saved monitor
-    from safepred.calibration.postprocess import MonitorConfig
+    from safepred.calibration.alarm import MonitorConfig
 
     mon.postprocessor.alarm.config = MonitorConfig(memo="always", memo_views=4)
     loaded = SafetyMonitor.load(mon.save(tmp_path / "m.pt"))

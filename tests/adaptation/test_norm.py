@@ -110,7 +110,7 @@ def test_the_adapted_statistics_last_a_deployment_or_an_episode_as_configured(wh
     assert (mon.norm.frames == 0) == (when == "episode")
     loaded = SafetyMonitor.load(mon.save(tmp_path / "m.pt"))
     assert loaded.postprocessor.alarm.config.adapt_reset == when
-    from safepred.calibration.postprocess import MonitorConfig
+    from safepred.calibration.alarm import MonitorConfig
     from safepred.errors import ConfigError
 
     with pytest.raises(ConfigError, match="monitor.adapt_reset must be one of"):

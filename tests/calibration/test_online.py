@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from safepred.calibration.alarm import Alarm, MonitorConfig
 from safepred.calibration.conformal import concali
 from safepred.calibration.online import OnlineBounds, OnlineConfig, static_coverage
-from safepred.calibration.postprocess import Alarm, MonitorConfig
 
 ALPHA = 0.05
 

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from safepred.calibration.postprocess import Alarm, MonitorConfig, PostProcessor
+from safepred.calibration.alarm import Alarm, MonitorConfig
+from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import ConfigError
 from safepred.evaluation import Drive, episode_metrics
 

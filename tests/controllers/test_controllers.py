@@ -97,7 +97,7 @@ def test_an_sb3_policy_of_any_algorithm_reads_the_envs_own_observations(tmp_path
     another observation space and an algorithm the actions do not fit are one error."""
     pytest.importorskip("stable_baselines3")
     from safepred.cli import build
-    from safepred.collect import CollectConfig, collect
+    from safepred.collection import CollectConfig, collect
     from safepred.controllers.sb3 import SB3Controller
     from safepred.systems import make_system
     from safepred.train_policy import main

@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from safepred.cli import build
-from safepred.collect import CollectConfig, collect
+from safepred.collection import CollectConfig, collect
 from safepred.errors import ConfigError
 from safepred.systems import GymnasiumSystem, make_system
 from safepred.systems.base import System

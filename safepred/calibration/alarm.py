@@ -1,0 +1,189 @@
+"""The alarm of the post-processor: the ``monitor`` section's settings (``MonitorConfig``)
+and the per-horizon thresholds they choose on cal (``Alarm``): the task's threshold, a
+per-window miss rate (``max_fpr``) or a share of good runs interrupted
+(``interrupted_runs``), with what a shifted window's alarm compares."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from safepred.calibration.metrics import horizon_columns
+from safepred.errors import ConfigError
+
+
+@dataclass
+class MonitorConfig:
+    """What the registered monitor does besides its chances (``--monitor.*``): when it
+    raises an alarm, and the false-alarm rate of its shift signal.
+
+    ``max_fpr``: the share of unsafe windows that may pass without an alarm; the threshold
+    is chosen on cal so that fresh unsafe windows pass at most that often (a conformal
+    quantile of the unsafe cal windows' scores). ``interrupted_runs`` instead: the share of
+    incident-free drives that may see any alarm; one threshold for every horizon, chosen
+    on cal's incident-free episodes (those with no unsafe label) by split conformal over
+    episodes: with n of them, their lowest scores' floor(a (n + 1))-th smallest bounds the
+    alarm from below, so a fresh incident-free drive exchangeable with them sees an alarm
+    with probability at most a (marginally over the draw of cal). Neither: alarm iff
+    P(safe) <= the task's threshold (0.5). ``on``: the score compared, calibrated
+    ``p_safe`` or the interval's ``lower`` end (more alarms for the same target when the
+    bound is wide).
+    ``when_shifted``: what a window whose last frame the shift score flags gets: ``keep``
+    (the usual alarm), ``alarm`` (always an alarm: the model is lost) or ``lower`` (the
+    alarm compares the interval's lower end, never the chance itself). ``adapt``: the
+    monitor's test-time adaptation of its encoder's normalisation statistics in the loop
+    (``adaptation.norm``): ``off``, ``always`` (every frame) or ``shifted`` (the frames the
+    shift score flags, until it no longer does), ``adapt_momentum`` per batch of 8 frames;
+    ``adapt_reset``: when the adapted statistics go back to the fitted ones, at a new
+    ``deployment`` only or at every new ``episode`` too (each drive adapts afresh).
+    ``memo``: MEMO on the head in the loop (``adaptation.memo.WindowMEMO``), with the same
+    choices, ``memo_views`` augmented copies of each window and step size ``memo_lr``.
+    """
+
+    max_fpr: float | None = None
+    interrupted_runs: float | None = None
+    on: str = "p_safe"
+    #: the shift score's threshold: this quantile of the cal frames' scores
+    shift_quantile: float = 0.99
+    when_shifted: str = "keep"
+    adapt: str = "off"
+    adapt_momentum: float = 0.1
+    adapt_reset: str = "deployment"
+    memo: str = "off"
+    memo_views: int = 8
+    memo_lr: float = 5e-3
+
+    def __post_init__(self) -> None:
+        if self.max_fpr is not None and not 0 < self.max_fpr < 1:
+            raise ConfigError(f"monitor.max_fpr must be in (0, 1) or null, got {self.max_fpr}")
+        if self.interrupted_runs is not None and not 0 < self.interrupted_runs < 1:
+            raise ConfigError(f"monitor.interrupted_runs must be in (0, 1) or null, got "
+                              f"{self.interrupted_runs}")
+        if self.interrupted_runs is not None and self.max_fpr is not None:
+            raise ConfigError("monitor.max_fpr and monitor.interrupted_runs each choose the "
+                              "alarm's thresholds: set one of them (the other null)")
+        if self.on not in ("p_safe", "lower"):
+            raise ConfigError(f"monitor.on must be p_safe or lower, got {self.on!r}")
+        if not 0 < self.shift_quantile < 1:
+            raise ConfigError("monitor.shift_quantile must be in (0, 1)")
+        if self.when_shifted not in WHEN_SHIFTED:
+            raise ConfigError(f"monitor.when_shifted must be one of {list(WHEN_SHIFTED)}, got "
+                              f"{self.when_shifted!r}")
+        if self.adapt not in ADAPT:
+            raise ConfigError(f"monitor.adapt must be one of {list(ADAPT)}, got {self.adapt!r}")
+        if not 0 < self.adapt_momentum <= 1:
+            raise ConfigError("monitor.adapt_momentum must be in (0, 1]")
+        if self.adapt_reset not in ADAPT_RESET:
+            raise ConfigError(f"monitor.adapt_reset must be one of {list(ADAPT_RESET)}, got "
+                              f"{self.adapt_reset!r}")
+        if self.memo not in ADAPT:
+            raise ConfigError(f"monitor.memo must be one of {list(ADAPT)}, got {self.memo!r}")
+        if int(self.memo_views) != self.memo_views or self.memo_views < 2:
+            raise ConfigError(f"monitor.memo_views must be an integer >= 2, got "
+                              f"{self.memo_views}")
+        if not self.memo_lr > 0:
+            raise ConfigError(f"monitor.memo_lr must be > 0, got {self.memo_lr}")
+
+
+#: what a shifted window's alarm compares (``MonitorConfig.when_shifted``)
+WHEN_SHIFTED = ("keep", "alarm", "lower")
+
+
+#: when the monitor adapts its encoder's normalisation (``MonitorConfig.adapt``)
+ADAPT = ("off", "always", "shifted")
+
+
+#: when the adapted normalisation goes back to the fitted one (``MonitorConfig.adapt_reset``)
+ADAPT_RESET = ("deployment", "episode")
+
+
+class Alarm:
+    """Per-horizon alarm thresholds: an alarm when the score is at or below its threshold."""
+
+    def __init__(self, config: MonitorConfig | None = None, default: float = 0.5) -> None:
+        self.config = config or MonitorConfig()
+        self.thresholds: list[float] = []
+        self.default = default
+
+    @property
+    def fitted(self) -> bool:
+        return bool(self.thresholds)
+
+    def fit(self, scores, labels, groups=None, known=None) -> Alarm:
+        """Thresholds from the unsafe windows' scores (``on``: calibrated P(safe) or the
+        lower ends) of a held-out split (the fit uses cal; val stays with the bounds):
+        with n unsafe windows the threshold is their ceil((n+1)(1-max_fpr))-th smallest
+        score, so a fresh unsafe window scores above it with probability <= max_fpr."""
+        if self.config.interrupted_runs is not None:
+            return self._fit_runs(scores, labels, groups, known)
+        beta = self.config.max_fpr
+        self.thresholds = []
+        for _, g, y, _ in horizon_columns(scores, labels, groups, known):
+            unsafe = np.sort(g[y < 0.5])
+            if beta is None:
+                self.thresholds.append(self.default)
+                continue
+            rank = int(np.ceil((len(unsafe) + 1) * (1 - beta)))
+            self.thresholds.append(float(unsafe[rank - 1]) if rank <= len(unsafe) else 1.0)
+        return self
+
+    def _fit_runs(self, scores, labels, groups, known) -> Alarm:
+        """One threshold for every horizon from cal's incident-free episodes (``groups``,
+        the independent units, none of whose known labels is unsafe): each scores its
+        lowest score over windows and horizons, and the alarm rings below the
+        floor(a (n + 1))-th smallest of those n (``MonitorConfig.interrupted_runs`` = a).
+        Too few such episodes for a: the default threshold, with a warning (more alarms,
+        never fewer)."""
+        a = self.config.interrupted_runs
+        scores, labels = np.asarray(scores, float), np.asarray(labels, float)
+        known = np.ones(scores.shape, bool) if known is None else np.asarray(known, bool)
+        if groups is None:
+            raise ConfigError("monitor.interrupted_runs needs the cal windows' episodes")
+        groups = np.asarray(groups)
+        lowest = []
+        for e in np.unique(groups):
+            rows = groups == e
+            if (labels[rows] < 0.5)[known[rows]].any():
+                continue  # an incident (or its approach) in this episode
+            lowest.append(float(scores[rows].min()))
+        j = int(np.floor(a * (len(lowest) + 1)))
+        k = scores.shape[1]
+        if j < 1:
+            need = int(np.ceil(1 / a)) - 1
+            warnings.warn(f"monitor.interrupted_runs {a} needs at least {need}"
+                          f" incident-free cal episodes, found {len(lowest)}: the alarm keeps "
+                          f"the default threshold {self.default}; collect more evaluation "
+                          "episodes", stacklevel=2)
+            self.thresholds = [self.default] * k
+            return self
+        # an alarm iff a score is at or below the threshold: strictly below the j-th lowest
+        self.thresholds = [float(np.nextafter(np.sort(lowest)[j - 1], -np.inf))] * k
+        return self
+
+    def thresholds_for(self, horizons: int) -> list[float]:
+        """The thresholds of ``horizons`` columns: the fitted ones, or the default."""
+        return list(self.thresholds) if self.fitted else [self.default] * horizons
+
+    def __call__(self, scores: np.ndarray) -> np.ndarray:
+        """Alarms (n, K) of scores (n, K)."""
+        t = np.asarray(self.thresholds_for(scores.shape[1]))
+        return np.asarray(scores, float) <= t[None]
+
+    def when_shifted(self, alarm: np.ndarray, lower: np.ndarray, shifted: np.ndarray,
+                     policy: str | None = None) -> np.ndarray:
+        """``alarm`` (n, K) with the windows flagged ``shifted`` (n,) answered by ``policy``
+        (default: the config's ``when_shifted``)."""
+        policy = policy or self.config.when_shifted
+        if policy not in WHEN_SHIFTED:
+            raise ConfigError(f"when_shifted must be one of {list(WHEN_SHIFTED)}, got "
+                              f"{policy!r}")
+        out = np.array(alarm, bool)
+        rows = np.asarray(shifted, bool)
+        if policy == "alarm":
+            out[rows] = True
+        elif policy == "lower":
+            out[rows] |= self(lower)[rows]
+        return out
+
