@@ -2,7 +2,8 @@
 
 ``PostProcessCallback`` fits the post-processor once, when testing starts, in the order
 it declares (``PostProcessor.STEPS``: calibration, bin count and alarms on cal, bounds on
-val, the shift score on the cal frames' latents), then reports on the test split what the
+val, the shift score on the cal frames' latents, the valid input domain on the training
+frames), then reports on the test split what the
 task's ``test_step`` answered with it: how calibration changed ECE (with episode-bootstrap
 standard errors), coverage and mean bound of each conformal method, the alarm F1 / FPR,
 and the reliability diagrams. It logs through ``trainer.logger``. Nothing reported is
@@ -149,12 +150,15 @@ class PostProcessCallback(L.Callback):
         test_truths: each test episode's (index: unsafe steps (T,), ended in a failure),
             for the per-drive report (``evaluation.episode_metrics``); None: none.
         fps: the system's steps per second (the report's seconds), or None.
+        domain: the training frames' inputs of the valid input domain
+            (``PostProcessor.fit_domain``'s arguments), or None.
     """
 
     def __init__(self, cal_loader, val_loader, cal_latents: np.ndarray | None = None,
                  test_truths: dict[int, tuple[np.ndarray, bool]] | None = None,
-                 fps: float | None = None) -> None:
+                 fps: float | None = None, domain: dict | None = None) -> None:
         self.cal_loader, self.val_loader, self.cal_latents = cal_loader, val_loader, cal_latents
+        self.domain = domain
         #: each test episode's unsafe steps and failure end, for the episode-level report
         self.test_truths, self.fps = test_truths, fps
         self._test: list[dict[str, torch.Tensor]] = []
@@ -164,7 +168,7 @@ class PostProcessCallback(L.Callback):
         post: PostProcessor = pl_module.postprocessor
         cal = scored(pl_module, self.cal_loader)
         self._val = scored(pl_module, self.val_loader)
-        post.fit(cal, self._val, self.cal_latents)
+        post.fit(cal, self._val, self.cal_latents, self.domain)
         self._log_fit(trainer, pl_module, cal)
 
     def _log_fit(self, trainer, pl_module, cal: Scored) -> None:

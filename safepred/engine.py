@@ -23,10 +23,9 @@ import numpy as np
 import torch
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_warn
-from tqdm.auto import tqdm
 
 from safepred.adaptation.corruptions import corrupt
-from safepred.adaptation.domain import sharpness, spread, still_runs, tolerates
+from safepred.adaptation.domain import sharpness, spread, still_runs
 from safepred.calibration.metrics import auroc, ece, false_positive_rate
 from safepred.calibration.postprocess import PostProcessor
 from safepred.callbacks import PostProcessCallback, log_metrics
@@ -126,11 +125,12 @@ def fit_pipeline(task: SafetyTask, dm: SequenceDataModule, system: str, logger,
     views = appearance_views(task, dm, stage_dir, key, render, render_key) \
         if task.predictor.views > 0 else None
     actions, intensities, sharp, spreads, still = train_inputs(dm, encoder, views)
-    task.postprocessor.fit_domain(actions, intensities, exposure_free=free, sharpnesses=sharp,
-                                  spreads=spreads, still=still)
+    domain = {"actions": actions, "intensities": intensities, "exposure_free": free,
+              "sharpnesses": sharp, "spreads": spreads, "still": still}
     fps = _frame_rate(sections["collect"])
     callbacks = [PostProcessCallback(dm.cal_dataloader(), dm.bounds_dataloader(),
-                                     _cal_latents(dm, latent_dir), drive_truths(dm), fps)]
+                                     _cal_latents(dm, latent_dir), drive_truths(dm), fps,
+                                     domain)]
     dm.use_latents(latent_dir, task.out_steps)
     tester = run.trainer(logger=logger, callbacks=callbacks)
     tester.test(task, dataloaders=dm.test_dataloader(), verbose=False)
@@ -283,27 +283,14 @@ def register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, conf
 
 
 def admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
-    """Admit into the valid input domain the strongest blur (``corruptions``, severity 1,
-    2, 3 in turn) under which the fitted monitor reads the first ``episodes`` cal
-    episodes as well as their sharp frames (``domain.tolerates``). A monitor that adapts
-    its normalisation in the loop (``monitor.adapt``) is tried a second time with its
-    encoder's batch-norm statistics re-estimated on the blurred frames (what adapting to
-    a blurred stream settles on), for the bound it uses while adapting. Cal is what the
+    """Fit the post-processor's last step (``PostProcessor.fit_blur``) for ``monitor``:
+    its pipeline scores the first ``episodes`` cal episodes, sharp and blurred
+    (``corruptions``), and, where the monitor adapts its normalisation in the loop
+    (``monitor.adapt``), again with its encoder's batch-norm statistics re-estimated on
+    the blurred frames (what adapting to a blurred stream settles on). Cal is what the
     post-processor is fitted on, and nothing reported is measured on it."""
-    domain = monitor.postprocessor.domain
-    if domain is None or not domain.fitted or not domain.judges_blur:
-        return
     names = [dm.names[int(i)] for i in dm.episode_splits["cal"][:episodes]]
     encoder = getattr(monitor, "encoder", None)
-    modes = [False] + ([True] if getattr(monitor, "norm", None) is not None else [])
-    sharp: list[np.ndarray] = []
-
-    def blurred(severity: int):
-        def images(frames: np.ndarray, e: int) -> np.ndarray:
-            out = corrupt(frames, "blur", severity)
-            sharp.append(sharpness(out.mean(-1)))
-            return out
-        return images if severity else None
 
     @torch.no_grad()
     def adapt_to(severity: int) -> None:  # the statistics of the blurred cal frames
@@ -316,12 +303,19 @@ def admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
                 for i in range(0, len(frames) - 1, 64):
                     encoder.encode(uint8_to_chw(frames[i:i + 64]))
 
-    def metrics(severity: int, adapted: bool) -> list[dict[str, float]]:
+    def score(severity: int, adapted: bool) -> tuple[list[dict[str, float]], np.ndarray]:
+        sharp: list[np.ndarray] = []
+
+        def images(frames: np.ndarray, e: int) -> np.ndarray:
+            out = corrupt(frames, "blur", severity)
+            sharp.append(sharpness(out.mean(-1)))
+            return out
+
         fitted = copy.deepcopy(encoder.state_dict()) if adapted else None
         try:
             if adapted:
                 adapt_to(severity)
-            s = score_store(monitor, dm.store, blurred(severity), names=names)
+            s = score_store(monitor, dm.store, images if severity else None, names=names)
         finally:
             if fitted is not None:
                 encoder.load_state_dict(fitted)
@@ -331,28 +325,6 @@ def admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
             p, y = s["p_safe"][ok, j], s["y"][ok, j]
             rows.append({"auroc": auroc(p, y), "ece": ece(p, y),
                          "fpr": false_positive_rate(y, ~s["alarm"][ok, j])})
-        return rows
+        return rows, np.concatenate(sharp) if sharp else np.zeros((0, 2))
 
-    bound, domain.sharpness_low = domain.sharpness_low, np.zeros(0)  # score every frame
-    admitted = []
-    try:
-        with tqdm(total=1 + 3 * len(modes), desc="blur tolerance (cal)") as bar:
-            clean = metrics(0, False)
-            bar.update()
-            for adapted in modes:
-                found = None
-                for severity in (1, 2, 3):
-                    sharp.clear()
-                    bar.update()
-                    if not tolerates(clean, metrics(severity, adapted)):
-                        break
-                    found = severity, np.concatenate(sharp)
-                if found is not None:
-                    admitted.append((*found, adapted))
-            bar.total = bar.n  # the severities a miss cut short were never tried
-            bar.set_postfix(admitted=", ".join(
-                f"blur-{n}{' adapted' if a else ''}" for n, _, a in admitted) or "none")
-    finally:
-        domain.sharpness_low = bound
-    for severity, values, adapted in admitted:
-        domain.admit_blur(severity, values, adapted)
+    monitor.postprocessor.fit_blur(score, adapts=getattr(monitor, "norm", None) is not None)

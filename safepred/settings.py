@@ -9,7 +9,8 @@ from lightning.pytorch import seed_everything
 from lightning.pytorch.cli import LightningArgumentParser
 
 from safepred.calibration.alarm import MonitorConfig
-from safepred.calibration.postprocess import CalibrationConfig, ConformalConfig
+from safepred.calibration.calibrators import CalibrationConfig
+from safepred.calibration.postprocess import ConformalConfig
 from safepred.cli import build
 from safepred.collection import CollectConfig, check_root, collect
 from safepred.data.splits import MIN_UNITS

@@ -12,7 +12,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 from coverage import clopper_pearson, repeated_draws  # noqa: E402
 
-from safepred.calibration.postprocess import CalibrationConfig, ConformalConfig  # noqa: E402
+from safepred.calibration.calibrators import CalibrationConfig  # noqa: E402
+from safepred.calibration.postprocess import ConformalConfig  # noqa: E402
 
 
 def _pool(n_eps: int = 300, length: int = 30, seed: int = 0, noise: float = 0.0):

@@ -260,7 +260,8 @@ def test_each_step_reads_only_its_own_split(tiny_conf, monkeypatch):
 
     import safepred.staging as staging
     from safepred.calibration.alarm import Alarm
-    from safepred.calibration.postprocess import Calibration, Conformal
+    from safepred.calibration.calibrators import Calibration
+    from safepred.calibration.postprocess import Conformal
     from safepred.callbacks import PostProcessCallback
     from safepred.data.datamodule import WindowDataset
 

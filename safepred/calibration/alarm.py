@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safepred.calibration.metrics import horizon_columns
+from safepred.calibration.calibrators import horizon_columns
 from safepred.errors import ConfigError
 
 

@@ -19,13 +19,30 @@ import contextlib
 import io
 import warnings
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+
+from safepred.errors import ConfigError
 
 CALIBRATORS = ("temperature", "logistic", "beta", "histogram", "isotonic", "enir", "bbq")
 EPS = 1e-6
 #: grid points of a calibrator's lookup table (logit steps of about 0.007)
 TABLE_POINTS = 4097
+
+
+def horizon_columns(scores, labels, groups=None, known=None):
+    """Per horizon j of (n, K) ``scores`` and ``labels``: (j, its known scores, their labels,
+    their units or None), the rows a censored end left unknown dropped."""
+    scores, labels = np.asarray(scores, float), np.asarray(labels, float)
+    if scores.ndim != 2 or scores.shape != labels.shape:
+        raise ValueError(f"scores and labels must be (n, K) arrays of one shape, got "
+                         f"{scores.shape} and {labels.shape}")
+    known = np.ones(scores.shape, bool) if known is None else np.asarray(known, bool)
+    groups = None if groups is None else np.asarray(groups)
+    for j in range(scores.shape[1]):
+        ok = known[:, j]
+        yield j, scores[ok, j], labels[ok, j], None if groups is None else groups[ok]
 
 
 def calibrator_name(spec) -> str:
@@ -277,3 +294,69 @@ def select_calibrator(p_cal: np.ndarray, y_cal: np.ndarray, names=CALIBRATORS,
     chosen = Calibrator("none") if best == "none" else \
         _fit(specs[best], p_cal, y_cal, enir_max, rng)
     return Selection(chosen, results)
+
+
+@dataclass
+class CalibrationConfig:
+    """Calibrator selection settings (``--calibration.*``)."""
+
+    #: candidates: built-in names, class paths of your own (netcal's fit / transform) or
+    #: {class_path, init_args}
+    names: list[str | dict[str, Any]] = field(default_factory=lambda: list(CALIBRATORS))
+    holdout: float = 0.3
+    bins: int = 10
+    enir_max: int = 4000
+    seed: int = 0
+    folds: int = 3
+    #: ece (lowest equal-count ECE, Brier among ties within noise), brier or logloss
+    criterion: str = "ece"
+
+    def __post_init__(self) -> None:
+        if self.criterion not in CRITERIA:
+            raise ConfigError(f"calibration.criterion must be one of {list(CRITERIA)}, got "
+                              f"{self.criterion!r}")
+        for spec in self.names:
+            if isinstance(spec, str) and spec in CALIBRATORS:
+                continue  # netcal's own: not imported until fitted (the car has no netcal)
+            try:
+                cls, kwargs = calibrator_class(spec)
+                cls(**kwargs)  # its init args, before any work
+            except (ValueError, TypeError) as exc:
+                raise ConfigError(f"calibration.names: {exc}; choose from "
+                                  f"{list(CALIBRATORS)} or name a class of your own (the "
+                                  "raw scores, 'none', always compete)") from None
+        if not 0 < self.holdout < 1 or self.bins < 1 or self.folds < 2 or self.enir_max < 10:
+            raise ConfigError("calibration: holdout must be in (0, 1), bins >= 1, folds >= 2, "
+                              "enir_max >= 10")
+
+
+class Calibration:
+    """Per horizon, the calibrator with the lowest held-out ECE (``select_calibrator``);
+    fitted on cal. Applied as lookup tables, so what is reported is what is deployed."""
+
+    def __init__(self, config: CalibrationConfig | None = None) -> None:
+        self.config = config or CalibrationConfig()
+        self.selections: list[Selection] = []
+        self.calibrators: list[Calibrator] = []
+
+    @property
+    def fitted(self) -> bool:
+        return bool(self.calibrators)
+
+    def fit(self, scores, labels, groups=None, known=None) -> Calibration:
+        """Choose and fit one calibrator per horizon (column)."""
+        c = self.config
+        self.selections = [
+            select_calibrator(p, y, tuple(c.names), c.holdout, c.bins, c.enir_max, c.seed, g,
+                              c.folds, c.criterion)
+            for _, p, y, g in horizon_columns(scores, labels, groups, known)]
+        self.calibrators = [s.chosen.as_table() for s in self.selections]
+        return self
+
+    def __call__(self, scores: np.ndarray) -> np.ndarray:
+        """Calibrated P(safe) of raw scores (n, K)."""
+        if not self.fitted:
+            raise RuntimeError("Calibration.fit has not run (PostProcessor.fit fits it on "
+                               "the cal split before testing)")
+        scores = np.asarray(scores, float)
+        return np.stack([cal(scores[:, j]) for j, cal in enumerate(self.calibrators)], 1)

@@ -312,17 +312,3 @@ def safety_metrics(horizons: int, threshold: float = 0.5, bins: int = 10):
     return MetricCollection({"f1": F1(horizons, threshold), "fpr": FPR(horizons, threshold),
                              "ece": ECE(horizons, bins), "brier": Brier(horizons)},
                             compute_groups=False)
-
-
-def horizon_columns(scores, labels, groups=None, known=None):
-    """Per horizon j of (n, K) ``scores`` and ``labels``: (j, its known scores, their labels,
-    their units or None), the rows a censored end left unknown dropped."""
-    scores, labels = np.asarray(scores, float), np.asarray(labels, float)
-    if scores.ndim != 2 or scores.shape != labels.shape:
-        raise ValueError(f"scores and labels must be (n, K) arrays of one shape, got "
-                         f"{scores.shape} and {labels.shape}")
-    known = np.ones(scores.shape, bool) if known is None else np.asarray(known, bool)
-    groups = None if groups is None else np.asarray(groups)
-    for j in range(scores.shape[1]):
-        ok = known[:, j]
-        yield j, scores[ok, j], labels[ok, j], None if groups is None else groups[ok]

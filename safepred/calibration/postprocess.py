@@ -3,8 +3,9 @@ calibrated chances with a bound, an alarm and a shift flag.
 
 ``PostProcessor`` is the one object that does it. It is owned by the task, fitted once
 (``fit``, in the order ``STEPS`` declares: calibration, bin count and alarms on cal,
-bounds on val, the shift score on cal frames, the valid input domain on train frames and
-the blur it admits on blurred cal frames) and applied by one call (``__call__``) in
+bounds on val, the shift score on cal frames, the valid input domain on train frames,
+each in its own hook, and last, at registration, the blur it admits on blurred cal
+frames) and applied by one call (``__call__``) in
 ``SafetyTask.test_step``, in ``SafetyMonitor`` and so in the pyfunc model; it is saved
 with the registered model (``state`` / ``from_state``: plain arrays). Its parts each have
 ``fit(scores, labels, groups, known)``: scores and labels are (n, K) arrays (one column
@@ -14,21 +15,21 @@ which labels a censored end left known.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
 
-from safepred.adaptation.domain import InputDomain
+from safepred.adaptation.domain import InputDomain, tolerates
 from safepred.adaptation.shift import LatentShift
 from safepred.calibration.alarm import Alarm, MonitorConfig
 from safepred.calibration.calibrators import (
-    CALIBRATORS,
-    CRITERIA,
+    Calibration,
+    CalibrationConfig,
     Calibrator,
-    Selection,
-    calibrator_class,
-    select_calibrator,
+    horizon_columns,
 )
 from safepred.calibration.conformal import (
     MIN_EPISODES,
@@ -36,42 +37,7 @@ from safepred.calibration.conformal import (
     check_settings,
     concali,
 )
-from safepred.calibration.metrics import horizon_columns
 from safepred.errors import ConfigError
-
-
-@dataclass
-class CalibrationConfig:
-    """Calibrator selection settings (``--calibration.*``)."""
-
-    #: candidates: built-in names, class paths of your own (netcal's fit / transform) or
-    #: {class_path, init_args}
-    names: list[str | dict[str, Any]] = field(default_factory=lambda: list(CALIBRATORS))
-    holdout: float = 0.3
-    bins: int = 10
-    enir_max: int = 4000
-    seed: int = 0
-    folds: int = 3
-    #: ece (lowest equal-count ECE, Brier among ties within noise), brier or logloss
-    criterion: str = "ece"
-
-    def __post_init__(self) -> None:
-        if self.criterion not in CRITERIA:
-            raise ConfigError(f"calibration.criterion must be one of {list(CRITERIA)}, got "
-                              f"{self.criterion!r}")
-        for spec in self.names:
-            if isinstance(spec, str) and spec in CALIBRATORS:
-                continue  # netcal's own: not imported until fitted (the car has no netcal)
-            try:
-                cls, kwargs = calibrator_class(spec)
-                cls(**kwargs)  # its init args, before any work
-            except (ValueError, TypeError) as exc:
-                raise ConfigError(f"calibration.names: {exc}; choose from "
-                                  f"{list(CALIBRATORS)} or name a class of your own (the "
-                                  "raw scores, 'none', always compete)") from None
-        if not 0 < self.holdout < 1 or self.bins < 1 or self.folds < 2 or self.enir_max < 10:
-            raise ConfigError("calibration: holdout must be in (0, 1), bins >= 1, folds >= 2, "
-                              "enir_max >= 10")
 
 
 @dataclass
@@ -110,38 +76,6 @@ class ConformalConfig:
         if self.bins < 1 or self.resplits < 0 or self.q_tolerance < 0 or self.min_episodes < 0:
             raise ConfigError("conformal.bins must be >= 1, conformal.resplits, "
                               "conformal.q_tolerance and conformal.min_episodes >= 0")
-
-
-class Calibration:
-    """Per horizon, the calibrator with the lowest held-out ECE (``select_calibrator``);
-    fitted on cal. Applied as lookup tables, so what is reported is what is deployed."""
-
-    def __init__(self, config: CalibrationConfig | None = None) -> None:
-        self.config = config or CalibrationConfig()
-        self.selections: list[Selection] = []
-        self.calibrators: list[Calibrator] = []
-
-    @property
-    def fitted(self) -> bool:
-        return bool(self.calibrators)
-
-    def fit(self, scores, labels, groups=None, known=None) -> Calibration:
-        """Choose and fit one calibrator per horizon (column)."""
-        c = self.config
-        self.selections = [
-            select_calibrator(p, y, tuple(c.names), c.holdout, c.bins, c.enir_max, c.seed, g,
-                              c.folds, c.criterion)
-            for _, p, y, g in horizon_columns(scores, labels, groups, known)]
-        self.calibrators = [s.chosen.as_table() for s in self.selections]
-        return self
-
-    def __call__(self, scores: np.ndarray) -> np.ndarray:
-        """Calibrated P(safe) of raw scores (n, K)."""
-        if not self.fitted:
-            raise RuntimeError("Calibration.fit has not run (PostProcessor.fit fits it on "
-                               "the cal split before testing)")
-        scores = np.asarray(scores, float)
-        return np.stack([cal(scores[:, j]) for j, cal in enumerate(self.calibrators)], 1)
 
 
 class Conformal:
@@ -213,6 +147,10 @@ class Scored:
     groups: np.ndarray | None = None
 
 
+#: (severity, adapted) -> per-horizon {auroc, ece, fpr} on blurred cal frames, their sharpness
+BlurScore = Callable[[int, bool], tuple[list[dict[str, float]], np.ndarray]]
+
+
 class PostProcessor:
     """Calibration, conformal bounds, alarm thresholds and the shift score of one model.
 
@@ -221,8 +159,11 @@ class PostProcessor:
         threshold: P(safe) above which a window is labelled safe.
     """
 
-    #: what ``fit`` fits, in order, and on which split: the bounds are of calibrated
-    #: scores, alarms on the lower end need the bounds; val is read by the bounds only
+    #: the steps, in the order they are fitted, and what each reads: the bounds are of
+    #: calibrated scores, alarms on the lower end need the bounds, and val is read by the
+    #: bounds only. Each step is one hook, ``_fit_<step>``; ``fit`` runs them in this order
+    #: up to the domain, and the blur the domain admits is fitted last, by ``fit_blur``,
+    #: when the model is registered (it scores blurred cal frames through the monitor)
     STEPS = (("calibration", "cal"), ("bins", "cal"), ("bounds", "val"), ("alarm", "cal"),
              ("shift", "cal frames"), ("domain", "train frames and actions"),
              ("blur", "cal, blurred"))
@@ -261,21 +202,43 @@ class PostProcessor:
         """The deployed bounds per horizon (None when no bounds are fitted)."""
         return self.conformal.deployed
 
-    def fit(self, cal: Scored, val: Scored, cal_latents: np.ndarray | None = None
-            ) -> PostProcessor:
-        """Fit every part in the order of ``STEPS``: cal chooses calibrators, bin counts
-        and alarm thresholds, val fits the bounds and nothing else; ``cal_latents``
-        (frame latents of the cal episodes) fit the shift score."""
+    def fit(self, cal: Scored, val: Scored, cal_latents: np.ndarray | None = None,
+            domain: dict[str, Any] | None = None) -> PostProcessor:
+        """Fit every step of ``STEPS`` up to the domain, in order, each in its own hook:
+        cal chooses calibrators, bin counts and alarm thresholds, val fits the bounds and
+        nothing else, ``cal_latents`` (frame latents of the cal episodes) fit the shift
+        score and ``domain`` (``fit_domain``'s arguments, from the training frames) the
+        valid input domain; a step whose data is not given is left as it is."""
+        data = {"cal": cal, "val": val, "cal frames": cal_latents,
+                "train frames and actions": domain}
+        for step, reads in self.STEPS:
+            if reads in data:
+                getattr(self, f"_fit_{step}")(data[reads])
+        return self
+
+    def _fit_calibration(self, cal: Scored) -> None:
         self.calibration.fit(cal.probs, cal.labels, cal.groups, cal.known)
-        g_cal = self.calibration(cal.probs)
+
+    def _fit_bins(self, cal: Scored) -> None:
         if self.conformal.config.q is None:
-            self.conformal.choose_bins(g_cal, cal.labels, cal.groups, cal.known)
+            self.conformal.choose_bins(self.calibration(cal.probs), cal.labels, cal.groups,
+                                       cal.known)
+
+    def _fit_bounds(self, val: Scored) -> None:
         self.conformal.fit(self.calibration(val.probs), val.labels, val.groups, val.known)
-        self.alarm.fit(self.alarm_scores(g_cal, self._static(g_cal)[0]), cal.labels,
-                       cal.groups, cal.known)
+
+    def _fit_alarm(self, cal: Scored) -> None:
+        g = self.calibration(cal.probs)
+        self.alarm.fit(self.alarm_scores(g, self._static(g)[0]), cal.labels, cal.groups,
+                       cal.known)
+
+    def _fit_shift(self, cal_latents: np.ndarray | None) -> None:
         if cal_latents is not None:
             self.shift = LatentShift(self.alarm.config.shift_quantile).fit(cal_latents)
-        return self
+
+    def _fit_domain(self, inputs: dict[str, Any] | None) -> None:
+        if inputs is not None:
+            self.fit_domain(**inputs)
 
     def fit_domain(self, actions: np.ndarray, intensities: np.ndarray,
                    exposure_free: bool = False, sharpnesses: np.ndarray | None = None,
@@ -287,6 +250,45 @@ class PostProcessor:
         self.domain = InputDomain().fit(actions, intensities, exposure_free, sharpnesses,
                                         spreads, still)
         return self
+
+    def fit_blur(self, score: BlurScore, adapts: bool = False, severities=(1, 2, 3)
+                 ) -> list[tuple[int, bool]]:
+        """The last step: admit into the domain the strongest blur (``severities`` in
+        turn) under which the fitted pipeline reads cal frames as well as sharp ones
+        (``domain.tolerates``). ``score(severity, adapted)`` gives per horizon the AUROC,
+        ECE and alarm FPR on the cal frames blurred at ``severity`` (0: sharp), with every
+        frame scored, and those frames' sharpness; ``adapts``: also try a monitor whose
+        normalisation adapts to them, for the bound it uses while adapting. Returns what
+        was admitted: (severity, adapted) pairs."""
+        domain = self.domain
+        if domain is None or not domain.fitted or not domain.judges_blur:
+            return []
+        modes = [False, True] if adapts else [False]
+        bound, domain.sharpness_low = domain.sharpness_low, np.zeros(0)  # score every frame
+        admitted = []
+        try:
+            with tqdm(total=1 + len(severities) * len(modes),
+                      desc="blur tolerance (cal)") as bar:
+                clean, _ = score(0, False)
+                bar.update()
+                for adapted in modes:
+                    found = None
+                    for severity in severities:
+                        bar.update()
+                        rows, sharp = score(severity, adapted)
+                        if not tolerates(clean, rows):
+                            break
+                        found = severity, sharp
+                    if found is not None:
+                        admitted.append((*found, adapted))
+                bar.total = bar.n  # the severities a miss cut short were never tried
+                bar.set_postfix(admitted=", ".join(
+                    f"blur-{n}{' adapted' if a else ''}" for n, _, a in admitted) or "none")
+        finally:
+            domain.sharpness_low = bound
+        for severity, values, adapted in admitted:
+            domain.admit_blur(severity, values, adapted)
+        return [(n, a) for n, _, a in admitted]
 
     def _static(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         bounds = self.bounds

@@ -174,7 +174,7 @@ def test_a_users_calibrator_by_class_path_competes_like_the_built_ins():
     (f"{__name__}.np", r"has no fit\(scores, labels\)"),
     ({"class_path": CUBE, "init_args": {"bogus": 1}}, "unexpected keyword argument 'bogus'")])
 def test_a_calibrator_that_cannot_be_used_is_refused_before_any_work(bad, says):
-    from safepred.calibration.postprocess import CalibrationConfig
+    from safepred.calibration.calibrators import CalibrationConfig
     from safepred.errors import ConfigError
 
     with pytest.raises(ConfigError, match=f"calibration.names: .*{says}"):
