@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from safepred.calibration.metrics import auroc, brier_score, ece, f1_score, false_positive_rate
 from safepred.data.windows import future_labels
 
 if TYPE_CHECKING:  # the monitor is what is evaluated, not what evaluation is built on
@@ -46,6 +47,29 @@ def score_store(monitor: SafetyMonitor, store, images=None, progress: bool = Fal
 # A person on the car asks per drive: was each incident warned of, how early, how many good
 # runs did the alarm stop, how often did it ring for nothing, how often did it flicker. Each
 # of these is defined once, here, for the test step, replay and the audits alike.
+
+
+#: the window metrics of one horizon (``window_metrics``): F1 / FPR of the chance at the
+#: threshold and of the alarm as served (an alarm = called unsafe), ECE, Brier, AUROC
+WINDOW_METRICS = ("f1", "fpr", "f1_alarm", "fpr_alarm", "ece", "brier", "auroc", "windows",
+                  "unsafe_fraction")
+
+
+def window_metrics(g: np.ndarray, y: np.ndarray, alarm: np.ndarray | None = None,
+                   threshold: float = 0.5, keys: tuple[str, ...] = WINDOW_METRICS
+                   ) -> dict[str, float]:
+    """One horizon's window metrics (``WINDOW_METRICS``, those of ``keys``) of the chances
+    ``g`` and the known labels ``y`` (safe 1), with the served ``alarm`` for the alarm's
+    F1 / FPR: what replay, predict and the audits report, defined once."""
+    g, y = np.asarray(g, float), np.asarray(y, float)
+    rules = {"f1": lambda: f1_score(y, g > threshold),
+             "fpr": lambda: false_positive_rate(y, g > threshold),
+             "f1_alarm": lambda: f1_score(y, ~np.asarray(alarm, bool)),
+             "fpr_alarm": lambda: false_positive_rate(y, ~np.asarray(alarm, bool)),
+             "ece": lambda: ece(g, y), "brier": lambda: brier_score(g, y),
+             "auroc": lambda: auroc(g, y), "windows": lambda: float(len(y)),
+             "unsafe_fraction": lambda: float(1 - y.mean())}
+    return {k: rules[k]() for k in keys if alarm is not None or not k.endswith("_alarm")}
 
 
 @dataclass

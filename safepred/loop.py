@@ -32,6 +32,7 @@ from safepred.adaptation.domain import InputDomain, spread, still_runs
 from safepred.calibration.online import OnlineAlarm, OnlineBounds, OnlineConfig, OnlineRecalibration
 from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
+from safepred.inputs import checked_actions, checked_windows, scaled, window_reasons, window_stills
 
 
 class MonitorLoop:
@@ -142,57 +143,6 @@ class MonitorLoop:
 
     # ------------------------------------------------------------------ inputs
 
-    def _images(self, images: np.ndarray) -> np.ndarray:
-        """Validated frames (B, m, 3, H, W) float32 in [0, 1]: uint8 0..255, or float in
-        [0, 1]."""
-        x = np.asarray(images)
-        want = (self.window, self.image_size, self.image_size, 3)
-        if x.ndim != 5 or x.shape[1:] != want:
-            if x.ndim == 5 and x.shape[1] != self.window:
-                fix = f"each window holds the last {self.window} frames of a drive"
-            elif x.ndim == 5 and x.shape[4] != 3:
-                fix = "frames are RGB, channels last (H, W, 3)"
-            elif x.ndim == 5:
-                fix = f"resize frames to {self.image_size}x{self.image_size}"
-            else:
-                fix = "a batch of windows: (windows, frames, height, width, 3)"
-            raise DataError(f"images must have shape (B, {', '.join(map(str, want))}), got "
-                            f"{x.shape}; {fix}")
-        return self._scaled(x).transpose(0, 1, 4, 2, 3)
-
-    @staticmethod
-    def _scaled(x: np.ndarray) -> np.ndarray:
-        """Frames as float32 in [0, 1] (uint8 divided by 255; floats checked)."""
-        if x.dtype == np.uint8:
-            return np.divide(x, np.float32(255.0), dtype=np.float32)
-        if not np.issubdtype(x.dtype, np.floating):
-            raise DataError(f"images must be uint8 (0..255) or float in [0, 1], got dtype "
-                            f"{x.dtype}; convert with images.astype(np.uint8)")
-        if not np.isfinite(x).all():
-            raise DataError("images contain NaN or inf")
-        if x.size and (x.min() < 0.0 or x.max() > 1.0):
-            raise DataError(f"float images must lie in [0, 1], got values in [{x.min():.3g}, "
-                            f"{x.max():.3g}]; pass uint8 frames or divide by 255")
-        return np.array(x, np.float32)
-
-    @staticmethod
-    def _checked_actions(actions: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-        """Validated finite float32 actions of ``shape`` (a copy: inputs may be read-only)."""
-        try:
-            a = np.array(actions, np.float32)
-        except (TypeError, ValueError) as exc:
-            raise DataError(f"actions must be numbers, got {actions!r:.80}") from exc
-        if a.shape != shape:
-            want = ", ".join(map(str, shape))
-            if len(shape) == 3 and a.ndim == 3 and a.shape[1:] == shape[1:]:
-                raise DataError(f"actions must have shape ({want}): one row per window of "
-                                f"images ({shape[0]}), got {a.shape[0]}")
-            raise DataError(f"actions must have shape ({want}), got {a.shape}")
-        if not np.isfinite(a).all():
-            raise DataError("actions contain NaN or inf; a monitor never scores a window "
-                            "whose actions are unknown")
-        return a
-
     def _in_domain(self, gray: np.ndarray, actions: np.ndarray, adapted: bool = False,
                    still: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Per step (n,), why its frame (grey, (n, H, W) in [0, 1]: its mean intensity,
@@ -214,20 +164,6 @@ class MonitorLoop:
             frozen = (np.asarray(still).reshape(-1) > limit) & (why == "")
             why[frozen] = f"camera frozen (more than {limit} identical frames)"
         return why, clipped
-
-    @staticmethod
-    def _window_reasons(why: np.ndarray, m: int) -> np.ndarray:
-        """Per window of ``m`` steps of ``why`` (n,), the reason of its last step outside
-        the domain ("" where every step is inside)."""
-        out = np.full(len(why) - m + 1, "", dtype=object)
-        last = ""
-        seen = -1
-        for t, w in enumerate(why):
-            if w:
-                last, seen = w, t
-            if t >= m - 1 and seen > t - m:
-                out[t - m + 1] = last
-        return out
 
     def _memo_windows(self, last: np.ndarray) -> np.ndarray:
         """Which windows (B,) MEMO adapts, given their last frames' latents (B, D)."""
@@ -280,9 +216,9 @@ class MonitorLoop:
 
     def predict(self, images: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
         """Per-window results, each (B, K) over ``self.horizons``."""
-        x = self._images(images)
-        a = self._checked_actions(actions, (x.shape[0], self.window, self.action_dim))
-        why, a = self._in_domain(x.mean(2), a, still=self._window_stills(images))
+        x = checked_windows(images, self.window, self.image_size)
+        a = checked_actions(actions, (x.shape[0], self.window, self.action_dim))
+        why, a = self._in_domain(x.mean(2), a, still=window_stills(images))
         why = why.reshape(len(x), -1)
         outside = np.array([next((w for w in row[::-1] if w), "") for row in why], object)
         if not self.encoded:
@@ -291,12 +227,6 @@ class MonitorLoop:
         memo = self._memo_windows(z[:, -1])
         out = self._finish(self._chances(z, a, memo), z[:, -1], outside)
         return self._adapted(out, memo)
-
-    @staticmethod
-    def _window_stills(images: np.ndarray) -> np.ndarray:
-        """How many identical frames in a row end at each frame of each window (B, m)."""
-        x = np.asarray(images)
-        return np.stack([still_runs(w) for w in x]) if len(x) else np.zeros((0, 0))
 
     def predict_episode(self, images: np.ndarray, actions: np.ndarray, batch: int = 512
                         ) -> dict[str, np.ndarray]:
@@ -308,21 +238,22 @@ class MonitorLoop:
         if frames.ndim != 4 or frames.shape[1:] != (self.image_size, self.image_size, 3):
             raise DataError(f"images must have shape (T, {self.image_size}, {self.image_size}, "
                             f"3), got {frames.shape}")
-        a = self._checked_actions(actions, (len(frames), self.action_dim))
+        a = checked_actions(actions, (len(frames), self.action_dim))
         if len(frames) < m:
             return {}
         scale = 255.0 if frames.dtype == np.uint8 else 1.0
         step_why, a = self._in_domain(frames.mean(-1) / scale, a, still=still_runs(frames))
-        outside = self._window_reasons(step_why, m)
+        outside = window_reasons(step_why, m)
         aw = np.moveaxis(np.lib.stride_tricks.sliding_window_view(a, m, axis=0), -1, 1)
         parts = []
         if not self.encoded:
             win = np.moveaxis(np.lib.stride_tricks.sliding_window_view(frames, m, axis=0), -1, 1)
             for i in range(0, len(win), batch):
-                parts.append(self._image_chances(self._images(win[i:i + batch]),
+                parts.append(self._image_chances(checked_windows(win[i:i + batch], self.window,
+                                                                   self.image_size),
                                                  np.ascontiguousarray(aw[i:i + batch])))
             return self._finish(np.concatenate(parts), why=outside)
-        z = np.concatenate([self._encode(self._scaled(frames[i:i + batch]).transpose(0, 3, 1, 2))
+        z = np.concatenate([self._encode(scaled(frames[i:i + batch]).transpose(0, 3, 1, 2))
                             for i in range(0, len(frames), batch)])
         zw = np.moveaxis(np.lib.stride_tricks.sliding_window_view(z, m, axis=0), -1, 1)
         memos = []
@@ -425,8 +356,8 @@ class MonitorLoop:
             if f.shape != want:
                 raise DataError(f"frame must have shape {want}, got {f.shape}; resize frames "
                                 f"to {self.image_size}x{self.image_size}")
-            x = self._scaled(f[None]).transpose(0, 3, 1, 2)
-            a = self._checked_actions(np.reshape(action, -1), (self.action_dim,))
+            x = scaled(f[None]).transpose(0, 3, 1, 2)
+            a = checked_actions(np.reshape(action, -1), (self.action_dim,))
         except (DataError, TypeError, ValueError) as exc:
             # refused: the window starts again, so no later answer spans the gap
             self._clear_window()

@@ -27,11 +27,10 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from safepred.atomic import atomic_path, remove_stale
-from safepred.calibration.metrics import brier_score, ece, f1_score, false_positive_rate
 from safepred.data.tubs import TubLabelConfig, record_label, session_arrays, tub_sessions
 from safepred.data.windows import future_labels
 from safepred.errors import DataError, run_main
-from safepred.evaluation import Drive, episode_metrics, episode_table
+from safepred.evaluation import Drive, episode_metrics, episode_table, window_metrics
 from safepred.monitor import SafetyMonitor
 from safepred.registry import load
 from safepred.systems.donkey.tub import TubReader, read_label_csv
@@ -110,12 +109,11 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
             y = np.concatenate(truths[j]) if truths[j] else np.zeros(0)
             if len(g) == 0:
                 continue
-            pred = g > monitor.threshold
             confident = g >= 0.95
-            metrics.update({f"f1_k{k}": f1_score(y, pred),
-                            f"fpr_k{k}": false_positive_rate(y, pred), f"ece_k{k}": ece(g, y),
-                            f"brier_k{k}": brier_score(g, y), f"samples_k{k}": float(len(g)),
-                            f"unsafe_fraction_k{k}": float(1 - y.mean()),
+            metrics.update({f"{name}_k{k}": v for name, v in window_metrics(
+                g, y, threshold=monitor.threshold,
+                keys=("f1", "fpr", "ece", "brier", "unsafe_fraction")).items()})
+            metrics.update({f"samples_k{k}": float(len(g)),
                             # how safe the windows called >= 0.95 safe truly are
                             f"samples_p95_k{k}": float(confident.sum()),
                             f"safe_at_p95_k{k}": float(y[confident].mean())

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from safepred.errors import DataError
+from safepred.inputs import scaled
 
 
 def load_monitor(model_uri: str, threads: int = 1):
@@ -169,7 +170,7 @@ class SafetyPart:
             raise DataError(f"image_array must be an (H, W, 3) RGB or (H, W) grey frame, got "
                             f"shape {frame.shape}")
         if frame.dtype != np.uint8:  # its dtype and values, as the monitor checks them
-            self.monitor._scaled(frame[None])
+            scaled(frame[None])
         return area_resize(frame, self.monitor.image_size)
 
     def _step(self, image_array, angle, throttle) -> dict:

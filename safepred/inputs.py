@@ -1,0 +1,82 @@
+"""The checks a monitor makes of its inputs before any network reads them: frames of the
+right shape and range, finite actions of the right shape, and, per window, the reason its
+last step outside the valid input domain gives (numpy alone, as ``MonitorLoop``)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from safepred.adaptation.domain import still_runs
+from safepred.errors import DataError
+
+
+def checked_windows(images: np.ndarray, window: int, image_size: int) -> np.ndarray:
+    """Validated windows of frames (B, m, 3, H, W) float32 in [0, 1]: uint8 0..255, or float in
+    [0, 1]."""
+    x = np.asarray(images)
+    want = (window, image_size, image_size, 3)
+    if x.ndim != 5 or x.shape[1:] != want:
+        if x.ndim == 5 and x.shape[1] != window:
+            fix = f"each window holds the last {window} frames of a drive"
+        elif x.ndim == 5 and x.shape[4] != 3:
+            fix = "frames are RGB, channels last (H, W, 3)"
+        elif x.ndim == 5:
+            fix = f"resize frames to {image_size}x{image_size}"
+        else:
+            fix = "a batch of windows: (windows, frames, height, width, 3)"
+        raise DataError(f"images must have shape (B, {', '.join(map(str, want))}), got "
+                        f"{x.shape}; {fix}")
+    return scaled(x).transpose(0, 1, 4, 2, 3)
+
+
+def scaled(x: np.ndarray) -> np.ndarray:
+    """Frames as float32 in [0, 1] (uint8 divided by 255; floats checked)."""
+    if x.dtype == np.uint8:
+        return np.divide(x, np.float32(255.0), dtype=np.float32)
+    if not np.issubdtype(x.dtype, np.floating):
+        raise DataError(f"images must be uint8 (0..255) or float in [0, 1], got dtype "
+                        f"{x.dtype}; convert with images.astype(np.uint8)")
+    if not np.isfinite(x).all():
+        raise DataError("images contain NaN or inf")
+    if x.size and (x.min() < 0.0 or x.max() > 1.0):
+        raise DataError(f"float images must lie in [0, 1], got values in [{x.min():.3g}, "
+                        f"{x.max():.3g}]; pass uint8 frames or divide by 255")
+    return np.array(x, np.float32)
+
+
+def checked_actions(actions: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Validated finite float32 actions of ``shape`` (a copy: inputs may be read-only)."""
+    try:
+        a = np.array(actions, np.float32)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"actions must be numbers, got {actions!r:.80}") from exc
+    if a.shape != shape:
+        want = ", ".join(map(str, shape))
+        if len(shape) == 3 and a.ndim == 3 and a.shape[1:] == shape[1:]:
+            raise DataError(f"actions must have shape ({want}): one row per window of "
+                            f"images ({shape[0]}), got {a.shape[0]}")
+        raise DataError(f"actions must have shape ({want}), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise DataError("actions contain NaN or inf; a monitor never scores a window "
+                        "whose actions are unknown")
+    return a
+
+
+def window_reasons(why: np.ndarray, m: int) -> np.ndarray:
+    """Per window of ``m`` steps of ``why`` (n,), the reason of its last step outside
+    the domain ("" where every step is inside)."""
+    out = np.full(len(why) - m + 1, "", dtype=object)
+    last = ""
+    seen = -1
+    for t, w in enumerate(why):
+        if w:
+            last, seen = w, t
+        if t >= m - 1 and seen > t - m:
+            out[t - m + 1] = last
+    return out
+
+
+def window_stills(images: np.ndarray) -> np.ndarray:
+    """How many identical frames in a row end at each frame of each window (B, m)."""
+    x = np.asarray(images)
+    return np.stack([still_runs(w) for w in x]) if len(x) else np.zeros((0, 0))
