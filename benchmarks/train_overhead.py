@@ -24,7 +24,7 @@ import torch
 from torch.utils.data import DataLoader, TensorDataset
 
 from safepred.models import MonolithicSequence
-from safepred.tasks import SafetyTask
+from safepred.tasks import task_for
 
 
 class _ImagesAsWindows(TensorDataset):
@@ -35,7 +35,7 @@ class _ImagesAsWindows(TensorDataset):
 
 def _task():
     torch.manual_seed(0)
-    task = SafetyTask(MonolithicSequence(1, 64, 2, latent_dim=32), [1])
+    task = task_for(MonolithicSequence(1, 64, 2, latent_dim=32), [1])
     task.stage = "encoder"
     return task
 
@@ -93,11 +93,11 @@ MEMORY_CHILD = r"""
 import sys, lightning as L, torch
 from safepred.data.datamodule import SequenceDataModule
 from safepred.models import MonolithicCNN
-from safepred.tasks import SafetyTask
+from safepred.tasks import task_for
 root, batches = sys.argv[1], int(sys.argv[2])
 dm = SequenceDataModule(root, window=4, horizons=[10], batch_size=64, num_workers=0)
 dm.setup()
-task = SafetyTask(MonolithicCNN(1, 64, 2), [10])
+task = task_for(MonolithicCNN(1, 64, 2), [10])
 trainer = L.Trainer(max_epochs=1, limit_train_batches=batches, limit_val_batches=2,
                     logger=False, enable_checkpointing=False, enable_progress_bar=False,
                     enable_model_summary=False, accelerator="cpu")

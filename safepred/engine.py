@@ -35,8 +35,12 @@ from safepred.data.latents import load_latents
 from safepred.data.store import EpisodeStore
 from safepred.evaluation import score_store
 from safepred.keys import digest
-from safepred.models.encoders import EXPOSURE_FREE, augmented_intensities, photometric_range
-from safepred.models.stages import batch_statistics
+from safepred.models.encoders import (
+    EXPOSURE_FREE,
+    augmented_intensities,
+    batch_statistics,
+    photometric_range,
+)
 from safepred.monitor import SafetyMonitor
 from safepred.oracle import oracle_metrics
 from safepred.registry import log_monitor

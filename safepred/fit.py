@@ -27,7 +27,7 @@ from safepred.console import quiet
 from safepred.data.datamodule import SequenceDataModule
 from safepred.engine import FitSettings, fit_pipeline, report_units, run_tags
 from safepred.errors import ConfigError, DataError, disk_full, run_main
-from safepred.tasks.base import SafetyTask
+from safepred.tasks.base import SafetyTask, task_for
 from safepred.tracking import close_run, fit_logger, tracking_uri
 
 
@@ -69,7 +69,7 @@ def parser() -> LightningArgumentParser:
             raise _Parser(parser)
 
     try:
-        ParserOnly(SafetyTask, SequenceDataModule, run=False, args=[], **_CLI_KWARGS)
+        ParserOnly(task_for, SequenceDataModule, run=False, args=[], **_CLI_KWARGS)
     except _Parser as got:
         return got.args[0]
     raise RuntimeError("SafepredCLI parsed without asking parse_arguments")
@@ -80,7 +80,7 @@ def make_cli(argv: list[str] | Any | None = None) -> SafepredCLI:
     settings built and nothing run (what a benchmark needs to see the fit's own splits)."""
     with warnings.catch_warnings():  # a config object given beside the sweep's own argv
         warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
-        return SafepredCLI(SafetyTask, SequenceDataModule, run=False, args=argv,
+        return SafepredCLI(task_for, SequenceDataModule, run=False, args=argv,
                            **_CLI_KWARGS)
 
 

@@ -1,10 +1,11 @@
 """Train a predictor's declared stages in order, reusing a stage already trained.
 
-The stages come from the predictor (``models.stages``): each says what it trains, what its
-samples read and which earlier stages they depend on. A stage's checkpoint is keyed by
-what decides its weights (data, module, hyperparameters, trainer limits, the keys of the
-stages it reads from, and the source of the code that trains it), so a changed evaluator
-setting reuses the encoder already trained, and a stage trained by other code is not.
+The stages come from the task of the predictor's family (``tasks.stages``): each says what
+it trains, what its samples read and which earlier stages they depend on. A stage's
+checkpoint is keyed by what decides its weights (data, module, hyperparameters, trainer
+limits, the keys of the stages it reads from, and the source of the code that trains it),
+so a changed evaluator setting reuses the encoder already trained, and a stage trained by
+other code is not.
 After the stage that trains the encoder, every frame's latent is cached once, for the
 stages that read latents and for scoring.
 """
@@ -36,15 +37,16 @@ from safepred.data.views import (
 )
 from safepred.errors import ConfigError
 from safepred.keys import digest, source_digest
-from safepred.models.stages import Stage, batch_statistics
+from safepred.models.encoders import batch_statistics
 from safepred.tasks.base import SafetyTask
+from safepred.tasks.stages import Stage
 
 #: the code that decides a stage's weights (its source is part of every stage's key: a
 #: stage trained by other code, say before a fix to how frames are read, is retrained, not
 #: reused as if it were this code's)
 TRAINING_CODE = ("safepred.staging", "safepred.models", "safepred.tasks", "safepred.data")
 
-#: every stage name a predictor declares (``models.stages``)
+#: every stage name a family declares (``tasks.stages``)
 STAGE_NAMES = ("encoder", "invariance", "forecaster", "evaluator", "predictor")
 
 #: builds a trainer: (callbacks, max_epochs or None) -> Trainer

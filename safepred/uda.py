@@ -73,15 +73,15 @@ def shift_evaluation(task, dm, latent_dir, ood: EpisodeStore | None, cfg: UDACon
     from safepred.errors import ConfigError
     from safepred.models.evaluators import CNNEvaluator
     from safepred.models.predictors import CompositeLatentPredictor
-    from safepred.tasks import SafetyTask
+    from safepred.tasks import CompositeLatentTask
 
     evaluator = getattr(task.predictor, "evaluator", None)
     if not isinstance(evaluator, CNNEvaluator) or latent_dir is None:
         raise ConfigError("uda needs a model with a VAE and a CNN image evaluator: use "
                           "--config safepred/variants/composite_image.yaml")
-    lat = SafetyTask(CompositeLatentPredictor(len(dm.horizons), dm.image_size, dm.action_dim,
-                                              latent_dim=task.predictor.encoder.latent_dim),
-                     dm.horizons)
+    lat = CompositeLatentTask(CompositeLatentPredictor(
+        len(dm.horizons), dm.image_size, dm.action_dim,
+        latent_dim=task.predictor.encoder.latent_dim), dm.horizons)
     lat.predictor.encoder.load_state_dict(task.predictor.encoder.state_dict())
     lat.stage = "evaluator"
     ds = dm.evaluator_datasets(1, latent_dir)

@@ -16,7 +16,7 @@ from safepred.data.datamodule import SequenceDataModule
 from safepred.data.store import Episode, EpisodeStore
 from safepred.errors import ConfigError
 from safepred.models import MonolithicCNN
-from safepred.tasks import SafetyTask
+from safepred.tasks import task_for
 
 HORIZONS = [2, 6]
 
@@ -73,7 +73,7 @@ def test_masked_labels_change_nothing(tmp_path):
     known = dm.datasets["test"].windows.known
     assert (~known[:, 1]).sum() > 100  # the long horizon is cut in many windows
     torch.manual_seed(0)
-    task = SafetyTask(MonolithicCNN(len(HORIZONS), 16, 2, hidden=8), HORIZONS)
+    task = task_for(MonolithicCNN(len(HORIZONS), 16, 2, hidden=8), HORIZONS)
     before = _everything(dm, task)
     _flip_masked(dm)
     after = _everything(dm, task)
@@ -181,7 +181,7 @@ def test_the_fitted_post_processors_are_inside_the_saved_model(tmp_path):
 
     dm = _datamodule(tmp_path / "data")
     torch.manual_seed(0)
-    task = SafetyTask(MonolithicCNN(len(HORIZONS), 16, 2, hidden=8), HORIZONS)
+    task = task_for(MonolithicCNN(len(HORIZONS), 16, 2, hidden=8), HORIZONS)
     _test(dm, task)
     monitor = SafetyMonitor(task.predictor, HORIZONS, 2, 16, 2, task.postprocessor, {})
     loaded = SafetyMonitor.load(monitor.save(tmp_path / "monitor.pt"))

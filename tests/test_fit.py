@@ -693,8 +693,7 @@ def test_the_invariance_stage_reads_new_palettes_as_the_familiar_look(tiny_conf,
 
     import safepred
     from safepred.data.views import AppearanceBatches, ViewDataset, view_episodes
-    from safepred.models.encoders import VAE
-    from safepred.models.stages import batch_statistics
+    from safepred.models.encoders import VAE, batch_statistics
 
     conf = yaml.safe_load(tiny_conf.read_text())
     conf["model"]["predictor"]["init_args"].update(views=6, views_per_frame=2)

@@ -1,7 +1,7 @@
 """Appearance views: the training frames drawn again under appearances never recorded.
 
 A simulator can draw a recorded moment of a drive anew under another palette, light and
-texture (``System.appearance_views``). The invariance stage (``models.stages.INVARIANCE``)
+texture (``System.appearance_views``). The invariance stage (``tasks.stages.INVARIANCE``)
 trains the encoder to give each such view the latent its trained self gives the recorded
 frame, so that a new track palette reaches the predictor as the familiar look would.
 

@@ -19,6 +19,8 @@ trained on.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import torch
 import torch.nn.functional as F
@@ -346,3 +348,21 @@ class VQVAE(nn.Module):
             out["consistency"] = (ze - clean).pow(2).sum((1, 2)).mean()
             out["loss"] = out["loss"] + out["consistency"]
         return out
+
+
+@contextmanager
+def batch_statistics(module: nn.Module, momentum: float | None = 0.0) -> Iterator[None]:
+    """Within the block every batch norm of ``module`` standardises by the batch's own
+    statistics and moves its running ones at ``momentum`` (0: leaves them as they are;
+    None: a cumulative average); after it each layer has its mode and momentum back."""
+    layers = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    saved = [(m.training, m.momentum) for m in layers]
+    for m in layers:
+        m.train()
+        m.momentum = momentum
+    try:
+        yield
+    finally:
+        for m, (mode, momentum) in zip(layers, saved, strict=True):
+            m.train(mode)
+            m.momentum = momentum

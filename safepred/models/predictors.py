@@ -4,8 +4,10 @@ packaging and the monitor treat them alike. Predictors with an encoder also expo
 ``forward_latents`` so their sequence parts can train on cached latents.
 
 Every predictor takes ``horizons`` (how many), ``image_size`` and ``action_dim`` first:
-the fit fills them in from the data. A new predictor type is one class here (a
-``SafetyPredictor`` with its ``stages``) and one variant YAML naming it."""
+the fit fills them in from the data. Each names the LightningModule of its family that
+trains it (``task``, a dotted path: ``safepred.tasks``), which declares its stages. A new
+variant within a family is one class here and one variant YAML naming it; a predictor of
+a new family names its own task (or declares ``stages`` for the generic one)."""
 
 from __future__ import annotations
 
@@ -18,16 +20,6 @@ from safepred.models.encoders import VAE, VQVAE
 from safepred.models.evaluators import CNNEvaluator, LatentEvaluator
 from safepred.models.forecasters import CodeForecaster, LatentForecaster, SequenceModel
 from safepred.models.spec import buildable
-from safepred.models.stages import (
-    ENCODER,
-    FORECASTER,
-    IMAGE_EVALUATOR,
-    IMAGE_PREDICTOR,
-    LATENT_EVALUATOR,
-    LATENT_PREDICTOR,
-    Stage,
-    with_invariance,
-)
 
 
 def make_encoder(kind: str, image_size: int, latent_dim: int, kl_weight: float = 1.0,
@@ -52,12 +44,22 @@ def make_encoder(kind: str, image_size: int, latent_dim: int, kl_weight: float =
     raise ValueError(f"unknown encoder {kind!r}; use vae or vqvae")
 
 
-class SafetyPredictor(nn.Module):
-    """Base class: ``forward(images, actions) -> logits (B, K)``; ``stages`` to train, in
-    order (see ``models.stages``); ``out_steps`` latents per horizon reach the evaluator;
-    ``encoder`` is the per-frame encoder (None for a predictor without one)."""
+def window_logits(predictor: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The whole predictor's logits (B, K): over cached latents when the batch has them
+    (each frame encoded once per episode, not once per window it is in), else over images."""
+    if "latents" in batch:
+        return predictor.forward_latents(batch["latents"], batch["actions"])
+    return predictor(batch["images"], batch["actions"])
 
-    stages: tuple[Stage, ...] = (IMAGE_PREDICTOR,)
+
+class SafetyPredictor(nn.Module):
+    """Base class: ``forward(images, actions) -> logits (B, K)``; ``task``: the dotted path
+    of the LightningModule that trains it (``safepred.tasks``; the generic ``SafetyTask``
+    trains a predictor of its own declared ``stages``, else the whole predictor on its
+    windows); ``out_steps`` latents per horizon reach the evaluator; ``encoder`` is the
+    per-frame encoder (None for a predictor without one)."""
+
+    task: str = "safepred.tasks.SafetyTask"
     out_steps: int = 1
     #: appearances the invariance stage draws the training frames under (0: no stage)
     views: int = 0
@@ -70,7 +72,7 @@ class SafetyPredictor(nn.Module):
         self.encoder: nn.Module | None = None
 
     def _set_views(self, views: int, views_per_frame: int) -> None:
-        """The invariance stage's setting (``models.stages.INVARIANCE``): draw the training
+        """The invariance stage's setting (``tasks.stages.INVARIANCE``): draw the training
         frames under ``views`` appearances, ``views_per_frame`` each (0 views: no stage)."""
         if views < 0 or not 1 <= views_per_frame or (views and views_per_frame > views):
             raise ValueError(f"views must be >= 0 and views_per_frame in [1, views], got "
@@ -101,6 +103,8 @@ class SafetyPredictor(nn.Module):
 class MonolithicCNN(SafetyPredictor):
     """CNN on the window's current image (+ its action): E and V in one network."""
 
+    task = "safepred.tasks.MonolithicTask"
+
     def __init__(self, horizons: int, image_size: int = 64, action_dim: int = 2,
                  use_action: bool = True, hidden: int = 128) -> None:
         super().__init__(horizons, image_size, action_dim)
@@ -114,6 +118,8 @@ class MonolithicCNN(SafetyPredictor):
 @buildable
 class MonolithicSequence(SafetyPredictor):
     """Encoder latents of the window (+ actions) -> LSTM/BiLSTM/Transformer -> logits."""
+
+    task = "safepred.tasks.MonolithicTask"
 
     def __init__(self, horizons: int, image_size: int = 64, action_dim: int = 2,
                  kind: Literal["lstm", "bilstm", "transformer"] = "lstm",
@@ -130,10 +136,6 @@ class MonolithicSequence(SafetyPredictor):
         self.seq = SequenceModel(kind, encoder.latent_dim + action_dim, hidden)
         self.head = nn.Linear(self.seq.out_features, horizons)
 
-    @property
-    def stages(self) -> tuple[Stage, ...]:
-        return with_invariance((ENCODER, LATENT_PREDICTOR), self.views)
-
     def forward_latents(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.head(self.seq(torch.cat([latents, actions], -1)))
 
@@ -145,6 +147,8 @@ class CompositeLatentPredictor(SafetyPredictor):
     With ``forecaster="vq_transformer"`` the encoder is a VQ-VAE and the forecaster
     predicts the future frames' discrete codes; their codebook vectors go to the evaluator.
     """
+
+    task = "safepred.tasks.CompositeLatentTask"
 
     def __init__(self, horizons: int, image_size: int = 64, action_dim: int = 2,
                  forecaster: Literal["lstm", "bilstm", "transformer", "vq_transformer"] = "lstm",
@@ -170,10 +174,6 @@ class CompositeLatentPredictor(SafetyPredictor):
                                                hidden)
         self.evaluator = LatentEvaluator(d, evaluator_hidden)
 
-    @property
-    def stages(self) -> tuple[Stage, ...]:
-        return with_invariance((ENCODER, FORECASTER, LATENT_EVALUATOR), self.views)
-
     def forecast(self, latents: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Forecast latents (B, K, n, D)."""
         out = self.forecaster(latents, actions)
@@ -192,7 +192,7 @@ class CompositeImagePredictor(SafetyPredictor):
     """Image forecaster P_g (E -> latent forecaster -> VAE decoder) -> CNN image evaluator V
     trained on real labelled frames. The decoded frames are what MEMO adapts to."""
 
-    stages = (ENCODER, FORECASTER, IMAGE_EVALUATOR)
+    task = "safepred.tasks.CompositeImageTask"
 
     def __init__(self, horizons: int, image_size: int = 64, action_dim: int = 2,
                  forecaster: Literal["lstm", "bilstm", "transformer"] = "lstm",

@@ -1,7 +1,10 @@
-"""``SafetyTask``: trains one stage of a predictor at a time and tests the whole pipeline.
+"""``SafetyTask``: the shared base of every family's LightningModule; it trains one stage
+of a predictor at a time and tests the whole pipeline.
 
-``stage`` names the stage being trained; the predictor declares its stages
-(``models.stages``): the part each trains, what it reads and its loss. Losses are on
+``stage`` names the stage being trained; the family's task declares its predictors'
+stages (``stages_of``; ``tasks.stages``): the part each trains, what it reads and its
+loss. A predictor names the task of its family (``SafetyPredictor.task``), and
+``task_for`` builds it: that is what a config's ``model`` section builds. Losses are on
 logits (BCE-with-logits = 2-class cross-entropy, no softmax before the loss). Testing runs
 the full window -> P(safe) call, over cached latents when the batch has them, and reports
 F1 / FPR / ECE / Brier per horizon through torchmetrics (raw and, once the pipeline's
@@ -21,8 +24,9 @@ from torch import nn
 from safepred.calibration.metrics import safety_metrics
 from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
-from safepred.models.predictors import SafetyPredictor
-from safepred.models.stages import Stage, window_logits
+from safepred.imports import dotted
+from safepred.models.predictors import SafetyPredictor, window_logits
+from safepred.tasks.stages import IMAGE_PREDICTOR, Stage
 
 
 class SafetyTask(L.LightningModule):
@@ -53,6 +57,10 @@ class SafetyTask(L.LightningModule):
                  lr_factor: float = 0.1, lr_patience: int = 5, threshold: float = 0.5) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["predictor"])
+        family = dotted(getattr(predictor, "task", "safepred.tasks.SafetyTask"), "task")
+        if not isinstance(self, family):
+            raise ValueError(f"{type(predictor).__name__} is trained by {family.__name__}, not "
+                             f"{type(self).__name__}: build it with safepred.tasks.task_for")
         if predictor.horizons != len(horizons):
             raise ValueError(f"the predictor has {predictor.horizons} outputs for "
                              f"{len(horizons)} horizons {list(horizons)}")
@@ -74,10 +82,15 @@ class SafetyTask(L.LightningModule):
         """Latents per horizon that reach the evaluator (1 unless the predictor says)."""
         return self.predictor.out_steps
 
+    def stages_of(self, predictor: nn.Module) -> tuple[Stage, ...]:
+        """The training stages of ``predictor``, in order (what a family's task declares;
+        here: those a predictor of its own declares, else the whole predictor at once)."""
+        return tuple(getattr(predictor, "stages", None) or (IMAGE_PREDICTOR,))
+
     @property
     def stages(self) -> tuple[Stage, ...]:
         """The predictor's training stages, in order."""
-        return self.predictor.stages
+        return self.stages_of(self.predictor)
 
     @property
     def current(self) -> Stage:
@@ -221,3 +234,30 @@ class SafetyTask(L.LightningModule):
             for j, k in enumerate(horizons):
                 # NaN (e.g. FPR without unsafe windows) is logged too: MLflow stores it
                 self.log(f"{prefix}/{name}_k{k}", float(per_k[j]))
+
+
+def task_for(predictor: SafetyPredictor, horizons: list[int], lr: float = 1e-3,
+             lr_factor: float = 0.1, lr_patience: int = 5, threshold: float = 0.5
+             ) -> SafetyTask:
+    """The LightningModule of ``predictor``'s family (``predictor.task``), training it.
+
+    In a config the predictor is a nested ``class_path`` (its ``horizons``, ``image_size``
+    and ``action_dim`` come from the data)::
+
+        model:
+          predictor:
+            class_path: safepred.models.MonolithicSequence
+            init_args: {kind: transformer}
+
+    Args:
+        predictor: the plain torch predictor to train, stage by stage.
+        horizons: the k values (one output per horizon, metric names use them).
+        lr: Adam learning rate.
+        lr_factor, lr_patience: ReduceLROnPlateau on the stage's validation loss.
+        threshold: P(safe) above which a sample is labelled safe for F1/FPR.
+    """
+    family = dotted(getattr(predictor, "task", "safepred.tasks.SafetyTask"), "task")
+    if not (isinstance(family, type) and issubclass(family, SafetyTask)):
+        raise ValueError(f"{type(predictor).__name__}.task names {family!r}, which is not a "
+                         "SafetyTask subclass")
+    return family(predictor, horizons, lr, lr_factor, lr_patience, threshold)

@@ -131,13 +131,13 @@ def test_recolour_maps_a_share_of_the_batch_through_random_affine_colour_maps():
 
 def test_augmentation_is_part_of_the_encoder_stage_key():
     from safepred.models import MonolithicSequence
-    from safepred.tasks import SafetyTask
+    from safepred.tasks import task_for
 
     for name in ("augment", "colour", "state_weight"):
-        specs = [SafetyTask(MonolithicSequence(2, 16, 2, **{name: a}), [2, 4]).stage_spec(
+        specs = [task_for(MonolithicSequence(2, 16, 2, **{name: a}), [2, 4]).stage_spec(
             "encoder") for a in (0.0, 0.5)]
         assert specs[0]["hparams"][name] == 0.0 and specs[1]["hparams"][name] == 0.5
-    specs = [SafetyTask(MonolithicSequence(2, 16, 2, frames=f), [2, 4]).stage_spec("encoder")
+    specs = [task_for(MonolithicSequence(2, 16, 2, frames=f), [2, 4]).stage_spec("encoder")
              for f in ("rgb", "structure")]
     assert specs[0]["hparams"]["frames"] == "rgb"
     assert specs[1]["hparams"]["frames"] == "structure"
@@ -258,14 +258,16 @@ def test_state_supervision_pulls_the_latent_to_the_true_state(kind):
 
 def test_views_add_the_invariance_stage_last_and_need_a_vae():
     from safepred.models import CompositeLatentPredictor, MonolithicSequence
+    from safepred.tasks import task_for
 
-    plain = MonolithicSequence(2, 32, latent_dim=8)
-    assert [s.name for s in plain.stages] == ["encoder", "predictor"]
+    def stages(predictor):
+        return [s.name for s in task_for(predictor, [2, 4]).stages]
+
+    assert stages(MonolithicSequence(2, 32, latent_dim=8)) == ["encoder", "predictor"]
     viewed = MonolithicSequence(2, 32, latent_dim=8, views=4, views_per_frame=2)
-    assert [s.name for s in viewed.stages] == ["encoder", "predictor", "invariance"]
+    assert stages(viewed) == ["encoder", "predictor", "invariance"]
     composite = CompositeLatentPredictor(2, 32, latent_dim=8, views=3)
-    assert [s.name for s in composite.stages] == [
-        "encoder", "forecaster", "evaluator", "invariance"]
+    assert stages(composite) == ["encoder", "forecaster", "evaluator", "invariance"]
     with pytest.raises(ValueError, match="views_per_frame"):
         MonolithicSequence(2, 32, latent_dim=8, views=2, views_per_frame=3)
     with pytest.raises(ValueError, match="VAE"):
@@ -274,7 +276,7 @@ def test_views_add_the_invariance_stage_last_and_need_a_vae():
 
 def test_the_invariance_loss_pulls_a_view_to_the_recorded_frames_latent():
     from safepred.models import MonolithicSequence
-    from safepred.models.stages import INVARIANCE
+    from safepred.tasks.stages import INVARIANCE
 
     torch.manual_seed(0)
     predictor = MonolithicSequence(2, 32, latent_dim=8, views=4)

@@ -10,7 +10,7 @@ from safepred.models import (
     MonolithicCNN,
     MonolithicSequence,
 )
-from safepred.tasks import SafetyTask
+from safepred.tasks import SafetyTask, task_for
 
 HORIZONS = [2, 4]
 M, S, A, D = 3, 32, 2, 16
@@ -49,7 +49,7 @@ def task(predictor=MonolithicCNN, **kwargs) -> SafetyTask:
     """The one task around a predictor of the family, sized for the synthetic data."""
     if predictor is not MonolithicCNN:
         kwargs.setdefault("latent_dim", D)
-    return SafetyTask(predictor(len(HORIZONS), S, A, **kwargs), HORIZONS)
+    return task_for(predictor(len(HORIZONS), S, A, **kwargs), HORIZONS)
 
 
 TASKS = [
@@ -129,9 +129,44 @@ def test_stage_specs_cover_only_what_decides_each_stage():
     assert task().stage_inputs("predictor") == ()
 
 
-def test_stages_are_declared_where_the_predictor_is():
-    """Every predictor declares its stages; a stage that reads latents comes after one
-    that trains the encoder, and only declared names can be set."""
+def test_each_family_has_its_own_task_and_a_predictor_of_ones_own_its_declared_stages():
+    """A predictor is trained by its family's LightningModule (``task_for``), which no
+    other family's task stands in for; a predictor of a new family that declares its
+    own stages is trained by the shared base."""
+    from safepred.models import (
+        CompositeImagePredictor,
+        CompositeLatentPredictor,
+        MonolithicCNN,
+        MonolithicSequence,
+        SafetyPredictor,
+    )
+    from safepred.tasks import CompositeImageTask, CompositeLatentTask, MonolithicTask
+    from safepred.tasks.stages import ENCODER, LATENT_PREDICTOR
+
+    for predictor, family in ((MonolithicCNN, MonolithicTask),
+                              (MonolithicSequence, MonolithicTask),
+                              (CompositeLatentPredictor, CompositeLatentTask),
+                              (CompositeImagePredictor, CompositeImageTask)):
+        made = task_for(predictor(len(HORIZONS), S, A), HORIZONS)
+        assert type(made) is family
+        with pytest.raises(ValueError, match=f"trained by {family.__name__}"):
+            SafetyTask(predictor(len(HORIZONS), S, A), HORIZONS)
+    with pytest.raises(ValueError, match="trained by CompositeLatentTask"):
+        MonolithicTask(CompositeLatentPredictor(len(HORIZONS), S, A), HORIZONS)
+
+    class Own(MonolithicSequence):  # a new family: its own stages, the shared task
+        task = "safepred.tasks.SafetyTask"
+        stages = (ENCODER, LATENT_PREDICTOR)
+
+    own = task_for(Own(len(HORIZONS), S, A, latent_dim=8), HORIZONS)
+    assert type(own) is SafetyTask and [s.name for s in own.stages] == ["encoder", "predictor"]
+    assert [s.name for s in task_for(SafetyPredictor(len(HORIZONS), S, A), HORIZONS).stages] \
+        == ["predictor"]
+
+
+def test_stages_are_declared_by_the_family():
+    """Every family declares its predictors' stages; a stage that reads latents comes
+    after one that trains the encoder, and only declared names can be set."""
     for make in TASKS:
         made = make()
         names = [s.name for s in made.stages]
@@ -156,7 +191,7 @@ def test_state_supervision_on_a_store_without_true_states_is_one_clear_error(tmp
 
     _store(tmp_path / "tubs", [30] * 30)  # states all 0
     dm = SequenceDataModule(str(tmp_path / "tubs"), window=3, horizons=HORIZONS)
-    t = SafetyTask(MonolithicSequence(len(HORIZONS), 16, A, latent_dim=8, state_weight=1.0),
+    t = task_for(MonolithicSequence(len(HORIZONS), 16, A, latent_dim=8, state_weight=1.0),
                    HORIZONS)
     with pytest.raises(ConfigError, match=r"state_weight is 1.0, but the store .* records "
                                           r"no true states .*: set it to 0"):

@@ -1,21 +1,25 @@
-"""The training stages of a predictor, declared as data.
+"""The training stages, declared as data, and the steps every family shares.
 
-A predictor lists its ``stages`` in training order. Each names the part it trains, what its
-samples read (raw images, or the latents a trained encoder gives), which earlier stages
-its data depend on, its loss, and the task hyperparameters that change how it trains.
-``safepred.staging`` trains them in order; nothing else needs to know a stage by name.
+A family's task (``tasks.monolithic``, ``tasks.composite``) lists its predictors' stages
+in training order. Each names the part it trains, what its samples read (raw images, or
+the latents a trained encoder gives), which earlier stages its data depend on, its loss,
+and the task hyperparameters that change how it trains. ``safepred.staging`` trains them
+in order; nothing else needs to know a stage by name. Here: the encoder's stage, the
+invariance to appearance, and a whole predictor trained on its windows' labels.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from safepred.models.encoders import batch_statistics
+from safepred.models.predictors import window_logits
 
 Batch = dict[str, torch.Tensor]
 #: a stage's loss: (predictor, batch) -> (loss, logits of P(safe) or None)
@@ -36,47 +40,10 @@ def label_loss(logits: torch.Tensor, batch: Batch) -> torch.Tensor:
     return weighted_mean(F.binary_cross_entropy_with_logits(logits, y, reduction="none"), w)
 
 
-def window_logits(predictor: nn.Module, batch: Batch) -> torch.Tensor:
-    """The whole predictor's logits (B, K): over cached latents when the batch has them
-    (each frame encoded once per episode, not once per window it is in), else over images."""
-    if "latents" in batch:
-        return predictor.forward_latents(batch["latents"], batch["actions"])
-    return predictor(batch["images"], batch["actions"])
-
-
 def reconstruction(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, None]:
     """The encoder's own loss (VAE / VQ-VAE) on the window's current frame (and its true
     state, which the encoder's state supervision reads)."""
     return predictor.encoder.loss(batch["images"][:, -1], batch.get("state"))["loss"], None
-
-
-def forecast(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, None]:
-    """MSE on the true future latents, or cross-entropy on the future codes; forecast
-    steps past the episode's end weigh nothing."""
-    out = predictor.forecaster(batch["latents"], batch["actions"])
-    fm = batch.get("future_mask", torch.ones(out.shape[:2], device=out.device))
-    if "future_codes" in batch and out.dim() == 5:
-        ce = F.cross_entropy(out.movedim(-1, 1), batch["future_codes"], reduction="none")
-        return weighted_mean(ce, fm), None
-    return weighted_mean((out - batch["future"]).pow(2), fm), None
-
-
-@contextmanager
-def batch_statistics(module: nn.Module, momentum: float | None = 0.0) -> Iterator[None]:
-    """Within the block every batch norm of ``module`` standardises by the batch's own
-    statistics and moves its running ones at ``momentum`` (0: leaves them as they are;
-    None: a cumulative average); after it each layer has its mode and momentum back."""
-    layers = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
-    saved = [(m.training, m.momentum) for m in layers]
-    for m in layers:
-        m.train()
-        m.momentum = momentum
-    try:
-        yield
-    finally:
-        for m, (mode, momentum) in zip(layers, saved, strict=True):
-            m.train(mode)
-            m.momentum = momentum
 
 
 def appearance_invariance(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, None]:
@@ -95,18 +62,6 @@ def appearance_invariance(predictor: nn.Module, batch: Batch) -> tuple[torch.Ten
         views = (encoder.encode(batch["views"]) - target).pow(2).sum(1).mean()
         frames = (encoder.encode(batch["images"]) - target).pow(2).sum(1).mean()
     return views + frames, None
-
-
-def frame_labels(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-    """An image evaluator on real labelled frames."""
-    logits = predictor.evaluator(batch["images"][:, -1])
-    return label_loss(logits, batch), logits
-
-
-def latent_labels(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-    """A latent evaluator on the true latents of the steps ending at the labelled step."""
-    logits = predictor.evaluator(batch["latents"])[:, None]
-    return label_loss(logits, batch), logits
 
 
 def window_labels(predictor: nn.Module, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
@@ -176,11 +131,5 @@ def with_invariance(stages: tuple[Stage, ...], views: int) -> tuple[Stage, ...]:
     return (*stages, INVARIANCE) if views > 0 else stages
 
 
-FORECASTER = Stage("forecaster", "forecaster", "latents", forecast, after=("encoder",),
-                   hparams=("out_steps",))
-IMAGE_EVALUATOR = Stage("evaluator", "evaluator", "images", frame_labels, samples="steps",
-                        hparams=("out_steps",))
-LATENT_EVALUATOR = Stage("evaluator", "evaluator", "latents", latent_labels, samples="steps",
-                         after=("encoder",), hparams=("out_steps",))
 IMAGE_PREDICTOR = Stage("predictor", None, "images", window_labels)
 LATENT_PREDICTOR = Stage("predictor", None, "latents", window_labels, after=("encoder",))
