@@ -14,6 +14,8 @@ import difflib
 import importlib
 import sys
 
+from safepred import __version__
+
 #: subcommand -> the module whose ``main(argv)`` runs it, and what it does
 COMMANDS = {
     "fit": ("safepred.fit", "train, calibrate, bound, test, log and register a model"),
@@ -44,8 +46,6 @@ def main(argv: list[str] | None = None) -> int:
         print(usage(), file=sys.stdout if argv else sys.stderr)
         return 0 if argv else 2
     if argv[0] in ("-V", "--version"):
-        from safepred import __version__
-
         print(f"safepred {__version__}")
         return 0
     name, rest = argv[0], argv[1:]

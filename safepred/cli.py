@@ -7,14 +7,21 @@ a bad key or value is one line that names the closest valid key.
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import importlib
 import inspect
 import re
-from argparse import SUPPRESS
+from argparse import SUPPRESS, RawDescriptionHelpFormatter
 from typing import Any, TypeVar
 
-from jsonargparse import ActionConfigFile, ArgumentError, ArgumentParser, Namespace
+from jsonargparse import (
+    ActionConfigFile,
+    ArgumentError,
+    ArgumentParser,
+    DefaultHelpFormatter,
+    Namespace,
+)
 
 from safepred.errors import ConfigError, SafepredError
 
@@ -24,10 +31,6 @@ def make_parser(prog: str, description: str | None) -> ArgumentParser:
     """A parser with ``--config`` (repeatable) and ``--print_config``. A command that
     reads the fit's config files defines its own arguments, then calls
     ``accept_fit_keys`` (so one ``conf/<system>.yaml`` serves every command)."""
-    from argparse import RawDescriptionHelpFormatter
-
-    from jsonargparse import DefaultHelpFormatter
-
     class Formatter(DefaultHelpFormatter, RawDescriptionHelpFormatter):
         pass
 
@@ -90,8 +93,6 @@ def build(cls: type[T], value: Any, key: str) -> T:
 
 def _plain(value: Any) -> Any:
     """Dataclasses inside ``value`` as mappings (jsonargparse leaves defaults as objects)."""
-    import dataclasses
-
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, Namespace):
@@ -140,6 +141,7 @@ def explain_parse_error(message: str, parser: ArgumentParser) -> str:
                     re.S)
     if bad and "not accessible" in message:
         key, path = bad.groups()
+        # the models (torch) only to name a bad predictor key's choices
         from safepred.models import SafetyPredictor
         from safepred.models.spec import BUILDABLE
 

@@ -1,12 +1,12 @@
 """The engine: one fit of a pipeline, from its trained stages to its registered model.
 
-``safepred.fit`` (the command) parses the config, opens the MLflow run and closes it with
-the outcome; ``fit_pipeline`` does the work in between and never returns into the
-command: it trains every stage the predictor declares (``staging``), fits the
-post-processor's input domain on the training frames, calibrates and bounds on cal and
-val and tests on test (``PostProcessCallback``), scores the state oracle, runs the shift
-evaluation where asked, admits the blur the monitor tolerates (on cal) and registers the
-pipeline.
+``fit`` runs the whole fit of a config (what ``python -m safepred.fit`` and the sweep's
+children call): it builds the task and data (``settings.make_cli``), opens the MLflow run
+and closes it once with the outcome. ``fit_pipeline`` does the work in between: it trains
+every stage the family declares (``staging``), hands the post-processor its inputs (it
+fits itself, step by step, when testing starts: ``PostProcessCallback``), tests on test,
+scores the state oracle, runs the shift evaluation where asked, and registers the
+pipeline with the blur its monitor tolerates (``admit_blur``, on cal).
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from safepred.collection import CollectConfig, collect, share_controller
 from safepred.data.datamodule import SequenceDataModule, uint8_to_chw
 from safepred.data.latents import load_latents
 from safepred.data.store import EpisodeStore
+from safepred.errors import DataError, disk_full
 from safepred.evaluation import score_store
 from safepred.keys import digest
 from safepred.models.encoders import (
@@ -44,10 +45,12 @@ from safepred.models.encoders import (
 from safepred.monitor import SafetyMonitor
 from safepred.oracle import oracle_metrics
 from safepred.registry import log_monitor
+from safepred.settings import make_cli
 from safepred.staging import appearance_views, fit_stage, train_stages
 from safepred.systems import make_system
 from safepred.systems.base import System
 from safepred.tasks.base import SafetyTask
+from safepred.tracking import close_run, fit_logger, tracking_uri
 from safepred.uda import UDAConfig, shift_evaluation, shifted_config
 
 
@@ -332,3 +335,39 @@ def admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
         return rows, np.concatenate(sharp) if sharp else np.zeros((0, 2))
 
     monitor.postprocessor.fit_blur(score, adapts=getattr(monitor, "norm", None) is not None)
+
+
+def fit(argv: list[str] | Any | None = None) -> dict[str, float]:
+    """Run the whole fit in its MLflow run, closed once with its outcome (a disk found full
+    named as such); returns the test metrics. ``argv``: command-line arguments, or
+    a config object (a dict, or the Namespace a fit parser gives, as the sweep passes)."""
+    cli = make_cli(argv)
+    task: SafetyTask = cli.model
+    dm: SequenceDataModule = cli.datamodule
+    dm.setup()
+    report_units(dm)
+    system = dm.store.manifest.get("name") or dm.store.manifest.get("system", "custom")
+    tags = run_tags(task, dm, system, cli.config.get("seed_everything"), cli.config.get("tags"))
+    logger = fit_logger(cli.config_init["trainer"].get("logger"),
+                        cli.config.get("experiment") or system, tags)
+    try:
+        results = fit_pipeline(task, dm, system, logger, FitSettings(
+            cli.sections, cli.config, cli.instantiate_trainer))
+    except (KeyboardInterrupt, SystemExit):
+        # Ctrl-C or SIGTERM (see main); Lightning turns the interrupt into SystemExit
+        close_run(logger, "KILLED")
+        raise
+    except BaseException as exc:
+        closed = close_run(logger, "FAILED")
+        where = disk_full(exc)
+        if where is None:
+            raise
+        raise DataError(
+            f"the disk is full ({where}): free space where the MLflow store "
+            f"({tracking_uri()}) and the data ({dm.root}) live, and rerun"
+            + ("" if closed else "; this run could not be marked FAILED, so the next fit "
+               "marks it KILLED")) from None
+    if not close_run(logger, "FINISHED"):
+        raise DataError("the fit finished but its MLflow run could not be closed (is the "
+                        "store's disk full?); the next fit marks it KILLED")
+    return results

@@ -1,5 +1,8 @@
 """One error type for bad input, so entry points can print a single clear message."""
 
+import errno
+import sys
+
 
 class SafepredError(Exception):
     """Bad input or state: the message names the problem and how to fix it."""
@@ -16,8 +19,6 @@ class DataError(SafepredError, ValueError):
 def disk_full(exc: BaseException | None) -> str | None:
     """Where a full disk shows in ``exc`` or the exceptions behind it (an ``ENOSPC``
     OSError's file, or SQLite's "database or disk is full"), else None."""
-    import errno
-
     seen: set[int] = set()
     while exc is not None and id(exc) not in seen:
         seen.add(id(exc))
@@ -31,8 +32,6 @@ def disk_full(exc: BaseException | None) -> str | None:
 
 def run_main(fn, *args) -> int:
     """Run an entry point; bad input ends it with one clear message and exit code 2."""
-    import sys
-
     try:
         fn(*args)
     except SystemExit as exc:  # --help / --print_config

@@ -33,6 +33,7 @@ import json
 import os
 import shutil
 import sys
+import warnings
 from contextlib import nullcontext
 from pathlib import Path
 
@@ -41,6 +42,8 @@ import torch
 from torch import nn
 
 import safepred
+from safepred.cli import make_parser, parse
+from safepred.console import quiet
 from safepred.errors import ConfigError, DataError, run_main
 from safepred.runtime import SUMS, encode_arrays, sha256
 
@@ -144,8 +147,6 @@ class _Whole(nn.Module):
 
 def _onnx(module: nn.Module, args: tuple, path: Path, inputs: list[str], outputs: list[str],
           dynamic: dict[str, dict[int, str]]) -> None:
-    import warnings
-
     fast = torch.backends.mha.get_fastpath_enabled()
     # the Transformer's fused inference kernel has no ONNX form: trace the plain ops
     torch.backends.mha.set_fastpath_enabled(False)
@@ -230,8 +231,6 @@ def export(monitor, out: str | Path) -> Path:
 
 def parser():
     """``safepred export``'s parser."""
-    from safepred.cli import make_parser
-
     p = make_parser("python -m safepred.export", __doc__)
     p.add_argument("--model_uri", type=str, required=True,
                    help="models:/safepred-<system>@champion, runs:/<id>/model or a monitor file")
@@ -241,8 +240,6 @@ def parser():
 
 
 def _main(argv: list[str] | None) -> Path:
-    from safepred.cli import parse
-
     args = parse(parser(), argv)
     if not args.out:
         raise ConfigError("--out must name a folder")
@@ -261,8 +258,6 @@ def _main(argv: list[str] | None) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     """Export a fitted monitor; prints where the bundle went and what it holds."""
-    from safepred.console import quiet
-
     quiet()
     return run_main(_main, sys.argv[1:] if argv is None else argv)
 

@@ -7,6 +7,7 @@ import functools
 import hashlib
 import importlib
 import json
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
@@ -22,8 +23,6 @@ def source_digest(*packages: str) -> str:
     """A short stable hash of the source of ``packages`` (modules or whole packages, by
     import name) and of the torch and Lightning versions: what computes an artefact, so
     that an artefact trained by other code is never taken for one of this code's."""
-    from importlib.metadata import version
-
     h = hashlib.blake2b(digest_size=8)
     for name in packages:
         module = importlib.import_module(name)

@@ -23,6 +23,7 @@ intervals); ``reset`` returns everything to the fitted model.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
 from typing import Any
 
@@ -62,6 +63,9 @@ class MonitorLoop:
         #: normalisation adaptation in ``step`` (``off`` / ``always`` / ``shifted``) and
         #: MEMO (``off`` unless the backend supports it)
         self.adapt, self.memo_mode = "off", "off"
+        #: the monitor's own runtime policy, from the saved config (``configure``)
+        config = self.postprocessor.alarm.config
+        self.when_shifted, self.adapt_reset = config.when_shifted, config.adapt_reset
         self._lost = False
         self._frames: deque = deque(maxlen=self.window)
         self._latents: deque = deque(maxlen=self.window)
@@ -125,6 +129,34 @@ class MonitorLoop:
     def threshold(self) -> float:
         return self.postprocessor.threshold
 
+    def configure(self, when_shifted: str | None = None, adapt_reset: str | None = None,
+                  adapt: str | None = None, adapt_momentum: float | None = None,
+                  memo: str | None = None) -> None:
+        """Set this monitor's runtime policy (what a replay or a deployment chooses besides
+        the fitted model; None keeps the saved setting): the shifted windows' alarm, when
+        the adapted normalisation resets, the adaptation and MEMO. The saved config is
+        never changed; the settings are checked as ``monitor.*`` keys are."""
+        config = self.postprocessor.alarm.config
+        changes = {k: v for k, v in {"when_shifted": when_shifted, "adapt_reset": adapt_reset,
+                                     "adapt": adapt, "adapt_momentum": adapt_momentum,
+                                     "memo": memo}.items() if v is not None}
+        chosen = dataclasses.replace(config, **changes)  # checked as a config is
+        self.when_shifted, self.adapt_reset = chosen.when_shifted, chosen.adapt_reset
+        if adapt is not None or adapt_momentum is not None:
+            self.set_adaptation(chosen.adapt, chosen.adapt_momentum)
+        if memo is not None:
+            self.set_memo(chosen.memo, chosen.memo_views, chosen.memo_lr)
+
+    def set_adaptation(self, mode: str, momentum: float | None = None) -> None:
+        """Adapt normalisation in ``step`` (a backend that can overrides this)."""
+        if mode != "off":
+            raise DataError(f"this monitor cannot adapt its normalisation (adapt={mode!r})")
+
+    def set_memo(self, mode: str, views: int = 8, lr: float = 5e-3) -> None:
+        """MEMO in the loop (a backend that can overrides this)."""
+        if mode != "off":
+            raise DataError(f"this monitor has no MEMO (memo={mode!r})")
+
     def enable_online(self, config: OnlineConfig | None = None) -> OnlineBounds:
         """Adapt the intervals (with ``recalibrate`` the chance, with ``alarm`` the alarm
         thresholds) to drift from the monitor's own delayed outcomes (see
@@ -184,7 +216,7 @@ class MonitorLoop:
                             "reload or retrain the model")
         outside = None if why is None else np.asarray(why, object) != ""
         out = self.postprocessor(raw, self.online, latents, outside, self.recalibration,
-                                 self.online_alarm)
+                                 self.online_alarm, self.when_shifted)
         out["reason"] = np.full(len(raw), "", dtype=object) if why is None else \
             np.asarray(why, object)
         return out
@@ -273,7 +305,7 @@ class MonitorLoop:
         ``end_episode`` to resolve them). What the deployment learnt stays: the online
         intervals, and the adapted normalisation statistics unless ``monitor.adapt_reset``
         is ``episode`` (then they return to the fitted ones). ``reset`` restores all."""
-        if self.postprocessor.alarm.config.adapt_reset == "episode":
+        if self.adapt_reset == "episode":
             self._reset_adaptation()
             self._lost = False
         self._clear_window()

@@ -21,6 +21,7 @@ weights restored after every window, so it stays stateless); ``adapted`` says wh
 
 from __future__ import annotations
 
+import hashlib
 import json
 from contextlib import nullcontext
 from pathlib import Path
@@ -32,9 +33,11 @@ import torch
 from safepred.adaptation.memo import WindowMEMO
 from safepred.adaptation.norm import NormAdaptation
 from safepred.atomic import atomic_path
+from safepred.calibration.alarm import ADAPT
 from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
 from safepred.loop import MonitorLoop
+from safepred.models.spec import build, spec_of
 
 
 class SafetyMonitor(MonitorLoop):
@@ -66,8 +69,6 @@ class SafetyMonitor(MonitorLoop):
         """Adapt the encoder's normalisation statistics in ``step``: ``off``, ``always`` or
         ``shifted`` (while the shift score flags the frames; ``monitor.adapt``). A
         predictor without an encoder, or one without batch norm, has nothing to adapt."""
-        from safepred.calibration.alarm import ADAPT
-
         if mode not in ADAPT:
             raise DataError(f"adaptation must be one of {list(ADAPT)}, got {mode!r}")
         if self.norm is not None:
@@ -84,8 +85,6 @@ class SafetyMonitor(MonitorLoop):
         ``predict_episode``): ``off``, ``always`` or ``shifted`` (``monitor.memo``). A
         predictor without an encoder has no latent window to augment (MEMO of an image
         evaluator is ``safepred.uda``'s offline report)."""
-        from safepred.calibration.alarm import ADAPT
-
         if mode not in ADAPT:
             raise DataError(f"MEMO must be one of {list(ADAPT)}, got {mode!r}")
         self.memo, self.memo_mode = None, "off"
@@ -138,8 +137,6 @@ class SafetyMonitor(MonitorLoop):
         """Write the monitor to one file (atomically) that loads without running code:
         the predictor as a JSON spec plus its ``state_dict``, the post-processor as plain
         arrays (``torch.load(weights_only=True)`` reads it)."""
-        from safepred.models.spec import spec_of
-
         path = Path(path)
         state: dict[str, Any] = {
             "format": FORMAT,
@@ -166,8 +163,6 @@ class SafetyMonitor(MonitorLoop):
             DataError: not a monitor file (or one written by an older version), or one
                 whose contents differ from its digest.
         """
-        from safepred.models.spec import build
-
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as exc:  # torch raises UnpicklingError for anything but data
@@ -204,8 +199,6 @@ FORMAT = "safepred-monitor/3"
 def digest(state: dict) -> str:
     """The SHA-256 of a monitor file's contents (every entry but ``digest`` itself, tensors
     by dtype, shape and bytes), so that a flipped bit or an edited setting shows."""
-    import hashlib
-
     h = hashlib.sha256()
 
     def feed(value, top: bool = False) -> None:

@@ -27,6 +27,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from safepred.atomic import atomic_path, remove_stale
+from safepred.cli import make_parser, parse
+from safepred.console import quiet
 from safepred.data.tubs import TubLabelConfig, record_label, session_arrays, tub_sessions
 from safepred.data.windows import future_labels
 from safepred.errors import DataError, run_main
@@ -138,8 +140,6 @@ def reliability_table(g: np.ndarray, y: np.ndarray, edges=(0, .5, .8, .9, .95, .
 
 def parser():
     """``python -m safepred.predict``'s parser."""
-    from safepred.cli import make_parser
-
     p = make_parser("python -m safepred.predict", __doc__)
     p.add_argument("--model", type=str, required=True,
                    help="models:/safepred-donkey@champion, runs:/<id>/model or a saved monitor")
@@ -154,8 +154,6 @@ def parser():
 
 
 def _main(argv: list[str]) -> None:
-    from safepred.cli import parse
-
     args = parse(parser(), argv)
     for tub in args.tub:
         if not Path(tub).is_dir():
@@ -169,8 +167,6 @@ def _main(argv: list[str]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from safepred.console import quiet
-
     quiet()
     return run_main(_main, sys.argv[1:] if argv is None else argv)
 

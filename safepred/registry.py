@@ -4,8 +4,29 @@ to ``champion`` when it wins (``selection``), and load it back as a ``SafetyMoni
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from importlib import metadata
 from pathlib import Path
+from urllib.parse import urlparse
+from urllib.request import url2pathname
 
+import mlflow
+import yaml
+from filelock import FileLock
+from mlflow.models import ModelSignature, infer_signature
+
+import safepred
+import safepred.pyfunc_model as pyfunc_model
+from safepred import __version__
+from safepred.card import model_card
+from safepred.errors import DataError
+from safepred.keys import digest, source_digest
+from safepred.monitor import SafetyMonitor
+from safepred.pyfunc_model import SafepredModel
+from safepred.runtime import sha256
 from safepred.selection import beats, selection_score
 from safepred.tracking import DEFAULT_URI, tracking_uri
 
@@ -15,14 +36,10 @@ def pip_requirements(wheel: Path | None = None) -> list[str]:
     the pinned libraries and safepred itself as the wheel logged with the model
     (``code_wheel``), so an environment built from the model never takes a package named
     safepred from a public index; without a wheel, the exact version."""
-    from importlib.metadata import version
-
-    import safepred
-
     pins = ["torch", "mlflow", "numpy", "netcal", "lightning", "pandas"]
     own = f"artifacts/{wheel.name}" if wheel is not None else \
         f"safepred=={safepred.__version__}"
-    return [f"{p}=={version(p)}" for p in pins] + [own]
+    return [f"{p}=={metadata.version(p)}" for p in pins] + [own]
 
 
 def code_wheel() -> Path | None:
@@ -30,15 +47,6 @@ def code_wheel() -> Path | None:
     code travels with it). Built once per state of the source (a hash of its files) and
     kept under ``$SAFEPRED_CACHE`` (default ``~/.cache/safepred``)/wheels; None when
     safepred does not run from a source tree or the wheel cannot be built."""
-    import shutil
-    import subprocess
-    import sys
-
-    from filelock import FileLock
-
-    import safepred
-    from safepred.keys import digest, source_digest
-
     root = Path(safepred.__file__).resolve().parents[1]
     if not (root / "pyproject.toml").is_file():
         return None
@@ -70,8 +78,6 @@ def _signature(example: dict, output):
     float frames in [0, 1], finite actions of any float dtype, shapes), whose errors are
     one line; MLflow's own input check would refuse valid float frames and print the
     whole input on any mismatch. The logged input example documents the inputs."""
-    from mlflow.models import ModelSignature, infer_signature
-
     return ModelSignature(inputs=None, outputs=infer_signature(example, output).outputs)
 
 
@@ -145,8 +151,6 @@ def mark_orphans(client, name: str) -> list[str]:
 def _last_logged_model():
     """The model this process logged last, if the current store knows it (a process
     that logged into another store before, as the tests do, gets None)."""
-    import mlflow
-
     try:
         return mlflow.last_logged_model()
     except Exception:
@@ -156,12 +160,6 @@ def _last_logged_model():
 def _discard_partial(before) -> None:
     """Remove what a failed ``log_model`` left (a logged model whose files stopped half
     way, e.g. on a full disk), so nothing that reads as a model remains; best effort."""
-    import shutil
-    from urllib.parse import urlparse
-    from urllib.request import url2pathname
-
-    import mlflow
-
     model = _last_logged_model()
     if model is None or (before is not None and model.model_id == before.model_id):
         return
@@ -180,25 +178,16 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
     """Log the monitor as one pyfunc model in ``run_id`` and register it as
     ``safepred-<system>`` with ``alias`` (``challenger``); ``champion`` moves to it only
     when it wins (``promote``). Returns the model URI with the alias."""
-    import tempfile
-
-    import mlflow
-
-    import safepred.pyfunc_model as pyfunc_model
-    from safepred.pyfunc_model import SafepredModel
-
     mlflow.set_tracking_uri(tracking_uri())
     name = f"safepred-{system}"
     for version in mark_orphans(mlflow.MlflowClient(tracking_uri()), name):
         print(f"[safepred] {name} v{version}: its registration never finished (the fit "
               "died); tagged orphan", flush=True)
-    from safepred import __version__
 
     wheel = code_wheel()
     if wheel is None:
         print("[safepred] could not build a wheel of safepred's source: the model's "
               f"requirements name safepred=={__version__} instead", flush=True)
-    from safepred.runtime import sha256
 
     with tempfile.TemporaryDirectory() as tmp:
         path = monitor.save(Path(tmp) / "monitor.pt")
@@ -221,7 +210,6 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
             raise
     client = mlflow.MlflowClient(tracking_uri())
     version = info.registered_model_version
-    from safepred.card import model_card
 
     card = model_card(monitor, client.get_run(run_id), name, version)
     client.log_text(run_id, card, "model_card.md")
@@ -242,8 +230,6 @@ def _version(client, uri: str):
     Raises:
         DataError: no such model, alias or version (one line, naming what there is).
     """
-    from safepred.errors import DataError
-
     if not uri.startswith("models:/"):
         return None
     rest = uri[len("models:/"):].strip("/")
@@ -291,19 +277,10 @@ def load(uri: str, verify: bool = True):
         DataError: no such model, alias or version, no store, or a file that differs from
             its checksum.
     """
-    import tempfile
-
-    import yaml
-
-    from safepred.errors import DataError
-    from safepred.monitor import SafetyMonitor
-    from safepred.runtime import sha256
-
     if Path(uri).is_file():
         return SafetyMonitor.load(uri, verify)
     if not uri.startswith(("models:/", "runs:/", "mlflow-artifacts:/")):
         raise DataError(f"{uri} is neither a monitor file nor a models:/ or runs:/ URI")
-    import mlflow
 
     uri_store = os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_URI)
     if uri_store.startswith("sqlite:///") and not Path(uri_store[10:]).is_file():

@@ -33,22 +33,29 @@ import json
 import sys
 from pathlib import Path
 
+import mlflow
 import numpy as np
 
+from safepred.adaptation.corruptions import FAMILIES, corrupt
 from safepred.calibration.metrics import score_auroc
 from safepred.calibration.online import OnlineConfig
+from safepred.cli import accept_fit_keys, make_parser, parse
+from safepred.collection import LOOKS, CollectConfig, collect, share_controller
+from safepred.console import quiet
+from safepred.data.tubs import TubLabelConfig, record_label, session_arrays, tub_sessions
 from safepred.errors import ConfigError, DataError, run_main
 from safepred.evaluation import episode_table
+from safepred.registry import load
 from safepred.replaying import replay
+from safepred.systems import make_system, system_class
+from safepred.systems.donkey.tub import TubReader, read_label_csv
+from safepred.tracking import experiment_id, tracking_uri
+from safepred.uda import shifted_config
 
 
 def parser():
     """``safepred replay``'s parser."""
-    from safepred.cli import accept_fit_keys, make_parser
-
     p = make_parser("python -m safepred.replay", __doc__)
-    from safepred.collection import CollectConfig
-    from safepred.data.tubs import TubLabelConfig
 
     p.add_argument("--model_uri", type=str, required=True,
                    help="models:/safepred-<system>@champion, runs:/<id>/model or a monitor file "
@@ -110,8 +117,6 @@ def _episodes(args):
         return
     if args.collect is None:
         raise ConfigError("pass --config conf/<system>.yaml (the collection settings) or --tub")
-    from safepred.collection import collect, share_controller
-    from safepred.uda import shifted_config
 
     base = args.collect
     cfg = base.plain(root=f"{base.root}-replay-seed{args.seed}", seed=args.seed,
@@ -133,8 +138,6 @@ def _episodes(args):
 
 def _own_look(base, store):
     """(frames, states) -> the drive's frames drawn again in the system's own look."""
-    from safepred.systems import make_system
-
     system = make_system(base.system, base.image_size, **base.system_kwargs)
     names = list(store.manifest.get("state_names", []))
     own = int(system.appearance_seed)
@@ -144,11 +147,8 @@ def _own_look(base, store):
 
 def _check_look(args) -> None:
     """``--look`` before any work: camera, or own for simulated donkey drives."""
-    from safepred.collection import LOOKS
-
     if args.look not in LOOKS:
         raise ConfigError(f"--look is {' or '.join(LOOKS)}, got {args.look!r}")
-    from safepred.systems import system_class
 
     if args.look == "own" and (args.tub or args.collect is None
                                or not system_class(args.collect.system).redraws):
@@ -165,7 +165,6 @@ def _degradation(degrade: str | None) -> tuple[str, int] | None:
     """(family, severity) of ``--degrade`` (checked before any work)."""
     if degrade is None:
         return None
-    from safepred.adaptation.corruptions import FAMILIES
 
     family, _, severity = degrade.rpartition("-")
     if family not in FAMILIES or severity not in ("1", "2", "3"):
@@ -179,7 +178,6 @@ def _degraded(drives, degrade: tuple[str, int] | None, seed: int):
     if degrade is None:
         yield from drives
         return
-    from safepred.adaptation.corruptions import corrupt
 
     for e, (name, images, *rest) in enumerate(drives):
         yield (name, corrupt(images, *degrade, seed * 100003 + e), *rest)
@@ -187,9 +185,6 @@ def _degraded(drives, degrade: tuple[str, int] | None, seed: int):
 
 def _tub_drives(tubs: list[str], label, image_size: int):
     """Recorded sessions as drives, their safety from the label source (as in predict)."""
-    from safepred.data.tubs import record_label, session_arrays, tub_sessions
-    from safepred.systems.donkey.tub import TubReader, read_label_csv
-
     if label is None:
         raise ConfigError("replaying tubs needs the true safety of each step: --label.key "
                           "pos/cte --label.threshold 0.35, or --label.csv FILE")
@@ -207,9 +202,6 @@ def _tub_drives(tubs: list[str], label, image_size: int):
 
 
 def _main(argv: list[str] | None) -> None:
-    from safepred.cli import parse
-    from safepred.registry import load
-
     args = parse(parser(), argv)
     degrade = _degradation(args.degrade)
     _check_look(args)
@@ -221,18 +213,8 @@ def _main(argv: list[str] | None) -> None:
         raise ConfigError(f"--oracle is cross-fitted by drive and needs at least two drives, "
                           f"got --episodes {args.episodes}; pass --episodes 2 or more")
     monitor = load(args.model_uri)
-    policy = {k: getattr(args, k) for k in ("when_shifted", "adapt_reset")
-              if getattr(args, k) is not None}
-    if policy:
-        alarm = monitor.postprocessor.alarm
-        alarm.config = dataclasses.replace(alarm.config, **policy)
-    if args.adapt is not None or args.adapt_momentum is not None:
-        config = monitor.postprocessor.alarm.config
-        monitor.set_adaptation(config.adapt if args.adapt is None else args.adapt,
-                               args.adapt_momentum or config.adapt_momentum)
-    if args.memo is not None:
-        config = monitor.postprocessor.alarm.config
-        monitor.set_memo(args.memo, config.memo_views, config.memo_lr)
+    monitor.configure(args.when_shifted, args.adapt_reset, args.adapt, args.adapt_momentum,
+                      args.memo)
     args.image_size = monitor.image_size
     system = monitor.info.get("system", "custom")
     out = Path(args.out)
@@ -275,10 +257,6 @@ def _shift_auroc(monitor, args) -> dict[str, float]:
 
 
 def _log(system: str, args, out: Path, metrics: dict[str, float]) -> None:
-    import mlflow
-
-    from safepred.tracking import experiment_id, tracking_uri
-
     mlflow.set_tracking_uri(tracking_uri())
     # the experiment by id, not set_experiment: no process-wide active experiment is left
     # behind for a later fit's run in another one
@@ -299,8 +277,6 @@ def _log(system: str, args, out: Path, metrics: dict[str, float]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from safepred.console import quiet
-
     quiet()
     return run_main(_main, sys.argv[1:] if argv is None else argv)
 

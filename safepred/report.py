@@ -30,7 +30,12 @@ import mlflow
 import yaml
 
 from safepred.atomic import atomic_path, write_json_atomic
+from safepred.cli import make_parser, parse
 from safepred.errors import ConfigError, run_main
+from safepred.keys import source_digest
+from safepred.settings import parser as fit_parser
+from safepred.staging import TRAINING_CODE
+from safepred.sweep import _child_runs, _children, _parent, summarise
 from safepred.systems import system_name
 from safepred.tracking import tracking_uri
 
@@ -153,8 +158,6 @@ class Setup:
 
 def setup_of(path: str | Path) -> Setup:
     """The ``Setup`` of a config file as ``safepred fit`` resolves it."""
-    from safepred.fit import parser as fit_parser
-
     if not Path(path).is_file():
         raise ConfigError(f"default config {path} does not exist; run from the repository root")
     p = fit_parser()
@@ -304,8 +307,6 @@ def write_defaults(record: dict[str, Any], readme: Path = README,
 
 def parser():
     """``python -m safepred.report``'s parser."""
-    from safepred.cli import make_parser
-
     p = make_parser("python -m safepred.report", __doc__)
     p.add_argument("--experiment", type=str | None, default=None,
                    help="e.g. donkey (one per system)")
@@ -337,10 +338,6 @@ def sweep_table(experiment: str, sweep: str, code: str | None = None) -> str:
     the table it stored when it last finished, marked as such. ``code`` (a child's
     ``code`` tag) renders the children of that training code instead, marked as such.
     """
-    from safepred.keys import source_digest
-    from safepred.staging import TRAINING_CODE
-    from safepred.sweep import _child_runs, _children, _parent, summarise
-
     client = mlflow.MlflowClient(tracking_uri())
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
@@ -373,8 +370,6 @@ def sweep_table(experiment: str, sweep: str, code: str | None = None) -> str:
             client, exp.experiment_id, sweep) if "code" in r.data.tags})
         raise ConfigError(f"sweep {sweep!r} has no finished child of code {code!r}; its "
                           f"children ran {found}")
-    import tempfile
-    from pathlib import Path
 
     with tempfile.TemporaryDirectory() as tmp:
         try:
@@ -389,8 +384,6 @@ def sweep_table(experiment: str, sweep: str, code: str | None = None) -> str:
 
 
 def _main(argv: list[str]) -> None:
-    from safepred.cli import parse
-
     args = parse(parser(), argv)
     if args.defaults:
         record = defaults_record()

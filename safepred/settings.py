@@ -1,24 +1,31 @@
-"""The fit's settings: its sections beside LightningCLI's, and every check made before any
-data is collected or trained on (so a bad setting costs nothing)."""
+"""The fit's settings: its parser (LightningCLI with the fit's own sections beside its own),
+and every check made before any data is collected or trained on (so a bad setting costs
+nothing). ``make_cli`` builds the task, data module and sections of a config, and runs
+nothing."""
 
 from __future__ import annotations
 
-from typing import Literal
+import warnings
+from typing import Any, Literal
 
+from jsonargparse import ArgumentError
 from lightning.pytorch import seed_everything
-from lightning.pytorch.cli import LightningArgumentParser
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from safepred.calibration.alarm import MonitorConfig
 from safepred.calibration.calibrators import CalibrationConfig
 from safepred.calibration.postprocess import ConformalConfig
-from safepred.cli import build
+from safepred.callbacks import SaveConfigToMLflow
+from safepred.cli import build, explain_parse_error
 from safepred.collection import CollectConfig, check_root, collect
+from safepred.data.datamodule import SequenceDataModule
 from safepred.data.splits import MIN_UNITS
 from safepred.data.store import EpisodeStore
 from safepred.errors import ConfigError
 from safepred.selection import MAX_FPR
 from safepred.staging import EarlyStoppingConfig, check_stage_epochs
 from safepred.systems import system_class
+from safepred.tasks.base import task_for
 from safepred.uda import UDAConfig
 
 #: the fit's own sections beside LightningCLI's, built once before any work
@@ -155,3 +162,56 @@ def prepare(cfg) -> dict:
     if given is not None:
         EpisodeStore.open(given)  # a missing store: one clear error, now
     return sections
+
+
+class SafepredCLI(LightningCLI):
+    """LightningCLI with the fit's own sections, built and checked (and the ``collect``
+    section run, feeding ``data.root``) before any class is instantiated."""
+
+    def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
+        add_fit_arguments(parser)
+
+    def parse_arguments(self, parser: LightningArgumentParser, args) -> None:
+        """Parse, turning a bad key into one line that names the closest valid key
+        (instead of jsonargparse's usage dump)."""
+        parser.exit_on_error = False
+        try:
+            super().parse_arguments(parser, args)
+        except ArgumentError as exc:
+            raise ConfigError(explain_parse_error(str(exc), parser)) from None
+
+    def before_instantiate_classes(self) -> None:
+        self.sections = prepare(self.config)
+
+
+_CLI_KWARGS = {"save_config_callback": SaveConfigToMLflow,
+               "save_config_kwargs": {"save_to_log_dir": False},
+               "parser_kwargs": {"prog": "python -m safepred.fit", "description": __doc__}}
+
+
+class _Parser(Exception):
+    """Carries the fit's parser out of ``SafepredCLI`` before it parses anything."""
+
+
+def parser() -> LightningArgumentParser:
+    """The fit's own parser, built as the fit builds it (for the commands that read a fit
+    config past its sections, and for the sweep, which adds its settings to it)."""
+
+    class ParserOnly(SafepredCLI):
+        def parse_arguments(self, parser, args) -> None:
+            raise _Parser(parser)
+
+    try:
+        ParserOnly(task_for, SequenceDataModule, run=False, args=[], **_CLI_KWARGS)
+    except _Parser as got:
+        return got.args[0]
+    raise RuntimeError("SafepredCLI parsed without asking parse_arguments")
+
+
+def make_cli(argv: list[str] | Any | None = None) -> SafepredCLI:
+    """The fit's CLI for ``argv`` (as ``run`` takes it) with its task, data module and
+    settings built and nothing run (what a benchmark needs to see the fit's own splits)."""
+    with warnings.catch_warnings():  # a config object given beside the sweep's own argv
+        warnings.filterwarnings("ignore", message="LightningCLI's args parameter")
+        return SafepredCLI(task_for, SequenceDataModule, run=False, args=argv,
+                           **_CLI_KWARGS)

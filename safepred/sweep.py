@@ -19,12 +19,26 @@ predictor merged in.
 from __future__ import annotations
 
 import sys
+import warnings
+from functools import cmp_to_key
 from pathlib import Path
 from typing import Any
 
+import mlflow
 import numpy as np
+import yaml
+from jsonargparse import ArgumentError
+from matplotlib.figure import Figure
 
+from safepred.cli import explain_parse_error
+from safepred.console import quiet
+from safepred.engine import fit as fit_run
 from safepred.errors import ConfigError, run_main
+from safepred.keys import source_digest
+from safepred.selection import beats
+from safepred.settings import parser as fit_parser
+from safepred.staging import TRAINING_CODE
+from safepred.tracking import experiment_id, tracking_uri
 
 #: the predictor variants a sweep compares (package data: an installed safepred has them)
 VARIANTS = Path(__file__).resolve().parent / "variants"
@@ -34,8 +48,6 @@ OWN = ("variants", "seeds", "name")
 
 def parser():
     """``python -m safepred.sweep``'s parser: the fit's, plus the sweep's own settings."""
-    from safepred.fit import parser as fit_parser
-
     p = fit_parser()
     p.prog, p.description = "python -m safepred.sweep", __doc__
     p.add_argument("--variants", type=list[str] | str, default="all",
@@ -53,10 +65,6 @@ def variant_names() -> list[str]:
 
 def parse_sweep(argv: list[str]):
     """(the sweep's parser, its parsed config); one clear error for bad input."""
-    from jsonargparse import ArgumentError
-
-    from safepred.cli import explain_parse_error
-
     p = parser()
     p.exit_on_error = False
     try:
@@ -68,10 +76,6 @@ def parse_sweep(argv: list[str]):
 def child_config(p, base, variant: str, settings: dict[str, Any]):
     """A child fit's config object: the sweep's config with the variant's predictor
     merged in (as a later ``--config`` would be), then the sweep's ``settings`` for it."""
-    import warnings
-
-    import yaml
-
     cfg = base.clone()
     for key in OWN:
         cfg.pop(key, None)
@@ -100,9 +104,6 @@ def select(per_variant: dict[str, list[dict[str, float]]], max_fpr: float | None
         # an FPR no seed could measure is unknown (nan), not zero (``selection.beats``)
         scores[variant] = (float(np.mean(f1)), float(np.mean(fpr)) if fpr else float("nan"))
     # the champion's rule (``selection.beats``), so a sweep and a registration agree
-    from functools import cmp_to_key
-
-    from safepred.selection import beats
 
     def order(a: str, b: str) -> int:
         return -1 if beats(scores[a], scores[b], max_fpr) else \
@@ -150,14 +151,6 @@ def _abandoned(client, experiment_id: str, sweep: str) -> list:
 
 def sweep(argv: list[str]) -> dict[str, Any]:
     """Run (or resume) a sweep; returns its ranking, table and chosen default."""
-    import mlflow
-    import yaml
-
-    from safepred.fit import run as fit_run
-    from safepred.keys import source_digest
-    from safepred.staging import TRAINING_CODE
-    from safepred.tracking import experiment_id, tracking_uri
-
     p, args = parse_sweep(argv)
     names = variant_names() if args.variants in ("all", ["all"]) else \
         ([args.variants] if isinstance(args.variants, str) else list(args.variants))
@@ -320,8 +313,6 @@ def _oracle_runs(per_variant: dict[str, list], ks: list[str]) -> list:
 def sweep_figures(per_variant: dict[str, list]) -> dict[str, Any]:
     """F1 and FPR against the horizon (mean, with the seeds' spread) and valid bound
     against coverage, per variant."""
-    from matplotlib.figure import Figure
-
     fig = Figure(figsize=(12, 4))
     ax_f1, ax_fpr, ax_cov = fig.subplots(1, 3)
     for v, runs in per_variant.items():
@@ -344,8 +335,6 @@ def sweep_figures(per_variant: dict[str, list]) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from safepred.console import quiet
-
     quiet()
     return run_main(sweep, sys.argv[1:] if argv is None else argv)
 

@@ -8,8 +8,12 @@
 from __future__ import annotations
 
 import os
+import socket
 import tempfile
 from pathlib import Path
+
+import mlflow
+from filelock import FileLock
 
 DEFAULT_URI = "sqlite:///mlruns/mlflow.db"
 
@@ -35,9 +39,6 @@ def experiment_id(experiment: str) -> str:
     need be. A file lock spans the store's first creation and the experiment's: MLflow
     creates a new sqlite store's tables on first use, and two first fits started together
     would both try ('table ... already exists'), or both create the experiment."""
-    import mlflow
-    from filelock import FileLock
-
     uri = tracking_uri()
     lock = Path(uri.removeprefix("sqlite:///") + ".lock") if uri.startswith("sqlite:///") \
         else Path(tempfile.gettempdir()) / "safepred-mlflow.lock"
@@ -68,10 +69,6 @@ def close_dead_runs(experiment: str) -> list[str]:
     """Mark KILLED every run of ``experiment`` left RUNNING by a process of this host that
     no longer exists (kill -9, a full disk, a lost session); returns their ids. Runs of
     other hosts, of live processes and runs without the process tags are left alone."""
-    import socket
-
-    import mlflow
-
     client = mlflow.MlflowClient(tracking_uri())
     found = client.get_experiment_by_name(experiment)
     if found is None:
@@ -91,8 +88,6 @@ def close_dead_runs(experiment: str) -> list[str]:
 def make_logger(experiment: str, tags: dict[str, str] | None = None, run_name: str | None = None):
     """A ``RunLogger`` on the project store, creating the experiment with its artifact root;
     runs of this experiment that a dead process left RUNNING are marked KILLED first."""
-    import socket
-
     experiment_id(experiment)
     for run_id in close_dead_runs(experiment):
         print(f"[safepred] run {run_id} of {experiment} was left RUNNING by a process that "

@@ -22,6 +22,10 @@ from safepred.adaptation.memo import MEMO
 from safepred.calibration.metrics import f1_score, false_positive_rate
 from safepred.data.datamodule import uint8_to_chw
 from safepred.data.store import EpisodeStore
+from safepred.errors import ConfigError
+from safepred.models.evaluators import CNNEvaluator
+from safepred.models.predictors import CompositeLatentPredictor
+from safepred.tasks import CompositeLatentTask
 
 
 @dataclass
@@ -70,11 +74,6 @@ def shift_evaluation(task, dm, latent_dir, ood: EpisodeStore | None, cfg: UDACon
     """Normal / OOD / Mix F1 and FPR of the image, latent and MEMO image evaluators of a
     composite image model; ``fit_stage(task, loaders, ckpt)`` trains the latent evaluator
     it is compared with (on the same frozen encoder, on true latents of real frames)."""
-    from safepred.errors import ConfigError
-    from safepred.models.evaluators import CNNEvaluator
-    from safepred.models.predictors import CompositeLatentPredictor
-    from safepred.tasks import CompositeLatentTask
-
     evaluator = getattr(task.predictor, "evaluator", None)
     if not isinstance(evaluator, CNNEvaluator) or latent_dir is None:
         raise ConfigError("uda needs a model with a VAE and a CNN image evaluator: use "

@@ -14,7 +14,7 @@ from safepred.calibration.calibrators import horizon_columns
 from safepred.errors import ConfigError
 
 
-@dataclass
+@dataclass(frozen=True)
 class MonitorConfig:
     """What the registered monitor does besides its chances (``--monitor.*``): when it
     raises an alarm, and the false-alarm rate of its shift signal.

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from safepred.errors import ConfigError
+from safepred.imports import dotted
 
 CALIBRATORS = ("temperature", "logistic", "beta", "histogram", "isotonic", "enir", "bbq")
 EPS = 1e-6
@@ -63,13 +64,12 @@ def calibrator_class(spec) -> tuple[type, dict]:
         ValueError: an unknown name, a path that does not import, or a class without
             ``fit`` and ``transform``.
     """
-    from safepred.imports import dotted
-
     if isinstance(spec, dict):
         path, kwargs = spec.get("class_path"), dict(spec.get("init_args") or {})
     else:
         path, kwargs = spec, {}
     if path in CALIBRATORS:
+        # netcal is imported only to fit: a loaded model's tables need none (the car has no netcal)
         from netcal.binning import BBQ, ENIR, HistogramBinning, IsotonicRegression
         from netcal.scaling import BetaCalibration, LogisticCalibration, TemperatureScaling
 
@@ -189,6 +189,7 @@ def _choose(results: dict, outputs: dict, y: np.ndarray, groups, bins: int, rng)
     means worse calibration, whatever a binned ECE says); ties within noise broken by
     Brier, Brier ties within noise by ``SIMPLICITY`` (a parametric map before the raw
     scores, the raw scores before a many-parameter map)."""
+    # the metrics are torch's: imported to fit only, so a loaded model's tables need no torch
     from safepred.calibration.metrics import brier_score, ece, episode_resamples
 
     draws = episode_resamples(len(y), groups, rng)
@@ -240,6 +241,7 @@ def select_calibrator(p_cal: np.ndarray, y_cal: np.ndarray, names=CALIBRATORS,
     the binning maps). ``brier`` and ``logloss`` choose by that
     proper score alone.
     """
+    # the metrics are torch's: imported to fit only (as in ``_choose``)
     from safepred.calibration.metrics import brier_score, ece, log_loss
 
     if criterion not in CRITERIA:

@@ -15,14 +15,16 @@ selection ranks by) and the log loss have no torchmetrics twin.
 from __future__ import annotations
 
 import numpy as np
+import torch
+from scipy.stats import rankdata
+from torchmetrics import Metric, MetricCollection
+from torchmetrics.functional.classification import binary_auroc
 
 
 def _one_column(metric_cls, probs, labels, *args) -> float:
     """``metric_cls`` (one horizon) over numpy ``probs`` and ``labels``, as a float. The
     arrays are this process's own, so it never syncs across DDP ranks (one rank alone may
     call it, as registration does)."""
-    import torch
-
     metric = metric_cls(1, *args, sync_on_compute=False)
     p = torch.as_tensor(np.asarray(probs, np.float64).reshape(-1, 1))
     y = torch.as_tensor(np.asarray(labels, np.float64).reshape(-1, 1))
@@ -47,9 +49,6 @@ def brier_score(p_safe: np.ndarray, y_true: np.ndarray) -> float:
 
 def auroc(p_safe: np.ndarray, y_true: np.ndarray) -> float:
     """Area under the ROC curve of P(safe) for the safe class (nan with one class only)."""
-    import torch
-    from torchmetrics.functional.classification import binary_auroc
-
     y = np.asarray(y_true).astype(np.int64)
     if len(y) == 0 or y.min() == y.max():
         return float("nan")
@@ -62,8 +61,6 @@ def score_auroc(scores: np.ndarray, positive: np.ndarray) -> float:
     ranks (Mann-Whitney, ties counted half): no squashing into [0, 1], so large scores
     never tie (torchmetrics reads scores outside [0, 1] as logits and applies a sigmoid,
     which rounds every score above about 17 to 1 in float32)."""
-    from scipy.stats import rankdata
-
     s, pos = np.asarray(scores, float), np.asarray(positive, bool)
     n1, n0 = int(pos.sum()), int((~pos).sum())
     if n1 == 0 or n0 == 0:
@@ -188,26 +185,16 @@ def ece_change(raw: np.ndarray, calibrated: np.ndarray, y: np.ndarray,
 
 
 def _masked(probs, labels, known):
-    import torch
-
     k = torch.ones_like(labels, dtype=torch.bool) if known is None else known.bool()
     return probs.double(), labels > 0.5, k
 
 
-def _metric_base():
-    from torchmetrics import Metric
-
-    return Metric
-
-
-class _Confusion(_metric_base()):
+class _Confusion(Metric):
     """Confusion counts (safe = 1 positive) per horizon over the known labels."""
 
     full_state_update = False
 
     def __init__(self, horizons: int, threshold: float = 0.5, **kwargs) -> None:
-        import torch
-
         super().__init__(**kwargs)
         self.threshold = threshold
         for name in ("tp", "fp", "fn", "tn"):
@@ -226,8 +213,6 @@ class F1(_Confusion):
     """F1 of the safe class per horizon (0 without any positive), as ``f1_score``."""
 
     def compute(self):
-        import torch
-
         den = 2 * self.tp + self.fp + self.fn
         return torch.where(den > 0, 2 * self.tp / den.clamp_min(1), torch.zeros_like(den,
                                                                                  dtype=torch.double))
@@ -238,21 +223,17 @@ class FPR(_Confusion):
     ``false_positive_rate``."""
 
     def compute(self):
-        import torch
-
         den = self.fp + self.tn
         return torch.where(den > 0, self.fp / den.clamp_min(1),
                            torch.full_like(den, float("nan"), dtype=torch.double))
 
 
-class ECE(_metric_base()):
+class ECE(Metric):
     """Equal-width-bin ECE of P(safe) per horizon, as ``ece`` (bin sums, so it syncs)."""
 
     full_state_update = False
 
     def __init__(self, horizons: int, bins: int = 10, **kwargs) -> None:
-        import torch
-
         super().__init__(**kwargs)
         self.bins = bins
         for name in ("count", "sum_p", "sum_y"):
@@ -260,8 +241,6 @@ class ECE(_metric_base()):
                            dist_reduce_fx="sum")
 
     def update(self, probs, labels, known=None) -> None:
-        import torch
-
         p, y, k = _masked(probs, labels, known)
         horizons = p.shape[1]
         # one flat bin index per (sample, horizon): bin sums by bincount, no one-hot
@@ -283,14 +262,12 @@ class ECE(_metric_base()):
         return (self.sum_y - self.sum_p).abs().sum(1) / n.where(n > 0, float("nan"))
 
 
-class Brier(_metric_base()):
+class Brier(Metric):
     """Brier score of P(safe) per horizon, as ``brier_score``."""
 
     full_state_update = False
 
     def __init__(self, horizons: int, **kwargs) -> None:
-        import torch
-
         super().__init__(**kwargs)
         self.add_state("sq", torch.zeros(horizons, dtype=torch.double), dist_reduce_fx="sum")
         self.add_state("n", torch.zeros(horizons, dtype=torch.double), dist_reduce_fx="sum")
@@ -307,8 +284,6 @@ class Brier(_metric_base()):
 def safety_metrics(horizons: int, threshold: float = 0.5, bins: int = 10):
     """F1, FPR, ECE and Brier per horizon as one torchmetrics ``MetricCollection`` (clone it
     per split; its states are sums, so DDP ranks sync exactly)."""
-    from torchmetrics import MetricCollection
-
     return MetricCollection({"f1": F1(horizons, threshold), "fpr": FPR(horizons, threshold),
                              "ece": ECE(horizons, bins), "brier": Brier(horizons)},
                             compute_groups=False)

@@ -45,6 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from safepred.calibration.conformal import ConformalBounds
+from safepred.errors import ConfigError
 
 
 @dataclass
@@ -73,8 +74,6 @@ class OnlineConfig:
     alarm_gamma: float = 0.02
 
     def __post_init__(self) -> None:
-        from safepred.errors import ConfigError
-
         if self.gamma <= 0 or self.recent < 2 or not 1 <= self.min_count <= self.recent:
             raise ConfigError("monitor.online: gamma must be > 0, recent >= 2 and "
                               "1 <= min_count <= recent")

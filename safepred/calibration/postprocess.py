@@ -308,7 +308,7 @@ class PostProcessor:
 
     def __call__(self, raw: np.ndarray, online=None, latents: np.ndarray | None = None,
                  out_of_domain: np.ndarray | None = None, recalibration=None,
-                 online_alarm=None) -> dict[str, np.ndarray]:
+                 online_alarm=None, when_shifted: str | None = None) -> dict[str, np.ndarray]:
         """Everything the model answers for raw P(safe) (n, K): ``p_safe`` (calibrated),
         ``lower`` / ``upper`` (the fitted bounds, or ``online``'s adapted ones: an
         ``OnlineBounds``), ``safe`` (0/1), ``alarm``, ``raw`` and, given the windows' last
@@ -319,7 +319,8 @@ class PostProcessor:
         ``recalibration`` (an ``OnlineRecalibration``), ``p_safe`` is its map of the fitted
         chance, which is kept as ``p_fitted``, and ``adapted`` says whether it has moved.
         Given ``online_alarm`` (an ``OnlineAlarm``), its tracked thresholds replace the
-        fitted ones and are kept as ``alarm_threshold`` (n, K)."""
+        fitted ones and are kept as ``alarm_threshold`` (n, K). ``when_shifted``: a
+        monitor's own policy for shifted windows (default: the fitted config's)."""
         raw = np.asarray(raw, float)
         p = self.calibration(raw) if self.fitted else raw.copy()
         fitted = p
@@ -342,7 +343,8 @@ class PostProcessor:
         if self.shift is not None and self.shift.fitted and latents is not None:
             score = self.shift.score(latents)
             out["shift_score"], out["shifted"] = score, score > self.shift.threshold
-            out["alarm"] = self.alarm.when_shifted(out["alarm"], lower, out["shifted"])
+            out["alarm"] = self.alarm.when_shifted(out["alarm"], lower, out["shifted"],
+                                                   when_shifted)
         if out_of_domain is not None:  # the model's chance stays, vouched for by nothing
             ood = np.asarray(out_of_domain, bool)
             out["safe"][ood] = 0

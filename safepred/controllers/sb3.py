@@ -17,6 +17,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from safepred.atomic import atomic_path
 from safepred.controllers.base import Controller
 from safepred.errors import ConfigError
 from safepred.systems import canonical, make_system
@@ -214,7 +215,6 @@ def train_policy(system: str, steps: int, out: str | Path, algo: str = "dqn",
         model.learn(total_timesteps=steps, progress_bar=False)
     finally:
         env.close()
-    from safepred.atomic import atomic_path
 
     out = Path(out)
     with atomic_path(out) as tmp, open(tmp, "wb") as f:  # a file: SB3 adds no suffix

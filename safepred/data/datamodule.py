@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, WeightedRandomSampler
 
+from safepred.data.latents import load_latents
 from safepred.data.splits import SPLITS, assign_splits, make_units, step_splits, window_splits
 from safepred.data.store import EpisodeStore
 from safepred.data.windows import LabelMode, Windows, build_windows
@@ -146,8 +147,6 @@ class WindowDataset(Dataset):
 
     def _load_latents(self):
         if self._latents is None:
-            from safepred.data.latents import load_latents
-
             self._latents = [load_latents(self.latent_dir, n) for n in self.names]
         return self._latents
 

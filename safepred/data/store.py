@@ -12,6 +12,7 @@ never leaves a half-written episode that reads as valid.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from dataclasses import dataclass
@@ -30,8 +31,6 @@ SEAL = "sealed.json"
 
 def content_hash(path: Path) -> str:
     """The BLAKE2b (128-bit) digest of a file, in hex."""
-    import hashlib
-
     with open(path, "rb") as f:
         return hashlib.file_digest(f, lambda: hashlib.blake2b(digest_size=16)).hexdigest()
 FORMAT = "safepred-episodes/1"

@@ -36,6 +36,7 @@ onnxruntime only, what a Raspberry Pi or Jetson should run), a registered model
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -222,8 +223,6 @@ class SafetyPart:
         """Threaded mode: hand the inputs to ``update`` and answer with the latest result
         (the brake applies to this loop's throttle); a missing, stale or dead answer is an
         alarm (module doc)."""
-        import time
-
         now = time.monotonic()
         with self._lock:
             self.handed += 1

@@ -7,6 +7,7 @@ own touches no file of the package.
 
 from __future__ import annotations
 
+import inspect
 from typing import Any
 
 from safepred.errors import ConfigError
@@ -62,8 +63,6 @@ def system_name(spec: str, kwargs: dict[str, Any] | None = None) -> str:
 
 def make_system(name: str, image_size: int = 64, **kwargs: Any) -> System:
     """Build a system by short name or class path (``system_class``)."""
-    import inspect
-
     cls = system_class(name)
     try:
         inspect.signature(cls).bind(image_size=image_size, **kwargs)

@@ -96,9 +96,10 @@ def test_the_adapted_statistics_last_a_deployment_or_an_episode_as_configured(wh
     from safepred.monitor import SafetyMonitor
     from tests.test_monitor import _encoder_monitor
 
-    mon = _encoder_monitor()
-    alarm = mon.postprocessor.alarm
-    alarm.config = dataclasses.replace(alarm.config, adapt_reset=when)
+    built = _encoder_monitor()
+    alarm = built.postprocessor.alarm
+    alarm.config = dataclasses.replace(alarm.config, adapt_reset=when)  # the fitted setting
+    mon = SafetyMonitor.load(built.save(tmp_path / "fitted.pt"))
     fitted = _buffers(mon.predictor)
     mon.set_adaptation("always")
     frames = np.random.default_rng(2).integers(0, 80, (24, 16, 16, 3), dtype=np.uint8)
@@ -115,6 +116,16 @@ def test_the_adapted_statistics_last_a_deployment_or_an_episode_as_configured(wh
 
     with pytest.raises(ConfigError, match="monitor.adapt_reset must be one of"):
         MonitorConfig(adapt_reset="drive")
+    # a deployment's own choice (``configure``, as replay's flags) is checked the same way
+    # and changes the monitor's policy, never the saved model's
+    other = "deployment" if when == "episode" else "episode"
+    loaded.configure(adapt_reset=other, when_shifted="alarm")
+    assert (loaded.adapt_reset, loaded.when_shifted) == (other, "alarm")
+    assert loaded.postprocessor.alarm.config.adapt_reset == when
+    with pytest.raises(ConfigError, match="monitor.adapt_reset must be one of"):
+        loaded.configure(adapt_reset="drive")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        loaded.postprocessor.alarm.config.adapt_reset = other
 
 
 def test_an_adapting_monitor_accepts_a_darker_camera_in_step_but_never_a_black_frame():

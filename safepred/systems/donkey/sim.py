@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 
 from safepred.systems.base import System, resize_frame
+from safepred.systems.donkey.tub import TubWriter
 
 CAMERA_W, CAMERA_H = 160, 120
 
@@ -159,8 +160,6 @@ class DonkeySim(System):
         """Record a simulated drive as a Tub v2: the camera frames, the actions as
         ``user/angle`` and ``user/throttle``, and the pose (``pos/cte``, ``pos/pos_x``,
         ``pos/pos_y``, ``pos/speed``) as donkeycar's simulator records it."""
-        from safepred.systems.donkey.tub import TubWriter
-
         inputs = ["cam/image_array", "user/angle", "user/throttle", "user/mode", "pos/cte",
                   "pos/pos_x", "pos/pos_y", "pos/speed"]
         types = ["image_array", "float", "float", "str", "float", "float", "float", "float"]
