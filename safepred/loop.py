@@ -144,18 +144,10 @@ class MonitorLoop:
         self.when_shifted, self.adapt_reset = chosen.when_shifted, chosen.adapt_reset
         if adapt is not None or adapt_momentum is not None:
             self.set_adaptation(chosen.adapt, chosen.adapt_momentum)
+        if memo is not None and not hasattr(self, "set_memo"):  # the ONNX runtime
+            raise DataError(f"this monitor has no MEMO: memo {memo!r} needs a torch model")
         if memo is not None:
             self.set_memo(chosen.memo, chosen.memo_views, chosen.memo_lr)
-
-    def set_adaptation(self, mode: str, momentum: float | None = None) -> None:
-        """Adapt normalisation in ``step`` (a backend that can overrides this)."""
-        if mode != "off":
-            raise DataError(f"this monitor cannot adapt its normalisation (adapt={mode!r})")
-
-    def set_memo(self, mode: str, views: int = 8, lr: float = 5e-3) -> None:
-        """MEMO in the loop (a backend that can overrides this)."""
-        if mode != "off":
-            raise DataError(f"this monitor has no MEMO (memo={mode!r})")
 
     def enable_online(self, config: OnlineConfig | None = None) -> OnlineBounds:
         """Adapt the intervals (with ``recalibrate`` the chance, with ``alarm`` the alarm
