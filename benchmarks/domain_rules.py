@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 import safepred
 from safepred.adaptation.domain import spread, still_runs
 from safepred.data.store import EpisodeStore
+from safepred.inputs import in_domain
 
 
 def rules(domain, frames: np.ndarray, actions: np.ndarray, adapted: bool) -> dict:
@@ -93,8 +94,8 @@ def main() -> None:
         frames_in[group] = frames_in.get(group, 0) + len(frames)
         episodes[group] = episodes.get(group, 0) + 1
         gray = frames.mean(-1) / 255.0
-        why, _ = monitor._in_domain(gray, actions.astype(np.float32), adapted,
-                                    still=still_runs(frames))
+        why, _ = in_domain(monitor.postprocessor.domain, gray, actions.astype(np.float32),
+                           adapted, still=still_runs(frames))
         any_now[group] = any_now.get(group, 0) + int((why != "").sum())
         sharp = domain.frame_sharpness(gray) if domain.judges_blur else None
         old = domain.reasons(gray.mean((1, 2)), actions, adapted, sharp)  # no spread, no run

@@ -24,6 +24,7 @@ from lightning.pytorch.cli import SaveConfigCallback
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities import rank_zero_warn
 
+from safepred.calibration.alarm import Debounce
 from safepred.calibration.conformal import (
     VERDICTS,
     bin_report,
@@ -39,7 +40,7 @@ from safepred.calibration.metrics import (
     fpr_at_recall,
 )
 from safepred.calibration.postprocess import PostProcessor, Scored
-from safepred.evaluation import counts, episode_metrics, windows_to_drives
+from safepred.evaluation import counts, episode_metrics, served, windows_to_drives
 
 
 class SaveConfigToMLflow(SaveConfigCallback):
@@ -136,9 +137,13 @@ def episodes_of_test(trainer: L.Trainer, n: int) -> np.ndarray | None:
 
 
 def scored(task, loader) -> Scored:
-    """One split's raw scores, labels, known masks and episodes, through the task."""
+    """One split's raw scores, labels, known masks, episodes and the step each window ends
+    at, through the task."""
     p, y, known = predict_loader(task, loader)
-    return Scored(p, y, known, episodes_of(loader))
+    ds = getattr(loader, "dataset", None)
+    windows = getattr(ds, "windows", None)
+    ends = None if windows is None else np.asarray(windows.end[ds.indices])
+    return Scored(p, y, known, episodes_of(loader), ends)
 
 
 class PostProcessCallback(L.Callback):
@@ -232,9 +237,11 @@ class PostProcessCallback(L.Callback):
             rank_zero_warn("the per-drive report (test/episodes/*) needs every test window "
                            "on one process; it is left out of this run")
             return {}
-        drives = windows_to_drives(out["alarm"].astype(bool), windows.episode[ds.indices],
-                                   windows.end[ds.indices], self.test_truths,
-                                   np.asarray(ds.groups))
+        config = pl_module.postprocessor.alarm.config
+        drives = served(windows_to_drives(out["alarm"].astype(bool), windows.episode[ds.indices],
+                                          windows.end[ds.indices], self.test_truths,
+                                          np.asarray(ds.groups)),
+                        Debounce(config.debounce, config.clear_after))
         horizons = list(pl_module.horizons)
         if trainer.is_global_zero and drives:
             log_file(trainer, "figures/episodes_lead.png", lead_figure(drives, horizons))

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from safepred.calibration.alarm import Debounce
 from safepred.calibration.metrics import auroc, brier_score, ece, f1_score, false_positive_rate
 from safepred.data.windows import future_labels
 
@@ -99,6 +100,19 @@ class Drive:
         answered = np.zeros(len(unsafe), bool)
         a[ends], answered[ends] = np.asarray(alarm, bool), True
         return cls(a, answered, unsafe, bool(failure_end))
+
+
+def served(drives: list[Drive], debounce: Debounce) -> list[Drive]:
+    """``drives`` with each one's alarm as a monitor serves it over the drive
+    (``monitor.debounce``, over its answered steps in order)."""
+    if not debounce.active:
+        return drives
+    out = []
+    for d in drives:
+        a = np.zeros_like(d.alarm)
+        a[d.answered] = debounce.sequence(d.alarm[d.answered])
+        out.append(Drive(a, d.answered, d.unsafe, d.failure_end))
+    return out
 
 
 def incidents(unsafe: np.ndarray, failure_end: bool) -> np.ndarray:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from safepred.adaptation.domain import still_runs
+from safepred.adaptation.domain import InputDomain, spread, still_runs
 from safepred.errors import DataError
 
 
@@ -80,3 +80,27 @@ def window_stills(images: np.ndarray) -> np.ndarray:
     """How many identical frames in a row end at each frame of each window (B, m)."""
     x = np.asarray(images)
     return np.stack([still_runs(w) for w in x]) if len(x) else np.zeros((0, 0))
+
+
+def in_domain(domain: InputDomain | None, gray: np.ndarray, actions: np.ndarray,
+              adapted: bool = False, still: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Per step (n,), why its frame (grey, (n, H, W) in [0, 1]: its mean intensity,
+    ``sharpness`` and contrast; ``still``: how many identical frames in a row end at
+    it) or action lies outside the valid input ``domain`` ("" inside; its mean
+    intensity, ``sharpness`` and ``spread`` are judged), and the
+    actions clipped into it; ``adapted``: the frame is encoded with normalisation
+    adapted to the stream (``step`` only), which accepts a wider range of exposure."""
+    # a model without a fitted domain still refuses a uniform frame, a frozen camera
+    domain = domain or InputDomain()
+    g = np.asarray(gray).reshape(-1, *np.shape(gray)[-2:])
+    flat = actions.reshape(-1, actions.shape[-1])
+    judged = domain.judges_blur or domain.judges_features
+    sharp = domain.frame_sharpness(g) if judged else None
+    why = domain.reasons(g.mean((1, 2)), flat, adapted, sharp, spread(g))
+    clipped = np.asarray(domain.clip(flat), np.float32).reshape(actions.shape)
+    if still is not None:
+        limit = domain.frozen_after
+        frozen = (np.asarray(still).reshape(-1) > limit) & (why == "")
+        why[frozen] = f"camera frozen (more than {limit} identical frames)"
+    return why, clipped

@@ -29,11 +29,19 @@ from typing import Any
 
 import numpy as np
 
-from safepred.adaptation.domain import InputDomain, spread, still_runs
+from safepred.adaptation.domain import still_runs
+from safepred.calibration.alarm import Debounce
 from safepred.calibration.online import OnlineAlarm, OnlineBounds, OnlineConfig, OnlineRecalibration
 from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
-from safepred.inputs import checked_actions, checked_windows, scaled, window_reasons, window_stills
+from safepred.inputs import (
+    checked_actions,
+    checked_windows,
+    in_domain,
+    scaled,
+    window_reasons,
+    window_stills,
+)
 
 
 class MonitorLoop:
@@ -66,6 +74,8 @@ class MonitorLoop:
         #: the monitor's own runtime policy, from the saved config (``configure``)
         config = self.postprocessor.alarm.config
         self.when_shifted, self.adapt_reset = config.when_shifted, config.adapt_reset
+        #: the served alarm over a drive (``monitor.debounce``), reset with the window
+        self.debounce = Debounce(config.debounce, config.clear_after)
         self._lost = False
         self._frames: deque = deque(maxlen=self.window)
         self._latents: deque = deque(maxlen=self.window)
@@ -167,28 +177,6 @@ class MonitorLoop:
 
     # ------------------------------------------------------------------ inputs
 
-    def _in_domain(self, gray: np.ndarray, actions: np.ndarray, adapted: bool = False,
-                   still: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Per step (n,), why its frame (grey, (n, H, W) in [0, 1]: its mean intensity,
-        ``sharpness`` and contrast; ``still``: how many identical frames in a row end at
-        it) or action lies outside the model's valid input domain ("" inside; its mean
-        intensity, ``sharpness`` and ``spread`` are judged), and the
-        actions clipped into it; ``adapted``: the frame is encoded with normalisation
-        adapted to the stream (``step`` only), which accepts a wider range of exposure."""
-        # a model without a fitted domain still refuses a uniform frame, a frozen camera
-        domain = self.postprocessor.domain or InputDomain()
-        g = np.asarray(gray).reshape(-1, *np.shape(gray)[-2:])
-        flat = actions.reshape(-1, actions.shape[-1])
-        judged = domain.judges_blur or domain.judges_features
-        sharp = domain.frame_sharpness(g) if judged else None
-        why = domain.reasons(g.mean((1, 2)), flat, adapted, sharp, spread(g))
-        clipped = np.asarray(domain.clip(flat), np.float32).reshape(actions.shape)
-        if still is not None:
-            limit = domain.frozen_after
-            frozen = (np.asarray(still).reshape(-1) > limit) & (why == "")
-            why[frozen] = f"camera frozen (more than {limit} identical frames)"
-        return why, clipped
-
     def _memo_windows(self, last: np.ndarray) -> np.ndarray:
         """Which windows (B,) MEMO adapts, given their last frames' latents (B, D)."""
         memo = np.zeros(len(last), bool)
@@ -242,7 +230,7 @@ class MonitorLoop:
         """Per-window results, each (B, K) over ``self.horizons``."""
         x = checked_windows(images, self.window, self.image_size)
         a = checked_actions(actions, (x.shape[0], self.window, self.action_dim))
-        why, a = self._in_domain(x.mean(2), a, still=window_stills(images))
+        why, a = in_domain(self.postprocessor.domain, x.mean(2), a, still=window_stills(images))
         why = why.reshape(len(x), -1)
         outside = np.array([next((w for w in row[::-1] if w), "") for row in why], object)
         if not self.encoded:
@@ -266,7 +254,8 @@ class MonitorLoop:
         if len(frames) < m:
             return {}
         scale = 255.0 if frames.dtype == np.uint8 else 1.0
-        step_why, a = self._in_domain(frames.mean(-1) / scale, a, still=still_runs(frames))
+        step_why, a = in_domain(self.postprocessor.domain, frames.mean(-1) / scale, a,
+                                still=still_runs(frames))
         outside = window_reasons(step_why, m)
         aw = np.moveaxis(np.lib.stride_tricks.sliding_window_view(a, m, axis=0), -1, 1)
         parts = []
@@ -276,7 +265,7 @@ class MonitorLoop:
                 parts.append(self._image_chances(checked_windows(win[i:i + batch], self.window,
                                                                    self.image_size),
                                                  np.ascontiguousarray(aw[i:i + batch])))
-            return self._finish(np.concatenate(parts), why=outside)
+            return self._served(self._finish(np.concatenate(parts), why=outside))
         z = np.concatenate([self._encode(scaled(frames[i:i + batch]).transpose(0, 3, 1, 2))
                             for i in range(0, len(frames), batch)])
         zw = np.moveaxis(np.lib.stride_tricks.sliding_window_view(z, m, axis=0), -1, 1)
@@ -287,7 +276,16 @@ class MonitorLoop:
                                        np.ascontiguousarray(aw[i:i + batch]), memo))
             memos.append(memo)
         out = self._finish(np.concatenate(parts), z[m - 1:], outside)
-        return self._adapted(out, np.concatenate(memos))
+        return self._served(self._adapted(out, np.concatenate(memos)))
+
+    def _served(self, out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """A whole drive's windows' alarms as served over it (``monitor.debounce``); a
+        window outside the valid domain stays an alarm."""
+        if self.debounce.active and len(out["alarm"]):
+            forced = np.asarray(out.get("out_of_domain", False), bool).reshape(-1, 1)
+            d = self.debounce  # a stream of its own: the loop's drive is left as it is
+            out["alarm"] = Debounce([d.n, d.m], d.clear_after).sequence(out["alarm"]) | forced
+        return out
 
     # ------------------------------------------------------------------ the loop
 
@@ -311,6 +309,7 @@ class MonitorLoop:
         self._actions.clear()
         self._outside.clear()
         self._previous, self._still = None, 0
+        self.debounce.reset()
 
     def reset(self) -> None:
         """Back to the fitted model: a new episode, the fitted normalisation statistics
@@ -402,7 +401,7 @@ class MonitorLoop:
     def _step(self, f: np.ndarray, x: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
         self._still = int(still_runs(f[None], self._still, self._previous)[0])
         self._previous = f.copy()
-        why, a = self._in_domain(x.mean(1), a[None], adapted=self._adapting,
+        why, a = in_domain(self.postprocessor.domain, x.mean(1), a[None], adapted=self._adapting,
                                  still=np.array([self._still]))
         self._outside.append(str(why[0]))
         self._actions.append(a[0])
@@ -430,6 +429,8 @@ class MonitorLoop:
             raw = self._image_chances(np.stack(tuple(self._frames))[None], a)
         reason = next((w for w in reversed(self._outside) if w), "")
         out = self._finish(raw, z, np.array([reason], object))
+        if self.debounce.active:  # the alarm as served over the drive; outside: at once
+            out["alarm"] = self.debounce(out["alarm"][0])[None] | bool(reason)
         if self._adapting or self.memo_mode != "off":
             self._lost = bool(out.get("shifted", np.zeros(1, bool))[0])
             moved = memo or (self._adapting and self._adapted_frames() > 0)

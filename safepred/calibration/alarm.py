@@ -40,6 +40,13 @@ class MonitorConfig:
     ``deployment`` only or at every new ``episode`` too (each drive adapts afresh).
     ``memo``: MEMO on the head in the loop (``adaptation.memo.WindowMEMO``), with the same
     choices, ``memo_views`` augmented copies of each window and step size ``memo_lr``.
+    ``debounce`` [n, m]: over a drive (``step``, a whole drive's windows) each horizon's
+    alarm is raised once n of its last m steps are at or below the threshold, and, once
+    raised, cleared after ``clear_after`` steps in a row that are not (``Debounce``); a
+    step outside the valid domain is an alarm at once. None: every step on its own. With
+    ``interrupted_runs`` the threshold is chosen for the debounced alarm, so the guarantee
+    holds for the alarm as served. Windows without a drive around them (a batch) are
+    answered one by one (more alarms, never fewer raised by a lone low step).
     """
 
     max_fpr: float | None = None
@@ -54,8 +61,18 @@ class MonitorConfig:
     memo: str = "off"
     memo_views: int = 8
     memo_lr: float = 5e-3
+    debounce: list[int] | None = None
+    clear_after: int = 1
 
     def __post_init__(self) -> None:
+        if self.debounce is not None and (
+                len(self.debounce) != 2 or any(int(v) != v for v in self.debounce)
+                or not 1 <= self.debounce[0] <= self.debounce[1]):
+            raise ConfigError(f"monitor.debounce must be [n, m] with 1 <= n <= m (raise after n "
+                              f"of the last m steps) or null, got {self.debounce}")
+        if int(self.clear_after) != self.clear_after or self.clear_after < 1:
+            raise ConfigError(f"monitor.clear_after must be an integer >= 1, got "
+                              f"{self.clear_after}")
         if self.max_fpr is not None and not 0 < self.max_fpr < 1:
             raise ConfigError(f"monitor.max_fpr must be in (0, 1) or null, got {self.max_fpr}")
         if self.interrupted_runs is not None and not 0 < self.interrupted_runs < 1:
@@ -111,13 +128,13 @@ class Alarm:
     def fitted(self) -> bool:
         return bool(self.thresholds)
 
-    def fit(self, scores, labels, groups=None, known=None) -> Alarm:
+    def fit(self, scores, labels, groups=None, known=None, ends=None) -> Alarm:
         """Thresholds from the unsafe windows' scores (``on``: calibrated P(safe) or the
         lower ends) of a held-out split (the fit uses cal; val stays with the bounds):
         with n unsafe windows the threshold is their ceil((n+1)(1-max_fpr))-th smallest
         score, so a fresh unsafe window scores above it with probability <= max_fpr."""
         if self.config.interrupted_runs is not None:
-            return self._fit_runs(scores, labels, groups, known)
+            return self._fit_runs(scores, labels, groups, known, ends)
         beta = self.config.max_fpr
         self.thresholds = []
         for _, g, y, _ in horizon_columns(scores, labels, groups, known):
@@ -129,13 +146,15 @@ class Alarm:
             self.thresholds.append(float(unsafe[rank - 1]) if rank <= len(unsafe) else 1.0)
         return self
 
-    def _fit_runs(self, scores, labels, groups, known) -> Alarm:
+    def _fit_runs(self, scores, labels, groups, known, ends=None) -> Alarm:
         """One threshold for every horizon from cal's incident-free episodes (``groups``,
-        the independent units, none of whose known labels is unsafe): each scores its
-        lowest score over windows and horizons, and the alarm rings below the
-        floor(a (n + 1))-th smallest of those n (``MonitorConfig.interrupted_runs`` = a).
-        Too few such episodes for a: the default threshold, with a warning (more alarms,
-        never fewer)."""
+        the independent units, none of whose known labels is unsafe): each scores the
+        highest threshold at which its alarm would ring anywhere (its lowest score over
+        windows and horizons; with ``debounce`` [n, m] the lowest n-th smallest score of m
+        consecutive steps, the windows ordered by their ``ends``), and the alarm rings
+        below the floor(a (n + 1))-th smallest of those n scores
+        (``MonitorConfig.interrupted_runs`` = a). Too few such episodes for a: the default
+        threshold, with a warning (more alarms, never fewer)."""
         a = self.config.interrupted_runs
         scores, labels = np.asarray(scores, float), np.asarray(labels, float)
         known = np.ones(scores.shape, bool) if known is None else np.asarray(known, bool)
@@ -147,7 +166,10 @@ class Alarm:
             rows = groups == e
             if (labels[rows] < 0.5)[known[rows]].any():
                 continue  # an incident (or its approach) in this episode
-            lowest.append(float(scores[rows].min()))
+            order = np.flatnonzero(rows)
+            if ends is not None:
+                order = order[np.argsort(np.asarray(ends)[order], kind="stable")]
+            lowest.append(ringing_score(scores[order], self.config.debounce))
         j = int(np.floor(a * (len(lowest) + 1)))
         k = scores.shape[1]
         if j < 1:
@@ -187,3 +209,60 @@ class Alarm:
             out[rows] |= self(lower)[rows]
         return out
 
+
+def nth_lowest(scores: np.ndarray, n: int, m: int) -> np.ndarray:
+    """Per step of a stream (T, K), the n-th smallest score of its last m steps (inf while
+    fewer than n steps have passed): a debounced alarm is raised at t iff this is at or
+    below the threshold."""
+    s = np.asarray(scores, float)
+    padded = np.concatenate([np.full((m - 1, *s.shape[1:]), np.inf), s])
+    windows = np.lib.stride_tricks.sliding_window_view(padded, m, axis=0)  # (T, K, m)
+    return np.partition(windows, n - 1, axis=-1)[..., n - 1]
+
+
+def ringing_score(scores: np.ndarray, debounce: list[int] | None = None) -> float:
+    """The highest threshold at which a drive's alarm would ring at some step: the lowest
+    score of its stream (T, K) over steps and horizons, debounced by [n, m] if given."""
+    s = np.asarray(scores, float)
+    if debounce is None or not len(s):
+        return float(s.min()) if s.size else float("inf")
+    return float(nth_lowest(s, int(debounce[0]), int(debounce[1])).min())
+
+
+class Debounce:
+    """The served alarm of one drive, per horizon (``MonitorConfig.debounce``): raised once
+    n of the last m steps' alarms hold, then cleared after ``clear_after`` steps in a row
+    where the raise does not hold. ``reset`` at each new drive."""
+
+    def __init__(self, debounce: list[int] | None, clear_after: int = 1) -> None:
+        self.n, self.m = (1, 1) if debounce is None else (int(debounce[0]), int(debounce[1]))
+        self.clear_after = int(clear_after)
+        self.reset()
+
+    @property
+    def active(self) -> bool:
+        """Whether it changes anything (not every step on its own)."""
+        return (self.n, self.m, self.clear_after) != (1, 1, 1)
+
+    def reset(self) -> None:
+        self._recent: list[np.ndarray] = []
+        self._raised: np.ndarray | None = None
+        self._quiet: np.ndarray | None = None
+
+    def __call__(self, alarm: np.ndarray) -> np.ndarray:
+        """The served alarm (K,) at this step, given the step's own alarms (K,)."""
+        a = np.asarray(alarm, bool)
+        if self._raised is None:
+            self._raised, self._quiet = np.zeros(a.shape, bool), np.zeros(a.shape, int)
+        self._recent = [*self._recent[-(self.m - 1):], a] if self.m > 1 else [a]
+        holds = np.sum(self._recent, axis=0) >= self.n
+        self._quiet = np.where(holds, 0, self._quiet + 1)
+        self._raised = holds | (self._raised & (self._quiet < self.clear_after))
+        return self._raised.copy()
+
+    def sequence(self, alarms: np.ndarray) -> np.ndarray:
+        """The served alarms (T, K) of one drive's consecutive steps' own alarms (T, K)."""
+        self.reset()
+        out = np.array([self(a) for a in np.asarray(alarms, bool)]).reshape(np.shape(alarms))
+        self.reset()
+        return out

@@ -145,6 +145,8 @@ class Scored:
     labels: np.ndarray
     known: np.ndarray | None = None
     groups: np.ndarray | None = None
+    #: the step each window ends at, in its episode (orders a drive's windows), or None
+    ends: np.ndarray | None = None
 
 
 #: (severity, adapted) -> per-horizon {auroc, ece, fpr} on blurred cal frames, their sharpness
@@ -230,7 +232,7 @@ class PostProcessor:
     def _fit_alarm(self, cal: Scored) -> None:
         g = self.calibration(cal.probs)
         self.alarm.fit(self.alarm_scores(g, self._static(g)[0]), cal.labels, cal.groups,
-                       cal.known)
+                       cal.known, cal.ends)
 
     def _fit_shift(self, cal_latents: np.ndarray | None) -> None:
         if cal_latents is not None:
@@ -363,6 +365,9 @@ class PostProcessor:
                 "alarm_on": str(self.alarm.config.on),
                 "max_fpr": self.alarm.config.max_fpr,
                 "interrupted_runs": self.alarm.config.interrupted_runs,
+                "debounce": None if self.alarm.config.debounce is None else
+                [int(v) for v in self.alarm.config.debounce],
+                "clear_after": int(self.alarm.config.clear_after),
                 "when_shifted": str(self.alarm.config.when_shifted),
                 "adapt": str(self.alarm.config.adapt),
                 "adapt_momentum": float(self.alarm.config.adapt_momentum),
@@ -380,7 +385,7 @@ class PostProcessor:
         # settings a file from before them lacks keep the config's defaults
         later = {k: state[k] for k in ("when_shifted", "adapt", "adapt_momentum",
                                        "adapt_reset", "memo", "memo_views", "memo_lr",
-                                       "interrupted_runs")
+                                       "interrupted_runs", "debounce", "clear_after")
                  if k in state}
         post = cls(monitor=MonitorConfig(max_fpr=state.get("max_fpr"), on=state["alarm_on"],
                                          **later),

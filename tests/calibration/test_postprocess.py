@@ -95,3 +95,99 @@ def test_the_served_alarm_per_drive_is_what_the_policy_bounds():
     m = episode_metrics(per_drive, [1, 2])
     assert m["episodes/interrupted_any"] == pytest.approx(
         interrupted(alarm, scores, groups, good))
+
+
+def test_the_debounce_raises_after_n_of_m_steps_and_clears_after_r():
+    """Hand-made streams with known answers, and the score at which a drive would ring."""
+    from safepred.calibration.alarm import Debounce, nth_lowest, ringing_score
+
+    raw = np.array([0, 1, 0, 1, 1, 0, 0, 0, 1, 0, 0, 0], bool)[:, None]
+    # 2 of the last 3: raised at steps 3 and 4 (1,0,1 / 0,1,1), held while 2 of 3 hold,
+    # cleared after 2 steps in a row without
+    want = np.array([0, 0, 0, 1, 1, 1, 1, 0, 0, 0, 0, 0], bool)[:, None]
+    assert (Debounce([2, 3], clear_after=2).sequence(raw) == want).all()
+    assert (Debounce(None).sequence(raw) == raw).all() and not Debounce(None).active
+    d = Debounce([1, 1], clear_after=3)  # held 3 steps past the last raw alarm
+    assert d.sequence(np.array([1, 0, 0, 0, 0], bool)[:, None])[:, 0].tolist() == [
+        True, True, True, False, False]
+    # the n-th lowest of the last m steps, against brute force; a drive rings at t iff
+    # that is at or below the threshold, so the lowest of it is the drive's score
+    s = np.random.default_rng(0).random((40, 2))
+    got = nth_lowest(s, 2, 4)
+    for t in range(40):
+        for j in range(2):
+            w = np.sort(s[max(0, t - 3):t + 1, j])
+            assert got[t, j] == (w[1] if len(w) >= 2 else np.inf)
+    assert ringing_score(s, [2, 4]) == got.min() and ringing_score(s) == s.min()
+    for thr in (got.min(), np.nextafter(got.min(), -1)):
+        rings = Debounce([2, 4]).sequence(s <= thr).any()
+        assert rings == (thr >= got.min())
+    with pytest.raises(ConfigError, match="debounce must be"):
+        MonitorConfig(debounce=[3, 2])
+    with pytest.raises(ConfigError, match="clear_after"):
+        MonitorConfig(clear_after=0)
+
+
+def test_the_debounced_alarm_keeps_the_guarantee_and_warns_earlier_at_the_same_rate():
+    """With ``debounce`` the threshold is chosen for the alarm as served, so over repeated
+    cal draws at most the set share of fresh good runs is interrupted by the debounced
+    alarm; a lone dip no longer rings, so the threshold may sit higher."""
+    from safepred.calibration.alarm import Debounce, ringing_score
+
+    rng = np.random.default_rng(5)
+    fresh = drives(rng, 2000)
+    good_eps = [e for e in range(2000) if fresh[3][e]]
+    # a fresh good drive is interrupted iff its debounced ringing score is at or below the
+    # threshold (checked against the served alarm itself on a few, below)
+    ring = np.array([ringing_score(fresh[0][fresh[2] == e], [2, 3]) for e in good_eps])
+    rates, plain_t, debounced_t = [], [], []
+    for _ in range(100):
+        cal = drives(rng, 60)
+        ends = np.concatenate([np.arange(30)] * 60)
+        alarm = Alarm(MonitorConfig(interrupted_runs=0.1, debounce=[2, 3])).fit(
+            *cal[:3], ends=ends)
+        debounced_t.append(alarm.thresholds[0])
+        plain_t.append(Alarm(MonitorConfig(interrupted_runs=0.1)).fit(*cal[:3]).thresholds[0])
+        rates.append(float(np.mean(ring <= alarm.thresholds[0])))
+    d = Debounce([2, 3])
+    for e, r in zip(good_eps[:50], ring[:50], strict=True):
+        assert d.sequence(alarm(fresh[0][fresh[2] == e])).any() == (r <= alarm.thresholds[0])
+    se = np.sqrt(0.1 * 0.9 / len(good_eps)) / np.sqrt(len(rates))
+    assert np.mean(rates) <= 0.1 + 3 * se
+    assert np.mean(rates) > 0.05
+    assert np.mean(debounced_t) > np.mean(plain_t)
+
+
+def test_a_monitor_serves_the_debounced_alarm_in_step_and_over_a_whole_drive(tmp_path):
+    """``step`` and ``predict_episode`` serve the same debounced alarm; it survives saving;
+    a batch of windows without a drive is answered window by window."""
+    import dataclasses
+
+    from safepred.calibration.alarm import Debounce
+    from safepred.monitor import SafetyMonitor
+    from tests.test_monitor import _encoder_monitor
+
+    base = _encoder_monitor()
+    post = base.postprocessor
+    post.alarm.config = dataclasses.replace(post.alarm.config, debounce=[2, 3], clear_after=2)
+    mon = SafetyMonitor.load(base.save(tmp_path / "m.pt"))
+    assert mon.postprocessor.alarm.config.debounce == [2, 3]
+    rng = np.random.default_rng(4)
+    frames = rng.integers(40, 200, (40, mon.image_size, mon.image_size, 3), dtype=np.uint8)
+    actions = rng.uniform(-0.5, 0.5, (40, mon.action_dim)).astype(np.float32)
+    whole = mon.predict_episode(frames, actions)
+    mon.new_episode()
+    stepped = [r["alarm"] for f, a in zip(frames, actions, strict=True)
+               if (r := mon.step(f, a))["status"] == "scored"]
+    assert (np.array(stepped) == whole["alarm"]).all()
+    # the same windows one by one: each its own (the raw per-window alarm)
+    m = mon.window
+    win = np.stack([frames[t - m + 1:t + 1] for t in range(m - 1, 40)])
+    aw = np.stack([actions[t - m + 1:t + 1] for t in range(m - 1, 40)])
+    plain = base.predict(win, aw)
+    assert (mon.predict(win, aw)["alarm"] == plain["alarm"]).all()
+    c = mon.postprocessor.alarm.config
+    raw_served = Debounce(c.debounce, c.clear_after).sequence(plain["alarm"]) | \
+        plain["out_of_domain"][:, None]
+    assert (whole["alarm"] == raw_served).all()
+
