@@ -32,7 +32,6 @@ from safepred.calibration.conformal import (
     resplit_coverage,
 )
 from safepred.calibration.metrics import (
-    auroc,
     ece,
     ece_change,
     f1_score,
@@ -40,7 +39,13 @@ from safepred.calibration.metrics import (
     fpr_at_recall,
 )
 from safepred.calibration.postprocess import PostProcessor, Scored
-from safepred.evaluation import counts, episode_metrics, served, windows_to_drives
+from safepred.evaluation import (
+    counts,
+    episode_metrics,
+    served,
+    window_metrics,
+    windows_to_drives,
+)
 
 
 class SaveConfigToMLflow(SaveConfigCallback):
@@ -268,9 +273,9 @@ class PostProcessCallback(L.Callback):
         results = {}
         for j, k in enumerate(pl_module.horizons):
             ok = known[:, j]
-            results[f"test/f1_alarm_k{k}"] = f1_score(y[ok, j], ~alarms[ok, j])
-            results[f"test/fpr_alarm_k{k}"] = false_positive_rate(y[ok, j], ~alarms[ok, j])
-            results[f"test/auroc_k{k}"] = auroc(out["probs"][ok, j], y[ok, j])
+            results.update({f"test/{name}_k{k}": v for name, v in window_metrics(
+                out["probs"][ok, j], y[ok, j], alarms[ok, j],
+                keys=("f1_alarm", "fpr_alarm", "auroc")).items()})
             results[f"test/fpr_at_recall90_k{k}"] = fpr_at_recall(out["probs"][ok, j], y[ok, j])
         return results
 
