@@ -68,6 +68,8 @@ def main() -> None:
     ap.add_argument("--debounce", nargs="*", default=["none", "2,3", "3,5"],
                     help="n,m pairs (none: every step on its own)")
     ap.add_argument("--clear_after", type=int, default=5)
+    ap.add_argument("--horizons", nargs="*", default=["all"],
+                    help="the horizons whose alarm is served, comma-separated (all: every one)")
     ap.add_argument("--scores", default=None, help="an .npz cache of the pool's scores")
     ap.add_argument("--out", default=None, help="the rows as JSON")
     args = ap.parse_args()
@@ -82,8 +84,8 @@ def main() -> None:
             pool = dict(z)
     else:
         pool = score_store(monitor, store, progress=True)
-        if args.scores:
-            np.savez(args.scores, **pool)
+        if args.scores:  # the numbers (a window's reason, text, is not needed here)
+            np.savez(args.scores, **{k: v for k, v in pool.items() if v.dtype != object})
     names = store.names()
     truths = {}
     for e, name in enumerate(names):
@@ -102,17 +104,20 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     picks = [rng.choice(eps, size=args.cal, replace=False) for _ in range(args.draws)]
     ends = np.concatenate([np.arange((pool["episode"] == e).sum()) for e in eps])
-    for rate in args.rates:
-        for spec in args.debounce:
+    for rate, spec, chosen in [(r, d, h) for r in args.rates for d in args.debounce
+                               for h in args.horizons]:
+        if True:
             debounce = None if spec == "none" else [int(v) for v in spec.split(",")]
             clear = 1 if debounce is None else args.clear_after
-            config = MonitorConfig(interrupted_runs=rate, debounce=debounce, clear_after=clear)
+            served_ks = None if chosen == "all" else [int(v) for v in chosen.split(",")]
+            config = MonitorConfig(interrupted_runs=rate, debounce=debounce, clear_after=clear,
+                                   alarm_horizons=served_ks)
             per_draw, misses = [], 0
             for cal in tqdm(picks, desc=f"a={rate} debounce={spec}"):
                 in_cal = np.isin(pool["episode"], cal)
                 alarm = Alarm(config).fit(pool["p_safe"][in_cal], pool["y"][in_cal],
                                           pool["episode"][in_cal], pool["known"][in_cal],
-                                          ends[in_cal])
+                                          ends[in_cal], ks)
                 a = alarm(pool["p_safe"]) | ood[:, None]
                 rest = np.setdiff1d(eps, cal)
                 drives = served(drives_of(pool, a, truths, rest),
@@ -123,7 +128,8 @@ def main() -> None:
                 misses += exceeds(stopped, good, rate)
                 per_draw.append({**m, "threshold": alarm.thresholds[0]})
             row = {"policy": f"interrupted_runs {rate}, debounce {spec}"
-                             + (f", clear_after {clear}" if debounce else ""),
+                             + (f", clear_after {clear}" if debounce else "")
+                             + ("" if chosen == "all" else f", horizons {chosen}"),
                    "draws": args.draws, "miss_rate": misses / args.draws,
                    "threshold": float(np.mean([d["threshold"] for d in per_draw])),
                    "good_runs": float(np.mean([d["episodes/good_runs_any"] for d in per_draw]))}

@@ -178,7 +178,7 @@ class PostProcessCallback(L.Callback):
         post: PostProcessor = pl_module.postprocessor
         cal = scored(pl_module, self.cal_loader)
         self._val = scored(pl_module, self.val_loader)
-        post.fit(cal, self._val, self.cal_latents, self.domain)
+        post.fit(cal, self._val, self.cal_latents, self.domain, pl_module.horizons)
         self._log_fit(trainer, pl_module, cal)
 
     def _log_fit(self, trainer, pl_module, cal: Scored) -> None:

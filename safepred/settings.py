@@ -104,6 +104,11 @@ def check_settings(cfg) -> None:
         raise ConfigError(f"trainer.max_steps must be >= 1 (or -1: no limit), got {steps}")
     if data["root"] is not None:
         check_root(data["root"], "data.root")
+    served = (cfg.get("monitor") or {}).get("alarm_horizons")
+    missing = sorted(set(served or []) - set(data["horizons"] or []))
+    if missing:
+        raise ConfigError(f"monitor.alarm_horizons {missing} are not among data.horizons "
+                          f"{list(data['horizons'])}; serve the alarm of those horizons")
 
 
 

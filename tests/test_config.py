@@ -10,6 +10,10 @@ from safepred.collect import config_from_args
 from safepred.collection import CollectConfig
 from safepred.errors import ConfigError
 
+# imported here, not in a test: Lightning's log handler binds to the stderr of its first
+# import, which must not be a test's captured one (its seed line would join the error)
+from safepred.fit import main as fit_main
+
 
 def test_unknown_key_names_the_closest_valid_one():
     with pytest.raises(ConfigError, match=r"collect.episods.*did you mean 'collect.episodes'"):
@@ -95,16 +99,16 @@ def test_missing_config_file():
     ("--data.stop_fraction=1.5", "data.stop_fraction"),
     ("--collect.root=/", "system folder /"),
     ("--collect.root=/etc/safepred", "inside the system folder /etc"),
+    ("--monitor.alarm_horizons=[45]", "monitor.alarm_horizons [45] are not among"),
+    ("--monitor.debounce=[4,2]", "monitor.debounce must be [n, m]"),
 ])
 def test_numeric_settings_are_refused_before_any_work(override, message, tmp_path,
                                                       monkeypatch, capsys):
     """A bad setting is one line, before anything is collected (no data root appears)."""
-    from safepred.fit import main
-
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/mlruns/mlflow.db")
     conf = Path(__file__).parents[1] / "conf" / "donkey.yaml"
-    assert main(["--config", str(conf), override]) == 2
+    assert fit_main(["--config", str(conf), override]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and err.count("\n") == 0, err
     assert not (tmp_path / "data").exists()

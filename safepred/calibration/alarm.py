@@ -47,6 +47,9 @@ class MonitorConfig:
     ``interrupted_runs`` the threshold is chosen for the debounced alarm, so the guarantee
     holds for the alarm as served. Windows without a drive around them (a batch) are
     answered one by one (more alarms, never fewer raised by a lone low step).
+    ``alarm_horizons``: the horizons whose alarm is served (None: all); the others' alarm
+    column stays off (their chances and intervals are still served), and with
+    ``interrupted_runs`` the one threshold is chosen on the served horizons alone.
     """
 
     max_fpr: float | None = None
@@ -63,6 +66,7 @@ class MonitorConfig:
     memo_lr: float = 5e-3
     debounce: list[int] | None = None
     clear_after: int = 1
+    alarm_horizons: list[int] | None = None
 
     def __post_init__(self) -> None:
         if self.debounce is not None and (
@@ -70,6 +74,10 @@ class MonitorConfig:
                 or not 1 <= self.debounce[0] <= self.debounce[1]):
             raise ConfigError(f"monitor.debounce must be [n, m] with 1 <= n <= m (raise after n "
                               f"of the last m steps) or null, got {self.debounce}")
+        if self.alarm_horizons is not None and (
+                not self.alarm_horizons or any(int(k) != k or k < 1 for k in self.alarm_horizons)):
+            raise ConfigError(f"monitor.alarm_horizons must be a non-empty list of the model's "
+                              f"horizons or null, got {self.alarm_horizons}")
         if int(self.clear_after) != self.clear_after or self.clear_after < 1:
             raise ConfigError(f"monitor.clear_after must be an integer >= 1, got "
                               f"{self.clear_after}")
@@ -123,16 +131,32 @@ class Alarm:
         self.config = config or MonitorConfig()
         self.thresholds: list[float] = []
         self.default = default
+        #: which horizon columns serve an alarm (None: all), from ``alarm_horizons``
+        self.served: list[bool] | None = None
 
     @property
     def fitted(self) -> bool:
         return bool(self.thresholds)
 
-    def fit(self, scores, labels, groups=None, known=None, ends=None) -> Alarm:
+    def serving(self, horizons: list[int] | None) -> None:
+        """Set the served columns (``served``) for the model's ``horizons`` from
+        ``alarm_horizons`` (None: every column serves)."""
+        chosen, self.served = self.config.alarm_horizons, None
+        if chosen is None:
+            return
+        missing = sorted(set(chosen) - set(horizons or []))
+        if horizons is None or missing:
+            raise ConfigError(f"monitor.alarm_horizons {missing or chosen} are not horizons of "
+                              f"the model {list(horizons or [])}")
+        self.served = [k in chosen for k in horizons]
+
+    def fit(self, scores, labels, groups=None, known=None, ends=None,
+            horizons: list[int] | None = None) -> Alarm:
         """Thresholds from the unsafe windows' scores (``on``: calibrated P(safe) or the
         lower ends) of a held-out split (the fit uses cal; val stays with the bounds):
         with n unsafe windows the threshold is their ceil((n+1)(1-max_fpr))-th smallest
         score, so a fresh unsafe window scores above it with probability <= max_fpr."""
+        self.serving(horizons)
         if self.config.interrupted_runs is not None:
             return self._fit_runs(scores, labels, groups, known, ends)
         beta = self.config.max_fpr
@@ -167,9 +191,10 @@ class Alarm:
             if (labels[rows] < 0.5)[known[rows]].any():
                 continue  # an incident (or its approach) in this episode
             order = np.flatnonzero(rows)
+            cols = slice(None) if self.served is None else np.flatnonzero(self.served)
             if ends is not None:
                 order = order[np.argsort(np.asarray(ends)[order], kind="stable")]
-            lowest.append(ringing_score(scores[order], self.config.debounce))
+            lowest.append(ringing_score(scores[order][:, cols], self.config.debounce))
         j = int(np.floor(a * (len(lowest) + 1)))
         k = scores.shape[1]
         if j < 1:
@@ -191,7 +216,10 @@ class Alarm:
     def __call__(self, scores: np.ndarray) -> np.ndarray:
         """Alarms (n, K) of scores (n, K)."""
         t = np.asarray(self.thresholds_for(scores.shape[1]))
-        return np.asarray(scores, float) <= t[None]
+        out = np.asarray(scores, float) <= t[None]
+        if self.served is not None:
+            out &= np.asarray(self.served, bool)[None]
+        return out
 
     def when_shifted(self, alarm: np.ndarray, lower: np.ndarray, shifted: np.ndarray,
                      policy: str | None = None) -> np.ndarray:

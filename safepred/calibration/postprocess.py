@@ -178,6 +178,8 @@ class PostProcessor:
         self.conformal = Conformal(conformal)
         self.alarm = Alarm(monitor, default=self.threshold)
         self.shift: LatentShift | None = None
+        #: the model's horizons (k), given to ``fit`` (what ``alarm_horizons`` names)
+        self.horizons: list[int] | None = None
         #: the valid input domain (``fit_domain``); outside it the answer is an alarm
         self.domain: InputDomain | None = None
 
@@ -205,12 +207,14 @@ class PostProcessor:
         return self.conformal.deployed
 
     def fit(self, cal: Scored, val: Scored, cal_latents: np.ndarray | None = None,
-            domain: dict[str, Any] | None = None) -> PostProcessor:
+            domain: dict[str, Any] | None = None, horizons: list[int] | None = None
+            ) -> PostProcessor:
         """Fit every step of ``STEPS`` up to the domain, in order, each in its own hook:
         cal chooses calibrators, bin counts and alarm thresholds, val fits the bounds and
         nothing else, ``cal_latents`` (frame latents of the cal episodes) fit the shift
         score and ``domain`` (``fit_domain``'s arguments, from the training frames) the
         valid input domain; a step whose data is not given is left as it is."""
+        self.horizons = None if horizons is None else [int(k) for k in horizons]
         data = {"cal": cal, "val": val, "cal frames": cal_latents,
                 "train frames and actions": domain}
         for step, reads in self.STEPS:
@@ -232,7 +236,7 @@ class PostProcessor:
     def _fit_alarm(self, cal: Scored) -> None:
         g = self.calibration(cal.probs)
         self.alarm.fit(self.alarm_scores(g, self._static(g)[0]), cal.labels, cal.groups,
-                       cal.known, cal.ends)
+                       cal.known, cal.ends, self.horizons)
 
     def _fit_shift(self, cal_latents: np.ndarray | None) -> None:
         if cal_latents is not None:
@@ -368,6 +372,10 @@ class PostProcessor:
                 "debounce": None if self.alarm.config.debounce is None else
                 [int(v) for v in self.alarm.config.debounce],
                 "clear_after": int(self.alarm.config.clear_after),
+                "alarm_horizons": None if self.alarm.config.alarm_horizons is None else
+                [int(k) for k in self.alarm.config.alarm_horizons],
+                "alarm_served": None if self.alarm.served is None else
+                [bool(v) for v in self.alarm.served],
                 "when_shifted": str(self.alarm.config.when_shifted),
                 "adapt": str(self.alarm.config.adapt),
                 "adapt_momentum": float(self.alarm.config.adapt_momentum),
@@ -385,7 +393,8 @@ class PostProcessor:
         # settings a file from before them lacks keep the config's defaults
         later = {k: state[k] for k in ("when_shifted", "adapt", "adapt_momentum",
                                        "adapt_reset", "memo", "memo_views", "memo_lr",
-                                       "interrupted_runs", "debounce", "clear_after")
+                                       "interrupted_runs", "debounce", "clear_after",
+                                       "alarm_horizons")
                  if k in state}
         post = cls(monitor=MonitorConfig(max_fpr=state.get("max_fpr"), on=state["alarm_on"],
                                          **later),
@@ -395,6 +404,7 @@ class PostProcessor:
                                  for m, bs in state["bounds"].items()}
         post.conformal.chosen_q = list(state.get("chosen_q") or [])
         post.alarm.thresholds = list(state["alarm"])
+        post.alarm.served = state.get("alarm_served")
         post.shift = None if state.get("shift") is None else LatentShift.from_state(state["shift"])
         post.domain = None if state.get("domain") is None else \
             InputDomain.from_state(state["domain"])

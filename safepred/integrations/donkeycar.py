@@ -88,7 +88,8 @@ class SafetyPart:
 
     Args:
         model_uri: a bundle folder, a registered model URI, a run URI or a monitor file.
-        horizon: the horizon (steps) whose answer ``run`` returns (None: the shortest).
+        horizon: the horizon (steps) whose answer ``run`` returns (None: the shortest whose
+            alarm the model serves, ``monitor.alarm_horizons``).
         brake_on_alarm: return throttle 0 while the alarm is raised.
         all_horizons: p_safe, lower and upper as tuples over every horizon, the alarm any.
         flags: append ``shifted``, ``out_of_domain`` and ``reason`` to the outputs.
@@ -105,8 +106,10 @@ class SafetyPart:
                  ) -> None:
         self.monitor = load_monitor(model_uri, threads)
         horizons = list(self.monitor.horizons)
-        if horizon is None:
-            horizon = min(horizons)
+        served = self.monitor.postprocessor.alarm.served
+        if horizon is None:  # the shortest whose alarm the model serves
+            horizon = min(k for k, on in zip(horizons, served or [True] * len(horizons),
+                                             strict=True) if on)
         if horizon not in horizons:
             raise DataError(f"horizon {horizon} is not one the model predicts; choose from "
                             f"{horizons}")

@@ -191,3 +191,26 @@ def test_a_monitor_serves_the_debounced_alarm_in_step_and_over_a_whole_drive(tmp
         plain["out_of_domain"][:, None]
     assert (whole["alarm"] == raw_served).all()
 
+
+
+def test_the_alarm_of_chosen_horizons_alone_is_served_and_bounded():
+    """``alarm_horizons``: the other horizons' alarm column stays off, the one threshold is
+    chosen on the served horizons' scores, and both survive saving."""
+    rng = np.random.default_rng(6)
+    scores, labels, groups, good = drives(rng, 120)
+    scores[:, 1] = np.clip(scores[:, 1] - 0.3, 0, 1)  # a longer horizon: lower chances
+    both = Alarm(MonitorConfig(interrupted_runs=0.1)).fit(scores, labels, groups)
+    first = Alarm(MonitorConfig(interrupted_runs=0.1, alarm_horizons=[30])).fit(
+        scores, labels, groups, horizons=[30, 60])
+    assert first.served == [True, False]
+    assert first.thresholds[0] > both.thresholds[0]  # k = 60's low chances no longer set it
+    assert not first(scores)[:, 1].any()
+    post = PostProcessor(monitor=MonitorConfig(interrupted_runs=0.1, alarm_horizons=[30]))
+    post.alarm = first
+    again = PostProcessor.from_state(post.state())
+    assert again.alarm.served == [True, False]
+    assert (again(scores)["alarm"] == first(scores)).all()
+    with pytest.raises(ConfigError, match="not horizons of the model"):
+        Alarm(MonitorConfig(alarm_horizons=[90])).fit(scores, labels, groups, horizons=[30, 60])
+    with pytest.raises(ConfigError, match="alarm_horizons must be"):
+        MonitorConfig(alarm_horizons=[])
