@@ -62,4 +62,9 @@ conformal: {q_candidates: [2]}
 # frames: on fresh drives this undoes darker, lower-contrast or colour-cast cameras and
 # costs nothing on clean frames (docs/results/shift-in-the-loop.md). Test metrics
 # are unaffected: predict and testing never adapt.
-monitor: {adapt: always}
+# The alarm is set per drive: at most 5 % of good drives see one (split conformal over
+# cal's incident-free drives), read at k = 30. Over 40 cal draws from 500 fresh drives it
+# stopped 4.5 % of good drives instead of 62 %, still warned of every incident (17.5 steps
+# ahead at the median instead of 23) and rang for nothing 2.8 instead of 14.9 times per
+# 1,000 steps (docs/results/episode-alarm.md). All horizons' chances are still served.
+monitor: {adapt: always, interrupted_runs: 0.05, alarm_horizons: [30]}
