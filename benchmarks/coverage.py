@@ -97,6 +97,8 @@ def repeated_draws(s: dict[str, np.ndarray], horizons: list[int], sizes: dict[st
     """The repeated-draw audit of the pool ``s`` (``score_store``'s arrays; module doc).
 
     Returns ``bins``: one row per draw, horizon and bin (bound, population gap, miss);
+    ``bands``: one row per draw, horizon and tenth of P(safe) (the band's population gap
+    against its windows' mean served bound, the widest bin span in it);
     ``draws``: one row per draw and horizon (mean bound, bins, the test split's verdicts,
     population ECE raw and calibrated)."""
     episodes = np.unique(s["episode"])
@@ -108,7 +110,7 @@ def repeated_draws(s: dict[str, np.ndarray], horizons: list[int], sizes: dict[st
     conformal = dataclasses.replace(conformal, methods=["valid"], resplits=0)
     rng = np.random.default_rng(seed)
     raw, y, known, ep = s["raw"], s["y"].astype(float), s["known"], s["episode"]
-    bin_rows, draw_rows = [], []
+    bin_rows, draw_rows, band_rows = [], [], []
     for d in tqdm(range(draws), desc="draws"):
         perm = rng.permutation(episodes)
         cal_e, val_e = perm[:n_cal], perm[n_cal:n_cal + n_val]
@@ -145,6 +147,19 @@ def repeated_draws(s: dict[str, np.ndarray], horizons: list[int], sizes: dict[st
                                  "windows": int(sel.sum()),
                                  "episodes": int(len(np.unique(ep_pop[sel]))),
                                  "val_episodes": int(b.bin_groups[i])})
+            # local coverage: windows by tenths of P(safe), each band's true rate against
+            # its windows' served interval (their bins' bounds, on average)
+            served = b.bounds[bins]
+            band = np.minimum((gp * 10).astype(int), 9)
+            for q in np.unique(band):
+                sel = band == q
+                gap = float(gp[sel].mean() - yp[sel].mean())
+                band_rows.append({"draw": d, "k": k, "band": int(q), "gap": gap,
+                                  "bound": float(served[sel].mean()),
+                                  "miss": abs(gap) > served[sel].mean(),
+                                  "span": float(b.span(gp[sel]).max()),
+                                  "windows": int(sel.sum()),
+                                  "episodes": int(len(np.unique(ep_pop[sel])))})
             t = in_test & known[:, j]
             verdicts = [r["verdict"] for r in bin_report(b, g[t, j], y[t, j], ep[t],
                                                          seed=seed + d)]
@@ -154,7 +169,7 @@ def repeated_draws(s: dict[str, np.ndarray], horizons: list[int], sizes: dict[st
                               "test_within": verdicts.count("missed_within_noise"),
                               "ece_raw": ece(raw[pop, j], yp), "ece_calibrated": ece(gp, yp),
                               "calibrator": post.calibration.calibrators[j].name})
-    return {"bins": bin_rows, "draws": draw_rows}
+    return {"bins": bin_rows, "draws": draw_rows, "bands": band_rows}
 
 
 def summarize_audit(audit: dict, horizons: list[int]) -> dict:
@@ -247,6 +262,21 @@ def print_audit(audit: dict, horizons: list[int], alpha: float) -> None:
               f"{row['sd_over_mean']:.3f}    {row['widest']:.3f}   "
               f"{np.mean([r['ece_raw'] for r in rows]):.4f}   {row['ece_calibrated']:.4f}"
               f"          {names}")
+    print("\n  local coverage, windows by tenths of P(safe): k   band  draws  misses  miss rate "
+          "(95 % CI)  mean |gap|  mean served bound  widest bin span  population episodes")
+    for k in horizons:
+        rows = [r for r in audit.get("bands", []) if r["k"] == k]
+        for q in sorted({r["band"] for r in rows}):
+            sel = [r for r in rows if r["band"] == q]
+            miss, n = sum(r["miss"] for r in sel), len(sel)
+            lo, hi = clopper_pearson(miss, n)
+            flag = "  <-- above alpha" if lo > alpha else ""
+            print(f"  {k:<3d} {q / 10:.1f}-{(q + 1) / 10:.1f}  {n:5d}  {miss:6d}  "
+                  f"{miss / n:.3f} ({lo:.3f}-{hi:.3f})  "
+                  f"{np.mean([abs(r['gap']) for r in sel]):.3f}       "
+                  f"{np.mean([r['bound'] for r in sel]):.3f}              "
+                  f"{max(r['span'] for r in sel):.3f}            "
+                  f"{np.mean([r['episodes'] for r in sel]):6.0f}{flag}")
     gambles = summary["gambles"]
     lo, hi = clopper_pearson(gambles, draws)
     within = sum(r["test_within"] for r in per_draw)

@@ -298,6 +298,10 @@ class PostProcessCallback(L.Callback):
                 cov = empirical_coverage(b[j], gj, yj, c.seed + 100 + j)
                 results[f"conformal/{method}/coverage_k{k}"] = float(cov["coverage"])
                 results[f"conformal/{method}/mean_bound_k{k}"] = b[j].mean_bound
+                if len(gj):  # resolution: the span in P(safe) of each window's bin
+                    span = b[j].span(gj)
+                    results[f"conformal/{method}/bin_span_mean_k{k}"] = float(span.mean())
+                    results[f"conformal/{method}/bin_span_max_k{k}"] = float(span.max())
                 per_bin[method] = cov["per_bin"]
                 rows = bin_report(b[j], gj, yj, None if groups is None else groups[ok],
                                   seed=c.seed + 200 + j)

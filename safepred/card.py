@@ -41,7 +41,9 @@ def model_card(monitor, run, name: str, version: str) -> str:
         f"P(safe) of a **{tags.get('system', monitor.info.get('system', '?'))}** robot "
         f"{', '.join(map(str, ks))} steps ahead from its last {monitor.window} "
         f"{monitor.image_size}x{monitor.image_size} camera frames and actions, calibrated, "
-        f"with a conformal interval meant to hold in each bin at {1 - alpha:.0%}.",
+        f"with a conformal interval meant to hold in each bin at {1 - alpha:.0%}: a claim "
+        "about the windows whose chance falls in that bin, on average, not about one window "
+        "alone (the bins' edges are below).",
         "",
         "## Trained on",
         "",
@@ -101,11 +103,14 @@ def model_card(monitor, run, name: str, version: str) -> str:
         "",
         "## How it answers",
         "",
-        "| horizon | calibrator | conformal bins | alarm when the "
+        "| horizon | calibrator | conformal bins (their edges in P(safe)) | alarm when the "
         f"{'lower end' if config.on == 'lower' else 'chance'} is at or below |",
         "|---|---|---|---|",
-        *(f"| {k} | {c} | {q} | {t:.3f} |"
-          for k, c, q, t in zip(ks, calibrators, bins, thresholds, strict=False)),
+        *(f"| {k} | {c} | {q} ({_edges(post, j)}) | "
+          + (f"{t:.3f} |" if served else "not served |")
+          for j, (k, c, q, t, served) in enumerate(zip(
+              ks, calibrators, bins, thresholds, post.alarm.served or [True] * len(ks),
+              strict=False))),
         "",
         f"- Bounds: the valid method (episodes as the independent draws), alpha {alpha}, fitted "
         "on val alone. A single run's bounds are one draw of val: `benchmarks/coverage.py "
@@ -115,7 +120,11 @@ def model_card(monitor, run, name: str, version: str) -> str:
          f"- Alarm: one threshold for every horizon, chosen on cal's incident-free "
          f"episodes so that at most {config.interrupted_runs} of incident-free drives like "
          "them see an alarm (split conformal over episodes; it assumes exchangeable "
-         "drives)" if config.interrupted_runs is not None else
+         "drives)" + ("" if config.alarm_horizons is None else
+                      f", served at k = {', '.join(map(str, config.alarm_horizons))}")
+         + ("" if config.debounce is None else
+            f", raised after {config.debounce[0]} of {config.debounce[1]} steps and cleared "
+            f"after {config.clear_after}") if config.interrupted_runs is not None else
          f"- Alarm: at the label threshold {post.threshold} (no `monitor.max_fpr` was set)")
         + f"; when the frames look shifted: `{config.when_shifted}`.",
         f"- In the loop: normalisation adaptation `{config.adapt}`, MEMO `{config.memo}`.",
@@ -151,3 +160,11 @@ def model_card(monitor, run, name: str, version: str) -> str:
                      f"frames'): above {shift.threshold:.2f}, the cal frames' "
                      f"{shift.quantile:.0%} quantile, the frame is flagged `shifted`.")
     return "\n".join(lines) + "\n"
+
+
+def _edges(post, j: int) -> str:
+    """The deployed bins' edges of horizon column ``j`` ("–" without bounds)."""
+    bounds = post.bounds
+    if not bounds:
+        return "–"
+    return ", ".join(f"{e:.2f}" for e in bounds[j].edges)

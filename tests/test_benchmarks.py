@@ -47,6 +47,27 @@ def test_the_audit_catches_bounds_too_narrow_for_their_bins():
     assert np.mean([r["miss"] for r in audit["bins"]]) > 0.3
 
 
+def test_the_audit_reports_local_coverage_by_tenths_of_p_safe():
+    """A bin's bound is a claim about its windows on average: a chance right on average
+    over one wide bin but wrong by up to 0.3 within it covers the bin and misses the bands, and
+    the audit's bands say so; calibrated chances in narrower bins cover their bands."""
+    sound = repeated_draws(_pool(), [5], {"cal": 60, "val": 100, "test": 40},
+                           CalibrationConfig(names=["logistic"]),
+                           ConformalConfig(q=3, m=60, n=300), draws=6, seed=0)
+    bands = sound["bands"]
+    assert {r["band"] for r in bands} == set(range(10))
+    assert all(0 < r["span"] <= 1 for r in bands)
+    assert np.mean([r["miss"] for r in bands]) <= 0.2
+    pool = _pool()
+    chance = pool["raw"][:, 0]
+    pool["raw"] = np.clip(chance + 0.3 * np.sin(4 * np.pi * chance), 1e-4, 1 - 1e-4)[:, None]
+    wiggle = repeated_draws(pool, [5], {"cal": 60, "val": 100, "test": 40},
+                            CalibrationConfig(names=["temperature"]),
+                            ConformalConfig(q=1, m=60, n=300), draws=6, seed=0)
+    assert np.mean([r["miss"] for r in wiggle["bins"]]) <= 0.2  # the one bin: covered
+    assert np.mean([r["miss"] for r in wiggle["bands"]]) > 0.3  # its bands: not
+
+
 def test_a_pool_too_small_for_the_splits_is_refused_with_the_fix():
     with pytest.raises(SystemExit, match="collect more"):
         repeated_draws(_pool(n_eps=100), [5], {"cal": 40, "val": 40, "test": 20},

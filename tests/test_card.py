@@ -24,6 +24,12 @@ def test_every_registered_version_carries_its_card(fitted_model, monkeypatch, tm
         rule = next(r for r in card.splitlines()
                     if r.startswith(f"| {k} | {mon.calibrators[j].name} |"))
         assert f"{mon.postprocessor.alarm.thresholds[j]:.3f}" in rule
+        # what each interval speaks of: its bin's edges in P(safe), and the test windows'
+        # bin spans as metrics
+        assert ", ".join(f"{e:.2f}" for e in mon.bounds[j].edges) in rule
+        assert 0 < m[f"conformal/valid/bin_span_mean_k{k}"] <= m[
+            f"conformal/valid/bin_span_max_k{k}"] <= 1
+    assert "not about one window alone" in card
     assert f"above {mon.shift.threshold:.2f}" in card
     drives = f"{m['test/episodes/drives']:.0f} test drives"  # and the served alarm per drive
     assert drives in card and next(r for r in card.splitlines() if r.startswith("| any | "))

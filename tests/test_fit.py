@@ -302,9 +302,9 @@ def test_each_step_reads_only_its_own_split(tiny_conf, monkeypatch):
         return out
 
     def spy_fit(part, fn):
-        def wrapped(self, scores, labels, groups=None, known=None):
+        def wrapped(self, scores, labels, *rest, **kwargs):
             fitted_on.setdefault(part, set()).add(split_of.get(fingerprint(labels), "?"))
-            return fn(self, scores, labels, groups, known)
+            return fn(self, scores, labels, *rest, **kwargs)
         return wrapped
 
     monkeypatch.setattr(callbacks, "scored", spy_scored)

@@ -56,6 +56,11 @@ class ConformalBounds:
     def mean_bound(self) -> float:
         return float(np.mean(self.bounds))
 
+    def span(self, g: np.ndarray) -> np.ndarray:
+        """The width in P(safe) of each score's bin: what its interval speaks of (the
+        guarantee is of the bin's windows on average, not of this window alone)."""
+        return np.diff(self.edges)[self.bin_of(np.asarray(g, float))]
+
     def state(self) -> dict:
         """Plain arrays and numbers (what a weights-only file may hold)."""
         return {"edges": np.asarray(self.edges), "bounds": np.asarray(self.bounds),
