@@ -19,13 +19,11 @@ from filelock import FileLock
 from mlflow.models import ModelSignature, infer_signature
 
 import safepred
-import safepred.pyfunc_model as pyfunc_model
 from safepred import __version__
 from safepred.card import model_card
 from safepred.errors import DataError
 from safepred.keys import digest, source_digest
 from safepred.monitor import SafetyMonitor
-from safepred.pyfunc_model import SafepredModel
 from safepred.runtime import sha256
 from safepred.selection import beats, selection_score
 from safepred.tracking import DEFAULT_URI, tracking_uri
@@ -189,10 +187,14 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
         print("[safepred] could not build a wheel of safepred's source: the model's "
               f"requirements name safepred=={__version__} instead", flush=True)
 
+    # the models-from-code file, imported only to log a model: MLflow warns about its
+    # class at import, which every command would print before it quiets the noise
+    import safepred.pyfunc_model as pyfunc_model
+
     with tempfile.TemporaryDirectory() as tmp:
         path = monitor.save(Path(tmp) / "monitor.pt")
         checksum = sha256(path)
-        model = SafepredModel()
+        model = pyfunc_model.SafepredModel()
         model.monitor = monitor
         output = model.predict(None, example) if example is not None else None
         signature = _signature(example, output) if example is not None else None
