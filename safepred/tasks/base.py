@@ -30,22 +30,10 @@ from safepred.tasks.stages import IMAGE_PREDICTOR, Stage
 
 
 class SafetyTask(L.LightningModule):
-    """Trains and tests any predictor of the family (``models.predictors``).
-
-    In a config the predictor is a nested ``class_path`` (its ``horizons``, ``image_size``
-    and ``action_dim`` come from the data)::
-
-        model:
-          predictor:
-            class_path: safepred.models.MonolithicSequence
-            init_args: {kind: transformer}
-
-    Args:
-        predictor: the plain torch predictor to train, stage by stage.
-        horizons: the k values (one output per horizon, metric names use them).
-        lr: Adam learning rate.
-        lr_factor, lr_patience: ReduceLROnPlateau on the stage's validation loss.
-        threshold: P(safe) above which a sample is labelled safe for F1/FPR.
+    """The shared base of every family's task: trains the predictor stage by stage and
+    tests the whole pipeline. A config builds the family's own through ``task_for``, which
+    takes the same arguments (``predictor``, ``horizons``, ``lr``, ``lr_factor``,
+    ``lr_patience``, ``threshold``).
 
     Attributes:
         postprocessor: the pipeline's ``PostProcessor`` (calibration, bounds, alarms,
