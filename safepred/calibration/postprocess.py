@@ -53,6 +53,11 @@ class ConformalConfig:
     #: M resamples give each bound a Monte-Carlo noise of several per cent, and more bins
     #: mean fewer episodes per bin (a noisier choice, wider widest bins)
     q_tolerance: float = 0.1
+    #: what the bin count minimises on cal: ``bound`` (the fewest bins within
+    #: ``q_tolerance`` of the tightest mean bound) or ``bound_and_spread`` (each cal
+    #: window's bound plus the spread, the standard deviation, of the chances its bin
+    #: pools: a count cannot buy a tight bound by pooling windows at 0.05 with windows at 0.8)
+    q_objective: str = "bound"
     m: int = 200
     n: int = 1000
     methods: list[str] = field(default_factory=lambda: ["valid", "paper"])
@@ -73,9 +78,23 @@ class ConformalConfig:
                                  f"{self.q_candidates}")
         except ValueError as exc:
             raise ConfigError(f"{exc} (--conformal.*)") from None
+        if self.q_objective not in ("bound", "bound_and_spread"):
+            raise ConfigError(f"conformal.q_objective must be bound or bound_and_spread, got "
+                              f"{self.q_objective!r}")
         if self.bins < 1 or self.resplits < 0 or self.q_tolerance < 0 or self.min_episodes < 0:
             raise ConfigError("conformal.bins must be >= 1, conformal.resplits, "
                               "conformal.q_tolerance and conformal.min_episodes >= 0")
+
+
+def window_cost(bounds: ConformalBounds, g: np.ndarray) -> float:
+    """The mean over windows ``g`` of their bin's bound plus the spread (standard deviation)
+    of the chances their bin pools: what ``q_objective: bound_and_spread`` minimises."""
+    g = np.asarray(g, float)
+    bins = bounds.bin_of(g)
+    spread = np.zeros(len(bounds.bounds))
+    for i in np.unique(bins):
+        spread[i] = g[bins == i].std()
+    return float(np.mean(bounds.bounds[bins] + spread[bins]))
 
 
 class Conformal:
@@ -114,11 +133,15 @@ class Conformal:
         c = self.config
         self.chosen_q = []
         for j, g, y, grp in horizon_columns(scores, labels, groups, known):
-            widths = {}
+            widths, costs = {}, {}
             for q in sorted(set(c.q_candidates)):
                 if len(g) >= 2 * q:
-                    widths[q] = concali(g, y, c.alpha, q, c.m, c.n, "valid", c.seed + j,
-                                        grp, c.min_episodes).mean_bound
+                    b = concali(g, y, c.alpha, q, c.m, c.n, "valid", c.seed + j, grp,
+                                c.min_episodes)
+                    widths[q], costs[q] = b.mean_bound, window_cost(b, g)
+            if c.q_objective == "bound_and_spread":
+                self.chosen_q.append(min(costs, key=lambda q: (costs[q], q)) if costs else 1)
+                continue
             best = min(widths.values()) if widths else 0.0
             self.chosen_q.append(min((q for q, w in widths.items()
                                       if w <= best * (1 + c.q_tolerance)), default=1))

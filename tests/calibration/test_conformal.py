@@ -276,6 +276,28 @@ def test_the_bin_count_is_the_fewest_within_tolerance_of_the_tightest():
         ConformalConfig(q_tolerance=-0.1)
 
 
+def test_a_bin_count_charged_for_its_spread_cannot_buy_tightness_by_pooling():
+    """``q_objective: bound_and_spread`` charges each cal window its bin's bound plus the
+    spread of the chances its bin pools: it takes more bins than the bound alone, whose
+    windows' bins span less of P(safe), and it is the count of least cost."""
+    from safepred.calibration.postprocess import Conformal, ConformalConfig, window_cost
+    from safepred.errors import ConfigError
+
+    g, y, eps = _drifting_episodes(np.random.default_rng(3), 60)
+    plain = Conformal(ConformalConfig(m=100, n=500)).choose_bins(g[:, None], y[:, None], eps)
+    config = ConformalConfig(m=100, n=500, q_objective="bound_and_spread")
+    charged = Conformal(config).choose_bins(g[:, None], y[:, None], eps)
+    assert charged[0] > plain[0]
+    costs = {k: window_cost(concali(g, y, ALPHA, k, 100, 500, "valid", 0, eps), g)
+             for k in config.q_candidates if len(g) >= 2 * k}
+    assert charged[0] == min(costs, key=costs.get)
+    spans = [concali(g, y, ALPHA, q, 100, 500, "valid", 0, eps).span(g).mean()
+             for q in (plain[0], charged[0])]
+    assert spans[1] < spans[0]
+    with pytest.raises(ConfigError, match="q_objective"):
+        ConformalConfig(q_objective="narrow")
+
+
 def test_one_candidate_fixes_the_valid_bins_and_leaves_the_papers_ten():
     """``conformal.q_candidates: [2]`` (conf/donkey.yaml): the valid bounds take two bins;
     the paper's method keeps its own 10, unlike ``conformal.q`` which fixes both."""
