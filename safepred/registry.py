@@ -3,6 +3,8 @@ to ``champion`` when it wins (``selection``), and load it back as a ``SafetyMoni
 
 from __future__ import annotations
 
+# mlflow is imported inside the functions that reach the store: it costs a second at
+# import, which every command that only parses, collects or scores would pay
 import os
 import shutil
 import subprocess
@@ -13,10 +15,8 @@ from pathlib import Path
 from urllib.parse import urlparse
 from urllib.request import url2pathname
 
-import mlflow
 import yaml
 from filelock import FileLock
-from mlflow.models import ModelSignature, infer_signature
 
 import safepred
 from safepred import __version__
@@ -76,6 +76,8 @@ def _signature(example: dict, output):
     float frames in [0, 1], finite actions of any float dtype, shapes), whose errors are
     one line; MLflow's own input check would refuse valid float frames and print the
     whole input on any mismatch. The logged input example documents the inputs."""
+    from mlflow.models import ModelSignature, infer_signature
+
     return ModelSignature(inputs=None, outputs=infer_signature(example, output).outputs)
 
 
@@ -149,6 +151,8 @@ def mark_orphans(client, name: str) -> list[str]:
 def _last_logged_model():
     """The model this process logged last, if the current store knows it (a process
     that logged into another store before, as the tests do, gets None)."""
+    import mlflow
+
     try:
         return mlflow.last_logged_model()
     except Exception:
@@ -158,6 +162,8 @@ def _last_logged_model():
 def _discard_partial(before) -> None:
     """Remove what a failed ``log_model`` left (a logged model whose files stopped half
     way, e.g. on a full disk), so nothing that reads as a model remains; best effort."""
+    import mlflow
+
     model = _last_logged_model()
     if model is None or (before is not None and model.model_id == before.model_id):
         return
@@ -176,6 +182,8 @@ def log_monitor(monitor, run_id: str, system: str, alias: str = "challenger",
     """Log the monitor as one pyfunc model in ``run_id`` and register it as
     ``safepred-<system>`` with ``alias`` (``challenger``); ``champion`` moves to it only
     when it wins (``promote``). Returns the model URI with the alias."""
+    import mlflow
+
     mlflow.set_tracking_uri(tracking_uri())
     name = f"safepred-{system}"
     for version in mark_orphans(mlflow.MlflowClient(tracking_uri()), name):
@@ -279,6 +287,8 @@ def load(uri: str, verify: bool = True):
         DataError: no such model, alias or version, no store, or a file that differs from
             its checksum.
     """
+    import mlflow
+
     if Path(uri).is_file():
         return SafetyMonitor.load(uri, verify)
     if not uri.startswith(("models:/", "runs:/", "mlflow-artifacts:/")):

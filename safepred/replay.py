@@ -50,7 +50,6 @@ from safepred.replaying import replay
 from safepred.systems import make_system, system_class
 from safepred.systems.donkey.tub import TubReader, read_label_csv
 from safepred.tracking import experiment_id, tracking_uri
-from safepred.uda import shifted_config
 
 
 def parser():
@@ -112,6 +111,9 @@ def parser():
 def _episodes(args):
     """(name, images, actions, safe, failure, states) of every drive to replay (states:
     None for recorded tubs)."""
+    # the shift's settings live with the UDA evaluation (Lightning: seconds at import)
+    from safepred.uda import shifted_config
+
     if args.tub:
         yield from _tub_drives(args.tub, args.label, args.image_size)
         return

@@ -17,6 +17,8 @@ README's table with it (a test holds the two equal).
 
 from __future__ import annotations
 
+# the fit's parser, the stage code and the sweep (Lightning, torch, the engine: seconds
+# at import) are imported by the tables that need them, not by every report
 import datetime
 import os
 import statistics
@@ -33,9 +35,6 @@ from safepred.atomic import atomic_path, write_json_atomic
 from safepred.cli import make_parser, parse
 from safepred.errors import ConfigError, run_main
 from safepred.keys import source_digest
-from safepred.settings import parser as fit_parser
-from safepred.staging import TRAINING_CODE
-from safepred.sweep import _child_runs, _children, _parent, summarise
 from safepred.systems import system_name
 from safepred.tracking import tracking_uri
 
@@ -158,6 +157,8 @@ class Setup:
 
 def setup_of(path: str | Path) -> Setup:
     """The ``Setup`` of a config file as ``safepred fit`` resolves it."""
+    from safepred.settings import parser as fit_parser
+
     if not Path(path).is_file():
         raise ConfigError(f"default config {path} does not exist; run from the repository root")
     p = fit_parser()
@@ -338,6 +339,9 @@ def sweep_table(experiment: str, sweep: str, code: str | None = None) -> str:
     the table it stored when it last finished, marked as such. ``code`` (a child's
     ``code`` tag) renders the children of that training code instead, marked as such.
     """
+    from safepred.staging import TRAINING_CODE
+    from safepred.sweep import _child_runs, _children, _parent, summarise
+
     client = mlflow.MlflowClient(tracking_uri())
     exp = client.get_experiment_by_name(experiment)
     if exp is None:

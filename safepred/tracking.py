@@ -12,8 +12,9 @@ import socket
 import tempfile
 from pathlib import Path
 
-import mlflow
 from filelock import FileLock
+
+# mlflow is imported inside the functions that reach the store (a second at import)
 
 DEFAULT_URI = "sqlite:///mlruns/mlflow.db"
 
@@ -39,6 +40,8 @@ def experiment_id(experiment: str) -> str:
     need be. A file lock spans the store's first creation and the experiment's: MLflow
     creates a new sqlite store's tables on first use, and two first fits started together
     would both try ('table ... already exists'), or both create the experiment."""
+    import mlflow
+
     uri = tracking_uri()
     lock = Path(uri.removeprefix("sqlite:///") + ".lock") if uri.startswith("sqlite:///") \
         else Path(tempfile.gettempdir()) / "safepred-mlflow.lock"
@@ -69,6 +72,8 @@ def close_dead_runs(experiment: str) -> list[str]:
     """Mark KILLED every run of ``experiment`` left RUNNING by a process of this host that
     no longer exists (kill -9, a full disk, a lost session); returns their ids. Runs of
     other hosts, of live processes and runs without the process tags are left alone."""
+    import mlflow
+
     client = mlflow.MlflowClient(tracking_uri())
     found = client.get_experiment_by_name(experiment)
     if found is None:
