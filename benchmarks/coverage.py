@@ -56,7 +56,7 @@ from safepred.calibration.postprocess import (
 )
 from safepred.collect import config_from_args
 from safepred.collection import collect, share_controller
-from safepred.evaluation import score_store
+from safepred.evaluation import cached_scores
 
 
 def _others(monitor) -> dict:
@@ -347,13 +347,7 @@ def main() -> None:
     share_controller(base, audit)
     store = collect(audit)
     monitor = safepred.load(args.model)
-    if args.scores and Path(args.scores).exists():
-        with np.load(args.scores) as z:
-            pool = dict(z)
-    else:
-        pool = score_store(monitor, store, progress=True)
-        if args.scores:
-            np.savez(args.scores, **pool)
+    pool = cached_scores(monitor, store, args.scores)
     scores, raws, truth, groups = [], [], [], []
     for j in range(len(monitor.horizons)):
         ok = pool["known"][:, j]

@@ -33,7 +33,7 @@ import safepred
 from safepred.calibration.alarm import Alarm, Debounce, MonitorConfig
 from safepred.collect import config_from_args
 from safepred.collection import collect, share_controller
-from safepred.evaluation import Drive, episode_metrics, score_store, served
+from safepred.evaluation import Drive, cached_scores, episode_metrics, served
 
 KEYS = ("warned", "lead_median", "lead_p10", "interrupted", "nuisance_per_1000",
         "toggles_per_1000")
@@ -79,13 +79,7 @@ def main() -> None:
     share_controller(base, pool_cfg)
     store = collect(pool_cfg)
     monitor = safepred.load(args.model)
-    if args.scores and Path(args.scores).exists():
-        with np.load(args.scores) as z:
-            pool = dict(z)
-    else:
-        pool = score_store(monitor, store, progress=True)
-        if args.scores:  # the numbers (a window's reason, text, is not needed here)
-            np.savez(args.scores, **{k: v for k, v in pool.items() if v.dtype != object})
+    pool = cached_scores(monitor, store, args.scores)
     names = store.names()
     truths = {}
     for e, name in enumerate(names):

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
+from safepred.atomic import atomic_path
 from safepred.calibration.alarm import Debounce
 from safepred.calibration.metrics import auroc, brier_score, ece, f1_score, false_positive_rate
 from safepred.data.windows import future_labels
@@ -41,6 +43,22 @@ def score_store(monitor: SafetyMonitor, store, images=None, progress: bool = Fal
         for key, value in out.items():
             parts.setdefault(key, []).append(np.asarray(value))
     return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def cached_scores(monitor: SafetyMonitor, store, cache: str | Path | None = None,
+                  progress: bool = True) -> dict[str, np.ndarray]:
+    """``score_store``'s arrays of every episode of ``store``: read from the ``cache`` .npz
+    when it exists, else scored and, given a ``cache``, written there (through a temporary
+    name) for another audit of the same pool and model. The per-window ``reason`` (text) is
+    not kept: an .npz holds no objects without pickle."""
+    if cache is not None and Path(cache).exists():
+        with np.load(cache) as z:
+            return dict(z)
+    pool = score_store(monitor, store, progress=progress)
+    if cache is not None:
+        with atomic_path(cache) as tmp, open(tmp, "wb") as f:
+            np.savez(f, **{k: v for k, v in pool.items() if v.dtype != object})
+    return pool
 
 
 # ----------------------------------------------------------------- per drive, not per window

@@ -117,3 +117,30 @@ def test_the_episode_table_prints_what_the_metrics_say():
     table = episode_table(m, [3])
     assert table.startswith("1 drives") and "| k3 | 1 | 1.000 | 2 (2) | – of 0 |" in table
     assert episode_table({}, [3]) == ""
+
+
+def test_a_pools_scores_are_cached_once_and_read_back_as_scored(tmp_path, monkeypatch):
+    """``cached_scores``: the first call scores the store and writes the .npz, the second
+    reads the same numbers without scoring; the per-window reason (text) is not kept."""
+    import safepred.evaluation as evaluation
+    from safepred.data.store import Episode, EpisodeStore
+    from safepred.evaluation import cached_scores
+    from tests.test_monitor import _monitor
+
+    store = EpisodeStore.create(tmp_path / "store", {"image_shape": [16, 16, 3],
+                                                      "action_dim": 2})
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        n = 20
+        store.write_episode(i, Episode(rng.integers(0, 255, (n, 16, 16, 3), dtype=np.uint8),
+                                       rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+                                       np.zeros((n, 1), np.float32), np.ones(n, np.uint8),
+                                       {"end": "time_limit"}))
+    monitor, cache = _monitor(), tmp_path / "pool.npz"
+    first = cached_scores(monitor, store, cache, progress=False)
+    assert cache.is_file() and "reason" in first
+    monkeypatch.setattr(evaluation, "score_store", lambda *a, **k: pytest.fail("scored again"))
+    again = cached_scores(monitor, store, cache)
+    assert set(again) == set(first) - {"reason"}
+    for key, value in again.items():
+        assert np.array_equal(value, first[key]), key
