@@ -283,8 +283,7 @@ class MonitorLoop:
         window outside the valid domain stays an alarm."""
         if self.debounce.active and len(out["alarm"]):
             forced = np.asarray(out.get("out_of_domain", False), bool).reshape(-1, 1)
-            d = self.debounce  # a stream of its own: the loop's drive is left as it is
-            out["alarm"] = Debounce([d.n, d.m], d.clear_after).sequence(out["alarm"]) | forced
+            out["alarm"] = self.debounce.sequence(out["alarm"]) | forced
         return out
 
     # ------------------------------------------------------------------ the loop

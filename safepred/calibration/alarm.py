@@ -5,6 +5,7 @@ per-window miss rate (``max_fpr``) or a share of good runs interrupted
 
 from __future__ import annotations
 
+import copy
 import warnings
 from dataclasses import dataclass
 
@@ -185,13 +186,13 @@ class Alarm:
         if groups is None:
             raise ConfigError("monitor.interrupted_runs needs the cal windows' episodes")
         groups = np.asarray(groups)
+        cols = slice(None) if self.served is None else np.flatnonzero(self.served)
         lowest = []
         for e in np.unique(groups):
             rows = groups == e
             if (labels[rows] < 0.5)[known[rows]].any():
                 continue  # an incident (or its approach) in this episode
             order = np.flatnonzero(rows)
-            cols = slice(None) if self.served is None else np.flatnonzero(self.served)
             if ends is not None:
                 order = order[np.argsort(np.asarray(ends)[order], kind="stable")]
             lowest.append(ringing_score(scores[order][:, cols], self.config.debounce))
@@ -289,8 +290,9 @@ class Debounce:
         return self._raised.copy()
 
     def sequence(self, alarms: np.ndarray) -> np.ndarray:
-        """The served alarms (T, K) of one drive's consecutive steps' own alarms (T, K)."""
-        self.reset()
-        out = np.array([self(a) for a in np.asarray(alarms, bool)]).reshape(np.shape(alarms))
-        self.reset()
-        return out
+        """The served alarms (T, K) of one drive's consecutive steps' own alarms (T, K), as
+        a stream of its own (this one's state stays as it is)."""
+        stream = copy.copy(self)
+        stream.reset()
+        return np.array([stream(a) for a in np.asarray(alarms, bool)]).reshape(
+            np.shape(alarms))

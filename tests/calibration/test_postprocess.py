@@ -107,6 +107,10 @@ def test_the_debounce_raises_after_n_of_m_steps_and_clears_after_r():
     want = np.array([0, 0, 0, 1, 1, 1, 1, 0, 0, 0, 0, 0], bool)[:, None]
     assert (Debounce([2, 3], clear_after=2).sequence(raw) == want).all()
     assert (Debounce(None).sequence(raw) == raw).all() and not Debounce(None).active
+    live = Debounce([2, 3], clear_after=2)  # a stream in the loop ...
+    first = [bool(live(a)[0]) for a in raw[:5]]
+    live.sequence(raw[::-1])  # ... is left as it is by a whole drive scored beside it
+    assert first + [bool(live(a)[0]) for a in raw[5:]] == want[:, 0].tolist()
     d = Debounce([1, 1], clear_after=3)  # held 3 steps past the last raw alarm
     assert d.sequence(np.array([1, 0, 0, 0, 0], bool)[:, None])[:, 0].tolist() == [
         True, True, True, False, False]
