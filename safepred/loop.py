@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from safepred.adaptation.domain import still_runs
+from safepred.adaptation.mount import MountTracker, warp
 from safepred.calibration.alarm import Debounce
 from safepred.calibration.online import OnlineAlarm, OnlineBounds, OnlineConfig, OnlineRecalibration
 from safepred.calibration.postprocess import PostProcessor
@@ -76,6 +77,10 @@ class MonitorLoop:
         self.when_shifted, self.adapt_reset = config.when_shifted, config.adapt_reset
         #: the served alarm over a drive (``monitor.debounce``), reset with the window
         self.debounce = Debounce(config.debounce, config.clear_after)
+        #: where the camera points (``monitor.mount``), followed over the deployment
+        self.mount_mode = "off"
+        self.tracker: MountTracker | None = None
+        self._set_mount(config.mount)
         self._lost = False
         self._frames: deque = deque(maxlen=self.window)
         self._latents: deque = deque(maxlen=self.window)
@@ -139,19 +144,34 @@ class MonitorLoop:
     def threshold(self) -> float:
         return self.postprocessor.threshold
 
+    def _set_mount(self, mode: str) -> None:
+        mount = self.postprocessor.mount
+        fitted = mount is not None and mount.fitted
+        self.mount_mode = mode if fitted else "off"
+        self.tracker = MountTracker(mount) if fitted and mode != "off" else None
+
+    def mount_tracker(self) -> MountTracker | None:
+        """A fresh deployment's view of the mount (None with ``monitor.mount: off`` or no
+        fitted mount): what ``predict_episode`` carries from one drive to the next when
+        the drives are one deployment."""
+        return None if self.tracker is None else MountTracker(self.tracker.mount)
+
     def configure(self, when_shifted: str | None = None, adapt_reset: str | None = None,
                   adapt: str | None = None, adapt_momentum: float | None = None,
-                  memo: str | None = None) -> None:
+                  memo: str | None = None, mount: str | None = None) -> None:
         """Set this monitor's runtime policy (what a replay or a deployment chooses besides
         the fitted model; None keeps the saved setting): the shifted windows' alarm, when
-        the adapted normalisation resets, the adaptation and MEMO. The saved config is
-        never changed; the settings are checked as ``monitor.*`` keys are."""
+        the adapted normalisation resets, the adaptation, MEMO and the camera mount's
+        check. The saved config is never changed; the settings are checked as
+        ``monitor.*`` keys are."""
         config = self.postprocessor.alarm.config
         changes = {k: v for k, v in {"when_shifted": when_shifted, "adapt_reset": adapt_reset,
                                      "adapt": adapt, "adapt_momentum": adapt_momentum,
-                                     "memo": memo}.items() if v is not None}
+                                     "memo": memo, "mount": mount}.items() if v is not None}
         chosen = dataclasses.replace(config, **changes)  # checked as a config is
         self.when_shifted, self.adapt_reset = chosen.when_shifted, chosen.adapt_reset
+        if mount is not None:
+            self._set_mount(chosen.mount)
         if adapt is not None or adapt_momentum is not None:
             self.set_adaptation(chosen.adapt, chosen.adapt_momentum)
         if memo is not None and not hasattr(self, "set_memo"):  # the ONNX runtime
@@ -224,6 +244,22 @@ class MonitorLoop:
             out["adapted"] = out.get("adapted", np.zeros(len(memo), bool)) | memo
         return out
 
+    def _mounted(self, tracker: MountTracker, x: np.ndarray) -> tuple[np.ndarray, str]:
+        """One frame (3, S, S) in [0, 1] through the mount's check: the tracker sees it
+        as the camera took it; returns the frame the encoder gets (the move undone under
+        ``adapt``) and why it is an alarm ("" when it is not)."""
+        tracker.update(x.mean(0))
+        if tracker.lost:
+            return x, (f"camera moved beyond what the monitor can undo "
+                       f"({tracker.describe()}): re-mount the camera or retrain")
+        if not tracker.moved:
+            return x, ""
+        if self.mount_mode == "detect":
+            return x, (f"camera moved since training ({tracker.describe()}): re-mount it, "
+                       f"or set monitor.mount: adapt to undo the move")
+        undone = warp(x, tracker.correction())
+        return np.clip(undone, 0.0, 1.0).astype(np.float32), ""
+
     # ------------------------------------------------------------------ scoring
 
     def predict(self, images: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
@@ -240,11 +276,14 @@ class MonitorLoop:
         out = self._finish(self._chances(z, a, memo), z[:, -1], outside)
         return self._adapted(out, memo)
 
-    def predict_episode(self, images: np.ndarray, actions: np.ndarray, batch: int = 512
-                        ) -> dict[str, np.ndarray]:
+    def predict_episode(self, images: np.ndarray, actions: np.ndarray, batch: int = 512,
+                        mount: MountTracker | None = None) -> dict[str, np.ndarray]:
         """Results for every window of one drive, those ending at steps m-1..T-1, each
         (T-m+1, K). Each frame is encoded once (not once per window it appears in) and the
-        head runs over windows of the cached latents."""
+        head runs over windows of the cached latents. The camera mount's check
+        (``monitor.mount``) follows the drive as ``step`` does, from a fresh deployment, or
+        from ``mount`` (``mount_tracker``), which it carries on (drives of one
+        deployment)."""
         m = self.window
         frames = np.asarray(images)
         if frames.ndim != 4 or frames.shape[1:] != (self.image_size, self.image_size, 3):
@@ -253,9 +292,16 @@ class MonitorLoop:
         a = checked_actions(actions, (len(frames), self.action_dim))
         if len(frames) < m:
             return {}
+        still = still_runs(frames)
+        tracker = mount if mount is not None else self.mount_tracker()
+        mount_why = None
+        if tracker is not None:
+            frames, mount_why, moves, moved = self._mounted_drive(tracker, frames)
         scale = 255.0 if frames.dtype == np.uint8 else 1.0
         step_why, a = in_domain(self.postprocessor.domain, frames.mean(-1) / scale, a,
-                                still=still_runs(frames))
+                                still=still)
+        if mount_why is not None:
+            step_why = np.where(step_why == "", mount_why, step_why)
         outside = window_reasons(step_why, m)
         aw = np.moveaxis(np.lib.stride_tricks.sliding_window_view(a, m, axis=0), -1, 1)
         parts = []
@@ -265,7 +311,10 @@ class MonitorLoop:
                 parts.append(self._image_chances(checked_windows(win[i:i + batch], self.window,
                                                                    self.image_size),
                                                  np.ascontiguousarray(aw[i:i + batch])))
-            return self._served(self._finish(np.concatenate(parts), why=outside))
+            out = self._finish(np.concatenate(parts), why=outside)
+            if tracker is not None:
+                out["mount"], out["mount_moved"] = moves[m - 1:], moved[m - 1:]
+            return self._served(out)
         z = np.concatenate([self._encode(scaled(frames[i:i + batch]).transpose(0, 3, 1, 2))
                             for i in range(0, len(frames), batch)])
         zw = np.moveaxis(np.lib.stride_tricks.sliding_window_view(z, m, axis=0), -1, 1)
@@ -276,7 +325,28 @@ class MonitorLoop:
                                        np.ascontiguousarray(aw[i:i + batch]), memo))
             memos.append(memo)
         out = self._finish(np.concatenate(parts), z[m - 1:], outside)
+        if tracker is not None:
+            out["mount"], out["mount_moved"] = moves[m - 1:], moved[m - 1:]
         return self._served(self._adapted(out, np.concatenate(memos)))
+
+    def _mounted_drive(self, tracker: MountTracker, frames: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """A drive's frames (T, S, S, 3) through the mount's check, frame by frame as
+        ``step`` sees them: the frames the encoder gets (as given where no move was
+        undone, else in [0, 1]), each one's reason (the mount's answer is ``mount``
+        (T, 3): the move, dx and dy in pixels and the roll in degrees, and
+        ``mount_moved`` (T,)), the move and whether it was beyond clean deployments'."""
+        x = scaled(frames)
+        why = np.full(len(frames), "", dtype=object)
+        moves, moved = np.zeros((len(frames), 3)), np.zeros(len(frames), bool)
+        undone = False
+        for i in range(len(x)):
+            f = x[i].transpose(2, 0, 1)
+            g, why[i] = self._mounted(tracker, f)
+            if g is not f:
+                x[i], undone = g.transpose(1, 2, 0), True
+            moves[i], moved[i] = tracker.move, tracker.moved
+        return (x if undone else frames), why.astype(str), moves, moved
 
     def _served(self, out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """A whole drive's windows' alarms as served over it (``monitor.debounce``); a
@@ -323,6 +393,8 @@ class MonitorLoop:
             self.online_alarm.reset()
         self._reset_adaptation()
         self._lost = False
+        if self.tracker is not None:
+            self.tracker.reset()
 
     #: the former name of ``reset`` (a new deployment)
     reset_deployment = reset
@@ -400,9 +472,13 @@ class MonitorLoop:
     def _step(self, f: np.ndarray, x: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
         self._still = int(still_runs(f[None], self._still, self._previous)[0])
         self._previous = f.copy()
+        mount_why = ""
+        if self.tracker is not None:
+            undone, mount_why = self._mounted(self.tracker, x[0])
+            x = undone[None]
         why, a = in_domain(self.postprocessor.domain, x.mean(1), a[None], adapted=self._adapting,
                                  still=np.array([self._still]))
-        self._outside.append(str(why[0]))
+        self._outside.append(str(why[0]) or mount_why)
         self._actions.append(a[0])
         z = None
         if self.encoded:
@@ -444,5 +520,7 @@ class MonitorLoop:
             pending.append((self._t, float(out["p_safe"][0, j]), float(fitted[0, j]),
                             bool(passed[j])))
         answer = {k: v[0] for k, v in out.items()}
+        if self.tracker is not None:
+            answer["mount"], answer["mount_moved"] = self.tracker.move.copy(), self.tracker.moved
         answer["status"] = "scored"
         return answer

@@ -10,6 +10,10 @@ and a choice may be made on them (augmentation strength, adaptation switches, ho
 domain measures blur); ``HELD_OUT`` are unlike anything either does, are never used to
 choose anything and are reported apart, so that robustness to them is measured, not
 fitted.
+``GEOMETRIC`` families move the camera instead (``adaptation.mount``): the view shifted
+sideways (a yawed mount) or rolled, chosen on (``GEOMETRIC_TUNING``), and pitched or
+zoomed (a new lens), held out (``GEOMETRIC_HELD_OUT``); the border that the moved camera
+no longer sees is the edge repeated.
 Noise is drawn from ``seed`` only, so a benchmark's frames are the same on every run.
 """
 
@@ -18,6 +22,8 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+
+from safepred.adaptation.mount import affine, warp
 
 #: family -> the parameter of severities 1, 2, 3
 SEVERITIES: dict[str, tuple[float, float, float]] = {
@@ -32,6 +38,10 @@ SEVERITIES: dict[str, tuple[float, float, float]] = {
     "motion": (1.0, 2.0, 3.0),       # horizontal motion blur over 2r + 1 pixels
     "pixelate": (2.0, 3.0, 4.0),     # a sensor of 1/b the resolution: b x b blocks
     "vignette": (0.3, 0.5, 0.7),     # share of the light lost in the corners
+    "shift": (0.05, 0.08, 0.12),     # the view moved sideways by this share of its width
+    "roll": (5.0, 8.0, 12.0),        # the view rolled by this many degrees
+    "pitch": (0.05, 0.08, 0.12),     # the view moved down by this share of its height
+    "zoom": (1.08, 1.15, 1.25),      # the view magnified about its centre
 }
 #: the photometric families the encoder augmentation imitates (affine in intensity, or
 #: noise), the blur a fit tries on cal and the motion blur that chose how the domain
@@ -40,6 +50,10 @@ TUNING = ("dark", "bright", "contrast", "noise", "haze", "blur", "motion")
 #: the families unlike anything the augmentation or the fit does; nothing is chosen on
 #: them
 HELD_OUT = ("color_cast", "gamma", "pixelate", "vignette")
+#: the camera moved: chosen on (a mount's adaptation, its thresholds), and held out
+GEOMETRIC_TUNING = ("shift", "roll")
+GEOMETRIC_HELD_OUT = ("pitch", "zoom")
+GEOMETRIC = GEOMETRIC_TUNING + GEOMETRIC_HELD_OUT
 
 
 def _dark(x: np.ndarray, s: float, rng) -> np.ndarray:
@@ -104,10 +118,32 @@ def _gamma(x: np.ndarray, s: float, rng) -> np.ndarray:
     return 255.0 * (x / 255.0) ** s
 
 
+def _moved(x: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """Frames (T, H, W, 3) as a camera moved by ``matrix`` sees them."""
+    return np.moveaxis(warp(np.moveaxis(x, -1, 1), matrix), 1, -1)
+
+
+def _shift(x: np.ndarray, s: float, rng) -> np.ndarray:
+    return _moved(x, affine(dx=s * x.shape[2], size=x.shape[1:3]))
+
+
+def _roll(x: np.ndarray, s: float, rng) -> np.ndarray:
+    return _moved(x, affine(angle=s, size=x.shape[1:3]))
+
+
+def _pitch(x: np.ndarray, s: float, rng) -> np.ndarray:
+    return _moved(x, affine(dy=s * x.shape[1], size=x.shape[1:3]))
+
+
+def _zoom(x: np.ndarray, s: float, rng) -> np.ndarray:
+    return _moved(x, affine(scale=s, size=x.shape[1:3]))
+
+
 FAMILIES: dict[str, Callable[[np.ndarray, float, np.random.Generator], np.ndarray]] = {
     "dark": _dark, "bright": _bright, "contrast": _contrast, "noise": _noise,
     "blur": _blur, "color_cast": _color_cast, "haze": _haze, "gamma": _gamma,
-    "motion": _motion, "pixelate": _pixelate, "vignette": _vignette}
+    "motion": _motion, "pixelate": _pixelate, "vignette": _vignette,
+    "shift": _shift, "roll": _roll, "pitch": _pitch, "zoom": _zoom}
 
 
 def corrupt(frames: np.ndarray, family: str, severity: int, seed: int = 0) -> np.ndarray:

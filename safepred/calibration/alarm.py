@@ -68,6 +68,7 @@ class MonitorConfig:
     debounce: list[int] | None = None
     clear_after: int = 1
     alarm_horizons: list[int] | None = None
+    mount: str = "detect"
 
     def __post_init__(self) -> None:
         if self.debounce is not None and (
@@ -104,6 +105,8 @@ class MonitorConfig:
         if self.adapt_reset not in ADAPT_RESET:
             raise ConfigError(f"monitor.adapt_reset must be one of {list(ADAPT_RESET)}, got "
                               f"{self.adapt_reset!r}")
+        if self.mount not in MOUNT:
+            raise ConfigError(f"monitor.mount must be one of {list(MOUNT)}, got {self.mount!r}")
         if self.memo not in ADAPT:
             raise ConfigError(f"monitor.memo must be one of {list(ADAPT)}, got {self.memo!r}")
         if int(self.memo_views) != self.memo_views or self.memo_views < 2:
@@ -119,6 +122,7 @@ WHEN_SHIFTED = ("keep", "alarm", "lower")
 
 #: when the monitor adapts its encoder's normalisation (``MonitorConfig.adapt``)
 ADAPT = ("off", "always", "shifted")
+MOUNT = ("off", "detect", "adapt")
 
 
 #: when the adapted normalisation goes back to the fitted one (``MonitorConfig.adapt_reset``)

@@ -15,6 +15,7 @@ which labels a censored end left known.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,6 +24,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from safepred.adaptation.domain import InputDomain, tolerates
+from safepred.adaptation.mount import Mount
 from safepred.adaptation.shift import LatentShift
 from safepred.calibration.alarm import Alarm, MonitorConfig
 from safepred.calibration.calibrators import (
@@ -191,7 +193,7 @@ class PostProcessor:
     #: when the model is registered (it scores blurred cal frames through the monitor)
     STEPS = (("calibration", "cal"), ("bins", "cal"), ("bounds", "val"), ("alarm", "cal"),
              ("shift", "cal frames"), ("domain", "train frames and actions"),
-             ("blur", "cal, blurred"))
+             ("mount", "train and cal frames"), ("blur", "cal, blurred"))
 
     def __init__(self, calibration: CalibrationConfig | None = None,
                  conformal: ConformalConfig | None = None, monitor: MonitorConfig | None = None,
@@ -205,6 +207,8 @@ class PostProcessor:
         self.horizons: list[int] | None = None
         #: the valid input domain (``fit_domain``); outside it the answer is an alarm
         self.domain: InputDomain | None = None
+        #: the training view and its clean spread (``fit_mount``): a moved camera
+        self.mount: Mount | None = None
 
     @classmethod
     def of(cls, calibrators: list[Calibrator] | None = None,
@@ -230,16 +234,17 @@ class PostProcessor:
         return self.conformal.deployed
 
     def fit(self, cal: Scored, val: Scored, cal_latents: np.ndarray | None = None,
-            domain: dict[str, Any] | None = None, horizons: list[int] | None = None
-            ) -> PostProcessor:
-        """Fit every step of ``STEPS`` up to the domain, in order, each in its own hook:
+            domain: dict[str, Any] | None = None, horizons: list[int] | None = None,
+            mount: dict[str, Any] | None = None) -> PostProcessor:
+        """Fit every step of ``STEPS`` up to the mount, in order, each in its own hook:
         cal chooses calibrators, bin counts and alarm thresholds, val fits the bounds and
         nothing else, ``cal_latents`` (frame latents of the cal episodes) fit the shift
-        score and ``domain`` (``fit_domain``'s arguments, from the training frames) the
-        valid input domain; a step whose data is not given is left as it is."""
+        score, ``domain`` (``fit_domain``'s arguments, from the training frames) the
+        valid input domain and ``mount`` (``fit_mount``'s) the training view; a step
+        whose data is not given is left as it is."""
         self.horizons = None if horizons is None else [int(k) for k in horizons]
         data = {"cal": cal, "val": val, "cal frames": cal_latents,
-                "train frames and actions": domain}
+                "train frames and actions": domain, "train and cal frames": mount}
         for step, reads in self.STEPS:
             if reads in data:
                 getattr(self, f"_fit_{step}")(data[reads])
@@ -278,6 +283,21 @@ class PostProcessor:
         frames (a step of ``STEPS`` that reads no score); as in ``InputDomain.fit``."""
         self.domain = InputDomain().fit(actions, intensities, exposure_free, sharpnesses,
                                         spreads, still)
+        return self
+
+    def _fit_mount(self, inputs: dict[str, Any] | None) -> None:
+        if inputs is not None:
+            self.fit_mount(**inputs)
+
+    def fit_mount(self, reference: np.ndarray, clean: list[np.ndarray]) -> PostProcessor:
+        """The training view (the train frames' mean grey frame) and how far clean cal
+        deployments' estimates of a move stray (``Mount.fit``); too few cal drives leave
+        no mount fitted (a warning says so)."""
+        try:
+            self.mount = Mount().fit(reference, clean)
+        except ValueError as exc:
+            warnings.warn(f"no camera-mount check: {exc}", stacklevel=2)
+            self.mount = None
         return self
 
     def fit_blur(self, score: BlurScore, adapts: bool = False, severities=(1, 2, 3)
@@ -408,7 +428,9 @@ class PostProcessor:
                 "memo_lr": float(self.alarm.config.memo_lr),
                 "shift": None if self.shift is None or not self.shift.fitted else
                 self.shift.state(),
-                "domain": None if self.domain is None else self.domain.state()}
+                "domain": None if self.domain is None else self.domain.state(),
+                "mount": str(self.alarm.config.mount),
+                "mount_fitted": None if self.mount is None else self.mount.state()}
 
     @classmethod
     def from_state(cls, state: dict) -> PostProcessor:
@@ -417,7 +439,7 @@ class PostProcessor:
         later = {k: state[k] for k in ("when_shifted", "adapt", "adapt_momentum",
                                        "adapt_reset", "memo", "memo_views", "memo_lr",
                                        "interrupted_runs", "debounce", "clear_after",
-                                       "alarm_horizons")
+                                       "alarm_horizons", "mount")
                  if k in state}
         post = cls(monitor=MonitorConfig(max_fpr=state.get("max_fpr"), on=state["alarm_on"],
                                          **later),
@@ -431,4 +453,6 @@ class PostProcessor:
         post.shift = None if state.get("shift") is None else LatentShift.from_state(state["shift"])
         post.domain = None if state.get("domain") is None else \
             InputDomain.from_state(state["domain"])
+        post.mount = None if state.get("mount_fitted") is None else \
+            Mount.from_state(state["mount_fitted"])
         return post

@@ -1,0 +1,307 @@
+"""Where the camera points: a mount that moved since training, noticed and undone from the
+deployment's own unlabelled frames.
+
+One frame cannot tell a moved camera from a moved car, but a deployment can: averaged over
+many frames, a lane-keeping car's view is steady, and a camera that was knocked sideways,
+rolled or re-mounted shows that average displaced against the training frames' average.
+``align`` finds the rotation and translation that best map the training mean frame onto a
+deployment's (phase correlation over a grid of roll angles, refined); ``Mount`` holds the
+training mean and the estimates' spread on clean cal drives (what "moved" means);
+``MountTracker`` follows a deployment's running mean frame, re-estimates every few frames
+and gives the correction that ``warp`` applies to each frame before the encoder.
+
+A move is ``(dx, dy, angle)``: a scene point seen at pixel p in training is seen at
+``R(angle) (p - c) + c + (dx, dy)`` (c the frame's centre; x to the right, y down, the
+angle in degrees, positive clockwise on screen). numpy only (it runs on the car).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: a move's parts, in the order of its vector
+PARTS = ("dx", "dy", "angle")
+
+
+def affine(dx: float = 0.0, dy: float = 0.0, angle: float = 0.0, scale: float = 1.0,
+           size: tuple[int, int] = (64, 64)) -> np.ndarray:
+    """The 2 x 3 matrix of the move (module doc; ``scale`` > 1 magnifies about the centre)
+    on a frame of ``size`` (H, W), in (x, y) pixel coordinates."""
+    h, w = size
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    t = np.radians(angle)
+    r = scale * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    return np.hstack([r, (c - r @ c + np.array([dx, dy]))[:, None]])
+
+
+def warp(images: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """``images`` (..., H, W) as a camera moved by ``matrix`` (``affine``) sees them:
+    out(p') = in(M^-1 p'), bilinear, the border repeated where the view has no pixel.
+    Float in, float out; the last two axes are the frame's."""
+    x = np.asarray(images, np.float64)
+    h, w = x.shape[-2:]
+    inv = np.linalg.inv(np.vstack([matrix, [0.0, 0.0, 1.0]]))[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    sx = inv[0, 0] * xx + inv[0, 1] * yy + inv[0, 2]
+    sy = inv[1, 0] * xx + inv[1, 1] * yy + inv[1, 2]
+    sx, sy = np.clip(sx, 0, w - 1), np.clip(sy, 0, h - 1)
+    x0, y0 = np.minimum(sx.astype(np.int64), w - 2), np.minimum(sy.astype(np.int64), h - 2)
+    fx, fy = sx - x0, sy - y0
+    top = x[..., y0, x0] * (1 - fx) + x[..., y0, x0 + 1] * fx
+    bottom = x[..., y0 + 1, x0] * (1 - fx) + x[..., y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def undo(move: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The matrix that maps a view moved by ``move`` (dx, dy, angle) back to training's."""
+    m = np.vstack([affine(*move, size=size), [0.0, 0.0, 1.0]])
+    return np.linalg.inv(m)[:2]
+
+
+def _features(frame: np.ndarray) -> np.ndarray:
+    """A mean frame as its edges (a gradient magnitude, slightly smoothed: the road's
+    lines and the horizon, not the shading or the light's level), standardised."""
+    g = np.asarray(frame, np.float64)
+    g = _smooth(g, 1)
+    gy, gx = np.gradient(g)
+    e = np.hypot(gx, gy)
+    return (e - e.mean()) / (e.std() + 1e-12)
+
+
+def _smooth(x: np.ndarray, r: int) -> np.ndarray:
+    """A separable 1-2-1 smoothing applied ``r`` times (edges repeated)."""
+    for _ in range(r):
+        p = np.pad(x, 1, mode="edge")
+        x = (p[:-2] + 2 * p[1:-1] + p[2:]) / 4
+        x = (x[:, :-2] + 2 * x[:, 1:-1] + x[:, 2:]) / 4
+    return x
+
+
+def _mismatch(ref: np.ndarray, cur: np.ndarray, move: np.ndarray, inner: np.ndarray
+              ) -> np.ndarray:
+    """The residual, over the ``inner`` pixels, of the reference moved by ``move`` against
+    the current features."""
+    return (warp(ref, affine(*move, size=ref.shape)) - cur)[inner]
+
+
+def align(reference: np.ndarray, current: np.ndarray, max_angle: float = 12.0,
+          max_shift: float = 0.2, iterations: int = 12) -> tuple[np.ndarray, float]:
+    """The move (dx, dy, angle) that best maps mean frame ``reference`` (H, W) onto
+    ``current``, and how well the moved reference then matches (the correlation of
+    their edge images, 1 a perfect match). Gauss-Newton on the edge images' squared
+    difference, started from the best of a grid of rolls within ``max_angle`` degrees,
+    each with its translation by cross-correlation within ``max_shift`` of the frame's
+    size; the move found stays within those limits."""
+    ref, cur = _features(reference), _features(current)
+    h, w = ref.shape
+    b = max(2, h // 10)
+    inner = np.zeros((h, w), bool)
+    inner[b:h - b, b:w - b] = True
+    limit = np.array([max_shift * w, max_shift * h, max_angle])
+    lags = np.abs((np.arange(h) + h // 2) % h - h // 2)[:, None] <= limit[1]
+    lags = lags & (np.abs((np.arange(w) + w // 2) % w - w // 2)[None] <= limit[0])
+    fc = np.fft.fft2(cur)
+    best, move = -np.inf, np.zeros(3)
+    for angle in np.arange(-max_angle, max_angle + 1e-9, 3.0):
+        rotated = warp(ref, affine(angle=angle, size=(h, w)))
+        c = np.where(lags, np.real(np.fft.ifft2(fc * np.conj(np.fft.fft2(rotated)))), -np.inf)
+        iy, ix = np.unravel_index(int(np.argmax(c)), c.shape)
+        if c[iy, ix] > best:
+            best = c[iy, ix]
+            move = np.array([(ix + w // 2) % w - w // 2, (iy + h // 2) % h - h // 2, angle],
+                            np.float64)
+    steps = np.array([0.5, 0.5, 0.5])
+    for _ in range(iterations):
+        r = _mismatch(ref, cur, move, inner)
+        jac = np.stack([(_mismatch(ref, cur, move + np.eye(3)[i] * steps[i], inner) - r)
+                        / steps[i] for i in range(3)], 1)
+        delta = np.linalg.lstsq(jac, -r, rcond=None)[0]
+        delta = np.clip(delta, -2.0, 2.0)
+        move = np.clip(move + delta, -limit, limit)
+        if np.abs(delta).max() < 0.02:
+            break
+    moved = warp(ref, affine(*move, size=(h, w)))[inner]
+    match = float(np.corrcoef(moved, cur[inner])[0, 1])
+    return move, match
+
+
+class Mount:
+    """The training view, and how far a clean deployment's estimate strays from it.
+
+    A deployment's estimate settles as its mean frame gathers drives: a few hundred
+    frames pin the roll and the pitch (the horizon), the sideways offset needs more (a
+    curve shifts a drive's road). So the thresholds are per ``stage``: frames seen, in
+    doublings from ``min_frames``; each is the ``quantile`` of the largest estimate per
+    part that clean cal deployments (cal drives in random order, one after another) show
+    at that stage, widened by ``margin`` (cal's deployments share drives, so their
+    quantile is an estimate, not a bound) and never below ``floor`` (a pixel's half, half a
+    degree: a smaller move costs the encoder nothing). A part whose threshold at a stage
+    exceeds a sixteenth of the search or twice the floor, whichever is larger (sideways,
+    before the drives settle it), is not judged there: the monitor cannot yet tell.
+
+    Args:
+        min_frames: frames a deployment averages before its first estimate.
+        every: frames between estimates.
+        memory: the running mean's reach in frames (a cumulative mean up to it, then an
+            exponential one of that length), so that a camera knocked mid-deployment is
+            found again.
+        quantile: the share of clean cal deployments whose every estimate at a stage
+            stays within its thresholds.
+        max_angle, max_shift: the widest roll searched (degrees) and the widest offset
+            (a share of the frame's size); a move at either edge is beyond correcting.
+    """
+
+    #: the smallest threshold per part (px, px, degrees), and the widening of cal's
+    floor = np.array([0.5, 0.5, 0.5])
+    margin = 1.5
+
+    def __init__(self, min_frames: int = 100, every: int = 25, memory: int = 1600,
+                 quantile: float = 0.99, max_angle: float = 12.0, max_shift: float = 0.2
+                 ) -> None:
+        self.min_frames, self.every, self.memory = int(min_frames), int(every), int(memory)
+        self.quantile, self.max_angle = float(quantile), float(max_angle)
+        self.max_shift = float(max_shift)
+        self.reference = np.zeros((0, 0))
+        #: per stage (rows) and part of a move (dx, dy, angle): the largest clean estimate
+        self.thresholds = np.full((self.stages, 3), np.inf)
+        #: per stage, the poorest match a clean estimate had
+        self.min_match = np.zeros(self.stages)
+
+    @property
+    def stages(self) -> int:
+        """Doublings of ``min_frames`` up to ``memory`` (the last stage holds beyond)."""
+        return max(1, int(np.ceil(np.log2(max(self.memory / self.min_frames, 1.0)))) + 1)
+
+    def stage(self, frames: int) -> int:
+        """The stage of a deployment that has seen ``frames`` frames."""
+        return int(min(self.stages - 1, np.floor(np.log2(max(frames / self.min_frames, 1.0)))))
+
+    @property
+    def fitted(self) -> bool:
+        return self.reference.size > 0
+
+    def fit(self, reference: np.ndarray, clean: list[np.ndarray], deployments: int = 40,
+            seed: int = 0) -> Mount:
+        """``reference``: the training frames' mean grey frame (H, W) in [0, 1];
+        ``clean``: the grey frames (T, H, W) of held-out clean drives (cal), strung in
+        random order into ``deployments`` streams of ``memory`` frames or more, each
+        tracked as one deployment (the streams share drives: the thresholds are an
+        estimate of the quantile, not a bound)."""
+        self.reference = np.asarray(reference, np.float64)
+        total = sum(len(g) for g in clean)
+        if len(clean) < 10 or total < self.min_frames * 4:
+            raise ValueError(f"need at least 10 clean drives and {self.min_frames * 4} "
+                             f"frames to fit the mount's thresholds, got {len(clean)} drives "
+                             f"of {total} frames")
+        rng = np.random.default_rng(seed)
+        worst = np.zeros((deployments, self.stages, 3))
+        match = np.ones((deployments, self.stages))
+        for d in range(deployments):
+            tracker = MountTracker(self, judge=False)
+            while tracker.frames < self.memory * 2:
+                for g in clean[int(rng.integers(len(clean)))]:
+                    if tracker.update(g):
+                        st = self.stage(tracker.frames)
+                        worst[d, st] = np.maximum(worst[d, st], np.abs(tracker.move))
+                        match[d, st] = min(match[d, st], tracker.match)
+        rank = min(deployments, int(np.ceil(self.quantile * (deployments + 1))))
+        self.thresholds = np.maximum(np.sort(worst, 0)[rank - 1] * self.margin, self.floor)
+        self.min_match = np.sort(match, 0)[deployments - rank]
+        return self
+
+    @property
+    def edge(self) -> np.ndarray:
+        """The search's limits per part (px, px, degrees)."""
+        h, w = self.reference.shape
+        return np.array([self.max_shift * w, self.max_shift * h, self.max_angle])
+
+    def judged(self, stage: int) -> np.ndarray:
+        """Which parts (3,) a deployment at ``stage`` is judged on."""
+        return self.thresholds[stage] <= np.maximum(self.edge / 16, 2 * self.floor)
+
+    def state(self) -> dict:
+        return {"reference": self.reference, "thresholds": self.thresholds,
+                "min_match": self.min_match, "min_frames": self.min_frames,
+                "every": self.every, "memory": self.memory, "quantile": self.quantile,
+                "max_angle": self.max_angle, "max_shift": self.max_shift}
+
+    @classmethod
+    def from_state(cls, state: dict) -> Mount:
+        out = cls(int(state["min_frames"]), int(state["every"]), int(state["memory"]),
+                  float(state["quantile"]), float(state["max_angle"]),
+                  float(state["max_shift"]))
+        out.reference = np.asarray(state["reference"], np.float64)
+        out.thresholds = np.asarray(state["thresholds"], np.float64).reshape(-1, 3)
+        out.min_match = np.asarray(state["min_match"], np.float64).reshape(-1)
+        return out
+
+
+class MountTracker:
+    """One deployment's view of its mount (``Mount``): the running mean frame, the move
+    (the median of its last three estimates) and whether it is beyond what clean
+    deployments show.
+
+    ``judge``: compare with the fitted thresholds (off while they are being fitted).
+    """
+
+    def __init__(self, mount: Mount, judge: bool = True) -> None:
+        self.mount, self.judge = mount, judge
+        self.reset()
+
+    def reset(self) -> None:
+        """A new deployment: nothing seen, no move known."""
+        self.mean: np.ndarray | None = None
+        self.frames = 0
+        self.move = np.zeros(3)
+        self.match = float("nan")
+        self.estimated = False
+        self._recent: list[np.ndarray] = []
+
+    def update(self, gray: np.ndarray) -> bool:
+        """Add one grey frame (H, W) in [0, 1]; True when the move was re-estimated."""
+        g = np.asarray(gray, np.float64)
+        self.frames += 1
+        if self.mean is None:
+            self.mean = g.copy()
+        else:
+            self.mean += (g - self.mean) / min(self.frames, self.mount.memory)
+        if self.frames < self.mount.min_frames or \
+                (self.frames - self.mount.min_frames) % self.mount.every:
+            return False
+        move, self.match = align(self.mount.reference, self.mean, self.mount.max_angle,
+                                 self.mount.max_shift)
+        # the median of the last three estimates: one that a passing view aliases is
+        # outvoted
+        self._recent = (self._recent + [move])[-3:]
+        self.move = np.median(np.stack(self._recent), 0)
+        self.estimated = True
+        return True
+
+    @property
+    def moved(self) -> bool:
+        """Whether the latest estimate is beyond clean deployments' at this stage."""
+        if not (self.judge and self.estimated):
+            return False
+        st = self.mount.stage(self.frames)
+        return bool(((np.abs(self.move) > self.mount.thresholds[st])
+                     & self.mount.judged(st)).any())
+
+    @property
+    def lost(self) -> bool:
+        """Whether the move is beyond what the search can find (at its edge in a part
+        judged at this stage): the view no longer matches training's at any move tried."""
+        if not (self.judge and self.estimated):
+            return False
+        st = self.mount.stage(self.frames)
+        return bool(((np.abs(self.move) >= self.mount.edge - 1e-6)
+                     & self.mount.judged(st)).any())
+
+    def correction(self) -> np.ndarray | None:
+        """The matrix that undoes the move (``warp``), or None while none is found."""
+        if not self.moved or self.lost:
+            return None
+        return undo(self.move, self.mount.reference.shape)
+
+    def describe(self) -> str:
+        dx, dy, angle = self.move
+        return f"{dx:+.1f} px sideways, {dy:+.1f} px down, {angle:+.1f} deg roll"

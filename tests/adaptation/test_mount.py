@@ -1,0 +1,162 @@
+"""The camera mount: a moved view is measured, noticed and undone from unlabelled frames."""
+
+import numpy as np
+import pytest
+
+from safepred.adaptation.corruptions import corrupt
+from safepred.adaptation.mount import Mount, MountTracker, affine, align, undo, warp
+
+S = 32
+
+
+def road(rng, n: int, size: int = S) -> np.ndarray:
+    """``n`` frames (n, size, size, 3) uint8 of a synthetic road: a bright sky over a dark
+    ground, a horizon a third of the way down and two lane lines converging on it, the
+    car wobbling a little in its lane from frame to frame, with sensor noise."""
+    yy, xx = np.mgrid[0:size, 0:size].astype(float)
+    horizon = size / 3
+    out = np.empty((n, size, size, 3), np.uint8)
+    for i in range(n):
+        wobble = rng.normal(0, 0.6)
+        img = np.where(yy < horizon, 200.0, 60.0)
+        depth = np.clip((yy - horizon) / (size - horizon), 0, 1)
+        for side in (-1, 1):
+            x_line = size / 2 + wobble * depth + side * (2 + 0.4 * size * depth)
+            img += np.where((yy > horizon) & (np.abs(xx - x_line) < 1.0 + depth), 120.0, 0.0)
+        img = img + rng.normal(0, 6, img.shape)
+        out[i] = np.clip(img, 0, 255)[..., None].repeat(3, -1).astype(np.uint8)
+    return out
+
+
+def gray(frames: np.ndarray) -> np.ndarray:
+    return frames.mean(-1) / 255.0
+
+
+@pytest.fixture(scope="module")
+def mount():
+    rng = np.random.default_rng(0)
+    reference = gray(road(rng, 400)).mean(0)
+    clean = [gray(road(rng, int(rng.integers(30, 60)))) for _ in range(20)]
+    return Mount(min_frames=20, every=5, memory=160).fit(reference, clean, deployments=20)
+
+
+@pytest.mark.parametrize("move", [(3.0, 0.0, 0.0), (0.0, 0.0, 5.0), (-2.5, 1.5, -4.0),
+                                  (1.6, -2.0, 6.0)])
+def test_align_recovers_a_known_shift_and_roll_to_within_a_pixel_and_a_degree(move):
+    rng = np.random.default_rng(1)
+    reference = gray(road(rng, 200)).mean(0)
+    moved = warp(reference, affine(*move, size=reference.shape))
+    found, match = align(reference, moved)
+    assert np.abs(found[:2] - move[:2]).max() < 1.0 and abs(found[2] - move[2]) < 1.0
+    assert match > 0.9
+    # undoing the move found is as good as undoing the true one, away from the border
+    inner = (slice(8, -8), slice(8, -8))
+    back = warp(moved, undo(found, reference.shape))[inner]
+    best = warp(moved, undo(np.array(move), reference.shape))[inner]
+    assert np.abs(back - best).mean() < 0.3 * np.abs(moved[inner] - best).mean()
+
+
+def test_the_geometric_corruptions_are_moves_the_mount_measures():
+    rng = np.random.default_rng(2)
+    frames = road(rng, 200)
+    reference = gray(frames).mean(0)
+    cases = {"shift": (0.08 * S, 0, 0), "roll": (0, 0, 8.0), "pitch": (0, 0.08 * S, 0)}
+    for family, move in cases.items():
+        found, _ = align(reference, gray(corrupt(frames, family, 2)).mean(0))
+        assert np.allclose(found, move, atol=1.0), (family, found)
+
+
+def test_a_clean_deployment_is_not_flagged_and_a_moved_one_is_once_judged(mount):
+    rng = np.random.default_rng(3)
+    clean, moved = MountTracker(mount), MountTracker(mount)
+    for f in gray(road(rng, 200)):
+        clean.update(f)
+    assert not clean.moved and not clean.lost
+    for f in gray(corrupt(road(rng, 200), "roll", 1)):
+        moved.update(f)
+    assert moved.moved and not moved.lost and abs(moved.move[2] - 5.0) < 1.0
+    assert moved.correction() is not None
+    moved.reset()  # a new deployment starts from nothing
+    assert (moved.frames, moved.estimated, moved.moved) == (0, False, False)
+    assert moved.mean is None and moved.correction() is None
+
+
+def test_the_mount_round_trips_through_its_state_and_refuses_too_few_drives(mount):
+    again = Mount.from_state(mount.state())
+    assert np.array_equal(again.thresholds, mount.thresholds)
+    assert np.array_equal(again.reference, mount.reference)
+    with pytest.raises(ValueError, match="at least 10 clean drives"):
+        Mount(min_frames=20).fit(mount.reference, [np.zeros((5, S, S))] * 3)
+
+
+def _monitor(mount, mode):
+    import torch
+
+    from safepred.calibration.calibrators import Calibrator
+    from safepred.calibration.postprocess import PostProcessor
+    from safepred.models import MonolithicSequence
+    from safepred.monitor import SafetyMonitor
+
+    torch.manual_seed(0)
+    post = PostProcessor.of([Calibrator("none")] * 2, alarm=[0.0, 0.0])  # never an alarm
+    post.mount = mount
+    mon = SafetyMonitor(MonolithicSequence(2, S, 2, latent_dim=8, hidden=8), [2, 4], 3, S, 2,
+                        post)
+    mon.configure(mount=mode)
+    return mon
+
+
+def test_a_moved_camera_is_an_alarm_that_says_why_unless_the_monitor_undoes_it(mount, tmp_path):
+    rng = np.random.default_rng(4)
+    frames = corrupt(road(rng, 120), "roll", 1)
+    detect = _monitor(mount, "detect")
+    outs = [detect.step(f, [0.0, 0.0]) for f in frames]
+    assert not any(o["alarm"].any() for o in outs[2:mount.min_frames - 1])
+    assert outs[-1]["mount_moved"] and outs[-1]["alarm"].all()
+    assert "camera moved since training" in outs[-1]["reason"]
+    # a new drive of the same deployment keeps what it learnt; a new deployment does not
+    detect.new_episode()
+    assert detect.tracker.moved
+    detect.reset()
+    assert detect.tracker.frames == 0 and not detect.tracker.moved
+    # adapting: the move is undone, so no alarm is forced and the answers are those of
+    # the unmoved view's
+    adapt = _monitor(mount, "adapt")
+    clean = _monitor(mount, "off")
+    straight = road(np.random.default_rng(4), 120)
+    a = [adapt.step(f, [0.0, 0.0]) for f in frames]
+    c = [clean.step(f, [0.0, 0.0]) for f in straight]
+    assert a[-1]["mount_moved"] and not a[-1]["alarm"].any() and a[-1]["reason"] == ""
+    gap = np.abs(np.array([o["p_safe"] for o in a[-40:]]) -
+                 np.array([o["p_safe"] for o in c[-40:]])).max()
+    moved_off = _monitor(mount, "off")
+    m = [moved_off.step(f, [0.0, 0.0]) for f in frames]
+    worse = np.abs(np.array([o["p_safe"] for o in m[-40:]]) -
+                   np.array([o["p_safe"] for o in c[-40:]])).max()
+    assert gap < worse
+    # a whole drive (``predict_episode``) answers as the loop does; the setting and the
+    # fitted mount are saved with the model
+    from safepred.monitor import SafetyMonitor
+
+    loaded = SafetyMonitor.load(detect.save(tmp_path / "m.pt"))
+    assert loaded.postprocessor.mount is not None and loaded.mount_mode == "detect"
+    drive = loaded.predict_episode(frames, np.zeros((len(frames), 2), np.float32))
+    steps = [loaded.step(f, [0.0, 0.0]) for f in frames][2:]
+    assert np.array_equal(drive["alarm"], np.stack([s["alarm"] for s in steps]))
+    assert np.allclose(drive["p_safe"], np.stack([s["p_safe"] for s in steps]), atol=1e-5)
+    assert np.array_equal(drive["mount_moved"], [s["mount_moved"] for s in steps])
+
+
+def test_a_drive_of_one_deployment_carries_the_mount_to_the_next_and_never_to_another(mount):
+    mon = _monitor(mount, "detect")
+    rng = np.random.default_rng(5)
+    first, second = corrupt(road(rng, 60), "roll", 1), corrupt(road(rng, 15), "roll", 1)
+    a = np.zeros((60, 2), np.float32)
+    carried = mon.mount_tracker()
+    mon.predict_episode(first, a, mount=carried)
+    assert carried.moved
+    later = mon.predict_episode(second, a[:15], mount=carried)
+    assert later["mount_moved"].all() and later["alarm"].all()
+    alone = mon.predict_episode(second, a[:15])  # its own deployment: too few frames
+    assert not alone["mount_moved"].any()
+    assert mon.tracker.frames == 0  # scoring recorded drives never moves the live monitor
