@@ -159,6 +159,22 @@ def model_card(monitor, run, name: str, version: str) -> str:
         lines.append(f"- Shift score (Mahalanobis distance of a frame's latent from the cal "
                      f"frames'): above {shift.threshold:.2f}, the cal frames' "
                      f"{shift.quantile:.0%} quantile, the frame is flagged `shifted`.")
+    mount = post.mount
+    if mount is not None and mount.fitted:
+        last = mount.thresholds[-1]
+        first = next((mount.min_frames * 2 ** i for i in range(mount.stages)
+                      if mount.judged(i)[0]), None)
+        side = f"sideways from {first} frames on" if first else "never sideways"
+        lines.append(
+            f"- Camera mount (`monitor.mount: {config.mount}`): the deployment's running mean "
+            f"frame is aligned with training's every {mount.every} frames from its "
+            f"{mount.min_frames}th; a move beyond clean cal deployments' (at most "
+            f"{last[0]:.1f} px sideways, {last[1]:.1f} px up or down and {last[2]:.1f} deg "
+            f"of roll once settled; judged {side}) is "
+            + ("undone before the encoder, and one beyond the search is an alarm."
+               if config.mount == "adapt" else
+               "an alarm that names the move." if config.mount == "detect" else
+               "not acted on (`off`)."))
     return "\n".join(lines) + "\n"
 
 

@@ -263,6 +263,20 @@ def train_inputs(dm: SequenceDataModule, encoder=None, views: Path | None = None
     return np.concatenate(actions), m, np.concatenate(sharp), np.concatenate(spreads), still
 
 
+def mount_inputs(dm: SequenceDataModule, episodes: int = 100) -> dict[str, Any]:
+    """What the camera mount's check is fitted on (``PostProcessor.fit_mount``): the
+    training frames' mean grey frame (the view the model learnt), and the grey frames of
+    the first ``episodes`` cal drives (how far a clean deployment's estimate strays)."""
+    total, count = None, 0
+    for i in dm.episode_splits["train"]:
+        gray = np.asarray(dm.store.load(dm.names[int(i)]).images, np.float64).mean(-1) / 255.0
+        total = gray.sum(0) if total is None else total + gray.sum(0)
+        count += len(gray)
+    clean = [(np.asarray(dm.store.load(dm.names[int(i)]).images, np.float32).mean(-1) / 255.0)
+             for i in dm.episode_splits["cal"][:episodes]]
+    return {"reference": total / max(count, 1), "clean": clean}
+
+
 def _cal_latents(dm: SequenceDataModule, latent_dir: Path | None):
     """The cal episodes' frame latents, what the shift score is fitted on (None without an
     encoder)."""
@@ -276,7 +290,10 @@ def _cal_latents(dm: SequenceDataModule, latent_dir: Path | None):
 
 def register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, config) -> str:
     """Package the predictor and its fitted post-processor as one pyfunc model and
-    register it."""
+    register it. The post-processor's last steps are fitted here: the camera mount's
+    check (on train and cal frames) and the blur its domain admits (``admit_blur``)."""
+    if task.postprocessor.alarm.config.mount != "off":
+        task.postprocessor.fit_mount(**mount_inputs(dm))
     monitor = SafetyMonitor(task.predictor, dm.horizons, dm.window, dm.image_size,
                             dm.action_dim, task.postprocessor,
                             {"system": system, "label": dm.label,

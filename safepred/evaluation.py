@@ -19,20 +19,25 @@ if TYPE_CHECKING:  # the monitor is what is evaluated, not what evaluation is bu
 
 
 def score_store(monitor: SafetyMonitor, store, images=None, progress: bool = False,
-                names: list[str] | None = None) -> dict[str, np.ndarray]:
+                names: list[str] | None = None, deployment: bool = False
+                ) -> dict[str, np.ndarray]:
     """Every window of every episode of an episode store (or of its episodes ``names``),
     scored and labelled: each output of ``predict_episode`` concatenated over episodes
     ((N, K) per horizon, (N,) per window), with ``y`` and ``known`` (N, K), the
     failure-aware labels, and ``episode`` (N,), the episode's index in ``store.names()``
     (or ``names``; the independent unit). ``images(frames, e)`` transforms an episode's
-    frames before scoring (a camera degradation)."""
+    frames before scoring (a camera degradation). ``deployment``: the episodes are one
+    deployment in order, so what the monitor learns of its camera's mount over one drive
+    carries to the next (``MonitorLoop.mount_tracker``), as ``step`` over the drives would;
+    otherwise each drive is a deployment of its own."""
     parts: dict[str, list[np.ndarray]] = {}
     names = store.names() if names is None else list(names)
+    mount = monitor.mount_tracker() if deployment else None
     for e, name in enumerate(tqdm(names, desc="scoring", disable=not progress)):
         ep = store.load(name)
         frames = np.asarray(ep.images)
         out = monitor.predict_episode(frames if images is None else images(frames, e),
-                                      np.asarray(ep.actions))
+                                      np.asarray(ep.actions), mount=mount)
         if not out:
             continue
         ends = np.arange(monitor.window - 1, len(ep))

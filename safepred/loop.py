@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from safepred.adaptation.domain import still_runs
-from safepred.adaptation.mount import MountTracker, warp
+from safepred.adaptation.mount import MountTracker
 from safepred.calibration.alarm import Debounce
 from safepred.calibration.online import OnlineAlarm, OnlineBounds, OnlineConfig, OnlineRecalibration
 from safepred.calibration.postprocess import PostProcessor
@@ -257,8 +257,7 @@ class MonitorLoop:
         if self.mount_mode == "detect":
             return x, (f"camera moved since training ({tracker.describe()}): re-mount it, "
                        f"or set monitor.mount: adapt to undo the move")
-        undone = warp(x, tracker.correction())
-        return np.clip(undone, 0.0, 1.0).astype(np.float32), ""
+        return np.clip(tracker.undo(x), 0.0, 1.0).astype(np.float32), ""
 
     # ------------------------------------------------------------------ scoring
 

@@ -39,17 +39,33 @@ def warp(images: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     out(p') = in(M^-1 p'), bilinear, the border repeated where the view has no pixel.
     Float in, float out; the last two axes are the frame's."""
     x = np.asarray(images, np.float64)
-    h, w = x.shape[-2:]
+    return sample(x, sampler(matrix, x.shape[-2:]))
+
+
+def sampler(matrix: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, ...]:
+    """What ``sample`` needs to apply ``matrix`` to frames of ``size`` (H, W): each output
+    pixel's four source pixels (flat indices) and their bilinear weights, computed once
+    for a move that many frames share."""
+    h, w = int(size[0]), int(size[1])
     inv = np.linalg.inv(np.vstack([matrix, [0.0, 0.0, 1.0]]))[:2]
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    sx = inv[0, 0] * xx + inv[0, 1] * yy + inv[0, 2]
-    sy = inv[1, 0] * xx + inv[1, 1] * yy + inv[1, 2]
-    sx, sy = np.clip(sx, 0, w - 1), np.clip(sy, 0, h - 1)
+    sx = np.clip(inv[0, 0] * xx + inv[0, 1] * yy + inv[0, 2], 0, w - 1)
+    sy = np.clip(inv[1, 0] * xx + inv[1, 1] * yy + inv[1, 2], 0, h - 1)
     x0, y0 = np.minimum(sx.astype(np.int64), w - 2), np.minimum(sy.astype(np.int64), h - 2)
-    fx, fy = sx - x0, sy - y0
-    top = x[..., y0, x0] * (1 - fx) + x[..., y0, x0 + 1] * fx
-    bottom = x[..., y0 + 1, x0] * (1 - fx) + x[..., y0 + 1, x0 + 1] * fx
-    return top * (1 - fy) + bottom * fy
+    fx, fy = (sx - x0).ravel(), (sy - y0).ravel()
+    i = (y0 * w + x0).ravel()
+    index = np.stack([i, i + 1, i + w, i + w + 1])
+    weight = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
+    return index, weight, (h, w)
+
+
+def sample(images: np.ndarray, how: tuple[np.ndarray, ...]) -> np.ndarray:
+    """``images`` (..., H, W) resampled as ``sampler`` says (the dtype of the input,
+    floating)."""
+    index, weight, (h, w) = how
+    flat = images.reshape(-1, h * w)
+    out = np.einsum("cki,ki->ci", np.take(flat, index, axis=1), weight.astype(flat.dtype))
+    return out.reshape(images.shape)
 
 
 def undo(move: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -77,22 +93,23 @@ def _smooth(x: np.ndarray, r: int) -> np.ndarray:
     return x
 
 
-def _mismatch(ref: np.ndarray, cur: np.ndarray, move: np.ndarray, inner: np.ndarray
-              ) -> np.ndarray:
-    """The residual, over the ``inner`` pixels, of the reference moved by ``move`` against
-    the current features."""
-    return (warp(ref, affine(*move, size=ref.shape)) - cur)[inner]
-
-
 def align(reference: np.ndarray, current: np.ndarray, max_angle: float = 12.0,
-          max_shift: float = 0.2, iterations: int = 12) -> tuple[np.ndarray, float]:
+          max_shift: float = 0.2, iterations: int = 12, cache: dict | None = None
+          ) -> tuple[np.ndarray, float]:
     """The move (dx, dy, angle) that best maps mean frame ``reference`` (H, W) onto
     ``current``, and how well the moved reference then matches (the correlation of
     their edge images, 1 a perfect match). Gauss-Newton on the edge images' squared
     difference, started from the best of a grid of rolls within ``max_angle`` degrees,
     each with its translation by cross-correlation within ``max_shift`` of the frame's
-    size; the move found stays within those limits."""
-    ref, cur = _features(reference), _features(current)
+    size; the move found stays within those limits. ``cache``: a dict that keeps what
+    depends on the reference alone (its edges, its rolled spectra) between calls."""
+    cache = {} if cache is None else cache
+    if "ref" not in cache:
+        ref = _features(reference)
+        angles = np.arange(-max_angle, max_angle + 1e-9, 3.0)
+        cache.update(ref=ref, angles=angles, spectra=[
+            np.conj(np.fft.fft2(warp(ref, affine(angle=a, size=ref.shape)))) for a in angles])
+    ref, cur = cache["ref"], _features(current)
     h, w = ref.shape
     b = max(2, h // 10)
     inner = np.zeros((h, w), bool)
@@ -102,20 +119,24 @@ def align(reference: np.ndarray, current: np.ndarray, max_angle: float = 12.0,
     lags = lags & (np.abs((np.arange(w) + w // 2) % w - w // 2)[None] <= limit[0])
     fc = np.fft.fft2(cur)
     best, move = -np.inf, np.zeros(3)
-    for angle in np.arange(-max_angle, max_angle + 1e-9, 3.0):
-        rotated = warp(ref, affine(angle=angle, size=(h, w)))
-        c = np.where(lags, np.real(np.fft.ifft2(fc * np.conj(np.fft.fft2(rotated)))), -np.inf)
+    for angle, spectrum in zip(cache["angles"], cache["spectra"], strict=True):
+        c = np.where(lags, np.real(np.fft.ifft2(fc * spectrum)), -np.inf)
         iy, ix = np.unravel_index(int(np.argmax(c)), c.shape)
         if c[iy, ix] > best:
             best = c[iy, ix]
             move = np.array([(ix + w // 2) % w - w // 2, (iy + h // 2) % h - h // 2, angle],
                             np.float64)
-    steps = np.array([0.5, 0.5, 0.5])
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
     for _ in range(iterations):
-        r = _mismatch(ref, cur, move, inner)
-        jac = np.stack([(_mismatch(ref, cur, move + np.eye(3)[i] * steps[i], inner) - r)
-                        / steps[i] for i in range(3)], 1)
-        delta = np.linalg.lstsq(jac, -r, rcond=None)[0]
+        moved = warp(ref, affine(*move, size=(h, w)))
+        gy, gx = np.gradient(moved)
+        # how the moved reference changes with each part: content that moves by v
+        # changes the image by -grad . v (a roll moves it about the centre, per degree)
+        vx, vy = -(yy - cy - move[1]), xx - cx - move[0]
+        jac = -np.stack([gx[inner], gy[inner],
+                         (gx * vx + gy * vy)[inner] * np.pi / 180.0], 1)
+        delta = np.linalg.lstsq(jac, cur[inner] - moved[inner], rcond=None)[0]
         delta = np.clip(delta, -2.0, 2.0)
         move = np.clip(move + delta, -limit, limit)
         if np.abs(delta).max() < 0.02:
@@ -166,6 +187,7 @@ class Mount:
         self.thresholds = np.full((self.stages, 3), np.inf)
         #: per stage, the poorest match a clean estimate had
         self.min_match = np.zeros(self.stages)
+        self.cache: dict = {}  # what ``align`` keeps of the reference (not saved)
 
     @property
     def stages(self) -> int:
@@ -188,6 +210,7 @@ class Mount:
         tracked as one deployment (the streams share drives: the thresholds are an
         estimate of the quantile, not a bound)."""
         self.reference = np.asarray(reference, np.float64)
+        self.cache = {}
         total = sum(len(g) for g in clean)
         if len(clean) < 10 or total < self.min_frames * 4:
             raise ValueError(f"need at least 10 clean drives and {self.min_frames * 4} "
@@ -256,6 +279,8 @@ class MountTracker:
         self.match = float("nan")
         self.estimated = False
         self._recent: list[np.ndarray] = []
+        self._undo: tuple[np.ndarray, ...] | None = None  # the sampler of the move undone
+        self._undone_move: np.ndarray | None = None
 
     def update(self, gray: np.ndarray) -> bool:
         """Add one grey frame (H, W) in [0, 1]; True when the move was re-estimated."""
@@ -269,7 +294,7 @@ class MountTracker:
                 (self.frames - self.mount.min_frames) % self.mount.every:
             return False
         move, self.match = align(self.mount.reference, self.mean, self.mount.max_angle,
-                                 self.mount.max_shift)
+                                 self.mount.max_shift, cache=self.mount.cache)
         # the median of the last three estimates: one that a passing view aliases is
         # outvoted
         self._recent = (self._recent + [move])[-3:]
@@ -301,6 +326,16 @@ class MountTracker:
         if not self.moved or self.lost:
             return None
         return undo(self.move, self.mount.reference.shape)
+
+    def undo(self, frame: np.ndarray) -> np.ndarray:
+        """``frame`` (..., H, W) with the move undone (as ``warp`` with ``correction``;
+        the resampling is computed once per move found); as given while none is."""
+        matrix = self.correction()
+        if matrix is None:
+            return frame
+        if self._undone_move is None or not np.array_equal(self._undone_move, self.move):
+            self._undo, self._undone_move = sampler(matrix, frame.shape[-2:]), self.move.copy()
+        return sample(frame, self._undo)
 
     def describe(self) -> str:
         dx, dy, angle = self.move

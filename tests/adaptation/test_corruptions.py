@@ -1,7 +1,16 @@
 import numpy as np
 import pytest
 
-from safepred.adaptation.corruptions import FAMILIES, HELD_OUT, SEVERITIES, TUNING, corrupt
+from safepred.adaptation.corruptions import (
+    FAMILIES,
+    GEOMETRIC,
+    GEOMETRIC_HELD_OUT,
+    GEOMETRIC_TUNING,
+    HELD_OUT,
+    SEVERITIES,
+    TUNING,
+    corrupt,
+)
 
 
 @pytest.fixture
@@ -11,8 +20,10 @@ def frames():
 
 
 def test_every_family_is_tuning_or_held_out_never_both():
-    assert set(TUNING) | set(HELD_OUT) == set(FAMILIES) == set(SEVERITIES)
-    assert not set(TUNING) & set(HELD_OUT)
+    tuning, held_out = set(TUNING) | set(GEOMETRIC_TUNING), set(HELD_OUT) | set(GEOMETRIC_HELD_OUT)
+    assert tuning | held_out == set(FAMILIES) == set(SEVERITIES)
+    assert not tuning & held_out
+    assert set(GEOMETRIC) == set(GEOMETRIC_TUNING) | set(GEOMETRIC_HELD_OUT)
 
 
 @pytest.mark.parametrize("family", list(FAMILIES))

@@ -1,0 +1,128 @@
+"""A camera that moved on the car: a registered monitor on fresh drives seen through a
+shifted, rolled, pitched or zoomed view, with its mount check off, detecting or adapting.
+
+Collects ``--episodes`` fresh drives of the config's system (a seed of its own, nothing was
+fitted or chosen on them; the same store as ``shift.py`` with that seed), then scores them
+as one deployment, in order (what the monitor learns of its mount carries from one drive
+to the next, as ``step`` over them would), under each condition: ``clean`` and
+``<family>-<severity>`` of the geometric families (``corruptions.GEOMETRIC``: shift and
+roll may guide a choice, pitch and zoom are held out), once per ``monitor.mount`` mode.
+
+Per condition, mode and horizon: AUROC and ECE of P(safe) over every window, the ECE over
+the windows the monitor vouches for (not flagged), the served alarm's F1 and FPR (safe =
+no alarm), the share of windows flagged (an alarm forced by the domain or the mount, with
+its reason) and of windows whose mount check saw a move, the good drives alarmed and the
+nuisance alarms per 1,000 steps (``evaluation.episode_metrics``), and the move the check
+had found by the deployment's end.
+
+    python benchmarks/mount.py --config conf/donkey.yaml \\
+        --model models:/safepred-donkey@champion --episodes 40 --seed 9
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+import safepred
+from safepred.adaptation.corruptions import GEOMETRIC, GEOMETRIC_HELD_OUT, corrupt
+from safepred.calibration.alarm import MOUNT
+from safepred.calibration.metrics import auroc, ece, f1_score, false_positive_rate
+from safepred.collect import config_from_args
+from safepred.collection import collect, share_controller
+from safepred.evaluation import Drive, episode_metrics, score_store
+
+
+def rows_for(monitor, store, truths, condition: str, mode: str, seed: int, fps) -> list[dict]:
+    """One condition under one mount mode: a row per horizon (module doc)."""
+    images = None
+    if condition != "clean":
+        family, severity = condition.rsplit("-", 1)
+        images = lambda frames, e: corrupt(frames, family, int(severity),  # noqa: E731
+                                           seed=seed * 100003 + e)
+    monitor.configure(mount=mode)
+    monitor.reset()
+    s = score_store(monitor, store, images, deployment=True)
+    n = len(s["episode"])
+    flagged = np.asarray(s.get("out_of_domain", np.zeros(n, bool)), bool)
+    moved = np.asarray(s.get("mount_moved", np.zeros(n, bool)), bool)
+    drives = []
+    for e in np.unique(s["episode"]):
+        rows = s["episode"] == e
+        unsafe, failure = truths[int(e)]
+        ends = np.arange(len(unsafe) - rows.sum(), len(unsafe))
+        drives.append(Drive.answering(s["alarm"][rows], ends, unsafe, failure))
+    per = episode_metrics(drives, list(monitor.horizons), fps)
+    move = s["mount"][-1] if "mount" in s else np.zeros(3)
+    out = []
+    for j, k in enumerate(monitor.horizons):
+        ok = s["known"][:, j]
+        p, y, alarm = s["p_safe"][ok, j], s["y"][ok, j], s["alarm"][ok, j]
+        vouched = ok & ~flagged
+        out.append({
+            "condition": condition, "mode": mode, "k": int(k), "windows": int(ok.sum()),
+            "episodes": len(drives), "auroc": auroc(p, y), "ece": ece(p, y),
+            "ece_vouched": ece(s["p_safe"][vouched, j], s["y"][vouched, j])
+            if vouched.sum() > 20 else float("nan"),
+            "alarm_f1": f1_score(y, ~alarm), "alarm_fpr": false_positive_rate(y, ~alarm),
+            "flagged": float(flagged[ok].mean()), "moved": float(moved[ok].mean()),
+            "good_alarmed": per.get(f"episodes/interrupted_k{k}", float("nan")),
+            "good_runs": per.get(f"episodes/good_runs_k{k}", float("nan")),
+            "nuisance_per_1000": per.get(f"episodes/nuisance_per_1000_k{k}", float("nan")),
+            "move": [float(v) for v in move]})
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--episodes", type=int, default=40)
+    ap.add_argument("--seed", type=int, default=9)
+    ap.add_argument("--families", nargs="+", default=list(GEOMETRIC), choices=GEOMETRIC)
+    ap.add_argument("--severities", nargs="+", type=int, default=[1, 2, 3])
+    ap.add_argument("--modes", nargs="+", default=list(MOUNT), choices=MOUNT)
+    ap.add_argument("--out", default="mount_benchmark.json")
+    args = ap.parse_args()
+    base = config_from_args(["--config", args.config])
+    fresh = base.plain(root=f"{base.root}-shift-seed{args.seed}", seed=args.seed,
+                       episodes=args.episodes, max_steps=base.eval_steps)
+    share_controller(base, fresh)
+    store = collect(fresh)
+    monitor = safepred.load(args.model)
+    if monitor.postprocessor.mount is None:
+        raise SystemExit(f"{args.model} has no fitted mount check: refit it with "
+                         f"monitor.mount detect or adapt")
+    truths = {}
+    for e, name in enumerate(store.names()):
+        ep = store.load(name)
+        truths[e] = (~np.asarray(ep.safe, bool), ep.meta.get("end") == "failure")
+    conditions = ["clean"] + [f"{f}-{s}" for f in args.families for s in args.severities]
+    rows = []
+    for cond in tqdm(conditions, desc="mount", unit="condition"):
+        for mode in args.modes:
+            rows += rows_for(monitor, store, truths, cond, mode, args.seed, base.frame_rate())
+    Path(args.out).write_text(json.dumps({"model": args.model, "seed": args.seed,
+                                          "episodes": len(store), "rows": rows}, indent=1))
+    print(f"{len(store)} fresh drives (seed {args.seed}) scored as one deployment; model "
+          f"{args.model}; saved mode {monitor.postprocessor.alarm.config.mount}")
+    print("\n| condition | mount | k | AUROC | ECE (vouched) | alarm F1 / FPR | flagged | "
+          "moved seen | good drives alarmed | nuisance / 1000 | move found (dx, dy, roll) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        held = " (held out)" if r["condition"].rsplit("-", 1)[0] in GEOMETRIC_HELD_OUT else ""
+        dx, dy, roll = r["move"]
+        print(f"| {r['condition']}{held} | {r['mode']} | {r['k']} | {r['auroc']:.3f} | "
+              f"{r['ece']:.3f} ({r['ece_vouched']:.3f}) | {r['alarm_f1']:.3f} / "
+              f"{r['alarm_fpr']:.3f} | {r['flagged']:.2f} | {r['moved']:.2f} | "
+              f"{r['good_alarmed']:.2f} of {r['good_runs']:.0f} | "
+              f"{r['nuisance_per_1000']:.0f} | {dx:+.1f}, {dy:+.1f}, {roll:+.1f} |")
+    print(f"\nrows: {args.out}")
+
+
+if __name__ == "__main__":
+    main()
