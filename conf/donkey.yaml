@@ -67,4 +67,8 @@ conformal: {q_candidates: [2]}
 # stopped 4.5 % of good drives instead of 62 %, still warned of every incident (17.5 steps
 # ahead at the median instead of 23) and rang for nothing 2.8 instead of 14.9 times per
 # 1,000 steps (docs/results/episode-alarm.md). All horizons' chances are still served.
-monitor: {adapt: always, interrupted_runs: 0.05, alarm_horizons: [30]}
+# A camera that moved since training is undone before the encoder (mount: adapt): on 40
+# fresh drives a view rolled 5 deg or pitched 5 % reads as clean frames do (ECE within
+# 0.005 of clean), where detecting alone would stop every drive; clean drives are left
+# as they are (docs/results/moved-camera.md).
+monitor: {adapt: always, interrupted_runs: 0.05, alarm_horizons: [30], mount: adapt}

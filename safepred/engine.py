@@ -351,7 +351,15 @@ def admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
                          "fpr": false_positive_rate(y, ~s["alarm"][ok, j])})
         return rows, np.concatenate(sharp) if sharp else np.zeros((0, 2))
 
-    monitor.postprocessor.fit_blur(score, adapts=getattr(monitor, "norm", None) is not None)
+    # each score reads the frames with the statistics it says: the monitor's own stream
+    # adaptation stays off meanwhile (adapt_to is what adapting to a blurred stream gives)
+    adapts = getattr(monitor, "norm", None) is not None
+    mode = monitor.adapt
+    monitor.set_adaptation("off")
+    try:
+        monitor.postprocessor.fit_blur(score, adapts=adapts)
+    finally:
+        monitor.set_adaptation(mode, monitor.postprocessor.alarm.config.adapt_momentum)
 
 
 def fit(argv: list[str] | Any | None = None) -> dict[str, float]:

@@ -123,6 +123,18 @@ class MonitorLoop:
     def _reset_adaptation(self) -> None:
         """The fitted normalisation statistics again."""
 
+    def _update_due(self) -> bool:
+        """Whether the next ``_observe`` moves the statistics (its batch is then full)."""
+        return False
+
+    def _adaptation_state(self) -> Any:
+        """The adapted statistics as they stand (``_load_adaptation``), to score a
+        recorded drive as a deployment of its own and come back."""
+        return None
+
+    def _load_adaptation(self, state: Any) -> None:
+        """The statistics ``_adaptation_state`` took."""
+
     # ------------------------------------------------------------------ parts
 
     @property
@@ -282,7 +294,10 @@ class MonitorLoop:
         head runs over windows of the cached latents. The camera mount's check
         (``monitor.mount``) follows the drive as ``step`` does, from a fresh deployment, or
         from ``mount`` (``mount_tracker``), which it carries on (drives of one
-        deployment)."""
+        deployment). A monitor that adapts its normalisation (``monitor.adapt``) adapts
+        over the drive as ``step`` would from the fitted statistics (a recorded drive is a
+        stream), encoding the frames between two moves of the statistics together; the
+        live deployment's statistics are left as they were."""
         m = self.window
         frames = np.asarray(images)
         if frames.ndim != 4 or frames.shape[1:] != (self.image_size, self.image_size, 3):
@@ -298,7 +313,7 @@ class MonitorLoop:
             frames, mount_why, moves, moved = self._mounted_drive(tracker, frames)
         scale = 255.0 if frames.dtype == np.uint8 else 1.0
         step_why, a = in_domain(self.postprocessor.domain, frames.mean(-1) / scale, a,
-                                still=still)
+                                adapted=self._adapting and self.encoded, still=still)
         if mount_why is not None:
             step_why = np.where(step_why == "", mount_why, step_why)
         outside = window_reasons(step_why, m)
@@ -314,8 +329,12 @@ class MonitorLoop:
             if tracker is not None:
                 out["mount"], out["mount_moved"] = moves[m - 1:], moved[m - 1:]
             return self._served(out)
-        z = np.concatenate([self._encode(scaled(frames[i:i + batch]).transpose(0, 3, 1, 2))
-                            for i in range(0, len(frames), batch)])
+        adapted = None
+        if self._adapting:
+            z, adapted = self._streamed(frames, step_why, still, batch)
+        else:
+            z = np.concatenate([self._encode(scaled(frames[i:i + batch]).transpose(0, 3, 1, 2))
+                                for i in range(0, len(frames), batch)])
         zw = np.moveaxis(np.lib.stride_tricks.sliding_window_view(z, m, axis=0), -1, 1)
         memos = []
         for i in range(0, len(zw), batch):
@@ -326,7 +345,43 @@ class MonitorLoop:
         out = self._finish(np.concatenate(parts), z[m - 1:], outside)
         if tracker is not None:
             out["mount"], out["mount_moved"] = moves[m - 1:], moved[m - 1:]
+        if adapted is not None:
+            out["adapted"] = adapted[m - 1:]
         return self._served(self._adapted(out, np.concatenate(memos)))
+
+    def _streamed(self, frames: np.ndarray, why: np.ndarray, still: np.ndarray, batch: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """The latents (T, D) of a drive's frames with the normalisation adapting over it
+        as ``step`` adapts it, from the fitted statistics, and per frame whether they had
+        moved; the statistics are put back as they were."""
+        x = scaled(frames).transpose(0, 3, 1, 2)
+        parts: list[np.ndarray] = []
+        adapted = np.zeros(len(x), bool)
+        saved = self._adaptation_state()
+        self._reset_adaptation()
+        lost, start = False, 0
+
+        def flush(end: int) -> None:
+            for i in range(start, end, batch):
+                parts.append(self._encode(x[i:min(end, i + batch)]))
+
+        try:
+            for t in range(len(x)):
+                if (self.adapt == "always" or lost) and not why[t] and still[t] == 1:
+                    if self._update_due():  # the frames so far saw the statistics as they were
+                        flush(t)
+                        start = t
+                    self._observe(x[t])
+                adapted[t] = self._adapted_frames() > 0
+                if self.adapt == "shifted":  # whether the next frame adapts needs this one's
+                    flush(t + 1)
+                    start = t + 1
+                    if t >= self.window - 1 and self.shift is not None and self.shift.fitted:
+                        lost = bool(self.shift.score(parts[-1][-1:])[0] > self.shift.threshold)
+            flush(len(x))
+        finally:
+            self._load_adaptation(saved)
+        return np.concatenate(parts), adapted
 
     def _mounted_drive(self, tracker: MountTracker, frames: np.ndarray
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

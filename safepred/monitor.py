@@ -129,6 +129,19 @@ class SafetyMonitor(MonitorLoop):
     def _adapted_frames(self) -> int:
         return self.norm.frames if self.norm is not None else 0
 
+    def _update_due(self) -> bool:
+        return self.norm is not None and len(self.norm._buffer) + 1 >= self.norm.batch
+
+    def _adaptation_state(self):
+        if self.norm is None:
+            return None
+        return self.norm._statistics(), self.norm.frames, list(self.norm._buffer)
+
+    def _load_adaptation(self, state) -> None:
+        if self.norm is not None and state is not None:
+            statistics, self.norm.frames, self.norm._buffer = state
+            self.norm._load(statistics)
+
     def _reset_adaptation(self) -> None:
         if self.norm is not None:
             self.norm.reset()

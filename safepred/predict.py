@@ -39,15 +39,19 @@ from safepred.systems.donkey.tub import TubReader, read_label_csv
 
 
 def predict_session(monitor: SafetyMonitor, images: np.ndarray, actions: np.ndarray,
-                    batch: int = 512) -> dict[str, np.ndarray]:
-    """Results for the windows ending at steps m-1..T-1 of one drive, each (T-m+1, K)."""
-    return monitor.predict_episode(images, actions, batch)
+                    batch: int = 512, mount=None) -> dict[str, np.ndarray]:
+    """Results for the windows ending at steps m-1..T-1 of one drive, each (T-m+1, K);
+    ``mount``: the camera mount's check carried over from earlier drives of the same
+    deployment (``MonitorLoop.mount_tracker``)."""
+    return monitor.predict_episode(images, actions, batch, mount=mount)
 
 
 def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
                  label: TubLabelConfig | None = None, progress: bool = True
                  ) -> dict[str, Any]:
-    """Write per-frame predictions of ``tubs`` to ``out``; metrics if ``label`` is given."""
+    """Write per-frame predictions of ``tubs`` to ``out``; metrics if ``label`` is given.
+    The tubs are one car's drives, in the order given: what the monitor learns of its
+    camera's mount over one carries to the next (``monitor.mount``)."""
     csv_labels = read_label_csv(label.csv) if label is not None and label.csv else None
     out = Path(out)
     ks = monitor.horizons
@@ -60,6 +64,7 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
     truths: list[list[np.ndarray]] = [[] for _ in ks]
     drives: list[Drive] = []  # the served alarm per drive, where the truth is known
     rows = 0
+    mount = monitor.mount_tracker()
     # temps of the older ``.<name>.tmp-<pid>`` naming, left by a run that died
     remove_stale(out.parent, f".{out.name}.tmp-")
     # atomic_path removes this run's temp when it raises (no rows included)
@@ -71,7 +76,7 @@ def predict_tubs(monitor: SafetyMonitor, tubs: list[str], out: str | Path,
                 reader = TubReader(path)
                 for sid, recs in tub_sessions(reader).items():
                     images, actions = session_arrays(reader, recs, monitor.image_size)
-                    res = predict_session(monitor, images, actions)
+                    res = predict_session(monitor, images, actions, mount=mount)
                     if not res:
                         continue
                     safe = None if label is None else np.array(

@@ -93,6 +93,9 @@ def parser():
     p.add_argument("--memo", type=str | None, default=None,
                    help="override the model's MEMO of the head in the loop: off, always or "
                         "shifted (see monitor.memo)")
+    p.add_argument("--mount", type=str | None, default=None,
+                   help="override what the monitor does about a camera that moved since "
+                        "training: off, detect or adapt (see monitor.mount)")
     p.add_argument("--when_shifted", type=str | None, default=None,
                    help="override the model's answer to a window the shift score flags: "
                         "keep, alarm or lower (see monitor.when_shifted)")
@@ -216,7 +219,7 @@ def _main(argv: list[str] | None) -> None:
                           f"got --episodes {args.episodes}; pass --episodes 2 or more")
     monitor = load(args.model_uri)
     monitor.configure(args.when_shifted, args.adapt_reset, args.adapt, args.adapt_momentum,
-                      args.memo)
+                      args.memo, args.mount)
     args.image_size = monitor.image_size
     system = monitor.info.get("system", "custom")
     out = Path(args.out)
@@ -266,7 +269,8 @@ def _log(system: str, args, out: Path, metrics: dict[str, float]) -> None:
             "when_shifted": str(args.when_shifted or "model"),
             "adapt": str(args.adapt or "model"),
             "adapt_momentum": str(args.adapt_momentum or "model"),
-            "memo": str(args.memo or "model"), "degrade": str(args.degrade or "none"),
+            "memo": str(args.memo or "model"), "mount": str(args.mount or "model"),
+            "degrade": str(args.degrade or "none"),
             "look": args.look, "online": str(args.online.enabled), "seed": str(args.seed)}
     with mlflow.start_run(experiment_id=experiment_id(f"{system}-monitor"), tags=tags):
         mlflow.log_metrics({k: v for k, v in metrics.items() if np.isfinite(v)})

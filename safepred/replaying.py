@@ -43,7 +43,8 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
     truths = [[] for _ in ks]
     alarms = [[] for _ in ks]
     shift_scores, shifted_flags = [], []
-    why: dict[str, list[np.ndarray]] = {"out_of_domain": [], "adapted": []}
+    why: dict[str, list[np.ndarray]] = {"out_of_domain": [], "adapted": [],
+                                        "mount_moved": []}
     answered = []  # (states, actions, ends, labels, known) of the drives with true states
     per_drive: list[Drive] = []  # the alarm as served, step by step
     drives = list(drives)
@@ -74,16 +75,19 @@ def replay(monitor, drives, out: Path, online: OnlineConfig, figures: int = 5,
             for k in ks:
                 head += [f"p_safe_k{k}", f"lower_k{k}", f"upper_k{k}", f"alarm_k{k}",
                          f"true_k{k}"]
-            w.writerow(head + ["shift_score", "shifted", "out_of_domain", "adapted"])
+            w.writerow(head + ["shift_score", "shifted", "out_of_domain", "adapted",
+                               "mount_dx", "mount_dy", "mount_roll", "mount_moved", "reason"])
             for r, (t, res) in enumerate(rows):
                 cells = [t, int(safe[t])]
                 for j in range(len(ks)):
                     cells += [f"{res['p_safe'][j]:.4f}", f"{res['lower'][j]:.4f}",
                               f"{res['upper'][j]:.4f}", int(res["alarm"][j]),
                               int(y[r, j]) if known[r, j] else ""]
+                move = res.get("mount", np.full(3, np.nan))
                 cells += [f"{float(res.get('shift_score', np.nan)):.3f}",
                           int(res.get("shifted", False)), _flag(res, "out_of_domain"),
-                          _flag(res, "adapted")]
+                          _flag(res, "adapted"), *(f"{float(v):.2f}" for v in move),
+                          _flag(res, "mount_moved"), res.get("reason", "")]
                 w.writerow(cells)
         for j in range(len(ks)):
             ok = known[:, j]
@@ -180,6 +184,9 @@ def _figure(name, rows, safe, y, known, ks, path: Path) -> None:
                    frameon=False)
     ax = axes[-1]
     ax.plot(np.arange(len(safe)), safe, "k-", lw=1, label="safe now")
+    moved = np.array([bool(r[1].get("mount_moved", False)) for r in rows])
+    if moved.any():
+        ax.plot(t[moved], np.full(moved.sum(), 0.5), "c|", ms=6, label="camera moved")
     handles = ax.get_legend_handles_labels()
     if "shift_score" in rows[0][1]:
         s = np.array([float(r[1]["shift_score"]) for r in rows])

@@ -209,6 +209,15 @@ class OnnxMonitor(MonitorLoop):
     def _adapted_frames(self) -> int:
         return self._frames_seen
 
+    def _update_due(self) -> bool:
+        return len(self._buffer) + 1 >= self._batch
+
+    def _adaptation_state(self):
+        return [t.copy() for t in self._stats], self._frames_seen, list(self._buffer)
+
+    def _load_adaptation(self, state) -> None:
+        self._stats, self._frames_seen, self._buffer = state
+
     def _reset_adaptation(self) -> None:
         self._stats = [t.copy() for t in self._fitted]
         self._buffer = []

@@ -98,8 +98,11 @@ def _monitor(mount, mode):
     from safepred.monitor import SafetyMonitor
 
     torch.manual_seed(0)
+    import dataclasses
+
     post = PostProcessor.of([Calibrator("none")] * 2, alarm=[0.0, 0.0])  # never an alarm
     post.mount = mount
+    post.alarm.config = dataclasses.replace(post.alarm.config, mount=mode)  # as fitted
     mon = SafetyMonitor(MonolithicSequence(2, S, 2, latent_dim=8, hidden=8), [2, 4], 3, S, 2,
                         post)
     mon.configure(mount=mode)
@@ -160,3 +163,42 @@ def test_a_drive_of_one_deployment_carries_the_mount_to_the_next_and_never_to_an
     alone = mon.predict_episode(second, a[:15])  # its own deployment: too few frames
     assert not alone["mount_moved"].any()
     assert mon.tracker.frames == 0  # scoring recorded drives never moves the live monitor
+
+
+@pytest.mark.parametrize("mode", ["detect", "adapt"])
+def test_the_runtime_on_the_car_checks_the_mount_as_the_torch_monitor_does(mount, mode,
+                                                                           tmp_path):
+    from safepred.export import export
+    from safepred.runtime import OnnxMonitor
+
+    mon = _monitor(mount, mode)
+    rt = OnnxMonitor.load(export(mon, tmp_path / "bundle"))
+    assert rt.mount_mode == mode and rt.postprocessor.mount is not None
+    frames = corrupt(road(np.random.default_rng(6), 80), "shift", 1)
+    moved = 0
+    for f in frames:
+        a, b = mon.step(f, [0.0, 0.0]), rt.step(f, [0.0, 0.0])
+        assert a["status"] == b["status"] and a["reason"] == b["reason"]
+        if a["status"] == "scored":
+            assert np.array_equal(a["mount"], b["mount"]) and a["mount_moved"] == b["mount_moved"]
+            assert np.array_equal(a["alarm"], b["alarm"])
+            assert np.abs(a["p_safe"] - b["p_safe"]).max() < 1e-4
+            moved += int(a["mount_moved"])
+    assert moved > 20
+
+
+def test_a_wrong_mount_setting_is_one_clear_error(mount):
+    from safepred.calibration.alarm import MonitorConfig
+    from safepred.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="monitor.mount must be one of"):
+        MonitorConfig(mount="fix")
+    mon = _monitor(mount, "detect")
+    with pytest.raises(ConfigError, match="monitor.mount must be one of"):
+        mon.configure(mount="fix")
+    assert mon.mount_mode == "detect"
+    # a model without a fitted mount (registered before it) checks nothing, whatever
+    # the setting
+    mon.postprocessor.mount = None
+    mon.configure(mount="adapt")
+    assert mon.mount_mode == "off" and mon.tracker is None and mon.mount_tracker() is None

@@ -147,3 +147,32 @@ def test_an_adapting_monitor_accepts_a_darker_camera_in_step_but_never_a_black_f
     assert mon.predict(windows, np.zeros((1, 3, 2)))["out_of_domain"].all()
     black = [mon.step(f, [0.0, 0.0]) for f in np.zeros((3, 16, 16, 3), np.uint8)][-1]
     assert black["out_of_domain"]
+
+
+@pytest.mark.parametrize("mode", ["always", "shifted"])
+def test_a_recorded_drive_adapts_as_step_would_and_leaves_the_live_statistics(mode):
+    """``predict_episode`` over a drive gives ``step``'s answers from a fresh deployment
+    (a recorded drive is a stream): the statistics adapt over it, and the live monitor's
+    adapted statistics are the same before and after."""
+    from tests.test_monitor import _encoder_monitor
+
+    mon = _encoder_monitor()
+    mon.set_adaptation(mode)
+    if mode == "shifted":  # every frame flagged, so that the shifted mode adapts too
+        mon.postprocessor.shift.threshold = -1.0
+    rng = np.random.default_rng(5)
+    frames = rng.integers(0, 90, (40, 16, 16, 3), dtype=np.uint8)
+    actions = rng.normal(size=(40, 2)).astype(np.float32)
+    for f in rng.integers(100, 250, (16, 16, 16, 3), dtype=np.uint8):  # a live deployment
+        mon.step(f, [0.0, 0.0])
+    live = _buffers(mon.predictor)
+    drive = mon.predict_episode(frames, actions)
+    assert all(torch.equal(live[k], v) for k, v in mon.predictor.state_dict().items())
+    mon.reset()
+    steps = [mon.step(f, a) for f, a in zip(frames, actions, strict=True)][2:]
+    assert np.allclose(drive["p_safe"], np.stack([s["p_safe"] for s in steps]), atol=1e-5)
+    assert np.array_equal(drive["adapted"], [bool(np.any(s["adapted"])) for s in steps])
+    assert drive["adapted"][-1] and not drive["adapted"][0]
+    mon.set_adaptation("off")
+    plain = mon.predict_episode(frames, actions)
+    assert np.abs(plain["p_safe"] - drive["p_safe"]).max() > 1e-4  # adapting changed them
