@@ -307,13 +307,14 @@ class MonitorLoop:
         if len(frames) < m:
             return {}
         still = still_runs(frames)
+        # the domain judges the camera's frames, not the resampling that undoes a move
+        scale = 255.0 if frames.dtype == np.uint8 else 1.0
+        step_why, a = in_domain(self.postprocessor.domain, frames.mean(-1) / scale, a,
+                                adapted=self._adapting and self.encoded, still=still)
         tracker = mount if mount is not None else self.mount_tracker()
         mount_why = None
         if tracker is not None:
             frames, mount_why, moves, moved = self._mounted_drive(tracker, frames)
-        scale = 255.0 if frames.dtype == np.uint8 else 1.0
-        step_why, a = in_domain(self.postprocessor.domain, frames.mean(-1) / scale, a,
-                                adapted=self._adapting and self.encoded, still=still)
         if mount_why is not None:
             step_why = np.where(step_why == "", mount_why, step_why)
         outside = window_reasons(step_why, m)
@@ -526,12 +527,13 @@ class MonitorLoop:
     def _step(self, f: np.ndarray, x: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
         self._still = int(still_runs(f[None], self._still, self._previous)[0])
         self._previous = f.copy()
+        # the domain judges the camera's frame, not the resampling that undoes a move
+        why, a = in_domain(self.postprocessor.domain, x.mean(1), a[None], adapted=self._adapting,
+                                 still=np.array([self._still]))
         mount_why = ""
         if self.tracker is not None:
             undone, mount_why = self._mounted(self.tracker, x[0])
             x = undone[None]
-        why, a = in_domain(self.postprocessor.domain, x.mean(1), a[None], adapted=self._adapting,
-                                 still=np.array([self._still]))
         self._outside.append(str(why[0]) or mount_why)
         self._actions.append(a[0])
         z = None

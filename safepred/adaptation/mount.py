@@ -93,7 +93,7 @@ def _smooth(x: np.ndarray, r: int) -> np.ndarray:
     return x
 
 
-def align(reference: np.ndarray, current: np.ndarray, max_angle: float = 12.0,
+def align(reference: np.ndarray, current: np.ndarray, max_angle: float = 15.0,
           max_shift: float = 0.2, iterations: int = 12, cache: dict | None = None
           ) -> tuple[np.ndarray, float]:
     """The move (dx, dy, angle) that best maps mean frame ``reference`` (H, W) onto
@@ -177,7 +177,7 @@ class Mount:
     margin = 1.5
 
     def __init__(self, min_frames: int = 100, every: int = 25, memory: int = 1600,
-                 quantile: float = 0.99, max_angle: float = 12.0, max_shift: float = 0.2
+                 quantile: float = 0.99, max_angle: float = 15.0, max_shift: float = 0.2
                  ) -> None:
         self.min_frames, self.every, self.memory = int(min_frames), int(every), int(memory)
         self.quantile, self.max_angle = float(quantile), float(max_angle)
