@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from safepred.adaptation.domain import InputDomain, spread, still_runs
+from safepred.adaptation.mount import MountTracker
 from safepred.errors import DataError
 
 
@@ -104,3 +105,39 @@ def in_domain(domain: InputDomain | None, gray: np.ndarray, actions: np.ndarray,
         frozen = (np.asarray(still).reshape(-1) > limit) & (why == "")
         why[frozen] = f"camera frozen (more than {limit} identical frames)"
     return why, clipped
+
+
+def check_frame(tracker: MountTracker, mode: str, x: np.ndarray) -> tuple[np.ndarray, str]:
+    """One frame (3, S, S) in [0, 1] through a deployment's mount check under ``mode``
+    (``monitor.mount``): the tracker sees it as the camera took it; returns the frame
+    the encoder gets (the move undone under ``adapt``) and why the answer is an alarm
+    ("" when it is not)."""
+    tracker.update(x.mean(0))
+    if tracker.lost:
+        return x, (f"camera moved beyond what the monitor can undo ({tracker.describe()}): "
+                   f"re-mount the camera or retrain")
+    if not tracker.moved:
+        return x, ""
+    if mode == "detect":
+        return x, (f"camera moved since training ({tracker.describe()}): re-mount it, or "
+                   f"set monitor.mount: adapt to undo the move")
+    return np.clip(tracker.undo(x), 0.0, 1.0).astype(np.float32), ""
+
+
+def check_drive(tracker: MountTracker, mode: str, frames: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A drive's frames (T, S, S, 3) through ``check_frame`` one by one, as ``step`` sees
+    them: the frames the encoder gets (as given where no move was undone, else float in
+    [0, 1]), each one's reason, the move (T, 3) and whether it was beyond clean
+    deployments' (T,)."""
+    x = scaled(frames)
+    why = np.full(len(frames), "", dtype=object)
+    moves, moved = np.zeros((len(frames), 3)), np.zeros(len(frames), bool)
+    undone = False
+    for i in range(len(x)):
+        f = x[i].transpose(2, 0, 1)
+        g, why[i] = check_frame(tracker, mode, f)
+        if g is not f:
+            x[i], undone = g.transpose(1, 2, 0), True
+        moves[i], moved[i] = tracker.move, tracker.moved
+    return (x if undone else frames), why.astype(str), moves, moved

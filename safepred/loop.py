@@ -36,6 +36,8 @@ from safepred.calibration.online import OnlineAlarm, OnlineBounds, OnlineConfig,
 from safepred.calibration.postprocess import PostProcessor
 from safepred.errors import DataError
 from safepred.inputs import (
+    check_drive,
+    check_frame,
     checked_actions,
     checked_windows,
     in_domain,
@@ -256,21 +258,6 @@ class MonitorLoop:
             out["adapted"] = out.get("adapted", np.zeros(len(memo), bool)) | memo
         return out
 
-    def _mounted(self, tracker: MountTracker, x: np.ndarray) -> tuple[np.ndarray, str]:
-        """One frame (3, S, S) in [0, 1] through the mount's check: the tracker sees it
-        as the camera took it; returns the frame the encoder gets (the move undone under
-        ``adapt``) and why it is an alarm ("" when it is not)."""
-        tracker.update(x.mean(0))
-        if tracker.lost:
-            return x, (f"camera moved beyond what the monitor can undo "
-                       f"({tracker.describe()}): re-mount the camera or retrain")
-        if not tracker.moved:
-            return x, ""
-        if self.mount_mode == "detect":
-            return x, (f"camera moved since training ({tracker.describe()}): re-mount it, "
-                       f"or set monitor.mount: adapt to undo the move")
-        return np.clip(tracker.undo(x), 0.0, 1.0).astype(np.float32), ""
-
     # ------------------------------------------------------------------ scoring
 
     def predict(self, images: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
@@ -314,7 +301,7 @@ class MonitorLoop:
         tracker = mount if mount is not None else self.mount_tracker()
         mount_why = None
         if tracker is not None:
-            frames, mount_why, moves, moved = self._mounted_drive(tracker, frames)
+            frames, mount_why, moves, moved = check_drive(tracker, self.mount_mode, frames)
         if mount_why is not None:
             step_why = np.where(step_why == "", mount_why, step_why)
         outside = window_reasons(step_why, m)
@@ -383,25 +370,6 @@ class MonitorLoop:
         finally:
             self._load_adaptation(saved)
         return np.concatenate(parts), adapted
-
-    def _mounted_drive(self, tracker: MountTracker, frames: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """A drive's frames (T, S, S, 3) through the mount's check, frame by frame as
-        ``step`` sees them: the frames the encoder gets (as given where no move was
-        undone, else in [0, 1]), each one's reason (the mount's answer is ``mount``
-        (T, 3): the move, dx and dy in pixels and the roll in degrees, and
-        ``mount_moved`` (T,)), the move and whether it was beyond clean deployments'."""
-        x = scaled(frames)
-        why = np.full(len(frames), "", dtype=object)
-        moves, moved = np.zeros((len(frames), 3)), np.zeros(len(frames), bool)
-        undone = False
-        for i in range(len(x)):
-            f = x[i].transpose(2, 0, 1)
-            g, why[i] = self._mounted(tracker, f)
-            if g is not f:
-                x[i], undone = g.transpose(1, 2, 0), True
-            moves[i], moved[i] = tracker.move, tracker.moved
-        return (x if undone else frames), why.astype(str), moves, moved
 
     def _served(self, out: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """A whole drive's windows' alarms as served over it (``monitor.debounce``); a
@@ -532,7 +500,7 @@ class MonitorLoop:
                                  still=np.array([self._still]))
         mount_why = ""
         if self.tracker is not None:
-            undone, mount_why = self._mounted(self.tracker, x[0])
+            undone, mount_why = check_frame(self.tracker, self.mount_mode, x[0])
             x = undone[None]
         self._outside.append(str(why[0]) or mount_why)
         self._actions.append(a[0])

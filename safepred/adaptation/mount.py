@@ -340,3 +340,4 @@ class MountTracker:
     def describe(self) -> str:
         dx, dy, angle = self.move
         return f"{dx:+.1f} px sideways, {dy:+.1f} px down, {angle:+.1f} deg roll"
+
