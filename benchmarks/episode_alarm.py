@@ -15,8 +15,11 @@ domain an alarm at once): incidents warned and how early, good runs interrupted,
 nuisance alarms and toggles (``evaluation.episode_metrics``). Printed per policy: the mean
 over draws, and the guarantee's miss rate, the share of draws whose interrupted share of
 the rest exceeds the set rate beyond binomial noise (a one-sided 95 % Clopper-Pearson
-test of that draw's good runs), which should be at most about 5 %. The registered
-model's own alarm, as served, is the first row (on the whole pool).
+test of that draw's good runs), which should be at most about 5 %, and in brackets the
+share of draws whose interrupted share is above the rate at all (what
+``--confidence c``, ``monitor.interrupted_confidence``, bounds by 1 - c over the draws,
+beside the served drives' own noise). The registered model's own alarm, as served, is the
+first row (on the whole pool).
 """
 
 from __future__ import annotations
@@ -68,6 +71,8 @@ def main() -> None:
     ap.add_argument("--debounce", nargs="*", default=["none", "2,3", "3,5"],
                     help="n,m pairs (none: every step on its own)")
     ap.add_argument("--clear_after", type=int, default=5)
+    ap.add_argument("--confidence", nargs="*", default=["none"],
+                    help="monitor.interrupted_confidence values (none: the marginal rule)")
     ap.add_argument("--horizons", nargs="*", default=["all"],
                     help="the horizons whose alarm is served, comma-separated (all: every one)")
     ap.add_argument("--scores", default=None, help="an .npz cache of the pool's scores")
@@ -98,15 +103,16 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     picks = [rng.choice(eps, size=args.cal, replace=False) for _ in range(args.draws)]
     ends = np.concatenate([np.arange((pool["episode"] == e).sum()) for e in eps])
-    for rate, spec, chosen in [(r, d, h) for r in args.rates for d in args.debounce
-                               for h in args.horizons]:
+    for rate, spec, chosen, conf in [(r, d, h, c) for r in args.rates for d in args.debounce
+                                     for h in args.horizons for c in args.confidence]:
         if True:
+            confidence = None if conf == "none" else float(conf)
             debounce = None if spec == "none" else [int(v) for v in spec.split(",")]
             clear = 1 if debounce is None else args.clear_after
             served_ks = None if chosen == "all" else [int(v) for v in chosen.split(",")]
             config = MonitorConfig(interrupted_runs=rate, debounce=debounce, clear_after=clear,
-                                   alarm_horizons=served_ks)
-            per_draw, misses = [], 0
+                                   alarm_horizons=served_ks, interrupted_confidence=confidence)
+            per_draw, misses, over = [], 0, 0
             for cal in tqdm(picks, desc=f"a={rate} debounce={spec}"):
                 in_cal = np.isin(pool["episode"], cal)
                 alarm = Alarm(config).fit(pool["p_safe"][in_cal], pool["y"][in_cal],
@@ -120,11 +126,14 @@ def main() -> None:
                 good = int(m["episodes/good_runs_any"])
                 stopped = round(m["episodes/interrupted_any"] * good)
                 misses += exceeds(stopped, good, rate)
+                over += stopped > rate * good
                 per_draw.append({**m, "threshold": alarm.thresholds[0]})
             row = {"policy": f"interrupted_runs {rate}, debounce {spec}"
                              + (f", clear_after {clear}" if debounce else "")
-                             + ("" if chosen == "all" else f", horizons {chosen}"),
+                             + ("" if chosen == "all" else f", horizons {chosen}")
+                             + ("" if confidence is None else f", confidence {confidence}"),
                    "draws": args.draws, "miss_rate": misses / args.draws,
+                   "over_rate": over / args.draws,
                    "threshold": float(np.mean([d["threshold"] for d in per_draw])),
                    "good_runs": float(np.mean([d["episodes/good_runs_any"] for d in per_draw]))}
             for key in KEYS:
@@ -134,13 +143,14 @@ def main() -> None:
             rows.append(row)
     print(f"{len(eps)} fresh drives (seed {args.seed}), model {args.model}; each draw: "
           f"{args.cal} cal drives, the rest served")
-    print("| policy | draws | miss rate | good runs | interrupted (any) | warned (any) | "
-          "lead median (p10), any | warned k30 | lead k30 | nuisance / 1,000 (any) | "
-          "toggles / 1,000 (any) |")
+    print("| policy | draws | miss rate (over the rate) | good runs | interrupted (any) | "
+          "warned (any) | lead median (p10), any | warned k30 | lead k30 | "
+          "nuisance / 1,000 (any) | toggles / 1,000 (any) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     first = f"k{ks[0]}"
     for r in rows:
-        print(f"| {r['policy']} | {r['draws']} | {r.get('miss_rate', float('nan')):.3f} | "
+        print(f"| {r['policy']} | {r['draws']} | {r.get('miss_rate', float('nan')):.3f} "
+              f"({r.get('over_rate', float('nan')):.3f}) | "
               f"{r['good_runs']:.0f} | {r['interrupted_any']:.3f} | {r['warned_any']:.3f} | "
               f"{r['lead_median_any']:.1f} ({r['lead_p10_any']:.1f}) | "
               f"{r[f'warned_{first}']:.3f} | {r[f'lead_median_{first}']:.1f} | "

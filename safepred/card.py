@@ -120,7 +120,10 @@ def model_card(monitor, run, name: str, version: str) -> str:
          f"- Alarm: one threshold for every horizon, chosen on cal's incident-free "
          f"episodes so that at most {config.interrupted_runs} of incident-free drives like "
          "them see an alarm (split conformal over episodes; it assumes exchangeable "
-         "drives)" + ("" if config.alarm_horizons is None else
+         "drives)" + ("" if config.interrupted_confidence is None else
+                      f", with probability {config.interrupted_confidence} over the draw of "
+                      "cal (training-conditional)")
+         + ("" if config.alarm_horizons is None else
                       f", served at k = {', '.join(map(str, config.alarm_horizons))}")
          + ("" if config.debounce is None else
             f", raised after {config.debounce[0]} of {config.debounce[1]} steps and cleared "

@@ -27,7 +27,11 @@ class MonitorConfig:
     on cal's incident-free episodes (those with no unsafe label) by split conformal over
     episodes: with n of them, their lowest scores' floor(a (n + 1))-th smallest bounds the
     alarm from below, so a fresh incident-free drive exchangeable with them sees an alarm
-    with probability at most a (marginally over the draw of cal). Neither: alarm iff
+    with probability at most a (marginally over the draw of cal). With
+    ``interrupted_confidence`` c as well, the guarantee holds per draw: the rank is the
+    largest r with P(Binomial(n, a) < r) <= 1 - c, so that with probability at least c
+    over the draw of cal the share of fresh incident-free drives interrupted is at most a
+    (training-conditional; a lower threshold, fewer alarms warned). Neither: alarm iff
     P(safe) <= the task's threshold (0.5). ``on``: the score compared, calibrated
     ``p_safe`` or the interval's ``lower`` end (more alarms for the same target when the
     bound is wide).
@@ -55,6 +59,7 @@ class MonitorConfig:
 
     max_fpr: float | None = None
     interrupted_runs: float | None = None
+    interrupted_confidence: float | None = None
     on: str = "p_safe"
     #: the shift score's threshold: this quantile of the cal frames' scores
     shift_quantile: float = 0.99
@@ -88,6 +93,11 @@ class MonitorConfig:
         if self.interrupted_runs is not None and not 0 < self.interrupted_runs < 1:
             raise ConfigError(f"monitor.interrupted_runs must be in (0, 1) or null, got "
                               f"{self.interrupted_runs}")
+        if self.interrupted_confidence is not None and (
+                self.interrupted_runs is None or not 0 < self.interrupted_confidence < 1):
+            raise ConfigError(f"monitor.interrupted_confidence must be in (0, 1) and needs "
+                              f"monitor.interrupted_runs, got {self.interrupted_confidence} "
+                              f"with interrupted_runs {self.interrupted_runs}")
         if self.interrupted_runs is not None and self.max_fpr is not None:
             raise ConfigError("monitor.max_fpr and monitor.interrupted_runs each choose the "
                               "alarm's thresholds: set one of them (the other null)")
@@ -200,10 +210,11 @@ class Alarm:
             if ends is not None:
                 order = order[np.argsort(np.asarray(ends)[order], kind="stable")]
             lowest.append(ringing_score(scores[order][:, cols], self.config.debounce))
-        j = int(np.floor(a * (len(lowest) + 1)))
+        j = run_rank(len(lowest), a, self.config.interrupted_confidence)
         k = scores.shape[1]
         if j < 1:
-            need = int(np.ceil(1 / a)) - 1
+            need = next(n for n in range(1, 100000)
+                        if run_rank(n, a, self.config.interrupted_confidence) >= 1)
             warnings.warn(f"monitor.interrupted_runs {a} needs at least {need}"
                           f" incident-free cal episodes, found {len(lowest)}: the alarm keeps "
                           f"the default threshold {self.default}; collect more evaluation "
@@ -241,6 +252,21 @@ class Alarm:
         elif policy == "lower":
             out[rows] |= self(lower)[rows]
         return out
+
+
+def run_rank(n: int, a: float, confidence: float | None = None) -> int:
+    """The rank r of the n incident-free drives' ringing scores below whose r-th lowest
+    the alarm rings: floor(a (n + 1)) (at most a of fresh drives interrupted, marginally
+    over the draw of cal), or with ``confidence`` c the largest r with
+    P(Binomial(n, a) < r) <= 1 - c (at most a, with probability c over the draw); 0: too
+    few drives."""
+    if confidence is None:
+        return int(np.floor(a * (n + 1)))
+    from scipy.stats import binom
+
+    r = np.arange(1, n + 1)
+    ok = binom.cdf(r - 1, n, a) <= 1 - confidence
+    return int(r[ok].max()) if ok.any() else 0
 
 
 def nth_lowest(scores: np.ndarray, n: int, m: int) -> np.ndarray:

@@ -412,6 +412,7 @@ class PostProcessor:
                 "alarm_on": str(self.alarm.config.on),
                 "max_fpr": self.alarm.config.max_fpr,
                 "interrupted_runs": self.alarm.config.interrupted_runs,
+                "interrupted_confidence": self.alarm.config.interrupted_confidence,
                 "debounce": None if self.alarm.config.debounce is None else
                 [int(v) for v in self.alarm.config.debounce],
                 "clear_after": int(self.alarm.config.clear_after),
@@ -438,7 +439,8 @@ class PostProcessor:
         # settings a file from before them lacks keep the config's defaults
         later = {k: state[k] for k in ("when_shifted", "adapt", "adapt_momentum",
                                        "adapt_reset", "memo", "memo_views", "memo_lr",
-                                       "interrupted_runs", "debounce", "clear_after",
+                                       "interrupted_runs", "interrupted_confidence",
+                                       "debounce", "clear_after",
                                        "alarm_horizons", "mount")
                  if k in state}
         post = cls(monitor=MonitorConfig(max_fpr=state.get("max_fpr"), on=state["alarm_on"],

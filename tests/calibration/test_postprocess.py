@@ -59,6 +59,34 @@ def test_at_most_the_set_share_of_good_runs_sees_an_alarm_over_repeated_draws():
     assert np.mean(warned) > 0.8
 
 
+def test_with_a_confidence_the_share_holds_in_nearly_every_draw_not_only_on_average():
+    """Training-conditional: 150 cal episodes drawn 300 times, each threshold judged on
+    3,000 fresh ones. At interrupted_runs 0.1 the marginal rule exceeds 0.1 in about half
+    the draws; with interrupted_confidence 0.9 at most 10 % of draws exceed it (within a
+    binomial tolerance over the 300 draws), at the price of a lower threshold."""
+    from scipy.stats import binom
+
+    from safepred.calibration.alarm import run_rank
+
+    rng = np.random.default_rng(4)
+    scores, _, _, good = drives(rng, 3000)
+    ringing = scores.reshape(3000, 30, -1).min((1, 2))[good]  # each good drive's lowest
+    over = {None: [], 0.9: []}
+    for _ in range(300):
+        cal = drives(rng, 150)
+        for c in over:
+            alarm = Alarm(MonitorConfig(interrupted_runs=0.1, interrupted_confidence=c)).fit(
+                *cal[:3])
+            over[c].append(np.mean(ringing <= alarm.thresholds[0]) > 0.1)
+    miss = np.mean(over[0.9])
+    assert miss <= binom.ppf(0.999, 300, 0.1) / 300  # at most 10 %, beyond noise
+    assert np.mean(over[None]) > 0.3  # the marginal rule misses in many draws
+    assert run_rank(100, 0.1, 0.9) < run_rank(100, 0.1) == 10
+    assert run_rank(10, 0.1, 0.9) == 0  # too few drives for that confidence
+    with pytest.raises(ConfigError, match="interrupted_confidence must be in"):
+        MonitorConfig(interrupted_confidence=0.9)
+
+
 def test_the_policy_is_served_saved_and_checked():
     rng = np.random.default_rng(1)
     scores, labels, groups, _ = drives(rng, 80)
