@@ -508,9 +508,10 @@ class MonitorLoop:
         if self.encoded:
             # only a frame inside the domain may move the statistics (a black frame, a
             # covered lens must not teach the encoder what the road looks like)
-            # nor a frame repeated (a camera freezing teaches nothing new)
+            # nor a frame repeated (a camera freezing teaches nothing new), nor one whose
+            # moved camera is not undone
             if self._adapting and (self.adapt == "always" or self._lost) and not why[0] \
-                    and self._still == 1:
+                    and not mount_why and self._still == 1:
                 self._observe(x[0])
             z = self._encode(x)
             self._latents.append(z[0])

@@ -202,3 +202,19 @@ def test_a_wrong_mount_setting_is_one_clear_error(mount):
     mon.postprocessor.mount = None
     mon.configure(mount="adapt")
     assert mon.mount_mode == "off" and mon.tracker is None and mon.mount_tracker() is None
+
+
+def test_a_drive_with_a_moved_camera_adapts_its_normalisation_as_the_loop_does(mount):
+    """With normalisation adapting as well, a whole drive's answers are the loop's: the
+    frames a detected move forces to an alarm teach the statistics nothing in either."""
+    for mode in ("detect", "adapt"):
+        mon = _monitor(mount, mode)
+        mon.set_adaptation("always")
+        frames = corrupt(road(np.random.default_rng(7), 60), "roll", 1)
+        a = np.zeros((60, 2), np.float32)
+        drive = mon.predict_episode(frames, a)
+        assert mon.norm is not None and drive["adapted"].any()
+        mon.reset()
+        steps = [mon.step(f, [0.0, 0.0]) for f in frames][2:]
+        assert np.allclose(drive["p_safe"], np.stack([s["p_safe"] for s in steps]), atol=1e-5)
+        assert np.array_equal(drive["alarm"], np.stack([s["alarm"] for s in steps]))
