@@ -352,14 +352,17 @@ def admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
         return rows, np.concatenate(sharp) if sharp else np.zeros((0, 2))
 
     # each score reads the frames with the statistics it says: the monitor's own stream
-    # adaptation stays off meanwhile (adapt_to is what adapting to a blurred stream gives)
+    # adaptation stays off meanwhile (adapt_to is what adapting to a blurred stream gives),
+    # and so does the mount check (a cal drive's camera did not move)
     adapts = getattr(monitor, "norm", None) is not None
-    mode = monitor.adapt
+    mode, mount = monitor.adapt, monitor.mount_mode
     monitor.set_adaptation("off")
+    monitor.configure(mount="off")
     try:
         monitor.postprocessor.fit_blur(score, adapts=adapts)
     finally:
         monitor.set_adaptation(mode, monitor.postprocessor.alarm.config.adapt_momentum)
+        monitor.configure(mount=mount)
 
 
 def fit(argv: list[str] | Any | None = None) -> dict[str, float]:
