@@ -55,7 +55,11 @@ def _served_error(line: str, internal: bool = False):
 
 
 class SafepredModel(PythonModel):
-    """pyfunc wrapper around a ``SafetyMonitor``."""
+    """pyfunc wrapper around a ``SafetyMonitor``: ``{"images": (B, m, H, W, 3), "actions":
+    (B, m, A)}`` is a batch of unrelated windows, each answered on its own (nothing
+    adapts); ``{"images": (T, H, W, 3), "actions": (T, A)}`` is one whole drive, a stream,
+    answered as the monitor's loop would (``predict_episode``: the normalisation and the
+    camera mount's check follow it), its windows named by the step they end at."""
 
     monitor: SafetyMonitor
 
@@ -92,17 +96,26 @@ class SafepredModel(PythonModel):
         except (TypeError, ValueError):  # ragged nested lists
             images = None
         if images is None or images.ndim == 0 or images.dtype == object:
-            raise DataError("images must be an array of windows (B, m, H, W, 3), got "
+            raise DataError("images must be an array of windows (B, m, H, W, 3) or one "
+                            "drive's frames (T, H, W, 3), got "
                             f"{type(model_input['images']).__name__}"
                             f"{'' if images is None else ' of shape ' + str(images.shape)}")
         images = _pixels(images)
         if len(images) == 0:
             raise DataError("the input holds no window (a batch of 0); pass at least one")
-        out = self.monitor.predict(images, model_input["actions"])
+        first = 0
+        if images.ndim == 4:  # one whole drive (T, H, W, 3): a stream, answered as step
+            out = self.monitor.predict_episode(images, np.asarray(model_input["actions"]))
+            if not out:
+                raise DataError(f"a drive of {len(images)} frames is shorter than the "
+                                f"model's window of {self.monitor.window}; send more frames")
+            first = self.monitor.window - 1  # each window named by the step it ends at
+        else:
+            out = self.monitor.predict(images, model_input["actions"])
         rows = []
         for i in range(out["p_safe"].shape[0]):
             for j, k in enumerate(self.monitor.horizons):
-                rows.append({"window": i, "horizon": k, "p_safe": out["p_safe"][i, j],
+                rows.append({"window": first + i, "horizon": k, "p_safe": out["p_safe"][i, j],
                              "lower": out["lower"][i, j], "upper": out["upper"][i, j],
                              "label": "safe" if out["safe"][i, j] else "unsafe",
                              "alarm": bool(out["alarm"][i, j]),

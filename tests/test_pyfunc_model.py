@@ -60,3 +60,27 @@ def test_an_internal_error_is_served_as_one_line_that_says_unsafe(monkeypatch):
         model.predict(None, GOOD)
     assert served.value.get_http_status_code() == 500  # not the request's fault
     assert "/srv/secret" not in served.value.serialize_as_json()
+
+
+def test_a_whole_drive_is_answered_as_the_loop_answers_it():
+    """4-D images are one drive (a stream): its windows as ``predict_episode`` gives them,
+    named by the step they end at; a drive shorter than the window is one clear error."""
+    import torch
+
+    from safepred.models import MonolithicSequence
+
+    torch.manual_seed(0)
+    model = SafepredModel()
+    model.monitor = SafetyMonitor(MonolithicSequence(2, 16, 2, latent_dim=8, hidden=8),
+                                  [5, 10], 3, 16, 2)
+    model.monitor.set_adaptation("always")
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 90, (20, 16, 16, 3), dtype=np.uint8)
+    actions = rng.normal(size=(20, 2)).astype(np.float32)
+    table = model.predict(None, {"images": frames, "actions": actions})
+    want = model.monitor.predict_episode(frames, actions)
+    assert sorted(set(table["window"])) == list(range(2, 20))
+    got = table.pivot(index="window", columns="horizon", values="p_safe").to_numpy()
+    assert np.allclose(got, want["p_safe"]) and table["adapted"].any()
+    with pytest.raises(DataError, match="shorter than the model's window"):
+        model.predict(None, {"images": frames[:2], "actions": actions[:2]})
