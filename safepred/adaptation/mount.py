@@ -19,9 +19,6 @@ from __future__ import annotations
 
 import numpy as np
 
-#: a move's parts, in the order of its vector
-PARTS = ("dx", "dy", "angle")
-
 
 def affine(dx: float = 0.0, dy: float = 0.0, angle: float = 0.0, scale: float = 1.0,
            size: tuple[int, int] = (64, 64)) -> np.ndarray:
@@ -185,8 +182,6 @@ class Mount:
         self.reference = np.zeros((0, 0))
         #: per stage (rows) and part of a move (dx, dy, angle): the largest clean estimate
         self.thresholds = np.full((self.stages, 3), np.inf)
-        #: per stage, the poorest match a clean estimate had
-        self.min_match = np.zeros(self.stages)
         self.cache: dict = {}  # what ``align`` keeps of the reference (not saved)
 
     @property
@@ -218,7 +213,6 @@ class Mount:
                              f"of {total} frames")
         rng = np.random.default_rng(seed)
         worst = np.zeros((deployments, self.stages, 3))
-        match = np.ones((deployments, self.stages))
         for d in range(deployments):
             tracker = MountTracker(self, judge=False)
             while tracker.frames < self.memory * 2:
@@ -226,10 +220,8 @@ class Mount:
                     if tracker.update(g):
                         st = self.stage(tracker.frames)
                         worst[d, st] = np.maximum(worst[d, st], np.abs(tracker.move))
-                        match[d, st] = min(match[d, st], tracker.match)
         rank = min(deployments, int(np.ceil(self.quantile * (deployments + 1))))
         self.thresholds = np.maximum(np.sort(worst, 0)[rank - 1] * self.margin, self.floor)
-        self.min_match = np.sort(match, 0)[deployments - rank]
         return self
 
     @property
@@ -244,7 +236,7 @@ class Mount:
 
     def state(self) -> dict:
         return {"reference": self.reference, "thresholds": self.thresholds,
-                "min_match": self.min_match, "min_frames": self.min_frames,
+                "min_frames": self.min_frames,
                 "every": self.every, "memory": self.memory, "quantile": self.quantile,
                 "max_angle": self.max_angle, "max_shift": self.max_shift}
 
@@ -255,7 +247,6 @@ class Mount:
                   float(state["max_shift"]))
         out.reference = np.asarray(state["reference"], np.float64)
         out.thresholds = np.asarray(state["thresholds"], np.float64).reshape(-1, 3)
-        out.min_match = np.asarray(state["min_match"], np.float64).reshape(-1)
         return out
 
 
