@@ -36,21 +36,16 @@ import safepred
 from safepred.calibration.alarm import Alarm, Debounce, MonitorConfig
 from safepred.collect import config_from_args
 from safepred.collection import collect, share_controller
-from safepred.evaluation import Drive, cached_scores, episode_metrics, served
+from safepred.evaluation import (
+    cached_scores,
+    episode_metrics,
+    pool_drives,
+    served,
+    store_truths,
+)
 
 KEYS = ("warned", "lead_median", "lead_p10", "interrupted", "nuisance_per_1000",
         "toggles_per_1000")
-
-
-def drives_of(pool: dict[str, np.ndarray], alarm: np.ndarray, truths, eps) -> list[Drive]:
-    """The drives ``eps`` of the pool answered with ``alarm`` (N, K) at their windows."""
-    out = []
-    for e in eps:
-        rows = pool["episode"] == e
-        unsafe, failure = truths[e]
-        ends = np.arange(len(unsafe) - rows.sum(), len(unsafe))
-        out.append(Drive.answering(alarm[rows], ends, unsafe, failure))
-    return out
 
 
 def exceeds(k: int, n: int, rate: float) -> bool:
@@ -85,17 +80,13 @@ def main() -> None:
     store = collect(pool_cfg)
     monitor = safepred.load(args.model)
     pool = cached_scores(monitor, store, args.scores)
-    names = store.names()
-    truths = {}
-    for e, name in enumerate(names):
-        ep = store.load(name)
-        truths[e] = (~np.asarray(ep.safe, bool), ep.meta.get("end") == "failure")
+    truths = store_truths(store)
     ks = list(monitor.horizons)
     eps = np.unique(pool["episode"])
     fps = base.frame_rate()
     ood = np.asarray(pool.get("out_of_domain", np.zeros(len(pool["p_safe"]), bool)), bool)
     rows = []
-    own = episode_metrics(drives_of(pool, pool["alarm"].astype(bool), truths, eps), ks, fps)
+    own = episode_metrics(pool_drives(pool, pool["alarm"].astype(bool), truths, eps), ks, fps)
     rows.append({"policy": "the registered model's alarm (whole pool)", "draws": 0,
                  **{f"{key}_{s}": own[f"episodes/{key}_{s}"] for key in KEYS
                     for s in [*(f"k{k}" for k in ks), "any"]},
@@ -120,7 +111,7 @@ def main() -> None:
                                           ends[in_cal], ks)
                 a = alarm(pool["p_safe"]) | ood[:, None]
                 rest = np.setdiff1d(eps, cal)
-                drives = served(drives_of(pool, a, truths, rest),
+                drives = served(pool_drives(pool, a, truths, rest),
                                 Debounce(debounce, clear))
                 m = episode_metrics(drives, ks, fps)
                 good = int(m["episodes/good_runs_any"])

@@ -34,7 +34,7 @@ from safepred.calibration.alarm import MOUNT
 from safepred.calibration.metrics import auroc, ece, f1_score, false_positive_rate
 from safepred.collect import config_from_args
 from safepred.collection import collect, share_controller
-from safepred.evaluation import Drive, episode_metrics, score_store
+from safepred.evaluation import episode_metrics, pool_drives, score_store, store_truths
 
 
 def rows_for(monitor, store, truths, condition: str, mode: str, seed: int, fps) -> list[dict]:
@@ -50,12 +50,7 @@ def rows_for(monitor, store, truths, condition: str, mode: str, seed: int, fps) 
     n = len(s["episode"])
     flagged = np.asarray(s.get("out_of_domain", np.zeros(n, bool)), bool)
     moved = np.asarray(s.get("mount_moved", np.zeros(n, bool)), bool)
-    drives = []
-    for e in np.unique(s["episode"]):
-        rows = s["episode"] == e
-        unsafe, failure = truths[int(e)]
-        ends = np.arange(len(unsafe) - rows.sum(), len(unsafe))
-        drives.append(Drive.answering(s["alarm"][rows], ends, unsafe, failure))
+    drives = pool_drives(s, s["alarm"], truths)
     per = episode_metrics(drives, list(monitor.horizons), fps)
     move = s["mount"][-1] if "mount" in s else np.zeros(3)
     out = []
@@ -97,10 +92,7 @@ def main() -> None:
     if monitor.postprocessor.mount is None:
         raise SystemExit(f"{args.model} has no fitted mount check: refit it with "
                          f"monitor.mount detect or adapt")
-    truths = {}
-    for e, name in enumerate(store.names()):
-        ep = store.load(name)
-        truths[e] = (~np.asarray(ep.safe, bool), ep.meta.get("end") == "failure")
+    truths = store_truths(store)
     conditions = ["clean"] + [f"{f}-{s}" for f in args.families for s in args.severities]
     rows = []
     for cond in tqdm(conditions, desc="mount", unit="condition"):

@@ -50,6 +50,30 @@ def score_store(monitor: SafetyMonitor, store, images=None, progress: bool = Fal
     return {k: np.concatenate(v) for k, v in parts.items()}
 
 
+def store_truths(store, names: list[str] | None = None) -> dict[int, tuple[np.ndarray, bool]]:
+    """Each episode's unsafe steps and whether a failure ended it, by its index in
+    ``store.names()`` (or ``names``): what ``score_store``'s drives are judged against."""
+    names = store.names() if names is None else list(names)
+    out = {}
+    for e, name in enumerate(names):
+        ep = store.load(name)
+        out[e] = (~np.asarray(ep.safe, bool), ep.meta.get("end") == "failure")
+    return out
+
+
+def pool_drives(pool: dict[str, np.ndarray], alarm: np.ndarray,
+                truths: dict[int, tuple[np.ndarray, bool]], eps=None) -> list[Drive]:
+    """The drives ``eps`` (default: every episode) of a ``score_store`` pool answered with
+    ``alarm`` (N, K) at their windows, which end at each episode's last steps."""
+    out = []
+    for e in np.unique(pool["episode"]) if eps is None else eps:
+        rows = pool["episode"] == e
+        unsafe, failure = truths[int(e)]
+        ends = np.arange(len(unsafe) - rows.sum(), len(unsafe))
+        out.append(Drive.answering(alarm[rows], ends, unsafe, failure))
+    return out
+
+
 def cached_scores(monitor: SafetyMonitor, store, cache: str | Path | None = None,
                   progress: bool = True) -> dict[str, np.ndarray]:
     """``score_store``'s arrays of every episode of ``store``: read from the ``cache`` .npz

@@ -144,3 +144,21 @@ def test_a_pools_scores_are_cached_once_and_read_back_as_scored(tmp_path, monkey
     assert set(again) == set(first) - {"reason"}
     for key, value in again.items():
         assert np.array_equal(value, first[key]), key
+
+
+def test_a_pool_s_drives_are_its_windows_judged_against_each_episode_s_truth():
+    """``pool_drives``: the windows of each episode end at its last steps, as
+    ``score_store`` gives them; the same drives as ``windows_to_drives`` told those ends."""
+    from safepred.evaluation import pool_drives, windows_to_drives
+
+    truths = {0: (np.array([0, 0, 0, 1, 1], bool), True), 1: (np.zeros(4, bool), False)}
+    episode = np.array([0, 0, 0, 1, 1])  # windows of length 3 end at steps 2..4 and 2..3
+    end = np.array([2, 3, 4, 2, 3])
+    alarm = np.array([[0], [1], [1], [0], [1]], bool)
+    got, want = pool_drives({"episode": episode}, alarm, truths), \
+        windows_to_drives(alarm, episode, end, truths)
+    assert len(got) == len(want) == 2
+    for a, b in zip(got, want, strict=True):
+        assert np.array_equal(a.alarm, b.alarm) and np.array_equal(a.answered, b.answered)
+        assert np.array_equal(a.unsafe, b.unsafe) and a.failure_end == b.failure_end
+    assert len(pool_drives({"episode": episode}, alarm, truths, eps=[1])) == 1
