@@ -54,6 +54,33 @@ def _monitor(m: int, size: int = 64) -> tuple[SafetyMonitor, np.ndarray, np.ndar
         rng.normal(size=(2000, 2)).astype(np.float32)
 
 
+def stepped(model_uri: str | None, store: str | None
+            ) -> tuple[SafetyMonitor, str, list[tuple[np.ndarray, np.ndarray]], str]:
+    """What a step benchmark steps: the monitor (a registered model, or Donkey's shapes
+    with untrained weights) and the drives, (frames, actions) pairs (those of an episode
+    store, or random frames in drives of 200), each with its words for the printout."""
+    if model_uri:
+        import safepred
+
+        mon, what = safepred.load(model_uri), model_uri
+        rng = np.random.default_rng(0)
+        s = mon.image_size
+        frames = rng.integers(0, 256, (2000, s, s, 3), dtype=np.uint8)
+        actions = rng.normal(size=(2000, mon.action_dim)).astype(np.float32)
+    else:
+        mon, frames, actions = _monitor(4)
+        what = "Donkey's shapes, untrained weights"
+    if store:
+        from safepred.data.store import EpisodeStore
+
+        opened = EpisodeStore.open(store)
+        drives = [(np.asarray(e.images), np.asarray(e.actions))
+                  for e in (opened.load(name) for name in opened.names())]
+        return mon, what, drives, f"{len(drives)} drives of {store}"
+    drives = [(frames[i:i + 200], actions[i:i + 200]) for i in range(0, len(frames), 200)]
+    return mon, what, drives, "random frames"
+
+
 def bench(m: int, n: int = 400) -> dict[str, float]:
     mon, frames, actions = _monitor(m)
     pred = mon.predictor

@@ -21,9 +21,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from monitor import _monitor  # noqa: E402
+from monitor import stepped  # noqa: E402
 
-import safepred  # noqa: E402
 from safepred.adaptation.corruptions import corrupt  # noqa: E402
 from safepred.adaptation.mount import Mount  # noqa: E402
 from safepred.export import export  # noqa: E402
@@ -55,26 +54,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3000)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    if args.model_uri:
-        mon = safepred.load(args.model_uri)
-        what = args.model_uri
-    else:
-        mon, _, _ = _monitor(4)
-        what = "Donkey's shapes, untrained weights"
-    if args.store:
-        from safepred.data.store import EpisodeStore
-
-        store = EpisodeStore.open(args.store)
-        eps = [store.load(n) for n in store.names()]
-        frames = np.concatenate([np.asarray(e.images) for e in eps])[:args.steps]
-        actions = np.concatenate([np.asarray(e.actions) for e in eps])[:args.steps]
-        source = f"{len(frames)} frames of {args.store}"
-    else:
-        rng = np.random.default_rng(0)
-        frames = rng.integers(0, 256, (args.steps, mon.image_size, mon.image_size, 3),
-                              dtype=np.uint8)
-        actions = rng.normal(size=(args.steps, mon.action_dim)).astype(np.float32)
-        source = "random frames"
+    mon, what, drives, source = stepped(args.model_uri, args.store)
+    frames = np.concatenate([f for f, _ in drives])[:args.steps]
+    actions = np.concatenate([a for _, a in drives])[:args.steps]
+    source = f"{len(frames)} frames of {source}"
     if mon.postprocessor.mount is None:  # speed only: a mount that undoes every move
         mount = Mount()
         mount.reference = frames[:200].mean((0, -1)) / 255.0

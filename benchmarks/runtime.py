@@ -31,9 +31,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from monitor import _monitor  # noqa: E402
+from monitor import stepped  # noqa: E402
 
-import safepred  # noqa: E402
 from safepred.export import export  # noqa: E402
 from safepred.integrations.donkeycar import SafetyPart  # noqa: E402
 from safepred.runtime import OnnxMonitor  # noqa: E402
@@ -153,23 +152,9 @@ def main() -> None:
     parser.add_argument("--loops", type=int, default=200)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    if args.model_uri:
-        mon = safepred.load(args.model_uri)
-        what = args.model_uri
-    else:
-        mon, frames, actions = _monitor(4)
+    mon, what, episodes, source = stepped(args.model_uri, args.store)
+    if not args.model_uri:
         mon.set_adaptation("always")
-        what = "Donkey's shapes, untrained weights"
-    if args.store:
-        from safepred.data.store import EpisodeStore
-
-        store = EpisodeStore.open(args.store)
-        episodes = [(np.asarray(e.images), np.asarray(e.actions))
-                    for e in (store.load(name) for name in store.names())]
-        source = f"{len(episodes)} drives of {args.store}"
-    else:
-        episodes = [(frames[i:i + 200], actions[i:i + 200]) for i in range(0, 2000, 200)]
-        source = "random frames"
     frames = np.concatenate([f for f, _ in episodes[:3]])
     actions = np.concatenate([a for _, a in episodes[:3]])
     with tempfile.TemporaryDirectory() as tmp:
