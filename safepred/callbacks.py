@@ -350,7 +350,8 @@ class PostProcessCallback(L.Callback):
                 ok = known[:, j]
                 res = resplit_coverage(g[ok, j], y[ok, j], groups[ok], c.alpha,
                                        post.conformal.q_for(method, j), c.m, c.n, method,
-                                       c.resplits, c.seed + j, c.min_episodes)
+                                       c.resplits, c.seed + j, c.min_episodes,
+                                       c.max_span)
                 for key, value in res.items():
                     results[f"conformal/{method}/resplit_{key}_k{k}"] = value
                 covs.append(res["coverage"])

@@ -43,7 +43,7 @@ def model_card(monitor, run, name: str, version: str) -> str:
         f"{monitor.image_size}x{monitor.image_size} camera frames and actions, calibrated, "
         f"with a conformal interval meant to hold in each bin at {1 - alpha:.0%}: a claim "
         "about the windows whose chance falls in that bin, on average, not about one window "
-        "alone (the bins' edges are below).",
+        f"alone{_widest(post)} (the bins' edges are below).",
         "",
         "## Trained on",
         "",
@@ -96,7 +96,8 @@ def model_card(monitor, run, name: str, version: str) -> str:
               f"{_num(m, f'test/episodes/toggles_per_1000_{s}', '.1f')} |"
               for s in [*(f"k{k}" for k in ks), "any"])]
     calibrators = [c.name for c in post.calibration.calibrators] or ["none"] * len(ks)
-    bins = post.conformal.chosen_q or [post.conformal.config.q] * len(ks)
+    bins = [len(b.bounds) for b in post.bounds] if post.bounds else \
+        post.conformal.chosen_q or [post.conformal.config.q] * len(ks)
     thresholds = post.alarm.thresholds or [post.threshold] * len(ks)
     config = post.alarm.config
     lines += [
@@ -179,6 +180,15 @@ def model_card(monitor, run, name: str, version: str) -> str:
                "an alarm that names the move." if config.mount == "detect" else
                "not acted on (`off`)."))
     return "\n".join(lines) + "\n"
+
+
+def _widest(post) -> str:
+    """", whose widest bin spans 0.xx of P(safe)" (what the interval's "on average" covers),
+    or nothing without bounds."""
+    if not post.bounds:
+        return ""
+    widest = max(float(np.diff(b.edges).max()) for b in post.bounds)
+    return f", whose widest bin spans {widest:.2f} of P(safe)"
 
 
 def _edges(post, j: int) -> str:

@@ -113,6 +113,34 @@ def adaptive_bins(g: np.ndarray, q: int) -> tuple[np.ndarray, list[np.ndarray]]:
     return np.concatenate([[0.0], inner, [1.0]]), groups
 
 
+def cap_span(g: np.ndarray, edges: np.ndarray, members: list[np.ndarray], max_span: float
+             ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Each bin wider than ``max_span`` in P(safe) cut into the fewest equal-width pieces
+    that are not: equal-count bins are wide where windows are sparse (the middle of the
+    range), and a bin of [0, 0.55] speaks for windows at 0.05 and at 0.5 alike. A piece
+    that no window falls in joins the next one (its bound would have nothing to stand
+    on); a cut never splits tied scores, as it lies strictly between two values."""
+    if not max_span or max_span <= 0:
+        return edges, members
+    new_edges, new_members = [float(edges[0])], []
+    for lo, hi, idx in zip(edges[:-1], edges[1:], members, strict=True):
+        pieces = math.ceil((hi - lo) / max_span - 1e-9)
+        cuts = lo + (hi - lo) * np.arange(1, pieces) / pieces
+        which = np.searchsorted(cuts, g[idx], side="right")
+        start = len(new_members)
+        for p in range(pieces):
+            part = idx[which == p]
+            if len(part):
+                new_members.append(part)
+                new_edges.append(float(cuts[p]) if p < pieces - 1 else float(hi))
+            elif p == pieces - 1 and len(new_members) > start:
+                new_edges[-1] = float(hi)  # an empty last piece: the previous one runs on
+        if len(new_members) == start:  # no window at all (not from adaptive_bins)
+            new_members.append(idx)
+            new_edges.append(float(hi))
+    return np.asarray(new_edges), new_members
+
+
 def _rare_is_safe(phi: np.ndarray, idx: np.ndarray) -> bool:
     """Whether safe is a bin's rarer outcome (a bin of mostly unsafe windows)."""
     return bool((phi[idx] > 0.5).mean() < 0.5)
@@ -186,8 +214,8 @@ def check_settings(alpha: float, q: int, m: int, n: int, methods) -> None:
 
 def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m: int = 200,
             n: int = 1000, method: Method = "valid", seed: int = 0,
-            groups: np.ndarray | None = None, min_episodes: int = MIN_EPISODES
-            ) -> ConformalBounds:
+            groups: np.ndarray | None = None, min_episodes: int = MIN_EPISODES,
+            max_span: float | None = None) -> ConformalBounds:
     """Fit per-bin bounds on the val split (all bins and resamples vectorised).
 
     Args:
@@ -201,6 +229,8 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
             window count.
         min_episodes: with ``groups``, the valid method merges adjacent bins until each
             holds this many episodes showing its rarer outcome (``merge_rare_bins``).
+        max_span: the valid method cuts bins wider than this in P(safe) (``cap_span``),
+            before the rare-outcome merge, which may widen a bin again.
     """
     g = np.asarray(g, float)
     phi = np.asarray(phi, float)
@@ -211,6 +241,8 @@ def concali(g: np.ndarray, phi: np.ndarray, alpha: float = 0.05, q: int = 10, m:
     check_settings(alpha, q, m, n, (method,))
     rng = np.random.default_rng(seed)
     edges, members = adaptive_bins(g, q)
+    if method == "valid":
+        edges, members = cap_span(g, edges, members, max_span)
     groups = None if groups is None else np.asarray(groups)
     if method == "valid" and groups is not None and min_episodes > 0:
         edges, members = merge_rare_bins(g, phi, groups, edges, members, min_episodes)
@@ -359,7 +391,7 @@ def empirical_coverage(bounds: ConformalBounds, g: np.ndarray, phi: np.ndarray,
 def resplit_coverage(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, alpha: float = 0.05,
                      q: int = 10, m: int = 200, n: int = 1000, method: Method = "valid",
                      repeats: int = 20, seed: int = 0,
-                     min_episodes: int = MIN_EPISODES
+                     min_episodes: int = MIN_EPISODES, max_span: float | None = None
                      ) -> dict[str, float]:
     """Coverage over random re-splits of held-out episodes (not one split).
 
@@ -382,7 +414,7 @@ def resplit_coverage(g: np.ndarray, phi: np.ndarray, groups: np.ndarray, alpha: 
         fit = np.isin(groups, rng.permutation(episodes)[: len(episodes) // 2])
         qq = max(1, min(q, int(fit.sum()) // 2))
         b = concali(g[fit], phi[fit], alpha, qq, m, n, method, seed + r, groups[fit],
-                    min_episodes)
+                    min_episodes, max_span)
         cov = empirical_coverage(b, g[~fit], phi[~fit], seed + 1000 + r)["coverage"]
         covs.append(cov)
         widths.append(b.mean_bound)

@@ -70,6 +70,10 @@ class ConformalConfig:
     #: the valid method merges adjacent bins until each holds this many episodes showing
     #: its rarer outcome (0: off; ``conformal.MIN_EPISODES``)
     min_episodes: int = MIN_EPISODES
+    #: the valid method cuts any bin wider than this in P(safe) into equal-width pieces
+    #: (``conformal.cap_span``; None: off), so that a window's interval speaks of windows
+    #: near it; the rare-outcome merge comes after and may widen a bin again
+    max_span: float | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -86,6 +90,9 @@ class ConformalConfig:
         if self.bins < 1 or self.resplits < 0 or self.q_tolerance < 0 or self.min_episodes < 0:
             raise ConfigError("conformal.bins must be >= 1, conformal.resplits, "
                               "conformal.q_tolerance and conformal.min_episodes >= 0")
+        if self.max_span is not None and not 0 < self.max_span <= 1:
+            raise ConfigError(f"conformal.max_span must be in (0, 1] or null, got "
+                              f"{self.max_span}")
 
 
 def window_cost(bounds: ConformalBounds, g: np.ndarray) -> float:
@@ -139,7 +146,7 @@ class Conformal:
             for q in sorted(set(c.q_candidates)):
                 if len(g) >= 2 * q:
                     b = concali(g, y, c.alpha, q, c.m, c.n, "valid", c.seed + j, grp,
-                                c.min_episodes)
+                                c.min_episodes, c.max_span)
                     widths[q], costs[q] = b.mean_bound, window_cost(b, g)
             if c.q_objective == "bound_and_spread":
                 self.chosen_q.append(min(costs, key=lambda q: (costs[q], q)) if costs else 1)
@@ -157,7 +164,8 @@ class Conformal:
             for method in c.methods:
                 q = max(1, min(self.q_for(method, j), len(g) // 2))
                 self.bounds[method].append(concali(g, y, c.alpha, q, c.m, c.n, method,
-                                                   c.seed + j, grp, c.min_episodes))
+                                                   c.seed + j, grp, c.min_episodes,
+                                                   c.max_span))
         return self
 
 

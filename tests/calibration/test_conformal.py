@@ -373,3 +373,58 @@ def test_bins_whose_rare_outcome_few_episodes_show_are_merged_until_enough_do():
     # without groups (or 0) nothing is merged
     assert len(concali(g, phi, q=8, m=100, n=500, min_episodes=10).bounds) == \
         len(plain.bounds)
+
+
+def _locally_miscalibrated(rng, n_eps, length=60):
+    """Episodes whose served chance is right on average over wide bins and wrong by 0.12
+    within them: the true rate is g + 0.12 sin(2 pi g / 0.5), which averages out over
+    [0, 0.5] and [0.5, 1] but not over a tenth of P(safe)."""
+    start = rng.uniform(0.05, 0.95, n_eps)
+    g = np.clip(np.repeat(start, length) + rng.normal(0, 0.02, n_eps * length), 0, 1)
+    p = np.clip(g + 0.12 * np.sin(4 * np.pi * g), 0, 1)
+    return g, (rng.random(len(g)) < p).astype(float), np.repeat(np.arange(n_eps), length), p
+
+
+def test_capped_bins_span_at_most_the_cap_and_keep_every_window_in_its_bin():
+    """``max_span`` cuts the valid method's wide bins into equal-width pieces: no bin spans
+    more than the cap unless the rare-outcome merge joined it, each fitted window lies in
+    the bin ``bin_of`` serves it, and the paper's method is left as written."""
+    from safepred.calibration.postprocess import ConformalConfig
+    from safepred.errors import ConfigError
+
+    g, y, eps, _ = _locally_miscalibrated(np.random.default_rng(0), 200)
+    b = concali(g, y, q=2, m=100, n=500, groups=eps, max_span=0.2, min_episodes=0)
+    assert np.diff(b.edges).max() <= 0.2 + 1e-12 and len(b.bounds) >= 5
+    assert np.array_equal(np.bincount(b.bin_of(g), minlength=len(b.bounds)), b.bin_counts)
+    paper = concali(g, y, q=2, m=100, n=500, method="paper", max_span=0.2)
+    assert len(paper.bounds) == 2
+    # a cap that leaves a piece with no window: the piece joins its neighbour
+    sparse = np.concatenate([np.full(50, 0.05), np.full(50, 0.95)])
+    capped = concali(sparse, (sparse > 0.5).astype(float), q=1, m=50, n=100, max_span=0.1)
+    assert np.array_equal(np.bincount(capped.bin_of(sparse)), capped.bin_counts)
+    assert capped.bin_counts.min() > 0 and capped.edges[0] == 0 and capped.edges[-1] == 1
+    with pytest.raises(ConfigError, match="max_span"):
+        ConformalConfig(max_span=1.5)
+
+
+def test_capped_bins_cover_each_band_of_p_safe_over_repeated_draws():
+    """Two wide bins hold on average and miss a band of P(safe) where the chance is wrong
+    locally; bins capped at the bands' width cover the true rate of every band over
+    repeated draws of val (a binomial tolerance on the draws), judged on a population
+    nothing was fitted on. (A cap covers bands only where the chance's error varies
+    slowly on the cap's scale: what the audit measures on real pools.)"""
+    rng = np.random.default_rng(5)
+    gp, _, _, pp = _locally_miscalibrated(rng, 3000, 20)  # the population, its true rates
+    band = np.minimum((gp * 10).astype(int), 9)
+    draws, misses = 40, {None: np.zeros(10), 0.1: np.zeros(10)}
+    for r in range(draws):
+        g, y, eps, _ = _locally_miscalibrated(rng, 300)
+        for cap in misses:
+            b = concali(g, y, ALPHA, 2, 100, 500, "valid", r, eps, 0, cap)
+            served = b.bounds[b.bin_of(gp)]
+            for q in range(10):
+                sel = band == q
+                misses[cap][q] += abs(gp[sel].mean() - pp[sel].mean()) > served[sel].mean()
+    tol = ALPHA + 2.5 * np.sqrt(ALPHA * (1 - ALPHA) / draws)
+    assert (misses[None] / draws).max() > 0.5  # pooled: some band is missed nearly always
+    assert (misses[0.1] / draws).max() <= tol, misses[0.1] / draws
