@@ -25,10 +25,15 @@ run: setup
 test: setup
 	$(BIN)/python -m pytest -q
 
-test-slow: setup
+$(BIN)/.ray: $(BIN)/.installed
+	# Ray, an optional extra, for the cluster tests among the slow ones (docs/cluster.md)
+	$(BIN)/pip install -q -e ".[ray]"
+	touch $@
+
+test-slow: setup $(BIN)/.ray
 	$(BIN)/python -m pytest -q -m slow
 
-test-all: setup
+test-all: setup $(BIN)/.ray
 	$(BIN)/python -m pytest -q -m ""
 
 lint: setup

@@ -93,8 +93,12 @@ def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
 
 def repeated_draws(s: dict[str, np.ndarray], horizons: list[int], sizes: dict[str, int],
                    calibration: CalibrationConfig, conformal: ConformalConfig, draws: int,
-                   seed: int) -> dict:
+                   seed: int, executor: str = "local", ray_address: str | None = None) -> dict:
     """The repeated-draw audit of the pool ``s`` (``score_store``'s arrays; module doc).
+
+    The draws' splits are drawn here, one after another from ``seed``; each draw is then
+    fitted and judged on its own (``one_draw``), here or, with ``executor="ray"``, as a
+    Ray task on the cluster at ``ray_address`` (the same rows either way).
 
     Returns ``bins``: one row per draw, horizon and bin (bound, population gap, miss);
     ``bands``: one row per draw, horizon and tenth of P(safe) (the band's population gap
@@ -109,66 +113,89 @@ def repeated_draws(s: dict[str, np.ndarray], horizons: list[int], sizes: dict[st
                          "more (--episodes)")
     conformal = dataclasses.replace(conformal, methods=["valid"], resplits=0)
     rng = np.random.default_rng(seed)
+    plans = []
+    for _ in range(draws):
+        perm = rng.permutation(episodes)
+        rest = perm[n_cal + n_val:]
+        plans.append({"cal": perm[:n_cal], "val": perm[n_cal:n_cal + n_val], "rest": rest,
+                      "test": rest[:n_test],
+                      "fresh": rng.permutation(rest)[:n_val]})  # a fresh set as large as val
+    settings = (horizons, calibration, conformal, seed)
+    rows: list = [None] * draws
+    if executor == "ray":
+        from safepred.cluster import tasks
+
+        bar = tqdm(total=draws, desc="draws on Ray")
+        for d, result, error in tasks(one_draw, [(d, plans[d]) for d in range(draws)],
+                                      ray_address, shared=(s, settings), by_value=True):
+            if error is not None:
+                raise SystemExit(f"draw {d} failed on the Ray cluster: {error}")
+            rows[d] = result
+            bar.update()
+        bar.close()
+    else:
+        rows = [one_draw(s, settings, d, plans[d]) for d in tqdm(range(draws), desc="draws")]
+    return {key: [r for draw in rows for r in draw[key]] for key in ("bins", "draws", "bands")}
+
+
+def one_draw(s: dict[str, np.ndarray], settings: tuple, d: int, plan: dict) -> dict:
+    """Draw ``d`` of the audit: the post-processor fitted on its cal and val as a fit
+    would, each bin and band judged on the rest of the pool (``repeated_draws``)."""
+    horizons, calibration, conformal, seed = settings
     raw, y, known, ep = s["raw"], s["y"].astype(float), s["known"], s["episode"]
     bin_rows, draw_rows, band_rows = [], [], []
-    for d in tqdm(range(draws), desc="draws"):
-        perm = rng.permutation(episodes)
-        cal_e, val_e = perm[:n_cal], perm[n_cal:n_cal + n_val]
-        rest = perm[n_cal + n_val:]
-        test_e = rest[:n_test]
-        fresh_e = rng.permutation(rest)[:n_val]  # a fresh set as large as val
 
-        def split(units):
-            sel = np.isin(ep, units)
-            return Scored(raw[sel], y[sel], known[sel], ep[sel])
+    def split(units):
+        sel = np.isin(ep, units)
+        return Scored(raw[sel], y[sel], known[sel], ep[sel])
 
-        post = PostProcessor(calibration, conformal).fit(split(cal_e), split(val_e))
-        g = post.calibration(raw)
-        in_pop, in_test = np.isin(ep, rest), np.isin(ep, test_e)
-        in_fresh = np.isin(ep, fresh_e)
-        for j, k in enumerate(horizons):
-            b = post.bounds[j]
-            pop = in_pop & known[:, j]
-            gp, yp, ep_pop = g[pop, j], y[pop, j], ep[pop]
-            bins = b.bin_of(gp)
-            f = in_fresh & known[:, j]
-            gf, yf = g[f, j], y[f, j]
-            fresh_bins = b.bin_of(gf)
-            for i, c in enumerate(b.bounds):
-                sel = bins == i
-                if not sel.any():
-                    continue
-                gap = float(gp[sel].mean() - yp[sel].mean())
-                fs = fresh_bins == i
-                set_gap = float(gf[fs].mean() - yf[fs].mean()) if fs.any() else 0.0
-                bin_rows.append({"draw": d, "k": k, "bin": i, "bins": len(b.bounds),
-                                 "bound": float(c), "gap": gap, "miss": abs(gap) > c,
-                                 "set_gap": set_gap, "miss_set": abs(set_gap) > c,
-                                 "windows": int(sel.sum()),
-                                 "episodes": int(len(np.unique(ep_pop[sel]))),
-                                 "val_episodes": int(b.bin_groups[i])})
-            # local coverage: windows by tenths of P(safe), each band's true rate against
-            # its windows' served interval (their bins' bounds, on average)
-            served = b.bounds[bins]
-            band = np.minimum((gp * 10).astype(int), 9)
-            for q in np.unique(band):
-                sel = band == q
-                gap = float(gp[sel].mean() - yp[sel].mean())
-                band_rows.append({"draw": d, "k": k, "band": int(q), "gap": gap,
-                                  "bound": float(served[sel].mean()),
-                                  "miss": abs(gap) > served[sel].mean(),
-                                  "span": float(b.span(gp[sel]).max()),
-                                  "windows": int(sel.sum()),
-                                  "episodes": int(len(np.unique(ep_pop[sel])))})
-            t = in_test & known[:, j]
-            verdicts = [r["verdict"] for r in bin_report(b, g[t, j], y[t, j], ep[t],
-                                                         seed=seed + d)]
-            draw_rows.append({"draw": d, "k": k, "bins": len(b.bounds),
-                              "mean_bound": b.mean_bound, "widest": float(b.bounds.max()),
-                              "test_beyond": verdicts.count("missed_beyond_noise"),
-                              "test_within": verdicts.count("missed_within_noise"),
-                              "ece_raw": ece(raw[pop, j], yp), "ece_calibrated": ece(gp, yp),
-                              "calibrator": post.calibration.calibrators[j].name})
+    post = PostProcessor(calibration, conformal).fit(split(plan["cal"]), split(plan["val"]))
+    g = post.calibration(raw)
+    in_pop, in_test = np.isin(ep, plan["rest"]), np.isin(ep, plan["test"])
+    in_fresh = np.isin(ep, plan["fresh"])
+    for j, k in enumerate(horizons):
+        b = post.bounds[j]
+        pop = in_pop & known[:, j]
+        gp, yp, ep_pop = g[pop, j], y[pop, j], ep[pop]
+        bins = b.bin_of(gp)
+        f = in_fresh & known[:, j]
+        gf, yf = g[f, j], y[f, j]
+        fresh_bins = b.bin_of(gf)
+        for i, c in enumerate(b.bounds):
+            sel = bins == i
+            if not sel.any():
+                continue
+            gap = float(gp[sel].mean() - yp[sel].mean())
+            fs = fresh_bins == i
+            set_gap = float(gf[fs].mean() - yf[fs].mean()) if fs.any() else 0.0
+            bin_rows.append({"draw": d, "k": k, "bin": i, "bins": len(b.bounds),
+                             "bound": float(c), "gap": gap, "miss": abs(gap) > c,
+                             "set_gap": set_gap, "miss_set": abs(set_gap) > c,
+                             "windows": int(sel.sum()),
+                             "episodes": int(len(np.unique(ep_pop[sel]))),
+                             "val_episodes": int(b.bin_groups[i])})
+        # local coverage: windows by tenths of P(safe), each band's true rate against
+        # its windows' served interval (their bins' bounds, on average)
+        served = b.bounds[bins]
+        band = np.minimum((gp * 10).astype(int), 9)
+        for q in np.unique(band):
+            sel = band == q
+            gap = float(gp[sel].mean() - yp[sel].mean())
+            band_rows.append({"draw": d, "k": k, "band": int(q), "gap": gap,
+                              "bound": float(served[sel].mean()),
+                              "miss": abs(gap) > served[sel].mean(),
+                              "span": float(b.span(gp[sel]).max()),
+                              "windows": int(sel.sum()),
+                              "episodes": int(len(np.unique(ep_pop[sel])))})
+        t = in_test & known[:, j]
+        verdicts = [r["verdict"] for r in bin_report(b, g[t, j], y[t, j], ep[t],
+                                                     seed=seed + d)]
+        draw_rows.append({"draw": d, "k": k, "bins": len(b.bounds),
+                          "mean_bound": b.mean_bound, "widest": float(b.bounds.max()),
+                          "test_beyond": verdicts.count("missed_beyond_noise"),
+                          "test_within": verdicts.count("missed_within_noise"),
+                          "ece_raw": ece(raw[pop, j], yp), "ece_calibrated": ece(gp, yp),
+                          "calibrator": post.calibration.calibrators[j].name})
     return {"bins": bin_rows, "draws": draw_rows, "bands": band_rows}
 
 
@@ -337,6 +364,11 @@ def main() -> None:
                     help="an .npz of the pool's scores: read if it exists, else written "
                          "(another audit of the same pool and model skips the scoring)")
     ap.add_argument("--figure", default="coverage_audit.png", help="per-bin coverage figure")
+    ap.add_argument("--executor", choices=["local", "ray"], default="local",
+                    help="where the draws run: here, or as Ray tasks (pip install "
+                         "safepred[ray]); the same rows either way")
+    ap.add_argument("--ray_address", default=None,
+                    help="the Ray cluster (auto, ray://host:10001; default: this machine)")
     ap.add_argument("--attach", action="store_true",
                     help="append the audit to the registered version's model card")
     args = ap.parse_args()
@@ -426,7 +458,7 @@ def main() -> None:
         audit = repeated_draws(pool, monitor.horizons, sizes,
                                CalibrationConfig(**settings["calibration"]),
                                ConformalConfig(**settings["conformal"]),
-                               args.draws, args.seed)
+                               args.draws, args.seed, args.executor, args.ray_address)
         print_audit(audit, monitor.horizons, monitor.bounds[0].alpha)
         if args.attach:
             import mlflow

@@ -18,6 +18,7 @@ predictor merged in.
 
 from __future__ import annotations
 
+import os
 import sys
 import warnings
 from functools import cmp_to_key
@@ -31,6 +32,7 @@ from jsonargparse import ArgumentError
 from matplotlib.figure import Figure
 
 from safepred.cli import explain_parse_error
+from safepred.cluster import check_executor
 from safepred.console import quiet
 from safepred.engine import fit as fit_run
 from safepred.errors import ConfigError, run_main
@@ -43,7 +45,7 @@ from safepred.tracking import experiment_id, tracking_uri
 #: the predictor variants a sweep compares (package data: an installed safepred has them)
 VARIANTS = Path(__file__).resolve().parent / "variants"
 #: the sweep's own settings (the rest of its config is each child fit's)
-OWN = ("variants", "seeds", "name")
+OWN = ("variants", "seeds", "name", "executor", "ray")
 
 
 def parser():
@@ -56,6 +58,16 @@ def parser():
                    help="a count (seeds 0..n-1) or a list of seeds")
     p.add_argument("--name", type=str | None, default=None,
                    help="the sweep's name (default: from the config, variants and seeds)")
+    p.add_argument("--executor", type=str, default="local",
+                   help="local (one child after another, here) or ray (each child a Ray "
+                        "task on the cluster at --ray.address; pip install safepred[ray])")
+    p.add_argument("--ray.address", type=str | None, default=None,
+                   help="the Ray cluster: auto, ray://host:10001, or none for Ray on this "
+                        "machine alone")
+    p.add_argument("--ray.cpus", type=float, default=1.0, help="CPUs each child holds")
+    p.add_argument("--ray.gpus", type=float, default=0.0, help="GPUs each child holds")
+    p.add_argument("--ray.retries", type=int, default=1,
+                   help="how often a child whose worker died is started again")
     return p
 
 
@@ -175,18 +187,24 @@ def sweep(argv: list[str]) -> dict[str, Any]:
         client.set_terminated(run.info.run_id, "KILLED")
         print(f"[sweep] {run.data.tags['variant']} seed {run.data.tags.get('seed')}: a run "
               "left RUNNING by a stopped sweep, marked KILLED", flush=True)
+    check_executor(args.executor, "--executor")
     total = len(names) * len(seeds)
+    todo = []
     for i, (variant, seed) in enumerate((v, s) for v in names for s in seeds):
         tag = f"[sweep {i + 1}/{total}] {variant} seed {seed}"
         if (variant, seed) in done:
             print(f"{tag}: finished before, reused", flush=True)
             continue
-        print(f"{tag}: fitting", flush=True)
         tags = {"mlflow.parentRunId": parent_id, "sweep": name, "variant": variant,
                 "seed": str(seed), "code": code}
-        fit_run(child_config(p, args, variant, {
+        todo.append((tag, child_config(p, args, variant, {
             "seed_everything": seed, "experiment": experiment, "register": False,
-            "tags": {**(args.get("tags") or {}), **tags}}))
+            "tags": {**(args.get("tags") or {}), **tags}})))
+    if args.executor == "ray":
+        _fit_on_ray(todo, args.ray, client, exp_id, name)
+    for tag, cfg in todo if args.executor == "local" else ():
+        print(f"{tag}: fitting", flush=True)
+        fit_run(cfg)
     done = _children(client, exp_id, name, code)
     per_variant, ranked, scores, table = summarise(done, names, seeds, args.max_fpr)
     figures = sweep_figures(per_variant)
@@ -201,6 +219,44 @@ def sweep(argv: list[str]) -> dict[str, Any]:
     print(table)
     print(f"chosen: {ranked[0]} (selection on cal; test chose nothing)")
     return {"parent_run": parent_id, "ranking": ranked, "table": table, "chosen": ranked[0]}
+
+
+def _fit_child(cfg, cwd: str) -> None:
+    """A child fit on a Ray worker, in the sweep's working directory (the config's
+    relative paths are the sweep's; on a cluster that directory is a shared one)."""
+    os.chdir(cwd)
+    quiet()
+    fit_run(cfg)
+
+
+def _fit_on_ray(todo: list[tuple[str, Any]], ray_settings, client, exp_id: str,
+                sweep_name: str) -> None:
+    """Each child of ``todo`` as a Ray task (``cluster.tasks``): a child whose worker dies is
+    started again ``ray.retries`` times, one that raised is left FAILED by its fit, and
+    the sweep goes on. Once all have ended, a child run still RUNNING was left by a worker
+    that died: it is marked KILLED (the child's retry, or a later sweep, fits it again)."""
+    from safepred.cluster import tasks
+
+    if not todo:
+        return
+    uri = tracking_uri()
+    if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
+        # a relative store is this directory's: the workers are told where it lies
+        os.environ["MLFLOW_TRACKING_URI"] = "sqlite:///" + os.path.abspath(
+            uri.removeprefix("sqlite:///"))
+    print(f"[sweep] {len(todo)} children on Ray ({ray_settings.address or 'this machine'}), "
+          f"{ray_settings.cpus:g} CPUs and {ray_settings.gpus:g} GPUs each", flush=True)
+    for i, _, error in tasks(_fit_child, [(cfg, os.getcwd()) for _, cfg in todo],
+                             ray_settings.address, ray_settings.cpus, ray_settings.gpus,
+                             ray_settings.retries):
+        outcome = "finished" if error is None else \
+            f"failed ({type(error).__name__}: {str(error).splitlines()[0][:200]})"
+        print(f"{todo[i][0]}: {outcome}", flush=True)
+    for run in _abandoned(client, exp_id, sweep_name):
+        client.set_tag(run.info.run_id, "abandoned", "its Ray worker died mid-fit")
+        client.set_terminated(run.info.run_id, "KILLED")
+        print(f"[sweep] {run.data.tags['variant']} seed {run.data.tags.get('seed')}: a run "
+              "whose Ray worker died, marked KILLED", flush=True)
 
 
 def summarise(done: dict[tuple[str, int], Any], names: list[str], seeds: list[int],

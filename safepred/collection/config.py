@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from safepred.cluster import check_executor
 from safepred.data.tubs import TubLabelConfig
 from safepred.errors import ConfigError
 from safepred.imports import dotted
@@ -124,8 +125,15 @@ class CollectConfig:
     tubs: list[str] = field(default_factory=list)
     label: TubLabelConfig = field(default_factory=TubLabelConfig)
     progress: bool = True
+    #: where the episodes are driven: ``local`` (``num_envs`` worker processes here) or
+    #: ``ray`` (one Ray task per episode, on the cluster at ``ray_address``; the root must
+    #: then be a path every node reaches). Either holds the same episodes, to the byte
+    executor: str = "local"
+    #: the Ray cluster (``auto``, ``ray://host:10001``; None: Ray on this machine alone)
+    ray_address: str | None = None
 
     def __post_init__(self) -> None:
+        check_executor(self.executor, "collect.executor")
         self.system = canonical(self.system)
         cls = system_class(self.system)
         if self.randomized and not cls.randomizes:
@@ -168,7 +176,8 @@ class CollectConfig:
     def provenance(self) -> dict[str, Any]:
         """The settings that determine the data (not how fast it is collected)."""
         d = dataclasses.asdict(self)
-        for k in ("num_envs", "episodes", "eval_episodes", "progress", "root"):
+        for k in ("num_envs", "episodes", "eval_episodes", "progress", "root", "executor",
+                  "ray_address"):
             d.pop(k)
         for c in d["controllers"]:  # stores collected before these options keep theirs
             if c.get("options") is None:

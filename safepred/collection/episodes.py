@@ -4,6 +4,7 @@ recorded as Tub v2 and decoded), resumed where a run stopped, and summarised."""
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import multiprocessing as mp
 import os
 import signal
@@ -33,7 +34,7 @@ from safepred.collection.controllers import (
 from safepred.controllers.base import Controller
 from safepred.data.store import Episode, EpisodeStore
 from safepred.data.tubs import TubLabelConfig, TubReader, decode_tubs
-from safepred.errors import ConfigError
+from safepred.errors import ConfigError, DataError
 from safepred.systems import make_system, system_class, system_name
 from safepred.systems.base import System
 
@@ -234,7 +235,9 @@ def _run_parallel(cfg: CollectConfig, todo: list[int]) -> None:
         bar.update(len(done))
         bar.set_postfix(fps=f"{frames / (time.perf_counter() - start):.0f}")
 
-    if n == 1:
+    if cfg.executor == "ray":
+        _run_ray(cfg, todo, tick)
+    elif n == 1:
         for chunk in chunks:
             tick(_worker(chunk))
     else:
@@ -244,6 +247,28 @@ def _run_parallel(cfg: CollectConfig, todo: list[int]) -> None:
             for future in as_completed([pool.submit(_worker, c) for c in chunks]):
                 tick(future.result())
     bar.close()
+
+
+def _run_ray(cfg: CollectConfig, todo: list[int],
+             tick: Callable[[list[tuple[int, int]]], None]) -> None:
+    """One Ray task per episode, each writing its episode into the store under the root
+    (resolved here, so every node writes where this process reads); an episode whose
+    worker died twice, or that raised, stops the collection with what it wrote kept (a
+    rerun collects only what is missing)."""
+    from safepred.cluster import tasks
+
+    cfg = dataclasses.replace(cfg, root=str(Path(cfg.root).resolve()))
+    failed = []
+    for i, done, error in tasks(_worker, [((cfg, [j]),) for j in todo], cfg.ray_address):
+        if error is None:
+            tick(done)
+        else:
+            failed.append((todo[i], error))
+    if failed:
+        index, error = failed[0]
+        raise DataError(f"{len(failed)} of {len(todo)} episodes failed on the Ray cluster "
+                        f"(episode {index}: {error}); the others are in {cfg.root}: run the "
+                        "collection again to collect what is missing")
 
 
 def summarize(store: EpisodeStore, horizons: list[int] | None = None) -> dict[str, Any]:

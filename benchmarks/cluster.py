@@ -1,0 +1,97 @@
+"""What the Ray path of a sweep costs against the sequential one, on one worker, side by
+side in one run (absolute times are noisy here).
+
+The same small sweep (Donkey, ``--variants`` x ``--seeds`` child fits, each collecting,
+training, calibrating, bounding and testing from nothing in a data root of its own) runs
+twice: one child after another in this process, and as Ray tasks on a Ray instance of
+one CPU started for it (``--executor ray``, the Ray start counted). Printed: both wall
+times and their ratio (target <= 1.10), and whether the children's cal and test
+metrics agree.
+
+    python benchmarks/cluster.py [--variants cnn lstm] [--seeds 2] [--epochs 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+import mlflow  # noqa: E402
+import yaml  # noqa: E402
+
+
+def config(root: Path, epochs: int) -> dict:
+    """A Donkey fit of a minute or so on a 2-core CPU."""
+    return {
+        "seed_everything": 0,
+        "collect": {"system": "donkey", "root": str(root), "episodes": 12, "max_steps": 120,
+                    "image_size": 32, "eval_episodes": 30, "eval_max_steps": 80,
+                    "progress": False,
+                    "distill": {"iterations": 1, "episodes_per_iteration": 2,
+                                "max_steps": 60, "epochs": 1},
+                    "controllers": [{"kind": "distilled"},
+                                    {"kind": "distilled", "noise": 0.5}]},
+        "data": {"horizons": [5, 10], "window": 3, "batch_size": 32},
+        "model": {"predictor": {"class_path": "safepred.models.MonolithicSequence",
+                                "init_args": {"latent_dim": 16, "hidden": 16}}},
+        "trainer": {"max_epochs": epochs, "accelerator": "cpu", "enable_progress_bar": False,
+                    "enable_model_summary": False},
+    }
+
+
+def children(uri: str) -> dict:
+    client = mlflow.MlflowClient(uri)
+    exp = client.get_experiment_by_name("donkey-sweeps")
+    return {(r.data.tags["variant"], r.data.tags["seed"]):
+            {k: v for k, v in r.data.metrics.items() if k.startswith(("cal/", "test/"))}
+            for r in client.search_runs([exp.experiment_id], "attributes.status = 'FINISHED'")
+            if "variant" in r.data.tags}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--variants", nargs="+", default=["cnn", "lstm"])
+    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--epochs", type=int, default=4)
+    args = ap.parse_args()
+    from safepred import sweep as sweep_module
+    from safepred.cluster import ray_module
+
+    ray = ray_module()
+    work = Path(tempfile.mkdtemp(prefix="safepred-cluster-bench-"))
+    times, metrics = {}, {}
+    for executor in ("local", "ray"):
+        folder = work / executor
+        folder.mkdir()
+        path = folder / "sweep.yaml"
+        path.write_text(yaml.safe_dump(config(folder / "data", args.epochs)))
+        uri = f"sqlite:///{folder}/mlflow.db"
+        os.environ["MLFLOW_TRACKING_URI"] = uri
+        argv = ["--config", str(path), "--variants", f"[{','.join(args.variants)}]",
+                "--seeds", str(args.seeds), "--name", "bench"]
+        start = time.perf_counter()
+        if executor == "ray":
+            ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+            argv += ["--executor", "ray"]
+        sweep_module.sweep(argv)
+        times[executor] = time.perf_counter() - start
+        metrics[executor] = children(uri)
+        if executor == "ray":
+            ray.shutdown()
+    n = len(args.variants) * args.seeds
+    same = metrics["local"] == metrics["ray"]
+    print(f"\n{n} child fits, {args.epochs} epochs each, data roots of their own")
+    print(f"  sequential, in this process     {times['local']:7.1f} s")
+    print(f"  Ray tasks, one worker (1 CPU)   {times['ray']:7.1f} s  (Ray's start included)")
+    print(f"  ratio Ray / sequential          {times['ray'] / times['local']:7.3f}"
+          "  (target <= 1.10)")
+    print(f"  children's cal and test metrics identical: {same}")
+
+
+if __name__ == "__main__":
+    main()
