@@ -53,11 +53,13 @@ trainer:
 # the VAE is the costly stage on a CPU (a VAE step per frame); 7 epochs keep `make run`
 # within 15 minutes, set-up included
 stage_max_epochs: {encoder: 7}
-# The valid bounds take two bins, not a count chosen on cal from 2-20 (2, 3 or 5 between
-# draws): over 40 draws from 1,000 fresh drives the widest bound falls from 0.14 / 0.16 /
-# 0.19 to 0.11 / 0.10 / 0.12 at the same mean bound, no bin missed in more than 2 draws
-# (docs/results/coverage-audits-full-length.md). The paper's method keeps its 10 bins.
-conformal: {q_candidates: [2]}
+# The valid bounds' bins: a count chosen on cal for each window's bound plus the spread of
+# the chances its bin pools, each bin at most 0.25 wide in P(safe). Two bins (the tightest
+# mean bound) spanned up to 0.9 of P(safe), and the true rate of the windows at 0.1-0.9
+# fell outside their interval in 12-70 % of 40 draws; these bins hold every band but one
+# within noise at a mean bound of 0.06-0.07 (docs/results/local-coverage.md). The paper's
+# method keeps its 10 bins.
+conformal: {q_candidates: [2, 3, 5, 8, 10], q_objective: bound_and_spread, max_span: 0.25}
 # In the robot's loop (step), the encoder's batch-norm statistics follow the stream of
 # frames: on fresh drives this undoes darker, lower-contrast or colour-cast cameras and
 # costs nothing on clean frames (docs/results/shift-in-the-loop.md). Test metrics
