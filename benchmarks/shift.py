@@ -19,7 +19,8 @@ window outside the valid input domain is never safe), of the model's own label
 bound's per-bin coverage (M of N resamples per bin, as in ``coverage.py``: bins below
 1 - alpha of those with windows) and the window-weighted mean bound. Then the paper's
 Normal / OOD / Mix table (label F1 and FPR; OOD: the randomized appearance). Writes the
-rows as JSON and a figure of F1 / FPR / ECE against severity.
+rows as JSON and a figure of F1 / FPR / ECE against severity. ``--executor ray`` scores
+each condition as a Ray task (the model loaded where it runs; the same rows).
 
     python benchmarks/shift.py --config conf/donkey.yaml \\
         --model models:/safepred-donkey@champion --episodes 100 --seed 21
@@ -127,6 +128,11 @@ def main() -> None:
     ap.add_argument("--severities", nargs="+", type=int, default=[1, 2, 3])
     ap.add_argument("--out", default="shift_benchmark.json")
     ap.add_argument("--figure", default="shift_benchmark.png")
+    ap.add_argument("--executor", choices=["local", "ray"], default="local",
+                    help="where the conditions are scored: here, or one Ray task each "
+                         "(pip install safepred[ray]); the same rows either way")
+    ap.add_argument("--ray_address", default=None,
+                    help="the Ray cluster (auto, ray://host:10001; default: this machine)")
     args = ap.parse_args()
     bad = [f for f in args.families if f not in SEVERITIES]
     if bad:
@@ -143,18 +149,26 @@ def main() -> None:
     monitor = safepred.load(args.model)
     conditions = ["clean", "appearance"] + [f"{f}-{s}" for f in args.families
                                             for s in args.severities]
-    rows = []
-    pooled = {}
-    for cond in tqdm(conditions, desc="shift", unit="condition"):
-        cols = score_condition(monitor, appearance if cond == "appearance" else clean, cond,
-                               args.seed)
-        if cond in ("clean", "appearance"):
-            pooled[cond] = cols
-        family = cond.rsplit("-", 1)[0]
-        group = "held-out" if family in HELD_OUT else "tuning" if family in TUNING else cond
-        for j, k in enumerate(monitor.horizons):
-            rows.append({"condition": cond, "group": group, "k": k,
-                         **metrics(monitor, j, cols[j])})
+    roots = {"clean": str(Path(clean.root).resolve()),
+             "appearance": str(Path(appearance.root).resolve())}
+    done: dict[str, tuple[list[dict], list]] = {}
+    if args.executor == "ray":
+        from safepred.cluster import tasks
+
+        bar = tqdm(total=len(conditions), desc="shift on Ray", unit="condition")
+        for i, result, error in tasks(condition_rows, [(c,) for c in conditions],
+                                      args.ray_address, shared=(args.model, roots, args.seed),
+                                      by_value=True):
+            if error is not None:
+                raise SystemExit(f"condition {conditions[i]} failed on the Ray cluster: {error}")
+            done[conditions[i]] = result
+            bar.update()
+        bar.close()
+    else:
+        for cond in tqdm(conditions, desc="shift", unit="condition"):
+            done[cond] = condition_rows(monitor, roots, args.seed, cond)
+    rows = [r for cond in conditions for r in done[cond][0]]
+    pooled = {cond: done[cond][1] for cond in ("clean", "appearance")}
     Path(args.out).write_text(json.dumps({"model": args.model, "seed": args.seed,
                                           "episodes": args.episodes, "rows": rows}, indent=1))
     print(f"{len(clean)} fresh episodes (seed {args.seed}) and {len(appearance)} under the "
@@ -187,6 +201,24 @@ def main() -> None:
         print(f"| {k} | " + " | ".join(cells) + " |")
     _figure(rows, monitor.horizons, args.families, args.severities, args.figure)
     print(f"\nrows: {args.out}; figure: {args.figure}")
+
+
+def condition_rows(monitor, roots: dict[str, str], seed: int, cond: str
+                   ) -> tuple[list[dict], list[dict[str, np.ndarray]]]:
+    """One condition's rows per horizon and its scored windows (``score_condition``), of
+    the clean or the randomized-appearance store; ``monitor`` may be a model URI (a Ray
+    task loads it where it runs)."""
+    from safepred.data.store import EpisodeStore
+
+    if isinstance(monitor, str):
+        monitor = safepred.load(monitor)
+    store = EpisodeStore.open(roots["appearance" if cond == "appearance" else "clean"])
+    cols = score_condition(monitor, store, cond, seed)
+    family = cond.rsplit("-", 1)[0]
+    group = "held-out" if family in HELD_OUT else "tuning" if family in TUNING else cond
+    rows = [{"condition": cond, "group": group, "k": k, **metrics(monitor, j, cols[j])}
+            for j, k in enumerate(monitor.horizons)]
+    return rows, cols
 
 
 def _figure(rows, horizons, families, severities, path: str) -> None:

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+from pathlib import Path
 
 import pytest
 
@@ -207,3 +208,27 @@ def test_the_repeated_draw_audit_on_ray_gives_the_local_rows(cluster):
     assert len(local["draws"]) == 4
     assert json.dumps(local, sort_keys=True, default=float) == \
         json.dumps(spread, sort_keys=True, default=float)
+
+
+@pytest.mark.slow
+def test_the_shift_benchmark_on_ray_gives_the_local_rows(cluster, fitted_model, tmp_path,
+                                                         monkeypatch):
+    """Each condition a Ray task (``benchmarks/shift.py --executor ray``), the registered
+    model loaded on the worker from the tracking store: the same rows as scored here."""
+    import json
+    import runpy
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", fitted_model.store)
+    monkeypatch.chdir(fitted_model.root)
+    script = str(Path(__file__).resolve().parents[1] / "benchmarks" / "shift.py")
+    rows = {}
+    for executor in ("local", "ray"):
+        out = tmp_path / f"{executor}.json"
+        monkeypatch.setattr(sys, "argv", [
+            script, "--config", "tiny.yaml", "--model", "models:/safepred-donkey@champion",
+            "--episodes", "3", "--families", "blur", "shift", "--severities", "1",
+            "--out", str(out), "--figure", str(tmp_path / f"{executor}.png"),
+            "--executor", executor, "--ray_address", cluster.address])
+        runpy.run_path(script, run_name="__main__")
+        rows[executor] = out.read_text()  # as text: NaN == NaN there
+    assert len(json.loads(rows["local"])["rows"]) == 4 * 2 and rows["local"] == rows["ray"]
