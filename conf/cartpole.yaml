@@ -53,3 +53,9 @@ stage_max_epochs: {encoder: 6}
 # to 0.06-0.19 (docs/results/shift-in-the-loop.md). --monitor.adapt=always turns
 # it on.
 monitor: {adapt: "off"}
+# The valid bounds' bins: a count chosen on cal for each window's bound plus the spread of
+# the chances its bin pools, each bin at most 0.25 wide in P(safe). Chosen by the bound
+# alone, two or three bins spanned up to 0.74 of P(safe) and missed 4 of 30 bands of it in
+# 15-23 % of 40 draws; these hold all 30 within noise at a mean bound of 0.050-0.075
+# (docs/results/local-coverage.md).
+conformal: {q_objective: bound_and_spread, max_span: 0.25}
