@@ -3,12 +3,13 @@ side in one run (absolute times are noisy here).
 
 The same small sweep (Donkey, ``--variants`` x ``--seeds`` child fits, each collecting,
 training, calibrating, bounding and testing from nothing in a data root of its own) runs
-twice: one child after another in this process, and as Ray tasks on a Ray instance of
-one CPU started for it (``--executor ray``, the Ray start counted). Printed: both wall
-times and their ratio (target <= 1.10), and whether the children's cal and test
-metrics agree.
+twice: one child after another in this process, and as Ray tasks on a Ray instance
+started for it with one worker of all ``--cpus`` (``--executor ray --ray.cpus``, the
+CPUs the sequential fit's torch threads use; the Ray start counted). Printed: both wall
+times, Ray's start, their ratio (target <= 1.10), and whether the children's cal and
+test metrics agree.
 
-    python benchmarks/cluster.py [--variants cnn lstm] [--seeds 2] [--epochs 4]
+    python benchmarks/cluster.py [--variants cnn lstm] [--seeds 2] [--epochs 4] [--cpus 2]
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from pathlib import Path
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 import mlflow  # noqa: E402
+import torch  # noqa: E402
 import yaml  # noqa: E402
 
 
@@ -58,13 +60,15 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=["cnn", "lstm"])
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--epochs", type=int, default=4)
+    ap.add_argument("--cpus", type=int, default=torch.get_num_threads(),
+                    help="the one worker's CPUs (default: the sequential fit's threads)")
     args = ap.parse_args()
     from safepred import sweep as sweep_module
     from safepred.cluster import ray_module
 
     ray = ray_module()
     work = Path(tempfile.mkdtemp(prefix="safepred-cluster-bench-"))
-    times, metrics = {}, {}
+    times, metrics, started = {}, {}, 0.0
     for executor in ("local", "ray"):
         folder = work / executor
         folder.mkdir()
@@ -76,8 +80,12 @@ def main() -> None:
                 "--seeds", str(args.seeds), "--name", "bench"]
         start = time.perf_counter()
         if executor == "ray":
-            ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
-            argv += ["--executor", "ray"]
+            # Ray runs its workers at nice 15 (``worker_niceness``), behind every other
+            # process: beside other jobs that, not Ray, would set the ratio
+            os.environ.setdefault("RAY_worker_niceness", "0")
+            ray.init(num_cpus=args.cpus, include_dashboard=False, log_to_driver=False)
+            started = time.perf_counter() - start
+            argv += ["--executor", "ray", "--ray.cpus", str(args.cpus)]
         sweep_module.sweep(argv)
         times[executor] = time.perf_counter() - start
         metrics[executor] = children(uri)
@@ -87,7 +95,8 @@ def main() -> None:
     same = metrics["local"] == metrics["ray"]
     print(f"\n{n} child fits, {args.epochs} epochs each, data roots of their own")
     print(f"  sequential, in this process     {times['local']:7.1f} s")
-    print(f"  Ray tasks, one worker (1 CPU)   {times['ray']:7.1f} s  (Ray's start included)")
+    print(f"  Ray tasks, one worker ({args.cpus} CPUs)  {times['ray']:7.1f} s  (Ray's start "
+          f"included: {started:.1f} s)")
     print(f"  ratio Ray / sequential          {times['ray'] / times['local']:7.3f}"
           "  (target <= 1.10)")
     print(f"  children's cal and test metrics identical: {same}")
