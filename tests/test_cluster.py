@@ -157,12 +157,18 @@ def test_a_sweep_on_ray_gives_the_sequential_children_and_survives_a_dead_worker
     import threading
 
     import mlflow
+    import torch
 
     from safepred import sweep as sweep_module
 
     local_uri = f"sqlite:///{tmp_path}/mlruns/mlflow.db"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", local_uri)
-    sequential = sweep_module.sweep(_tiny_sweep(tmp_path, "sequential"))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # each child on one thread, as on the nodes' one-CPU workers
+    try:
+        sequential = sweep_module.sweep(_tiny_sweep(tmp_path, "sequential"))
+    finally:
+        torch.set_num_threads(threads)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", tracking_server)
     killed: list[str] = []
     killer = threading.Thread(target=_kill_first_child, args=(tracking_server, killed))

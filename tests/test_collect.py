@@ -319,3 +319,15 @@ def test_randomized_share_out_of_range_is_refused(tmp_path):
 
     with pytest.raises(ConfigError, match="between 0 and 1"):
         tiny_config(tmp_path, randomized=1.5)
+
+
+def test_a_collection_in_this_process_gives_torch_its_threads_back(tmp_path):
+    """With ``num_envs: 1`` the episodes are driven here on one torch thread; a fit that
+    trains next in this process must get its threads back, or it trains as no fresh
+    process would (torch's results depend on the thread count: a sequential sweep's
+    children after the first differed from fresh fits)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    collect(tiny_config(tmp_path, num_envs=1))
+    assert torch.get_num_threads() == threads

@@ -74,8 +74,19 @@ def tub_meta(controller: str, seed: int, end: str = "time_limit", role: str = "t
 
 
 def _worker(args: tuple[CollectConfig, list[int]]) -> list[tuple[int, int]]:
-    cfg, indices = args
+    """Drive the episodes ``args[1]`` on one torch thread, and give the process its threads
+    back after: with ``num_envs: 1`` (or a Ray worker) this is the collecting process
+    itself, and a fit that trains in it next must train as a fresh process would (torch's
+    results depend on its thread count)."""
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    try:
+        return _drive(*args)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _drive(cfg: CollectConfig, indices: list[int]) -> list[tuple[int, int]]:
     system = make_system(cfg.system, cfg.image_size, **cfg.system_kwargs)
     randomized = randomized_episodes(cfg)
     shifted = make_system(cfg.system, cfg.image_size,
