@@ -31,12 +31,11 @@ def test_ray_is_not_imported_unless_asked_for():
     assert out.stdout.strip() == "False"
 
 
-ray = pytest.importorskip("ray", reason="the Ray tests need pip install safepred[ray]")
-
-
 @pytest.fixture(scope="module")
 def cluster():
-    """A head node and a second node of one CPU each, in this machine's processes."""
+    """A head node and a second node of one CPU each, in this machine's processes (the
+    tests that use it are skipped without ``pip install safepred[ray]``)."""
+    ray = pytest.importorskip("ray", reason="the Ray tests need pip install safepred[ray]")
     from ray.cluster_utils import Cluster
 
     c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
@@ -92,6 +91,8 @@ def test_a_ray_collection_holds_the_local_ones_episodes_to_the_byte(tmp_path, cl
     assert len(b) == 20 and ba.keys() == bb.keys()
     assert all(ba[k] == bb[k] for k in ba)
     b.verify()  # the seal and checksums the driver wrote over the workers' files
+    import ray
+
     nodes = {n["NodeID"] for n in ray.nodes() if n["Alive"]}
     assert len(nodes) == 2
 
