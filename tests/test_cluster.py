@@ -218,24 +218,22 @@ def test_the_repeated_draw_audit_on_ray_gives_the_local_rows(cluster):
 
 
 @pytest.mark.slow
-def test_the_shift_benchmark_on_ray_gives_the_local_rows(cluster, fitted_model, tmp_path,
-                                                         monkeypatch):
+def test_the_shift_benchmark_on_ray_gives_the_local_rows(cluster, fitted_model, tmp_path):
     """Each condition a Ray task (``benchmarks/shift.py --executor ray``), the registered
     model loaded on the worker from the tracking store: the same rows as scored here."""
     import json
-    import runpy
 
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", fitted_model.store)
-    monkeypatch.chdir(fitted_model.root)
+    env = dict(os.environ, MLFLOW_TRACKING_URI=fitted_model.store)
     script = str(Path(__file__).resolve().parents[1] / "benchmarks" / "shift.py")
     rows = {}
-    for executor in ("local", "ray"):
+    for executor in ("local", "ray"):  # each in a process of its own, as a user runs it
         out = tmp_path / f"{executor}.json"
-        monkeypatch.setattr(sys, "argv", [
-            script, "--config", "tiny.yaml", "--model", "models:/safepred-donkey@champion",
+        subprocess.run([
+            sys.executable, script, "--config", "tiny.yaml",
+            "--model", "models:/safepred-donkey@champion",
             "--episodes", "3", "--families", "blur", "shift", "--severities", "1",
             "--out", str(out), "--figure", str(tmp_path / f"{executor}.png"),
-            "--executor", executor, "--ray_address", cluster.address])
-        runpy.run_path(script, run_name="__main__")
+            "--executor", executor, "--ray_address", cluster.address],
+            cwd=fitted_model.root, env=env, check=True, capture_output=True)
         rows[executor] = out.read_text()  # as text: NaN == NaN there
     assert len(json.loads(rows["local"])["rows"]) == 4 * 2 and rows["local"] == rows["ray"]
