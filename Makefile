@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 CONFIG ?= conf/donkey.yaml
 export SDL_VIDEODRIVER ?= dummy
 
-.PHONY: setup run test test-slow test-all lint bench ui clean
+.PHONY: setup run test test-slow test-cluster test-all lint bench ui clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -30,10 +30,13 @@ $(BIN)/.ray: $(BIN)/.installed
 	$(BIN)/pip install -q -e ".[ray]"
 	touch $@
 
-test-slow: setup $(BIN)/.ray
+test-slow: setup
 	$(BIN)/python -m pytest -q -m slow
 
-test-all: setup $(BIN)/.ray
+test-cluster: setup $(BIN)/.ray  # the Ray executor's tests (they skip without Ray)
+	$(BIN)/python -m pytest -q -m slow tests/test_cluster.py
+
+test-all: setup
 	$(BIN)/python -m pytest -q -m ""
 
 lint: setup
