@@ -83,8 +83,9 @@ def tasks(fn: Callable, args: Iterable[tuple], address: str | None = None,
         done, pending = ray.wait(pending, num_returns=1)
         ref = done[0]
         try:
-            yield refs[ref], ray.get(ref), None
+            result, error = ray.get(ref), None
         except (ray.exceptions.RayTaskError, ray.exceptions.WorkerCrashedError,
                 ray.exceptions.NodeDiedError, ray.exceptions.TaskCancelledError,
                 ray.exceptions.RaySystemError) as exc:
-            yield refs[ref], None, exc
+            result, error = None, exc
+        yield refs[ref], result, error  # outside the try: the consumer's errors are its own

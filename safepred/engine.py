@@ -365,6 +365,18 @@ def admit_blur(monitor, dm: SequenceDataModule, episodes: int = 100) -> None:
         monitor.configure(mount=mount)
 
 
+def interrupted(exc: BaseException) -> bool:
+    """Whether ``exc`` was caused by Ctrl-C or SIGTERM: a library that catches the
+    interrupt mid-write (MLflow's store does) raises its own error from it."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, (KeyboardInterrupt, SystemExit)):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 def fit(argv: list[str] | Any | None = None) -> dict[str, float]:
     """Run the whole fit in its MLflow run, closed once with its outcome (a disk found full
     named as such); returns the test metrics. ``argv``: command-line arguments, or
@@ -386,6 +398,9 @@ def fit(argv: list[str] | Any | None = None) -> dict[str, float]:
         close_run(logger, "KILLED")
         raise
     except BaseException as exc:
+        if interrupted(exc):  # the interrupt hit a library that wrapped it (a store's write)
+            close_run(logger, "KILLED")
+            raise
         closed = close_run(logger, "FAILED")
         where = disk_full(exc)
         if where is None:

@@ -183,10 +183,8 @@ def sweep(argv: list[str]) -> dict[str, Any]:
     code = source_digest(*TRAINING_CODE)
     done = _children(client, exp_id, name, code)
     for run in _abandoned(client, exp_id, name):  # the child fits again below
-        client.set_tag(run.info.run_id, "abandoned", "its sweep stopped mid-fit; resumed")
-        client.set_terminated(run.info.run_id, "KILLED")
-        print(f"[sweep] {run.data.tags['variant']} seed {run.data.tags.get('seed')}: a run "
-              "left RUNNING by a stopped sweep, marked KILLED", flush=True)
+        _mark_killed(client, run, "its sweep stopped mid-fit; resumed",
+                     "left RUNNING by a stopped sweep")
     check_executor(args.executor, "--executor")
     total = len(names) * len(seeds)
     todo = []
@@ -253,10 +251,16 @@ def _fit_on_ray(todo: list[tuple[str, Any]], ray_settings, client, exp_id: str,
             f"failed ({type(error).__name__}: {str(error).splitlines()[0][:200]})"
         print(f"{todo[i][0]}: {outcome}", flush=True)
     for run in _abandoned(client, exp_id, sweep_name):
-        client.set_tag(run.info.run_id, "abandoned", "its Ray worker died mid-fit")
-        client.set_terminated(run.info.run_id, "KILLED")
-        print(f"[sweep] {run.data.tags['variant']} seed {run.data.tags.get('seed')}: a run "
-              "whose Ray worker died, marked KILLED", flush=True)
+        _mark_killed(client, run, "its Ray worker died mid-fit", "whose Ray worker died")
+
+
+def _mark_killed(client, run, why: str, which: str) -> None:
+    """Close a child run that no process will close (tagged ``abandoned: why``) as
+    KILLED, and say so."""
+    client.set_tag(run.info.run_id, "abandoned", why)
+    client.set_terminated(run.info.run_id, "KILLED")
+    print(f"[sweep] {run.data.tags['variant']} seed {run.data.tags.get('seed')}: a run "
+          f"{which}, marked KILLED", flush=True)
 
 
 def summarise(done: dict[tuple[str, int], Any], names: list[str], seeds: list[int],

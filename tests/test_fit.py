@@ -755,3 +755,27 @@ def test_the_invariance_stage_reads_new_palettes_as_the_familiar_look(tiny_conf,
     assert main(["--config", str(tiny_conf), "--register=false"]) == 2
     err = capsys.readouterr().err
     assert "init_args.views" in err and "Traceback" not in err
+
+
+def test_an_interrupt_that_a_library_wrapped_still_reads_as_an_interrupt():
+    """SIGTERM during an MLflow write surfaces as MlflowException raised from the
+    store's AssertionError, raised while handling the KeyboardInterrupt: the fit must
+    still close its run KILLED, not FAILED."""
+    from mlflow.exceptions import MlflowException
+
+    from safepred.engine import interrupted
+
+    def write():
+        try:
+            try:
+                raise KeyboardInterrupt("signal 15")
+            except KeyboardInterrupt:
+                raise AssertionError  # noqa: B904 (as sqlalchemy's commit does)
+        except AssertionError as e:
+            raise MlflowException("commit failed") from e
+
+    with pytest.raises(MlflowException) as err:
+        write()
+    assert interrupted(err.value)
+    assert not interrupted(MlflowException("disk full"))
+    assert not interrupted(RuntimeError("calibration broke"))
