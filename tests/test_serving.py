@@ -68,7 +68,11 @@ def test_the_served_model_answers_a_window_and_refuses_bad_ones_in_one_line(fitt
             local.predict({k: np.asarray(v) for k, v in body.items()})
         expected[name] = str(err.value)
     port = _free_port()
-    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
+    # the store named here, not os.environ's: mlflow.set_tracking_uri(before) above also
+    # wrote MLFLOW_TRACKING_URI into os.environ, so after a test that fitted into a store
+    # of its own the server would serve that store's champion
+    env = dict(os.environ, MLFLOW_TRACKING_URI=fitted_model.store,
+               PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
     server = subprocess.Popen(
         [sys.executable, "-m", "mlflow", "models", "serve", "-m", uri, "--env-manager", "local",
          "-h", "127.0.0.1", "-p", str(port)], env=env, stdout=subprocess.DEVNULL,
