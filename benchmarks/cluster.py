@@ -6,8 +6,9 @@ training, calibrating, bounding and testing from nothing in a data root of its o
 twice: one child after another in this process, and as Ray tasks on a Ray instance
 started for it with one worker of all ``--cpus`` (``--executor ray --ray.cpus``, the
 CPUs the sequential fit's torch threads use; the Ray start counted). Printed: both wall
-times, Ray's start, their ratio (target <= 1.10), and whether the children's cal and
-test metrics agree.
+times, Ray's start, their ratio (target <= 1.10), that time split into what comes before
+the first child starts and the children's own fits (from their MLflow runs), and whether
+the children's cal and test metrics agree.
 
     python benchmarks/cluster.py [--variants cnn lstm] [--seeds 2] [--epochs 4] [--cpus 2]
 """
@@ -46,13 +47,19 @@ def config(root: Path, epochs: int) -> dict:
     }
 
 
-def children(uri: str) -> dict:
+def children(uri: str) -> tuple[dict, float, float]:
+    """The finished children's cal and test metrics, the seconds from the sweep's parent
+    run to the first child's start, and the children's summed fit seconds."""
     client = mlflow.MlflowClient(uri)
     exp = client.get_experiment_by_name("donkey-sweeps")
-    return {(r.data.tags["variant"], r.data.tags["seed"]):
-            {k: v for k, v in r.data.metrics.items() if k.startswith(("cal/", "test/"))}
-            for r in client.search_runs([exp.experiment_id], "attributes.status = 'FINISHED'")
-            if "variant" in r.data.tags}
+    runs = client.search_runs([exp.experiment_id])
+    kids = [r for r in runs if "variant" in r.data.tags and r.info.status == "FINISHED"]
+    parent = min(r.info.start_time for r in runs if "variant" not in r.data.tags)
+    first = (min(r.info.start_time for r in kids) - parent) / 1000
+    fitting = sum(r.info.end_time - r.info.start_time for r in kids) / 1000
+    return ({(r.data.tags["variant"], r.data.tags["seed"]):
+             {k: v for k, v in r.data.metrics.items() if k.startswith(("cal/", "test/"))}
+             for r in kids}, first, fitting)
 
 
 def main() -> None:
@@ -68,7 +75,7 @@ def main() -> None:
 
     ray = ray_module()
     work = Path(tempfile.mkdtemp(prefix="safepred-cluster-bench-"))
-    times, metrics, started = {}, {}, 0.0
+    times, metrics, first, fitting, started = {}, {}, {}, {}, 0.0
     for executor in ("local", "ray"):
         folder = work / executor
         folder.mkdir()
@@ -88,7 +95,7 @@ def main() -> None:
             argv += ["--executor", "ray", "--ray.cpus", str(args.cpus)]
         sweep_module.sweep(argv)
         times[executor] = time.perf_counter() - start
-        metrics[executor] = children(uri)
+        metrics[executor], first[executor], fitting[executor] = children(uri)
         if executor == "ray":
             ray.shutdown()
     n = len(args.variants) * args.seeds
@@ -99,6 +106,10 @@ def main() -> None:
           f"included: {started:.1f} s)")
     print(f"  ratio Ray / sequential          {times['ray'] / times['local']:7.3f}"
           "  (target <= 1.10)")
+    print("  of which: to the first child's start (the collection; on Ray also a worker's "
+          f"start and imports) {first['local']:.1f} s and {first['ray']:.1f} s; the "
+          f"children's fits {fitting['local']:.1f} s and {fitting['ray']:.1f} s (ratio "
+          f"{fitting['ray'] / fitting['local']:.3f})")
     print(f"  children's cal and test metrics identical: {same}")
 
 
