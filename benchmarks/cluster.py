@@ -11,6 +11,7 @@ the first child starts and the children's own fits (from their MLflow runs), and
 the children's cal and test metrics agree.
 
     python benchmarks/cluster.py [--variants cnn lstm] [--seeds 2] [--epochs 4] [--cpus 2]
+        [--episodes 12]
 """
 
 from __future__ import annotations
@@ -28,11 +29,11 @@ import torch  # noqa: E402
 import yaml  # noqa: E402
 
 
-def config(root: Path, epochs: int) -> dict:
-    """A Donkey fit of a minute or so on a 2-core CPU."""
+def config(root: Path, epochs: int, episodes: int = 12) -> dict:
+    """A Donkey fit of a minute or so on a 2-core CPU (more with more ``episodes``)."""
     return {
         "seed_everything": 0,
-        "collect": {"system": "donkey", "root": str(root), "episodes": 12, "max_steps": 120,
+        "collect": {"system": "donkey", "root": str(root), "episodes": episodes, "max_steps": 120,
                     "image_size": 32, "eval_episodes": 30, "eval_max_steps": 80,
                     "progress": False,
                     "distill": {"iterations": 1, "episodes_per_iteration": 2,
@@ -67,6 +68,8 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=["cnn", "lstm"])
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--epochs", type=int, default=4)
+    ap.add_argument("--episodes", type=int, default=12,
+                    help="training drives each child collects (longer children with more)")
     ap.add_argument("--cpus", type=int, default=torch.get_num_threads(),
                     help="the one worker's CPUs (default: the sequential fit's threads)")
     args = ap.parse_args()
@@ -80,7 +83,7 @@ def main() -> None:
         folder = work / executor
         folder.mkdir()
         path = folder / "sweep.yaml"
-        path.write_text(yaml.safe_dump(config(folder / "data", args.epochs)))
+        path.write_text(yaml.safe_dump(config(folder / "data", args.epochs, args.episodes)))
         uri = f"sqlite:///{folder}/mlflow.db"
         os.environ["MLFLOW_TRACKING_URI"] = uri
         argv = ["--config", str(path), "--variants", f"[{','.join(args.variants)}]",
@@ -100,7 +103,8 @@ def main() -> None:
             ray.shutdown()
     n = len(args.variants) * args.seeds
     same = metrics["local"] == metrics["ray"]
-    print(f"\n{n} child fits, {args.epochs} epochs each, data roots of their own")
+    print(f"\n{n} child fits, {args.epochs} epochs (at most) and {args.episodes} training "
+          "drives each, data roots of their own")
     print(f"  sequential, in this process     {times['local']:7.1f} s")
     print(f"  Ray tasks, one worker ({args.cpus} CPUs)  {times['ray']:7.1f} s  (Ray's start "
           f"included: {started:.1f} s)")
