@@ -393,12 +393,10 @@ def fit(argv: list[str] | Any | None = None) -> dict[str, float]:
     try:
         results = fit_pipeline(task, dm, system, logger, FitSettings(
             cli.sections, cli.config, cli.instantiate_trainer))
-    except (KeyboardInterrupt, SystemExit):
-        # Ctrl-C or SIGTERM (see main); Lightning turns the interrupt into SystemExit
-        close_run(logger, "KILLED")
-        raise
     except BaseException as exc:
-        if interrupted(exc):  # the interrupt hit a library that wrapped it (a store's write)
+        # Ctrl-C or SIGTERM (see main; Lightning turns the interrupt into SystemExit), also
+        # where a library caught it and raised its own error (a store's write)
+        if interrupted(exc):
             close_run(logger, "KILLED")
             raise
         closed = close_run(logger, "FAILED")
