@@ -172,7 +172,10 @@ def model_card(monitor, run, name: str, version: str) -> str:
         lines.append(
             f"- Camera mount (`monitor.mount: {config.mount}`): the deployment's running mean "
             f"frame is aligned with training's every {mount.every} frames from its "
-            f"{mount.min_frames}th; a move beyond clean cal deployments' (at most "
+            f"{mount.min_frames}th"
+            + (f", the ground let slide about row {mount.pivot:.0f} (a car off its line is no "
+               "move)" if mount.pivot is not None else "")
+            + "; a move beyond clean cal deployments' (at most "
             f"{last[0]:.1f} px sideways, {last[1]:.1f} px up or down and {last[2]:.1f} deg "
             f"of roll once settled; judged {side}) is "
             + ("undone before the encoder, and one beyond the search is an alarm."

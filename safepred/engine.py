@@ -33,7 +33,7 @@ from safepred.collection import CollectConfig, collect, share_controller
 from safepred.data.datamodule import SequenceDataModule, uint8_to_chw
 from safepred.data.latents import load_latents
 from safepred.data.store import EpisodeStore
-from safepred.errors import DataError, disk_full
+from safepred.errors import ConfigError, DataError, disk_full
 from safepred.evaluation import score_store
 from safepred.keys import digest
 from safepred.models.encoders import (
@@ -47,7 +47,7 @@ from safepred.oracle import oracle_metrics
 from safepred.registry import log_monitor
 from safepred.settings import make_cli
 from safepred.staging import appearance_views, fit_stage, train_stages
-from safepred.systems import make_system
+from safepred.systems import make_system, system_class
 from safepred.systems.base import System
 from safepred.tasks.base import SafetyTask
 from safepred.tracking import close_run, fit_logger, tracking_uri
@@ -277,6 +277,15 @@ def mount_inputs(dm: SequenceDataModule, episodes: int = 100) -> dict[str, Any]:
     return {"reference": total / max(count, 1), "clean": clean}
 
 
+def ground_camera(system: str) -> bool:
+    """Whether the system named ``system`` (its store's) looks ahead over the ground
+    (``System.ground_camera``); False for a name that no system answers to."""
+    try:
+        return bool(system_class(system).ground_camera)
+    except ConfigError:
+        return False
+
+
 def _cal_latents(dm: SequenceDataModule, latent_dir: Path | None):
     """The cal episodes' frame latents, what the shift score is fitted on (None without an
     encoder)."""
@@ -293,7 +302,7 @@ def register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, conf
     register it. The post-processor's last steps are fitted here: the camera mount's
     check (on train and cal frames) and the blur its domain admits (``admit_blur``)."""
     if task.postprocessor.alarm.config.mount != "off":
-        task.postprocessor.fit_mount(**mount_inputs(dm))
+        task.postprocessor.fit_mount(**mount_inputs(dm), ground=ground_camera(system))
     monitor = SafetyMonitor(task.predictor, dm.horizons, dm.window, dm.image_size,
                             dm.action_dim, task.postprocessor,
                             {"system": system, "label": dm.label,

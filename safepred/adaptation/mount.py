@@ -90,16 +90,40 @@ def _smooth(x: np.ndarray, r: int) -> np.ndarray:
     return x
 
 
+def shear(slide: float, pivot: float) -> np.ndarray:
+    """The 3 x 3 matrix of the ground's sideways slide under a car off its line: a point
+    on row y moves by ``slide * (y - pivot)`` pixels to the right (nothing on the horizon
+    row ``pivot``, most near the car). A lateral offset d of a camera at height H over a
+    ground plane is exactly this, with slide = -d / H: the car's own move, not the mount's."""
+    return np.array([[1.0, slide, -slide * pivot], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _moved(move: np.ndarray, slide: float, pivot: float | None, size) -> np.ndarray:
+    """The 2 x 3 matrix of a mount's ``move`` seen from a car whose ground slid by
+    ``slide`` about row ``pivot`` (``shear``; none without a pivot)."""
+    a = np.vstack([affine(*move, size=size), [0.0, 0.0, 1.0]])
+    return (a if pivot is None else a @ shear(slide, pivot))[:2]
+
+
+def horizon(reference: np.ndarray) -> float:
+    """The row of a mean frame whose horizontal edges are strongest (the horizon, where
+    the ground meets the sky): where ``shear`` pivots."""
+    gy = np.gradient(_smooth(np.asarray(reference, np.float64), 1), axis=0)
+    return float(np.argmax(np.abs(gy).mean(1)))
+
+
 def align(reference: np.ndarray, current: np.ndarray, max_angle: float = 15.0,
-          max_shift: float = 0.2, iterations: int = 12, cache: dict | None = None
-          ) -> tuple[np.ndarray, float]:
+          max_shift: float = 0.2, iterations: int = 12, cache: dict | None = None,
+          pivot: float | None = None) -> tuple[np.ndarray, float]:
     """The move (dx, dy, angle) that best maps mean frame ``reference`` (H, W) onto
     ``current``, and how well the moved reference then matches (the correlation of
     their edge images, 1 a perfect match). Gauss-Newton on the edge images' squared
     difference, started from the best of a grid of rolls within ``max_angle`` degrees,
     each with its translation by cross-correlation within ``max_shift`` of the frame's
     size; the move found stays within those limits. ``cache``: a dict that keeps what
-    depends on the reference alone (its edges, its rolled spectra) between calls."""
+    depends on the reference alone (its edges, its rolled spectra) between calls.
+    ``pivot``: the horizon row; the fit then also lets the ground slide about it
+    (``shear``: a car that keeps off its lane's centre), which is not part of the move."""
     cache = {} if cache is None else cache
     if "ref" not in cache:
         ref = _features(reference)
@@ -125,20 +149,26 @@ def align(reference: np.ndarray, current: np.ndarray, max_angle: float = 15.0,
                             np.float64)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
     cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    slide = 0.0
     for _ in range(iterations):
-        moved = warp(ref, affine(*move, size=(h, w)))
+        moved = warp(ref, _moved(move, slide, pivot, (h, w)))
         gy, gx = np.gradient(moved)
         # how the moved reference changes with each part: content that moves by v
-        # changes the image by -grad . v (a roll moves it about the centre, per degree)
+        # changes the image by -grad . v (a roll moves it about the centre, per degree;
+        # the ground's slide moves each row by its distance below the horizon)
         vx, vy = -(yy - cy - move[1]), xx - cx - move[0]
-        jac = -np.stack([gx[inner], gy[inner],
-                         (gx * vx + gy * vy)[inner] * np.pi / 180.0], 1)
+        parts = [gx[inner], gy[inner], (gx * vx + gy * vy)[inner] * np.pi / 180.0]
+        if pivot is not None:
+            parts.append((gx * (yy - move[1] - pivot))[inner])
+        jac = -np.stack(parts, 1)
         delta = np.linalg.lstsq(jac, cur[inner] - moved[inner], rcond=None)[0]
         delta = np.clip(delta, -2.0, 2.0)
-        move = np.clip(move + delta, -limit, limit)
-        if np.abs(delta).max() < 0.02:
+        move = np.clip(move + delta[:3], -limit, limit)
+        if pivot is not None:
+            slide = float(np.clip(slide + np.clip(delta[3], -0.05, 0.05), -0.5, 0.5))
+        if np.abs(delta[:3]).max() < 0.02 and (pivot is None or abs(delta[3]) < 1e-3):
             break
-    moved = warp(ref, affine(*move, size=(h, w)))[inner]
+    moved = warp(ref, _moved(move, slide, pivot, (h, w)))[inner]
     match = float(np.corrcoef(moved, cur[inner])[0, 1])
     return move, match
 
@@ -154,7 +184,7 @@ class Mount:
     at that stage, widened by ``margin`` (cal's deployments share drives, so their
     quantile is an estimate, not a bound) and never below ``floor`` (a pixel's half, half a
     degree: a smaller move costs the encoder nothing). A part whose threshold at a stage
-    exceeds a sixteenth of the search or twice the floor, whichever is larger (sideways,
+    exceeds an eighth of the search or twice the floor, whichever is larger (sideways,
     before the drives settle it), is not judged there: the monitor cannot yet tell.
 
     Args:
@@ -167,6 +197,10 @@ class Mount:
             stays within its thresholds.
         max_angle, max_shift: the widest roll searched (degrees) and the widest offset
             (a share of the frame's size); a move at either edge is beyond correcting.
+        ground: the camera looks ahead over the ground (``System.ground_camera``): the
+            alignment lets the ground slide about the reference's horizon row
+            (``shear``), so a car that keeps off its lane's centre, or drives elsewhere
+            under a new palette, is not read as a camera moved sideways.
     """
 
     #: the smallest threshold per part (px, px, degrees), and the widening of cal's
@@ -174,11 +208,13 @@ class Mount:
     margin = 1.5
 
     def __init__(self, min_frames: int = 100, every: int = 25, memory: int = 1600,
-                 quantile: float = 0.99, max_angle: float = 15.0, max_shift: float = 0.2
-                 ) -> None:
+                 quantile: float = 0.99, max_angle: float = 15.0, max_shift: float = 0.2,
+                 ground: bool = False) -> None:
         self.min_frames, self.every, self.memory = int(min_frames), int(every), int(memory)
         self.quantile, self.max_angle = float(quantile), float(max_angle)
-        self.max_shift = float(max_shift)
+        self.max_shift, self.ground = float(max_shift), bool(ground)
+        #: the row the ground slides about (``horizon`` of the reference; None: no slide)
+        self.pivot: float | None = None
         self.reference = np.zeros((0, 0))
         #: per stage (rows) and part of a move (dx, dy, angle): the largest clean estimate
         self.thresholds = np.full((self.stages, 3), np.inf)
@@ -205,6 +241,7 @@ class Mount:
         tracked as one deployment (the streams share drives: the thresholds are an
         estimate of the quantile, not a bound)."""
         self.reference = np.asarray(reference, np.float64)
+        self.pivot = horizon(self.reference) if self.ground else None
         self.cache = {}
         total = sum(len(g) for g in clean)
         if len(clean) < 10 or total < self.min_frames * 4:
@@ -232,19 +269,22 @@ class Mount:
 
     def judged(self, stage: int) -> np.ndarray:
         """Which parts (3,) a deployment at ``stage`` is judged on."""
-        return self.thresholds[stage] <= np.maximum(self.edge / 16, 2 * self.floor)
+        return self.thresholds[stage] <= np.maximum(self.edge / 8, 2 * self.floor)
 
     def state(self) -> dict:
         return {"reference": self.reference, "thresholds": self.thresholds,
                 "min_frames": self.min_frames,
                 "every": self.every, "memory": self.memory, "quantile": self.quantile,
-                "max_angle": self.max_angle, "max_shift": self.max_shift}
+                "max_angle": self.max_angle, "max_shift": self.max_shift,
+                "pivot": self.pivot}
 
     @classmethod
     def from_state(cls, state: dict) -> Mount:
         out = cls(int(state["min_frames"]), int(state["every"]), int(state["memory"]),
                   float(state["quantile"]), float(state["max_angle"]),
-                  float(state["max_shift"]))
+                  float(state["max_shift"]), ground=state.get("pivot") is not None)
+        # a model saved before the slide was fitted has no pivot: it aligns as it did
+        out.pivot = None if state.get("pivot") is None else float(state["pivot"])
         out.reference = np.asarray(state["reference"], np.float64)
         out.thresholds = np.asarray(state["thresholds"], np.float64).reshape(-1, 3)
         return out
@@ -285,7 +325,8 @@ class MountTracker:
                 (self.frames - self.mount.min_frames) % self.mount.every:
             return False
         move, self.match = align(self.mount.reference, self.mean, self.mount.max_angle,
-                                 self.mount.max_shift, cache=self.mount.cache)
+                                 self.mount.max_shift, cache=self.mount.cache,
+                                 pivot=self.mount.pivot)
         # the median of the last three estimates: one that a passing view aliases is
         # outvoted
         self._recent = (self._recent + [move])[-3:]

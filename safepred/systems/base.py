@@ -45,6 +45,9 @@ class System(gym.Env, ABC):
     #: Whether it takes ``randomize_appearance=True`` (a fresh look per episode:
     #: ``collect.randomized``, ``replay --shift``, ``uda``)
     randomizes: bool = False
+    #: Whether the camera looks ahead over the ground to a horizon (a car's): the mount
+    #: check then lets the ground slide under a car off its line (``adaptation.mount``)
+    ground_camera: bool = False
 
     def end_kind(self, terminated: bool, truncated: bool, info: dict[str, Any]) -> str:
         """How an episode ended (see ``safepred.data.windows.ENDS``)."""

@@ -4,20 +4,29 @@ import numpy as np
 import pytest
 
 from safepred.adaptation.corruptions import corrupt
-from safepred.adaptation.mount import Mount, MountTracker, affine, align, undo, warp
+from safepred.adaptation.mount import (
+    Mount,
+    MountTracker,
+    affine,
+    align,
+    horizon,
+    undo,
+    warp,
+)
 
 S = 32
 
 
-def road(rng, n: int, size: int = S) -> np.ndarray:
+def road(rng, n: int, size: int = S, offset: float = 0.0) -> np.ndarray:
     """``n`` frames (n, size, size, 3) uint8 of a synthetic road: a bright sky over a dark
     ground, a horizon a third of the way down and two lane lines converging on it, the
-    car wobbling a little in its lane from frame to frame, with sensor noise."""
+    car wobbling a little in its lane from frame to frame (and kept ``offset`` pixels,
+    at the frame's bottom, off the lane's centre), with sensor noise."""
     yy, xx = np.mgrid[0:size, 0:size].astype(float)
     horizon = size / 3
     out = np.empty((n, size, size, 3), np.uint8)
     for i in range(n):
-        wobble = rng.normal(0, 0.6)
+        wobble = offset + rng.normal(0, 0.6)
         img = np.where(yy < horizon, 200.0, 60.0)
         depth = np.clip((yy - horizon) / (size - horizon), 0, 1)
         for side in (-1, 1):
@@ -64,6 +73,42 @@ def test_the_geometric_corruptions_are_moves_the_mount_measures():
     for family, move in cases.items():
         found, _ = align(reference, gray(corrupt(frames, family, 2)).mean(0))
         assert np.allclose(found, move, atol=1.0), (family, found)
+
+
+def test_a_car_that_keeps_off_its_lanes_centre_is_no_camera_moved_sideways():
+    """Over the ground a car's sideways offset slides the near road more than the far (a
+    shear about the horizon), a camera turned sideways shifts every row alike: with the
+    ground's slide fitted (``pivot``) the first is no move and the second still one."""
+    rng = np.random.default_rng(4)
+    frames = road(rng, 300)
+    reference = gray(frames).mean(0)
+    pivot = horizon(reference)
+    assert abs(pivot - S / 3) <= 1
+    kept_off = gray(road(rng, 300, offset=4.0)).mean(0)
+    plain, _ = align(reference, kept_off)
+    slid, match = align(reference, kept_off, pivot=pivot)
+    assert abs(plain[0]) > 1.0  # without the slide the offset reads as the camera's
+    assert np.abs(slid).max() < 0.5 and match > 0.9
+    for car in (frames, road(rng, 300, offset=4.0)):  # a turned camera, the car anywhere
+        found, _ = align(reference, gray(corrupt(car, "shift", 2)).mean(0), pivot=pivot)
+        assert abs(found[0] - 0.08 * S) < 1.0 and abs(found[2]) < 1.0, found
+    rolled, _ = align(reference, gray(corrupt(frames, "roll", 2)).mean(0), pivot=pivot)
+    assert abs(rolled[2] - 8.0) < 1.0, rolled
+
+
+def test_a_mount_fitted_over_the_ground_keeps_its_horizon_and_an_older_one_aligns_as_it_did(
+        mount):
+    rng = np.random.default_rng(5)
+    clean = [gray(road(rng, int(rng.integers(30, 60)), offset=float(rng.normal(0, 2))))
+             for _ in range(12)]
+    ground = Mount(min_frames=20, every=5, memory=160, ground=True).fit(
+        mount.reference, clean, deployments=10)
+    assert ground.pivot == horizon(mount.reference) and mount.pivot is None
+    again = Mount.from_state(ground.state())
+    assert again.pivot == ground.pivot and again.ground
+    older = mount.state()
+    del older["pivot"]  # saved before the slide was fitted
+    assert Mount.from_state(older).pivot is None
 
 
 def test_a_clean_deployment_is_not_flagged_and_a_moved_one_is_once_judged(mount):
@@ -218,3 +263,17 @@ def test_a_drive_with_a_moved_camera_adapts_its_normalisation_as_the_loop_does(m
         steps = [mon.step(f, [0.0, 0.0]) for f in frames][2:]
         assert np.allclose(drive["p_safe"], np.stack([s["p_safe"] for s in steps]), atol=1e-5)
         assert np.array_equal(drive["alarm"], np.stack([s["alarm"] for s in steps]))
+
+
+def test_only_a_camera_over_the_ground_lets_the_ground_slide(mount):
+    from safepred.calibration.calibrators import Calibrator
+    from safepred.calibration.postprocess import PostProcessor
+    from safepred.engine import ground_camera
+
+    assert ground_camera("donkey")
+    assert not any(ground_camera(s) for s in ("cartpole", "carracing", "no-such-robot"))
+    rng = np.random.default_rng(7)
+    clean = [gray(road(rng, 40)) for _ in range(12)]
+    post = PostProcessor.of([Calibrator("none")] * 2, alarm=[0.5, 0.5])
+    assert post.fit_mount(mount.reference, clean).mount.pivot is None
+    assert post.fit_mount(mount.reference, clean, ground=True).mount.pivot is not None

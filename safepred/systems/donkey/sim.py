@@ -154,6 +154,7 @@ class DonkeySim(System):
     records_tubs = True
     redraws = True
     randomizes = True
+    ground_camera = True
 
     def write_tub(self, path, camera: list[np.ndarray], actions: np.ndarray,
                   states: np.ndarray, meta: dict) -> None:
