@@ -41,12 +41,23 @@ def gray(frames: np.ndarray) -> np.ndarray:
     return frames.mean(-1) / 255.0
 
 
-@pytest.fixture(scope="module")
-def mount():
+def _fitted(ground: bool) -> Mount:
     rng = np.random.default_rng(0)
     reference = gray(road(rng, 400)).mean(0)
     clean = [gray(road(rng, int(rng.integers(30, 60)))) for _ in range(20)]
-    return Mount(min_frames=20, every=5, memory=160).fit(reference, clean, deployments=20)
+    return Mount(min_frames=20, every=5, memory=160, ground=ground).fit(reference, clean,
+                                                                         deployments=20)
+
+
+@pytest.fixture(scope="module")
+def mount():
+    return _fitted(ground=False)
+
+
+@pytest.fixture(scope="module")
+def ground_mount():
+    """The same check for a camera over the ground (the ground's slide fitted)."""
+    return _fitted(ground=True)
 
 
 @pytest.mark.parametrize("move", [(3.0, 0.0, 0.0), (0.0, 0.0, 5.0), (-2.5, 1.5, -4.0),
@@ -97,13 +108,9 @@ def test_a_car_that_keeps_off_its_lanes_centre_is_no_camera_moved_sideways():
 
 
 def test_a_mount_fitted_over_the_ground_keeps_its_horizon_and_an_older_one_aligns_as_it_did(
-        mount):
-    rng = np.random.default_rng(5)
-    clean = [gray(road(rng, int(rng.integers(30, 60)), offset=float(rng.normal(0, 2))))
-             for _ in range(12)]
-    ground = Mount(min_frames=20, every=5, memory=160, ground=True).fit(
-        mount.reference, clean, deployments=10)
-    assert ground.pivot == horizon(mount.reference) and mount.pivot is None
+        mount, ground_mount):
+    ground = ground_mount
+    assert ground.pivot == horizon(ground.reference) and mount.pivot is None
     again = Mount.from_state(ground.state())
     assert again.pivot == ground.pivot and again.ground
     older = mount.state()
@@ -211,14 +218,17 @@ def test_a_drive_of_one_deployment_carries_the_mount_to_the_next_and_never_to_an
 
 
 @pytest.mark.parametrize("mode", ["detect", "adapt"])
-def test_the_runtime_on_the_car_checks_the_mount_as_the_torch_monitor_does(mount, mode,
-                                                                           tmp_path):
+@pytest.mark.parametrize("which", ["mount", "ground_mount"])
+def test_the_runtime_on_the_car_checks_the_mount_as_the_torch_monitor_does(which, mode,
+                                                                           tmp_path, request):
     from safepred.export import export
     from safepred.runtime import OnnxMonitor
 
+    mount = request.getfixturevalue(which)
     mon = _monitor(mount, mode)
     rt = OnnxMonitor.load(export(mon, tmp_path / "bundle"))
     assert rt.mount_mode == mode and rt.postprocessor.mount is not None
+    assert rt.postprocessor.mount.pivot == mount.pivot
     frames = corrupt(road(np.random.default_rng(6), 80), "shift", 1)
     moved = 0
     for f in frames:
