@@ -277,11 +277,15 @@ def mount_inputs(dm: SequenceDataModule, episodes: int = 100) -> dict[str, Any]:
     return {"reference": total / max(count, 1), "clean": clean}
 
 
-def ground_camera(system: str) -> bool:
-    """Whether the system named ``system`` (its store's) looks ahead over the ground
-    (``System.ground_camera``); False for a name that no system answers to."""
+def ground_camera(manifest: dict[str, Any]) -> bool:
+    """Whether the system that collected a store (its ``manifest``) looks ahead over the
+    ground (``System.ground_camera``): its ``system_kwargs.ground_camera`` where given (a
+    gymnasium env), else its class's; False for a system no class answers to."""
+    given = ((manifest.get("config") or {}).get("system_kwargs") or {}).get("ground_camera")
+    if given is not None:
+        return bool(given)
     try:
-        return bool(system_class(system).ground_camera)
+        return bool(system_class(str(manifest.get("system", ""))).ground_camera)
     except ConfigError:
         return False
 
@@ -302,7 +306,7 @@ def register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, conf
     register it. The post-processor's last steps are fitted here: the camera mount's
     check (on train and cal frames) and the blur its domain admits (``admit_blur``)."""
     if task.postprocessor.alarm.config.mount != "off":
-        task.postprocessor.fit_mount(**mount_inputs(dm), ground=ground_camera(system))
+        task.postprocessor.fit_mount(**mount_inputs(dm), ground=ground_camera(dm.store.manifest))
     monitor = SafetyMonitor(task.predictor, dm.horizons, dm.window, dm.image_size,
                             dm.action_dim, task.postprocessor,
                             {"system": system, "label": dm.label,

@@ -49,13 +49,15 @@ class GymnasiumSystem(System):
             ``{"class_path": ..., "init_args": {...}}``.
         crop: [top, bottom, left, right] of the render kept (None: all of it).
         state_names: names of the state's entries (None: s0, s1, ...).
+        ground_camera: the render looks ahead over the ground to a horizon
+            (``System.ground_camera``: the mount check lets the ground slide).
     """
 
     def __init__(self, image_size: int = 64, env_id: str = "", safe: str = "",
                  state: str | None = None, expert: str | None = None,
                  termination: str = "failure", env_kwargs: dict[str, Any] | None = None,
                  wrappers: list[Any] | None = None, crop: list[int] | None = None,
-                 state_names: list[str] | None = None) -> None:
+                 state_names: list[str] | None = None, ground_camera: bool = False) -> None:
         super().__init__(image_size)
         if not env_id:
             raise ConfigError("the gymnasium system needs system_kwargs.env_id (a registered "
@@ -67,6 +69,7 @@ class GymnasiumSystem(System):
             raise ConfigError(f"system_kwargs.termination must be one of {list(TERMINATIONS)}, "
                               f"got {termination!r}")
         self.name = env_id
+        self.ground_camera = bool(ground_camera)
         self.termination_implies_failure = termination == "failure"
         self._safe: Callable = dotted(safe, "system_kwargs.safe")
         self._state: Callable | None = dotted(state, "system_kwargs.state") if state else None

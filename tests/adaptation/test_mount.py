@@ -280,8 +280,12 @@ def test_only_a_camera_over_the_ground_lets_the_ground_slide(mount):
     from safepred.calibration.postprocess import PostProcessor
     from safepred.engine import ground_camera
 
-    assert ground_camera("donkey")
-    assert not any(ground_camera(s) for s in ("cartpole", "carracing", "no-such-robot"))
+    assert ground_camera({"system": "donkey"})
+    assert not any(ground_camera({"system": s}) for s in ("cartpole", "carracing", "nothing"))
+    gym = {"system": "gymnasium", "config": {"system_kwargs": {"env_id": "Pendulum-v1"}}}
+    assert not ground_camera(gym)
+    gym["config"]["system_kwargs"]["ground_camera"] = True  # a gymnasium car says so
+    assert ground_camera(gym)
     rng = np.random.default_rng(7)
     clean = [gray(road(rng, 40)) for _ in range(12)]
     post = PostProcessor.of([Calibrator("none")] * 2, alarm=[0.5, 0.5])

@@ -162,6 +162,8 @@ def test_a_registered_env_becomes_a_system_with_its_predicate_state_and_expert()
     assert info2["safe"] == (np.cos(info2["state"][0]) > 0)
     same = make_system("safepred.systems.GymnasiumSystem", 32, **PENDULUM)
     assert isinstance(same, GymnasiumSystem)
+    assert not system.ground_camera  # a pendulum seen from the side
+    assert make_system("gymnasium", 32, **PENDULUM, ground_camera=True).ground_camera
 
 
 @pytest.mark.parametrize("kwargs, says", [
