@@ -8,12 +8,14 @@ degraded frame in the loop lands where they were trained. With ``colour`` > 0 th
 perturbed half also gets a random affine map of its colours (``recolour``: a channel mix
 around the identity, sometimes permuted, and an offset per channel): what another track
 palette or another camera's colour response looks like, so the latent learns the scene's
-layout rather than its colours. With ``frames="structure"`` a VAE sees no colours at all:
-it encodes and reconstructs the frame's thin bright structures (``structure``: lane lines,
-markings), which keep their place whatever the palette, exposure or contrast; with
-``frames="levels"`` it reads each frame with its channels stretched to span 0..1
-(``levels``), so a darker, hazier, flatter or colour-cast camera gives the frame it was
-trained on.
+layout rather than its colours. With ``geometric`` > 0 the perturbed half is also seen
+through a camera moved on its mount (``remount``: turned sideways and rolled), so the
+latent reads where the car is, not where the camera points. With ``frames="structure"``
+a VAE sees no colours at all: it encodes and reconstructs the frame's thin bright
+structures (``structure``: lane lines, markings), which keep their place whatever the
+palette, exposure or contrast; with ``frames="levels"`` it reads each frame with its
+channels stretched to span 0..1 (``levels``), so a darker, hazier, flatter or
+colour-cast camera gives the frame it was trained on.
 """
 
 from __future__ import annotations
@@ -122,6 +124,42 @@ def recolour(x: torch.Tensor, strength: float, share: float = 0.5) -> torch.Tens
     return torch.where(keep, x, y)
 
 
+def moved(x: torch.Tensor, dx: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Images (B, 3, H, W) as a camera moved by ``dx`` pixels sideways and rolled by
+    ``angle`` degrees about the centre (each (B,)) sees them: the move of
+    ``adaptation.mount.affine(dx, 0, angle)``, bilinear, the border repeated."""
+    b, _, h, w = x.shape
+    t = torch.deg2rad(angle.to(x.dtype))
+    cos, sin, zero, one = t.cos(), t.sin(), torch.zeros_like(t), torch.ones_like(t)
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    # the forward move in pixel coordinates (x, y): p' = R (p - c) + c + (dx, 0)
+    fwd = torch.stack([torch.stack([cos, -sin, cx - cos * cx + sin * cy + dx.to(x.dtype)], -1),
+                       torch.stack([sin, cos, cy - sin * cx - cos * cy], -1),
+                       torch.stack([zero, zero, one], -1)], 1)
+    # grid_sample reads the source at normalised coordinates: n = (2 p + 1) / size - 1
+    norm = x.new_tensor([[2.0 / w, 0.0, 1.0 / w - 1.0], [0.0, 2.0 / h, 1.0 / h - 1.0],
+                         [0.0, 0.0, 1.0]])
+    theta = (norm @ torch.linalg.inv(fwd) @ torch.linalg.inv(norm))[:, :2]
+    grid = F.affine_grid(theta, [b, x.shape[1], h, w], align_corners=False)
+    return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+
+
+def remount(x: torch.Tensor, strength: float, share: float = 0.5) -> torch.Tensor:
+    """Images (B, 3, S, S) in [0, 1], a random ``share`` of them seen through a camera
+    moved on its mount: turned sideways by up to ``strength`` of the width and rolled by
+    up to 100 ``strength`` degrees (uniform, either way; one draw per image), as the
+    geometric families ``shift`` and ``roll`` move it. Pitch and zoom are left out: they
+    are the held-out families."""
+    b = x.shape[0]
+
+    def draw() -> torch.Tensor:
+        return (2 * torch.rand(b, device=x.device, dtype=x.dtype) - 1) * strength
+
+    y = moved(x, draw() * x.shape[-1], draw() * 100.0).clamp(0, 1)
+    keep = torch.rand(b, 1, 1, 1, device=x.device) >= share
+    return torch.where(keep, x, y)
+
+
 def photometric_range(intensity: tuple[float, float], strength: float
                       ) -> tuple[float, float]:
     """The range of mean intensity that ``photometric`` gives frames whose mean
@@ -135,15 +173,17 @@ def photometric_range(intensity: tuple[float, float], strength: float
 
 
 def _augmented(encoder: nn.Module, x: torch.Tensor, force: bool = False) -> torch.Tensor:
-    """The encoder's training inputs: ``x`` perturbed (photometric and colour) when it
-    trains with ``augment`` or ``colour`` (or ``force``: what the domain is fitted on)."""
+    """The encoder's training inputs: ``x`` perturbed (photometric, colour and mount)
+    when it trains with ``augment``, ``colour`` or ``geometric`` (or ``force``: what the
+    domain is fitted on)."""
     if not (encoder.training or force):
         return x
-    colour = getattr(encoder, "colour", 0.0)
-    if encoder.augment <= 0 and colour <= 0:
+    colour, geometric = getattr(encoder, "colour", 0.0), getattr(encoder, "geometric", 0.0)
+    if encoder.augment <= 0 and colour <= 0 and geometric <= 0:
         return x
     y = photometric(x, encoder.augment, share=1.0) if encoder.augment > 0 else x
     y = recolour(y, colour, share=1.0) if colour > 0 else y
+    y = remount(y, geometric, share=1.0) if geometric > 0 else y
     keep = torch.rand(x.shape[0], 1, 1, 1, device=x.device) >= 0.5
     return torch.where(keep, x, y)
 
@@ -211,7 +251,7 @@ class VAE(nn.Module):
     def __init__(self, image_size: int = 64, latent_dim: int = 32,
                  channels: tuple[int, ...] = (32, 64, 128, 256), kl_weight: float = 1.0,
                  augment: float = 0.0, colour: float = 0.0, state_weight: float = 0.0,
-                 frames: str = "rgb") -> None:
+                 frames: str = "rgb", geometric: float = 0.0) -> None:
         super().__init__()
         if frames not in FRAMES:
             raise ValueError(f"VAE frames must be one of {list(FRAMES)}, got {frames!r}")
@@ -221,6 +261,7 @@ class VAE(nn.Module):
             raise ValueError(f"VAE image_size must be a multiple of 16, got {image_size}")
         self.image_size, self.latent_dim, self.kl_weight = image_size, latent_dim, kl_weight
         self.augment, self.colour = float(augment), float(colour)
+        self.geometric = float(geometric)
         self.channels = tuple(channels)
         self.grid = image_size // 16
         flat = channels[-1] * self.grid**2
@@ -284,12 +325,13 @@ class VQVAE(nn.Module):
     def __init__(self, image_size: int = 64, tokens: int = 4, code_dim: int = 8,
                  codebook_size: int = 64, channels: tuple[int, ...] = (32, 64, 128, 256),
                  beta: float = 0.25, augment: float = 0.0, colour: float = 0.0,
-                 state_weight: float = 0.0) -> None:
+                 state_weight: float = 0.0, geometric: float = 0.0) -> None:
         super().__init__()
         self.state_weight = float(state_weight)
         if image_size % 16:
             raise ValueError(f"VQVAE image_size must be a multiple of 16, got {image_size}")
         self.augment, self.colour = float(augment), float(colour)
+        self.geometric = float(geometric)
         self.image_size, self.tokens, self.code_dim = image_size, tokens, code_dim
         self.codebook_size, self.beta, self.channels = codebook_size, beta, tuple(channels)
         self.latent_dim = tokens * code_dim

@@ -24,23 +24,24 @@ from safepred.models.spec import buildable
 
 def make_encoder(kind: str, image_size: int, latent_dim: int, kl_weight: float = 1.0,
                  augment: float = 0.0, colour: float = 0.0, state_weight: float = 0.0,
-                 frames: str = "rgb") -> VAE | VQVAE:
+                 frames: str = "rgb", geometric: float = 0.0) -> VAE | VQVAE:
     """A VAE (``vae``) or VQ-VAE (``vqvae``) with a flat latent of ``latent_dim``, trained
     with photometric augmentation of strength ``augment``, colour augmentation of
-    strength ``colour`` and state supervision of weight ``state_weight`` (0: none), reading
-    ``frames`` (a VAE only: ``rgb``, ``structure`` or ``levels``; see ``encoders``)."""
-    if augment < 0 or colour < 0 or state_weight < 0:
-        raise ValueError(f"augment, colour and state_weight must be >= 0, got {augment}, "
-                         f"{colour}, {state_weight}")
+    strength ``colour``, a moved mount of strength ``geometric`` and state supervision of
+    weight ``state_weight`` (0: none), reading ``frames`` (a VAE only: ``rgb``,
+    ``structure`` or ``levels``; see ``encoders``)."""
+    if augment < 0 or colour < 0 or state_weight < 0 or not 0 <= geometric <= 0.5:
+        raise ValueError(f"augment, colour and state_weight must be >= 0 and geometric in "
+                         f"[0, 0.5], got {augment}, {colour}, {state_weight}, {geometric}")
     if kind == "vae":
         return VAE(image_size, latent_dim, kl_weight=kl_weight, augment=augment, colour=colour,
-                   state_weight=state_weight, frames=frames)
+                   state_weight=state_weight, frames=frames, geometric=geometric)
     if frames != "rgb":
         raise ValueError(f"frames={frames!r} needs the VAE encoder, not {kind!r}")
     if kind == "vqvae":
         tokens = 4
         return VQVAE(image_size, tokens=tokens, code_dim=latent_dim // tokens, augment=augment,
-                     colour=colour, state_weight=state_weight)
+                     colour=colour, state_weight=state_weight, geometric=geometric)
     raise ValueError(f"unknown encoder {kind!r}; use vae or vqvae")
 
 
@@ -127,11 +128,12 @@ class MonolithicSequence(SafetyPredictor):
                  hidden: int = 64, kl_weight: float = 1.0, augment: float = 0.0,
                  colour: float = 0.0, state_weight: float = 0.0,
                  frames: Literal["rgb", "structure", "levels"] = "rgb", views: int = 0,
-                 views_per_frame: int = 2) -> None:
+                 views_per_frame: int = 2, geometric: float = 0.0) -> None:
         super().__init__(horizons, image_size, action_dim)
         self.kind = kind
         self.encoder = encoder = make_encoder(encoder, image_size, latent_dim, kl_weight,
-                                              augment, colour, state_weight, frames)
+                                              augment, colour, state_weight, frames,
+                                              geometric)
         self._set_views(views, views_per_frame)
         self.seq = SequenceModel(kind, encoder.latent_dim + action_dim, hidden)
         self.head = nn.Linear(self.seq.out_features, horizons)
@@ -157,12 +159,12 @@ class CompositeLatentPredictor(SafetyPredictor):
                  kl_weight: float = 1.0, augment: float = 0.0, colour: float = 0.0,
                  state_weight: float = 0.0,
                  frames: Literal["rgb", "structure", "levels"] = "rgb", views: int = 0,
-                 views_per_frame: int = 2) -> None:
+                 views_per_frame: int = 2, geometric: float = 0.0) -> None:
         super().__init__(horizons, image_size, action_dim)
         if forecaster == "vq_transformer":
             encoder = "vqvae"
         encoder = make_encoder(encoder, image_size, latent_dim, kl_weight, augment, colour,
-                               state_weight, frames)
+                               state_weight, frames, geometric)
         self.encoder, self.out_steps, self.kind = encoder, out_steps, forecaster
         self._set_views(views, views_per_frame)
         d = encoder.latent_dim
@@ -198,10 +200,10 @@ class CompositeImagePredictor(SafetyPredictor):
                  forecaster: Literal["lstm", "bilstm", "transformer"] = "lstm",
                  latent_dim: int = 32, hidden: int = 128, evaluator_hidden: int = 128,
                  kl_weight: float = 1.0, augment: float = 0.0, colour: float = 0.0,
-                 state_weight: float = 0.0) -> None:
+                 state_weight: float = 0.0, geometric: float = 0.0) -> None:
         super().__init__(horizons, image_size, action_dim)
         encoder = make_encoder("vae", image_size, latent_dim, kl_weight, augment, colour,
-                               state_weight)
+                               state_weight, geometric=geometric)
         self.encoder, self.out_steps, self.kind = encoder, 1, forecaster
         self.forecaster = LatentForecaster(forecaster, encoder.latent_dim, action_dim, horizons,
                                            1, hidden)

@@ -112,7 +112,8 @@ class Stage:
 
 
 ENCODER = Stage("encoder", "encoder", "images", reconstruction,
-                hparams=("kl_weight", "augment", "colour", "state_weight", "frames"),
+                hparams=("kl_weight", "augment", "colour", "state_weight", "frames",
+                         "geometric"),
                 frozen_encoder=False)
 #: last, after every stage that reads latents: the invariance to appearance (a
 #: predictor's ``views`` > 0). The encoder moves from its trained weights at 0.3 of the

@@ -129,11 +129,55 @@ def test_recolour_maps_a_share_of_the_batch_through_random_affine_colour_maps():
     assert len(augmented_intensities(make_encoder("vae", 16, 8), x, 2)) == 0
 
 
+def test_a_moved_mount_is_the_alignments_own_move():
+    """``moved`` turns and rolls a frame exactly as ``adaptation.mount.affine`` / ``warp``
+    (the geometric families and the mount check) do, border repeated; ``remount`` moves a
+    share of the batch, each image by its own draw within the strength."""
+    import numpy as np
+
+    from safepred.adaptation.mount import affine, warp
+    from safepred.models.encoders import moved, remount
+
+    torch.manual_seed(0)
+    x = torch.rand(3, 3, 16, 20, dtype=torch.float64)  # not square: rows and columns differ
+    dx = torch.tensor([3.0, -2.5, 0.0], dtype=torch.float64)
+    angle = torch.tensor([0.0, 7.0, -12.0], dtype=torch.float64)
+    y = moved(x, dx, angle).numpy()
+    for i in range(3):
+        want = warp(x[i].numpy(), affine(dx=float(dx[i]), angle=float(angle[i]), size=(16, 20)))
+        assert np.abs(y[i] - want).max() < 1e-9
+    _, y, changed = _perturbed_share(lambda x: remount(x, 0.1), 0.2, 0.8)
+    assert changed.any() and (~changed).any()
+    edge = torch.zeros(2, 3, 16, 16)
+    edge[..., 8:] = 1.0  # a vertical step at column 8: a sideways move shifts it
+    ones = torch.ones(2)
+    assert torch.allclose(moved(edge, 2 * ones, 0 * ones)[..., 10:], torch.ones(1))
+    assert torch.allclose(moved(edge, 2 * ones, 0 * ones)[..., :9], torch.zeros(1))
+
+
+@pytest.mark.parametrize("kind", ["vae", "vqvae"])
+def test_a_geometric_encoder_trains_for_the_unmoved_frame(kind):
+    """With ``geometric`` the perturbed half is a moved view whose latent is pulled to the
+    unmoved frame's; eval mode never moves a frame; the strength is bounded."""
+    from safepred.models.predictors import make_encoder
+
+    torch.manual_seed(0)
+    x = torch.rand(8, 3, 16, 16)
+    encoder = make_encoder(kind, 16, 8, geometric=0.1)
+    assert encoder.geometric == 0.1
+    out = encoder.train().loss(x)
+    assert out["consistency"] > 0 and torch.isfinite(out["loss"])
+    encoder.eval()
+    assert torch.equal(encoder.encode(x), encoder.encode(x))
+    with pytest.raises(ValueError, match="geometric in"):
+        make_encoder(kind, 16, 8, geometric=0.8)
+
+
 def test_augmentation_is_part_of_the_encoder_stage_key():
     from safepred.models import MonolithicSequence
     from safepred.tasks import task_for
 
-    for name in ("augment", "colour", "state_weight"):
+    for name in ("augment", "colour", "state_weight", "geometric"):
         specs = [task_for(MonolithicSequence(2, 16, 2, **{name: a}), [2, 4]).stage_spec(
             "encoder") for a in (0.0, 0.5)]
         assert specs[0]["hparams"][name] == 0.0 and specs[1]["hparams"][name] == 0.5
