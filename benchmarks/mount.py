@@ -7,6 +7,11 @@ as one deployment, in order (what the monitor learns of its mount carries from o
 to the next, as ``step`` over them would), under each condition: ``clean`` and
 ``<family>-<severity>`` of the geometric families (``corruptions.GEOMETRIC``: shift and
 roll may guide a choice, pitch and zoom are held out), once per ``monitor.mount`` mode.
+With ``--draw`` (Donkey) the simulator draws each drive again from its recorded poses
+through a camera that moved on the car (``systems.donkey.sim.moved_camera``: turned,
+rolled, pitched, a narrower lens), so the view's border shows what that camera sees rather
+than a repeated border, which an encoder trained on warped views could read as the move;
+``clean`` is then the drive drawn again through the camera as it was.
 
 Per condition, mode and horizon: AUROC and ECE of P(safe) over every window, the ECE over
 the windows the monitor vouches for (not flagged), the served alarm's F1 and FPR (safe =
@@ -29,7 +34,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import safepred
-from safepred.adaptation.corruptions import GEOMETRIC, GEOMETRIC_HELD_OUT, corrupt
+from safepred.adaptation.corruptions import GEOMETRIC, GEOMETRIC_HELD_OUT, SEVERITIES, corrupt
 from safepred.calibration.alarm import MOUNT
 from safepred.calibration.metrics import auroc, ece, f1_score, false_positive_rate
 from safepred.collect import config_from_args
@@ -37,10 +42,36 @@ from safepred.collection import collect, share_controller
 from safepred.evaluation import episode_metrics, pool_drives, score_store, store_truths
 
 
-def rows_for(monitor, store, truths, condition: str, mode: str, seed: int, fps) -> list[dict]:
-    """One condition under one mount mode: a row per horizon (module doc)."""
-    images = None
+def drawn(base, store, condition: str):
+    """``images(frames, e)`` that draws episode e again from its recorded poses through
+    the camera of ``condition`` (``clean``: the camera as it was), by the simulator."""
+    from safepred.systems import make_system
+    from safepred.systems.donkey.sim import moved_camera
+
+    kwargs = dict(base.system_kwargs)
     if condition != "clean":
+        family, severity = condition.rsplit("-", 1)
+        kwargs.update(moved_camera(family, SEVERITIES[family][int(severity) - 1],
+                                   kwargs.get("camera_hfov_deg", 100.0),
+                                   kwargs.get("camera_pitch_deg", 18.0)))
+    system = make_system(base.system, base.image_size, **kwargs)
+    if not hasattr(system, "appearance_views"):
+        raise SystemExit(f"--draw needs a system that draws recorded drives again "
+                         f"(Donkey), not {base.system}")
+    names, look = list(store.manifest.get("state_names", [])), int(system.appearance_seed)
+    episodes = store.names()
+
+    def images(frames, e):
+        states = np.asarray(store.load(episodes[e]).states)
+        return system.appearance_views(frames, states, names, look, np.arange(len(frames)))
+    return images
+
+
+def rows_for(monitor, store, truths, condition: str, mode: str, seed: int, fps,
+             images=None) -> list[dict]:
+    """One condition under one mount mode: a row per horizon (module doc); ``images``:
+    the drives' frames as that condition shows them (default: ``corrupt``'s warp)."""
+    if images is None and condition != "clean":
         family, severity = condition.rsplit("-", 1)
         images = lambda frames, e: corrupt(frames, family, int(severity),  # noqa: E731
                                            seed=seed * 100003 + e)
@@ -81,6 +112,8 @@ def main() -> None:
     ap.add_argument("--families", nargs="+", default=list(GEOMETRIC), choices=GEOMETRIC)
     ap.add_argument("--severities", nargs="+", type=int, default=[1, 2, 3])
     ap.add_argument("--modes", nargs="+", default=list(MOUNT), choices=MOUNT)
+    ap.add_argument("--draw", action="store_true",
+                    help="draw the moved camera with the simulator (Donkey), not a warp")
     ap.add_argument("--out", default="mount_benchmark.json")
     args = ap.parse_args()
     base = config_from_args(["--config", args.config])
@@ -96,12 +129,17 @@ def main() -> None:
     conditions = ["clean"] + [f"{f}-{s}" for f in args.families for s in args.severities]
     rows = []
     for cond in tqdm(conditions, desc="mount", unit="condition"):
+        images = drawn(base, store, cond) if args.draw else None
         for mode in args.modes:
-            rows += rows_for(monitor, store, truths, cond, mode, args.seed, base.frame_rate())
+            rows += rows_for(monitor, store, truths, cond, mode, args.seed, base.frame_rate(),
+                             images)
     Path(args.out).write_text(json.dumps({"model": args.model, "seed": args.seed,
-                                          "episodes": len(store), "rows": rows}, indent=1))
-    print(f"{len(store)} fresh drives (seed {args.seed}) scored as one deployment; model "
-          f"{args.model}; saved mode {monitor.postprocessor.alarm.config.mount}")
+                                          "episodes": len(store), "drawn": args.draw,
+                                          "rows": rows}, indent=1))
+    how = "drawn by the simulator" if args.draw else "warped"
+    print(f"{len(store)} fresh drives (seed {args.seed}) scored as one deployment, moved "
+          f"views {how}; model {args.model}; saved mode "
+          f"{monitor.postprocessor.alarm.config.mount}")
     print("\n| condition | mount | k | AUROC | ECE (vouched) | alarm F1 / FPR | flagged | "
           "moved seen | good drives alarmed | nuisance / 1000 | move found (dx, dy, roll) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")

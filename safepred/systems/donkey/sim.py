@@ -112,12 +112,18 @@ def world_texture(
     return half, res, np.clip(img, 0, 255).astype(np.uint8)
 
 
-def _camera_rays(height: float, pitch_deg: float, hfov_deg: float):
-    """Ground-plane coordinates (forward, left) of each pixel below the horizon."""
+def _camera_rays(height: float, pitch_deg: float, hfov_deg: float, yaw_deg: float = 0.0,
+                 roll_deg: float = 0.0):
+    """Ground-plane coordinates (forward, left) of each pixel below the horizon, for a
+    camera pitched down by ``pitch_deg``, turned left by ``yaw_deg`` and rolled by
+    ``roll_deg`` (the picture turns clockwise by that much) on the car."""
     f = (CAMERA_W / 2) / math.tan(math.radians(hfov_deg) / 2)
     u = np.arange(CAMERA_W) + 0.5 - CAMERA_W / 2
     v = np.arange(CAMERA_H) + 0.5 - CAMERA_H / 2
     uu, vv = np.meshgrid(u, v)
+    if roll_deg:  # the pixel's direction in the unrolled camera
+        r = math.radians(roll_deg)
+        uu, vv = uu * math.cos(r) + vv * math.sin(r), -uu * math.sin(r) + vv * math.cos(r)
     pitch = math.radians(pitch_deg)
     # camera ray (right, down, forward) -> car frame (forward, left, up)
     fwd = f * math.cos(pitch) - vv * math.sin(pitch)
@@ -127,7 +133,33 @@ def _camera_rays(height: float, pitch_deg: float, hfov_deg: float):
     t = np.where(hit, height / np.where(hit, -up, 1), 0)
     dist = np.where(hit, t * fwd, 0)
     hit &= dist < 25.0
-    return hit, (t * fwd)[hit], (t * left)[hit], vv
+    gf, gl = (t * fwd)[hit], (t * left)[hit]
+    if yaw_deg:
+        y = math.radians(yaw_deg)
+        gf, gl = gf * math.cos(y) - gl * math.sin(y), gf * math.sin(y) + gl * math.cos(y)
+    return hit, gf, gl, vv
+
+
+def moved_camera(family: str, amount: float, hfov_deg: float = 100.0,
+                 pitch_deg: float = 18.0) -> dict[str, float]:
+    """The camera keyword arguments of a ``DonkeySim`` whose camera moved on the car as
+    the geometric family ``family`` (``adaptation.corruptions``) moves the view by
+    ``amount``: ``shift`` (a share of the width: the camera turned so that the picture's
+    centre moves sideways by that much), ``roll`` (degrees), ``pitch`` (a share of the
+    height: the centre moves down by that much) or ``zoom`` (a magnification: a narrower
+    field of view). Drawn by the simulator, the moved view has what the camera sees at its
+    borders, not a repeated border."""
+    f = (CAMERA_W / 2) / math.tan(math.radians(hfov_deg) / 2)
+    if family == "shift":
+        return {"camera_yaw_deg": math.degrees(math.atan(amount * CAMERA_W / f))}
+    if family == "roll":
+        return {"camera_roll_deg": float(amount)}
+    if family == "pitch":
+        return {"camera_pitch_deg": pitch_deg - math.degrees(math.atan(amount * CAMERA_H / f))}
+    if family == "zoom":
+        half = math.atan(math.tan(math.radians(hfov_deg) / 2) / amount)
+        return {"camera_hfov_deg": math.degrees(2 * half)}
+    raise ValueError(f"no camera move for family {family!r}; use shift, roll, pitch or zoom")
 
 
 class DonkeySim(System):
@@ -143,6 +175,9 @@ class DonkeySim(System):
         dt: control period (donkeycar drives at 20 Hz).
         max_speed: top speed in m/s at full throttle.
         crash_offset: leaving the road by this many metres ends the episode.
+        camera_height, camera_pitch_deg, camera_hfov_deg, camera_yaw_deg,
+            camera_roll_deg: the camera's mount and lens (``moved_camera``: a mount that
+            moved).
     """
 
     name = "donkey"
@@ -194,6 +229,8 @@ class DonkeySim(System):
         camera_height: float = 0.25,
         camera_pitch_deg: float = 18.0,
         camera_hfov_deg: float = 100.0,
+        camera_yaw_deg: float = 0.0,
+        camera_roll_deg: float = 0.0,
     ) -> None:
         super().__init__(image_size)
         self.action_space = gym.spaces.Box(
@@ -206,7 +243,7 @@ class DonkeySim(System):
         self.dt, self.max_speed, self.crash_offset = dt, max_speed, crash_offset
         self.wheelbase, self.max_steer = 0.26, math.radians(28)
         self._hit, self._gf, self._gl, vv = _camera_rays(
-            camera_height, camera_pitch_deg, camera_hfov_deg
+            camera_height, camera_pitch_deg, camera_hfov_deg, camera_yaw_deg, camera_roll_deg
         )
         sky_t = np.clip((vv[~self._hit] + CAMERA_H / 2) / CAMERA_H, 0, 1)[:, None]
         self._sky_t = sky_t

@@ -83,3 +83,44 @@ def test_a_tub_without_yaw_is_drawn_again_from_its_direction_of_travel():
         assert "position" in str(exc)
     else:
         raise AssertionError("a drive without positions was drawn")
+
+
+def test_a_camera_moved_on_the_car_is_drawn_as_the_geometric_family_moves_the_view():
+    """A camera turned, pitched or zoomed by ``moved_camera``'s amount moves the picture as
+    the warped family does (the mount alignment finds the family's move, in pixels of the
+    64-pixel frame), with the scene, not a repeated border, at its edges; no move draws
+    the frame as before."""
+    import pytest
+
+    from safepred.adaptation.corruptions import corrupt
+    from safepred.adaptation.mount import align, horizon
+    from safepred.systems.donkey.sim import moved_camera
+
+    sim = DonkeySim(64)
+    sim.reset(seed=3)
+    states = []
+    for _ in range(60):
+        sim.step(sim.expert_action())
+        states.append(sim.state())
+    states, names, steps = np.array(states), list(sim.state_names), np.arange(60)
+    clean = sim.appearance_views(None, states, names, 0, steps)
+    assert np.array_equal(DonkeySim(64, camera_yaw_deg=0.0, camera_roll_deg=0.0)
+                          .appearance_views(None, states, names, 0, steps), clean)
+    ref = clean.mean(-1).mean(0)
+    for family, amount, want in (("shift", 0.08, (5.1, 0.0)), ("pitch", 0.08, (0.0, 5.1)),
+                                 ("zoom", 1.15, (0.0, -1.8))):
+        view = DonkeySim(64, **moved_camera(family, amount)).appearance_views(
+            None, states, names, 0, steps)
+        move, _ = align(ref, view.mean(-1).mean(0), pivot=horizon(ref))
+        assert np.allclose(move[:2], want, atol=0.6), (family, move)
+        if family == "shift":  # the turned camera sees the scene at its left edge, where
+            # the warp repeats the border column
+            warped = corrupt(clean, "shift", 2)
+            assert np.abs(np.diff(warped[:, 40:, :4].astype(float), axis=2)).max() == 0
+            assert np.abs(np.diff(view[:, 40:, :4].astype(float), axis=2)).mean() > 0.5
+    rolled = DonkeySim(64, **moved_camera("roll", 5.0)).appearance_views(
+        None, states, names, 0, steps)
+    move, _ = align(ref, rolled.mean(-1).mean(0), pivot=horizon(ref))
+    assert 5.0 <= move[2] <= 7.5  # 5 deg on the 4:3 camera, squeezed into a square frame
+    with pytest.raises(ValueError, match="no camera move"):
+        moved_camera("blur", 1.0)
