@@ -62,7 +62,8 @@ def score_condition(monitor, store, condition: str, seed: int) -> list[dict[str,
     family, severity = (condition.rsplit("-", 1) + [None])[:2] \
         if condition not in ("clean", "appearance") else (None, None)
     images = None if family is None else \
-        (lambda frames, e: corrupt(frames, family, int(severity), seed=seed * 100003 + e))
+        (lambda frames, e: corrupt(frames, family, int(severity), seed=seed * 100003 + e,
+                                   aspect=getattr(monitor.postprocessor.mount, "aspect", 1.0)))
     s = score_store(monitor, store, images)
     n = len(s["episode"])
     shifted = s.get("shifted", np.zeros(n, bool))

@@ -175,6 +175,8 @@ def model_card(monitor, run, name: str, version: str) -> str:
             f"{mount.min_frames}th"
             + (f", the ground let slide about row {mount.pivot:.0f} (a car off its line is no "
                "move)" if mount.pivot is not None else "")
+            + (f", a roll taken in the camera's pixels (its picture squeezed "
+               f"{mount.aspect:.2f}:1 into the frame)" if mount.aspect != 1.0 else "")
             + "; a move beyond clean cal deployments' (at most "
             f"{last[0]:.1f} px sideways, {last[1]:.1f} px up or down and {last[2]:.1f} deg "
             f"of roll once settled; judged {side}) is "

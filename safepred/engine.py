@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import json
 import random
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -277,17 +278,34 @@ def mount_inputs(dm: SequenceDataModule, episodes: int = 100) -> dict[str, Any]:
     return {"reference": total / max(count, 1), "clean": clean}
 
 
-def ground_camera(manifest: dict[str, Any]) -> bool:
-    """Whether the system that collected a store (its ``manifest``) looks ahead over the
-    ground (``System.ground_camera``): its ``system_kwargs.ground_camera`` where given (a
-    gymnasium env), else its class's; False for a system no class answers to."""
-    given = ((manifest.get("config") or {}).get("system_kwargs") or {}).get("ground_camera")
-    if given is not None:
-        return bool(given)
+def camera_geometry(manifest: dict[str, Any]) -> tuple[bool, float]:
+    """How the camera of the system that collected a store (its ``manifest``) sees: whether
+    it looks ahead over the ground (``System.ground_camera``; its
+    ``system_kwargs.ground_camera`` where given, a gymnasium env) and its picture's squeeze
+    into the frame (``System.camera_aspect``, read from the system built as the store's
+    config says, after its first frame). A system no class answers to: (False, 1.0)."""
+    config = manifest.get("config") or {}
+    kwargs = dict(config.get("system_kwargs") or {})
+    given = kwargs.get("ground_camera")
     try:
-        return bool(system_class(str(manifest.get("system", ""))).ground_camera)
+        cls = system_class(str(manifest.get("system", "")))
     except ConfigError:
-        return False
+        return bool(given), 1.0
+    ground = bool(cls.ground_camera if given is None else given)
+    size = int((manifest.get("image_shape") or [64])[0])
+    try:
+        system = make_system(str(manifest["system"]), size, **kwargs)
+    except (ConfigError, TypeError, ValueError):
+        return ground, float(cls.camera_aspect)
+    try:
+        system.reset(seed=0)
+    except Exception as exc:  # noqa: BLE001 - the check is fitted anyway, square
+        warnings.warn(f"the camera's aspect could not be read from a first frame of "
+                      f"{manifest['system']} ({exc}); the mount check takes "
+                      f"{cls.camera_aspect}", stacklevel=2)
+    finally:
+        system.close()
+    return ground, float(system.camera_aspect)
 
 
 def _cal_latents(dm: SequenceDataModule, latent_dir: Path | None):
@@ -306,7 +324,8 @@ def register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, conf
     register it. The post-processor's last steps are fitted here: the camera mount's
     check (on train and cal frames) and the blur its domain admits (``admit_blur``)."""
     if task.postprocessor.alarm.config.mount != "off":
-        task.postprocessor.fit_mount(**mount_inputs(dm), ground=ground_camera(dm.store.manifest))
+        ground, aspect = camera_geometry(dm.store.manifest)
+        task.postprocessor.fit_mount(**mount_inputs(dm), ground=ground, aspect=aspect)
     monitor = SafetyMonitor(task.predictor, dm.horizons, dm.window, dm.image_size,
                             dm.action_dim, task.postprocessor,
                             {"system": system, "label": dm.label,

@@ -178,14 +178,15 @@ def _degradation(degrade: str | None) -> tuple[str, int] | None:
     return family, int(severity)
 
 
-def _degraded(drives, degrade: tuple[str, int] | None, seed: int):
-    """``drives`` with every frame under the camera degradation ``degrade``."""
+def _degraded(drives, degrade: tuple[str, int] | None, seed: int, aspect: float = 1.0):
+    """``drives`` with every frame under the camera degradation ``degrade`` (a roll
+    through the camera's squeeze ``aspect``)."""
     if degrade is None:
         yield from drives
         return
 
     for e, (name, images, *rest) in enumerate(drives):
-        yield (name, corrupt(images, *degrade, seed * 100003 + e), *rest)
+        yield (name, corrupt(images, *degrade, seed * 100003 + e, aspect=aspect), *rest)
 
 
 def _tub_drives(tubs: list[str], label, image_size: int):
@@ -224,7 +225,8 @@ def _main(argv: list[str] | None) -> None:
     system = monitor.info.get("system", "custom")
     out = Path(args.out)
     fps = None if args.tub or args.collect is None else args.collect.frame_rate()
-    metrics = replay(monitor, _degraded(_episodes(args), degrade, args.seed), out,
+    aspect = getattr(monitor.postprocessor.mount, "aspect", 1.0)
+    metrics = replay(monitor, _degraded(_episodes(args), degrade, args.seed, aspect), out,
                      args.online, args.figures, args.progress, args.oracle, fps)
     if args.shift and monitor.shift is not None and args.collect is not None \
             and args.look == "camera":

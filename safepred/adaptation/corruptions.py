@@ -20,6 +20,7 @@ Noise is drawn from ``seed`` only, so a benchmark's frames are the same on every
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 
@@ -127,8 +128,8 @@ def _shift(x: np.ndarray, s: float, rng) -> np.ndarray:
     return _moved(x, affine(dx=s * x.shape[2], size=x.shape[1:3]))
 
 
-def _roll(x: np.ndarray, s: float, rng) -> np.ndarray:
-    return _moved(x, affine(angle=s, size=x.shape[1:3]))
+def _roll(x: np.ndarray, s: float, rng, aspect: float = 1.0) -> np.ndarray:
+    return _moved(x, affine(angle=s, size=x.shape[1:3], aspect=aspect))
 
 
 def _pitch(x: np.ndarray, s: float, rng) -> np.ndarray:
@@ -146,8 +147,11 @@ FAMILIES: dict[str, Callable[[np.ndarray, float, np.random.Generator], np.ndarra
     "shift": _shift, "roll": _roll, "pitch": _pitch, "zoom": _zoom}
 
 
-def corrupt(frames: np.ndarray, family: str, severity: int, seed: int = 0) -> np.ndarray:
+def corrupt(frames: np.ndarray, family: str, severity: int, seed: int = 0,
+            aspect: float = 1.0) -> np.ndarray:
     """``frames`` (T, H, W, 3) uint8 under ``family`` at ``severity`` (1..3), as uint8.
+    ``aspect``: the camera picture's squeeze into the frame (``System.camera_aspect``): a
+    ``roll`` turns the camera, seen through the squeeze (``adaptation.mount.affine``).
 
     Raises:
         ValueError: an unknown family or severity, or frames of another shape or dtype.
@@ -160,6 +164,6 @@ def corrupt(frames: np.ndarray, family: str, severity: int, seed: int = 0) -> np
     x = np.asarray(frames)
     if x.dtype != np.uint8 or x.ndim != 4 or x.shape[-1] != 3:
         raise ValueError(f"frames must be uint8 (T, H, W, 3), got {x.dtype} {x.shape}")
-    out = FAMILIES[family](x.astype(np.float64), SEVERITIES[family][severity - 1],
-                           np.random.default_rng(seed))
+    fn = partial(_roll, aspect=aspect) if family == "roll" else FAMILIES[family]
+    out = fn(x.astype(np.float64), SEVERITIES[family][severity - 1], np.random.default_rng(seed))
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)

@@ -12,7 +12,11 @@ and gives the correction that ``warp`` applies to each frame before the encoder.
 
 A move is ``(dx, dy, angle)``: a scene point seen at pixel p in training is seen at
 ``R(angle) (p - c) + c + (dx, dy)`` (c the frame's centre; x to the right, y down, the
-angle in degrees, positive clockwise on screen). numpy only (it runs on the car).
+angle in degrees, positive clockwise on screen). A camera whose picture was squeezed into
+the frame (a 4:3 camera read as a square frame: ``aspect`` 4/3, the frame's vertical
+scale over its horizontal one against the camera's) rolls in its own pixels, so R is the
+camera's rotation seen through the squeeze, D R D^-1 with D = diag(1, aspect); dx, dy are
+the frame's pixels. numpy only (it runs on the car).
 """
 
 from __future__ import annotations
@@ -21,13 +25,14 @@ import numpy as np
 
 
 def affine(dx: float = 0.0, dy: float = 0.0, angle: float = 0.0, scale: float = 1.0,
-           size: tuple[int, int] = (64, 64)) -> np.ndarray:
-    """The 2 x 3 matrix of the move (module doc; ``scale`` > 1 magnifies about the centre)
-    on a frame of ``size`` (H, W), in (x, y) pixel coordinates."""
+           size: tuple[int, int] = (64, 64), aspect: float = 1.0) -> np.ndarray:
+    """The 2 x 3 matrix of the move (module doc; ``scale`` > 1 magnifies about the centre;
+    ``aspect``: the camera's squeeze into the frame) on a frame of ``size`` (H, W), in
+    (x, y) pixel coordinates."""
     h, w = size
     c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
     t = np.radians(angle)
-    r = scale * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    r = scale * np.array([[np.cos(t), -np.sin(t) / aspect], [aspect * np.sin(t), np.cos(t)]])
     return np.hstack([r, (c - r @ c + np.array([dx, dy]))[:, None]])
 
 
@@ -65,9 +70,9 @@ def sample(images: np.ndarray, how: tuple[np.ndarray, ...]) -> np.ndarray:
     return out.reshape(images.shape)
 
 
-def undo(move: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+def undo(move: np.ndarray, size: tuple[int, int], aspect: float = 1.0) -> np.ndarray:
     """The matrix that maps a view moved by ``move`` (dx, dy, angle) back to training's."""
-    m = np.vstack([affine(*move, size=size), [0.0, 0.0, 1.0]])
+    m = np.vstack([affine(*move, size=size, aspect=aspect), [0.0, 0.0, 1.0]])
     return np.linalg.inv(m)[:2]
 
 
@@ -98,10 +103,11 @@ def shear(slide: float, pivot: float) -> np.ndarray:
     return np.array([[1.0, slide, -slide * pivot], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _moved(move: np.ndarray, slide: float, pivot: float | None, size) -> np.ndarray:
+def _moved(move: np.ndarray, slide: float, pivot: float | None, size,
+           aspect: float = 1.0) -> np.ndarray:
     """The 2 x 3 matrix of a mount's ``move`` seen from a car whose ground slid by
     ``slide`` about row ``pivot`` (``shear``; none without a pivot)."""
-    a = np.vstack([affine(*move, size=size), [0.0, 0.0, 1.0]])
+    a = np.vstack([affine(*move, size=size, aspect=aspect), [0.0, 0.0, 1.0]])
     return (a if pivot is None else a @ shear(slide, pivot))[:2]
 
 
@@ -114,7 +120,7 @@ def horizon(reference: np.ndarray) -> float:
 
 def align(reference: np.ndarray, current: np.ndarray, max_angle: float = 15.0,
           max_shift: float = 0.2, iterations: int = 12, cache: dict | None = None,
-          pivot: float | None = None) -> tuple[np.ndarray, float]:
+          pivot: float | None = None, aspect: float = 1.0) -> tuple[np.ndarray, float]:
     """The move (dx, dy, angle) that best maps mean frame ``reference`` (H, W) onto
     ``current``, and how well the moved reference then matches (the correlation of
     their edge images, 1 a perfect match). Gauss-Newton on the edge images' squared
@@ -123,13 +129,16 @@ def align(reference: np.ndarray, current: np.ndarray, max_angle: float = 15.0,
     size; the move found stays within those limits. ``cache``: a dict that keeps what
     depends on the reference alone (its edges, its rolled spectra) between calls.
     ``pivot``: the horizon row; the fit then also lets the ground slide about it
-    (``shear``: a car that keeps off its lane's centre), which is not part of the move."""
+    (``shear``: a car that keeps off its lane's centre), which is not part of the move.
+    ``aspect``: the camera's squeeze into the frame (module doc); the roll is the
+    camera's."""
     cache = {} if cache is None else cache
     if "ref" not in cache:
         ref = _features(reference)
         angles = np.arange(-max_angle, max_angle + 1e-9, 3.0)
         cache.update(ref=ref, angles=angles, spectra=[
-            np.conj(np.fft.fft2(warp(ref, affine(angle=a, size=ref.shape)))) for a in angles])
+            np.conj(np.fft.fft2(warp(ref, affine(angle=a, size=ref.shape, aspect=aspect))))
+            for a in angles])
     ref, cur = cache["ref"], _features(current)
     h, w = ref.shape
     b = max(2, h // 10)
@@ -151,12 +160,13 @@ def align(reference: np.ndarray, current: np.ndarray, max_angle: float = 15.0,
     cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
     slide = 0.0
     for _ in range(iterations):
-        moved = warp(ref, _moved(move, slide, pivot, (h, w)))
+        moved = warp(ref, _moved(move, slide, pivot, (h, w), aspect))
         gy, gx = np.gradient(moved)
         # how the moved reference changes with each part: content that moves by v
-        # changes the image by -grad . v (a roll moves it about the centre, per degree;
-        # the ground's slide moves each row by its distance below the horizon)
-        vx, vy = -(yy - cy - move[1]), xx - cx - move[0]
+        # changes the image by -grad . v (a roll moves it about the centre, per degree,
+        # through the squeeze; the ground's slide moves each row by its distance below
+        # the horizon)
+        vx, vy = -(yy - cy - move[1]) / aspect, aspect * (xx - cx - move[0])
         parts = [gx[inner], gy[inner], (gx * vx + gy * vy)[inner] * np.pi / 180.0]
         if pivot is not None:
             parts.append((gx * (yy - move[1] - pivot))[inner])
@@ -168,7 +178,7 @@ def align(reference: np.ndarray, current: np.ndarray, max_angle: float = 15.0,
             slide = float(np.clip(slide + np.clip(delta[3], -0.05, 0.05), -0.5, 0.5))
         if np.abs(delta[:3]).max() < 0.02 and (pivot is None or abs(delta[3]) < 1e-3):
             break
-    moved = warp(ref, _moved(move, slide, pivot, (h, w)))[inner]
+    moved = warp(ref, _moved(move, slide, pivot, (h, w), aspect))[inner]
     match = float(np.corrcoef(moved, cur[inner])[0, 1])
     return move, match
 
@@ -201,6 +211,8 @@ class Mount:
             alignment lets the ground slide about the reference's horizon row
             (``shear``), so a car that keeps off its lane's centre, or drives elsewhere
             under a new palette, is not read as a camera moved sideways.
+        aspect: the camera's squeeze into the frame (``System.camera_aspect``; module
+            doc), so that a roll is the camera's.
     """
 
     #: the smallest threshold per part (px, px, degrees), and the widening of cal's
@@ -209,7 +221,10 @@ class Mount:
 
     def __init__(self, min_frames: int = 100, every: int = 25, memory: int = 1600,
                  quantile: float = 0.99, max_angle: float = 15.0, max_shift: float = 0.2,
-                 ground: bool = False) -> None:
+                 ground: bool = False, aspect: float = 1.0) -> None:
+        if not aspect > 0:
+            raise ValueError(f"the camera's aspect must be > 0, got {aspect}")
+        self.aspect = float(aspect)
         self.min_frames, self.every, self.memory = int(min_frames), int(every), int(memory)
         self.quantile, self.max_angle = float(quantile), float(max_angle)
         self.max_shift, self.ground = float(max_shift), bool(ground)
@@ -276,13 +291,14 @@ class Mount:
                 "min_frames": self.min_frames,
                 "every": self.every, "memory": self.memory, "quantile": self.quantile,
                 "max_angle": self.max_angle, "max_shift": self.max_shift,
-                "pivot": self.pivot}
+                "pivot": self.pivot, "aspect": self.aspect}
 
     @classmethod
     def from_state(cls, state: dict) -> Mount:
         out = cls(int(state["min_frames"]), int(state["every"]), int(state["memory"]),
                   float(state["quantile"]), float(state["max_angle"]),
-                  float(state["max_shift"]), ground=state.get("pivot") is not None)
+                  float(state["max_shift"]), ground=state.get("pivot") is not None,
+                  aspect=float(state.get("aspect", 1.0)))  # saved before it: square
         # a model saved before the slide was fitted has no pivot: it aligns as it did
         out.pivot = None if state.get("pivot") is None else float(state["pivot"])
         out.reference = np.asarray(state["reference"], np.float64)
@@ -326,7 +342,7 @@ class MountTracker:
             return False
         move, self.match = align(self.mount.reference, self.mean, self.mount.max_angle,
                                  self.mount.max_shift, cache=self.mount.cache,
-                                 pivot=self.mount.pivot)
+                                 pivot=self.mount.pivot, aspect=self.mount.aspect)
         # the median of the last three estimates: one that a passing view aliases is
         # outvoted
         self._recent = (self._recent + [move])[-3:]
@@ -357,7 +373,7 @@ class MountTracker:
         """The matrix that undoes the move (``warp``), or None while none is found."""
         if not self.moved or self.lost:
             return None
-        return undo(self.move, self.mount.reference.shape)
+        return undo(self.move, self.mount.reference.shape, self.mount.aspect)
 
     def undo(self, frame: np.ndarray) -> np.ndarray:
         """``frame`` (..., H, W) with the move undone (as ``warp`` with ``correction``;

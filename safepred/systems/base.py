@@ -48,6 +48,10 @@ class System(gym.Env, ABC):
     #: Whether the camera looks ahead over the ground to a horizon (a car's): the mount
     #: check then lets the ground slide under a car off its line (``adaptation.mount``)
     ground_camera: bool = False
+    #: The camera picture's width over its height against the frame's: a 4:3 camera read
+    #: as a square frame is 4/3. The mount check rolls in the camera's own pixels
+    #: (``adaptation.mount``); a system that learns it from its first frame sets it then
+    camera_aspect: float = 1.0
 
     def end_kind(self, terminated: bool, truncated: bool, info: dict[str, Any]) -> str:
         """How an episode ended (see ``safepred.data.windows.ENDS``)."""

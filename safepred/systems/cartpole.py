@@ -46,6 +46,7 @@ class CartPole(System):
         self.env.theta_threshold_radians = math.radians(TERMINAL_ANGLE_DEG)
         self.action_space = gym.spaces.Discrete(2)
         self.crop = crop
+        self.camera_aspect = 600 / (crop[1] - crop[0])  # the band of the 600-wide render
 
     @staticmethod
     def _appearance(seed: int | None) -> tuple[np.ndarray, bool]:

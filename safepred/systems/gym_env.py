@@ -122,6 +122,7 @@ class GymnasiumSystem(System):
         if self.crop:
             top, bottom, left, right = self.crop
             frame = np.ascontiguousarray(frame[top:bottom, left:right])
+        self.camera_aspect = frame.shape[1] / frame.shape[0]  # read as a square frame
         return resize_frame(frame, self.image_size)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -86,6 +86,40 @@ def test_the_geometric_corruptions_are_moves_the_mount_measures():
         assert np.allclose(found, move, atol=1.0), (family, found)
 
 
+def test_a_squeezed_camera_rolls_in_its_own_pixels():
+    """A 4:3 camera read as a square frame: its roll is D R D^-1 (D = diag(1, 4/3)) in the
+    frame; the alignment told the squeeze finds the camera's roll and undoes it, where a
+    square rotation is no match; a roll of the squeezed camera is the ``roll`` family
+    given the same aspect; a mount saved before the aspect is square."""
+    a = 4 / 3
+    m = affine(angle=8.0, size=(S, S), aspect=a)[:, :2]
+    t = np.radians(8.0)
+    d = np.diag([1.0, a])
+    rot = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    assert np.allclose(m, d @ rot @ np.linalg.inv(d))
+    assert np.array_equal(affine(1.0, 2.0, 5.0, size=(S, S)),
+                          affine(1.0, 2.0, 5.0, size=(S, S), aspect=1.0))
+    rng = np.random.default_rng(3)
+    frames = road(rng, 200)
+    reference = gray(frames).mean(0)
+    rolled = gray(corrupt(frames, "roll", 2, aspect=a)).mean(0)
+    found, match = align(reference, rolled, aspect=a)
+    square, square_match = align(reference, rolled)
+    assert abs(found[2] - 8.0) < 1.0 and np.abs(found[:2]).max() < 1.0
+    assert match > square_match
+    inner = (slice(8, -8), slice(8, -8))
+    back = warp(rolled, undo(found, reference.shape, a))[inner]
+    assert np.abs(back - reference[inner]).mean() < 0.5 * np.abs(rolled - reference)[inner].mean()
+    older = Mount(min_frames=20, aspect=a)
+    older.reference = reference
+    state = older.state()
+    assert Mount.from_state(state).aspect == a
+    del state["aspect"]
+    assert Mount.from_state(state).aspect == 1.0
+    with pytest.raises(ValueError, match="aspect must be > 0"):
+        Mount(aspect=0.0)
+
+
 def test_a_car_that_keeps_off_its_lanes_centre_is_no_camera_moved_sideways():
     """Over the ground a car's sideways offset slides the near road more than the far (a
     shear about the horizon), a camera turned sideways shifts every row alike: with the
@@ -278,14 +312,17 @@ def test_a_drive_with_a_moved_camera_adapts_its_normalisation_as_the_loop_does(m
 def test_only_a_camera_over_the_ground_lets_the_ground_slide(mount):
     from safepred.calibration.calibrators import Calibrator
     from safepred.calibration.postprocess import PostProcessor
-    from safepred.engine import ground_camera
+    from safepred.engine import camera_geometry
 
-    assert ground_camera({"system": "donkey"})
-    assert not any(ground_camera({"system": s}) for s in ("cartpole", "carracing", "nothing"))
-    gym = {"system": "gymnasium", "config": {"system_kwargs": {"env_id": "Pendulum-v1"}}}
-    assert not ground_camera(gym)
+    assert camera_geometry({"system": "donkey"}) == (True, 4 / 3)  # 160 x 120, squeezed
+    assert camera_geometry({"system": "cartpole"}) == (False, 600 / 210)  # its band
+    assert camera_geometry({"system": "nothing"}) == (False, 1.0)
+    gym = {"system": "gymnasium", "config": {"system_kwargs": {
+        "env_id": "Pendulum-v1", "safe": "tests.systems.test_gymnasium.upright"}}}
+    assert camera_geometry(gym) == (False, 1.0)  # a 500 x 500 render
     gym["config"]["system_kwargs"]["ground_camera"] = True  # a gymnasium car says so
-    assert ground_camera(gym)
+    gym["config"]["system_kwargs"]["crop"] = [0, 250, 0, 500]
+    assert camera_geometry(gym) == (True, 2.0)
     rng = np.random.default_rng(7)
     clean = [gray(road(rng, 40)) for _ in range(12)]
     post = PostProcessor.of([Calibrator("none")] * 2, alarm=[0.5, 0.5])

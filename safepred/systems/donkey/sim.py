@@ -190,6 +190,7 @@ class DonkeySim(System):
     redraws = True
     randomizes = True
     ground_camera = True
+    camera_aspect = CAMERA_W / CAMERA_H  # the 160 x 120 camera read as a square frame
 
     def write_tub(self, path, camera: list[np.ndarray], actions: np.ndarray,
                   states: np.ndarray, meta: dict) -> None:

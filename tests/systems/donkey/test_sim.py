@@ -121,6 +121,9 @@ def test_a_camera_moved_on_the_car_is_drawn_as_the_geometric_family_moves_the_vi
     rolled = DonkeySim(64, **moved_camera("roll", 5.0)).appearance_views(
         None, states, names, 0, steps)
     move, _ = align(ref, rolled.mean(-1).mean(0), pivot=horizon(ref))
-    assert 5.0 <= move[2] <= 7.5  # 5 deg on the 4:3 camera, squeezed into a square frame
+    assert move[2] > 6.0  # 5 deg on the 4:3 camera look like more in the square frame
+    move, _ = align(ref, rolled.mean(-1).mean(0), pivot=horizon(ref),
+                    aspect=DonkeySim.camera_aspect)
+    assert abs(move[2] - 5.0) < 0.5  # in the camera's own pixels, the camera's roll
     with pytest.raises(ValueError, match="no camera move"):
         moved_camera("blur", 1.0)
