@@ -70,7 +70,7 @@ conformal: {q_candidates: [2, 3, 5, 8, 10], q_objective: bound_and_spread, max_s
 # ahead at the median instead of 23) and rang for nothing 2.8 instead of 14.9 times per
 # 1,000 steps (docs/results/episode-alarm.md). All horizons' chances are still served.
 # A camera that moved since training is undone before the encoder (mount: adapt): on 40
-# fresh drives a view rolled 5 deg or pitched 5 % reads as clean frames do (ECE within
-# 0.005 of clean), where detecting alone would stop every drive; clean drives are left
-# as they are (docs/results/moved-camera.md).
+# fresh drives through a camera the simulator draws rolled 5-12 deg or pitched 5-12 %,
+# reads at ECE .012-.043 against clean's .026-.031, where detecting alone would stop
+# every drive; clean drives are left as they are (docs/results/moved-camera.md).
 monitor: {adapt: always, interrupted_runs: 0.05, alarm_horizons: [30], mount: adapt}
