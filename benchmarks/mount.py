@@ -42,9 +42,10 @@ from safepred.collection import collect, share_controller
 from safepred.evaluation import episode_metrics, pool_drives, score_store, store_truths
 
 
-def drawn(base, store, condition: str):
-    """``images(frames, e)`` that draws episode e again from its recorded poses through
-    the camera of ``condition`` (``clean``: the camera as it was), by the simulator."""
+def drawn(base, store, states: list[np.ndarray], condition: str):
+    """``images(frames, e)`` that draws episode e again from its recorded poses
+    (``states[e]``) through the camera of ``condition`` (``clean``: the camera as it
+    was), by the simulator."""
     from safepred.systems import make_system
     from safepred.systems.donkey.sim import moved_camera
 
@@ -59,11 +60,9 @@ def drawn(base, store, condition: str):
         raise SystemExit(f"--draw needs a system that draws recorded drives again "
                          f"(Donkey), not {base.system}")
     names, look = list(store.manifest.get("state_names", [])), int(system.appearance_seed)
-    episodes = store.names()
 
     def images(frames, e):
-        states = np.asarray(store.load(episodes[e]).states)
-        return system.appearance_views(frames, states, names, look, np.arange(len(frames)))
+        return system.appearance_views(frames, states[e], names, look, np.arange(len(frames)))
     return images
 
 
@@ -129,8 +128,10 @@ def main() -> None:
     truths = store_truths(store)
     conditions = ["clean"] + [f"{f}-{s}" for f in args.families for s in args.severities]
     rows = []
+    # the recorded poses the simulator draws each condition's camera from, read once
+    states = [np.asarray(store.load(n).states) for n in store.names()] if args.draw else []
     for cond in tqdm(conditions, desc="mount", unit="condition"):
-        images = drawn(base, store, cond) if args.draw else None
+        images = drawn(base, store, states, cond) if args.draw else None
         for mode in args.modes:
             rows += rows_for(monitor, store, truths, cond, mode, args.seed, base.frame_rate(),
                              images)

@@ -302,7 +302,7 @@ def camera_geometry(manifest: dict[str, Any]) -> tuple[bool, float]:
     except Exception as exc:  # noqa: BLE001 - the check is fitted anyway, square
         warnings.warn(f"the camera's aspect could not be read from a first frame of "
                       f"{manifest['system']} ({exc}); the mount check takes "
-                      f"{cls.camera_aspect}", stacklevel=2)
+                      f"{system.camera_aspect}", stacklevel=2)
     finally:
         system.close()
     return ground, float(system.camera_aspect)

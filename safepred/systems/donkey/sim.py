@@ -112,12 +112,17 @@ def world_texture(
     return half, res, np.clip(img, 0, 255).astype(np.uint8)
 
 
+def _focal(hfov_deg: float) -> float:
+    """The camera's focal length in its own pixels for a horizontal field of view."""
+    return (CAMERA_W / 2) / math.tan(math.radians(hfov_deg) / 2)
+
+
 def _camera_rays(height: float, pitch_deg: float, hfov_deg: float, yaw_deg: float = 0.0,
                  roll_deg: float = 0.0):
     """Ground-plane coordinates (forward, left) of each pixel below the horizon, for a
     camera pitched down by ``pitch_deg``, turned left by ``yaw_deg`` and rolled by
     ``roll_deg`` (the picture turns clockwise by that much) on the car."""
-    f = (CAMERA_W / 2) / math.tan(math.radians(hfov_deg) / 2)
+    f = _focal(hfov_deg)
     u = np.arange(CAMERA_W) + 0.5 - CAMERA_W / 2
     v = np.arange(CAMERA_H) + 0.5 - CAMERA_H / 2
     uu, vv = np.meshgrid(u, v)
@@ -149,7 +154,7 @@ def moved_camera(family: str, amount: float, hfov_deg: float = 100.0,
     height: the centre moves down by that much) or ``zoom`` (a magnification: a narrower
     field of view). Drawn by the simulator, the moved view has what the camera sees at its
     borders, not a repeated border."""
-    f = (CAMERA_W / 2) / math.tan(math.radians(hfov_deg) / 2)
+    f = _focal(hfov_deg)
     if family == "shift":
         return {"camera_yaw_deg": math.degrees(math.atan(amount * CAMERA_W / f))}
     if family == "roll":
