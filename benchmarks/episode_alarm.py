@@ -19,7 +19,9 @@ test of that draw's good runs), which should be at most about 5 %, and in bracke
 share of draws whose interrupted share is above the rate at all (what
 ``--confidence c``, ``monitor.interrupted_confidence``, bounds by 1 - c over the draws,
 beside the served drives' own noise). The registered model's own alarm, as served, is the
-first row (on the whole pool).
+first row (on the whole pool). Then, per policy, the alarm as served grouped by the step of
+the drive at which each incident came (``--onsets``, ``evaluation.leads_by_onset``): an
+incident soon after the start can be warned no earlier than the frames show it coming.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from safepred.collection import collect, share_controller
 from safepred.evaluation import (
     cached_scores,
     episode_metrics,
+    leads_by_onset,
     pool_drives,
     served,
     store_truths,
@@ -70,6 +73,9 @@ def main() -> None:
                     help="monitor.interrupted_confidence values (none: the marginal rule)")
     ap.add_argument("--horizons", nargs="*", default=["all"],
                     help="the horizons whose alarm is served, comma-separated (all: every one)")
+    ap.add_argument("--onsets", type=int, nargs="*", default=[40, 60],
+                    help="steps of the drive that group its incidents for the lead of the "
+                         "alarm as served, read at the first horizon (none: no grouping)")
     ap.add_argument("--scores", default=None, help="an .npz cache of the pool's scores")
     ap.add_argument("--out", default=None, help="the rows as JSON")
     args = ap.parse_args()
@@ -114,11 +120,13 @@ def main() -> None:
                 drives = served(pool_drives(pool, a, truths, rest),
                                 Debounce(debounce, clear))
                 m = episode_metrics(drives, ks, fps)
+                groups = leads_by_onset(drives, None, ks[0], args.onsets) if args.onsets \
+                    else []
                 good = int(m["episodes/good_runs_any"])
                 stopped = round(m["episodes/interrupted_any"] * good)
                 misses += exceeds(stopped, good, rate)
                 over += stopped > rate * good
-                per_draw.append({**m, "threshold": alarm.thresholds[0]})
+                per_draw.append({**m, "threshold": alarm.thresholds[0], "onsets": groups})
             row = {"policy": f"interrupted_runs {rate}, debounce {spec}"
                              + (f", clear_after {clear}" if debounce else "")
                              + ("" if chosen == "all" else f", horizons {chosen}")
@@ -131,6 +139,9 @@ def main() -> None:
                 for s in [*(f"k{k}" for k in ks), "any"]:
                     row[f"{key}_{s}"] = float(np.nanmean([d[f"episodes/{key}_{s}"]
                                                           for d in per_draw]))
+            row["onsets"] = [{key: float(np.nanmean([d["onsets"][g][key] for d in per_draw]))
+                              for key in per_draw[0]["onsets"][g]}
+                             for g in range(len(per_draw[0]["onsets"]))]
             rows.append(row)
     print(f"{len(eps)} fresh drives (seed {args.seed}), model {args.model}; each draw: "
           f"{args.cal} cal drives, the rest served")
@@ -146,6 +157,14 @@ def main() -> None:
               f"{r['lead_median_any']:.1f} ({r['lead_p10_any']:.1f}) | "
               f"{r[f'warned_{first}']:.3f} | {r[f'lead_median_{first}']:.1f} | "
               f"{r['nuisance_per_1000_any']:.1f} | {r['toggles_per_1000_any']:.1f} |")
+    if args.onsets:
+        print(f"\nThe alarm as served, read at k = {ks[0]}, by the step of the drive at which "
+              "each incident came (incidents per draw; warned; lead median (p10), steps):")
+        for r in rows[1:]:
+            cells = [f"steps {g['from']:.0f}-{g['to']:.0f}: {g['incidents']:.0f}; "
+                     f"{g['warned']:.3f}; {g['lead_median']:.1f} ({g['lead_p10']:.1f})"
+                     for g in r["onsets"]]
+            print(f"| {r['policy']} | " + " | ".join(cells) + " |")
     if args.out:
         Path(args.out).write_text(json.dumps(rows, indent=2))
 

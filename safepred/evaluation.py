@@ -180,6 +180,8 @@ def drive_counts(alarm: np.ndarray, answered: np.ndarray, unsafe: np.ndarray,
     * an incident (``incidents``) counts where the monitor answered the step before it;
       it is warned when an answered step in the ``k`` steps before it raised the alarm,
       and its lead is the distance from the earliest such alarm to the incident (1..k);
+      ``onsets`` are the considered incidents' steps and ``lead_of`` each one's lead (0:
+      not warned);
     * a nuisance alarm is an answered alarm step with no unsafe step from it through k
       steps on (steps past a failure end are unsafe; past a censored end unknown, so
       such an alarm is not counted either way);
@@ -196,16 +198,16 @@ def drive_counts(alarm: np.ndarray, answered: np.ndarray, unsafe: np.ndarray,
     u = np.asarray(unsafe, bool)
     n = len(u)
     steps = np.flatnonzero(ok)
-    leads: list[int] = []
-    considered = 0
+    onsets: list[int] = []
+    lead_of: list[int] = []
     for t in incidents(u, failure_end):
         if t < 1 or not ok[t - 1]:  # the monitor was not answering just before it
             continue
-        considered += 1
         lo = max(t - k, 0)
         hits = np.flatnonzero(a[lo:t])
-        if len(hits):
-            leads.append(int(t - (lo + hits[0])))
+        onsets.append(int(t))
+        lead_of.append(int(t - (lo + hits[0])) if len(hits) else 0)
+    leads = [x for x in lead_of if x]
     # the unsafe steps and known steps through k past the end (absorbing or censored)
     ext = np.concatenate([u, np.full(k, failure_end)])
     known = np.concatenate([np.ones(n, bool), np.full(k, failure_end)])
@@ -219,7 +221,8 @@ def drive_counts(alarm: np.ndarray, answered: np.ndarray, unsafe: np.ndarray,
         not (failure_end and steps[-1] == n - 1)
     both = ok[1:] & ok[:-1]
     toggles = int((a[1:] != a[:-1])[both].sum())
-    return {"incidents": considered, "leads": leads, "nuisance": nuisance,
+    return {"incidents": len(onsets), "leads": leads, "onsets": onsets, "lead_of": lead_of,
+            "nuisance": nuisance,
             "good": good, "interrupted": good and bool(a.any()), "steps": int(ok.sum()),
             "toggles": toggles}
 
@@ -264,6 +267,29 @@ def episode_metrics(drives: list[Drive], horizons: list[int], fps: float | None 
             m["lead_p10_seconds"] = m["lead_p10"] / fps
             m["nuisance_per_minute"] = m["nuisance_per_1000"] * fps * 60 / 1000
         out.update({f"{prefix}{key}_{suffix}": float(v) for key, v in m.items()})
+    return out
+
+
+def leads_by_onset(drives: list[Drive], j: int | None, k: int,
+                   edges: list[int]) -> list[dict[str, float]]:
+    """The warned share and the lead (median, p10) of ``drives``' incidents grouped by the
+    step of the drive at which each one came (``edges`` split them: before the first, from
+    one to the next, from the last on), for horizon column ``j`` (None: any horizon's)
+    read at ``k``. An incident soon after a drive starts cannot be warned more steps
+    ahead than the monitor has answered."""
+    rows = counts(drives, j, k)
+    onsets = np.array([t for r in rows for t in r["onsets"]], int)
+    lead = np.array([x for r in rows for x in r["lead_of"]], int)
+    bounds = [0, *edges, np.iinfo(np.int64).max]
+    out = []
+    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+        sel = (onsets >= lo) & (onsets < hi)
+        warned = lead[sel][lead[sel] > 0]
+        out.append({"from": float(lo), "to": float(hi) if hi != bounds[-1] else np.inf,
+                    "incidents": float(sel.sum()),
+                    "warned": len(warned) / sel.sum() if sel.any() else np.nan,
+                    "lead_median": float(np.median(warned)) if len(warned) else np.nan,
+                    "lead_p10": float(np.percentile(warned, 10)) if len(warned) else np.nan})
     return out
 
 

@@ -9,6 +9,7 @@ from safepred.evaluation import (
     episode_metrics,
     episode_table,
     incidents,
+    leads_by_onset,
     windows_to_drives,
 )
 
@@ -43,6 +44,26 @@ def test_warned_lead_nuisance_and_toggles_of_one_drive():
     # an alarm while warming up (not answered) neither warns nor annoys
     r = drive_counts(stream(20, [0, 1]), answered, unsafe, False, 5)
     assert r["leads"] == [] and r["nuisance"] == 0 and r["incidents"] == 1
+
+
+def test_leads_by_onset_group_incidents_by_the_step_they_came():
+    """Two drives answered from step 3, k = 10: one enters unsafe at 8 (warned from 5, lead
+    3: no more than answered) and at 40 (not warned), the other at 30 (warned from 20, lead
+    10)."""
+    first = Drive.answering(stream(50, [5, 6, 7])[3:, None], np.arange(3, 50),
+                            stream(50, [8, 9, 40, 41]), False)
+    second = Drive.answering(stream(50, range(20, 30))[3:, None], np.arange(3, 50),
+                             stream(50, [30]), False)
+    r = drive_counts(first.alarm[:, 0], first.answered, first.unsafe, False, 10)
+    assert r["onsets"] == [8, 40] and r["lead_of"] == [3, 0] and r["leads"] == [3]
+    early, late = leads_by_onset([first, second], 0, 10, [20])
+    assert (early["from"], early["to"], early["incidents"], early["warned"]) == (0, 20, 1, 1.0)
+    assert early["lead_median"] == 3
+    assert (late["from"], late["incidents"], late["warned"], late["lead_median"]) == \
+        (20, 2, 0.5, 10)
+    assert late["to"] == np.inf
+    # no incident in a group: nothing to share
+    assert np.isnan(leads_by_onset([second], None, 10, [5, 10])[0]["warned"])
 
 
 def test_a_failure_end_is_absorbing_and_an_incident_before_any_answer_is_left_out():
