@@ -118,6 +118,7 @@ def fit_pipeline(task: SafetyTask, dm: SequenceDataModule, system: str, logger,
         extra = {} if max_epochs is None else {"max_epochs": max_epochs}
         return run.trainer(logger=logger, callbacks=callbacks, **extra)
 
+    train_camera(task.predictor.encoder, dm.store.manifest)
     render, render_key = _renderer(task, sections["collect"])
     latent_dir = train_stages(task, dm, make_trainer, stage_dir, key,
                               run.config.get("stage_max_epochs"), sections["early_stopping"],
@@ -276,6 +277,14 @@ def mount_inputs(dm: SequenceDataModule, episodes: int = 100) -> dict[str, Any]:
     clean = [(np.asarray(dm.store.load(dm.names[int(i)]).images, np.float32).mean(-1) / 255.0)
              for i in dm.episode_splits["cal"][:episodes]]
     return {"reference": total / max(count, 1), "clean": clean}
+
+
+def train_camera(encoder, manifest: dict[str, Any]) -> None:
+    """Give an encoder that trains for a moved mount (``geometric`` > 0) the camera's
+    aspect of the system that collected the store (``camera_geometry``), so that its
+    training rolls the frames as that camera rolls; any other encoder is left as it is."""
+    if getattr(encoder, "geometric", 0.0) > 0:
+        encoder.camera_aspect = camera_geometry(manifest)[1]
 
 
 def camera_geometry(manifest: dict[str, Any]) -> tuple[bool, float]:

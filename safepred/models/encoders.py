@@ -124,17 +124,22 @@ def recolour(x: torch.Tensor, strength: float, share: float = 0.5) -> torch.Tens
     return torch.where(keep, x, y)
 
 
-def moved(x: torch.Tensor, dx: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+def moved(x: torch.Tensor, dx: torch.Tensor, angle: torch.Tensor,
+          aspect: float = 1.0) -> torch.Tensor:
     """Images (B, 3, H, W) as a camera moved by ``dx`` pixels sideways and rolled by
     ``angle`` degrees about the centre (each (B,)) sees them: the move of
-    ``adaptation.mount.affine(dx, 0, angle)``, bilinear, the border repeated."""
+    ``adaptation.mount.affine(dx, 0, angle, aspect=aspect)`` (a camera whose picture is
+    squeezed into the frame by ``aspect`` rolls in its own pixels), bilinear, the border
+    repeated."""
     b, _, h, w = x.shape
     t = torch.deg2rad(angle.to(x.dtype))
     cos, sin, zero, one = t.cos(), t.sin(), torch.zeros_like(t), torch.ones_like(t)
     cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
-    # the forward move in pixel coordinates (x, y): p' = R (p - c) + c + (dx, 0)
-    fwd = torch.stack([torch.stack([cos, -sin, cx - cos * cx + sin * cy + dx.to(x.dtype)], -1),
-                       torch.stack([sin, cos, cy - sin * cx - cos * cy], -1),
+    # the forward move in pixel coordinates (x, y): p' = R (p - c) + c + (dx, 0), with
+    # R = D rot D^-1, D = diag(1, aspect)
+    r01, r10 = -sin / aspect, aspect * sin
+    fwd = torch.stack([torch.stack([cos, r01, cx - cos * cx - r01 * cy + dx.to(x.dtype)], -1),
+                       torch.stack([r10, cos, cy - r10 * cx - cos * cy], -1),
                        torch.stack([zero, zero, one], -1)], 1)
     # grid_sample reads the source at normalised coordinates: n = (2 p + 1) / size - 1
     norm = x.new_tensor([[2.0 / w, 0.0, 1.0 / w - 1.0], [0.0, 2.0 / h, 1.0 / h - 1.0],
@@ -144,20 +149,33 @@ def moved(x: torch.Tensor, dx: torch.Tensor, angle: torch.Tensor) -> torch.Tenso
     return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
 
 
-def remount(x: torch.Tensor, strength: float, share: float = 0.5) -> torch.Tensor:
+def remount(x: torch.Tensor, strength: float, share: float = 0.5,
+            aspect: float = 1.0) -> torch.Tensor:
     """Images (B, 3, S, S) in [0, 1], a random ``share`` of them seen through a camera
     moved on its mount: turned sideways by up to ``strength`` of the width and rolled by
     up to 100 ``strength`` degrees (uniform, either way; one draw per image), as the
-    geometric families ``shift`` and ``roll`` move it. Pitch and zoom are left out: they
-    are the held-out families."""
+    geometric families ``shift`` and ``roll`` move it (the roll the camera's, through its
+    ``aspect``). Pitch and zoom are left out: they are the held-out families."""
     b = x.shape[0]
 
     def draw() -> torch.Tensor:
         return (2 * torch.rand(b, device=x.device, dtype=x.dtype) - 1) * strength
 
-    y = moved(x, draw() * x.shape[-1], draw() * 100.0).clamp(0, 1)
+    y = moved(x, draw() * x.shape[-1], draw() * 100.0, aspect).clamp(0, 1)
     keep = torch.rand(b, 1, 1, 1, device=x.device) >= share
     return torch.where(keep, x, y)
+
+
+class Remounted:
+    """An encoder whose ``geometric`` training rolls frames as its camera rolls:
+    ``camera_aspect`` is the camera's squeeze into the frame (``System.camera_aspect``),
+    which the fit sets from the store's system (1: square). It is part of the module's
+    repr, and so of the encoder stage's key, where it is not 1."""
+
+    camera_aspect: float = 1.0
+
+    def extra_repr(self) -> str:
+        return "" if self.camera_aspect == 1.0 else f"camera_aspect={self.camera_aspect:.6g}"
 
 
 def photometric_range(intensity: tuple[float, float], strength: float
@@ -183,7 +201,8 @@ def _augmented(encoder: nn.Module, x: torch.Tensor, force: bool = False) -> torc
         return x
     y = photometric(x, encoder.augment, share=1.0) if encoder.augment > 0 else x
     y = recolour(y, colour, share=1.0) if colour > 0 else y
-    y = remount(y, geometric, share=1.0) if geometric > 0 else y
+    y = remount(y, geometric, share=1.0, aspect=getattr(encoder, "camera_aspect", 1.0)) \
+        if geometric > 0 else y
     keep = torch.rand(x.shape[0], 1, 1, 1, device=x.device) >= 0.5
     return torch.where(keep, x, y)
 
@@ -237,7 +256,7 @@ def _add_state_loss(encoder: nn.Module, out: dict[str, torch.Tensor], latents: t
 
 
 @buildable
-class VAE(nn.Module):
+class VAE(Remounted, nn.Module):
     """4 conv layers + 2 linear (mean, log-variance) to a latent of ``latent_dim``; the decoder
     mirrors it with transposed convolutions. Images are (B, 3, S, S) in [0, 1].
 
@@ -313,7 +332,7 @@ class VAE(nn.Module):
 
 
 @buildable
-class VQVAE(nn.Module):
+class VQVAE(Remounted, nn.Module):
     """A VQ-VAE whose latent is ``tokens`` code vectors from a codebook of ``codebook_size``.
 
     The flat latent (tokens * code_dim values, 32 by default) is the concatenation of the

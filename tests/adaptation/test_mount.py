@@ -328,3 +328,15 @@ def test_only_a_camera_over_the_ground_lets_the_ground_slide(mount):
     post = PostProcessor.of([Calibrator("none")] * 2, alarm=[0.5, 0.5])
     assert post.fit_mount(mount.reference, clean).mount.pivot is None
     assert post.fit_mount(mount.reference, clean, ground=True).mount.pivot is not None
+
+
+def test_an_encoder_trained_for_a_moved_mount_rolls_as_its_camera():
+    from safepred.engine import train_camera
+    from safepred.models.predictors import make_encoder
+
+    moving, still = make_encoder("vae", 16, 8, geometric=0.1), make_encoder("vae", 16, 8)
+    train_camera(moving, {"system": "donkey"})
+    train_camera(still, {"system": "donkey"})
+    assert moving.camera_aspect == 4 / 3 and still.camera_aspect == 1.0
+    assert repr(still) == repr(make_encoder("vae", 16, 8))  # its stage's key unchanged
+    train_camera(None, {"system": "donkey"})  # a predictor without an encoder

@@ -146,6 +146,13 @@ def test_a_moved_mount_is_the_alignments_own_move():
     for i in range(3):
         want = warp(x[i].numpy(), affine(dx=float(dx[i]), angle=float(angle[i]), size=(16, 20)))
         assert np.abs(y[i] - want).max() < 1e-9
+    # a camera squeezed into the frame (4:3 read as square) rolls in its own pixels
+    y = moved(x, dx, angle, aspect=4 / 3).numpy()
+    for i in range(3):
+        want = warp(x[i].numpy(), affine(dx=float(dx[i]), angle=float(angle[i]), size=(16, 20),
+                                         aspect=4 / 3))
+        assert np.abs(y[i] - want).max() < 1e-9
+    assert np.abs(y[1] - moved(x, dx, angle).numpy()[1]).max() > 1e-3
     _, y, changed = _perturbed_share(lambda x: remount(x, 0.1), 0.2, 0.8)
     assert changed.any() and (~changed).any()
     edge = torch.zeros(2, 3, 16, 16)
@@ -171,6 +178,12 @@ def test_a_geometric_encoder_trains_for_the_unmoved_frame(kind):
     assert torch.equal(encoder.encode(x), encoder.encode(x))
     with pytest.raises(ValueError, match="geometric in"):
         make_encoder(kind, 16, 8, geometric=0.8)
+    # the camera's aspect is part of the encoder's repr (its stage's key) only where set
+    plain = repr(make_encoder(kind, 16, 8, geometric=0.1))
+    assert "camera_aspect" not in plain
+    encoder.camera_aspect = 4 / 3
+    assert "camera_aspect=1.33333" in repr(encoder) and repr(encoder) != plain
+    assert torch.isfinite(encoder.train().loss(x)["loss"])
 
 
 def test_augmentation_is_part_of_the_encoder_stage_key():
