@@ -72,7 +72,7 @@ def rows_for(monitor, store, truths, condition: str, mode: str, seed: int, fps,
     the drives' frames as that condition shows them (default: ``corrupt``'s warp)."""
     if images is None and condition != "clean":
         family, severity = condition.rsplit("-", 1)
-        aspect = monitor.postprocessor.mount.aspect  # a roll is the camera's
+        aspect = monitor.postprocessor.camera_aspect  # a roll is the camera's
         images = lambda frames, e: corrupt(frames, family, int(severity),  # noqa: E731
                                            seed=seed * 100003 + e, aspect=aspect)
     monitor.configure(mount=mode)

@@ -63,7 +63,7 @@ def score_condition(monitor, store, condition: str, seed: int) -> list[dict[str,
         if condition not in ("clean", "appearance") else (None, None)
     images = None if family is None else \
         (lambda frames, e: corrupt(frames, family, int(severity), seed=seed * 100003 + e,
-                                   aspect=getattr(monitor.postprocessor.mount, "aspect", 1.0)))
+                                   aspect=monitor.postprocessor.camera_aspect))
     s = score_store(monitor, store, images)
     n = len(s["episode"])
     shifted = s.get("shifted", np.zeros(n, bool))

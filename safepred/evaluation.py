@@ -280,12 +280,12 @@ def leads_by_onset(drives: list[Drive], j: int | None, k: int,
     rows = counts(drives, j, k)
     onsets = np.array([t for r in rows for t in r["onsets"]], int)
     lead = np.array([x for r in rows for x in r["lead_of"]], int)
-    bounds = [0, *edges, np.iinfo(np.int64).max]
+    bounds = [0, *edges, np.inf]
     out = []
     for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
         sel = (onsets >= lo) & (onsets < hi)
         warned = lead[sel][lead[sel] > 0]
-        out.append({"from": float(lo), "to": float(hi) if hi != bounds[-1] else np.inf,
+        out.append({"from": float(lo), "to": float(hi),
                     "incidents": float(sel.sum()),
                     "warned": len(warned) / sel.sum() if sel.any() else np.nan,
                     "lead_median": float(np.median(warned)) if len(warned) else np.nan,

@@ -225,7 +225,7 @@ def _main(argv: list[str] | None) -> None:
     system = monitor.info.get("system", "custom")
     out = Path(args.out)
     fps = None if args.tub or args.collect is None else args.collect.frame_rate()
-    aspect = getattr(monitor.postprocessor.mount, "aspect", 1.0)
+    aspect = monitor.postprocessor.camera_aspect
     metrics = replay(monitor, _degraded(_episodes(args), degrade, args.seed, aspect), out,
                      args.online, args.figures, args.progress, args.oracle, fps)
     if args.shift and monitor.shift is not None and args.collect is not None \

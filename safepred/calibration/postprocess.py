@@ -237,6 +237,12 @@ class PostProcessor:
         return self.calibration.fitted
 
     @property
+    def camera_aspect(self) -> float:
+        """The squeeze of the camera's picture into the frame that the mount check knows
+        (``Mount.aspect``; 1.0 without a check): what a roll of this camera looks like."""
+        return 1.0 if self.mount is None else self.mount.aspect
+
+    @property
     def bounds(self) -> list[ConformalBounds] | None:
         """The deployed bounds per horizon (None when no bounds are fitted)."""
         return self.conformal.deployed

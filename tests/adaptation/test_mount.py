@@ -326,6 +326,8 @@ def test_only_a_camera_over_the_ground_lets_the_ground_slide(mount):
     rng = np.random.default_rng(7)
     clean = [gray(road(rng, 40)) for _ in range(12)]
     post = PostProcessor.of([Calibrator("none")] * 2, alarm=[0.5, 0.5])
+    assert post.camera_aspect == 1.0  # no check: a square roll
+    assert post.fit_mount(mount.reference, clean, aspect=4 / 3).camera_aspect == 4 / 3
     assert post.fit_mount(mount.reference, clean).mount.pivot is None
     assert post.fit_mount(mount.reference, clean, ground=True).mount.pivot is not None
 
