@@ -22,6 +22,10 @@ had found by the deployment's end.
 
     python benchmarks/mount.py --config conf/donkey.yaml \\
         --model models:/safepred-donkey@champion --episodes 40 --seed 9
+
+``--refit`` fits the model's mount check again as registration now fits it
+(``engine.fit_camera_mount``) on the train and cal drives of the config's own store, so
+that a model registered before a change of the check is measured under the new one.
 """
 
 from __future__ import annotations
@@ -64,6 +68,25 @@ def drawn(base, store, states: list[np.ndarray], condition: str):
     def images(frames, e):
         return system.appearance_views(frames, states[e], names, look, np.arange(len(frames)))
     return images
+
+
+def refit_mount(monitor, config: str, base) -> None:
+    """Fit ``monitor``'s mount check again as registration now fits it
+    (``engine.fit_camera_mount``), on the train and cal drives of the config's store,
+    split as its ``data`` section says; the rest of the model is left as it was."""
+    import yaml
+
+    from safepred.data.datamodule import SequenceDataModule
+    from safepred.engine import fit_camera_mount
+
+    data = (yaml.safe_load(Path(config).read_text()) or {}).get("data") or {}
+    keys = ("window", "horizons", "label", "splits", "stop_fraction", "block_length", "seed")
+    dm = SequenceDataModule(str(collect(base).root), **{k: data[k] for k in keys if k in data})
+    dm.setup()
+    fit_camera_mount(monitor.postprocessor, dm)
+    m = monitor.postprocessor.mount
+    print(f"mount check refitted: lag {m.lag}, sideways thresholds "
+          f"{', '.join(f'{t:.2f}' for t in m.thresholds[:, 0])} px")
 
 
 def rows_for(monitor, store, truths, condition: str, mode: str, seed: int, fps,
@@ -114,6 +137,9 @@ def main() -> None:
     ap.add_argument("--modes", nargs="+", default=list(MOUNT), choices=MOUNT)
     ap.add_argument("--draw", action="store_true",
                     help="draw the moved camera with the simulator (Donkey), not a warp")
+    ap.add_argument("--refit", action="store_true",
+                    help="fit the model's mount check again as registration now fits it, "
+                         "on the train and cal drives of the config's own store")
     ap.add_argument("--out", default="mount_benchmark.json")
     args = ap.parse_args()
     base = config_from_args(["--config", args.config])
@@ -122,6 +148,8 @@ def main() -> None:
     share_controller(base, fresh)
     store = collect(fresh)
     monitor = safepred.load(args.model)
+    if args.refit:
+        refit_mount(monitor, args.config, base)
     if monitor.postprocessor.mount is None:
         raise SystemExit(f"{args.model} has no fitted mount check: refit it with "
                          f"monitor.mount detect or adapt")

@@ -177,6 +177,9 @@ def model_card(monitor, run, name: str, version: str) -> str:
                "move)" if mount.pivot is not None else "")
             + (f", a roll taken in the camera's pixels (its picture squeezed "
                f"{mount.aspect:.2f}:1 into the frame)" if mount.aspect != 1.0 else "")
+            + (f", each frame joining the mean once {mount.lag} more frames of its drive "
+               "follow (a drive's last frames, a departure when it fails, never do)"
+               if mount.lag else "")
             + "; a move beyond clean cal deployments' (at most "
             f"{last[0]:.1f} px sideways, {last[1]:.1f} px up or down and {last[2]:.1f} deg "
             f"of roll once settled; judged {side}) is "

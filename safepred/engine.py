@@ -27,6 +27,7 @@ from lightning.pytorch.utilities import rank_zero_warn
 
 from safepred.adaptation.corruptions import corrupt
 from safepred.adaptation.domain import sharpness, spread, still_runs
+from safepred.adaptation.mount import joined
 from safepred.calibration.metrics import auroc, ece, false_positive_rate
 from safepred.calibration.postprocess import PostProcessor
 from safepred.callbacks import PostProcessCallback, log_metrics
@@ -265,18 +266,18 @@ def train_inputs(dm: SequenceDataModule, encoder=None, views: Path | None = None
     return np.concatenate(actions), m, np.concatenate(sharp), np.concatenate(spreads), still
 
 
-def mount_inputs(dm: SequenceDataModule, episodes: int = 100) -> dict[str, Any]:
+def mount_inputs(dm: SequenceDataModule, episodes: int = 100, lag: int = 0
+                 ) -> dict[str, Any]:
     """What the camera mount's check is fitted on (``PostProcessor.fit_mount``): the
-    training frames' mean grey frame (the view the model learnt), and the grey frames of
-    the first ``episodes`` cal drives (how far a clean deployment's estimate strays)."""
-    total, count = None, 0
-    for i in dm.episode_splits["train"]:
-        gray = np.asarray(dm.store.load(dm.names[int(i)]).images, np.float64).mean(-1) / 255.0
-        total = gray.sum(0) if total is None else total + gray.sum(0)
-        count += len(gray)
+    training frames' mean grey frame (the view the model learnt; with a ``lag``, of the
+    frames that ``lag`` more frames of their drive follow, ``mount.joined``), and the grey
+    frames of the first ``episodes`` cal drives (how far a clean deployment's estimate
+    strays)."""
+    train = (np.asarray(dm.store.load(dm.names[int(i)]).images, np.float64).mean(-1) / 255.0
+             for i in dm.episode_splits["train"])
     clean = [(np.asarray(dm.store.load(dm.names[int(i)]).images, np.float32).mean(-1) / 255.0)
              for i in dm.episode_splits["cal"][:episodes]]
-    return {"reference": total / max(count, 1), "clean": clean}
+    return {"reference": joined(train, lag), "clean": clean}
 
 
 def train_camera(encoder, manifest: dict[str, Any]) -> None:
@@ -317,6 +318,21 @@ def camera_geometry(manifest: dict[str, Any]) -> tuple[bool, float]:
     return ground, float(system.camera_aspect)
 
 
+def fit_camera_mount(postprocessor: PostProcessor, dm: SequenceDataModule) -> None:
+    """Fit the camera mount's check as registration does: on the train and cal drives
+    (``mount_inputs``), with the system's camera geometry (``camera_geometry``) and a lag
+    of the longest horizon (a drive's last frames before its end never join the mean).
+    Training drives all shorter than the lag leave no check (a warning says so)."""
+    ground, aspect = camera_geometry(dm.store.manifest)
+    lag = max(dm.horizons)
+    try:
+        inputs = mount_inputs(dm, lag=lag)
+    except ValueError as exc:
+        warnings.warn(f"no camera-mount check: {exc}", stacklevel=2)
+        return
+    postprocessor.fit_mount(**inputs, ground=ground, aspect=aspect, lag=lag)
+
+
 def _cal_latents(dm: SequenceDataModule, latent_dir: Path | None):
     """The cal episodes' frame latents, what the shift score is fitted on (None without an
     encoder)."""
@@ -333,8 +349,7 @@ def register(task: SafetyTask, dm: SequenceDataModule, system: str, logger, conf
     register it. The post-processor's last steps are fitted here: the camera mount's
     check (on train and cal frames) and the blur its domain admits (``admit_blur``)."""
     if task.postprocessor.alarm.config.mount != "off":
-        ground, aspect = camera_geometry(dm.store.manifest)
-        task.postprocessor.fit_mount(**mount_inputs(dm), ground=ground, aspect=aspect)
+        fit_camera_mount(task.postprocessor, dm)
     monitor = SafetyMonitor(task.predictor, dm.horizons, dm.window, dm.image_size,
                             dm.action_dim, task.postprocessor,
                             {"system": system, "label": dm.label,

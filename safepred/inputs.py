@@ -129,7 +129,9 @@ def check_drive(tracker: MountTracker, mode: str, frames: np.ndarray
     """A drive's frames (T, S, S, 3) through ``check_frame`` one by one, as ``step`` sees
     them: the frames the encoder gets (as given where no move was undone, else float in
     [0, 1]), each one's reason, the move (T, 3) and whether it was beyond clean
-    deployments' (T,)."""
+    deployments' (T,). The drive is one of its own: its last frames never join the
+    tracker's mean (``MountTracker.end_drive``)."""
+    tracker.end_drive()
     x = scaled(frames)
     why = np.full(len(frames), "", dtype=object)
     moves, moved = np.zeros((len(frames), 3)), np.zeros(len(frames), bool)
@@ -140,4 +142,5 @@ def check_drive(tracker: MountTracker, mode: str, frames: np.ndarray
         if g is not f:
             x[i], undone = g.transpose(1, 2, 0), True
         moves[i], moved[i] = tracker.move, tracker.moved
+    tracker.end_drive()
     return (x if undone else frames), why.astype(str), moves, moved

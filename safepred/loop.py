@@ -390,6 +390,8 @@ class MonitorLoop:
         if self.adapt_reset == "episode":
             self._reset_adaptation()
             self._lost = False
+        if self.tracker is not None:  # the ended drive's last frames never join its mean
+            self.tracker.end_drive()
         self._clear_window()
         for pending in self._pending:
             pending.clear()

@@ -10,6 +10,12 @@ training mean and the estimates' spread on clean cal drives (what "moved" means)
 ``MountTracker`` follows a deployment's running mean frame, re-estimates every few frames
 and gives the correction that ``warp`` applies to each frame before the encoder.
 
+A car leaving its lane also looks like a camera turned sideways: its road slides and turns
+in the frame. With a ``lag`` (the model's longest horizon), a frame joins the running
+mean only once its drive has gone on for ``lag`` more frames, so the last frames before a
+drive's end (a departure, when the end is a failure) never do; the training mean and the
+clean thresholds are taken the same way. It needs no label: only that the drive went on.
+
 A move is ``(dx, dy, angle)``: a scene point seen at pixel p in training is seen at
 ``R(angle) (p - c) + c + (dx, dy)`` (c the frame's centre; x to the right, y down, the
 angle in degrees, positive clockwise on screen). A camera whose picture was squeezed into
@@ -20,6 +26,8 @@ the frame's pixels. numpy only (it runs on the car).
 """
 
 from __future__ import annotations
+
+from collections import deque
 
 import numpy as np
 
@@ -74,6 +82,20 @@ def undo(move: np.ndarray, size: tuple[int, int], aspect: float = 1.0) -> np.nda
     """The matrix that maps a view moved by ``move`` (dx, dy, angle) back to training's."""
     m = np.vstack([affine(*move, size=size, aspect=aspect), [0.0, 0.0, 1.0]])
     return np.linalg.inv(m)[:2]
+
+
+def joined(drives, lag: int) -> np.ndarray:
+    """The mean grey frame (H, W) of the frames of ``drives`` (each (T, H, W)) that ``lag``
+    more frames of their drive follow: the frames a tracker with that lag joins."""
+    total, count = None, 0
+    for g in drives:
+        kept = np.asarray(g, np.float64)[:max(len(g) - lag, 0)]
+        if len(kept):
+            total = kept.sum(0) if total is None else total + kept.sum(0)
+            count += len(kept)
+    if total is None:
+        raise ValueError(f"no drive is longer than the mount's lag of {lag} frames")
+    return total / count
 
 
 def _features(frame: np.ndarray) -> np.ndarray:
@@ -213,6 +235,8 @@ class Mount:
             under a new palette, is not read as a camera moved sideways.
         aspect: the camera's squeeze into the frame (``System.camera_aspect``; module
             doc), so that a roll is the camera's.
+        lag: frames a frame waits, within its drive, before it joins the running mean
+            (module doc; 0: at once, as a model saved before it).
     """
 
     #: the smallest threshold per part (px, px, degrees), and the widening of cal's
@@ -221,9 +245,12 @@ class Mount:
 
     def __init__(self, min_frames: int = 100, every: int = 25, memory: int = 1600,
                  quantile: float = 0.99, max_angle: float = 15.0, max_shift: float = 0.2,
-                 ground: bool = False, aspect: float = 1.0) -> None:
+                 ground: bool = False, aspect: float = 1.0, lag: int = 0) -> None:
         if not aspect > 0:
             raise ValueError(f"the camera's aspect must be > 0, got {aspect}")
+        if int(lag) < 0:
+            raise ValueError(f"the mount's lag must be >= 0 frames, got {lag}")
+        self.lag = int(lag)
         self.aspect = float(aspect)
         self.min_frames, self.every, self.memory = int(min_frames), int(every), int(memory)
         self.quantile, self.max_angle = float(quantile), float(max_angle)
@@ -254,11 +281,13 @@ class Mount:
         ``clean``: the grey frames (T, H, W) of held-out clean drives (cal), strung in
         random order into ``deployments`` streams of ``memory`` frames or more, each
         tracked as one deployment (the streams share drives: the thresholds are an
-        estimate of the quantile, not a bound)."""
+        estimate of the quantile, not a bound). With a ``lag`` the reference should be
+        the mean of the training frames that ``lag`` more frames of their drive follow
+        (``joined``), and each drive's last ``lag`` frames here never join."""
         self.reference = np.asarray(reference, np.float64)
         self.pivot = horizon(self.reference) if self.ground else None
         self.cache = {}
-        total = sum(len(g) for g in clean)
+        total = sum(max(len(g) - self.lag, 0) for g in clean)
         if len(clean) < 10 or total < self.min_frames * 4:
             raise ValueError(f"need at least 10 clean drives and {self.min_frames * 4} "
                              f"frames to fit the mount's thresholds, got {len(clean)} drives "
@@ -272,6 +301,7 @@ class Mount:
                     if tracker.update(g):
                         st = self.stage(tracker.frames)
                         worst[d, st] = np.maximum(worst[d, st], np.abs(tracker.move))
+                tracker.end_drive()
         rank = min(deployments, int(np.ceil(self.quantile * (deployments + 1))))
         self.thresholds = np.maximum(np.sort(worst, 0)[rank - 1] * self.margin, self.floor)
         return self
@@ -291,18 +321,20 @@ class Mount:
                 "min_frames": self.min_frames,
                 "every": self.every, "memory": self.memory, "quantile": self.quantile,
                 "max_angle": self.max_angle, "max_shift": self.max_shift,
-                "pivot": self.pivot, "aspect": self.aspect}
+                "pivot": self.pivot, "aspect": self.aspect, "lag": self.lag}
 
     @classmethod
     def from_state(cls, state: dict) -> Mount:
         out = cls(int(state["min_frames"]), int(state["every"]), int(state["memory"]),
                   float(state["quantile"]), float(state["max_angle"]),
                   float(state["max_shift"]), ground=state.get("pivot") is not None,
-                  aspect=float(state.get("aspect", 1.0)))  # saved before it: square
+                  aspect=float(state.get("aspect", 1.0)),  # saved before it: square
+                  lag=int(state.get("lag", 0)))  # saved before it: every frame at once
         # a model saved before the slide was fitted has no pivot: it aligns as it did
         out.pivot = None if state.get("pivot") is None else float(state["pivot"])
-        out.reference = np.asarray(state["reference"], np.float64)
-        out.thresholds = np.asarray(state["thresholds"], np.float64).reshape(-1, 3)
+        # copies: a mount made from another's state never changes the other
+        out.reference = np.array(state["reference"], np.float64)
+        out.thresholds = np.array(state["thresholds"], np.float64).reshape(-1, 3)
         return out
 
 
@@ -320,6 +352,7 @@ class MountTracker:
 
     def reset(self) -> None:
         """A new deployment: nothing seen, no move known."""
+        self._waiting: deque[np.ndarray] = deque()  # this drive's frames not yet joined
         self.mean: np.ndarray | None = None
         self.frames = 0
         self.move = np.zeros(3)
@@ -329,9 +362,20 @@ class MountTracker:
         self._undo: tuple[np.ndarray, ...] | None = None  # the sampler of the move undone
         self._undone_move: np.ndarray | None = None
 
+    def end_drive(self) -> None:
+        """The drive ended (or a new one begins): its frames still waiting never join."""
+        self._waiting.clear()
+
     def update(self, gray: np.ndarray) -> bool:
-        """Add one grey frame (H, W) in [0, 1]; True when the move was re-estimated."""
+        """Add one grey frame (H, W) in [0, 1] of the current drive (it joins the running
+        mean once ``lag`` more frames follow it); True when the move was re-estimated.
+        ``frames`` counts the frames joined."""
         g = np.asarray(gray, np.float64)
+        if self.mount.lag:
+            self._waiting.append(g)
+            if len(self._waiting) <= self.mount.lag:
+                return False
+            g = self._waiting.popleft()
         self.frames += 1
         if self.mean is None:
             self.mean = g.copy()

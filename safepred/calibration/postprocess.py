@@ -304,14 +304,16 @@ class PostProcessor:
             self.fit_mount(**inputs)
 
     def fit_mount(self, reference: np.ndarray, clean: list[np.ndarray],
-                  ground: bool = False, aspect: float = 1.0) -> PostProcessor:
+                  ground: bool = False, aspect: float = 1.0, lag: int = 0) -> PostProcessor:
         """The training view (the train frames' mean grey frame) and how far clean cal
         deployments' estimates of a move stray (``Mount.fit``); ``ground``: the camera
         looks ahead over the ground (``System.ground_camera``); ``aspect``: its picture's
-        squeeze into the frame (``System.camera_aspect``). Too few cal drives leave no
-        mount fitted (a warning says so)."""
+        squeeze into the frame (``System.camera_aspect``); ``lag``: frames a frame
+        waits in its drive before it joins the running mean (``Mount``; the reference
+        taken likewise, ``mount.joined``). Too few cal drives leave no mount fitted (a
+        warning says so)."""
         try:
-            self.mount = Mount(ground=ground, aspect=aspect).fit(reference, clean)
+            self.mount = Mount(ground=ground, aspect=aspect, lag=lag).fit(reference, clean)
         except ValueError as exc:
             warnings.warn(f"no camera-mount check: {exc}", stacklevel=2)
             self.mount = None

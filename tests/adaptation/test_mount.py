@@ -10,6 +10,7 @@ from safepred.adaptation.mount import (
     affine,
     align,
     horizon,
+    joined,
     undo,
     warp,
 )
@@ -167,10 +168,63 @@ def test_a_clean_deployment_is_not_flagged_and_a_moved_one_is_once_judged(mount)
     assert moved.mean is None and moved.correction() is None
 
 
+def test_a_drive_s_last_frames_never_join_the_mount_s_mean(mount):
+    """With a lag, a frame joins the running mean once that many more frames of its drive
+    follow it: the frames before a drive's end (a departure, when it fails) never do."""
+    state = mount.state()
+    assert state["lag"] == 0
+    state["lag"] = 5
+    lagged = Mount.from_state(state)
+    assert lagged.lag == 5 and Mount.from_state(lagged.state()).lag == 5
+    del state["lag"]  # saved before the lag: every frame joins at once
+    assert Mount.from_state(state).lag == 0
+    rng = np.random.default_rng(7)
+    short, long = gray(road(rng, 4)), gray(road(rng, 12))
+    tracker = MountTracker(lagged)
+    for f in short:
+        tracker.update(f)
+    tracker.end_drive()
+    assert tracker.frames == 0 and tracker.mean is None  # a drive shorter than the lag
+    for f in long:
+        tracker.update(f)
+    assert tracker.frames == 7 and np.allclose(tracker.mean, long[:7].mean(0))
+    tracker.end_drive()
+    tracker.update(short[0])
+    assert tracker.frames == 7  # a new drive's first frame waits too
+    assert np.allclose(joined([short, long], 5), long[:7].mean(0))
+    assert np.allclose(joined([long], 0), long.mean(0))
+    with pytest.raises(ValueError, match="longer than the mount's lag"):
+        joined([short], 5)
+    with pytest.raises(ValueError, match="lag must be >= 0"):
+        Mount(lag=-1)
+
+
+def test_a_moved_camera_is_found_through_a_lag():
+    rng = np.random.default_rng(8)
+    drives = [gray(road(rng, int(rng.integers(30, 60)))) for _ in range(30)]
+    lagged = Mount(min_frames=20, every=5, memory=160, lag=10).fit(
+        joined(drives[:10], 10), drives[10:], deployments=20)
+    assert np.isfinite(lagged.thresholds).all()
+    clean, moved = MountTracker(lagged), MountTracker(lagged)
+    for _ in range(6):
+        frames = road(rng, 40)
+        for f in gray(frames):
+            clean.update(f)
+        for f in gray(corrupt(frames, "roll", 1)):
+            moved.update(f)
+        clean.end_drive()
+        moved.end_drive()
+    assert clean.frames == moved.frames == 6 * 30
+    assert not clean.moved and moved.moved and abs(moved.move[2] - 5.0) < 1.0
+
+
 def test_the_mount_round_trips_through_its_state_and_refuses_too_few_drives(mount):
     again = Mount.from_state(mount.state())
     assert np.array_equal(again.thresholds, mount.thresholds)
     assert np.array_equal(again.reference, mount.reference)
+    again.thresholds[:] = 0.0  # a copy: the mount it was made from is unchanged
+    again.reference[:] = 0.0
+    assert mount.thresholds.min() >= Mount.floor.min() and mount.reference.max() > 0
     with pytest.raises(ValueError, match="at least 10 clean drives"):
         Mount(min_frames=20).fit(mount.reference, [np.zeros((5, S, S))] * 3)
 
