@@ -73,15 +73,17 @@ def drawn(base, store, states: list[np.ndarray], condition: str):
 def refit_mount(monitor, config: str, base) -> None:
     """Fit ``monitor``'s mount check again as registration now fits it
     (``engine.fit_camera_mount``), on the train and cal drives of the config's store,
-    split as its ``data`` section says; the rest of the model is left as it was."""
+    split as the fit resolves its ``data`` section; the rest of the model is left as it
+    was."""
     import yaml
 
     from safepred.data.datamodule import SequenceDataModule
     from safepred.engine import fit_camera_mount
+    from safepred.settings import parser
 
-    data = (yaml.safe_load(Path(config).read_text()) or {}).get("data") or {}
-    keys = ("window", "horizons", "label", "splits", "stop_fraction", "block_length", "seed")
-    dm = SequenceDataModule(str(collect(base).root), **{k: data[k] for k in keys if k in data})
+    fit = parser()
+    data = yaml.safe_load(fit.dump(fit.parse_args(["--config", config])))["data"]
+    dm = SequenceDataModule(**{**data, "root": str(collect(base).root)})
     dm.setup()
     fit_camera_mount(monitor.postprocessor, dm)
     m = monitor.postprocessor.mount
